@@ -1,0 +1,135 @@
+"""The tracking database: schema, migrations, WAL durability settings, history rows."""
+
+import sqlite3
+import threading
+
+import numpy as np
+import pytest
+
+from CHICTracking.Logic import tracking_db as tdb
+from CHICTracking.Logic.tracking_db import (DatabaseError, FrameRecord, TrackingDB, connect,
+                                            history_rows, load_session_poses)
+
+
+def _instance(db, session, uid, frames=1, digest="d" * 64, series="1.2.3"):
+    return db.add_instance(
+        session_id=session, sop_instance_uid=uid, sop_class_uid="1.2.840.10008.5.1.4.1.1.4",
+        series_instance_uid=series, study_instance_uid="1.2", transfer_syntax_uid="1.2.840.10008.1.2.1",
+        sender="TEST", received=tdb.utc_now(), acquisition_time=None, file_path=f"/x/{uid}.dcm",
+        content_sha256=digest,
+        frames=[FrameRecord(k, 4, 5, np.eye(4) * 0.5 + np.diag([0, 0, 0, 0.5])) for k in range(frames)])
+
+
+def test_new_database_is_wal_full_sync_current_version(tmp_path):
+    conn = connect(tmp_path / "t.sqlite")
+    assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert conn.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == tdb.SCHEMA_VERSION
+    tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    assert {"sessions", "images", "results", "corrections", "refusals"} <= tables
+    conn.close()
+
+
+def test_migrations_run_in_order_once_and_newer_schema_is_refused(tmp_path):
+    path = tmp_path / "m.sqlite"
+    calls = []
+
+    def step(v, sql):
+        def run(conn):
+            calls.append(v)
+            conn.execute(sql)
+        return run
+    migrations = {0: step(0, "CREATE TABLE a(x)"), 1: step(1, "ALTER TABLE a ADD COLUMN y")}
+    connect(path, migrations, target_version=1).close()
+    assert calls == [0]
+    conn = connect(path, migrations, target_version=2)
+    assert calls == [0, 1]
+    assert [r[1] for r in conn.execute("PRAGMA table_info(a)")] == ["x", "y"]
+    conn.close()
+    connect(path, migrations, target_version=2).close()
+    assert calls == [0, 1]
+    with pytest.raises(DatabaseError, match="newer than this program"):
+        connect(path, migrations, target_version=1)
+
+
+def test_failed_migration_leaves_previous_version(tmp_path):
+    path = tmp_path / "f.sqlite"
+
+    def broken(conn):
+        conn.execute("CREATE TABLE b(x)")
+        raise sqlite3.OperationalError("boom")
+    connect(path, {0: lambda c: c.execute("CREATE TABLE a(x)")}, target_version=1).close()
+    with pytest.raises(DatabaseError, match="boom"):
+        connect(path, {0: None, 1: broken}, target_version=2)
+    conn = sqlite3.connect(path)
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == 1
+    assert not conn.execute("SELECT name FROM sqlite_master WHERE name='b'").fetchall()
+    conn.close()
+
+
+def test_not_a_database_is_a_clear_error(tmp_path):
+    path = tmp_path / "junk.sqlite"
+    path.write_bytes(b"this is not sqlite" * 100)
+    with pytest.raises(DatabaseError, match="junk.sqlite"):
+        TrackingDB(path)
+
+
+def test_instances_results_history_and_session_loading(tmp_path):
+    path = tmp_path / "h.sqlite"
+    with TrackingDB(path) as db:
+        s1 = db.start_session("test one", "chic", "model")
+        _instance(db, s1, "1.2.3.1")
+        s2 = db.start_session("test two", "chic", "model")
+        ids = _instance(db, s2, "1.2.3.2", frames=3)
+        assert len(ids) == 3
+        assert db.instance_digest("1.2.3.2") == "d" * 64
+        assert db.instance_digest("1.2.3.99") is None
+        with pytest.raises(sqlite3.IntegrityError):
+            _instance(db, s2, "1.2.3.2")
+        assert [p.image_id for p in db.pending_images()] == [1] + ids
+        matrix = np.eye(4).tolist()
+        db.add_result(ids[0], {"ok": True, "matrix": matrix, "spots": 9, "rms_residual_mm": 0.1,
+                               "depth_mm": 1.5, "centre_mm": [2.0, 3.0], "elevation_deg": 4.0,
+                               "direction_deg": 5.0, "twist_deg": 6.0, "method": "model",
+                               "fiducial": "chic"}, crop=(1, 2, 3, 4))
+        db.add_result(ids[1], {"ok": False, "error": "too few spots"})
+        assert [p.image_id for p in db.pending_images()] == [1, ids[2]]
+        cid = db.add_correction(result_id=1, recipient="robot@x", device_name="Correction",
+                                matrix=np.eye(4))
+        db.acknowledge_correction(cid)
+        db.end_session(s2)
+
+    rows = load_session_poses(path)
+    assert [r["session_id"] for r in rows] == [s2] * 3
+    first, second, third = rows
+    assert first["ok"] is True and first["matrix"] == matrix and first["spots"] == 9
+    assert first["centre_mm"] == [2.0, 3.0] and first["crop"] == [1, 2, 3, 4]
+    assert first["slice"] == 0 and first["latency_ms"] >= 0
+    assert second["ok"] is False and second["error"] == "too few spots" and second["matrix"] is None
+    assert third["ok"] is None and third["error"] == "not tracked yet"
+    assert [r["sop_instance_uid"] for r in load_session_poses(path, s1)] == ["1.2.3.1"]
+    conn = connect(path)
+    assert len(history_rows(conn, all_sessions=True)) == 4
+    assert conn.execute("SELECT acknowledged FROM corrections").fetchone()[0] == 1
+    conn.close()
+
+
+def test_load_session_poses_missing_file(tmp_path):
+    with pytest.raises(DatabaseError, match="no such database"):
+        load_session_poses(tmp_path / "none.sqlite")
+
+
+def test_concurrent_writers_lose_nothing(tmp_path):
+    with TrackingDB(tmp_path / "c.sqlite") as db:
+        session = db.start_session("threads")
+
+        def writer(k):
+            for n in range(25):
+                _instance(db, session, f"1.2.{k}.{n + 1}")
+        threads = [threading.Thread(target=writer, args=(k,)) for k in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert db.query("SELECT COUNT(*) FROM images")[0][0] == 100
+        assert db.query("PRAGMA integrity_check")[0][0] == "ok"
