@@ -1,0 +1,19 @@
+# Builds the OpenIGTLink reference programs the interop tests run: Debian's example sources
+# (openigtlink-examples, passed in as EXAMPLES_DIR) and our own checker, against libopenigtlink-dev.
+cmake_minimum_required(VERSION 3.13)
+project(CHICTrackingIGTLInterop CXX)
+
+find_package(OpenIGTLink REQUIRED PATHS /usr/lib/openigtlink)
+include(${OpenIGTLink_USE_FILE})
+
+set(EXAMPLES_DIR "/usr/share/doc/openigtlink-examples/examples" CACHE PATH "OpenIGTLink example sources")
+
+foreach(example Receiver/ReceiveServer Imager/ImagerClient Tracker/TrackerClient
+                Status/StatusClient String/StringEchoServer)
+  get_filename_component(name ${example} NAME)
+  add_executable(${name} ${EXAMPLES_DIR}/${example}.cxx)
+  target_link_libraries(${name} OpenIGTLink)
+endforeach()
+
+add_executable(igtl_checker igtl_checker.cxx)
+target_link_libraries(igtl_checker OpenIGTLink)

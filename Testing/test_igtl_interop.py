@@ -1,0 +1,262 @@
+"""Interop with the OpenIGTLink C++ reference (Debian libopenigtlink-dev + openigtlink-examples).
+
+The session fixture builds Debian's example programs and Testing/cpp/igtl_checker.cxx with CMake
+into a temporary folder. A missing compiler or library fails these tests: CI installs them
+(Testing/install-test-deps.sh).
+"""
+import json
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from CHICTracking.Logic.igtl_messages import (ImageMessage, StatusMessage, StringMessage,
+                                              TransformMessage)
+from CHICTracking.Logic.igtl_transport import IGTLClient, IGTLServer
+
+CPP_DIR = Path(__file__).parent / "cpp"
+EXAMPLES = Path("/usr/share/doc/openigtlink-examples/examples")
+
+
+@pytest.fixture(scope="session")
+def cpp_bin(tmp_path_factory):
+    build = tmp_path_factory.mktemp("igtl_cpp")
+    subprocess.run(["cmake", "-S", str(CPP_DIR), "-B", str(build), "-DCMAKE_BUILD_TYPE=Release",
+                    f"-DEXAMPLES_DIR={EXAMPLES}"], check=True, capture_output=True)
+    proc = subprocess.run(["make", "-j2"], cwd=build, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return build
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def server():
+    got = []
+    srv = IGTLServer("127.0.0.1", 0, on_message=lambda conn, received: got.append(received))
+    srv.start()
+    srv.got = got
+    yield srv
+    srv.stop()
+
+
+def wait_for(predicate, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def wait_listening(port, proc, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        assert proc.poll() is None, "reference server exited"
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise AssertionError(f"nothing listening on {port}")
+
+
+def expected_checker_ijk_to_ras():
+    """The geometry igtl_checker sends: 5x3 pixels, spacing 0.5/0.75/2 mm, i/j turned 30 degrees
+    about z, image centre at (10, -20, 30)."""
+    a = np.radians(30.0)
+    m = np.eye(4)
+    m[:3, 0] = np.array([np.cos(a), np.sin(a), 0]) * 0.5
+    m[:3, 1] = np.array([-np.sin(a), np.cos(a), 0]) * 0.75
+    m[:3, 2] = np.array([0, 0, 1.0]) * 2.0
+    m[:3, 3] = np.array([10.0, -20.0, 30.0]) - m[:3, 0] * 2.0 - m[:3, 1] * 1.0
+    return m
+
+
+# -- C++ sends, we decode --------------------------------------------------------------------
+
+def test_checker_messages_decode_with_geometry(cpp_bin, server):
+    subprocess.run([str(cpp_bin / "igtl_checker"), "send", "127.0.0.1", str(server.port)],
+                   check=True, timeout=20)
+    assert wait_for(lambda: len(server.got) == 5)
+    by_name = {r.message.device_name: r.message for r in server.got}
+
+    expected = expected_checker_ijk_to_ras()
+    pixels = 100.0 * np.arange(3)[:, None] + np.arange(5)[None, :]
+    for name in ("CheckerImage", "CheckerImageLPS"):
+        img = by_name[name]
+        assert img.image.shape == (1, 3, 5)
+        np.testing.assert_array_equal(img.image[0], pixels)
+        assert img.world_coordinate_system == "ras"
+    np.testing.assert_allclose(by_name["CheckerImage"].ijk_to_world_matrix, expected, atol=1e-5)
+    lps_as_ras = expected.copy()
+    lps_as_ras[0:2, :] *= -1
+    np.testing.assert_allclose(by_name["CheckerImageLPS"].ijk_to_world_matrix, lps_as_ras, atol=1e-5)
+
+    np.testing.assert_allclose(by_name["CheckerTransform"].matrix,
+                               [[0, -1, 0, 1.5], [1, 0, 0, -2.5], [0, 0, 1, 3.25], [0, 0, 0, 1]])
+    status = by_name["CheckerStatus"]
+    assert (status.code, status.subcode, status.error_name, status.status_string) == (
+        13, -5, "WARMUP", "robot warming up")
+    assert by_name["CheckerString"].string == "Grüße ✓"
+    for message in by_name.values():
+        assert message.timestamp == pytest.approx(1234567890.5, abs=1e-6)
+
+
+def test_imager_client_images(cpp_bin, server):
+    proc = subprocess.run([str(cpp_bin / "ImagerClient"), "127.0.0.1", str(server.port), "1000",
+                           str(EXAMPLES / "Imager" / "img")], capture_output=True, timeout=30)
+    assert proc.returncode == 0
+    assert wait_for(lambda: len(server.got) == 100)
+    raws = [np.fromfile(EXAMPLES / "Imager" / "img" / f"igtlTestImage{i + 1}.raw", dtype=np.uint8)
+            for i in range(5)]
+    expected = np.eye(4)
+    expected[:3, 1] = [0, -1, 0]   # its matrix flips j
+    expected[:3, 2] = [0, 0, 5]    # 5 mm slice
+    expected[:3, 3] = [-127.5, 127.5, 0]   # the centre (origin field) is at RAS 0
+    for i, received in enumerate(server.got):
+        img = received.message
+        assert img.device_name == "ImagerClient"
+        assert img.image.shape == (1, 256, 256)
+        np.testing.assert_array_equal(img.image.ravel(), raws[i % 5])
+        np.testing.assert_allclose(img.ijk_to_world_matrix, expected, atol=1e-6)
+
+
+def parse_printed_matrices(text):
+    blocks = [b for b in text.split("=============") if b.strip()]
+    return [np.array([[float(x) for x in row.split(",")] for row in b.strip().splitlines()]) for b in blocks]
+
+
+def test_tracker_client_transforms(cpp_bin, server):
+    proc = subprocess.Popen([str(cpp_bin / "TrackerClient"), "127.0.0.1", str(server.port), "200"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert wait_for(lambda: len(server.got) >= 10)
+    finally:
+        proc.kill()
+    printed = parse_printed_matrices(proc.communicate()[0])
+    for received, matrix in zip(server.got[:10], printed):
+        assert received.message.device_name == "Tracker"
+        np.testing.assert_allclose(received.message.matrix, matrix, atol=1e-4, rtol=1e-5)
+        assert abs(received.message.timestamp - received.received_time) < 5.0
+
+
+def test_status_client(cpp_bin, server):
+    proc = subprocess.Popen([str(cpp_bin / "StatusClient"), "127.0.0.1", str(server.port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        assert wait_for(lambda: len(server.got) >= 1)
+    finally:
+        proc.kill()
+        proc.wait()
+    status = server.got[0].message
+    assert (status.device_name, status.code, status.subcode, status.error_name) == ("Device", 1, 128, "OK!")
+    assert status.status_string == "This is a test to send status message."
+
+
+# -- we send, C++ decodes ----------------------------------------------------------------------
+
+def run_checker_receiver(cpp_bin, count, messages):
+    port = free_port()
+    proc = subprocess.Popen([str(cpp_bin / "igtl_checker"), "receive", str(port), str(count)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert json.loads(proc.stdout.readline()) == {"listening": port}
+        client = IGTLClient()
+        client.connect("127.0.0.1", port)
+        for message in messages:
+            assert client.send(message)
+        out, err = proc.communicate(timeout=20)
+        client.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    return [json.loads(line) for line in out.splitlines()]
+
+
+def test_our_messages_decoded_by_reference(cpp_bin):
+    ijk_to_ras = expected_checker_ijk_to_ras()
+    pixels = np.arange(15, dtype=np.float32).reshape(3, 5) * 1.5
+    matrix = np.array([[0, 0, 1, 5.5], [0, 1, 0, -6.0], [-1, 0, 0, 7.25], [0, 0, 0, 1]])
+    messages = [
+        ImageMessage(pixels, ijk_to_world_matrix=ijk_to_ras, device_name="Slice", timestamp=1700000000.25),
+        TransformMessage(matrix, device_name="FiducialToScanner", timestamp=1700000001.5),
+        StatusMessage(5, 42, "QUALITY", "pose refused: rms 0.9 mm", device_name="CHICStatus"),
+        StringMessage("Grüße ✓", device_name="CMD_0001"),
+    ]
+    image, transform, status, string = run_checker_receiver(cpp_bin, 4, messages)
+    assert all(m["crc_ok"] and m["version"] == 1 for m in (image, transform, status, string))
+
+    assert image["name"] == "Slice" and image["size"] == [5, 3, 1]
+    assert image["timestamp"] == pytest.approx(1700000000.25, abs=1e-5)
+    np.testing.assert_allclose(image["spacing"], [0.5, 0.75, 2.0], rtol=1e-6)
+    np.testing.assert_allclose(image["origin"], [10.0, -20.0, 30.0], atol=1e-5)   # the centre
+    normals = np.array(image["normals"]).reshape(3, 3)   # rows i, columns t, s, n
+    np.testing.assert_allclose(normals, ijk_to_ras[:3, :3] / [0.5, 0.75, 2.0], atol=1e-6)
+    assert image["scalar_type"] == 10 and image["coordinate"] == 1
+    assert image["pixel_sum"] == pytest.approx(pixels.sum())
+    assert image["pixel_weighted_sum"] == pytest.approx((pixels.ravel() * np.arange(1, 16)).sum())
+
+    np.testing.assert_allclose(np.array(transform["matrix"]).reshape(4, 4), matrix, atol=1e-6)
+    assert transform["name"] == "FiducialToScanner"
+    assert (status["code"], status["subcode"], status["error_name"], status["status"]) == (
+        5, 42, "QUALITY", "pose refused: rms 0.9 mm")
+    assert string["encoding"] == 106 and string["string"] == "Grüße ✓"
+
+
+def test_reference_receive_server_prints_our_messages(cpp_bin):
+    port = free_port()
+    proc = subprocess.Popen([str(cpp_bin / "ReceiveServer"), str(port)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_listening(port, proc)
+        time.sleep(1.2)   # it accepts once a second; the probe connection above used up one turn
+        client = IGTLClient()
+        client.connect("127.0.0.1", port)
+        m = np.eye(4)
+        m[:3, 3] = [1.25, -2.5, 4.0]
+        client.send(TransformMessage(m, device_name="Correction"))
+        client.send(ImageMessage(np.zeros((4, 6), np.float32), np.diag([0.5, 0.5, 2.0, 1.0]),
+                                 device_name="Slice"))
+        client.send(StatusMessage(1, 0, "OK", "tracked", device_name="CHICStatus"))
+        time.sleep(0.5)
+        client.close()
+        time.sleep(0.2)
+    finally:
+        proc.kill()
+    out, err = proc.communicate()
+    text = out + err
+    assert "Receiving TRANSFORM data type." in text
+    (printed,) = parse_printed_matrices(out)
+    np.testing.assert_allclose(printed, m, atol=1e-6)
+    assert "Dimensions            : (6, 4, 1)" in text
+    assert "Spacing               : (0.5, 0.5, 2)" in text
+    assert " Code      : 1" in text and " Status    : tracked" in text
+
+
+def test_reference_string_echo_server(cpp_bin):
+    port = free_port()
+    proc = subprocess.Popen([str(cpp_bin / "StringEchoServer"), str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_listening(port, proc)
+        time.sleep(1.2)
+        client = IGTLClient()
+        client.connect("127.0.0.1", port)
+        client.send(StringMessage("START_UP ✓", device_name="CMD_0001"))
+        echo = client.receive(timeout=5)
+        client.close()
+    finally:
+        proc.kill()
+        proc.wait()
+    assert echo is not None
+    assert echo.message.device_name == "StringEchoServer"
+    assert echo.message.string == "START_UP ✓"
