@@ -1,0 +1,162 @@
+"""CHICTracking: 3D Slicer scripted module (IGT category).
+
+Tracks the CHIC MRI fiducial frame (or the Z-frame) from single MR slices into a
+`FiducialToScanner` transform node, drives slice views from it, computes the robot correction
+and talks OpenIGTLink to the scanner and the robot. The algorithm lives in `CHICTracking.Logic`
+(pure Python); this file holds the Slicer module class, the parameter node, the sample data and
+the self-test. The widget is in `CHICTracking.Widget`.
+"""
+import os
+
+# How the logic is imported without generic top-level names.
+# Slicer adds this folder to sys.path and runs this file as the module "CHICTracking". Importing
+# "Logic" from here would make a top-level package "Logic" that every other extension's "Logic"
+# folder would collide with. Instead, giving this module a __path__ makes Python treat it as the
+# package "CHICTracking": "CHICTracking.Logic" and "CHICTracking.Widget" are then found in this
+# folder, exactly the names they have under plain Python (where CHICTracking/ is a namespace
+# package, without an __init__.py that Slicer would mistake for a module). Must come before any
+# CHICTracking.* import.
+__path__ = [os.path.dirname(os.path.abspath(__file__))]
+
+from typing import Annotated  # noqa: E402
+
+import slicer  # noqa: E402
+from slicer.parameterNodeWrapper import Choice, Minimum, parameterNodeWrapper  # noqa: E402
+from slicer.ScriptedLoadableModule import (ScriptedLoadableModule, ScriptedLoadableModuleLogic,  # noqa: E402
+                                           ScriptedLoadableModuleTest)
+
+from CHICTracking.Logic.mrml_logic import CHICTrackingLogic as _SceneLogic  # noqa: E402
+from CHICTracking.Widget.widget import CHICTrackingWidget  # noqa: E402,F401  (Slicer looks it up here)
+
+MODULE_DIR = os.path.dirname(os.path.abspath(__file__))
+README_URL = "https://github.com/CHICTracking/CHICTracking#readme"
+
+
+class CHICTracking(ScriptedLoadableModule):
+    """Module description shown in Slicer."""
+
+    def __init__(self, parent):
+        ScriptedLoadableModule.__init__(self, parent)
+        self.parent.title = "CHIC Tracking"
+        self.parent.categories = ["IGT"]
+        self.parent.dependencies = []
+        self.parent.contributors = ["CHICTracking developers"]
+        self.parent.helpText = (
+            "Single-slice 6-DOF tracking of the CHIC MRI fiducial frame: register a slice (or track "
+            "every new OpenIGTLink image), see the detected spots and the frame model, drive slice views, "
+            "and send FiducialToScanner and the robot Correction over OpenIGTLink. "
+            f'See the <a href="{README_URL}">README</a> for installation, a tutorial and each panel.')
+        self.parent.acknowledgementText = (
+            "Based on the CHIC fiducial design and its single-slice registration (thesis, see README). "
+            "Reslice modes follow SlicerIGT's Volume Reslice Driver; connections use OpenIGTLinkIF when installed.")
+        slicer.app.connect("startupCompleted()", registerSampleData)
+
+
+@parameterNodeWrapper
+class CHICTrackingParameterNode:
+    """The module's GUI state, saved with the scene. Ports are TCP ports; sliceIndex is 0-based."""
+    inputVolume: slicer.vtkMRMLScalarVolumeNode
+    sliceIndex: Annotated[int, Minimum(0)] = 0
+    method: Annotated[str, Choice(["model", "thesis"])] = "model"
+    roi: slicer.vtkMRMLMarkupsROINode
+    outputTransform: slicer.vtkMRMLLinearTransformNode
+    showSpots: bool = True
+    showModel: bool = True
+    resliceView: Annotated[str, Choice(["Red", "Yellow", "Green"])] = "Red"
+    resliceMode: Annotated[str, Choice(["off", "transverse", "inplane", "inplane90"])] = "off"
+    targetTransform: slicer.vtkMRMLLinearTransformNode
+    correctionTransform: slicer.vtkMRMLLinearTransformNode
+    scannerHost: str = "localhost"
+    scannerPort: Annotated[int, Minimum(1)] = 18944
+    robotHost: str = "localhost"
+    robotPort: Annotated[int, Minimum(1)] = 18945
+
+
+class CHICTrackingLogic(ScriptedLoadableModuleLogic, _SceneLogic):
+    """The scene logic (CHICTracking.Logic.mrml_logic) bound to Slicer's scene and parameter node."""
+
+    def __init__(self, scene=None):
+        ScriptedLoadableModuleLogic.__init__(self)
+        _SceneLogic.__init__(self, scene if scene is not None else slicer.mrmlScene)
+
+    def getParameterNode(self):
+        return CHICTrackingParameterNode(super().getParameterNode())
+
+
+# ---------------------------------------------------------------------------------- sample data
+SAMPLE_CATEGORY = "CHICTracking"
+SIMULATED_SERIES_NAME = "CHICSimulatedSeries"
+ZFRAME_SAMPLE_NAME = "ZFrameCoverTemplate"
+
+
+def _load_simulated_series(source=None):
+    """SampleData downloader: renders the simulated series (sample_data) into Slicer's cache, loads it."""
+    from CHICTracking.Logic.sample_data import write_simulated_series
+
+    path = os.path.join(slicer.app.cachePath, f"{SIMULATED_SERIES_NAME}.nrrd")
+    if not os.path.exists(path):
+        write_simulated_series(path)
+    return slicer.util.loadVolume(path, {"name": SIMULATED_SERIES_NAME})
+
+
+def _load_zframe(source=None):
+    """SampleData loader for the Z-frame MR volume shipped in Resources/SampleData."""
+    path = os.path.join(MODULE_DIR, "Resources", "SampleData", "CoverTemplateMasked.nrrd")
+    return slicer.util.loadVolume(path, {"name": ZFRAME_SAMPLE_NAME})
+
+
+def registerSampleData():
+    """Add the simulated CHIC series and the Z-frame volume to the Sample Data module."""
+    import SampleData
+
+    icons = os.path.join(MODULE_DIR, "Resources", "Icons")
+    SampleData.SampleDataLogic.registerCustomSampleDataSource(
+        category=SAMPLE_CATEGORY, sampleName=SIMULATED_SERIES_NAME,
+        thumbnailFileName=os.path.join(icons, "CHICSimulatedSeries.png"),
+        fileNames=f"{SIMULATED_SERIES_NAME}.nrrd", nodeNames=SIMULATED_SERIES_NAME,
+        customDownloader=_load_simulated_series)
+    SampleData.SampleDataLogic.registerCustomSampleDataSource(
+        category=SAMPLE_CATEGORY, sampleName=ZFRAME_SAMPLE_NAME,
+        thumbnailFileName=os.path.join(icons, "ZFrameCoverTemplate.png"),
+        fileNames="CoverTemplateMasked.nrrd", nodeNames=ZFRAME_SAMPLE_NAME,
+        customDownloader=_load_zframe)
+
+
+# ---------------------------------------------------------------------------------- self-test
+class CHICTrackingTest(ScriptedLoadableModuleTest):
+    """Inside Slicer: a simulated slice -> pose -> FiducialToScanner, and a refusal keeps the pose."""
+
+    def setUp(self):
+        slicer.mrmlScene.Clear()
+
+    def runTest(self):
+        self.setUp()
+        self.test_simulated_slice_to_transform()
+
+    def test_simulated_slice_to_transform(self):
+        import numpy as np
+
+        from CHICTracking.Logic.mrml_volume import update_volume_from_slice, world_matrix
+        from CHICTracking.Logic.sample_data import simulated_slice
+
+        self.delayDisplay("Registering a simulated CHIC slice")
+        image, truth = simulated_slice(seed=3)
+        volume = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "CHICSelfTest")
+        update_volume_from_slice(volume, image)
+        logic = CHICTrackingLogic()
+        output = logic.outputTransformNode()
+        result = logic.register(volume, output)
+        self.assertTrue(result.ok, result.reason)
+        pose = world_matrix(output)
+        # sigma=50 at 0.5 mm pixels gives errors of hundredths of a mm (see Testing/test_slicer_register.py)
+        self.assertLess(np.linalg.norm(pose[:3, 3] - truth[:3, 3]), 0.2)
+        angle = np.degrees(np.arccos(np.clip((np.trace(pose[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1)))
+        self.assertLess(angle, 0.5)
+
+        self.delayDisplay("A slice without the fiducial is refused and leaves the pose")
+        update_volume_from_slice(volume, type(image)(np.full_like(image.pixels, 40.0), image.ijk_to_ras))
+        refused = logic.register(volume, output)
+        self.assertFalse(refused.ok)
+        self.assertTrue(np.array_equal(world_matrix(output), pose))
+        logic.cleanup()
+        self.delayDisplay("CHICTracking self-test passed")
