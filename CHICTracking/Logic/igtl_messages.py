@@ -173,7 +173,8 @@ class ImageMessage(pyigtl.ImageMessage):
         ni, nj, nk, comps = self._size_ijk()
         if max(ni, nj, nk) > 0xFFFF:
             raise ValueError("IMAGE dimension over 65535")
-        scalar = next((code for code, t in _SCALAR_TYPES.items() if self.image.dtype == t), None)
+        scalar = next((code for code, t in _SCALAR_TYPES.items()
+                       if self.image.dtype.newbyteorder("=") == np.dtype(t)), None)
         if scalar is None:
             raise ValueError(f"IMAGE scalar type {self.image.dtype} not in OpenIGTLink")
         m = self.ijk_to_world_matrix

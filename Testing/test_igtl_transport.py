@@ -1,0 +1,248 @@
+"""Transport robustness: malformed input closes only the offending connection, the server keeps
+serving with bounded memory, and queues overflow by dropping the oldest, counted."""
+import os
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from CHICTracking.Logic.igtl_messages import (HEADER_SIZE, ImageMessage, RawMessage, StatusMessage,
+                                              TransformMessage, encode)
+from CHICTracking.Logic.igtl_transport import IGTLClient, IGTLServer, Limits
+
+
+def wait_for(predicate, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return False
+
+
+@pytest.fixture
+def server():
+    got = []
+    srv = IGTLServer("127.0.0.1", 0, on_message=lambda conn, received: got.append(received),
+                     limits=Limits(max_body_bytes=1 << 20, send_queue_messages=32,
+                                   send_queue_bytes=4 << 20, stall_timeout_s=1.0, max_clients=16))
+    srv.start()
+    srv.got = got
+    yield srv
+    srv.stop()
+
+
+def raw_connection(port):
+    s = socket.create_connection(("127.0.0.1", port), timeout=5)
+    return s
+
+
+def closed_by_peer(sock, timeout=5.0):
+    sock.settimeout(timeout)
+    try:
+        while True:
+            data = sock.recv(65536)
+            if not data:
+                return True
+    except ConnectionResetError:
+        return True
+    except socket.timeout:
+        return False
+
+
+def still_serving(srv):
+    """A well-behaved client still gets its message through."""
+    before = len(srv.got)
+    with raw_connection(srv.port) as s:
+        s.sendall(encode(TransformMessage(np.eye(4), device_name="Probe")))
+        return wait_for(lambda: any(r.message.device_name == "Probe" for r in srv.got[before:]))
+
+
+def header_bytes(mtype=b"TRANSFORM", name=b"T", size=48, crc=0, version=1):
+    return struct.pack(">H12s20sIIQQ", version, mtype, name, 0, 0, size, crc)
+
+
+@pytest.mark.parametrize("payload", [
+    os.urandom(4096),
+    header_bytes(size=1 << 62),
+    header_bytes(version=9) + b"\0" * 48,
+    header_bytes(crc=12345) + b"\0" * 48,
+    header_bytes(mtype=b"\x01\x02") + b"\0" * 48,
+    encode(RawMessage("TRANSFORM", b"\0" * 7, device_name="Short")),
+], ids=["random", "body-2^62", "version", "crc", "type-bytes", "short-body"])
+def test_malformed_input_closes_that_connection_only(server, payload):
+    with raw_connection(server.port) as bad, raw_connection(server.port) as good:
+        assert wait_for(lambda: server.client_count() == 2)
+        bad.sendall(payload)
+        assert closed_by_peer(bad)
+        assert wait_for(lambda: server.client_count() == 1)
+        good.sendall(encode(TransformMessage(np.eye(4), device_name="Good")))
+        assert wait_for(lambda: any(r.message.device_name == "Good" for r in server.got))
+    assert still_serving(server)
+
+
+def test_truncated_header_then_close(server):
+    with raw_connection(server.port) as s:
+        s.sendall(encode(TransformMessage(np.eye(4), device_name="T"))[:30])
+    assert wait_for(lambda: server.client_count() == 0)
+    assert server.got == []
+    assert still_serving(server)
+
+
+def test_unknown_type_is_delivered_not_fatal(server):
+    with raw_connection(server.port) as s:
+        s.sendall(encode(RawMessage("SENSOR", b"12345678", device_name="Thing")))
+        s.sendall(encode(TransformMessage(np.eye(4), device_name="After")))
+        assert wait_for(lambda: len(server.got) == 2)
+    assert server.got[0].message.message_type == "SENSOR"
+    assert server.got[1].message.device_name == "After"
+
+
+def test_thousand_connect_disconnect_cycles(server):
+    for i in range(1000):
+        s = socket.create_connection(("127.0.0.1", server.port))
+        if i % 2:
+            s.sendall(encode(StatusMessage(1, 0, "OK", "hi", device_name="S")))
+        s.close()
+    assert wait_for(lambda: server.client_count() == 0, timeout=10)
+    assert still_serving(server)
+    # a close may race ahead of the last message, and a storm may meet max_clients: never more
+    assert len([r for r in server.got if r.message.device_name == "S"]) <= 500
+    assert wait_for(lambda: server.client_count() == 0)
+    # nothing left behind per connection: only the server's own tasks remain on the loop
+    tasks = server.io.run(_task_count(), timeout=5)
+    assert tasks <= 3
+
+
+async def _task_count():
+    import asyncio
+    return len(asyncio.all_tasks())
+
+
+def test_client_that_never_reads_is_bounded_then_dropped(server):
+    lazy = raw_connection(server.port)
+    lazy.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    reader = IGTLClient()
+    reader.connect("127.0.0.1", server.port)
+    assert wait_for(lambda: server.client_count() == 2)
+    lazy_conn = min(server.connections.values(), key=lambda c: c.id)
+    image = ImageMessage(np.zeros((256, 256), np.float32), np.eye(4), device_name="Slice")
+    for _ in range(200):
+        server.broadcast(image)
+        time.sleep(0.002)
+        assert lazy_conn._queued_bytes <= 4 << 20
+    assert lazy_conn.stats.dropped_out > 0
+    time.sleep(1.1)   # past the stall timeout: the next message finds the peer not reading
+    server.broadcast(image)
+    assert wait_for(lambda: lazy_conn.closed)
+    assert "not reading" in lazy_conn.close_reason
+    received = 0
+    while reader.receive(timeout=0.5) is not None:
+        received += 1
+    assert received == 201   # the reading client lost nothing
+    reader.close()
+    lazy.close()
+
+
+def test_many_clients_each_get_every_broadcast(server):
+    clients = [IGTLClient() for _ in range(8)]
+    for c in clients:
+        c.connect("127.0.0.1", server.port)
+    assert wait_for(lambda: server.client_count() == 8)
+    for k in range(20):
+        m = np.eye(4)
+        m[0, 3] = k
+        server.broadcast(TransformMessage(m, device_name="FiducialToScanner"))
+    for c in clients:
+        xs = [c.receive(timeout=2).message.matrix[0, 3] for _ in range(20)]
+        assert xs == list(range(20))
+        c.close()
+
+
+def test_max_clients_refused(server):
+    socks = [raw_connection(server.port) for _ in range(16)]
+    assert wait_for(lambda: server.client_count() == 16)
+    extra = raw_connection(server.port)
+    assert closed_by_peer(extra)
+    assert server.refused == 1
+    for s in socks + [extra]:
+        s.close()
+
+
+def test_allow_list():
+    srv = IGTLServer("127.0.0.1", 0, allow=["10.1.2.3"])
+    srv.start()
+    try:
+        s = raw_connection(srv.port)
+        assert closed_by_peer(s)
+        assert srv.refused == 1 and srv.client_count() == 0
+    finally:
+        srv.stop()
+
+
+def test_client_receive_queue_drops_oldest_counted(server):
+    client = IGTLClient(queue_size=5)
+    client.connect("127.0.0.1", server.port)
+    assert wait_for(lambda: server.client_count() == 1)
+    for k in range(12):
+        m = np.eye(4)
+        m[0, 3] = k
+        server.broadcast(TransformMessage(m, device_name="F"))
+    assert wait_for(lambda: client.dropped_in == 7)
+    xs = [client.receive(timeout=1).message.matrix[0, 3] for _ in range(5)]
+    assert xs == [7, 8, 9, 10, 11]
+    client.close()
+
+
+def test_client_reconnects_with_backoff_and_reports_state():
+    states = []
+    srv = IGTLServer("127.0.0.1", 0)
+    port = srv.start()
+    client = IGTLClient(reconnect=True, on_state=lambda state, detail: states.append(state))
+    client.connect("127.0.0.1", port)
+    srv.stop()
+    assert wait_for(lambda: client.state == "disconnected")
+    srv2 = IGTLServer("127.0.0.1", port)
+    srv2.start()
+    try:
+        assert client.wait_connected(5.0)
+        assert states[:3] == ["connecting", "connected", "disconnected"]
+        assert client.send(TransformMessage(np.eye(4), device_name="Again"))
+    finally:
+        client.close()
+        srv2.stop()
+    assert client.state == "closed"
+
+
+def test_received_time_and_sender_timestamp(server):
+    client = IGTLClient()
+    client.connect("127.0.0.1", server.port)
+    client.send(TransformMessage(np.eye(4), device_name="T", timestamp=1600000000.5))
+    assert wait_for(lambda: len(server.got) == 1)
+    client.close()
+    assert server.got[0].message.timestamp == pytest.approx(1600000000.5, abs=1e-6)
+    assert abs(server.got[0].received_time - time.time()) < 5
+
+
+def test_sends_header_version_1(server):
+    client = IGTLClient()
+    client.connect("127.0.0.1", server.port)
+    assert wait_for(lambda: server.client_count() == 1)
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen()
+    out = IGTLClient()
+    out.connect("127.0.0.1", listener.getsockname()[1])
+    peer, _ = listener.accept()
+    message = TransformMessage(np.eye(4), device_name="T")
+    message.header_version = 2
+    out.send(message)
+    head = peer.recv(HEADER_SIZE, socket.MSG_WAITALL)
+    assert struct.unpack(">H", head[:2])[0] == 1
+    for c in (client, out):
+        c.close()
+    peer.close()
+    listener.close()
