@@ -91,7 +91,8 @@ def test_instances_results_history_and_session_loading(tmp_path):
         db.add_result(ids[0], {"ok": True, "matrix": matrix, "spots": 9, "rms_residual_mm": 0.1,
                                "depth_mm": 1.5, "centre_mm": [2.0, 3.0], "elevation_deg": 4.0,
                                "direction_deg": 5.0, "twist_deg": 6.0, "method": "model",
-                               "fiducial": "chic"}, crop=(1, 2, 3, 4))
+                               "fiducial": "chic"}, crop=(1, 2, 3, 4),
+                      status={"code": 1, "text": "tracked", "published": True})
         db.add_result(ids[1], {"ok": False, "error": "too few spots"})
         assert [p.image_id for p in db.pending_images()] == [1, ids[2]]
         cid = db.add_correction(result_id=1, recipient="robot@x", device_name="Correction",
@@ -105,6 +106,7 @@ def test_instances_results_history_and_session_loading(tmp_path):
     assert first["ok"] is True and first["matrix"] == matrix and first["spots"] == 9
     assert first["centre_mm"] == [2.0, 3.0] and first["crop"] == [1, 2, 3, 4]
     assert first["slice"] == 0 and first["latency_ms"] >= 0
+    assert (first["status_code"], first["status"], first["published"]) == (1, "tracked", True)
     assert second["ok"] is False and second["error"] == "too few spots" and second["matrix"] is None
     assert third["ok"] is None and third["error"] == "not tracked yet"
     assert [r["sop_instance_uid"] for r in load_session_poses(path, s1)] == ["1.2.3.1"]

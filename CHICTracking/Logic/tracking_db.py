@@ -373,7 +373,8 @@ def _spot_count(spots) -> int | None:
 HISTORY_FIELDS = ("session_id", "sop_instance_uid", "series_instance_uid", "frame", "source",
                   "slice", "received", "acquisition_time", "ok", "error", "matrix", "spots",
                   "rms_residual_mm", "depth_mm", "centre_mm", "elevation_deg", "direction_deg",
-                  "twist_deg", "method", "fiducial", "crop", "committed", "latency_ms")
+                  "twist_deg", "method", "fiducial", "crop", "status_code", "status", "published",
+                  "committed", "latency_ms")
 
 
 def latest_session_id(conn: sqlite3.Connection) -> int | None:
@@ -386,7 +387,9 @@ def history_rows(conn: sqlite3.Connection, session_id: int | None = None,
     """One dict per received image (in received order), with its result if it has one.
 
     Keys are ``HISTORY_FIELDS``: the ``register --json`` quality fields plus the DICOM identity of
-    the image.  ``ok`` is None for an image not yet tracked; ``latency_ms`` is receipt → result
+    the image.  ``ok`` is the registration's verdict (as ``register`` gives it), None for an image
+    not yet tracked; ``status_code``/``status`` are the pipeline's OpenIGTLink STATUS and
+    ``published`` whether the pose passed the gates and went out; ``latency_ms`` is receipt → result
     commit.  ``session_id=None`` means the latest session, ``all_sessions=True`` every session.
     Results are tied to images, so an image received in one run and tracked after a restart is
     reported under the session that received it.
@@ -401,12 +404,14 @@ def history_rows(conn: sqlite3.Connection, session_id: int | None = None,
         "SELECT i.session_id, i.sop_instance_uid, i.series_instance_uid, i.frame, i.n_frames,"
         " i.file_path, i.received, i.received_unix, i.acquisition_time, r.ok, r.reason, r.matrix,"
         " r.spots, r.rms_residual_mm, r.depth_mm, r.centre_mm, r.elevation_deg, r.direction_deg,"
-        " r.twist_deg, r.method, r.fiducial, r.crop, r.committed, r.committed_unix, r.id AS rid"
+        " r.twist_deg, r.method, r.fiducial, r.crop, r.status, r.committed, r.committed_unix,"
+        " r.id AS rid"
         f" FROM images i LEFT JOIN results r ON r.image_id = i.id {where} ORDER BY i.id",
         params).fetchall()
     out = []
     for r in rows:
         tracked = r["rid"] is not None
+        status = json.loads(r["status"]) if r["status"] else {}
         out.append({
             "session_id": r["session_id"],
             "sop_instance_uid": r["sop_instance_uid"],
@@ -430,6 +435,9 @@ def history_rows(conn: sqlite3.Connection, session_id: int | None = None,
             "method": r["method"],
             "fiducial": r["fiducial"],
             "crop": json.loads(r["crop"]) if r["crop"] else None,
+            "status_code": status.get("code"),
+            "status": status.get("text"),
+            "published": status.get("published"),
             "committed": r["committed"],
             "latency_ms": ((r["committed_unix"] - r["received_unix"]) * 1000.0) if tracked else None,
         })

@@ -1,0 +1,153 @@
+"""`chic-track bench-dicom`: DICOM intake throughput and latency, with dcmtk's storescu as sender.
+
+    chic-track bench-dicom [--images 60] [--size 160] [--no-crop] [--json]
+
+Simulates a moving CHIC frame in a fixed standard slice (DESIGN §4), writes the series as MR Image
+Storage files, starts a ``DicomServer`` on loopback (temporary database and store) and sends every
+file in one association with ``storescu``.  Measured:
+
+- ``accepted_images_per_s``  images acknowledged per second of storescu wall time (intake only:
+  receive, validate, fsync, commit);
+- ``tracked_images_per_s``   images per second from storescu's start to the last result commit;
+- ``latency_ms`` p50/p99     per image, from the moment its C-STORE data set was complete (its last
+  byte, when the handler runs) to the commit of its result;
+- ``drain_ms``               from the association's last byte (storescu exit) to the last result
+  commit — the backlog the tracker still had when the scanner finished.
+
+The helpers ``simulated_slices`` / ``write_series`` / ``dcmtk_tool`` are also the test suite's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from CHICTracking.Logic.fiducial_model import load_model
+from CHICTracking.Logic.image_io import SliceImage, write_dicom_series
+from CHICTracking.Logic.simulate import SimulationOptions, simulate_slice, standard_geometry
+from CHICTracking.Logic.thesis_parameters import pose_from_thesis_parameters
+
+
+def dcmtk_tool(name: str) -> str | None:
+    """Path of a dcmtk binary.  /usr/bin first: a pyenv shim of the same name may shadow it."""
+    candidate = Path("/usr/bin") / name
+    if candidate.is_file() and os.access(candidate, os.X_OK):
+        return str(candidate)
+    return shutil.which(name)
+
+
+def simulated_slices(n: int, shape=(160, 160), seed: int = 0, fiducial: str | None = "chic"
+                     ) -> list[SliceImage]:
+    """``n`` standard slices of a frame moving slowly and periodically through one fixed plane
+    (steps below 0.5 mm and 1°, elevation 7–23°, within the measurement range);
+    ``fiducial=None`` gives noise-only images (cheap intake load: they are refused by tracking)."""
+    rng = np.random.default_rng(seed)
+    geometry = standard_geometry(shape)
+    if fiducial is None:
+        return [SliceImage(np.abs(rng.normal(40.0, 50.0, shape)), geometry, "noise") for _ in range(n)]
+    model = load_model(fiducial)
+    slices = []
+    for k in range(n):
+        pose = pose_from_thesis_parameters(depth_mm=6.0 * np.sin(k / 15), elevation_deg=15.0 + 8.0 * np.sin(k / 10),
+                                           direction_deg=30.0 + 20.0 * np.sin(k / 20), twist_deg=10.0,
+                                           centre_mm=(40.0 + 2.0 * np.sin(k / 12), 38.0), ijk_to_ras=geometry)
+        slices.append(simulate_slice(model, pose, geometry, SimulationOptions(shape=shape), rng))
+    return slices
+
+
+def write_series(slices: list[SliceImage], folder: str | Path, multiframe: bool = False) -> list[Path]:
+    return [Path(p) for p in write_dicom_series(slices, folder, multiframe=multiframe)]
+
+
+def storescu(host: str, port: int, files, aet: str = "BENCH", called: str = "CHICTRACK",
+             extra=()) -> subprocess.CompletedProcess:
+    tool = dcmtk_tool("storescu")
+    if tool is None:
+        raise FileNotFoundError("dcmtk storescu not found (apt-get install dcmtk)")
+    return subprocess.run([tool, "-aet", aet, "-aec", called, *extra, host, str(port),
+                           *map(str, files)], capture_output=True, text=True, timeout=600)
+
+
+def _percentile(values, q) -> float | None:
+    return float(np.percentile(values, q)) if len(values) else None
+
+
+def run_bench(images: int = 60, size: int = 160, crop: bool = True, fiducial: str = "chic") -> dict:
+    """Run one measurement (see module docstring); returns the numbers as a dict."""
+    from CHICTracking.Logic.dicom_server import DicomServer
+
+    with tempfile.TemporaryDirectory(prefix="chic-bench-dicom-") as tmp:
+        tmp = Path(tmp)
+        files = write_series(simulated_slices(images, (size, size), fiducial=fiducial), tmp / "in")
+        done = threading.Event()
+        latencies, commits = [], []
+        lock = threading.Lock()
+
+        def on_result(pending, result_id, committed):
+            with lock:
+                latencies.append((committed - pending.received_unix) * 1e3)
+                commits.append(committed)
+                if len(commits) == images:
+                    done.set()
+
+        server = DicomServer(tmp / "bench.sqlite", tmp / "store", host="127.0.0.1", port=0,
+                             fiducial=fiducial, crop=crop, on_result=on_result)
+        port = server.start()
+        try:
+            t0 = time.time()
+            proc = storescu("127.0.0.1", port, files)
+            t_sent = time.time()
+            finished = done.wait(max(60.0, 5.0 * images))
+            rows = server.db.query("SELECT COUNT(*), SUM(ok) FROM results")[0]
+        finally:
+            server.stop(drain_s=0)
+        if proc.returncode != 0:
+            raise RuntimeError(f"storescu failed ({proc.returncode}): {proc.stderr.strip()[-300:]}")
+        if not finished:
+            raise RuntimeError(f"only {len(commits)} of {images} results committed")
+        return {
+            "images": images, "size": size, "crop": crop,
+            "accepted_images_per_s": images / (t_sent - t0),
+            "tracked_images_per_s": images / (max(commits) - t0),
+            "latency_ms": {"p50": _percentile(latencies, 50), "p99": _percentile(latencies, 99),
+                           "max": max(latencies)},
+            "drain_ms": max(0.0, (max(commits) - t_sent) * 1e3),
+            "tracked_ok": int(rows[1] or 0), "results": int(rows[0]),
+        }
+
+
+def add_subcommand(subparsers) -> None:
+    p = subparsers.add_parser("bench-dicom", help="DICOM intake benchmark (storescu over loopback)",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("--images", type=int, default=60)
+    p.add_argument("--size", type=int, default=160, help="image rows = columns (pixels of 0.5 mm)")
+    p.add_argument("--no-crop", action="store_true", help="track full images (no tracking area)")
+    p.add_argument("--fiducial", default="chic")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    try:
+        out = run_bench(args.images, args.size, crop=not args.no_crop, fiducial=args.fiducial)
+    except (RuntimeError, FileNotFoundError) as exc:
+        print(f"chic-track bench-dicom: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(out))
+    else:
+        lat = out["latency_ms"]
+        print(f"{out['images']} images {out['size']}x{out['size']} crop={out['crop']}: "
+              f"accepted {out['accepted_images_per_s']:.1f} img/s, tracked {out['tracked_images_per_s']:.1f} "
+              f"img/s ({out['tracked_ok']} ok); receipt->committed result p50 {lat['p50']:.1f} ms, "
+              f"p99 {lat['p99']:.1f} ms; last byte->last result {out['drain_ms']:.0f} ms")
+    return 0

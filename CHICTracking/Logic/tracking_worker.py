@@ -1,0 +1,169 @@
+"""The tracking worker: takes stored images in received order, tracks them, commits the results.
+
+The database is the queue.  Intake commits an image row, acknowledges the C-STORE and wakes this
+worker; the worker tracks every image that has no result yet (``TrackingDB.pending_images``), so
+images acknowledged before a crash are tracked after the restart.  One thread, in received order,
+because each pose is the hint and start value for the next (``TrackingPipeline`` keeps it).
+
+Each image goes through ``TrackingPipeline.process`` (registration, pose gates, correction, robot
+gates, STATUS — the same code the OpenIGTLink server runs).  With a ``TrackingArea`` the image is
+first cropped to the fiducial's predicted footprint; if the cropped image yields no accepted pose
+the same image is tracked again at full size (a crop must never lose an image the full image would
+track), and the area grows back to the full image until the next good pose.
+
+Stored per image (``results``): the ``RegistrationResult.as_json`` line of ``register --json``
+(for the full-size image: ``centre_mm`` is measured from the full image's origin even when a crop
+was tracked), the crop used, and the pipeline's STATUS and gate verdicts.  ``publish(output,
+image, result_id)`` — when given — then sends the verdict out (OpenIGTLink clients, robot).
+Times: ``received``/``acquired`` are Unix seconds; the latency hook gets the commit time.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import threading
+import time
+from collections import OrderedDict
+from typing import Callable
+
+import pydicom
+
+from CHICTracking.Logic.image_io import SliceImage, slices_from_dataset
+from CHICTracking.Logic.tracking_area import TrackingArea
+from CHICTracking.Logic.tracking_db import PendingImage, TrackingDB
+from CHICTracking.Logic.tracking_pipeline import STATUS_UNKNOWN_ERROR, TrackingOutput, TrackingPipeline
+
+log = logging.getLogger(__name__)
+
+
+class TrackingWorker:
+    """Background thread draining untracked images from ``db`` through ``pipeline``.
+
+    ``on_result(pending, result_id, committed_unix)`` is called after each commit (benchmarks,
+    tests).  ``cache_size`` frames decoded at intake are kept in memory so the worker does not read
+    them back from disk; beyond that (a backlog) it reads the stored file.
+    """
+
+    def __init__(self, db: TrackingDB, pipeline: TrackingPipeline, area: TrackingArea | None = None,
+                 publish: Callable[[TrackingOutput, SliceImage, int], None] | None = None,
+                 on_result: Callable[[PendingImage, int, float], None] | None = None,
+                 cache_size: int = 64):
+        self.db = db
+        self.pipeline = pipeline
+        self.area = area
+        self.publish = publish
+        self.on_result = on_result
+        self._cache: OrderedDict[int, tuple[SliceImage, float | None]] = OrderedDict()
+        self._cache_size = cache_size
+        self._cache_lock = threading.Lock()
+        self._wake = threading.Event()
+        self._idle = threading.Event()
+        self._stop = threading.Event()
+        self._last_id = 0
+        self._thread = threading.Thread(target=self._run, name="tracking-worker", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout)
+
+    def submit(self, image_ids: list[int], slices: list[SliceImage], acquired_unix: float | None) -> None:
+        """Hand over freshly committed frames (called by intake after its commit)."""
+        with self._cache_lock:
+            for image_id, image in zip(image_ids, slices):
+                if len(self._cache) < self._cache_size:
+                    self._cache[image_id] = (image, acquired_unix)
+        self._idle.clear()
+        self._wake.set()
+
+    def wait_idle(self, timeout: float) -> bool:
+        """Block until no image is waiting (True) or ``timeout`` seconds pass (False)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self._idle.wait(min(0.2, max(0.0, deadline - time.monotonic()))):
+                if not self.db.pending_images(limit=1):
+                    return True
+                self._wake.set()
+        return False
+
+    # ------------------------------------------------------------------------------------------
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._wake.clear()
+            try:
+                batch = self.db.pending_images(after_id=self._last_id, limit=64)
+            except Exception:
+                log.exception("cannot read the image queue")
+                batch = []
+            if not batch:
+                self._idle.set()
+                self._wake.wait(0.5)
+                continue
+            for pending in batch:
+                if self._stop.is_set():
+                    return
+                self._track(pending)
+                self._last_id = pending.image_id
+
+    def _load(self, pending: PendingImage) -> tuple[SliceImage, float | None]:
+        with self._cache_lock:
+            cached = self._cache.pop(pending.image_id, None)
+        if cached is not None:
+            return cached
+        ds = pydicom.dcmread(pending.file_path)
+        image = slices_from_dataset(ds)[pending.frame]
+        acquired = None
+        if pending.acquisition_time:
+            acquired = _dt.datetime.fromisoformat(pending.acquisition_time).timestamp()
+        return image, acquired
+
+    def _track(self, pending: PendingImage) -> None:
+        try:
+            image, acquired = self._load(pending)
+        except Exception as exc:
+            log.exception("cannot reload image %d", pending.image_id)
+            self._store(pending, {"ok": False, "error": f"cannot reload stored image: {exc}"}, None,
+                        {"code": STATUS_UNKNOWN_ERROR, "name": "ERROR", "text": str(exc)}, None, None)
+            return
+        crop = self.area.crop_for(image, self.pipeline.previous_pose) if self.area else None
+        output = self.pipeline.process(crop.image if crop else image,
+                                       received_time=pending.received_unix, acquired_time=acquired)
+        if crop is not None and output.pose is None:
+            log.info("image %d: no pose in the tracking area, retrying the full image", pending.image_id)
+            crop = None
+            output = self.pipeline.process(image, received_time=pending.received_unix,
+                                           acquired_time=acquired)
+        if self.area is not None:
+            self.area.update(output.pose is not None)
+        source = pending.file_path
+        slice_index = pending.frame if pending.n_frames > 1 else None
+        if output.result is not None:
+            line = output.result.as_json(source, slice_index)
+            if crop is not None:
+                line = crop.to_full_image(line)
+        else:
+            line = {"source": source, "slice": slice_index, "ok": False, "error": output.status_text}
+        status = {"code": output.status_code, "name": output.status_name, "text": output.status_text,
+                  "published": output.pose is not None, "robot_ok": output.robot_ok,
+                  "verdicts": [{"name": v.name, "ok": v.ok, "reason": v.reason} for v in output.verdicts],
+                  "processing_ms": output.processing_ms}
+        self._store(pending, line, crop.bounds if crop else None, status, output, image)
+
+    def _store(self, pending, line, bounds, status, output, image) -> None:
+        try:
+            result_id, committed = self.db.add_result(pending.image_id, line, bounds, status)
+        except Exception:
+            # The row stays pending; it is retried after a restart rather than lost.
+            log.exception("cannot commit the result of image %d", pending.image_id)
+            return
+        if self.publish is not None and output is not None:
+            try:
+                self.publish(output, image, result_id)
+            except Exception:
+                log.exception("publishing the result of image %d failed", pending.image_id)
+        if self.on_result is not None:
+            self.on_result(pending, result_id, committed)
