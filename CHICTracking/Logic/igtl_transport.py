@@ -106,7 +106,17 @@ class IOLoop:
         self.loop.call_soon_threadsafe(fn, *args)
 
     def stop(self):
+        async def cancel_rest():
+            rest = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for task in rest:
+                task.cancel()
+            await asyncio.gather(*rest, return_exceptions=True)
+
         if self.loop.is_running():
+            try:
+                self.run(cancel_rest(), timeout=5)
+            except Exception:  # shutting down regardless
+                log.exception("I/O loop shutdown")
             self.loop.call_soon_threadsafe(self.loop.stop)
         self._thread.join(timeout=5.0)
         if not self._thread.is_alive():
@@ -250,6 +260,7 @@ class IGTLServer:
         self._server = None
         self.connections: dict[int, Connection] = {}
         self.refused = 0
+        self._stopping = False
 
     def start(self) -> int:
         self._server = self.io.run(asyncio.start_server(self._accept, self.host, self.port), timeout=10)
@@ -259,6 +270,9 @@ class IGTLServer:
 
     async def _accept(self, reader, writer):
         peer = writer.get_extra_info("peername")
+        if self._stopping:
+            writer.close()
+            return
         if self.allow is not None and peer[0] not in self.allow:
             self.refused += 1
             log.warning("refused %s: not in the allow-list", peer)
@@ -299,7 +313,10 @@ class IGTLServer:
 
     def stop(self) -> None:
         async def shutdown():
+            self._stopping = True
             self._server.close()
+            # connections accepted by the kernel but not yet handed to _accept run first
+            await asyncio.sleep(0.01)
             for conn in list(self.connections.values()):
                 conn.close("server stopping")
             await self._server.wait_closed()
