@@ -1,0 +1,175 @@
+"""Maximum-likelihood 6-DOF fit of a fiducial model to measured spot centres.
+
+Frames: ``FiducialToPlane`` (4x4) maps F to the slice's plane frame (x, y in the image plane
+along i and j, z along the normal; mm). A tube's predicted spot is where its centreline meets the
+plane z = 0, projected to (x, y). Measured centres carry covariances ``C_k`` (mm²) from the spot
+fit; the fit minimises Σ rₖᵀ (Cₖ + σ_m² I)⁻¹ rₖ by Levenberg–Marquardt over a left perturbation
+(rotation vector, translation) of FiducialToPlane with the analytic Jacobian of the crossing
+point. ``σ_m`` (``MODEL_SIGMA_MM``) absorbs what the straight-tube spot profile does not model.
+
+A linear start: the plane maps into F as x_F = A·(x, y) + b; each spot on tube line (a, û) gives
+[û]ₓ(A·uv + b − a) = 0, linear in (A, b). Helices enter as their chords. The straight tubes alone
+leave the tilt sign open (A's z-row up to sign), so :func:`tilt_sign_partner` gives the other start.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .fiducial_model import FiducialModel
+from .transforms import invert_rigid, orthonormalize, perturb, rigid, skew
+
+MODEL_SIGMA_MM = 0.02
+
+
+@dataclass(frozen=True)
+class PoseFit:
+    """Result of :func:`refine_pose`. ``covariance`` (6,6) is over (δθ rad, δt mm), a left
+    perturbation of ``fiducial_to_plane`` in the plane frame."""
+    fiducial_to_plane: np.ndarray
+    residuals_mm: np.ndarray
+    chi2: float
+    dof: int
+    covariance: np.ndarray
+    inside: np.ndarray
+    axial_mm: np.ndarray
+    converged: bool
+
+    @property
+    def rms_mm(self) -> float:
+        return float(np.sqrt(np.mean(np.sum(self.residuals_mm ** 2, axis=1))))
+
+
+def predict_spots(model: FiducialModel, fiducial_to_plane, tubes=None):
+    """Predicted spots of ``tubes`` (indices; all by default) for a pose.
+
+    Returns (uv (K,2) mm, points (K,3) plane frame, tangents (K,3) plane frame, axial (K,) F z,
+    inside (K,) bool, valid (K,) bool).
+    """
+    f2p = np.asarray(fiducial_to_plane, float)
+    cross = model.intersect_plane(f2p[2, :3], -f2p[2, 3])
+    idx = np.arange(len(model.tubes)) if tubes is None else np.asarray(tubes, int)
+    r, t = f2p[:3, :3], f2p[:3, 3]
+    pts = cross.points[idx] @ r.T + t
+    tan = cross.tangents[idx] @ r.T
+    return pts[:, :2], pts, tan, cross.axial_mm[idx], cross.inside[idx], cross.valid[idx]
+
+
+def spot_jacobian(points, tangents) -> np.ndarray:
+    """d(uv)/d(δθ, δt) (K,2,6) of each crossing under a left perturbation in the plane frame."""
+    k = len(points)
+    gz = np.where(np.abs(tangents[:, 2]) > 1e-9, tangents[:, 2], 1e-9)
+    proj = np.tile(np.eye(3), (k, 1, 1)) - tangents[:, :, None] * np.array([0, 0, 1.0])[None, None, :] / gz[:, None, None]
+    lever = np.zeros((k, 3, 6))
+    for n, x in enumerate(points):
+        lever[n, :, :3] = -skew(x)
+        lever[n, :, 3:] = np.eye(3)
+    return np.einsum("kab,kbc->kac", proj, lever)[:, :2, :]
+
+
+def _weights(cov, sigma_model):
+    c = np.asarray(cov, float) + sigma_model ** 2 * np.eye(2)
+    return np.linalg.inv(c)
+
+
+def refine_pose(model: FiducialModel, tubes, uv, cov, fiducial_to_plane, iterations: int = 20,
+                sigma_model: float = MODEL_SIGMA_MM) -> PoseFit:
+    """Levenberg–Marquardt from ``fiducial_to_plane`` for spots ``uv`` (K,2, mm) on ``tubes``."""
+    tubes = np.asarray(tubes, int)
+    uv = np.asarray(uv, float)
+    w = _weights(cov, sigma_model)
+    x = np.array(fiducial_to_plane, float)
+
+    def cost_of(pose):
+        p_uv, pts, tan, axial, inside, valid = predict_spots(model, pose, tubes)
+        r = p_uv - uv
+        return float(np.einsum("ka,kab,kb->", r, w, r)), r, pts, tan, axial, inside, valid
+
+    cost, r, pts, tan, axial, inside, valid = cost_of(x)
+    lam = 1e-3
+    converged = False
+    for _ in range(iterations):
+        j = spot_jacobian(pts, tan)
+        h = np.einsum("kai,kab,kbj->ij", j, w, j)
+        g = np.einsum("kai,kab,kb->i", j, w, r)
+        improved = False
+        for _ in range(8):
+            step = -np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-9), g)
+            cand = perturb(x, step)
+            c2 = cost_of(cand)
+            if np.isfinite(c2[0]) and c2[0] <= cost and np.all(c2[6]):
+                x, (cost, r, pts, tan, axial, inside, valid) = cand, c2
+                lam = max(lam / 5, 1e-9)
+                improved = True
+                break
+            lam *= 10
+        if not improved or (np.linalg.norm(step[:3]) < 1e-9 and np.linalg.norm(step[3:]) < 1e-7):
+            converged = True
+            break
+    x = orthonormalize(x)
+    j = spot_jacobian(pts, tan)
+    h = np.einsum("kai,kab,kbj->ij", j, w, j)
+    cov6 = np.linalg.pinv(h)
+    return PoseFit(x, r, cost, 2 * len(tubes) - 6, cov6, inside, axial, converged)
+
+
+def tube_lines(model: FiducialModel):
+    """Each tube as a line (point, unit direction) in F: straight tubes exactly, helices by chord."""
+    pts, dirs = [], []
+    for c in model.centreline_points(2):
+        d = c[1] - c[0]
+        pts.append(c[0])
+        dirs.append(d / np.linalg.norm(d))
+    return np.array(pts), np.array(dirs)
+
+
+def linear_plane_poses(model: FiducialModel, spot_tubes, uv_batch):
+    """Batched linear start: for H hypotheses assigning K spots ``uv_batch`` (H,K,2, mm) to
+    ``spot_tubes`` (H,K), the least-squares (A, b) of x_F = A·uv + b.
+
+    Returns (A (H,3,2), b (H,3), rms distance of the spots' F points from their tube lines (H,)).
+    """
+    a_pts, dirs = tube_lines(model)
+    spot_tubes = np.asarray(spot_tubes, int)
+    uv_batch = np.asarray(uv_batch, float)
+    h, k = spot_tubes.shape
+    s = np.array([skew(d) for d in dirs])[spot_tubes]                     # (H,K,3,3)
+    g = np.zeros((h, k, 3, 9))
+    eye = np.eye(3)
+    g[..., 0:3] = uv_batch[..., 0, None, None] * eye
+    g[..., 3:6] = uv_batch[..., 1, None, None] * eye
+    g[..., 6:9] = eye
+    m = np.einsum("hkab,hkbc->hkac", s, g).reshape(h, 3 * k, 9)
+    rhs = np.einsum("hkab,hkb->hka", s, a_pts[spot_tubes]).reshape(h, 3 * k)
+    n = np.einsum("hra,hrb->hab", m, m) + 1e-9 * np.eye(9)
+    theta = np.linalg.solve(n, np.einsum("hra,hr->ha", m, rhs)[..., None])[..., 0]
+    res = np.einsum("hra,ha->hr", m, theta) - rhs
+    rms = np.sqrt(np.sum(res ** 2, axis=1) / k)
+    a = np.stack([theta[:, 0:3], theta[:, 3:6]], axis=2)
+    return a, theta[:, 6:9], rms
+
+
+def pose_from_plane_map(a, b) -> np.ndarray:
+    """FiducialToPlane from x_F = A·uv + b, A made orthonormal (nearest 3x2 by SVD)."""
+    u, _, vt = np.linalg.svd(a, full_matrices=False)
+    q = u @ vt
+    n = np.cross(q[:, 0], q[:, 1])
+    plane_to_f = rigid(np.column_stack([q[:, 0], q[:, 1], n]), b)
+    return invert_rigid(plane_to_f)
+
+
+def tilt_sign_partner(fiducial_to_plane) -> np.ndarray:
+    """The pose whose plane is tilted the other way about F's axis, same axis crossing and in-plane
+    map of F's x and y: what the straight tubes alone cannot tell from the original."""
+    p2f = invert_rigid(fiducial_to_plane)
+    a = p2f[:3, :2].copy()
+    b = p2f[:3, 3].copy()
+    axy = a[:2]
+    if abs(np.linalg.det(axy)) < 1e-9:
+        return np.array(fiducial_to_plane)
+    ustar = -np.linalg.solve(axy, b[:2])
+    zstar = a[2] @ ustar + b[2]
+    a[2] = -a[2]
+    b[2] = zstar - a[2] @ ustar
+    return pose_from_plane_map(a, b)

@@ -1,0 +1,316 @@
+"""The per-slice pipeline: detection → classification → pose → verdict (FiducialToScanner).
+
+``Registrar(fiducial, method).register(slice)`` returns a :class:`RegistrationResult`. A result is
+``ok`` only when every check passed; otherwise ``reason`` says which failed and no matrix is
+given. Checks (both methods unless said):
+
+* enough spots: all tubes but at most one matched (the thesis method needs all nine);
+* the fit converged; (model) the weighted residual χ² is below the 1 − 10⁻⁴ quantile of χ²(2K − 6),
+  each centre's variance being its fit covariance plus ``MODEL_SIGMA_MM``²; the RMS residual is at
+  most ``max_rms_mm``;
+* (model) no tilt-sign ambiguity: the fit started from the other tilt sign is worse by Δχ² ≥ 9
+  or lands on the same pose;
+* the plane is inside the measurement range: every matched tube is cut with the whole slab
+  inside the tube's extent;
+* the symmetry hint decides between the model's self-symmetric poses (F's axis hint must point
+  along the previous pose's, else along the image normal) with a margin.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.stats import chi2 as chi2_dist
+
+from .classification import ClassificationError, classify_general, classify_thesis
+from .fiducial_check import find_symmetries
+from .fiducial_model import FiducialModel
+from .image_io import ImageError, SliceImage
+from .pose_model import (MODEL_SIGMA_MM, PoseFit, pose_from_plane_map, predict_spots, refine_pose,
+                         spot_jacobian, tilt_sign_partner)
+from .pose_thesis import thesis_pose
+from .spot_detection import centroids_gaussian, centroids_otsu, detect_spots
+from .spot_model import fit_spots
+from .thesis_parameters import ThesisParameters, thesis_parameters
+from .transforms import invert_rigid, orthonormalize, perturb, plane_to_scanner
+
+METHODS = ("model", "thesis")
+CHI2_P_REFUSE = 1e-4
+AMBIGUITY_DCHI2 = 9.0
+HINT_MARGIN = 0.05
+
+
+@dataclass
+class RegistrationResult:
+    """Outcome of one slice. Poses map F → scanner RAS (mm); ``standard_errors`` are 1-σ of the
+    thesis parameters (mm, degrees) and ``axis_deg`` of the axis direction."""
+    ok: bool
+    reason: str = ""
+    fiducial_to_scanner: np.ndarray | None = None
+    spots: int = 0
+    spot_positions_ras: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    spot_tubes: list = field(default_factory=list)
+    rms_residual_mm: float | None = None
+    thesis: ThesisParameters | None = None
+    standard_errors: dict | None = None
+    chi2: float | None = None
+    dof: int | None = None
+    hint: str = ""
+    method: str = "model"
+    fiducial: str = "chic"
+    candidates: int = 0
+    timings_ms: dict = field(default_factory=dict)
+
+    def as_json(self, source: str = "", slice_index=None) -> dict:
+        """One line of ``chic-track register --json`` (DESIGN §6)."""
+        if not self.ok:
+            return {"source": source, "slice": slice_index, "ok": False, "error": self.reason,
+                    "method": self.method, "fiducial": self.fiducial}
+        t = self.thesis
+        return {"source": source, "slice": slice_index, "ok": True,
+                "matrix": orthonormalize(self.fiducial_to_scanner).tolist(), "spots": self.spots,
+                "rms_residual_mm": round(self.rms_residual_mm, 4), "depth_mm": t.depth_mm,
+                "centre_mm": list(t.centre_mm), "elevation_deg": t.elevation_deg,
+                "direction_deg": t.direction_deg, "twist_deg": t.twist_deg, "method": self.method,
+                "fiducial": self.fiducial, "standard_errors": self.standard_errors, "hint": self.hint}
+
+
+class Refusal(Exception):
+    """Internal: a check failed; the message is the refusal reason."""
+
+
+class Registrar:
+    """Registers slices against one fiducial model with one method (``model`` or ``thesis``).
+
+    ``roi`` = (i0, j0, i1, j1) pixel box to search (None: the whole image); ``centroid`` for the
+    thesis method: ``gaussian`` (thesis §5.1.1) or ``otsu``; ``hint_ras``: a fixed RAS direction
+    for the symmetry hint instead of the image normal.
+    """
+
+    def __init__(self, fiducial="chic", method: str = "model", roi=None, centroid: str = "gaussian",
+                 max_rms_mm: float = 0.5, hint_ras=None):
+        if method not in METHODS:
+            raise ValueError(f"method {method!r} is not one of {METHODS}")
+        self.model = FiducialModel.load(fiducial)
+        self.method = method
+        self.roi = roi
+        self.centroid = centroid
+        self.max_rms_mm = max_rms_mm
+        self.hint_ras = None if hint_ras is None else np.asarray(hint_ras, float)
+        self.symmetries = find_symmetries(self.model)
+
+    # ------------------------------------------------------------------ public
+    def register(self, image: SliceImage, previous=None) -> RegistrationResult:
+        t0 = time.perf_counter()
+        timings = {}
+        result = RegistrationResult(False, method=self.method, fiducial=self.model.name, timings_ms=timings)
+        try:
+            pixels = self._validate(image)
+            spacing = image.spacing_mm
+            cands = detect_spots(pixels, spacing, self.model.tube_diameter_mm, self.roi)
+            result.candidates = len(cands)
+            timings["detection"] = (time.perf_counter() - t0) * 1e3
+            p2s = plane_to_scanner(image.ijk_to_ras)
+            f2p_prev = None if previous is None else invert_rigid(p2s) @ np.asarray(previous, float)
+            if self.method == "model":
+                fit, tubes, uv, rival = self._model_pose(image, pixels, cands, f2p_prev, timings, t0)
+            else:
+                fit, tubes, uv, rival = self._thesis_pose(image, pixels, cands, timings, t0)
+            result.spots = len(tubes)
+            result.rms_residual_mm = fit.rms_mm
+            result.chi2, result.dof = fit.chi2, fit.dof
+            f2p, tubes, hint = self._apply_hint(fit.fiducial_to_plane, tubes, p2s, f2p_prev)
+            result.hint = hint
+            result.spot_tubes = [self.model.names[k] for k in tubes]
+            result.spot_positions_ras = np.c_[uv, np.zeros(len(uv)), np.ones(len(uv))] @ p2s.T[:, :3]
+            self._verdict(fit, rival, image, f2p, tubes)
+            f2s = orthonormalize(p2s @ f2p)
+            result.fiducial_to_scanner = f2s
+            result.thesis = thesis_parameters(f2s, image.ijk_to_ras)
+            result.standard_errors = self._standard_errors(fit, f2p, image)
+            result.ok = True
+        except (Refusal, ClassificationError, ImageError) as exc:
+            result.reason = str(exc)
+        timings["total"] = (time.perf_counter() - t0) * 1e3
+        return result
+
+    # ------------------------------------------------------------------ steps
+    def _validate(self, image: SliceImage) -> np.ndarray:
+        px = np.asarray(image.pixels)
+        if px.ndim != 2:
+            raise ImageError(f"{px.ndim}-D pixel array; a slice is 2-D")
+        if not np.isfinite(px).all():
+            raise ImageError("image contains NaN or infinite values")
+        if float(np.ptp(px)) <= 0:
+            raise Refusal("the image is uniform: no fiducial")
+        return px.astype(float, copy=False)
+
+    def _min_spots(self) -> int:
+        return max(len(self.model.tubes) - 1, 6)
+
+    def _model_pose(self, image, pixels, cands, f2p_prev, timings, t0):
+        model = self.model
+        spacing = np.array(image.spacing_mm)
+        uv_all = cands.ij * spacing
+        if len(uv_all) < self._min_spots():
+            raise Refusal(f"{len(uv_all)} spots found; {model.name} needs at least {self._min_spots()} of its {len(model.tubes)}")
+        quick_cov = np.tile(np.eye(2) * 0.15 ** 2, (len(uv_all), 1, 1))
+        starts = []
+        if f2p_prev is not None:
+            assoc = self._associate(f2p_prev, uv_all, gate_mm=3.0)
+            if assoc is not None:
+                starts.append((assoc[0], assoc[1], f2p_prev))
+        if not starts:
+            for hyp in classify_general(model, uv_all, keep=3):
+                start = pose_from_plane_map(*hyp.plane_map)
+                starts.append((hyp.spots, hyp.tubes, start))
+        timings["classification"] = (time.perf_counter() - t0) * 1e3 - timings["detection"]
+        best = None
+        for spots, tubes, start in starts:
+            for s in (start, tilt_sign_partner(start)):
+                try:
+                    fit = refine_pose(model, tubes, uv_all[spots], quick_cov[spots], s)
+                except np.linalg.LinAlgError:
+                    continue
+                if best is None or fit.chi2 < best[0].chi2:
+                    best = (fit, spots, tubes)
+        if best is None:
+            raise Refusal("no pose fits the spots")
+        fit, spots, tubes = best
+        # Re-associate every tube with the nearest candidate under the coarse pose, then fit the
+        # slab profile at the predicted centres with the predicted tube directions.
+        assoc = self._associate(fit.fiducial_to_plane, uv_all, gate_mm=1.5)
+        if assoc is not None:
+            spots, tubes = assoc
+        p_uv, _, tan, _, _, _ = predict_spots(model, fit.fiducial_to_plane, tubes)
+        sf = fit_spots(pixels, spacing, image.thickness_mm, model.tube_radius_mm, p_uv, tan)
+        good = sf.amplitude > 0.3 * np.median(sf.amplitude)
+        tubes, uv, cov = tubes[good], sf.uv_mm[good], sf.cov_mm2[good]
+        if len(tubes) < self._min_spots():
+            raise Refusal(f"{len(tubes)} spots confirmed by the profile fit; {model.name} needs {self._min_spots()}")
+        fit = refine_pose(model, tubes, uv, cov, fit.fiducial_to_plane)
+        rival = refine_pose(model, tubes, uv, cov, tilt_sign_partner(fit.fiducial_to_plane))
+        timings["pose"] = (time.perf_counter() - t0) * 1e3 - timings["detection"] - timings["classification"]
+        return fit, tubes, uv, rival
+
+    def _thesis_pose(self, image, pixels, cands, timings, t0):
+        model = self.model
+        spacing = np.array(image.spacing_mm)
+        half = int(np.ceil(2.5 * model.tube_radius_mm / min(spacing)))
+        ij = (centroids_gaussian if self.centroid == "gaussian" else centroids_otsu)(pixels, cands, half)
+        uv_all = ij * spacing
+        labels = classify_thesis(model, uv_all)
+        timings["classification"] = (time.perf_counter() - t0) * 1e3 - timings["detection"]
+        tp = thesis_pose(model, labels, uv_all)
+        tubes = np.array([model.names.index(n) for n in labels])
+        spots = np.array(list(labels.values()))
+        uv = uv_all[spots]
+        p_uv, pts, tan, axial, inside, valid = predict_spots(model, tp.fiducial_to_plane, tubes)
+        r = p_uv - uv
+        j = spot_jacobian(pts, tan)
+        h = np.einsum("kai,kaj->ij", j, j) / 0.1 ** 2
+        fit = PoseFit(tp.fiducial_to_plane, r, float(np.sum(r ** 2) / 0.1 ** 2), 2 * len(tubes) - 6,
+                      np.linalg.pinv(h), inside, axial, bool(np.all(valid)))
+        timings["pose"] = (time.perf_counter() - t0) * 1e3 - timings["detection"] - timings["classification"]
+        if np.ptp(tp.helix_depths_mm) > 1.0:
+            raise Refusal(f"the helix depths disagree by {np.ptp(tp.helix_depths_mm):.2f} mm")
+        return fit, tubes, uv, None
+
+    def _associate(self, f2p, uv_all, gate_mm):
+        """Tube → nearest candidate (unique, within ``gate_mm``) under pose ``f2p``; None if too few."""
+        p_uv, _, _, _, inside, valid = predict_spots(self.model, f2p)
+        d = np.linalg.norm(p_uv[:, None] - uv_all[None], axis=-1)
+        d[~valid] = np.inf
+        spots, tubes, used = [], [], set()
+        for k in np.argsort(d.min(axis=1)):
+            s = int(np.argmin(d[k]))
+            if d[k, s] <= gate_mm and s not in used:
+                used.add(s)
+                spots.append(s)
+                tubes.append(int(k))
+        if len(tubes) < self._min_spots():
+            return None
+        order = np.argsort(tubes)
+        return np.array(spots)[order], np.array(tubes)[order]
+
+    def _apply_hint(self, f2p, tubes, p2s, f2p_prev):
+        """Choose among the model's symmetric poses by the hint; returns (pose, tubes, hint)."""
+        if not self.symmetries:
+            return f2p, tubes, "none needed"
+        if f2p_prev is not None:
+            direction, hint = f2p_prev[:3, :3] @ self.model.axis_hint, "previous pose"
+        elif self.hint_ras is not None:
+            direction, hint = invert_rigid(p2s)[:3, :3] @ self.hint_ras, "given direction"
+        else:
+            direction, hint = np.array([0, 0, 1.0]), "image normal"
+        options = [(f2p, tubes)]
+        for s in self.symmetries:
+            # Pose·S⁻¹ predicts the same spots with tube k relabelled as perm[k].
+            perm = np.asarray(s.permutation)
+            options.append((f2p @ invert_rigid(s.matrix), perm[tubes]))
+        scores = [float((o[0][:3, :3] @ self.model.axis_hint) @ direction) for o in options]
+        order = np.argsort(scores)[::-1]
+        if len(order) > 1 and scores[order[0]] - scores[order[1]] < HINT_MARGIN:
+            raise Refusal(f"symmetric poses not resolved: the {hint} is nearly perpendicular to the fiducial axis")
+        f2p, tubes = options[order[0]]
+        order_t = np.argsort(tubes)
+        return f2p, np.asarray(tubes)[order_t], hint
+
+    def _verdict(self, fit: PoseFit, rival, image, f2p, tubes):
+        model = self.model
+        if len(tubes) < (len(model.tubes) if self.method == "thesis" else self._min_spots()):
+            raise Refusal(f"{len(tubes)} spots matched; {model.name} needs {self._min_spots()}")
+        if not fit.converged:
+            raise Refusal("the pose fit did not converge")
+        if self.method == "model" and fit.dof > 0:
+            limit = chi2_dist.isf(CHI2_P_REFUSE, fit.dof)
+            if fit.chi2 > limit:
+                raise Refusal(f"residual {fit.rms_mm:.3f} mm RMS is more than the noise explains "
+                              f"(chi2 {fit.chi2:.1f} > {limit:.1f} for {fit.dof} dof)")
+        if fit.rms_mm > self.max_rms_mm:
+            raise Refusal(f"residual {fit.rms_mm:.3f} mm RMS exceeds {self.max_rms_mm} mm")
+        if rival is not None and rival.chi2 - fit.chi2 < AMBIGUITY_DCHI2:
+            r_ax = rival.fiducial_to_plane[:3, 2]
+            f_ax = fit.fiducial_to_plane[:3, 2]
+            if np.degrees(np.arccos(np.clip(r_ax @ f_ax, -1, 1))) > 0.5:
+                raise Refusal(f"tilt sign ambiguous: the mirrored tilt fits almost as well (dchi2 {rival.chi2 - fit.chi2:.1f})")
+        # Whole slab inside every matched tube: its centreline extent ± the slab's reach along it.
+        _, pts, tan, axial, inside, valid = predict_spots(model, f2p, tubes)
+        unit = tan / np.linalg.norm(tan, axis=1, keepdims=True)
+        cross = model.intersect_plane(f2p[2, :3], -f2p[2, 3])
+        ftan = cross.tangents[tubes]
+        reach = 0.5 * image.thickness_mm / np.maximum(np.abs(unit[:, 2]), 1e-3) * np.abs(ftan[:, 2]) / np.linalg.norm(ftan, axis=1)
+        ext = model.axial_extent_mm()[tubes]
+        out = ~valid | (axial - reach < ext[:, 0]) | (axial + reach > ext[:, 1])
+        if out.any():
+            names = ", ".join(model.names[k] for k in np.asarray(tubes)[out])
+            raise Refusal(f"plane outside the measurement range: tube(s) {names} cut at or beyond their ends")
+
+    def _standard_errors(self, fit: PoseFit, f2p, image) -> dict:
+        p2s = plane_to_scanner(image.ijk_to_ras)
+
+        def vec(delta):
+            t = thesis_parameters(p2s @ perturb(f2p, delta), image.ijk_to_ras)
+            return np.array([t.depth_mm, t.centre_mm[0], t.centre_mm[1], t.elevation_deg, t.direction_deg, t.twist_deg])
+        base = vec(np.zeros(6))
+        jac = np.zeros((6, 6))
+        for i in range(6):
+            d = np.zeros(6)
+            d[i] = 1e-6
+            diff = vec(d) - base
+            diff[4:] = (diff[4:] + 180) % 360 - 180
+            jac[:, i] = diff / 1e-6
+        c = jac @ fit.covariance @ jac.T
+        se = np.sqrt(np.clip(np.diag(c), 0, None))
+        ax = f2p[:3, 2]
+        axis_var = np.trace((np.eye(3) - np.outer(ax, ax)) @ fit.covariance[:3, :3])
+        keys = ["depth_mm", "centre_x_mm", "centre_y_mm", "elevation_deg", "direction_deg", "twist_deg"]
+        out = {k: float(v) for k, v in zip(keys, se)}
+        out["axis_deg"] = float(np.degrees(np.sqrt(max(axis_var, 0))))
+        return out
+
+
+def register_slice(image: SliceImage, fiducial="chic", method: str = "model", **kwargs) -> RegistrationResult:
+    """One-shot registration of ``image`` (builds a :class:`Registrar` each call)."""
+    return Registrar(fiducial, method, **kwargs).register(image)

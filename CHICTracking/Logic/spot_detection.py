@@ -1,0 +1,139 @@
+"""Candidate tube spots in a slice and their sub-pixel centroids (thesis §5.1.1 and better).
+
+Candidates: a Gaussian smoothing matched to the tube size (σ = 0.35 × diameter) before any
+threshold, so that SNR-10 noise leaves no false maxima; local maxima above the robust background
+by ``k_sigma`` times the smoothed noise; nearby maxima (a bubble splitting a spot) merged; size
+limits on the half-maximum area. Centroids: the thesis's Otsu threshold + intensity-weighted
+centroid, and the thesis's 2-D Gaussian fit, both in pixel coordinates (i, j). The accurate
+centroid used by the model method is the slab-profile fit in :mod:`spot_model`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+
+@dataclass(frozen=True)
+class SpotCandidates:
+    """Candidates: ``ij`` (N,2) pixel coordinates (i, j); ``peak`` (N,) smoothed height above the
+    background; ``area_mm2`` (N,) half-maximum area; ``background`` and ``noise_sigma`` of the raw
+    image (intensity units)."""
+    ij: np.ndarray
+    peak: np.ndarray
+    area_mm2: np.ndarray
+    background: float
+    noise_sigma: float
+
+    def __len__(self):
+        return len(self.ij)
+
+    def subset(self, keep) -> "SpotCandidates":
+        return SpotCandidates(self.ij[keep], self.peak[keep], self.area_mm2[keep], self.background, self.noise_sigma)
+
+
+def robust_background(pixels) -> tuple:
+    """(median, 1.4826·MAD) of the image: the fiducial covers a few percent of any slice."""
+    sample = pixels[::2, ::2] if pixels.size > 4096 else pixels
+    med = float(np.median(sample))
+    mad = float(np.median(np.abs(sample - med)))
+    return med, max(1.4826 * mad, 1e-6)
+
+
+def detect_spots(pixels, spacing_mm, tube_diameter_mm: float, roi=None, k_sigma: float = 7.0,
+                 max_candidates: int = 40) -> SpotCandidates:
+    """Candidate spots of tubes of ``tube_diameter_mm`` in ``pixels`` [j, i].
+
+    ``spacing_mm`` = (along i, along j); ``roi`` = (i0, j0, i1, j1) pixel box or None (whole image).
+    """
+    pixels = np.asarray(pixels, float)
+    si, sj = spacing_mm
+    rad = 0.5 * tube_diameter_mm
+    smooth_px = (0.35 * tube_diameter_mm / sj, 0.35 * tube_diameter_mm / si)
+    sm = ndimage.gaussian_filter(pixels, smooth_px, mode="nearest", truncate=3.0)
+    bg, sigma = robust_background(pixels)
+    sbg, ssig = robust_background(sm)
+    size = (2 * max(1, int(round(0.8 * rad / sj))) + 1, 2 * max(1, int(round(0.8 * rad / si))) + 1)
+    peaks = (sm == ndimage.maximum_filter(sm, size=size, mode="nearest")) & (sm > sbg + k_sigma * ssig)
+    if roi is not None:
+        i0, j0, i1, j1 = (int(v) for v in roi)
+        mask = np.zeros_like(peaks)
+        mask[max(j0, 0):j1, max(i0, 0):i1] = True
+        peaks &= mask
+    jj, ii = np.nonzero(peaks)
+    height = sm[jj, ii] - sbg
+    order = np.argsort(-height)[: 4 * max_candidates]
+    jj, ii, height = jj[order], ii[order], height[order]
+    # Merge maxima closer than 0.8 diameter: one tube, split by a bubble or by noise.
+    keep = []
+    for n in range(len(ii)):
+        if all(np.hypot((ii[n] - ii[m]) * si, (jj[n] - jj[m]) * sj) > 0.8 * tube_diameter_mm for m in keep):
+            keep.append(n)
+    jj, ii, height = jj[keep], ii[keep], height[keep]
+    # Half-maximum area of each candidate inside a window of a few tube radii.
+    hw_i, hw_j = int(np.ceil(3 * rad / si)), int(np.ceil(3 * rad / sj))
+    areas, cents = [], []
+    for j, i, h in zip(jj, ii, height):
+        j0, j1, i0, i1 = max(j - hw_j, 0), min(j + hw_j + 1, sm.shape[0]), max(i - hw_i, 0), min(i + hw_i + 1, sm.shape[1])
+        win = sm[j0:j1, i0:i1] - sbg
+        lab, _ = ndimage.label(win > 0.5 * h)
+        blob = lab == lab[j - j0, i - i0]
+        areas.append(blob.sum() * si * sj)
+        w = np.where(blob, win, 0.0)
+        gj, gi = np.mgrid[j0:j1, i0:i1]
+        cents.append((float((w * gi).sum() / w.sum()), float((w * gj).sum() / w.sum())))
+    areas = np.array(areas)
+    cents = np.array(cents).reshape(-1, 2)
+    tube_area = np.pi * rad * rad
+    ok = (areas >= 0.25 * tube_area) & (areas <= 8.0 * tube_area)
+    ok_idx = np.nonzero(ok)[0][:max_candidates]
+    return SpotCandidates(cents[ok_idx], height[ok_idx], areas[ok_idx], bg, sigma)
+
+
+def _window(pixels, ij, half_px):
+    i, j = int(round(ij[0])), int(round(ij[1]))
+    j0, j1 = max(j - half_px, 0), min(j + half_px + 1, pixels.shape[0])
+    i0, i1 = max(i - half_px, 0), min(i + half_px + 1, pixels.shape[1])
+    return pixels[j0:j1, i0:i1], i0, j0
+
+
+def centroids_otsu(pixels, candidates: SpotCandidates, half_window_px: int) -> np.ndarray:
+    """Thesis centroid: Otsu threshold in a window, the component holding the peak, and the
+    intensity-weighted centroid of its pixels. Returns (N,2) pixel coordinates (i, j)."""
+    from skimage.filters import threshold_otsu
+    out = np.zeros((len(candidates), 2))
+    for n, ij in enumerate(candidates.ij):
+        win, i0, j0 = _window(pixels, ij, half_window_px)
+        thr = threshold_otsu(win)
+        lab, _ = ndimage.label(win > thr)
+        ci, cj = int(round(ij[0])) - i0, int(round(ij[1])) - j0
+        target = lab[cj, ci] if lab[cj, ci] else np.bincount(lab.ravel())[1:].argmax() + 1
+        w = np.where(lab == target, win, 0.0)
+        gj, gi = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+        out[n] = (i0 + (w * gi).sum() / w.sum(), j0 + (w * gj).sum() / w.sum())
+    return out
+
+
+def centroids_gaussian(pixels, candidates: SpotCandidates, half_window_px: int) -> np.ndarray:
+    """Thesis §5.1.1: each spot's pixels fitted with a correlated 2-D Gaussian plus background
+    (least squares); the Gaussian's centre is the centroid. Returns (N,2) pixel coordinates."""
+    from scipy.optimize import least_squares
+    start = centroids_otsu(pixels, candidates, half_window_px)
+    out = np.zeros_like(start)
+    for n, ij in enumerate(start):
+        win, i0, j0 = _window(pixels, candidates.ij[n], half_window_px)
+        gj, gi = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+        gi, gj, v = gi.ravel() + i0, gj.ravel() + j0, win.ravel()
+        bg = float(np.percentile(v, 20))
+
+        def resid(p):
+            x0, y0, a, b, sx, sy, r = p
+            dx, dy = (gi - x0) / sx, (gj - y0) / sy
+            q = (dx * dx - 2 * r * dx * dy + dy * dy) / (2 * (1 - r * r))
+            return a * np.exp(-q) + b - v
+        p0 = [ij[0], ij[1], float(v.max() - bg), bg, 1.5, 1.5, 0.0]
+        fit = least_squares(resid, p0, bounds=([-np.inf, -np.inf, 0, -np.inf, 0.3, 0.3, -0.95],
+                                               [np.inf, np.inf, np.inf, np.inf, 50, 50, 0.95]), x_scale="jac")
+        out[n] = fit.x[:2] if fit.success and np.hypot(*(fit.x[:2] - ij)) < half_window_px else ij
+    return out

@@ -1,0 +1,69 @@
+"""The thesis's pose parameters (DESIGN §1) and their conversion to and from FiducialToScanner.
+
+``depth_mm``: F's z where the fiducial axis meets the image plane (thesis z0). ``centre_mm``: that
+crossing in the image plane, along the image's i and j directions from the centre of pixel (0,0).
+``elevation_deg``: angle between F's +z and the image normal. ``direction_deg``, ``twist_deg``:
+``R_image = Rz(direction) · Rx(elevation) · Rz(twist − direction)``, R_image being F's rotation in
+the plane frame (i, j, normal) — the thesis's eqs 6–9. At zero elevation only the twist is
+defined and the direction is reported as 0.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, asdict
+
+import numpy as np
+
+from .transforms import invert_rigid, plane_to_scanner, rigid, rot_x, rot_z
+
+
+@dataclass(frozen=True)
+class ThesisParameters:
+    depth_mm: float
+    centre_mm: tuple
+    elevation_deg: float
+    direction_deg: float
+    twist_deg: float
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["centre_mm"] = [float(c) for c in self.centre_mm]
+        return d
+
+
+def wrap_deg(a):
+    """Angle(s) in degrees wrapped to (-180, 180]."""
+    return -((-np.asarray(a, float) + 180.0) % 360.0 - 180.0)
+
+
+def thesis_parameters(fiducial_to_scanner, ijk_to_ras) -> ThesisParameters:
+    """Thesis parameters of a pose seen in the slice with geometry ``ijk_to_ras``."""
+    f2p = invert_rigid(plane_to_scanner(ijk_to_ras)) @ np.asarray(fiducial_to_scanner, float)
+    r, t = f2p[:3, :3], f2p[:3, 3]
+    axis = r[:, 2]
+    depth = -t[2] / axis[2] if abs(axis[2]) > 1e-12 else float("nan")
+    centre = t + axis * depth
+    elevation = np.degrees(np.arccos(np.clip(axis[2], -1, 1)))
+    if np.hypot(r[0, 2], r[1, 2]) < 1e-9:
+        direction = 0.0
+        twist = np.degrees(np.arctan2(r[1, 0], r[0, 0]))
+    else:
+        direction = np.degrees(np.arctan2(r[0, 2], -r[1, 2]))
+        psi = np.degrees(np.arctan2(r[2, 0], r[2, 1]))
+        twist = wrap_deg(psi + direction)
+    return ThesisParameters(float(depth), (float(centre[0]), float(centre[1])), float(elevation),
+                            float(direction), float(wrap_deg(twist)))
+
+
+def rotation_from_angles(elevation_deg, direction_deg, twist_deg) -> np.ndarray:
+    """R_image (F in the plane frame) from the thesis angles (degrees)."""
+    a, eta, tw = np.radians([elevation_deg, direction_deg, twist_deg])
+    return rot_z(eta) @ rot_x(a) @ rot_z(tw - eta)
+
+
+def pose_from_thesis_parameters(depth_mm, elevation_deg, direction_deg, twist_deg, centre_mm,
+                                ijk_to_ras) -> np.ndarray:
+    """FiducialToScanner for the given thesis parameters in the slice geometry ``ijk_to_ras``."""
+    r = rotation_from_angles(elevation_deg, direction_deg, twist_deg)
+    c = np.array([centre_mm[0], centre_mm[1], 0.0])
+    f2p = rigid(r, c - r @ np.array([0.0, 0.0, depth_mm]))
+    return plane_to_scanner(ijk_to_ras) @ f2p
