@@ -34,7 +34,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import vtk
 
 import slicer
 
@@ -47,7 +46,8 @@ from CHICTracking.Logic.mrml_display import update_spot_markups, update_tube_mod
 from CHICTracking.Logic.mrml_reslice import MODES as RESLICE_MODES
 from CHICTracking.Logic.mrml_reslice import apply_reslice, show_volume_in_slice_view
 from CHICTracking.Logic.mrml_session import SessionEntry, SessionRecord
-from CHICTracking.Logic.mrml_volume import set_world_matrix, slice_from_volume_node, vtk_matrix_from_array, world_matrix
+from CHICTracking.Logic.mrml_volume import (crop_to_roi, set_world_matrix, slice_from_volume_node, vtk_matrix_from_array,
+                                            world_matrix)
 from CHICTracking.Logic.registration import Registrar
 from CHICTracking.Logic.tracking_pipeline import (STATUS_ACCESS_DENIED, STATUS_NOT_FOUND, STATUS_OK,
                                                   STATUS_OVERFLOW, STATUS_UNKNOWN_ERROR, PipelineConfig)
@@ -127,6 +127,7 @@ class CHICTrackingLogic:
                                      max_rotation_deg=self.config.max_rotation_deg)
         self.showSpots = True
         self.showModel = True
+        self.roiNode = None  # a markups ROI: only the slice's pixels inside it are registered
         self.session = SessionRecord(scene)
         self.lastResult: TrackingResult | None = None
         self.correctionStatus = CorrectionStatus(False, "no correction nodes set")
@@ -192,7 +193,8 @@ class CHICTrackingLogic:
             return TrackingResult(ok=False, reason=f"registration error: {exc}", status_code=STATUS_UNKNOWN_ERROR,
                                   processing_ms=(time.perf_counter() - started) * 1e3, **base)
         elapsed = (time.perf_counter() - started) * 1e3
-        details = dict(spots=int(registration.spots), rms_residual_mm=float(registration.rms_residual_mm),
+        rms = registration.rms_residual_mm
+        details = dict(spots=int(registration.spots), rms_residual_mm=float(rms) if rms is not None else float("nan"),
                        thesis=registration.thesis, timings_ms=dict(registration.timings_ms or {}),
                        processing_ms=elapsed, spot_positions_ras=registration.spot_positions_ras,
                        spot_tubes=list(registration.spot_tubes or []), **base)
@@ -218,7 +220,7 @@ class CHICTrackingLogic:
         if outputTransformNode is None:
             outputTransformNode = self.outputTransformNode()
         try:
-            image = slice_from_volume_node(volumeNode, sliceIndex)
+            image = self._slice(volumeNode, sliceIndex)
         except ImageError as exc:
             result = TrackingResult(ok=False, reason=str(exc), status_code=STATUS_NOT_FOUND, time_s=time.time(),
                                     fiducial=fiducial, method=method,
@@ -227,6 +229,10 @@ class CHICTrackingLogic:
             result = self._register_image(image, fiducial, method)
         self._apply(result, outputTransformNode)
         return result
+
+    def _slice(self, volume_node, slice_index):
+        image = slice_from_volume_node(volume_node, slice_index)
+        return crop_to_roi(image, self.roiNode) if self.roiNode is not None else image
 
     def _apply(self, result: TrackingResult, output_node) -> None:
         """Put one result into the scene: pose, spots, tube model, CHICStatus, session row."""
@@ -238,6 +244,8 @@ class CHICTrackingLogic:
             set_world_matrix(output_node, result.matrix)
         elif previous is not None:
             self._written_poses[output_node.GetID()] = (previous[0], result.reason)
+        if not result.ok and self._correction_nodes is not None:
+            self._update_correction()
         model = None
         if result.fiducial:
             try:
@@ -302,7 +310,7 @@ class CHICTrackingLogic:
         self.processTrackingResults()
         live.frames += 1
         try:
-            image = slice_from_volume_node(live.volume, live.slice_index)
+            image = self._slice(live.volume, live.slice_index)
         except ImageError as exc:
             self._apply(TrackingResult(ok=False, reason=str(exc), frame=live.frames, time_s=time.time(),
                                        source=live.volume.GetName(), fiducial=live.fiducial, method=live.method),

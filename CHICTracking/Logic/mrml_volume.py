@@ -8,6 +8,8 @@ Only linear parents are accepted; a warped volume has no single IJKToRAS.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import vtk
 from vtk.util import numpy_support
@@ -98,8 +100,13 @@ def slice_from_volume_node(volume_node, slice_index: int | None = None) -> Slice
         slice_index = 0
     if not 0 <= int(slice_index) < nk:
         raise ImageError(f"slice index {slice_index} out of range 0..{nk - 1}")
-    volume = image_from_array(voxels, volume_ijk_to_world(volume_node), source=volume_node.GetName() or "volume")
-    return volume.slice(int(slice_index))
+    k = int(slice_index)
+    ijk_to_world = volume_ijk_to_world(volume_node)
+    slice_to_world = ijk_to_world.copy()
+    slice_to_world[:, 3] = ijk_to_world @ np.array([0.0, 0.0, k, 1.0])
+    # One slice goes in as a 2-D array: the core checks every axis of a stack for a minimum size.
+    image = image_from_array(voxels[k], slice_to_world, source=volume_node.GetName() or "volume").slice(0)
+    return dataclasses.replace(image, slice_index=k)
 
 
 def update_volume_from_slice(volume_node, image: SliceImage) -> None:
@@ -115,3 +122,20 @@ def update_volume_from_slice(volume_node, image: SliceImage) -> None:
     vtk_image.GetPointData().SetScalars(scalars)
     volume_node.SetIJKToRASMatrix(vtk_matrix_from_array(image.ijk_to_ras))
     volume_node.SetAndObserveImageData(vtk_image)
+
+
+def crop_to_roi(image: SliceImage, roi_node) -> SliceImage:
+    """The part of `image` inside a markups ROI node's world bounding box (whole pixels).
+
+    Raises ImageError when the ROI does not overlap the slice in-plane."""
+    bounds = [0.0] * 6
+    roi_node.GetRASBounds(bounds)
+    corners = np.array([[x, y, z, 1.0] for x in bounds[0:2] for y in bounds[2:4] for z in bounds[4:6]])
+    ijk = (np.linalg.inv(image.ijk_to_ras) @ corners.T)[:2]
+    nj, ni = image.pixels.shape
+    i0, j0 = (max(int(np.floor(v)), 0) for v in ijk.min(axis=1))
+    i1 = min(int(np.ceil(ijk[0].max())) + 1, ni)
+    j1 = min(int(np.ceil(ijk[1].max())) + 1, nj)
+    if i1 <= i0 or j1 <= j0:
+        raise ImageError(f"the ROI {roi_node.GetName()} does not overlap the slice")
+    return image.cropped(i0, j0, i1, j1)

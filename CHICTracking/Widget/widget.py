@@ -1,0 +1,301 @@
+"""CHICTrackingWidget: binds Resources/UI/CHICTracking.ui to the logic. No algorithm lives here.
+
+The widgets listed in ui_contract.UI_WIDGETS are reached as `self.ui.<name>`; the ones in
+PARAMETER_BINDINGS are bound to the parameter node by their `SlicerParameterName` property.
+A timer calls `logic.processEvents()` (connection I/O, finished live results) and refreshes the
+status, so nothing here waits on the network or on a registration.
+"""
+import os
+
+import ctk  # noqa: F401  (ctk widgets in the .ui need the module loaded)
+import qt
+import slicer
+from slicer.ScriptedLoadableModule import ScriptedLoadableModuleWidget
+from slicer.util import VTKObservationMixin
+
+from CHICTracking.Logic.mrml_connections import openigtlinkif_available
+from CHICTracking.Widget.ui_contract import UI_WIDGETS
+
+REFRESH_INTERVAL_MS = 50
+
+
+def _format_thesis(thesis):
+    if thesis is None:
+        return ("-",) * 5
+    return (f"{thesis.depth_mm:.2f}", f"({thesis.centre_mm[0]:.2f}, {thesis.centre_mm[1]:.2f})",
+            f"{thesis.elevation_deg:.2f}", f"{thesis.direction_deg:.2f}", f"{thesis.twist_deg:.2f}")
+
+
+class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
+    """The CHIC Tracking module panel."""
+
+    def __init__(self, parent=None):
+        ScriptedLoadableModuleWidget.__init__(self, parent)
+        VTKObservationMixin.__init__(self)
+        self.logic = None
+        self._parameterNode = None
+        self._parameterNodeGuiTag = None
+        self._timer = None
+        self._shownResult = None
+
+    # ------------------------------------------------------------------ setup
+    def setup(self):
+        ScriptedLoadableModuleWidget.setup(self)
+        uiWidget = slicer.util.loadUI(self.resourcePath("UI/CHICTracking.ui"))
+        self.layout.addWidget(uiWidget)
+        self.ui = slicer.util.childWidgetVariables(uiWidget)
+        missing = sorted(name for name in UI_WIDGETS if not hasattr(self.ui, name))
+        if missing:
+            raise RuntimeError(f"CHICTracking.ui lacks widgets: {', '.join(missing)}")
+        uiWidget.setMRMLScene(slicer.mrmlScene)
+
+        from CHICTracking import CHICTrackingLogic  # the module file, loaded before any widget
+
+        self.logic = CHICTrackingLogic()
+        self.ui.connectionKindLabel.text = ("OpenIGTLinkIF connector nodes" if openigtlinkif_available()
+                                            else "CHICTracking built-in client (OpenIGTLinkIF not installed)")
+
+        self.ui.fiducialFileButton.connect("clicked()", self.onChooseFiducialFile)
+        self.ui.registerButton.connect("clicked()", self.onRegister)
+        self.ui.registerAllButton.connect("clicked()", self.onRegisterAll)
+        self.ui.trackLiveButton.connect("toggled(bool)", self.onTrackLive)
+        self.ui.resliceModeComboBox.connect("currentIndexChanged(int)", self.updateReslice)
+        self.ui.resliceViewComboBox.connect("currentIndexChanged(int)", self.updateReslice)
+        self.ui.targetTransformSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.updateCorrectionNodes)
+        self.ui.correctionTransformSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.updateCorrectionNodes)
+        self.ui.outputTransformSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.onOutputChanged)
+        self.ui.inputVolumeSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.onInputChanged)
+        self.ui.scannerConnectButton.connect("toggled(bool)", lambda on: self.onConnect("scanner", on))
+        self.ui.robotConnectButton.connect("toggled(bool)", lambda on: self.onConnect("robot", on))
+        self.ui.exportCsvButton.connect("clicked()", self.onExportCsv)
+        self.ui.clearSessionButton.connect("clicked()", self.onClearSession)
+
+        self.addObserver(slicer.mrmlScene, slicer.mrmlScene.StartCloseEvent, self.onSceneStartClose)
+        self.addObserver(slicer.mrmlScene, slicer.mrmlScene.EndCloseEvent, self.onSceneEndClose)
+
+        self._timer = qt.QTimer()
+        self._timer.setInterval(REFRESH_INTERVAL_MS)
+        self._timer.connect("timeout()", self.onTimer)
+        self._timer.start()
+        self.initializeParameterNode()
+
+    def cleanup(self):
+        if self._timer is not None:
+            self._timer.stop()
+        self.removeObservers()
+        if self.logic is not None:
+            self.logic.cleanup()
+
+    def enter(self):
+        self.initializeParameterNode()
+
+    def exit(self):
+        if self._parameterNode and self._parameterNodeGuiTag is not None:
+            self._parameterNode.disconnectGui(self._parameterNodeGuiTag)
+            self._parameterNodeGuiTag = None
+
+    def onSceneStartClose(self, caller, event):
+        self.ui.trackLiveButton.checked = False
+        self.logic.cleanup()
+        self.setParameterNode(None)
+
+    def onSceneEndClose(self, caller, event):
+        if self.parent.isEntered:
+            self.initializeParameterNode()
+
+    # ------------------------------------------------------------------ parameter node
+    def initializeParameterNode(self):
+        self.setParameterNode(self.logic.getParameterNode())
+        if not self._parameterNode.inputVolume:
+            self._parameterNode.inputVolume = slicer.mrmlScene.GetFirstNodeByClass("vtkMRMLScalarVolumeNode")
+
+    def setParameterNode(self, inputParameterNode):
+        if self._parameterNode and self._parameterNodeGuiTag is not None:
+            self._parameterNode.disconnectGui(self._parameterNodeGuiTag)
+        self._parameterNode = inputParameterNode
+        if self._parameterNode:
+            self._parameterNodeGuiTag = self._parameterNode.connectGui(self.ui)
+
+    # ------------------------------------------------------------------ inputs
+    def _fiducial(self):
+        return self.ui.fiducialComboBox.currentText
+
+    def onChooseFiducialFile(self):
+        path = qt.QFileDialog.getOpenFileName(self.parent, "Fiducial model", "", "Fiducial model (*.json)")
+        if not path:
+            return
+        with slicer.util.tryWithErrorDisplay("Could not load the fiducial model.", waitCursor=True):
+            self.logic.fiducialModel(path)
+            if self.ui.fiducialComboBox.findText(path) < 0:
+                self.ui.fiducialComboBox.addItem(path)
+            self.ui.fiducialComboBox.setCurrentText(path)
+
+    def onInputChanged(self, node):
+        slices = node.GetImageData().GetDimensions()[2] if node is not None and node.GetImageData() else 1
+        self.ui.sliceIndexSpinBox.maximum = max(slices - 1, 0)
+        self.ui.sliceIndexSpinBox.enabled = slices > 1
+        self.ui.registerAllButton.enabled = slices > 1
+
+    def _sliceIndex(self, volume):
+        image = volume.GetImageData() if volume is not None else None
+        if image is None or image.GetDimensions()[2] == 1:
+            return None
+        return self._parameterNode.sliceIndex
+
+    def _outputNode(self):
+        if not self._parameterNode.outputTransform:
+            self._parameterNode.outputTransform = self.logic.outputTransformNode()
+        return self._parameterNode.outputTransform
+
+    def _syncDisplayOptions(self):
+        self.logic.showSpots = self._parameterNode.showSpots
+        self.logic.showModel = self._parameterNode.showModel
+        self.logic.roiNode = self._parameterNode.roi
+
+    # ------------------------------------------------------------------ registration
+    def onRegister(self):
+        volume = self._parameterNode.inputVolume
+        if volume is None:
+            slicer.util.errorDisplay("Select an input volume first.")
+            return
+        self._syncDisplayOptions()
+        with slicer.util.tryWithErrorDisplay("Registration failed.", waitCursor=True):
+            self.logic.register(volume, self._outputNode(), fiducial=self._fiducial(),
+                                method=self._parameterNode.method, sliceIndex=self._sliceIndex(volume))
+        self.updateReslice()
+        self.refreshStatus()
+
+    def onRegisterAll(self):
+        volume = self._parameterNode.inputVolume
+        if volume is None or volume.GetImageData() is None:
+            slicer.util.errorDisplay("Select an input volume first.")
+            return
+        self._syncDisplayOptions()
+        slices = volume.GetImageData().GetDimensions()[2]
+        progress = slicer.util.createProgressDialog(parent=self.parent, maximum=slices,
+                                                    labelText="Registering slices...")
+        accepted = 0
+        try:
+            for k in range(slices):
+                if progress.wasCanceled:
+                    break
+                progress.setValue(k)
+                progress.setLabelText(f"Registering slice {k + 1} of {slices}")
+                slicer.app.processEvents()
+                with slicer.util.tryWithErrorDisplay(f"Registration of slice {k} failed."):
+                    accepted += self.logic.register(volume, self._outputNode(), fiducial=self._fiducial(),
+                                                    method=self._parameterNode.method, sliceIndex=k).ok
+        finally:
+            progress.close()
+        self.refreshStatus()
+        slicer.util.showStatusMessage(f"{accepted} of {slices} slices tracked; see the Session panel", 5000)
+
+    def onTrackLive(self, on):
+        if not on:
+            self.logic.stopTracking()
+            self.refreshStatus()
+            return
+        volume = self._parameterNode.inputVolume
+        if volume is None:
+            slicer.util.errorDisplay("Select the live input volume first (the scanner's IMAGE node).")
+            self.ui.trackLiveButton.checked = False
+            return
+        self._syncDisplayOptions()
+        with slicer.util.tryWithErrorDisplay("Could not start live tracking.", waitCursor=True):
+            self.logic.startTracking(volume, self._outputNode(), fiducial=self._fiducial(),
+                                     method=self._parameterNode.method, sliceIndex=self._sliceIndex(volume))
+        self.ui.trackLiveButton.checked = self.logic.isTracking
+        self.updateReslice()
+
+    def onOutputChanged(self, node):
+        self.updateReslice()
+        self.updateCorrectionNodes()
+
+    # ------------------------------------------------------------------ reslice and correction
+    def updateReslice(self, *unused):
+        if self._parameterNode is None:
+            return
+        layoutManager = slicer.app.layoutManager()
+        sliceWidget = layoutManager.sliceWidget(self.ui.resliceViewComboBox.currentText) if layoutManager else None
+        if sliceWidget is None:
+            return
+        sliceNode = sliceWidget.mrmlSliceNode()
+        for view in ("Red", "Yellow", "Green"):
+            other = layoutManager.sliceWidget(view)
+            if other is not None and other.mrmlSliceNode() is not sliceNode:
+                self.logic.setResliceDriver(other.mrmlSliceNode(), None, "off")
+        with slicer.util.tryWithErrorDisplay("Could not drive the slice view."):
+            self.logic.setResliceDriver(sliceNode, self._parameterNode.outputTransform,
+                                        self.ui.resliceModeComboBox.currentText, self._parameterNode.inputVolume)
+
+    def updateCorrectionNodes(self, *unused):
+        if self._parameterNode is None:
+            return
+        target = self._parameterNode.targetTransform
+        if target is None:
+            self.logic.clearCorrectionNodes()
+            return
+        if not self._parameterNode.correctionTransform:
+            self._parameterNode.correctionTransform = self.logic.outputTransformNode("Correction")
+        self.logic.setCorrectionNodes(self._outputNode(), target, self._parameterNode.correctionTransform)
+
+    # ------------------------------------------------------------------ connections
+    def onConnect(self, role, on):
+        button = self.ui.scannerConnectButton if role == "scanner" else self.ui.robotConnectButton
+        if not on:
+            self.logic.disconnect(role)
+            button.text = "Connect"
+            return
+        host = self._parameterNode.scannerHost if role == "scanner" else self._parameterNode.robotHost
+        port = self._parameterNode.scannerPort if role == "scanner" else self._parameterNode.robotPort
+        try:
+            with slicer.util.WaitCursor():
+                self.logic.connect(role, host, port)
+        except Exception as exc:
+            slicer.util.errorDisplay(f"Could not connect to the {role} at {host}:{port}.", detailedText=str(exc))
+            button.checked = False
+            return
+        button.text = "Disconnect"
+
+    # ------------------------------------------------------------------ session
+    def onExportCsv(self):
+        path = qt.QFileDialog.getSaveFileName(self.parent, "Export session", "CHICTracking-session.csv", "CSV (*.csv)")
+        if not path:
+            return
+        with slicer.util.tryWithErrorDisplay("Could not export the session.", waitCursor=True):
+            self.logic.session.exportCsv(path)
+            slicer.util.showStatusMessage(f"Session written to {os.path.basename(path)}", 3000)
+
+    def onClearSession(self):
+        if slicer.util.confirmOkCancelDisplay("Start a new session? The recorded poses are cleared."):
+            self.logic.session.clear()
+            self.refreshStatus()
+
+    # ------------------------------------------------------------------ status
+    def onTimer(self):
+        self.logic.processEvents()
+        if self.logic.lastResult is not self._shownResult:
+            self.refreshStatus()
+        self.ui.scannerStateLabel.text = self.logic.connectionState("scanner")
+        self.ui.robotStateLabel.text = self.logic.connectionState("robot")
+        if self.logic.isTracking:
+            stats = self.logic.trackingStatistics()
+            self.ui.liveStatsLabel.text = (f"{stats['frames']} images, {stats['processed']} registered, "
+                                           f"{stats['skipped']} skipped (newer image arrived)")
+
+    def refreshStatus(self):
+        result = self.logic.lastResult
+        self._shownResult = result
+        if result is not None:
+            if result.ok:
+                self.ui.statusLabel.text = f"Tracked: {result.qualityText}"
+            else:
+                self.ui.statusLabel.text = f"Refused ({result.qualityText})"
+                self.ui.lastRefusalLabel.text = f"{result.source or 'slice'}: {result.reason}"
+            labels = (self.ui.depthLabel, self.ui.centreLabel, self.ui.elevationLabel, self.ui.directionLabel,
+                      self.ui.twistLabel)
+            for label, text in zip(labels, _format_thesis(result.thesis if result.ok else None)):
+                label.text = text
+        status = self.logic.correctionStatus
+        self.ui.correctionStatusLabel.text = ("Correction up to date" if status.ok else status.reason)
+        self.ui.sessionRowsLabel.text = str(self.logic.session.rowCount)
