@@ -37,6 +37,7 @@ import re
 import sqlite3
 import tempfile
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -150,8 +151,20 @@ class Intake:
         self.store_dir.mkdir(parents=True, exist_ok=True)
         self.session_id = session_id
         self.on_stored = on_stored
+        self._remove_stale_partials()
         # The check-then-insert of the duplicate rule must not interleave between associations.
         self._uid_lock = threading.Lock()
+
+    def _remove_stale_partials(self, min_age_s: float = 60.0) -> None:
+        # A crash between write and rename leaves a temporary file that was never acknowledged.
+        now = time.time()
+        for path in self.store_dir.glob("*/.incoming-*.part"):
+            try:
+                if now - path.stat().st_mtime > min_age_s:
+                    path.unlink()
+                    log.info("removed unacknowledged partial file %s", path)
+            except OSError:
+                pass
 
     def accept_part10(self, part10: bytes, *, sender: str,
                       negotiated_sop_class: str | None = None) -> IntakeOutcome:

@@ -108,7 +108,7 @@ class DicomServer:
             self.watcher.start()
         ae = AE(ae_title=self.aet)
         ae.acse_timeout = self._acse_timeout_s
-        ae.maximum_pdu_size = 0  # no limit on what peers may send in one PDU
+        ae.maximum_pdu_size = 1 << 20  # large PDUs cut per-PDU overhead; bounded per association
         for context in AllStoragePresentationContexts:
             ae.add_supported_context(context.abstract_syntax, ALL_TRANSFER_SYNTAXES)
         ae.add_supported_context(Verification)

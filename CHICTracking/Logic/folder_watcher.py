@@ -98,7 +98,4 @@ class FolderWatcher:
         except OSError as exc:
             log.warning("cannot read %s: %s", path, exc)
             return None
-        outcome = self.intake.accept_part10(data, sender=f"watch:{path}")
-        if not outcome.ok:
-            log.warning("%s refused: 0x%04X %s", path, outcome.status, outcome.reason)
-        return outcome
+        return self.intake.accept_part10(data, sender=f"watch:{path}")  # intake logs refusals

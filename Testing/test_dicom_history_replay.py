@@ -1,0 +1,137 @@
+"""`chic-track history` exports and `chic-track replay` streaming a stored session over OpenIGTLink."""
+
+import argparse
+import csv
+import datetime
+import io
+import json
+import threading
+import time
+
+import numpy as np
+import pydicom
+import pytest
+
+from CHICTracking.Logic import history_command, replay
+from CHICTracking.Logic.bench_dicom import simulated_slices, write_series
+from CHICTracking.Logic.dicom_intake import Intake
+from CHICTracking.Logic.igtl_messages import slice_from_image_message
+from CHICTracking.Logic.igtl_transport import IGTLServer
+from CHICTracking.Logic.image_io import slices_from_dataset
+from CHICTracking.Logic.tracking_db import TrackingDB, load_session_poses
+from CHICTracking.Logic.tracking_pipeline import TrackingPipeline
+from CHICTracking.Logic.tracking_worker import TrackingWorker
+
+REGISTER_FIELDS = {"source", "slice", "ok", "matrix", "spots", "rms_residual_mm", "depth_mm",
+                   "centre_mm", "elevation_deg", "direction_deg", "twist_deg", "method", "fiducial"}
+
+
+@pytest.fixture(scope="module")
+def session_db(tmp_path_factory):
+    """A database with one session: 3 tracked images, then one noise image (refused)."""
+    root = tmp_path_factory.mktemp("history")
+    files = write_series(simulated_slices(3, seed=5), root / "in")
+    files += write_series(simulated_slices(1, shape=(64, 64), fiducial=None), root / "noise")
+    for k, path in enumerate(files):  # acquired 200 ms apart: what replay's pacing follows
+        ds = pydicom.dcmread(path)
+        ds.AcquisitionDateTime = f"20261212101500.{200000 * k:06d}"
+        ds.save_as(path)
+    db = TrackingDB(root / "h.sqlite")
+    session = db.start_session("test")
+    worker = TrackingWorker(db, TrackingPipeline())
+    intake = Intake(db, root / "store", session,
+                    on_stored=lambda o: worker.submit(o.image_ids, o.slices, o.acquired_unix))
+    worker.start()
+    for path in files:
+        assert intake.accept_part10(path.read_bytes(), sender="test").ok
+    assert worker.wait_idle(120)
+    worker.stop()
+    db.end_session(session)
+    db.close()
+    return root / "h.sqlite", files
+
+
+def _history(db, *flags):
+    parser = argparse.ArgumentParser()
+    history_command.add_subcommand(parser.add_subparsers())
+    args = parser.parse_args(["history", "--db", str(db), *flags])
+    out = io.StringIO()
+    return args.func(args, out=out), out.getvalue()
+
+
+def test_history_json_lines(session_db):
+    db, files = session_db
+    code, text = _history(db, "--json")
+    assert code == 0
+    rows = [json.loads(line) for line in text.splitlines()]
+    assert len(rows) == len(files)
+    assert all({"sop_instance_uid", "series_instance_uid", "received"} | REGISTER_FIELDS <= set(r)
+               for r in rows)
+    assert [r["ok"] for r in rows] == [True, True, True, False]
+    assert rows[-1]["error"] and rows[-1]["matrix"] is None
+    uids = [str(pydicom.dcmread(p, stop_before_pixels=True).SOPInstanceUID) for p in files]
+    assert [r["sop_instance_uid"] for r in rows] == uids
+    assert np.asarray(rows[0]["matrix"]).shape == (4, 4)
+    assert rows == load_session_poses(db)
+
+
+def test_history_csv_and_errors(session_db, tmp_path, capsys):
+    db, files = session_db
+    code, text = _history(db, "--csv")
+    assert code == 0
+    records = list(csv.DictReader(io.StringIO(text)))
+    assert len(records) == len(files)
+    assert {"m00", "m33", "centre_x_mm", "sop_instance_uid", "rms_residual_mm"} <= set(records[0])
+    assert float(records[0]["m33"]) == 1.0 and records[-1]["m00"] == ""
+    assert _history(db, "--session", "99")[0] == 2
+    assert "no session 99" in capsys.readouterr().err
+    assert _history(tmp_path / "missing.sqlite")[0] == 2
+
+
+def test_replay_streams_every_image_and_the_poses(session_db):
+    db, files = session_db
+    got, lock = [], threading.Lock()
+
+    def on_message(conn, received):
+        with lock:
+            got.append(received.message)
+    server = IGTLServer("127.0.0.1", 0, on_message=on_message)
+    port = server.start()
+    try:
+        t0 = time.monotonic()
+        summary = replay.replay(db, "127.0.0.1", port, speed=2.0, poses=True)
+        elapsed = time.monotonic() - t0
+        deadline = time.time() + 10
+        while time.time() < deadline and len(got) < len(files) + 3:
+            time.sleep(0.02)
+    finally:
+        server.stop()
+    assert summary == {"session": 1, "images": 4, "sent": 4, "skipped": 0, "poses": 3}
+    images = [m for m in got if m.message_type == "IMAGE"]
+    transforms = [m for m in got if m.message_type == "TRANSFORM"]
+    assert len(images) == 4 and len(transforms) == 3
+    assert {m.device_name for m in transforms} == {"FiducialToScanner"}
+    rows = load_session_poses(db)
+    for message, path in zip(images, files):
+        original = slices_from_dataset(pydicom.dcmread(path))[0]
+        received = slice_from_image_message(message)
+        np.testing.assert_allclose(received.pixels, original.pixels, rtol=1e-6, atol=1e-3)
+        np.testing.assert_allclose(received.ijk_to_ras, original.ijk_to_ras, atol=1e-5)
+        assert message.timestamp == pytest.approx(_t(rows[files.index(path)]), abs=1e-3)
+    np.testing.assert_allclose(transforms[0].matrix, rows[0]["matrix"], atol=1e-5)
+    # acquired over 600 ms; at speed 2 the replay takes at least 300 ms
+    assert _t(rows[-1]) - _t(rows[0]) == pytest.approx(0.6, abs=1e-3)
+    assert elapsed >= 0.3 * 0.95
+
+
+def _t(row):
+    return datetime.datetime.fromisoformat(row["acquisition_time"]).timestamp()
+
+
+def test_replay_without_a_peer_is_a_clear_error(session_db, capsys):
+    db, _ = session_db
+    parser = argparse.ArgumentParser()
+    replay.add_subcommand(parser.add_subparsers())
+    args = parser.parse_args(["replay", "--db", str(db), "--to", "127.0.0.1:1"])
+    assert args.func(args) == 2
+    assert "cannot connect" in capsys.readouterr().err

@@ -1,0 +1,231 @@
+"""`dicom-serve` with dcmtk's storescu/echoscu as the real sending clients.
+
+One in-process server for the module (full images, so its poses can be compared with `register`);
+the failure cases each get their status and leave the server serving.
+"""
+
+import shutil
+import subprocess
+import time
+
+import numpy as np
+import pydicom
+import pytest
+from pydicom.dataset import Dataset, FileMetaDataset
+from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+from CHICTracking.Logic.bench_dicom import dcmtk_tool, simulated_slices, storescu, write_series
+from CHICTracking.Logic.correction import orthonormalize
+from CHICTracking.Logic.dicom_server import DicomServer
+from CHICTracking.Logic.image_io import slices_from_dataset
+from CHICTracking.Logic.registration import Registrar
+from CHICTracking.Logic.tracking_db import connect, history_rows
+
+STORESCU, ECHOSCU = dcmtk_tool("storescu"), dcmtk_tool("echoscu")
+pytestmark = pytest.mark.skipif(not (STORESCU and ECHOSCU), reason="dcmtk storescu/echoscu not installed")
+N_SERIES = 5
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("dicom-data")
+    slices = simulated_slices(N_SERIES + 4, seed=3)
+    return {"root": root,
+            "series": write_series(slices[:N_SERIES], root / "series"),
+            "multiframe": write_series(slices[N_SERIES:], root / "multiframe", multiframe=True)}
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    root = tmp_path_factory.mktemp("dicom-server")
+    srv = DicomServer(root / "db.sqlite", root / "store", host="127.0.0.1", port=0, crop=False)
+    srv.start()
+    yield srv
+    srv.stop(drain_s=30)
+
+
+def _send(server, files, *extra):
+    return storescu("127.0.0.1", server.port, files, extra=("-v", "-nh", *extra))
+
+
+def _responses(proc):
+    """storescu -v prints one 'Received Store Response (...)' per file sent."""
+    return [line.split("(", 1)[1].rstrip(")") for line in (proc.stdout + proc.stderr).splitlines()
+            if "Received Store Response" in line]
+
+
+def _rows(server):
+    server.worker.wait_idle(60)
+    conn = connect(server.db.path)
+    try:
+        return {(r["sop_instance_uid"], r["frame"]): r for r in history_rows(conn, server.session_id)}
+    finally:
+        conn.close()
+
+
+def _echo(server):
+    return subprocess.run([ECHOSCU, "-aec", server.aet, "127.0.0.1", str(server.port)],
+                          capture_output=True, text=True, timeout=30).returncode
+
+
+def _uid(path):
+    return str(pydicom.dcmread(path, stop_before_pixels=True).SOPInstanceUID)
+
+
+def test_echo(server):
+    assert _echo(server) == 0
+
+
+def test_series_poses_equal_register(server, data):
+    proc = _send(server, data["series"])
+    assert proc.returncode == 0, proc.stderr
+    assert _responses(proc) == ["Success"] * N_SERIES
+    rows = _rows(server)
+    registrar = Registrar("chic", method="model")
+    previous = None
+    for path in data["series"]:
+        row = rows[(_uid(path), 0)]
+        image = slices_from_dataset(pydicom.dcmread(path))[0]
+        # The pipeline starts each fit from the previous accepted pose (as `serve` does): with the
+        # same start, the stored result is the registrar's, to rounding.
+        chained = registrar.register(image, previous=previous)
+        assert row["ok"] is chained.ok is True
+        np.testing.assert_allclose(row["matrix"], orthonormalize(chained.fiducial_to_scanner), atol=1e-9)
+        line = chained.as_json(str(path), None)
+        for key in ("spots", "rms_residual_mm", "depth_mm", "centre_mm", "elevation_deg",
+                    "direction_deg", "twist_deg", "method", "fiducial"):
+            assert row[key] == pytest.approx(line[key], abs=1e-9), key
+        assert row["published"] is True and row["status_code"] == 1
+        previous = orthonormalize(chained.fiducial_to_scanner)
+        # `register` on the file alone starts from scratch; it must agree within the measurement's
+        # standard error.
+        fresh = registrar.register(image).as_json(str(path), None)
+        se = fresh["standard_errors"]
+        for key in ("depth_mm", "elevation_deg", "direction_deg", "twist_deg"):
+            assert abs(row[key] - fresh[key]) <= se[key], key
+        for axis, key in enumerate(("centre_x_mm", "centre_y_mm")):
+            assert abs(row["centre_mm"][axis] - fresh["centre_mm"][axis]) <= se[key], key
+        stored = pydicom.dcmread(row["source"])
+        assert stored.SOPInstanceUID == _uid(path)
+        np.testing.assert_array_equal(stored.pixel_array, pydicom.dcmread(path).pixel_array)
+
+
+def test_multiframe_instance_tracks_every_frame(server, data):
+    (path,) = data["multiframe"]
+    proc = _send(server, [path])
+    assert _responses(proc) == ["Success"], proc.stderr
+    uid = _uid(path)
+    rows = _rows(server)
+    frames = sorted(f for (u, f) in rows if u == uid)
+    assert frames == [0, 1, 2, 3]
+    assert all(rows[(uid, f)]["ok"] for f in frames)
+    assert [rows[(uid, f)]["slice"] for f in frames] == frames
+
+
+def _mr(path):
+    return pydicom.dcmread(path)
+
+
+def _save(ds, path):
+    ds.save_as(path, enforce_file_format=True)
+    return path
+
+
+def _new_uid(ds):
+    ds.SOPInstanceUID = ds.file_meta.MediaStorageSOPInstanceUID = generate_uid()
+    return ds
+
+
+def _basic_text_sr(path):
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.88.11"
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID, ds.SOPInstanceUID = meta.MediaStorageSOPClassUID, meta.MediaStorageSOPInstanceUID
+    ds.StudyInstanceUID, ds.SeriesInstanceUID, ds.Modality = generate_uid(), generate_uid(), "SR"
+    return _save(ds, path)
+
+
+def test_unusable_datasets_refused_with_their_status(server, data, tmp_path):
+    src = data["series"][0]
+    no_geometry = _new_uid(_mr(src))
+    del no_geometry.ImagePositionPatient
+    no_pixels = _new_uid(_mr(src))
+    del no_pixels.PixelData
+    truncated = _new_uid(_mr(src))
+    truncated.PixelData = truncated.PixelData[: len(truncated.PixelData) // 2]
+    plain = _save(_new_uid(_mr(src)), tmp_path / "plain.dcm")
+    jpeg_ls = tmp_path / "jpegls.dcm"
+    subprocess.run([dcmtk_tool("dcmcjpls"), str(plain), str(jpeg_ls)], check=True)
+    cases = [
+        (_basic_text_sr(tmp_path / "sr.dcm"), 0x0122, "Refused: SOPClassNotSupported", "not an MR image"),
+        (_save(no_geometry, tmp_path / "nogeo.dcm"), 0xA900, "Error: DataSetDoesNotMatchSOPClass",
+         "ImagePositionPatient"),
+        (_save(no_pixels, tmp_path / "nopix.dcm"), 0xA900, "Error: DataSetDoesNotMatchSOPClass",
+         "no pixel data"),
+        (_save(truncated, tmp_path / "trunc.dcm"), 0xC000, "Error: CannotUnderstand",
+         "cannot decode pixel data"),
+        (jpeg_ls, 0xC000, "Error: CannotUnderstand", "JPEG-LS"),
+    ]
+    # storescu proposes JPEG-LS only when asked to; the data then travel compressed.
+    extra = {jpeg_ls: ("-xt",)}
+    before = server.db.query("SELECT COUNT(*) FROM images")[0][0]
+    for path, status, text, reason in cases:
+        proc = _send(server, [path], *extra.get(path, ()))
+        assert _responses(proc) == [text], (path, proc.stderr)
+        refusal = server.db.query("SELECT status, reason FROM refusals WHERE sop_instance_uid=?",
+                                  (_uid(path),))
+        assert [r[0] for r in refusal] == [status]
+        assert reason in refusal[0][1]
+        assert _echo(server) == 0
+    assert server.db.query("SELECT COUNT(*) FROM images")[0][0] == before
+    good = _save(_new_uid(_mr(src)), tmp_path / "good.dcm")
+    assert _responses(_send(server, [good])) == ["Success"]
+
+
+def test_duplicates(server, data, tmp_path):
+    src = _save(_new_uid(_mr(data["series"][1])), tmp_path / "orig.dcm")
+    assert _responses(_send(server, [src])) == ["Success"]
+    uid = _uid(src)
+    count = server.db.query("SELECT COUNT(*) FROM images WHERE sop_instance_uid=?", (uid,))[0][0]
+    assert count == 1
+    # An identical resend (a scanner retrying) is a success and adds nothing.
+    assert _responses(_send(server, [src])) == ["Success"]
+    changed = _mr(src)
+    changed.SeriesDescription = "edited"
+    changed_path = _save(changed, tmp_path / "changed.dcm")
+    assert _responses(_send(server, [changed_path])) == ["Unknown Status: 0x111"]  # dcmtk has no name for 0x0111
+    assert server.db.query("SELECT COUNT(*) FROM images WHERE sop_instance_uid=?", (uid,))[0][0] == 1
+    status = server.db.query("SELECT status FROM refusals WHERE sop_instance_uid=?", (uid,))
+    assert [r[0] for r in status] == [0x0111]
+
+
+def test_folder_watcher(tmp_path, data):
+    watch = tmp_path / "export"
+    watch.mkdir()
+    srv = DicomServer(tmp_path / "w.sqlite", tmp_path / "store", host="127.0.0.1", port=0,
+                      watch_dir=watch, crop=False)
+    srv.watcher.interval_s = 0.05
+    srv.start()
+    try:
+        (watch / "notes.txt").write_text("not DICOM")
+        (watch / "slice.dcm.part").write_bytes(b"half written")
+        sub = watch / "series"
+        sub.mkdir()
+        for path in data["series"][:2]:
+            shutil.copy(path, sub / path.name)
+        deadline = time.time() + 20
+        while time.time() < deadline:
+            srv.worker.wait_idle(1)
+            if srv.db.query("SELECT COUNT(*) FROM results")[0][0] == 2:
+                break
+            time.sleep(0.05)
+        assert tuple(srv.db.query("SELECT COUNT(*), SUM(ok) FROM results")[0]) == (2, 2)
+        refused = srv.db.query("SELECT status FROM refusals")
+        assert [r[0] for r in refused] == [0xC000]  # notes.txt, once; the .part file is skipped
+        uids = {r[0] for r in srv.db.query("SELECT sop_instance_uid FROM images")}
+        assert uids == {_uid(p) for p in data["series"][:2]}
+    finally:
+        srv.stop(drain_s=5)

@@ -1,0 +1,91 @@
+"""The valid tracking area: crops around the predicted footprint, same pose as the full image."""
+
+import json
+
+import numpy as np
+import pytest
+
+from CHICTracking.Logic.bench_dicom import simulated_slices, write_series
+from CHICTracking.Logic.dicom_intake import Intake
+from CHICTracking.Logic.registration import Registrar
+from CHICTracking.Logic.tracking_area import TrackingArea
+from CHICTracking.Logic.tracking_db import TrackingDB
+from CHICTracking.Logic.tracking_pipeline import TrackingPipeline
+from CHICTracking.Logic.tracking_worker import TrackingWorker
+
+
+@pytest.fixture(scope="module")
+def slices():
+    return simulated_slices(5, seed=11)
+
+
+@pytest.fixture(scope="module")
+def first_pose(slices):
+    result = Registrar("chic").register(slices[0])
+    assert result.ok, result.reason
+    return result.fiducial_to_scanner
+
+
+def test_crop_is_small_and_gives_the_full_image_pose(slices, first_pose):
+    area = TrackingArea("chic")
+    assert area.crop_for(slices[1], first_pose) is None  # nothing found yet: full image
+    area.update(True)
+    crop = area.crop_for(slices[1], first_pose)
+    assert crop is not None
+    i0, i1, j0, j1 = crop.bounds
+    assert crop.image.pixels.shape == (j1 - j0, i1 - i0)
+    assert crop.image.pixels.size < 0.5 * slices[1].pixels.size
+    np.testing.assert_array_equal(crop.image.pixels, slices[1].pixels[j0:j1, i0:i1])
+    registrar = Registrar("chic")
+    full = registrar.register(slices[1], previous=first_pose)
+    cropped = registrar.register(crop.image, previous=first_pose)
+    assert full.ok and cropped.ok
+    # "Same pose": indistinguishable at the scale of the measurement's own standard error (the
+    # background statistics of a crop differ, so bit-identity is not expected).
+    line = crop.to_full_image(cropped.as_json("x", None))
+    expected = full.as_json("x", None)
+    se = expected["standard_errors"]
+    for key in ("depth_mm", "elevation_deg", "direction_deg", "twist_deg"):
+        assert abs(line[key] - expected[key]) <= 0.2 * se[key], key
+    for axis, key in enumerate(("centre_x_mm", "centre_y_mm")):
+        assert abs(line["centre_mm"][axis] - expected["centre_mm"][axis]) <= 0.2 * se[key], key
+    np.testing.assert_allclose(cropped.fiducial_to_scanner, full.fiducial_to_scanner, atol=0.02)
+    # The crop's own centre is measured from its corner, so the conversion is not a no-op.
+    assert cropped.as_json("x", None)["centre_mm"] != pytest.approx(expected["centre_mm"], abs=0.1)
+
+
+def test_area_grows_back_when_lost_or_out_of_plane(slices, first_pose):
+    area = TrackingArea("chic")
+    area.update(True)
+    assert area.crop_for(slices[1], None) is None
+    far = first_pose.copy()
+    far[:3, 3] += 200.0 * slices[1].ijk_to_ras[:3, 2] / np.linalg.norm(slices[1].ijk_to_ras[:3, 2])
+    assert area.crop_for(slices[1], far) is None  # fiducial does not cross this plane
+    area.update(False)
+    assert area.crop_for(slices[1], first_pose) is None
+
+
+def _track_all(tmp_path, files, crop):
+    db = TrackingDB(tmp_path / f"crop-{crop}.sqlite")
+    session = db.start_session("test")
+    worker = TrackingWorker(db, TrackingPipeline(), area=TrackingArea("chic") if crop else None)
+    intake = Intake(db, tmp_path / f"store-{crop}", session,
+                    on_stored=lambda o: worker.submit(o.image_ids, o.slices, o.acquired_unix))
+    worker.start()
+    for path in files:
+        assert intake.accept_part10(path.read_bytes(), sender="test").ok
+    assert worker.wait_idle(120)
+    worker.stop()
+    rows = db.query("SELECT r.matrix, r.crop FROM results r ORDER BY r.image_id")
+    db.close()
+    return rows
+
+
+def test_worker_crops_after_the_first_pose_with_unchanged_results(tmp_path, slices):
+    files = write_series(slices, tmp_path / "in")
+    full = _track_all(tmp_path, files, crop=False)
+    cropped = _track_all(tmp_path, files, crop=True)
+    assert [r["crop"] is None for r in full] == [True] * len(files)
+    assert cropped[0]["crop"] is None and all(r["crop"] is not None for r in cropped[1:])
+    for a, b in zip(full, cropped):
+        np.testing.assert_allclose(json.loads(b["matrix"]), json.loads(a["matrix"]), atol=0.02)
