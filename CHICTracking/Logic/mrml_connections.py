@@ -94,9 +94,9 @@ class ClientConnection:
                      if node.IsA("vtkMRMLTransformNode") else vtk.vtkCommand.ModifiedEvent)
             tag = node.AddObserver(event, lambda caller, _event, n=node: self._dirty.add(n.GetID()))
             self._observations.append((node, tag))
+        # Nothing is sent until a node changes: a Correction left over from before must not
+        # reach a robot that has just connected.
         self._client.connect(host, int(port))
-        # What already holds a value goes out at once, as OpenIGTLinkIF does on registration.
-        self._dirty.update(node.GetID() for node, _ in self._observations)
 
     def disconnect(self) -> None:
         for node, tag in self._observations:
