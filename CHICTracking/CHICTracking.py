@@ -6,6 +6,7 @@ and talks OpenIGTLink to the scanner and the robot. The algorithm lives in `CHIC
 (pure Python); this file holds the Slicer module class, the parameter node, the sample data and
 the self-test. The widget is in `CHICTracking.Widget`.
 """
+import importlib.util
 import os
 
 # How the logic is imported without generic top-level names.
@@ -25,7 +26,6 @@ from slicer.parameterNodeWrapper import Choice, Minimum, parameterNodeWrapper  #
 from slicer.ScriptedLoadableModule import (ScriptedLoadableModule, ScriptedLoadableModuleLogic,  # noqa: E402
                                            ScriptedLoadableModuleTest)
 
-from CHICTracking.Logic.mrml_logic import CHICTrackingLogic as _SceneLogic  # noqa: E402
 from CHICTracking.Widget.widget import CHICTrackingWidget  # noqa: E402,F401  (Slicer looks it up here)
 
 MODULE_DIR = os.path.dirname(os.path.abspath(__file__))
@@ -72,15 +72,58 @@ class CHICTrackingParameterNode:
     robotPort: Annotated[int, Minimum(1)] = 18945
 
 
-class CHICTrackingLogic(ScriptedLoadableModuleLogic, _SceneLogic):
-    """The scene logic (CHICTracking.Logic.mrml_logic) bound to Slicer's scene and parameter node."""
+# Python packages the logic needs beyond what Slicer ships: import name -> pip requirement
+# (pyproject.toml lists the same).
+PYTHON_REQUIREMENTS = {"scipy": "scipy", "skimage": "scikit-image", "pydicom": "pydicom", "nrrd": "pynrrd",
+                       "pyigtl": "pyigtl==0.3.4"}
 
-    def __init__(self, scene=None):
-        ScriptedLoadableModuleLogic.__init__(self)
-        _SceneLogic.__init__(self, scene if scene is not None else slicer.mrmlScene)
 
-    def getParameterNode(self):
-        return CHICTrackingParameterNode(super().getParameterNode())
+def ensurePythonDependencies(interactive=True):
+    """Install the missing PYTHON_REQUIREMENTS with pip (asking first unless testing).
+
+    Raises RuntimeError when the user declines: the logic cannot run without them."""
+    missing = [req for name, req in PYTHON_REQUIREMENTS.items() if importlib.util.find_spec(name) is None]
+    if not missing:
+        return
+    if interactive and not slicer.app.testingEnabled() and not slicer.util.confirmOkCancelDisplay(
+            "CHIC Tracking needs these Python packages, which will be downloaded and installed now:\n"
+            + "\n".join(missing), "CHIC Tracking: install Python packages"):
+        raise RuntimeError("CHIC Tracking cannot run without: " + ", ".join(missing))
+    with slicer.util.WaitCursor():
+        slicer.util.pip_install(missing)
+
+
+_logic_class = None
+
+
+def logicClass():
+    """CHICTrackingLogic, defined on first use: importing the scene logic needs scipy and
+    scikit-image, which may have to be installed first, and module discovery at Slicer startup
+    must not wait for that."""
+    global _logic_class
+    if _logic_class is None:
+        ensurePythonDependencies()
+        from CHICTracking.Logic.mrml_logic import CHICTrackingLogic as SceneLogic
+
+        class CHICTrackingLogic(ScriptedLoadableModuleLogic, SceneLogic):
+            """The scene logic (CHICTracking.Logic.mrml_logic) on Slicer's scene, with the parameter node."""
+
+            def __init__(self, scene=None):
+                ScriptedLoadableModuleLogic.__init__(self)
+                SceneLogic.__init__(self, scene if scene is not None else slicer.mrmlScene)
+
+            def getParameterNode(self):
+                return CHICTrackingParameterNode(super().getParameterNode())
+
+        _logic_class = CHICTrackingLogic
+    return _logic_class
+
+
+def __getattr__(name):
+    # `from CHICTracking import CHICTrackingLogic` works as for any scripted module (PEP 562).
+    if name == "CHICTrackingLogic":
+        return logicClass()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # ---------------------------------------------------------------------------------- sample data
@@ -143,7 +186,7 @@ class CHICTrackingTest(ScriptedLoadableModuleTest):
         image, truth = simulated_slice(seed=3)
         volume = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "CHICSelfTest")
         update_volume_from_slice(volume, image)
-        logic = CHICTrackingLogic()
+        logic = logicClass()()
         output = logic.outputTransformNode()
         result = logic.register(volume, output)
         self.assertTrue(result.ok, result.reason)

@@ -49,9 +49,14 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             raise RuntimeError(f"CHICTracking.ui lacks widgets: {', '.join(missing)}")
         uiWidget.setMRMLScene(slicer.mrmlScene)
 
-        from CHICTracking import CHICTrackingLogic  # the module file, loaded before any widget
+        from CHICTracking import logicClass  # the module file, loaded before any widget
 
-        self.logic = CHICTrackingLogic()
+        try:
+            self.logic = logicClass()()
+        except RuntimeError as exc:  # the user declined to install the required Python packages
+            slicer.util.errorDisplay(str(exc))
+            uiWidget.enabled = False
+            return
         self.ui.connectionKindLabel.text = ("OpenIGTLinkIF connector nodes" if openigtlinkif_available()
                                             else "CHICTracking built-in client (OpenIGTLinkIF not installed)")
 
@@ -87,7 +92,8 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             self.logic.cleanup()
 
     def enter(self):
-        self.initializeParameterNode()
+        if self.logic is not None:
+            self.initializeParameterNode()
 
     def exit(self):
         if self._parameterNode and self._parameterNodeGuiTag is not None:

@@ -1,0 +1,45 @@
+"""The extension's CMake files: every module file is listed, and the extension fields are set.
+
+Slicer installs only the files listed in slicerMacroBuildScriptedModule, so a Logic module or a
+resource missing from CHICTracking/CMakeLists.txt works from the source tree and breaks in the
+Extensions Manager build.
+"""
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+MODULE_DIR = ROOT / "CHICTracking"
+
+
+def _cmake_list(text, variable):
+    match = re.search(rf"set\({variable}\s+(.*?)\)", text, flags=re.S)
+    assert match, variable
+    return {item.replace("${MODULE_NAME}", "CHICTracking") for item in match.group(1).split()}
+
+
+def _tree(*patterns):
+    return {str(p.relative_to(MODULE_DIR)) for pattern in patterns for p in MODULE_DIR.glob(pattern)
+            if p.is_file() and "__pycache__" not in p.parts}
+
+
+def test_every_script_and_resource_is_listed():
+    text = (MODULE_DIR / "CMakeLists.txt").read_text()
+    scripts = _cmake_list(text, "MODULE_PYTHON_SCRIPTS")
+    resources = _cmake_list(text, "MODULE_PYTHON_RESOURCES")
+    for listed, present, variable in ((scripts, _tree("CHICTracking.py", "Logic/*.py", "Widget/*.py"), "SCRIPTS"),
+                                      (resources, _tree("Resources/**/*", "Logic/models/*.json"), "RESOURCES")):
+        assert listed == present, (f"MODULE_PYTHON_{variable}: add {sorted(present - listed)}, "
+                                   f"remove {sorted(listed - present)}")
+    assert all((MODULE_DIR / f).is_file() for f in scripts | resources)
+    assert "WITH_GENERIC_TESTS" in text and "slicer_add_python_unittest(SCRIPT ${MODULE_NAME}.py)" in text
+
+
+def test_extension_fields():
+    text = (ROOT / "CMakeLists.txt").read_text()
+    for field in ("EXTENSION_HOMEPAGE", "EXTENSION_CATEGORY", "EXTENSION_CONTRIBUTORS", "EXTENSION_DESCRIPTION",
+                  "EXTENSION_ICONURL", "EXTENSION_SCREENSHOTURLS", "EXTENSION_DEPENDS"):
+        assert re.search(rf'set\({field} "[^"]+"\)', text), field
+    assert 'set(EXTENSION_CATEGORY "IGT")' in text
+    assert "find_package(Slicer REQUIRED)" in text and "add_subdirectory(CHICTracking)" in text
+    icon = re.search(r'EXTENSION_ICONURL "[^"]*/main/(.*?)"', text).group(1)
+    assert (ROOT / icon).is_file(), icon
