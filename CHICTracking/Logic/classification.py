@@ -157,7 +157,6 @@ def circle_angles(uv, ellipse) -> np.ndarray:
 def classify_thesis(model: FiducialModel, uv, tolerance_deg: float = 8.0) -> dict:
     """Thesis labelling of exactly nine CHIC spots ``uv`` (N,2, mm; plane frame, normal toward
     the viewer). Returns {tube name: spot index}."""
-    roles = {t.name: t.role for t in model.tubes}
     reds = [t.name for t in model.tubes if t.role == "cruciate"]
     greens = [t.name for t in model.tubes if t.role == "twist"]
     blues = [t.name for t in model.tubes if t.role == "helix"]
@@ -171,7 +170,8 @@ def classify_thesis(model: FiducialModel, uv, tolerance_deg: float = 8.0) -> dic
     # The affine map to a circle can mirror (it keeps orientation only if det > 0, which it is).
     ccw = np.argsort(ang)
     sorted_ang = ang[ccw]
-    model_red = sorted(reds, key=lambda n: next(t.t0_deg for t in model.tubes if t.name == n))
+    order_of = lambda names: sorted(names, key=lambda n: next(t.t0_deg for t in model.tubes if t.name == n))
+    passing = []
     for s in range(9):
         red_pos = [(s + 2 * q) % 9 for q in range(4)]
         ra = sorted_ang[red_pos]
@@ -183,16 +183,19 @@ def classify_thesis(model: FiducialModel, uv, tolerance_deg: float = 8.0) -> dic
         g_pos = [(s + 7) % 9, (s + 8) % 9]
         g1 = (sorted_ang[g_pos[0]] - sorted_ang[red_pos[3]]) % 360
         g2 = (sorted_ang[red_pos[0]] - sorted_ang[g_pos[1]]) % 360
-        if abs(g1 - 25.0) > tolerance_deg or abs(g2 - 25.0) > tolerance_deg:
-            continue
-        # Red following the green quadrant is R0 (0°), then R1, R2, R3 counter-clockwise.
-        labels = {}
-        for q, name in enumerate(model_red):
-            labels[name] = int(ccw[red_pos[q]])
-        for q, name in enumerate(sorted(blues, key=lambda n: next(t.t0_deg for t in model.tubes if t.name == n))):
-            labels[name] = int(ccw[(s + 2 * q + 1) % 9])
-        for q, name in enumerate(sorted(greens, key=lambda n: next(t.t0_deg for t in model.tubes if t.name == n))):
-            labels[name] = int(ccw[g_pos[q]])
-        assert set(roles) == set(labels)
-        return labels
-    raise ClassificationError("no four spots pass the thesis's cruciate test and 25° twist-marker check")
+        if abs(g1 - 25.0) <= tolerance_deg and abs(g2 - 25.0) <= tolerance_deg:
+            passing.append((abs(g1 - 25.0) + abs(g2 - 25.0), s, red_pos, g_pos))
+    if not passing:
+        raise ClassificationError("no four spots pass the thesis's cruciate test and 25° twist-marker check")
+    # A helix near a red can mimic a green; the thesis takes the first start that passes, here the
+    # start whose greens sit closest to 25° wins.
+    _, s, red_pos, g_pos = min(passing)
+    labels = {}
+    # The red following the green quadrant is R0 (0°), then R1, R2, R3 counter-clockwise.
+    for q, name in enumerate(order_of(reds)):
+        labels[name] = int(ccw[red_pos[q]])
+    for q, name in enumerate(order_of(blues)):
+        labels[name] = int(ccw[(s + 2 * q + 1) % 9])
+    for q, name in enumerate(order_of(greens)):
+        labels[name] = int(ccw[g_pos[q]])
+    return labels

@@ -13,7 +13,9 @@ JSON format (one object per model; built-ins ``chic`` and ``zframe`` ship in ``m
                {"name": "C1", "role": "rod", "type": "line", "p0_mm": [30, -30, -30],
                 "p1_mm": [30, -30, 30]}, ...]}
 
-``axis_hint`` is the F direction whose sign the symmetry hint fixes (DESIGN §2).
+``axis_hint`` is the F direction whose sign the symmetry hint fixes (DESIGN §2);
+``model_sigma_mm`` (default 0.02) is how far real spots may sit from the nominal centrelines
+(manufacturing, distortion, what the spot profile leaves out): it floors each spot's variance.
 """
 from __future__ import annotations
 
@@ -78,6 +80,7 @@ class FiducialModel:
     tube_diameter_mm: float
     axis_hint: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     description: str = ""
+    model_sigma_mm: float = 0.02
 
     def __post_init__(self):
         if len(self.tubes) < 3:
@@ -117,7 +120,8 @@ class FiducialModel:
                 else:
                     raise ModelError(f"tube {t.get('name')!r}: type {kind!r} is not 'line' or 'helix'")
             return cls(str(data["name"]), tubes, float(data["tube_diameter_mm"]),
-                       np.array(data.get("axis_hint", [0, 0, 1]), float), data.get("description", ""))
+                       np.array(data.get("axis_hint", [0, 0, 1]), float), data.get("description", ""),
+                       float(data.get("model_sigma_mm", 0.02)))
         except (KeyError, TypeError) as exc:
             raise ModelError(f"fiducial model JSON is missing or mistyped field {exc}") from None
 
@@ -140,6 +144,7 @@ class FiducialModel:
     def to_json(self) -> dict:
         return {"name": self.name, "description": self.description,
                 "tube_diameter_mm": self.tube_diameter_mm, "axis_hint": self.axis_hint.tolist(),
+                "model_sigma_mm": self.model_sigma_mm,
                 "tubes": [t.to_json() for t in self.tubes]}
 
     def scaled(self, factor: float) -> "FiducialModel":
@@ -153,7 +158,8 @@ class FiducialModel:
                 tubes.append(Tube(t.name, t.role, "helix", radius_mm=t.radius_mm * factor, t0_deg=t.t0_deg,
                                   w_deg_per_mm=t.w_deg_per_mm / factor,
                                   z_range_mm=tuple(np.multiply(t.z_range_mm, factor))))
-        return FiducialModel(self.name, tubes, self.tube_diameter_mm * factor, self.axis_hint, self.description)
+        return FiducialModel(self.name, tubes, self.tube_diameter_mm * factor, self.axis_hint, self.description,
+                             self.model_sigma_mm * factor)
 
     # ---------------------------------------------------------------- geometry
     @property
@@ -222,7 +228,7 @@ class FiducialModel:
                 a = t0 + w * z
                 ca, sa = np.cos(a), np.sin(a)
                 f = r * (nx * ca + ny * sa) + nz * z - off
-                if it == newton_iterations:
+                if it == newton_iterations or np.max(np.abs(f)) < 1e-10:
                     break
                 fp = r * w * (-nx * sa + ny * ca) + nz
                 z = z - f / np.where(np.abs(fp) > 1e-12, fp, 1e-12)

@@ -57,15 +57,21 @@ def predict_spots(model: FiducialModel, fiducial_to_plane, tubes=None):
 
 
 def spot_jacobian(points, tangents) -> np.ndarray:
-    """d(uv)/d(δθ, δt) (K,2,6) of each crossing under a left perturbation in the plane frame."""
-    k = len(points)
+    """d(uv)/d(δθ, δt) (K,2,6) of each crossing under a left perturbation in the plane frame.
+
+    A perturbation moves the curve point x by δθ × x + δt; the crossing then slides along the
+    tangent g until it is back in the plane: δuv = P(I − g e₃ᵀ/g_z)(δθ × x + δt).
+    """
     gz = np.where(np.abs(tangents[:, 2]) > 1e-9, tangents[:, 2], 1e-9)
-    proj = np.tile(np.eye(3), (k, 1, 1)) - tangents[:, :, None] * np.array([0, 0, 1.0])[None, None, :] / gz[:, None, None]
-    lever = np.zeros((k, 3, 6))
-    for n, x in enumerate(points):
-        lever[n, :, :3] = -skew(x)
-        lever[n, :, 3:] = np.eye(3)
-    return np.einsum("kab,kbc->kac", proj, lever)[:, :2, :]
+    s = tangents[:, :2] / gz[:, None]                    # (K,2): the slide per unit normal offset
+    x = points
+    # Rows of (δθ × x + δt) for the u, v and normal components, as linear maps of (δθ, δt).
+    zeros = np.zeros(len(x))
+    ones = np.ones(len(x))
+    row_u = np.stack([zeros, x[:, 2], -x[:, 1], ones, zeros, zeros], axis=1)
+    row_v = np.stack([-x[:, 2], zeros, x[:, 0], zeros, ones, zeros], axis=1)
+    row_w = np.stack([x[:, 1], -x[:, 0], zeros, zeros, zeros, ones], axis=1)
+    return np.stack([row_u - s[:, 0, None] * row_w, row_v - s[:, 1, None] * row_w], axis=1)
 
 
 def _weights(cov, sigma_model):
@@ -93,18 +99,19 @@ def refine_pose(model: FiducialModel, tubes, uv, cov, fiducial_to_plane, iterati
         j = spot_jacobian(pts, tan)
         h = np.einsum("kai,kab,kbj->ij", j, w, j)
         g = np.einsum("kai,kab,kb->i", j, w, r)
-        improved = False
+        improved = small = False
         for _ in range(8):
             step = -np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-9), g)
             cand = perturb(x, step)
             c2 = cost_of(cand)
             if np.isfinite(c2[0]) and c2[0] <= cost and np.all(c2[6]):
+                small = cost - c2[0] <= 1e-10 * max(cost, 1e-12)
                 x, (cost, r, pts, tan, axial, inside, valid) = cand, c2
                 lam = max(lam / 5, 1e-9)
                 improved = True
                 break
             lam *= 10
-        if not improved or (np.linalg.norm(step[:3]) < 1e-9 and np.linalg.norm(step[3:]) < 1e-7):
+        if not improved or small or (np.linalg.norm(step[:3]) < 1e-7 and np.linalg.norm(step[3:]) < 1e-5):
             converged = True
             break
     x = orthonormalize(x)

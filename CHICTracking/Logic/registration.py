@@ -6,7 +6,7 @@ given. Checks (both methods unless said):
 
 * enough spots: all tubes but at most one matched (the thesis method needs all nine);
 * the fit converged; (model) the weighted residual χ² is below the 1 − 10⁻⁴ quantile of χ²(2K − 6),
-  each centre's variance being its fit covariance plus ``MODEL_SIGMA_MM``²; the RMS residual is at
+  each centre's variance being its fit covariance plus the model's ``model_sigma_mm``²; the RMS residual is at
   most ``max_rms_mm``;
 * (model) no tilt-sign ambiguity: the fit started from the other tilt sign is worse by Δχ² ≥ 9
   or lands on the same pose;
@@ -27,13 +27,13 @@ from .classification import ClassificationError, classify_general, classify_thes
 from .fiducial_check import find_symmetries
 from .fiducial_model import FiducialModel
 from .image_io import ImageError, SliceImage
-from .pose_model import (MODEL_SIGMA_MM, PoseFit, pose_from_plane_map, predict_spots, refine_pose,
+from .pose_model import (PoseFit, pose_from_plane_map, predict_spots, refine_pose,
                          spot_jacobian, tilt_sign_partner)
 from .pose_thesis import thesis_pose
 from .spot_detection import centroids_gaussian, centroids_otsu, detect_spots
 from .spot_model import fit_spots
-from .thesis_parameters import ThesisParameters, thesis_parameters
-from .transforms import invert_rigid, orthonormalize, perturb, plane_to_scanner
+from .thesis_parameters import ThesisParameters, thesis_parameters, thesis_standard_errors
+from .transforms import invert_rigid, orthonormalize, plane_to_scanner
 
 METHODS = ("model", "thesis")
 CHI2_P_REFUSE = 1e-4
@@ -128,7 +128,7 @@ class Registrar:
             f2s = orthonormalize(p2s @ f2p)
             result.fiducial_to_scanner = f2s
             result.thesis = thesis_parameters(f2s, image.ijk_to_ras)
-            result.standard_errors = self._standard_errors(fit, f2p, image)
+            result.standard_errors = thesis_standard_errors(f2p, image.ijk_to_ras, fit.covariance)
             result.ok = True
         except (Refusal, ClassificationError, ImageError) as exc:
             result.reason = str(exc)
@@ -155,44 +155,62 @@ class Registrar:
         uv_all = cands.ij * spacing
         if len(uv_all) < self._min_spots():
             raise Refusal(f"{len(uv_all)} spots found; {model.name} needs at least {self._min_spots()} of its {len(model.tubes)}")
-        quick_cov = np.tile(np.eye(2) * 0.15 ** 2, (len(uv_all), 1, 1))
         starts = []
         if f2p_prev is not None:
             assoc = self._associate(f2p_prev, uv_all, gate_mm=3.0)
             if assoc is not None:
                 starts.append((assoc[0], assoc[1], f2p_prev))
         if not starts:
-            for hyp in classify_general(model, uv_all, keep=3):
-                start = pose_from_plane_map(*hyp.plane_map)
-                starts.append((hyp.spots, hyp.tubes, start))
+            hyps = classify_general(model, uv_all, keep=4)
+            for hyp in hyps:
+                if hyp.score > 1.5 * hyps[0].score + 0.3:
+                    break
+                if not any(self._symmetric_labels(hyp, s) for s in starts):
+                    starts.append((hyp.spots, hyp.tubes, pose_from_plane_map(*hyp.plane_map)))
         timings["classification"] = (time.perf_counter() - t0) * 1e3 - timings["detection"]
         best = None
         for spots, tubes, start in starts:
-            for s in (start, tilt_sign_partner(start)):
-                try:
-                    fit = refine_pose(model, tubes, uv_all[spots], quick_cov[spots], s)
-                except np.linalg.LinAlgError:
-                    continue
-                if best is None or fit.chi2 < best[0].chi2:
-                    best = (fit, spots, tubes)
+            found = self._fit_from(image, pixels, uv_all, spots, tubes, start)
+            if found is not None and (best is None or found[0].chi2 < best[0].chi2):
+                best = found
         if best is None:
-            raise Refusal("no pose fits the spots")
-        fit, spots, tubes = best
-        # Re-associate every tube with the nearest candidate under the coarse pose, then fit the
-        # slab profile at the predicted centres with the predicted tube directions.
-        assoc = self._associate(fit.fiducial_to_plane, uv_all, gate_mm=1.5)
-        if assoc is not None:
-            spots, tubes = assoc
-        p_uv, _, tan, _, _, _ = predict_spots(model, fit.fiducial_to_plane, tubes)
-        sf = fit_spots(pixels, spacing, image.thickness_mm, model.tube_radius_mm, p_uv, tan)
-        good = sf.amplitude > 0.3 * np.median(sf.amplitude)
-        tubes, uv, cov = tubes[good], sf.uv_mm[good], sf.cov_mm2[good]
-        if len(tubes) < self._min_spots():
-            raise Refusal(f"{len(tubes)} spots confirmed by the profile fit; {model.name} needs {self._min_spots()}")
-        fit = refine_pose(model, tubes, uv, cov, fit.fiducial_to_plane)
-        rival = refine_pose(model, tubes, uv, cov, tilt_sign_partner(fit.fiducial_to_plane))
+            raise Refusal(f"fewer than {self._min_spots()} spots are confirmed by the spot-profile fit")
+        fit, rival, tubes, uv = best
+        # A tube left out by the classification (a weak spot, an extra dropped in its place) is
+        # taken back when a candidate sits where the fitted pose puts it.
+        assoc = self._associate(fit.fiducial_to_plane, uv_all, gate_mm=1.0)
+        if assoc is not None and len(assoc[1]) > len(tubes):
+            again = self._fit_from(image, pixels, uv_all, assoc[0], assoc[1], fit.fiducial_to_plane)
+            if again is not None:
+                fit, rival, tubes, uv = again
         timings["pose"] = (time.perf_counter() - t0) * 1e3 - timings["detection"] - timings["classification"]
         return fit, tubes, uv, rival
+
+    def _symmetric_labels(self, hyp, start) -> bool:
+        spots, tubes, _ = start
+        if set(hyp.spots.tolist()) != set(spots.tolist()):
+            return False
+        mine = dict(zip(hyp.spots.tolist(), hyp.tubes.tolist()))
+        theirs = dict(zip(spots.tolist(), tubes.tolist()))
+        return mine == theirs or any(all(s.permutation[theirs[k]] == v for k, v in mine.items()) for s in self.symmetries)
+
+    def _fit_from(self, image, pixels, uv_all, spots, tubes, start):
+        """Spot-profile fit at the candidates with the start pose's tube directions, then the pose
+        fit from the start and from its tilt-sign partner. Returns (best, rival, tubes, uv)."""
+        model = self.model
+        _, _, tan, _, _, valid = predict_spots(model, start, tubes)
+        if not valid.all():
+            return None
+        sf = fit_spots(pixels, image.spacing_mm, image.thickness_mm, model.tube_radius_mm, uv_all[spots], tan)
+        good = (sf.amplitude > 0.3 * np.median(sf.amplitude)) & (np.linalg.norm(sf.uv_mm - uv_all[spots], axis=1) < 1.5)
+        if good.sum() < self._min_spots():
+            return None
+        tubes, uv, cov = np.asarray(tubes)[good], sf.uv_mm[good], sf.cov_mm2[good]
+        fit = refine_pose(model, tubes, uv, cov, start, sigma_model=model.model_sigma_mm)
+        rival = refine_pose(model, tubes, uv, cov, tilt_sign_partner(fit.fiducial_to_plane), sigma_model=model.model_sigma_mm)
+        if rival.chi2 < fit.chi2:
+            fit, rival = rival, fit
+        return fit, rival, tubes, uv
 
     def _thesis_pose(self, image, pixels, cands, timings, t0):
         model = self.model
@@ -213,7 +231,7 @@ class Registrar:
         fit = PoseFit(tp.fiducial_to_plane, r, float(np.sum(r ** 2) / 0.1 ** 2), 2 * len(tubes) - 6,
                       np.linalg.pinv(h), inside, axial, bool(np.all(valid)))
         timings["pose"] = (time.perf_counter() - t0) * 1e3 - timings["detection"] - timings["classification"]
-        if np.ptp(tp.helix_depths_mm) > 1.0:
+        if np.ptp(tp.helix_depths_mm) > 3.0:
             raise Refusal(f"the helix depths disagree by {np.ptp(tp.helix_depths_mm):.2f} mm")
         return fit, tubes, uv, None
 
@@ -286,30 +304,6 @@ class Registrar:
         if out.any():
             names = ", ".join(model.names[k] for k in np.asarray(tubes)[out])
             raise Refusal(f"plane outside the measurement range: tube(s) {names} cut at or beyond their ends")
-
-    def _standard_errors(self, fit: PoseFit, f2p, image) -> dict:
-        p2s = plane_to_scanner(image.ijk_to_ras)
-
-        def vec(delta):
-            t = thesis_parameters(p2s @ perturb(f2p, delta), image.ijk_to_ras)
-            return np.array([t.depth_mm, t.centre_mm[0], t.centre_mm[1], t.elevation_deg, t.direction_deg, t.twist_deg])
-        base = vec(np.zeros(6))
-        jac = np.zeros((6, 6))
-        for i in range(6):
-            d = np.zeros(6)
-            d[i] = 1e-6
-            diff = vec(d) - base
-            diff[4:] = (diff[4:] + 180) % 360 - 180
-            jac[:, i] = diff / 1e-6
-        c = jac @ fit.covariance @ jac.T
-        se = np.sqrt(np.clip(np.diag(c), 0, None))
-        ax = f2p[:3, 2]
-        axis_var = np.trace((np.eye(3) - np.outer(ax, ax)) @ fit.covariance[:3, :3])
-        keys = ["depth_mm", "centre_x_mm", "centre_y_mm", "elevation_deg", "direction_deg", "twist_deg"]
-        out = {k: float(v) for k, v in zip(keys, se)}
-        out["axis_deg"] = float(np.degrees(np.sqrt(max(axis_var, 0))))
-        return out
-
 
 def register_slice(image: SliceImage, fiducial="chic", method: str = "model", **kwargs) -> RegistrationResult:
     """One-shot registration of ``image`` (builds a :class:`Registrar` each call)."""

@@ -36,6 +36,10 @@ class SpotCandidates:
 def robust_background(pixels) -> tuple:
     """(median, 1.4826·MAD) of the image: the fiducial covers a few percent of any slice."""
     sample = pixels[::2, ::2] if pixels.size > 4096 else pixels
+    # Masked images (the Z-frame reference) hold a constant outside the mask: leave it out.
+    floor = sample.min()
+    if np.mean(sample == floor) > 0.3 and np.any(sample != floor):
+        sample = sample[sample != floor]
     med = float(np.median(sample))
     mad = float(np.median(np.abs(sample - med)))
     return med, max(1.4826 * mad, 1e-6)
@@ -66,25 +70,27 @@ def detect_spots(pixels, spacing_mm, tube_diameter_mm: float, roi=None, k_sigma:
     order = np.argsort(-height)[: 4 * max_candidates]
     jj, ii, height = jj[order], ii[order], height[order]
     # Merge maxima closer than 0.8 diameter: one tube, split by a bubble or by noise.
+    pos = np.c_[ii * si, jj * sj]
+    close = np.linalg.norm(pos[:, None] - pos[None], axis=-1) <= 0.8 * tube_diameter_mm
     keep = []
     for n in range(len(ii)):
-        if all(np.hypot((ii[n] - ii[m]) * si, (jj[n] - jj[m]) * sj) > 0.8 * tube_diameter_mm for m in keep):
+        if not close[n, keep].any():
             keep.append(n)
     jj, ii, height = jj[keep], ii[keep], height[keep]
-    # Half-maximum area of each candidate inside a window of a few tube radii.
-    hw_i, hw_j = int(np.ceil(3 * rad / si)), int(np.ceil(3 * rad / sj))
-    areas, cents = [], []
-    for j, i, h in zip(jj, ii, height):
-        j0, j1, i0, i1 = max(j - hw_j, 0), min(j + hw_j + 1, sm.shape[0]), max(i - hw_i, 0), min(i + hw_i + 1, sm.shape[1])
-        win = sm[j0:j1, i0:i1] - sbg
-        lab, _ = ndimage.label(win > 0.5 * h)
-        blob = lab == lab[j - j0, i - i0]
-        areas.append(blob.sum() * si * sj)
-        w = np.where(blob, win, 0.0)
-        gj, gi = np.mgrid[j0:j1, i0:i1]
-        cents.append((float((w * gi).sum() / w.sum()), float((w * gj).sum() / w.sum())))
-    areas = np.array(areas)
-    cents = np.array(cents).reshape(-1, 2)
+    # Sub-pixel peak by a quadratic through the 3x3 neighbourhood of the smoothed image (the
+    # smoothing is symmetric, so a symmetric spot peaks at its centre), and the half-maximum area
+    # within 2.2 tube radii.
+    p = np.pad(sm, 1, mode="edge")
+    c0 = p[jj + 1, ii + 1]
+    di = 0.5 * (p[jj + 1, ii + 2] - p[jj + 1, ii]) / np.minimum(2 * c0 - p[jj + 1, ii + 2] - p[jj + 1, ii], -1e-12) * -1
+    dj = 0.5 * (p[jj + 2, ii + 1] - p[jj, ii + 1]) / np.minimum(2 * c0 - p[jj + 2, ii + 1] - p[jj, ii + 1], -1e-12) * -1
+    cents = np.c_[ii + np.clip(di, -0.5, 0.5), jj + np.clip(dj, -0.5, 0.5)]
+    hw_i, hw_j = int(np.ceil(2.2 * rad / si)), int(np.ceil(2.2 * rad / sj))
+    padded = np.pad(sm - sbg, ((hw_j, hw_j), (hw_i, hw_i)), mode="constant")
+    oj, oi = np.mgrid[-hw_j:hw_j + 1, -hw_i:hw_i + 1]
+    disc = (oi * si) ** 2 + (oj * sj) ** 2 <= (2.2 * rad) ** 2
+    win = padded[jj[:, None, None] + hw_j + oj[None], ii[:, None, None] + hw_i + oi[None]]
+    areas = ((win > 0.5 * height[:, None, None]) & disc).sum(axis=(1, 2)) * si * sj
     tube_area = np.pi * rad * rad
     ok = (areas >= 0.25 * tube_area) & (areas <= 8.0 * tube_area)
     ok_idx = np.nonzero(ok)[0][:max_candidates]

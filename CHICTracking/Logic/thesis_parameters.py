@@ -13,7 +13,7 @@ from dataclasses import dataclass, asdict
 
 import numpy as np
 
-from .transforms import invert_rigid, plane_to_scanner, rigid, rot_x, rot_z
+from .transforms import invert_rigid, perturb, plane_to_scanner, rigid, rot_x, rot_z
 
 
 @dataclass(frozen=True)
@@ -67,3 +67,30 @@ def pose_from_thesis_parameters(depth_mm, elevation_deg, direction_deg, twist_de
     c = np.array([centre_mm[0], centre_mm[1], 0.0])
     f2p = rigid(r, c - r @ np.array([0.0, 0.0, depth_mm]))
     return plane_to_scanner(ijk_to_ras) @ f2p
+
+
+SE_KEYS = ("depth_mm", "centre_x_mm", "centre_y_mm", "elevation_deg", "direction_deg", "twist_deg")
+
+
+def thesis_standard_errors(fiducial_to_plane, ijk_to_ras, covariance) -> dict:
+    """1-σ of the thesis parameters (and ``axis_deg`` of the axis direction) for a pose covariance
+    (6,6) over a left perturbation (δθ rad, δt mm) of ``fiducial_to_plane`` in the plane frame."""
+    p2s = plane_to_scanner(ijk_to_ras)
+
+    def vec(delta):
+        t = thesis_parameters(p2s @ perturb(fiducial_to_plane, delta), ijk_to_ras)
+        return np.array([t.depth_mm, t.centre_mm[0], t.centre_mm[1], t.elevation_deg, t.direction_deg, t.twist_deg])
+    base = vec(np.zeros(6))
+    jac = np.zeros((6, 6))
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = 1e-6
+        diff = vec(d) - base
+        diff[4:] = wrap_deg(diff[4:])
+        jac[:, i] = diff / 1e-6
+    se = np.sqrt(np.clip(np.diag(jac @ covariance @ jac.T), 0, None))
+    ax = np.asarray(fiducial_to_plane)[:3, 2]
+    axis_var = np.trace((np.eye(3) - np.outer(ax, ax)) @ covariance[:3, :3])
+    out = {k: float(v) for k, v in zip(SE_KEYS, se)}
+    out["axis_deg"] = float(np.degrees(np.sqrt(max(axis_var, 0.0))))
+    return out

@@ -1,0 +1,250 @@
+"""`chic-track bench --out DIR`: accuracy, robustness and speed of both methods on simulated
+slices (thesis §5.3.2 groups, the 25-group protocol of Table 6-2, DESIGN §4 harder conditions),
+the Cramér–Rao bound of the same images, per-stage timings, plots, and the Z-frame real images.
+
+Every noise draw is registered by both methods from the same image. Errors are estimate − truth
+in the thesis parameters (mm, degrees; angles wrapped), plus the angle between the estimated and
+true axes ("axis"). Direction is undefined at zero tilt and left out of its statistics there.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .crlb import pose_crlb
+from .fiducial_model import FiducialModel
+from .progress import Progress
+from .registration import Registrar
+from .simulate import SimulationOptions, add_rician_noise, render_slice, standard_geometry
+from .thesis_parameters import pose_from_thesis_parameters, thesis_parameters, wrap_deg
+from .transforms import angle_between_deg, invert_rigid, rotation_angle_deg
+from .zframe_reference import zframe_report
+
+PARAMS = ("x0", "y0", "depth", "twist", "elevation", "direction")
+CENTRE = (40.0, 40.0)
+TILTS_25 = (0, 10, 20, 30, 40)
+TWISTS_25 = (0, 5, 10, 15, 20)
+
+
+def add_subcommand(subparsers) -> None:
+    p = subparsers.add_parser("bench", help="accuracy/CRLB/speed benchmark of both methods")
+    p.add_argument("--out", default="bench-out", help="folder for bench.json and the plots")
+    p.add_argument("--draws", type=int, default=6, help="noise draws per pose")
+    p.add_argument("--depths", type=int, default=10, help="slices per 25-protocol group (2 mm steps)")
+    p.add_argument("--harder", type=int, default=150, help="random poses in the harder conditions")
+    p.add_argument("--quick", action="store_true", help="a small run (2 draws, 3 depths, 30 harder poses)")
+    p.add_argument("--seed", type=int, default=7)
+    p.set_defaults(func=run)
+
+
+def _errors(est, truth, geom):
+    te, tt = thesis_parameters(est, geom), thesis_parameters(truth, geom)
+    return {"x0": te.centre_mm[0] - tt.centre_mm[0], "y0": te.centre_mm[1] - tt.centre_mm[1],
+            "depth": te.depth_mm - tt.depth_mm, "twist": float(wrap_deg(te.twist_deg - tt.twist_deg)),
+            "elevation": te.elevation_deg - tt.elevation_deg,
+            "direction": float(wrap_deg(te.direction_deg - tt.direction_deg)) if tt.elevation_deg > 0.5 else np.nan,
+            "axis": angle_between_deg(est[:3, 2], truth[:3, 2]),
+            "translation": float(np.linalg.norm((invert_rigid(truth) @ est)[:3, 3])),
+            "rotation": rotation_angle_deg(invert_rigid(truth) @ est)}
+
+
+def _run_set(poses, registrars, draws, rng, bar, options=None, geom=None, with_crlb=True):
+    """Register ``draws`` noisy images of every (label, pose) with every registrar."""
+    geom = standard_geometry() if geom is None else geom
+    options = options or SimulationOptions()
+    rows = []
+    for label, params in poses:
+        truth = pose_from_thesis_parameters(*params, CENTRE, geom)
+        clean = render_slice("chic", truth, geom, options, rng)
+        bound = pose_crlb("chic", truth, geom, options) if with_crlb else None
+        for _ in range(draws):
+            from .image_io import SliceImage
+            image = SliceImage(add_rician_noise(clean, options.sigma, rng), geom, "bench")
+            for name, reg in registrars.items():
+                r = reg.register(image)
+                row = {"label": label, "params": params, "method": name, "ok": r.ok, "reason": r.reason,
+                       "timings": r.timings_ms, "crlb": bound}
+                if r.ok:
+                    row.update(_errors(r.fiducial_to_scanner, truth, geom))
+                rows.append(row)
+            bar.step()
+    return rows
+
+
+def _stats(rows, key):
+    v = np.array([r[key] for r in rows if r["ok"] and np.isfinite(r.get(key, np.nan))])
+    if not len(v):
+        return {"mean": np.nan, "sd": np.nan, "rms": np.nan, "n": 0}
+    return {"mean": float(v.mean()), "sd": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
+            "rms": float(np.sqrt(np.mean(v ** 2))), "n": int(len(v))}
+
+
+CRLB_KEY = {"x0": "centre_x_mm", "y0": "centre_y_mm", "depth": "depth_mm", "twist": "twist_deg",
+            "elevation": "elevation_deg", "direction": "direction_deg", "axis": "axis_deg"}
+
+
+def _crlb_rms(rows, key):
+    b = [r["crlb"][CRLB_KEY[key]] for r in rows if r["ok"] and r["crlb"] and np.isfinite(r.get(key, np.nan))]
+    return float(np.sqrt(np.mean(np.square(b)))) if b else np.nan
+
+
+def _table(title, rows, methods):
+    lines = [title, f"{'':10}{'':8}{'mean':>9}{'SD':>9}{'RMS':>9}{'CRLB':>9}{'RMS/CRLB':>9}{'n':>6}"]
+    summary = {}
+    for m in methods:
+        mr = [r for r in rows if r["method"] == m]
+        summary[m] = {}
+        for key in PARAMS + ("axis",):
+            s = _stats(mr, key)
+            s["crlb"] = _crlb_rms(mr, key)
+            s["ratio"] = s["rms"] / s["crlb"] if s["crlb"] and np.isfinite(s["crlb"]) else np.nan
+            summary[m][key] = s
+            unit = "mm" if key in ("x0", "y0", "depth") else "deg"
+            lines.append(f"{m:10}{key + ' ' + unit:14}{s['mean']:9.4f}{s['sd']:9.4f}{s['rms']:9.4f}{s['crlb']:9.4f}"
+                         f"{s['ratio']:9.2f}{s['n']:6d}")
+        ok = sum(r["ok"] for r in mr)
+        lines.append(f"{m:10}registered {ok}/{len(mr)}")
+    return "\n".join(lines), summary
+
+
+def _timing(registrars, shape, n, rng):
+    geom = standard_geometry(shape)
+    opts = SimulationOptions(shape=shape)
+    centre = (0.5 * 0.5 * (shape[1] - 1), 0.5 * 0.5 * (shape[0] - 1))
+    out = {}
+    images = []
+    for k in range(n):
+        p = pose_from_thesis_parameters(rng.uniform(-10, 10), rng.uniform(0, 40), rng.uniform(0, 360), rng.uniform(-90, 90), centre, geom)
+        from .image_io import SliceImage
+        images.append(SliceImage(add_rician_noise(render_slice("chic", p, geom, opts, rng), opts.sigma, rng), geom))
+    for name, reg in registrars.items():
+        reg.register(images[0])
+        stages = {"detection": [], "classification": [], "pose": [], "total": []}
+        for im in images:
+            r = reg.register(im)
+            for s in stages:
+                stages[s].append(r.timings_ms.get(s, np.nan))
+        out[name] = {s: {"median_ms": float(np.nanmedian(v)), "p95_ms": float(np.nanpercentile(v, 95))} for s, v in stages.items()}
+    return out
+
+
+def _plots(rows, out: Path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(2, 3, figsize=(14, 8))
+    for ax, (key, xi, xlabel) in zip(axes.ravel(), [("axis", 1, "tilt (deg)"), ("depth", 1, "tilt (deg)"),
+                                                      ("twist", 3, "twist (deg)"), ("elevation", 1, "tilt (deg)"),
+                                                      ("depth", 0, "depth (mm)"), ("direction", 1, "tilt (deg)")]):
+        for m, mk in (("model", "o"), ("thesis", "x")):
+            pts = [(r["params"][xi], r[key]) for r in rows if r["method"] == m and r["ok"] and np.isfinite(r.get(key, np.nan))]
+            if pts:
+                x, y = np.array(pts).T
+                ax.plot(x + (0.3 if m == "thesis" else -0.3), y, mk, ms=3, alpha=0.5, label=m)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(f"{key} error ({'mm' if key == 'depth' else 'deg'})")
+        ax.axhline(0, color="k", lw=0.5)
+        ax.legend()
+    fig.suptitle("25-group protocol: errors against tilt, twist and depth (cf. thesis Figs 6-4 to 6-8)")
+    fig.tight_layout()
+    fig.savefig(out / "errors_25_groups.png", dpi=90)
+    plt.close(fig)
+
+
+def run(args) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.quick:
+        args.draws, args.depths, args.harder = 2, 3, 30
+    rng = np.random.default_rng(args.seed)
+    registrars = {m: Registrar("chic", m) for m in ("model", "thesis")}
+    report = {"draws": args.draws}
+    text = []
+
+    thesis_groups = ([(f"normal {d} mm from end", (-25 + d, 0, 0, 0)) for d in (5, 10, 20, 30, 40)]
+                     + [(f"30° tilt {d} mm from end", (-25 + d, 30, 0, 0)) for d in (10, 20, 30, 40)]
+                     + [(f"tilt {a}°", (0, a, 0, 0)) for a in (15, 30, 45, 60)]
+                     + [(f"twist {t}°", (0, 0, 0, t)) for t in (15, 30, 45, 60, 90)])
+    depths = np.arange(args.depths) * 2.0 - (args.depths - 1)
+    protocol = [(f"twist {tw} tilt {ti} depth {d:g}", (float(d), ti, ti, tw)) for tw in TWISTS_25 for ti in TILTS_25 for d in depths]
+    n_total = (len(thesis_groups) + len(protocol)) * args.draws + args.harder
+    bar = Progress(n_total, "bench")
+
+    rows = _run_set(thesis_groups, registrars, args.draws, rng, bar)
+    t, s = _table("Thesis §5.3.2 simulation groups (normal sections 5-40 mm from the end, 30° tilted, tilts 15-60°, twists 15-90°)",
+                  rows, registrars)
+    text.append(t)
+    report["thesis_groups"] = s
+    report["thesis_groups_refusals"] = [(r["label"], r["method"], r["reason"]) for r in rows if not r["ok"]]
+
+    rows25 = _run_set(protocol, registrars, args.draws, rng, bar)
+    t, s = _table("25-group protocol (Table 6-2: twist 0-20° x tilt 0-40°, 2 mm depth steps), Table 6-3 form", rows25, registrars)
+    text.append(t)
+    report["protocol_25"] = s
+    per_tilt = {}
+    lines = ["Axis direction RMS by tilt (model method) vs CRLB; target <= 0.5/0.3/0.2/0.15/0.1 deg"]
+    for ti in TILTS_25:
+        sub = [r for r in rows25 if r["method"] == "model" and r["params"][1] == ti]
+        st = _stats(sub, "axis")
+        bound = _crlb_rms(sub, "axis")
+        per_tilt[ti] = {"rms_deg": st["rms"], "crlb_deg": bound}
+        lines.append(f"  tilt {ti:2d}°: axis RMS {st['rms']:.3f}°  CRLB {bound:.3f}°  ratio {st['rms'] / bound:.2f}")
+    text.append("\n".join(lines))
+    report["axis_by_tilt"] = per_tilt
+    _plots(rows25, out)
+
+    # Harder conditions: random poses in the measurement range, σ 100, gains, bubbles, blobs, missing spot.
+    model = FiducialModel.load("chic")
+    hard = {m: {"n": 0, "ok": 0, "bad_ok": 0, "max_t": 0.0, "max_r": 0.0} for m in registrars}
+    for n in range(args.harder):
+        geom_rot = None
+        if n % 3 == 1:
+            from scipy.spatial.transform import Rotation
+            geom_rot = Rotation.from_euler("xyz", rng.uniform(-40, 40, 3), degrees=True).as_matrix()
+        shape = (256, 256) if n % 4 == 3 else (160, 160)
+        geom = standard_geometry(shape, rotation=geom_rot)
+        opts = SimulationOptions.harder(model, rng, shape=shape, missing=(str(rng.choice(model.names)),) if n % 5 == 0 else ())
+        centre = (rng.uniform(25, 0.5 * shape[1] - 25), rng.uniform(25, 0.5 * shape[0] - 25))
+        tilt = rng.uniform(0, 30)
+        truth = pose_from_thesis_parameters(rng.uniform(-15, 15), tilt, rng.uniform(0, 360), rng.uniform(-180, 180), centre, geom)
+        from .image_io import SliceImage
+        image = SliceImage(add_rician_noise(render_slice(model, truth, geom, opts, rng), opts.sigma, rng), geom)
+        for m, reg in registrars.items():
+            r = reg.register(image)
+            h = hard[m]
+            h["n"] += 1
+            if r.ok:
+                h["ok"] += 1
+                e = _errors(r.fiducial_to_scanner, truth, geom)
+                h["max_t"] = max(h["max_t"], e["translation"])
+                h["max_r"] = max(h["max_r"], e["rotation"])
+                h["bad_ok"] += e["translation"] > 1.0 or e["rotation"] > 2.0
+        bar.step()
+    bar.close()
+    lines = ["Harder conditions (σ 100, tube gain 55-100 %, 2 bubbles, 2 blobs, a missing spot in 1/5, oblique planes in 1/3, 256² in 1/4)"]
+    for m, h in hard.items():
+        lines.append(f"  {m:7} registered {h['ok']}/{h['n']} ({100 * h['ok'] / max(h['n'], 1):.1f} %), ok but off by >1 mm or >2°: "
+                     f"{h['bad_ok']}, largest error among ok: {h['max_t']:.3f} mm, {h['max_r']:.3f}°")
+    text.append("\n".join(lines))
+    report["harder"] = hard
+
+    timing = {f"{s[0]}x{s[1]}": _timing(registrars, s, 40 if not args.quick else 10, rng) for s in ((160, 160), (256, 256))}
+    lines = ["Time per slice (ms, median / p95) on this machine"]
+    for size, per in timing.items():
+        for m, st in per.items():
+            lines.append(f"  {size} {m:7} " + "  ".join(f"{k} {v['median_ms']:.1f}/{v['p95_ms']:.1f}" for k, v in st.items()))
+    text.append("\n".join(lines))
+    report["timing"] = timing
+
+    z = zframe_report()
+    text.append(z["text"])
+    report["zframe"] = {k: v for k, v in z.items() if k != "text"}
+
+    full = "\n\n".join(text)
+    print(full)
+    (out / "bench.txt").write_text(full + "\n")
+    (out / "bench.json").write_text(json.dumps(report, indent=1, default=float))
+    return 0
