@@ -1,18 +1,20 @@
 """`chic-track bench-dicom`: DICOM intake throughput and latency, with dcmtk's storescu as sender.
 
-    chic-track bench-dicom [--images 60] [--size 160] [--no-crop] [--json]
+    chic-track bench-dicom [--images 60] [--size 160] [--rate HZ] [--no-crop] [--storescu-nagle] [--json]
 
 Simulates a moving CHIC frame in a fixed standard slice (DESIGN §4), writes the series as MR Image
-Storage files, starts a ``DicomServer`` on loopback (temporary database and store) and sends every
-file in one association with ``storescu``.  Measured:
+Storage files, starts a ``DicomServer`` on loopback (temporary database and store) and sends the
+files with ``storescu``: all in one association (burst, default) or one association per image at
+``--rate`` Hz (paced, like a scanner sending each image as it is reconstructed).  Measured:
 
-- ``accepted_images_per_s``  images acknowledged per second of storescu wall time (intake only:
-  receive, validate, fsync, commit);
-- ``tracked_images_per_s``   images per second from storescu's start to the last result commit;
+- ``accepted_images_per_s``  images acknowledged per second of storescu wall time (burst: intake
+  throughput — receive, validate, fsync, commit — while the tracker works behind it);
+- ``tracked_images_per_s``   images per second from the first send to the last result commit;
 - ``latency_ms`` p50/p99     per image, from the moment its C-STORE data set was complete (its last
-  byte, when the handler runs) to the commit of its result;
-- ``drain_ms``               from the association's last byte (storescu exit) to the last result
-  commit — the backlog the tracker still had when the scanner finished.
+  byte: when the handler runs) to the commit of its result; in a burst this includes the wait
+  behind earlier images, paced it is the intake + tracking + commit time;
+- ``drain_ms``               from storescu's exit (the association's last byte) to the last result
+  commit — the backlog the tracker still had when the sender finished.
 
 The helpers ``simulated_slices`` / ``write_series`` / ``dcmtk_tool`` are also the test suite's.
 """
@@ -69,20 +71,32 @@ def write_series(slices: list[SliceImage], folder: str | Path, multiframe: bool 
 
 
 def storescu(host: str, port: int, files, aet: str = "BENCH", called: str = "CHICTRACK",
-             extra=()) -> subprocess.CompletedProcess:
+             extra=(), nagle: bool = False) -> subprocess.CompletedProcess:
+    """Send ``files`` in one association.  dcmtk leaves Nagle's algorithm on unless
+    ``TCP_NODELAY=1`` is in its environment; then every C-STORE waits for the peer's delayed ACK
+    (~40 ms, measured: ~18 images/s against any SCP), so it is set unless ``nagle``."""
     tool = dcmtk_tool("storescu")
     if tool is None:
         raise FileNotFoundError("dcmtk storescu not found (apt-get install dcmtk)")
+    env = dict(os.environ)
+    if not nagle:
+        env["TCP_NODELAY"] = "1"
     return subprocess.run([tool, "-aet", aet, "-aec", called, *extra, host, str(port),
-                           *map(str, files)], capture_output=True, text=True, timeout=600)
+                           *map(str, files)], capture_output=True, text=True, timeout=600, env=env)
 
 
 def _percentile(values, q) -> float | None:
     return float(np.percentile(values, q)) if len(values) else None
 
 
-def run_bench(images: int = 60, size: int = 160, crop: bool = True, fiducial: str = "chic") -> dict:
-    """Run one measurement (see module docstring); returns the numbers as a dict."""
+def run_bench(images: int = 60, size: int = 160, crop: bool = True, fiducial: str = "chic",
+              nagle: bool = False, rate_hz: float | None = None) -> dict:
+    """Run one measurement (see module docstring); returns the numbers as a dict.
+
+    ``rate_hz=None``: burst — every file in one association, as fast as storescu sends.
+    ``rate_hz=R``: paced — one association per image, started every 1/R s (a scanner sending each
+    image as it is reconstructed); then ``latency_ms`` is not inflated by a queue.
+    """
     from CHICTracking.Logic.dicom_server import DicomServer
 
     with tempfile.TemporaryDirectory(prefix="chic-bench-dicom-") as tmp:
@@ -102,26 +116,39 @@ def run_bench(images: int = 60, size: int = 160, crop: bool = True, fiducial: st
         server = DicomServer(tmp / "bench.sqlite", tmp / "store", host="127.0.0.1", port=0,
                              fiducial=fiducial, crop=crop, on_result=on_result)
         port = server.start()
+        failed = []
         try:
             t0 = time.time()
-            proc = storescu("127.0.0.1", port, files)
+            if rate_hz is None:
+                proc = storescu("127.0.0.1", port, files, nagle=nagle)
+                if proc.returncode != 0:
+                    failed.append(proc.stderr.strip()[-300:])
+            else:
+                for k, path in enumerate(files):
+                    delay = t0 + k / rate_hz - time.time()
+                    if delay > 0:
+                        time.sleep(delay)
+                    proc = storescu("127.0.0.1", port, [path], nagle=nagle)
+                    if proc.returncode != 0:
+                        failed.append(proc.stderr.strip()[-300:])
             t_sent = time.time()
             finished = done.wait(max(60.0, 5.0 * images))
-            rows = server.db.query("SELECT COUNT(*), SUM(ok) FROM results")[0]
+            rows = server.db.query("SELECT COUNT(*), SUM(ok), SUM(crop IS NOT NULL) FROM results")[0]
         finally:
             server.stop(drain_s=0)
-        if proc.returncode != 0:
-            raise RuntimeError(f"storescu failed ({proc.returncode}): {proc.stderr.strip()[-300:]}")
+        if failed:
+            raise RuntimeError(f"storescu failed {len(failed)} time(s): {failed[0]}")
         if not finished:
             raise RuntimeError(f"only {len(commits)} of {images} results committed")
         return {
-            "images": images, "size": size, "crop": crop,
+            "images": images, "size": size, "crop": crop, "storescu_nagle": nagle,
+            "mode": "burst" if rate_hz is None else f"paced {rate_hz:g} Hz",
             "accepted_images_per_s": images / (t_sent - t0),
             "tracked_images_per_s": images / (max(commits) - t0),
             "latency_ms": {"p50": _percentile(latencies, 50), "p99": _percentile(latencies, 99),
                            "max": max(latencies)},
             "drain_ms": max(0.0, (max(commits) - t_sent) * 1e3),
-            "tracked_ok": int(rows[1] or 0), "results": int(rows[0]),
+            "tracked_ok": int(rows[1] or 0), "cropped": int(rows[2] or 0), "results": int(rows[0]),
         }
 
 
@@ -131,14 +158,19 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--images", type=int, default=60)
     p.add_argument("--size", type=int, default=160, help="image rows = columns (pixels of 0.5 mm)")
     p.add_argument("--no-crop", action="store_true", help="track full images (no tracking area)")
+    p.add_argument("--rate", type=float, help="paced: one association per image at this rate (Hz); "
+                                              "default: burst, all images in one association")
     p.add_argument("--fiducial", default="chic")
+    p.add_argument("--storescu-nagle", action="store_true",
+                   help="run storescu without TCP_NODELAY=1 (its default; ~40 ms per C-STORE)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     try:
-        out = run_bench(args.images, args.size, crop=not args.no_crop, fiducial=args.fiducial)
+        out = run_bench(args.images, args.size, crop=not args.no_crop, fiducial=args.fiducial,
+                        nagle=args.storescu_nagle, rate_hz=args.rate)
     except (RuntimeError, FileNotFoundError) as exc:
         print(f"chic-track bench-dicom: {exc}", file=sys.stderr)
         return 1
@@ -146,8 +178,9 @@ def run(args) -> int:
         print(json.dumps(out))
     else:
         lat = out["latency_ms"]
-        print(f"{out['images']} images {out['size']}x{out['size']} crop={out['crop']}: "
+        print(f"{out['mode']}, {out['images']} images {out['size']}x{out['size']} crop={out['crop']}: "
               f"accepted {out['accepted_images_per_s']:.1f} img/s, tracked {out['tracked_images_per_s']:.1f} "
-              f"img/s ({out['tracked_ok']} ok); receipt->committed result p50 {lat['p50']:.1f} ms, "
-              f"p99 {lat['p99']:.1f} ms; last byte->last result {out['drain_ms']:.0f} ms")
+              f"img/s ({out['tracked_ok']} ok, {out['cropped']} cropped); "
+              f"last byte->committed result p50 {lat['p50']:.1f} ms, "
+              f"p99 {lat['p99']:.1f} ms; storescu done->last result {out['drain_ms']:.0f} ms")
     return 0
