@@ -1,0 +1,78 @@
+"""The robot correction ``T_correction = inv(T_track) · T_request`` and the gates before it.
+
+``T_track`` is the tracked FiducialToScanner, ``T_request`` the requested TargetToScanner; the
+correction maps target coordinates into the tracked fiducial frame, i.e. the motion the robot has
+still to make expressed in its end-effector (fiducial) frame. Both inputs are re-orthonormalised
+first (they may have crossed the wire as float32).
+
+Gates (both return ``(ok, reason)``; a pose or correction that fails one must not reach a robot):
+
+* :class:`PoseGates` — the registration is ``ok``, its RMS spot residual is at most
+  ``max_rms_residual_mm`` and it matched at least ``min_spots`` spots;
+* :class:`StepLimits` — the correction moves at most ``max_translation_mm`` and turns at most
+  ``max_rotation_deg`` in one step.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .transforms import invert_rigid, log_so3, orthonormalize, rotation_angle_deg
+
+__all__ = ["Correction", "PoseGates", "StepLimits", "compute_correction", "orthonormalize"]
+
+
+@dataclass(frozen=True)
+class Correction:
+    """``matrix`` (4x4 rigid); ``translation_mm`` (3,) and ``rotation_vector_deg`` (3,) its parts
+    (axis × angle, degrees); ``distance_mm`` and ``angle_deg`` their magnitudes."""
+    matrix: np.ndarray
+    translation_mm: np.ndarray
+    rotation_vector_deg: np.ndarray
+    distance_mm: float
+    angle_deg: float
+
+    def as_dict(self) -> dict:
+        return {"matrix": self.matrix.tolist(), "translation_mm": self.translation_mm.tolist(),
+                "rotation_vector_deg": self.rotation_vector_deg.tolist(), "distance_mm": self.distance_mm,
+                "angle_deg": self.angle_deg}
+
+
+def compute_correction(fiducial_to_scanner, target_to_scanner) -> Correction:
+    """``inv(FiducialToScanner) · TargetToScanner``, orthonormalised."""
+    track = orthonormalize(fiducial_to_scanner)
+    target = orthonormalize(target_to_scanner)
+    m = orthonormalize(invert_rigid(track) @ target)
+    rv = np.degrees(log_so3(m[:3, :3]))
+    return Correction(m, m[:3, 3].copy(), rv, float(np.linalg.norm(m[:3, 3])), rotation_angle_deg(m))
+
+
+@dataclass(frozen=True)
+class StepLimits:
+    """Per-step limits on a correction (mm, degrees)."""
+    max_translation_mm: float = 5.0
+    max_rotation_deg: float = 5.0
+
+    def check(self, correction: Correction) -> tuple:
+        if correction.distance_mm > self.max_translation_mm:
+            return False, f"correction of {correction.distance_mm:.2f} mm exceeds the {self.max_translation_mm:g} mm step limit"
+        if correction.angle_deg > self.max_rotation_deg:
+            return False, f"correction of {correction.angle_deg:.2f}° exceeds the {self.max_rotation_deg:g}° step limit"
+        return True, ""
+
+
+@dataclass(frozen=True)
+class PoseGates:
+    """Quality gates on a registration result before its pose may be used."""
+    max_rms_residual_mm: float = 0.3
+    min_spots: int = 8
+
+    def check(self, result) -> tuple:
+        if not result.ok:
+            return False, f"pose refused: {result.reason}"
+        if result.rms_residual_mm is None or result.rms_residual_mm > self.max_rms_residual_mm:
+            return False, f"residual {result.rms_residual_mm} mm above the {self.max_rms_residual_mm:g} mm gate"
+        if result.spots < self.min_spots:
+            return False, f"{result.spots} spots, fewer than the {self.min_spots} the gate needs"
+        return True, ""
