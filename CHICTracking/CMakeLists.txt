@@ -14,6 +14,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/brp_session.py
   Logic/classification.py
   Logic/cli.py
+  Logic/correction.py
   Logic/crlb.py
   Logic/demo.py
   Logic/dicom_intake.py
