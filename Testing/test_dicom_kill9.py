@@ -17,7 +17,7 @@ import numpy as np
 import pydicom
 import pytest
 
-from CHICTracking.Logic.bench_dicom import dcmtk_tool, simulated_slices, write_series
+from CHICTracking.Logic.bench_dicom import dcmtk_tool, simulated_slices, storescu, write_series
 
 STORESCU = dcmtk_tool("storescu")
 pytestmark = pytest.mark.skipif(not STORESCU, reason="dcmtk storescu not installed")
@@ -57,7 +57,7 @@ def test_kill9_during_intake_loses_nothing_acknowledged(tmp_path):
     server, port = _start_server(db, store)
     sender = subprocess.Popen([STORESCU, "-v", "-aec", "CHICTRACK", "127.0.0.1", str(port),
                                *map(str, files)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                              text=True)
+                              text=True, env={**os.environ, "TCP_NODELAY": "1"})
     acknowledged, current = [], None
     try:
         for line in sender.stdout:
@@ -72,6 +72,7 @@ def test_kill9_during_intake_loses_nothing_acknowledged(tmp_path):
         server.kill()
         server.wait(10)
     assert KILL_AFTER <= len(acknowledged) < N_IMAGES, "the kill must land in the middle of the intake"
+    assert sender.returncode != 0
 
     conn = sqlite3.connect(db)
     try:
@@ -88,8 +89,7 @@ def test_kill9_during_intake_loses_nothing_acknowledged(tmp_path):
     server, port = _start_server(db, store)
     try:
         assert _wait_tracked(db, len(stored), 60) >= len(stored)
-        resend = subprocess.run([STORESCU, "-aec", "CHICTRACK", "127.0.0.1", str(port), *map(str, files)],
-                                capture_output=True, text=True, timeout=120)
+        resend = storescu("127.0.0.1", port, files)  # the scanner retrying the whole series
         assert resend.returncode == 0, resend.stderr
         assert _wait_tracked(db, N_IMAGES, 60) == N_IMAGES
     finally:
