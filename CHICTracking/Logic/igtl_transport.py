@@ -39,7 +39,8 @@ Overflow policy (never silent):
   `stats.dropped_out` and logged (first one, then every 100th). A peer that has not taken a byte
   for `Limits.stall_timeout_s` while messages wait is disconnected (it is not reading).
 - incoming on the client: `receive()` reads a queue of `queue_size` messages; when full the oldest
-  is dropped, counted in `dropped_in` and logged the same way. The server has no incoming queue:
+  is dropped, counted in `dropped_in` and logged the same way (`queue_size=0`: no queue, messages
+  go to `on_message` only). The server has no incoming queue:
   its `on_message` decides (the tracking server keeps only the latest image).
 - connections beyond `Limits.max_clients` are refused (closed at once, logged); peers not in
   `allow` (when given) likewise.
@@ -340,7 +341,8 @@ class IGTLClient:
         self.limits = limits or Limits()
         self._on_message = on_message
         self._on_state = on_state
-        self._queue: queue.Queue[Received] = queue.Queue(maxsize=queue_size)
+        self._queue_size = queue_size
+        self._queue: queue.Queue[Received] = queue.Queue(maxsize=max(queue_size, 1))
         self.dropped_in = 0
         self.reconnect = reconnect
         self.max_backoff_s = max_backoff_s
@@ -400,6 +402,8 @@ class IGTLClient:
     def _received(self, conn, received):
         if self._on_message is not None:
             self._on_message(received)
+        if self._queue_size == 0:
+            return
         while True:
             try:
                 self._queue.put_nowait(received)

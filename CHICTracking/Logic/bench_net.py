@@ -1,0 +1,249 @@
+"""`chic-track bench-net`: IMAGE-in to FiducialToScanner-out latency of `chic-track serve` on
+loopback, beside two round trips measured in the same run:
+
+- `pyigtl`  stock pyigtl 0.3.4 client -> server -> client: the server answers each IMAGE with a
+            TRANSFORM (no tracking) -- what the transport alone cost before;
+- `echo`    the same round trip over our transport (IGTLServer / IGTLClient);
+- `serve`   the real tracking server (registration + gates) in a child process, fed simulated
+            256x256 slices; its CPU use is read from /proc (percent of one core).
+
+Per rate: images sent, answers received, frames the server skipped (latest wins), latency p50 /
+p99 / max in ms (answer arrival minus IMAGE send, one clock), answers per second. Images are
+pre-rendered and pre-encoded except for their timestamp, so the client costs little.
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+from CHICTracking.Logic.igtl_messages import ImageMessage, TransformMessage
+from CHICTracking.Logic.igtl_transport import IGTLClient, IGTLServer
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _stats(name, rate, sent, latencies_ms, elapsed, extra=None) -> dict:
+    lat = np.asarray(latencies_ms, dtype=float)
+    row = {"mode": name, "rate_hz": rate, "sent": sent, "answered": int(lat.size),
+           "p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
+           "p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
+           "max_ms": float(lat.max()) if lat.size else None,
+           "answers_per_s": lat.size / elapsed if elapsed > 0 else 0.0}
+    row.update(extra or {})
+    return row
+
+
+def _paced(rate, seconds, send):
+    """Call send(k) at `rate` per second (inf: back to back) for `seconds`; returns (count, elapsed)."""
+    period = 0.0 if not np.isfinite(rate) else 1.0 / rate
+    t0 = time.perf_counter()
+    next_tick, k = t0, 0
+    while time.perf_counter() - t0 < seconds:
+        send(k)
+        k += 1
+        next_tick += period
+        delay = next_tick - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+    return k, time.perf_counter() - t0
+
+
+def bench_pyigtl(rate, seconds, pixels) -> dict:
+    import pyigtl
+
+    port = _free_port()
+    server = pyigtl.OpenIGTLinkServer(port=port, local_server=True)
+    client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=port)
+    stop = threading.Event()
+
+    def echo():
+        while not stop.is_set():
+            m = server.wait_for_message("Slice", timeout=0.2)
+            if m is not None:
+                server.send_message(pyigtl.TransformMessage(np.eye(4), device_name="Echo", timestamp=m.timestamp),
+                                    wait=False)
+
+    sent_at, lat = {}, []
+
+    def collect():
+        while not stop.is_set():
+            m = client.wait_for_message("Echo", timeout=0.2)
+            if m is not None:
+                t = sent_at.pop(round(m.timestamp, 6), None)
+                if t is not None:
+                    lat.append((time.time() - t) * 1e3)
+
+    threads = [threading.Thread(target=f, daemon=True) for f in (echo, collect)]
+    for t in threads:
+        t.start()
+    end = time.time() + 5
+    while not (client.is_connected() and server.is_connected()) and time.time() < end:
+        time.sleep(0.01)
+
+    def send(k):
+        stamp = time.time()
+        sent_at[round(pyigtl.MessageBase.parse_header(_stamp_header(stamp))["timestamp"], 6)] = stamp
+        client.send_message(pyigtl.ImageMessage(pixels, device_name="Slice", timestamp=stamp), wait=False)
+
+    sent, elapsed = _paced(rate, seconds, send)
+    time.sleep(0.5)
+    stop.set()
+    for t in threads:
+        t.join()
+    client.stop()
+    server.stop()
+    return _stats("pyigtl", rate, sent, lat, elapsed)
+
+
+def _stamp_header(stamp):
+    """A header carrying `stamp`, to learn how the 32.32 timestamp field rounds it."""
+    return TransformMessage(np.eye(4), device_name="x", timestamp=stamp).pack()[:58]
+
+
+def bench_echo(rate, seconds, pixels) -> dict:
+    server = IGTLServer("127.0.0.1", 0, on_message=lambda conn, r: server.send(
+        conn, TransformMessage(np.eye(4), device_name="Echo", timestamp=r.message.timestamp)))
+    server.start()
+    sent_at, lat = {}, []
+
+    def got(received):
+        t = sent_at.pop(round(received.message.timestamp, 6), None)
+        if t is not None:
+            lat.append((received.received_time - t) * 1e3)
+
+    client = IGTLClient(on_message=got, queue_size=0)
+    client.connect("127.0.0.1", server.port)
+    geometry = np.diag([0.5, 0.5, 2.0, 1.0])
+
+    def send(k):
+        stamp = time.time()
+        message = ImageMessage(pixels, geometry, device_name="Slice", timestamp=stamp)
+        sent_at[_rounded(stamp)] = stamp
+        client.send(message)
+
+    sent, elapsed = _paced(rate, seconds, send)
+    time.sleep(0.3)
+    client.close()
+    server.stop()
+    return _stats("echo", rate, sent, lat, elapsed)
+
+
+def _rounded(stamp):
+    from CHICTracking.Logic.igtl_messages import parse_header
+
+    return round(parse_header(_stamp_header(stamp)).timestamp, 6)
+
+
+def _proc_cpu_s(pid) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _serve_child(port: int) -> None:
+    """Entry point of the benchmark's server process (default gates, chic, model)."""
+    from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
+    from CHICTracking.Logic.tracking_server import TrackingServer
+
+    server = TrackingServer(TrackingPipeline(PipelineConfig()), "127.0.0.1", port)
+    server.start()
+    print("ready", flush=True)
+    sys.stdin.read()
+    server.stop()
+
+
+def _frames(size, count=8, seed=0):
+    from CHICTracking.Logic.demo import demo_poses
+    from CHICTracking.Logic.simulate import SimulationOptions, simulate_slice, standard_geometry
+
+    geometry = standard_geometry(shape=(size, size))
+    base, _ = demo_poses(geometry, (size, size))
+    rng = np.random.default_rng(seed)
+    frames = []
+    for k in range(count):
+        pose = base.copy()
+        pose[0, 3] += 0.3 * k
+        image = simulate_slice("chic", pose, geometry, SimulationOptions(shape=(size, size)), rng)
+        frames.append(image.pixels.astype(np.float32))
+    return geometry, frames
+
+
+def bench_serve(rates, seconds, size) -> list[dict]:
+    geometry, frames = _frames(size)
+    port = _free_port()
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+    child = subprocess.Popen([sys.executable, "-c", f"from CHICTracking.Logic.bench_net import _serve_child; "
+                              f"_serve_child({port})"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+                             text=True)
+    rows = []
+    try:
+        assert child.stdout.readline().strip() == "ready"
+        sent_at, lat, skipped = {}, [], [0]
+        lock = threading.Lock()
+
+        def got(received):
+            m = received.message
+            if m.message_type == "TRANSFORM" and m.device_name == "FiducialToScanner":
+                with lock:
+                    t = sent_at.pop(round(m.timestamp, 6), None)
+                if t is not None:
+                    lat.append((received.received_time - t) * 1e3)
+            elif m.message_type == "STATUS" and m.device_name == "CHICStatus" and m.code == 6:
+                skipped[0] += 1
+
+        client = IGTLClient(on_message=got, queue_size=0)
+        client.connect("127.0.0.1", port)
+        for rate in rates:
+            lat.clear()
+            skipped[0] = 0
+            with lock:
+                sent_at.clear()
+            cpu0 = _proc_cpu_s(child.pid)
+
+            def send(k):
+                stamp = time.time()
+                with lock:
+                    sent_at[_rounded(stamp)] = stamp
+                client.send(ImageMessage(frames[k % len(frames)], geometry, device_name="Slice", timestamp=stamp))
+
+            sent, elapsed = _paced(rate, seconds, send)
+            time.sleep(0.5)
+            cpu = (_proc_cpu_s(child.pid) - cpu0) / (elapsed + 0.5) * 100.0
+            rows.append(_stats("serve", rate, sent, list(lat), elapsed,
+                               {"skipped": skipped[0], "server_cpu_percent": cpu}))
+        client.close()
+    finally:
+        child.stdin.close()
+        child.wait(timeout=15)
+    return rows
+
+
+def run_bench(rates=(10.0, 30.0, 100.0), seconds=5.0, size=256, json_path=None, out=sys.stdout) -> list[dict]:
+    pixels = np.zeros((size, size), np.float32)
+    rows = []
+    for rate in rates:
+        rows.append(bench_pyigtl(rate, seconds, pixels))
+        rows.append(bench_echo(rate, seconds, pixels))
+    rows.extend(bench_serve(list(rates) + [float("inf")], seconds, size))
+    print(f"{'mode':<7} {'rate/s':>7} {'sent':>6} {'answered':>8} {'skipped':>7} {'p50 ms':>8} {'p99 ms':>8} "
+          f"{'max ms':>8} {'answers/s':>9} {'cpu %':>6}", file=out)
+    for r in rows:
+        f = (lambda v: f"{v:8.2f}" if v is not None else f"{'-':>8}")
+        print(f"{r['mode']:<7} {r['rate_hz']:>7.0f} {r['sent']:>6} {r['answered']:>8} {r.get('skipped', '-'):>7} "
+              f"{f(r['p50_ms'])} {f(r['p99_ms'])} {f(r['max_ms'])} {r['answers_per_s']:>9.1f} "
+              f"{r.get('server_cpu_percent', float('nan')):>6.0f}", file=out)
+    if json_path:
+        with open(json_path, "w") as fh:
+            json.dump(rows, fh, indent=1, default=lambda v: None if v != v else v)
+    return rows

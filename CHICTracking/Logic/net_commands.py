@@ -1,0 +1,220 @@
+"""The networked `chic-track` subcommands: serve, scanner-sim, robot-sim, demo, bench-net.
+
+Addresses are HOST:PORT; servers bind 127.0.0.1 unless told otherwise. Lengths mm, angles
+degrees, times as stated in each option. Exit codes: 0 done, 1 a run that failed its purpose
+(e.g. the demo did not converge), 2 a usage error or an address that cannot be used.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def parse_address(text: str, default_host="127.0.0.1") -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host, port = default_host, text
+    try:
+        number = int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not HOST:PORT: {text!r}") from None
+    if not 0 <= number <= 65535:
+        raise argparse.ArgumentTypeError(f"port out of range: {text!r}")
+    return host or default_host, number
+
+
+def _logging(args):
+    logging.basicConfig(level=getattr(logging, args.log_level.upper()),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+def add_subcommand(subparsers) -> None:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
+
+    p = subparsers.add_parser("serve", parents=[common], help="track IMAGEs received over OpenIGTLink",
+                              description="Track every IMAGE received; send FiducialToScanner, Correction and "
+                                          "CHICStatus to every client and corrections to a robot through the gates.")
+    p.add_argument("--listen", type=parse_address, default=("127.0.0.1", 18944), metavar="HOST:PORT")
+    p.add_argument("--robot", type=parse_address, metavar="HOST:PORT", help="robot controller (it is the server)")
+    p.add_argument("--protocol", choices=["plain", "brp"], default="plain")
+    p.add_argument("--fiducial", default="chic", help="chic, zframe or a model JSON file")
+    p.add_argument("--method", choices=["model", "thesis"], default="model")
+    p.add_argument("--allow", nargs="+", metavar="IP", help="accept only these peer addresses")
+    p.add_argument("--max-rms-mm", type=float, default=0.5, help="pose gate: RMS spot residual (mm)")
+    p.add_argument("--min-spots", type=int, default=8, help="pose gate: spots needed")
+    p.add_argument("--max-step-mm", type=float, default=10.0, help="robot gate: correction translation (mm)")
+    p.add_argument("--max-step-deg", type=float, default=10.0, help="robot gate: correction rotation (degrees)")
+    p.add_argument("--max-image-age-ms", type=float, default=1000.0, help="robot gate: image age (ms)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
+    p.set_defaults(func=run_serve)
+
+    p = subparsers.add_parser("scanner-sim", parents=[common], help="stream simulated slices as IMAGE messages")
+    p.add_argument("--connect", type=parse_address, default=("127.0.0.1", 18944), metavar="HOST:PORT")
+    p.add_argument("--rate", type=float, default=5.0, help="images per second")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds")
+    p.add_argument("--size", type=int, default=160, help="slice rows = columns (pixels of 0.5 mm)")
+    p.add_argument("--follow-robot", type=parse_address, metavar="HOST:PORT",
+                   help="image the fiducial where this robot's CURRENT_POSITION says it is (closed loop)")
+    p.add_argument("--amplitude-mm", type=float, default=1.0, help="trajectory motion along R (mm)")
+    p.add_argument("--amplitude-deg", type=float, default=1.0, help="trajectory rotation about S (degrees)")
+    p.add_argument("--period", type=float, default=6.0, help="trajectory period (s)")
+    p.add_argument("--target", action="store_true", help="also send the trajectory's base pose as TargetToScanner")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=run_scanner_sim)
+
+    p = subparsers.add_parser("robot-sim", parents=[common], help="a simulated robot controller (plain or BRP)")
+    p.add_argument("--listen", type=parse_address, default=("127.0.0.1", 18945), metavar="HOST:PORT")
+    p.add_argument("--protocol", choices=["plain", "brp"], default="plain")
+    p.add_argument("--gain-error", type=float, default=0.05, help="fractional error of executed translations")
+    p.add_argument("--noise-mm", type=float, default=0.05, help="random motion error, 1 sigma (mm)")
+    p.add_argument("--noise-deg", type=float, default=0.05, help="random rotation error, 1 sigma (degrees)")
+    p.add_argument("--calibration-error-mm", type=float, default=1.5, help="BRP open-loop move error (mm)")
+    p.add_argument("--no-ack", action="store_true", help="never acknowledge commands (fault test)")
+    p.add_argument("--disconnect-after", type=int, metavar="MOVES", help="drop the link after this many moves")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=run_robot_sim)
+
+    p = subparsers.add_parser("demo", parents=[common], help="closed loop on loopback: scanner-sim -> serve -> robot-sim")
+    p.add_argument("--protocol", choices=["plain", "brp"], default="plain")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds (the demo ends by itself)")
+    p.add_argument("--rate", type=float, default=5.0, help="images per second")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=run_demo_command)
+
+    p = subparsers.add_parser("bench-net", parents=[common], help="network latency/throughput benchmark")
+    p.add_argument("--rates", type=float, nargs="+", default=[10.0, 30.0, 100.0], help="images per second")
+    p.add_argument("--seconds", type=float, default=5.0, help="per rate")
+    p.add_argument("--size", type=int, default=256, help="slice rows = columns")
+    p.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
+    p.set_defaults(func=run_bench_net)
+
+
+def _wait(duration):
+    stop = threading.Event()
+    try:
+        stop.wait(duration)
+    except KeyboardInterrupt:
+        pass
+
+
+def run_serve(args) -> int:
+    from CHICTracking.Logic.brp_session import BRPSession
+    from CHICTracking.Logic.robot_link import PlainRobotLink
+    from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
+    from CHICTracking.Logic.tracking_server import TrackingServer
+
+    _logging(args)
+    config = PipelineConfig(fiducial=args.fiducial, method=args.method, max_rms_residual_mm=args.max_rms_mm,
+                            min_spots=args.min_spots, max_translation_mm=args.max_step_mm,
+                            max_rotation_deg=args.max_step_deg, max_image_age_s=args.max_image_age_ms / 1e3)
+    try:
+        pipeline = TrackingPipeline(config)
+    except Exception as exc:  # an unknown fiducial or method is a usage error
+        print(f"chic-track serve: {exc}", file=sys.stderr)
+        return 2
+    robot = None
+    if args.robot is not None:
+        robot = (PlainRobotLink if args.protocol == "plain" else BRPSession)(*args.robot)
+    server = TrackingServer(pipeline, *args.listen, robot=robot, allow=args.allow)
+    try:
+        port = server.start()
+    except OSError as exc:
+        print(f"chic-track serve: cannot listen on {args.listen[0]}:{args.listen[1]}: {exc}", file=sys.stderr)
+        return 2
+    print(f"serving on {args.listen[0]}:{port}" + (f", robot {args.robot[0]}:{args.robot[1]} ({args.protocol})"
+                                                   if robot else ""), flush=True)
+    try:
+        _wait(args.duration)
+    finally:
+        server.stop()
+        s = server.stats
+        print(f"images {s.images}, tracked {s.tracked}, skipped {s.skipped}, refused {s.refused}, "
+              f"poses sent {s.poses_sent}, corrections {s.corrections_sent}, to robot {s.robot_sent}", flush=True)
+    return 0
+
+
+def run_scanner_sim(args) -> int:
+    from CHICTracking.Logic.demo import demo_poses
+    from CHICTracking.Logic.igtl_messages import TransformMessage
+    from CHICTracking.Logic.scanner_sim import ScannerSim, Trajectory
+    from CHICTracking.Logic.simulate import SimulationOptions, standard_geometry
+
+    _logging(args)
+    shape = (args.size, args.size)
+    geometry = standard_geometry(shape=shape)
+    base, _ = demo_poses(geometry, shape)
+    trajectory = Trajectory(base, args.amplitude_mm, args.amplitude_deg, args.period)
+    sim = ScannerSim(*args.connect, rate_hz=args.rate, trajectory=trajectory, follow=args.follow_robot,
+                     geometry=geometry, options=SimulationOptions(shape=shape), seed=args.seed)
+    try:
+        sim.connect()
+    except ConnectionError as exc:
+        print(f"chic-track scanner-sim: {exc}", file=sys.stderr)
+        return 2
+    if args.target:
+        sim.client.send(TransformMessage(base, device_name="TargetToScanner"))
+    try:
+        sim.run(duration_s=args.duration)
+    except (ConnectionError, KeyboardInterrupt) as exc:
+        print(f"chic-track scanner-sim: stopped: {exc}", file=sys.stderr)
+    finally:
+        sim.close()
+    print(f"sent {sim.sent} images ({sim.late} late)", flush=True)
+    return 0
+
+
+def run_robot_sim(args) -> int:
+    from CHICTracking.Logic.demo import demo_poses
+    from CHICTracking.Logic.robot_sim import MotionModel, RobotSim, RobotSimConfig
+    from CHICTracking.Logic.simulate import standard_geometry
+
+    _logging(args)
+    _, start = demo_poses(standard_geometry())
+    config = RobotSimConfig(protocol=args.protocol, ack=not args.no_ack, disconnect_after_moves=args.disconnect_after,
+                            seed=args.seed,
+                            motion=MotionModel(gain_error=args.gain_error, noise_mm=args.noise_mm,
+                                               noise_deg=args.noise_deg,
+                                               calibration_error_mm=args.calibration_error_mm))
+    robot = RobotSim(start, *args.listen, config=config)
+    try:
+        port = robot.start()
+    except OSError as exc:
+        print(f"chic-track robot-sim: cannot listen: {exc}", file=sys.stderr)
+        return 2
+    print(f"robot-sim ({args.protocol}) on {args.listen[0]}:{port}", flush=True)
+    try:
+        _wait(args.duration)
+    finally:
+        robot.stop()
+    kinds = {}
+    for e in robot.events:
+        kinds[e.kind] = kinds.get(e.kind, 0) + 1
+    print("robot-sim events: " + ", ".join(f"{k} {v}" for k, v in sorted(kinds.items())), flush=True)
+    np.set_printoptions(precision=3, suppress=True)
+    print(f"final pose:\n{robot.pose}", flush=True)
+    return 0
+
+
+def run_demo_command(args) -> int:
+    from CHICTracking.Logic.demo import run_demo
+
+    _logging(args)
+    summary = run_demo(duration_s=args.duration, rate_hz=args.rate, protocol=args.protocol, seed=args.seed)
+    converged = summary.final_distance[0] < summary.start_distance[0] / 2
+    return 0 if converged and summary.tracked > 0 else 1
+
+
+def run_bench_net(args) -> int:
+    from CHICTracking.Logic.bench_net import run_bench
+
+    _logging(args)
+    run_bench(rates=args.rates, seconds=args.seconds, size=args.size, json_path=args.json)
+    return 0

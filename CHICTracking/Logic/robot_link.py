@@ -1,0 +1,87 @@
+"""The tracking server's link to a robot controller that speaks plain OpenIGTLink.
+
+The robot is the server; we connect to it (reconnecting with back-off: 0.1 s doubling to 2 s) and
+send TRANSFORM `Correction` = inv(FiducialToScanner) @ TargetToScanner (fiducial frame, mm),
+re-orthonormalized, whose timestamp is the acquisition time of the image it was measured on, so
+the robot can refuse a correction measured before its last move. We read the robot's STATUS
+`CURRENT_STATUS` and TRANSFORM `CURRENT_POSITION` (kept in `robot_status` / `robot_position`).
+
+Gates applied here, after the pipeline's (`TrackingOutput.robot_ok`: pose ok, residual, spots, step
+limits, image age): the link must be connected -- the plain protocol has no workphases, so "the
+robot accepts it" means "the robot is there". `offer()` returns the verdict as a `GateVerdict`.
+
+`on_link_state(code, name, text)` reports every link change (OpenIGTLink STATUS code: 1 connected,
+13 NOT_READY connecting, 7 TIME_OUT disconnected) so the server can tell every client.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+
+import numpy as np
+
+from CHICTracking.Logic.correction import orthonormalize
+from CHICTracking.Logic.igtl_messages import StatusMessage, TransformMessage
+from CHICTracking.Logic.igtl_transport import IGTLClient
+from CHICTracking.Logic.tracking_pipeline import (STATUS_NOT_READY, STATUS_OK, STATUS_TIME_OUT,
+                                                  GateVerdict)
+
+log = logging.getLogger(__name__)
+
+_STATE_CODES = {"connected": STATUS_OK, "connecting": STATUS_NOT_READY}
+
+
+class PlainRobotLink:
+    protocol = "plain"
+
+    def __init__(self, host: str, port: int, on_link_state=None, io=None):
+        self.address = (host, int(port))
+        self._on_link_state = on_link_state or (lambda code, name, text: None)
+        self._lock = threading.Lock()
+        self.robot_status: StatusMessage | None = None
+        self.robot_position: np.ndarray | None = None
+        self.sent = 0
+        self.client = IGTLClient(on_message=self._received, on_state=self._state, reconnect=True, io=io)
+
+    def start(self) -> None:
+        try:
+            self.client.connect(*self.address, timeout=2.0)
+        except ConnectionError as exc:
+            log.warning("robot link: %s; retrying in the background", exc)
+
+    def stop(self) -> None:
+        self.client.close()
+
+    @property
+    def connected(self) -> bool:
+        return self.client.state == "connected"
+
+    def _state(self, state, detail):
+        log.info("robot link %s:%d %s %s", *self.address, state, detail)
+        self._on_link_state(_STATE_CODES.get(state, STATUS_TIME_OUT), state.upper(), detail)
+
+    def _received(self, received):
+        message = received.message
+        if message.message_type == "STATUS" and message.device_name == "CURRENT_STATUS":
+            with self._lock:
+                self.robot_status = message
+            if message.code != STATUS_OK:
+                log.warning("robot status %d %s: %s", message.code, message.error_name, message.status_string)
+        elif message.message_type == "TRANSFORM" and message.device_name == "CURRENT_POSITION":
+            with self._lock:
+                self.robot_position = np.asarray(message.matrix, dtype=float)
+
+    def on_target(self, target) -> None:
+        """The plain robot is not told the target: it gets corrections."""
+
+    def offer(self, output) -> GateVerdict:
+        """Send the correction of `output` if every gate passed; the verdict says why not."""
+        if output.correction is None or not output.robot_ok:
+            return GateVerdict("robot", False, "not sent: tracking gates refused")
+        if not self.connected:
+            return GateVerdict("robot", False, f"robot link {self.client.state}")
+        matrix = orthonormalize(np.asarray(output.correction.matrix, dtype=float))
+        if not self.client.send(TransformMessage(matrix, device_name="Correction", timestamp=output.acquired_time)):
+            return GateVerdict("robot", False, "robot link lost while sending")
+        self.sent += 1
+        return GateVerdict("robot", True, "Correction sent")

@@ -1,0 +1,206 @@
+"""`chic-track serve`: track every IMAGE received over OpenIGTLink and answer every client.
+
+Wire names (DESIGN §5; all frames scanner RAS, mm):
+- in  IMAGE (any name)          a live slice; one-slice images only;
+- in  TRANSFORM TargetToScanner the requested pose, from any client;
+- out TRANSFORM FiducialToScanner  the tracked pose, only when the pose gates passed;
+- out TRANSFORM Correction      inv(FiducialToScanner) @ TargetToScanner, when a fresh pose passed
+                                the pose gates and a target exists (to every client; to the robot
+                                only when the robot gates pass too);
+- out STATUS CHICStatus         after every image: code 1 with the pose quality, else the code and
+                                reason of the refusal (see tracking_pipeline for the codes); an
+                                image skipped because a newer one arrived gets code 6 BUSY;
+- out STATUS CHICRobotLink      every change of the robot link or BRP workphase (code 1 OK,
+                                13 connecting, 7 disconnected, 2 fault, 14 robot halted); a client
+                                that connects is told the current one.
+Every outgoing TRANSFORM carries the acquisition timestamp of the image it was measured on (the
+IMAGE header timestamp; the received time when the sender left it 0), so a client can pair poses
+with images and measure latency.
+
+Latest wins: images wait in a one-slot mailbox; a tracker thread takes the newest. An image that
+is replaced before it was tracked is counted in `stats.skipped` and answered with STATUS 6.
+
+Gates before anything reaches a robot: see tracking_pipeline (registration ok, RMS residual,
+spot count, step limits, image age) and the robot link (plain: link up; BRP: MOVE_TO_TARGET).
+Every refusal goes out as CHICStatus and into the log.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from CHICTracking.Logic.correction import orthonormalize
+from CHICTracking.Logic.igtl_messages import ProtocolError, StatusMessage, TransformMessage, slice_from_image_message
+from CHICTracking.Logic.igtl_transport import IGTLServer, Limits
+from CHICTracking.Logic.tracking_pipeline import (STATUS_BUSY, STATUS_MANUAL_MODE, STATUS_NOT_READY, STATUS_OK,
+                                                  TrackingPipeline)
+
+log = logging.getLogger(__name__)
+
+STATUS_CONFIG_ERROR = 10
+
+
+@dataclass
+class ServerStats:
+    images: int = 0
+    tracked: int = 0
+    skipped: int = 0
+    refused: int = 0
+    bad_images: int = 0
+    poses_sent: int = 0
+    corrections_sent: int = 0
+    robot_sent: int = 0
+    processing_ms: list = field(default_factory=list)
+
+
+class TrackingServer:
+    """Owns the OpenIGTLink server, the tracker thread and the optional robot link.
+
+    `on_output(output, robot_verdict)` (optional) is called on the tracker thread after each
+    tracked slice -- the demo prints its table from it.
+    """
+
+    def __init__(self, pipeline: TrackingPipeline, host="127.0.0.1", port=18944, robot=None,
+                 allow=None, limits: Limits | None = None, on_output=None):
+        self.pipeline = pipeline
+        self.robot = robot
+        self.stats = ServerStats()
+        self._on_output = on_output
+        self._mailbox = None
+        self._cond = threading.Condition()
+        self._stop = False
+        self._link = None   # the last robot link state, told to every client that connects later
+        self.server = IGTLServer(host, port, on_message=self._received, on_connect=self._connected,
+                                 allow=allow, limits=limits)
+        self._worker = threading.Thread(target=self._track_loop, name="tracker", daemon=True)
+        if robot is not None:
+            robot._on_link_state = self._link_state
+
+    @property
+    def port(self) -> int:
+        return self.server.port
+
+    def start(self) -> int:
+        port = self.server.start()
+        self._worker.start()
+        if self.robot is not None:
+            self.robot.start()
+        return port
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        self._worker.join(timeout=10)
+        if self.robot is not None:
+            self.robot.stop()
+        self.server.stop()
+
+    # -- I/O thread --------------------------------------------------------------------------
+    def _received(self, conn, received):
+        m = received.message
+        if m.message_type == "IMAGE":
+            self._image(conn, m, received.received_time)
+        elif m.message_type == "TRANSFORM" and m.device_name == "TargetToScanner":
+            try:
+                self.pipeline.set_target(m.matrix)
+            except ValueError as exc:
+                self._status_to(conn, STATUS_CONFIG_ERROR, "BAD_TARGET", str(exc))
+                return
+            log.info("target from %s", conn.peer)
+            if self.robot is not None:
+                self.robot.on_target(self.pipeline.target)
+        else:
+            log.debug("ignored %s '%s' from %s", m.message_type, m.device_name, conn.peer)
+
+    def _image(self, conn, message, received_time):
+        self.stats.images += 1
+        try:
+            image = slice_from_image_message(message)
+        except ProtocolError as exc:
+            self.stats.bad_images += 1
+            log.warning("unusable IMAGE from %s: %s", conn.peer, exc)
+            self._status_to(conn, STATUS_CONFIG_ERROR, "BAD_IMAGE", str(exc))
+            return
+        acquired = message.timestamp if message.timestamp > 0 else received_time
+        with self._cond:
+            replaced = self._mailbox
+            self._mailbox = (image, received_time, acquired)
+            self._cond.notify()
+        if replaced is not None:
+            self.stats.skipped += 1
+            self._broadcast_status(STATUS_BUSY, "SKIPPED", "skipped: a newer image arrived before it was tracked",
+                                   replaced[2])
+
+    def _status_to(self, conn, code, name, text):
+        self.server.send(conn, StatusMessage(code, 0, name[:20], text, device_name="CHICStatus"))
+
+    def _broadcast_status(self, code, name, text, timestamp=None):
+        self.server.broadcast(StatusMessage(code, 0, name[:20], text, device_name="CHICStatus",
+                                            timestamp=timestamp))
+
+    def _link_state(self, code, name, text):
+        self._link = (code, name[:20], text)
+        self.server.broadcast(StatusMessage(code, 0, name[:20], text, device_name="CHICRobotLink"))
+
+    def _connected(self, conn):
+        if self._link is not None:
+            code, name, text = self._link
+            self.server.send(conn, StatusMessage(code, 0, name, text, device_name="CHICRobotLink"))
+
+    # -- tracker thread ------------------------------------------------------------------------
+    def _track_loop(self):
+        while True:
+            with self._cond:
+                while self._mailbox is None and not self._stop:
+                    self._cond.wait()
+                if self._stop:
+                    return
+                image, received_time, acquired = self._mailbox
+                self._mailbox = None
+            try:
+                self._track(image, received_time, acquired)
+            except Exception:  # the server must outlive any one slice
+                log.exception("tracking a slice failed")
+
+    def _track(self, image, received_time, acquired):
+        output = self.pipeline.process(image, received_time=received_time, acquired_time=acquired)
+        self.stats.tracked += 1
+        self.stats.processing_ms.append(output.processing_ms)
+        if len(self.stats.processing_ms) > 10000:
+            del self.stats.processing_ms[:5000]
+        if output.pose is not None:
+            self.server.broadcast(TransformMessage(output.pose, device_name="FiducialToScanner", timestamp=acquired))
+            self.stats.poses_sent += 1
+        if output.correction is not None:
+            matrix = orthonormalize(np.asarray(output.correction.matrix, dtype=float))
+            self.server.broadcast(TransformMessage(matrix, device_name="Correction", timestamp=acquired))
+            self.stats.corrections_sent += 1
+        robot_verdict = None
+        text = output.status_text
+        code, name = output.status_code, output.status_name
+        if self.robot is not None:
+            robot_verdict = self.robot.offer(output)
+            if robot_verdict.ok:
+                self.stats.robot_sent += 1
+                text += "; robot: " + robot_verdict.reason
+            elif output.robot_ok:
+                # every tracking gate passed, the robot side refused: that is this slice's verdict
+                code, name = _robot_refusal_code(robot_verdict), robot_verdict.name.upper()
+                text += f"; robot refused: {robot_verdict.reason}"
+                log.info("robot gate refused: %s", robot_verdict.reason)
+        if code != STATUS_OK:
+            self.stats.refused += 1
+        self._broadcast_status(code, name, text, acquired)
+        if self._on_output is not None:
+            self._on_output(output, robot_verdict)
+
+
+def _robot_refusal_code(verdict) -> int:
+    """13 NOT_READY for a robot that is not (yet) accepting, 14 MANUAL_MODE for one halted."""
+    halted = any(word in verdict.reason for word in ("STOP", "MANUAL", "EMERGENCY"))
+    return STATUS_MANUAL_MODE if halted else STATUS_NOT_READY

@@ -1,0 +1,173 @@
+"""The tracking pipeline's gates and `chic-track serve` end to end on loopback (real registration
+of simulated slices)."""
+import time
+
+import numpy as np
+import pytest
+
+from CHICTracking.Logic.demo import demo_poses, pose_difference
+from CHICTracking.Logic.igtl_messages import ImageMessage, TransformMessage, image_message_from_slice
+from CHICTracking.Logic.igtl_transport import IGTLClient
+from CHICTracking.Logic.simulate import SimulationOptions, simulate_slice, standard_geometry
+from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
+from CHICTracking.Logic.tracking_server import TrackingServer
+from CHICTracking.Logic.transforms import exp_so3
+
+GEOMETRY = standard_geometry()
+TARGET, START = demo_poses(GEOMETRY)
+
+
+def slice_at(pose, seed=0):
+    return simulate_slice("chic", pose, GEOMETRY, SimulationOptions(), np.random.default_rng(seed))
+
+
+def moved(pose, mm=0.0, deg=0.0):
+    d = np.eye(4)
+    d[:3, :3] = exp_so3(np.radians([0.0, deg, 0.0]))
+    d[:3, 3] = [mm, 0.0, 0.0]
+    return pose @ d
+
+
+@pytest.fixture(scope="module")
+def start_slice():
+    return slice_at(START)
+
+
+# -- pipeline gates ---------------------------------------------------------------------------
+
+def test_pose_without_target(start_slice):
+    out = TrackingPipeline().process(start_slice)
+    assert out.status_code == 1 and out.correction is None and not out.robot_ok
+    assert out.verdict("target").ok is False
+    err_mm, err_deg = pose_difference(out.pose, START)
+    assert err_mm < 0.3 and err_deg < 0.5
+    np.testing.assert_allclose(out.pose[:3, :3].T @ out.pose[:3, :3], np.eye(3), atol=1e-9)
+
+
+def test_correction_passes_gates(start_slice):
+    pipeline = TrackingPipeline()
+    pipeline.set_target(TARGET)
+    out = pipeline.process(start_slice)
+    assert out.status_code == 1 and out.robot_ok
+    expected = np.linalg.inv(START) @ TARGET
+    np.testing.assert_allclose(out.correction.matrix[:3, 3], expected[:3, 3], atol=0.3)
+    assert [v.name for v in out.verdicts] == ["registration", "quality", "target", "step", "image_age"]
+
+
+def test_step_limit_refuses_robot(start_slice):
+    pipeline = TrackingPipeline(PipelineConfig(max_translation_mm=1.0))
+    pipeline.set_target(TARGET)   # 3 mm away
+    out = pipeline.process(start_slice)
+    assert out.status_code == 8 and out.status_name == "STEP_LIMIT"
+    assert out.pose is not None and out.correction is not None and not out.robot_ok
+    assert not out.verdict("step").ok
+
+
+def test_old_image_refuses_robot(start_slice):
+    pipeline = TrackingPipeline(PipelineConfig(max_image_age_s=0.5))
+    pipeline.set_target(TARGET)
+    out = pipeline.process(start_slice, acquired_time=time.time() - 2.0)
+    assert out.status_code == 7 and not out.robot_ok and "old" in out.verdict("image_age").reason
+    out = pipeline.process(start_slice, acquired_time=time.time() + 2.0)
+    assert out.status_code == 7 and "future" in out.verdict("image_age").reason
+
+
+def test_quality_gate_refuses_pose(start_slice):
+    out = TrackingPipeline(PipelineConfig(max_rms_residual_mm=1e-6)).process(start_slice)
+    assert out.status_code == 5 and out.pose is None and out.correction is None
+
+
+def test_no_fiducial_and_registrar_error():
+    blank = simulate_slice("chic", moved(START, mm=200.0), GEOMETRY, SimulationOptions(), np.random.default_rng(0))
+    out = TrackingPipeline().process(blank)
+    assert out.status_code == 4 and out.pose is None and out.status_text.startswith("not tracked")
+
+    class Broken:
+        def register(self, image, previous=None):
+            raise RuntimeError("detector exploded")
+
+    out = TrackingPipeline(registrar=Broken()).process(blank)
+    assert out.status_code == 2 and "detector exploded" in out.status_text
+
+
+def test_bad_target_refused():
+    with pytest.raises(ValueError):
+        TrackingPipeline().set_target(np.full((4, 4), np.nan))
+
+
+# -- the server ------------------------------------------------------------------------------
+
+@pytest.fixture
+def served():
+    server = TrackingServer(TrackingPipeline(), port=0)
+    server.start()
+    client = IGTLClient(queue_size=1024)
+    client.connect("127.0.0.1", server.port)
+    yield server, client
+    client.close()
+    server.stop()
+
+
+def collect(client, until, timeout=10.0):
+    got, end = [], time.monotonic() + timeout
+    while time.monotonic() < end and not until(got):
+        r = client.receive(timeout=0.1)
+        if r is not None:
+            got.append(r.message)
+    return got
+
+
+def named(messages, name):
+    return [m for m in messages if m.device_name == name]
+
+
+def test_image_in_pose_and_status_out(served, start_slice):
+    server, client = served
+    stamp = time.time()
+    client.send(image_message_from_slice(start_slice, device_name="Anything", timestamp=stamp))
+    got = collect(client, lambda g: named(g, "CHICStatus"))
+    (pose,) = named(got, "FiducialToScanner")
+    (status,) = named(got, "CHICStatus")
+    assert status.code == 1 and "spots 9" in status.status_string
+    assert pose.timestamp == pytest.approx(stamp, abs=1e-6)
+    assert pose_difference(pose.matrix, START)[0] < 0.3
+    assert not named(got, "Correction")
+
+
+def test_target_then_correction_to_every_client(served, start_slice):
+    server, client = served
+    other = IGTLClient()
+    other.connect("127.0.0.1", server.port)
+    time.sleep(0.1)
+    other.send(TransformMessage(TARGET, device_name="TargetToScanner"))
+    time.sleep(0.1)
+    client.send(image_message_from_slice(start_slice, device_name="Slice"))
+    for c in (client, other):
+        got = collect(c, lambda g: named(g, "CHICStatus"))
+        (corr,) = named(got, "Correction")
+        np.testing.assert_allclose(corr.matrix[:3, 3], (np.linalg.inv(START) @ TARGET)[:3, 3], atol=0.3)
+    other.close()
+
+
+def test_unusable_image_answered_and_server_keeps_serving(served, start_slice):
+    server, client = served
+    client.send(ImageMessage(np.zeros((3, 8, 8), np.float32), np.eye(4), device_name="Volume"))
+    got = collect(client, lambda g: named(g, "CHICStatus"))
+    assert named(got, "CHICStatus")[0].code == 10 and "slices" in named(got, "CHICStatus")[0].status_string
+    client.send(image_message_from_slice(start_slice, device_name="Slice"))
+    got = collect(client, lambda g: named(g, "FiducialToScanner"))
+    assert named(got, "FiducialToScanner")
+    assert server.stats.bad_images == 1
+
+
+def test_latest_wins_and_every_image_answered(served, start_slice):
+    server, client = served
+    n = 12
+    for _ in range(n):
+        client.send(image_message_from_slice(start_slice, device_name="Slice"))
+    got = collect(client, lambda g: len(named(g, "CHICStatus")) == n)
+    statuses = named(got, "CHICStatus")
+    assert len(statuses) == n
+    skipped = [s for s in statuses if s.code == 6]
+    assert len(skipped) == server.stats.skipped > 0
+    assert len(named(got, "FiducialToScanner")) == n - len(skipped) == server.stats.tracked
