@@ -54,7 +54,8 @@ class CHICTracking(ScriptedLoadableModule):
 
 @parameterNodeWrapper
 class CHICTrackingParameterNode:
-    """The module's GUI state, saved with the scene. Ports are TCP ports; sliceIndex is 0-based."""
+    """The module's GUI state, saved with the scene. Ports are TCP ports; `*Listen` makes that
+    connection a server on the port (else a client of host:port); sliceIndex is 0-based."""
     inputVolume: slicer.vtkMRMLScalarVolumeNode
     sliceIndex: Annotated[int, Minimum(0)] = 0
     method: Annotated[str, Choice(["model", "thesis"])] = "model"
@@ -68,8 +69,10 @@ class CHICTrackingParameterNode:
     correctionTransform: slicer.vtkMRMLLinearTransformNode
     scannerHost: str = "localhost"
     scannerPort: Annotated[int, Minimum(1)] = 18944
+    scannerListen: bool = True
     robotHost: str = "localhost"
     robotPort: Annotated[int, Minimum(1)] = 18945
+    robotListen: bool = False
 
 
 # Python packages the logic needs beyond what Slicer ships: import name -> pip requirement

@@ -1,9 +1,11 @@
 """The module's connections without OpenIGTLinkIF (the slicer-core wheel has none): the project's
-own OpenIGTLink client bridged to MRML nodes, against two real TCP servers (igtl_transport).
+own OpenIGTLink layer bridged to MRML nodes, over real TCP (igtl_transport).
 
-Scanner server -> IMAGE -> a volume node (geometry and pixels as sent) -> live tracking ->
-FiducialToScanner and CHICStatus to the robot server; the robot's TargetToScanner -> a transform
-node -> Correction sent back. TRANSFORM and IMAGE carry float32, hence the 1e-4 tolerances.
+The module listens for the scanner (as `chic-track scanner-sim` expects) and is a client of the
+robot (the robot is the server). Scanner client -> IMAGE -> a volume node (geometry and pixels as
+sent) -> live tracking -> FiducialToScanner (stamped with the image time) and CHICStatus to the
+robot server; the robot's TargetToScanner -> a transform node -> Correction sent back.
+TRANSFORM and IMAGE carry float32, hence the 1e-4 tolerances.
 """
 import time
 
@@ -12,7 +14,7 @@ import pytest
 
 import slicer
 from CHICTracking.Logic.igtl_messages import StatusMessage, TransformMessage, image_message_from_slice
-from CHICTracking.Logic.igtl_transport import IGTLServer
+from CHICTracking.Logic.igtl_transport import IGTLClient, IGTLServer
 from CHICTracking.Logic.mrml_connections import openigtlinkif_available
 from CHICTracking.Logic.mrml_logic import CHICTrackingLogic
 from CHICTracking.Logic.mrml_volume import slice_from_volume_node, vtk_matrix_from_array, world_matrix
@@ -21,8 +23,8 @@ from CHICTracking.Logic.sample_data import simulated_slice
 TIMEOUT_S = 10.0
 
 
-class Peer:
-    """A server playing the scanner bridge or the robot; records what it receives."""
+class Robot:
+    """A server playing the robot controller; records what it receives."""
 
     def __init__(self):
         self.received = []
@@ -49,28 +51,30 @@ def pump(logic, condition, timeout_s=TIMEOUT_S):
 def setup():
     assert not openigtlinkif_available()
     scene = slicer.vtkMRMLScene()
-    scanner, robot = Peer(), Peer()
+    robot = Robot()
     logic = CHICTrackingLogic(scene)
-    logic.connect("scanner", "127.0.0.1", scanner.port)
+    listening = logic.connect("scanner", "127.0.0.1", 0, server=True)
+    scanner = IGTLClient()
+    scanner.connect("127.0.0.1", listening.port)
     logic.connect("robot", "127.0.0.1", robot.port)
-    assert pump(logic, lambda: scanner.server.client_count() == 1 and robot.server.client_count() == 1)
+    assert pump(logic, lambda: "1 client" in logic.connectionState("scanner") and robot.server.client_count() == 1)
     yield scene, logic, scanner, robot
     logic.cleanup()
-    scanner.server.stop()
+    scanner.close()
     robot.server.stop()
     scene.Clear(1)
 
 
-def test_states_are_connected(setup):
+def test_states(setup):
     _, logic, _, _ = setup
-    assert logic.connectionState("scanner") == "connected"
+    assert logic.connectionState("scanner").startswith("listening on port")
     assert logic.connectionState("robot") == "connected"
 
 
 def test_incoming_image_becomes_a_volume_with_its_geometry(setup):
     scene, logic, scanner, _ = setup
     image, _ = simulated_slice(seed=31)
-    scanner.server.broadcast(image_message_from_slice(image, device_name="ScannerImage"))
+    scanner.send(image_message_from_slice(image, device_name="ScannerImage"))
     assert pump(logic, lambda: scene.GetFirstNodeByName("ScannerImage") is not None)
     received = slice_from_volume_node(scene.GetFirstNodeByName("ScannerImage"))
     np.testing.assert_allclose(received.ijk_to_ras, image.ijk_to_ras, atol=1e-4)
@@ -83,11 +87,12 @@ def test_live_images_are_tracked_and_the_pose_goes_to_the_robot(setup):
     output = logic.outputTransformNode()
     logic.startTracking(volume, output)
     image, truth = simulated_slice(seed=32, depth_mm=2.0)
-    scanner.server.broadcast(image_message_from_slice(image, device_name="ScannerImage"))
+    scanner.send(image_message_from_slice(image, device_name="ScannerImage"))
     assert pump(logic, lambda: robot.messages(TransformMessage, "FiducialToScanner"))
     assert logic.lastResult.ok, logic.lastResult.reason
     sent = robot.messages(TransformMessage, "FiducialToScanner")[-1]
     np.testing.assert_allclose(np.asarray(sent.matrix, float), world_matrix(output), atol=1e-4)
+    assert abs(sent.timestamp - logic.lastResult.time_s) < 1e-3
     assert np.linalg.norm(world_matrix(output)[:3, 3] - truth[:3, 3]) < 0.2
     assert pump(logic, lambda: robot.messages(StatusMessage, "CHICStatus"))
     status = robot.messages(StatusMessage, "CHICStatus")[-1]
@@ -116,7 +121,7 @@ def test_refused_slice_sends_a_refusal_status_and_no_pose(setup):
     image, _ = simulated_slice(seed=33)
     poses_before = len(robot.messages(TransformMessage, "FiducialToScanner"))
     blank = type(image)(np.full_like(image.pixels, 40.0), image.ijk_to_ras)
-    scanner.server.broadcast(image_message_from_slice(blank, device_name="ScannerImage"))
+    scanner.send(image_message_from_slice(blank, device_name="ScannerImage"))
     assert pump(logic, lambda: any(m.code != 1 for m in robot.messages(StatusMessage, "CHICStatus")))
     assert not logic.lastResult.ok
     assert len(robot.messages(TransformMessage, "FiducialToScanner")) == poses_before

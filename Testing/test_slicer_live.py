@@ -80,9 +80,9 @@ def test_images_faster_than_registration_latest_wins(scene, frames):
     release = threading.Event()
     register = logic._register_image
 
-    def slow_register(image, fiducial, method, frame=None):
+    def slow_register(*args, **kwargs):
         release.wait(30)
-        return register(image, fiducial, method, frame=frame)
+        return register(*args, **kwargs)
 
     logic._register_image = slow_register
     logic.startTracking(volume, output)

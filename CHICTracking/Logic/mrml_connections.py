@@ -1,23 +1,30 @@
 """Scanner and robot OpenIGTLink connections for the Slicer module.
 
-Two ways to connect, behind one `Connection` interface (`connect`, `disconnect`, `state`, `poll`):
+Two ways to connect, behind one interface (`connect(host, port, outgoing_nodes, server)`,
+`disconnect()`, `state`, `port`, `poll()`):
 
 - `ConnectorNodeConnection` -- when the OpenIGTLinkIF extension is loaded, a
   `vtkMRMLIGTLConnectorNode` (created, or reused by name) does everything: incoming IMAGE and
   TRANSFORM messages become nodes named after their device, and every registered outgoing node is
   pushed on each modification. This is the usual Slicer set-up.
-- `ClientConnection` -- without OpenIGTLinkIF, the project's own client (`igtl_transport.IGTLClient`)
-  does the same for what this module needs: outgoing linear transforms are sent when modified,
-  the CHICStatus text node as STATUS, incoming IMAGE updates (or creates) a scalar volume named
-  after the device, incoming TRANSFORM a linear transform node. Network I/O runs on the client's
-  thread; MRML is touched only in `poll()`, which the module calls from its timer.
+- `BridgedConnection` -- without OpenIGTLinkIF, the project's own OpenIGTLink layer
+  (`igtl_transport`: `IGTLClient`, or `IGTLServer` when listening) does the same for what this
+  module needs: outgoing linear transforms are sent when modified, the CHICStatus text node as
+  STATUS; an incoming IMAGE updates (or creates) a scalar volume named after its device, an
+  incoming TRANSFORM a linear transform node. Network I/O runs on the transport's thread; MRML is
+  touched only in `poll()`, which the module calls from its timer.
 
-Device names are node names (DESIGN §5). Both kinds are clients: the scanner bridge and the robot
-(BRP) are servers.
+Device names are node names (DESIGN §5). The robot (BRP) is a server, so the robot connection is
+normally a client; a scanner bridge may be either (`chic-track scanner-sim` connects to a server).
+An outgoing TRANSFORM carries as timestamp the acquisition time of the image it was measured on
+(node attribute IMAGE_TIME_ATTRIBUTE, seconds since the epoch), so a robot can discard stale
+corrections; OpenIGTLinkIF stamps messages with their send time instead.
 """
 from __future__ import annotations
 
+import collections
 import logging
+import threading
 import time
 
 import numpy as np
@@ -31,6 +38,10 @@ log = logging.getLogger(__name__)
 
 STATUS_CODE_ATTRIBUTE = "CHICTracking.StatusCode"
 STATUS_NAME_ATTRIBUTE = "CHICTracking.StatusName"
+IMAGE_TIME_ATTRIBUTE = "CHICTracking.ImageTime"
+# Messages received but not yet turned into nodes; beyond this the oldest go (only the latest
+# image and pose matter).
+RECEIVE_QUEUE = 256
 
 
 def openigtlinkif_available() -> bool:
@@ -39,7 +50,7 @@ def openigtlinkif_available() -> bool:
 
 
 class ConnectorNodeConnection:
-    """An OpenIGTLinkIF connector node used as a client."""
+    """An OpenIGTLinkIF connector node."""
 
     kind = "OpenIGTLinkIF"
 
@@ -51,9 +62,12 @@ class ConnectorNodeConnection:
             node = scene.AddNewNodeByClass("vtkMRMLIGTLConnectorNode", name)
         self.node = node
 
-    def connect(self, host: str, port: int, outgoing_nodes=()) -> None:
+    def connect(self, host: str, port: int, outgoing_nodes=(), server: bool = False) -> None:
         self.node.Stop()
-        self.node.SetTypeClient(host, int(port))
+        if server:
+            self.node.SetTypeServer(int(port))
+        else:
+            self.node.SetTypeClient(host, int(port))
         for outgoing in outgoing_nodes:
             self.node.RegisterOutgoingMRMLNode(outgoing)
         self.node.Start()
@@ -62,8 +76,12 @@ class ConnectorNodeConnection:
         self.node.Stop()
 
     @property
+    def port(self) -> int:
+        return self.node.GetServerPort()
+
+    @property
     def state(self) -> str:
-        states = {self.node.StateOff: "disconnected", self.node.StateWaitConnection: "connecting",
+        states = {self.node.StateOff: "disconnected", self.node.StateWaitConnection: "waiting",
                   self.node.StateConnected: "connected"}
         return states.get(self.node.GetState(), "unknown")
 
@@ -71,80 +89,136 @@ class ConnectorNodeConnection:
         """Nothing to do: OpenIGTLinkIF imports messages on its own timer."""
 
 
-class ClientConnection:
-    """The project's own OpenIGTLink client, bridged to MRML nodes in `poll()`."""
+class _ServerTransport:
+    """`IGTLServer` with the client's face: send() broadcasts, receive(0) pops what arrived."""
 
-    kind = "CHICTracking client"
+    def __init__(self, host, port):
+        from CHICTracking.Logic.igtl_transport import IGTLServer
 
-    def __init__(self, scene, name: str, client_factory=None):
+        self._received = collections.deque(maxlen=RECEIVE_QUEUE)
+        self._lock = threading.Lock()
+        self._server = IGTLServer(host, port, on_message=self._on_message)
+        self.port = self._server.start()
+
+    def _on_message(self, connection, received):
+        with self._lock:
+            self._received.append(received)
+
+    def send(self, message) -> bool:
+        self._server.broadcast(message)
+        return True
+
+    def receive(self, timeout=None):
+        with self._lock:
+            return self._received.popleft() if self._received else None
+
+    @property
+    def state(self) -> str:
+        count = self._server.client_count()
+        return f"listening on port {self.port}, {count} client{'s' if count != 1 else ''}"
+
+    def close(self) -> None:
+        self._server.stop()
+
+
+class _ClientTransport:
+    """`IGTLClient` connected to host:port (it reconnects by itself)."""
+
+    def __init__(self, host, port):
+        from CHICTracking.Logic.igtl_transport import IGTLClient
+
+        self._client = IGTLClient()
+        self._client.connect(host, int(port))
+        self.port = int(port)
+        self.send, self.receive, self.close = self._client.send, self._client.receive, self._client.close
+
+    @property
+    def state(self) -> str:
+        return self._client.state
+
+
+class BridgedConnection:
+    """The project's own OpenIGTLink layer (client or server), bridged to MRML nodes in `poll()`."""
+
+    kind = "CHICTracking built-in OpenIGTLink"
+
+    def __init__(self, scene, name: str):
         self.scene = scene
         self.name = name
-        if client_factory is None:
-            from CHICTracking.Logic.igtl_transport import IGTLClient as client_factory
-        self._client_factory = client_factory
-        self._client = None
+        self._transport = None
         self._observations = []
         self._dirty = set()
 
-    def connect(self, host: str, port: int, outgoing_nodes=()) -> None:
+    def connect(self, host: str, port: int, outgoing_nodes=(), server: bool = False) -> None:
         self.disconnect()
-        self._client = self._client_factory()
+        self._transport = _ServerTransport(host, int(port)) if server else _ClientTransport(host, int(port))
+        # Nothing is sent until a node changes: a Correction left over from before must not
+        # reach a robot that has just connected.
         for node in outgoing_nodes:
             event = (slicer.vtkMRMLTransformableNode.TransformModifiedEvent
                      if node.IsA("vtkMRMLTransformNode") else vtk.vtkCommand.ModifiedEvent)
             tag = node.AddObserver(event, lambda caller, _event, n=node: self._dirty.add(n.GetID()))
             self._observations.append((node, tag))
-        # Nothing is sent until a node changes: a Correction left over from before must not
-        # reach a robot that has just connected.
-        self._client.connect(host, int(port))
 
     def disconnect(self) -> None:
         for node, tag in self._observations:
             node.RemoveObserver(tag)
         self._observations = []
         self._dirty.clear()
-        if self._client is not None:
-            self._client.close()
-            self._client = None
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+    @property
+    def port(self) -> int | None:
+        return None if self._transport is None else self._transport.port
 
     @property
     def state(self) -> str:
-        return "disconnected" if self._client is None else self._client.state
+        return "disconnected" if self._transport is None else self._transport.state
 
     def poll(self) -> None:
         """Send modified outgoing nodes, then turn received messages into nodes."""
-        if self._client is None:
+        if self._transport is None:
             return
-        from CHICTracking.Logic.igtl_messages import ImageMessage, StatusMessage, TransformMessage, slice_from_image_message
-
         for node_id in sorted(self._dirty):
             node = self.scene.GetNodeByID(node_id)
-            if node is None:
-                continue
-            name = node.GetName()
-            if node.IsA("vtkMRMLLinearTransformNode"):
-                self._client.send(TransformMessage(world_matrix(node), device_name=name, timestamp=time.time()))
-            elif node.IsA("vtkMRMLTextNode"):
-                self._client.send(StatusMessage(code=int(node.GetAttribute(STATUS_CODE_ATTRIBUTE) or 1),
-                                                error_name=node.GetAttribute(STATUS_NAME_ATTRIBUTE) or "",
-                                                status_string=node.GetText() or "", device_name=name,
-                                                timestamp=time.time()))
+            if node is not None:
+                self._send(node)
         self._dirty.clear()
         while True:
-            received = self._client.receive(0)
+            received = self._transport.receive(0)
             if received is None:
                 break
-            message = received.message
-            if isinstance(message, ImageMessage):
-                try:
-                    image = slice_from_image_message(message)
-                except ValueError as exc:
-                    log.warning("IMAGE %s refused: %s", message.device_name, exc)
-                    continue
-                update_volume_from_slice(self._node_named(message.device_name, "vtkMRMLScalarVolumeNode"), image)
-            elif isinstance(message, TransformMessage):
-                node = self._node_named(message.device_name, "vtkMRMLLinearTransformNode")
-                node.SetMatrixTransformToParent(vtk_matrix_from_array(np.asarray(message.matrix, dtype=float)))
+            self._import(received.message)
+
+    def _send(self, node):
+        from CHICTracking.Logic.igtl_messages import StatusMessage, TransformMessage
+
+        name = node.GetName()
+        stamp = node.GetAttribute(IMAGE_TIME_ATTRIBUTE)
+        stamp = float(stamp) if stamp else time.time()
+        if node.IsA("vtkMRMLLinearTransformNode"):
+            self._transport.send(TransformMessage(world_matrix(node), device_name=name, timestamp=stamp))
+        elif node.IsA("vtkMRMLTextNode"):
+            self._transport.send(StatusMessage(code=int(node.GetAttribute(STATUS_CODE_ATTRIBUTE) or 1),
+                                               error_name=node.GetAttribute(STATUS_NAME_ATTRIBUTE) or "",
+                                               status_string=node.GetText() or "", device_name=name,
+                                               timestamp=stamp))
+
+    def _import(self, message):
+        from CHICTracking.Logic.igtl_messages import ImageMessage, TransformMessage, slice_from_image_message
+
+        if isinstance(message, ImageMessage):
+            try:
+                image = slice_from_image_message(message)
+            except ValueError as exc:
+                log.warning("IMAGE %s refused: %s", message.device_name, exc)
+                return
+            update_volume_from_slice(self._node_named(message.device_name, "vtkMRMLScalarVolumeNode"), image)
+        elif isinstance(message, TransformMessage):
+            node = self._node_named(message.device_name, "vtkMRMLLinearTransformNode")
+            node.SetMatrixTransformToParent(vtk_matrix_from_array(np.asarray(message.matrix, dtype=float)))
 
     def _node_named(self, name, class_name):
         node = self.scene.GetFirstNodeByName(name)
@@ -156,7 +230,7 @@ class ClientConnection:
 
 
 def make_connection(scene, name: str):
-    """The connector-node connection when OpenIGTLinkIF is loaded, else the project's client."""
+    """The connector-node connection when OpenIGTLinkIF is loaded, else the built-in one."""
     if openigtlinkif_available():
         return ConnectorNodeConnection(scene, name)
-    return ClientConnection(scene, name)
+    return BridgedConnection(scene, name)

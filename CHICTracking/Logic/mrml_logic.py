@@ -41,7 +41,8 @@ from CHICTracking.Logic.correction import PoseGates, StepLimits, compute_correct
 from CHICTracking.Logic.fiducial_model import load_model
 from CHICTracking.Logic.image_io import ImageError
 from CHICTracking.Logic.live_tracking import LatestWinsWorker
-from CHICTracking.Logic.mrml_connections import STATUS_CODE_ATTRIBUTE, STATUS_NAME_ATTRIBUTE, make_connection
+from CHICTracking.Logic.mrml_connections import (IMAGE_TIME_ATTRIBUTE, STATUS_CODE_ATTRIBUTE, STATUS_NAME_ATTRIBUTE,
+                                                make_connection)
 from CHICTracking.Logic.mrml_display import update_spot_markups, update_tube_model
 from CHICTracking.Logic.mrml_reslice import MODES as RESLICE_MODES
 from CHICTracking.Logic.mrml_reslice import apply_reslice, show_volume_in_slice_view
@@ -71,7 +72,9 @@ class TrackingResult:
     the output transform; then `matrix` is that FiducialToScanner (world RAS, orthonormalized),
     otherwise `matrix` is None and `reason` says why. `spots`, `rms_residual_mm`, `thesis` and
     `spot_positions_ras`/`spot_tubes` describe the registration even when the gates refused it.
-    `status_code` is the OpenIGTLink STATUS code sent as CHICStatus. Times in ms; `time_s` since epoch.
+    `status_code` is the OpenIGTLink STATUS code sent as CHICStatus. `time_s` is when the image was
+    taken from its volume node (seconds since the epoch: the acquisition time as far as Slicer
+    knows it); `processing_ms` and `timings_ms` in ms.
     """
     ok: bool
     reason: str = ""
@@ -173,10 +176,10 @@ class CHICTrackingLogic:
             self._registrars[key] = Registrar(fiducial=fiducial, method=method)
         return self._registrars[key]
 
-    def _register_image(self, image, fiducial, method, frame=None) -> TrackingResult:
+    def _register_image(self, image, fiducial, method, frame=None, time_s=None) -> TrackingResult:
         """Registration + quality gates for one SliceImage. Touches no MRML node (worker-safe)."""
         started = time.perf_counter()
-        base = dict(frame=frame, source=getattr(image, "source", ""), time_s=time.time(),
+        base = dict(frame=frame, source=getattr(image, "source", ""), time_s=time.time() if time_s is None else time_s,
                     fiducial=fiducial, method=method)
         try:
             with self._registrar_lock:
@@ -223,14 +226,15 @@ class CHICTrackingLogic:
         world RAS only when the result is ok; otherwise it keeps its last good pose."""
         if outputTransformNode is None:
             outputTransformNode = self.outputTransformNode()
+        taken = time.time()
         try:
             image = self._slice(volumeNode, sliceIndex)
         except ImageError as exc:
-            result = TrackingResult(ok=False, reason=str(exc), status_code=STATUS_NOT_FOUND, time_s=time.time(),
+            result = TrackingResult(ok=False, reason=str(exc), status_code=STATUS_NOT_FOUND, time_s=taken,
                                     fiducial=fiducial, method=method,
                                     source=volumeNode.GetName() if volumeNode is not None else "")
         else:
-            result = self._register_image(image, fiducial, method)
+            result = self._register_image(image, fiducial, method, time_s=taken)
         self._apply(result, outputTransformNode)
         return result
 
@@ -245,6 +249,7 @@ class CHICTrackingLogic:
         if result.ok:
             # Recorded before the write: the correction observer runs inside SetMatrixTransformToParent.
             self._written_poses[output_node.GetID()] = (result.matrix, "")
+            output_node.SetAttribute(IMAGE_TIME_ATTRIBUTE, repr(result.time_s))
             set_world_matrix(output_node, result.matrix)
         elif previous is not None:
             self._written_poses[output_node.GetID()] = (previous[0], result.reason)
@@ -299,7 +304,8 @@ class CHICTrackingLogic:
         self.stopTracking()
         if outputTransformNode is None:
             outputTransformNode = self.outputTransformNode()
-        worker = LatestWinsWorker(lambda frame: self._register_image(frame[1], fiducial, method, frame=frame[0]))
+        worker = LatestWinsWorker(lambda frame: self._register_image(frame[1], fiducial, method, frame=frame[0],
+                                                                     time_s=frame[2]))
         tag = volumeNode.AddObserver(slicer.vtkMRMLVolumeNode.ImageDataModifiedEvent, self._on_image_modified)
         self._live = _LiveSession(volumeNode, outputTransformNode, fiducial, method, sliceIndex, worker, tag)
 
@@ -313,14 +319,15 @@ class CHICTrackingLogic:
             return
         self.processTrackingResults()
         live.frames += 1
+        taken = time.time()
         try:
             image = self._slice(live.volume, live.slice_index)
         except ImageError as exc:
-            self._apply(TrackingResult(ok=False, reason=str(exc), frame=live.frames, time_s=time.time(),
+            self._apply(TrackingResult(ok=False, reason=str(exc), frame=live.frames, time_s=taken,
                                        source=live.volume.GetName(), fiducial=live.fiducial, method=live.method),
                         live.output)
             return
-        live.worker.submit((live.frames, image))
+        live.worker.submit((live.frames, image, taken))
 
     def processTrackingResults(self) -> int:
         """Apply every finished live result to the scene (scene thread); returns how many."""
@@ -422,6 +429,7 @@ class CHICTrackingLogic:
         track_node, target_node, correction_node = self._correction_nodes
         self.correctionStatus = self._correction_for(track_node, target_node)
         if self.correctionStatus.ok:
+            correction_node.SetAttribute(IMAGE_TIME_ATTRIBUTE, track_node.GetAttribute(IMAGE_TIME_ATTRIBUTE) or "")
             # The correction is expressed in the fiducial frame, so it is the node's own matrix.
             correction_node.SetMatrixTransformToParent(vtk_matrix_from_array(
                 orthonormalize(np.asarray(self.correctionStatus.correction.matrix, dtype=float))))
@@ -444,8 +452,9 @@ class CHICTrackingLogic:
         return CorrectionStatus(True, "", correction)
 
     # ------------------------------------------------------------------ connections
-    def connect(self, role: str, host: str, port: int, outgoingNodes=None):
-        """Open the `role` ('scanner' or 'robot') connection as a client of host:port.
+    def connect(self, role: str, host: str, port: int, outgoingNodes=None, server: bool = False):
+        """Open the `role` ('scanner' or 'robot') connection: a client of host:port, or with
+        `server` a server listening on port (0: any free port, see the returned connection's port).
 
         The robot gets FiducialToScanner, Correction and CHICStatus as outgoing nodes unless
         `outgoingNodes` says otherwise; the scanner bridge sends images and gets CHICStatus."""
@@ -460,7 +469,7 @@ class CHICTrackingLogic:
         connection = self._connections.get(role)
         if connection is None:
             connection = self._connections[role] = make_connection(self.scene, CONNECTOR_NAMES[role])
-        connection.connect(host, int(port), outgoingNodes)
+        connection.connect(host, int(port), outgoingNodes, server=server)
         return connection
 
     def disconnect(self, role: str) -> None:

@@ -46,10 +46,12 @@ UI_WIDGETS = {
     "connectionKindLabel": "QLabel",
     "scannerHostLineEdit": "QLineEdit",
     "scannerPortSpinBox": "QSpinBox",
+    "scannerServerCheckBox": "QCheckBox",
     "scannerConnectButton": "QPushButton",
     "scannerStateLabel": "QLabel",
     "robotHostLineEdit": "QLineEdit",
     "robotPortSpinBox": "QSpinBox",
+    "robotServerCheckBox": "QCheckBox",
     "robotConnectButton": "QPushButton",
     "robotStateLabel": "QLabel",
     # Session
@@ -76,6 +78,8 @@ PARAMETER_BINDINGS = {
     "correctionTransformSelector": "correctionTransform",
     "scannerHostLineEdit": "scannerHost",
     "scannerPortSpinBox": "scannerPort",
+    "scannerServerCheckBox": "scannerListen",
     "robotHostLineEdit": "robotHost",
     "robotPortSpinBox": "robotPort",
+    "robotServerCheckBox": "robotListen",
 }

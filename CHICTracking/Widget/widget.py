@@ -252,13 +252,15 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             self.logic.disconnect(role)
             button.text = "Connect"
             return
-        host = self._parameterNode.scannerHost if role == "scanner" else self._parameterNode.robotHost
-        port = self._parameterNode.scannerPort if role == "scanner" else self._parameterNode.robotPort
+        host = getattr(self._parameterNode, f"{role}Host")
+        port = getattr(self._parameterNode, f"{role}Port")
+        listen = getattr(self._parameterNode, f"{role}Listen")
         try:
             with slicer.util.WaitCursor():
-                self.logic.connect(role, host, port)
+                self.logic.connect(role, host, port, server=listen)
         except Exception as exc:
-            slicer.util.errorDisplay(f"Could not connect to the {role} at {host}:{port}.", detailedText=str(exc))
+            where = f"listen on port {port}" if listen else f"connect to {host}:{port}"
+            slicer.util.errorDisplay(f"Could not {where} for the {role}.", detailedText=str(exc))
             button.checked = False
             return
         button.text = "Disconnect"
