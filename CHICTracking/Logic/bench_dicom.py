@@ -85,6 +85,10 @@ def storescu(host: str, port: int, files, aet: str = "BENCH", called: str = "CHI
                            *map(str, files)], capture_output=True, text=True, timeout=600, env=env)
 
 
+# storescu proposes ~120 storage SOP classes unless -R; a scanner proposes what it sends.
+_PROPOSE_WHAT_IS_SENT = ("-R",)
+
+
 def _percentile(values, q) -> float | None:
     return float(np.percentile(values, q)) if len(values) else None
 
@@ -120,7 +124,7 @@ def run_bench(images: int = 60, size: int = 160, crop: bool = True, fiducial: st
         try:
             t0 = time.time()
             if rate_hz is None:
-                proc = storescu("127.0.0.1", port, files, nagle=nagle)
+                proc = storescu("127.0.0.1", port, files, extra=_PROPOSE_WHAT_IS_SENT, nagle=nagle)
                 if proc.returncode != 0:
                     failed.append(proc.stderr.strip()[-300:])
             else:
@@ -128,7 +132,7 @@ def run_bench(images: int = 60, size: int = 160, crop: bool = True, fiducial: st
                     delay = t0 + k / rate_hz - time.time()
                     if delay > 0:
                         time.sleep(delay)
-                    proc = storescu("127.0.0.1", port, [path], nagle=nagle)
+                    proc = storescu("127.0.0.1", port, [path], extra=_PROPOSE_WHAT_IS_SENT, nagle=nagle)
                     if proc.returncode != 0:
                         failed.append(proc.stderr.strip()[-300:])
             t_sent = time.time()
