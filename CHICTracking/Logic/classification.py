@@ -31,7 +31,7 @@ class ClassificationError(ValueError):
 @dataclass(frozen=True)
 class Hypothesis:
     """``spots`` (K,) indices into the candidates, ``tubes`` (K,) model tube indices, ``score``
-    the linear fit's RMS distance (mm), ``start`` its FiducialToPlane."""
+    the linear fit's RMS distance (mm), ``plane_map`` its (A, b)."""
     spots: np.ndarray
     tubes: np.ndarray
     score: float
@@ -93,8 +93,10 @@ def classify_general(model: FiducialModel, uv, max_hypotheses: int = 4000, keep:
         spots = np.array(spot_sets)
         tubes = np.array(tube_sets)
         a, b, rms = linear_plane_poses(model, tubes, uv[spots])
-        sv = np.linalg.svd(a, compute_uv=False)
-        plausible = np.all(np.abs(sv - 1) < 0.35, axis=1)
+        # The straight tubes fix A's xy rows exactly; its z row may be poorly determined (a
+        # missing helix), so plausibility is judged on the xy block: singular values 1 and cos(tilt).
+        sv = np.linalg.svd(a[:, :2, :], compute_uv=False)
+        plausible = (sv[:, 0] < 1.15) & (sv[:, 1] > 0.25)
         for h in np.argsort(np.where(plausible, rms, np.inf))[:keep]:
             if np.isfinite(rms[h]) and plausible[h]:
                 best.append(Hypothesis(spots[h], tubes[h], float(rms[h]), (a[h], b[h])))

@@ -81,7 +81,10 @@ def _weights(cov, sigma_model):
 
 def refine_pose(model: FiducialModel, tubes, uv, cov, fiducial_to_plane, iterations: int = 20,
                 sigma_model: float = MODEL_SIGMA_MM) -> PoseFit:
-    """Levenberg–Marquardt from ``fiducial_to_plane`` for spots ``uv`` (K,2, mm) on ``tubes``."""
+    """Levenberg–Marquardt from ``fiducial_to_plane`` for spots ``uv`` (K,2, mm) on ``tubes``.
+
+    The returned covariance is over the left perturbation about the plane origin (module docstring).
+    """
     tubes = np.asarray(tubes, int)
     uv = np.asarray(uv, float)
     w = _weights(cov, sigma_model)
@@ -93,21 +96,25 @@ def refine_pose(model: FiducialModel, tubes, uv, cov, fiducial_to_plane, iterati
         return float(np.einsum("ka,kab,kb->", r, w, r)), r, pts, tan, axial, inside, valid
 
     cost, r, pts, tan, axial, inside, valid = cost_of(x)
-    lam = 1e-3
+    # Iterate on a perturbation about the fiducial origin: about the plane origin (tens of mm
+    # away) rotation and translation are so correlated that damped steps crawl.
+    pivot = x[:3, 3].copy()
+    to_pivot, from_pivot = rigid(np.eye(3), pivot), rigid(np.eye(3), -pivot)
+    lam = 1e-4
     converged = False
     for _ in range(iterations):
-        j = spot_jacobian(pts, tan)
+        j = spot_jacobian(pts - pivot, tan)
         h = np.einsum("kai,kab,kbj->ij", j, w, j)
         g = np.einsum("kai,kab,kb->i", j, w, r)
         improved = small = False
         for _ in range(8):
             step = -np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-9), g)
-            cand = perturb(x, step)
+            cand = to_pivot @ perturb(from_pivot @ x, step)
             c2 = cost_of(cand)
             if np.isfinite(c2[0]) and c2[0] <= cost and np.all(c2[6]):
                 small = cost - c2[0] <= 1e-10 * max(cost, 1e-12)
                 x, (cost, r, pts, tan, axial, inside, valid) = cand, c2
-                lam = max(lam / 5, 1e-9)
+                lam = max(lam / 10, 1e-12)
                 improved = True
                 break
             lam *= 10
@@ -164,6 +171,37 @@ def pose_from_plane_map(a, b) -> np.ndarray:
     n = np.cross(q[:, 0], q[:, 1])
     plane_to_f = rigid(np.column_stack([q[:, 0], q[:, 1], n]), b)
     return invert_rigid(plane_to_f)
+
+
+def start_pose(model: FiducialModel, tubes, uv, a, b) -> np.ndarray:
+    """A FiducialToPlane to start the fit from a linear solution (A, b) of :func:`linear_plane_poses`.
+
+    A's z row is replaced by the one orthonormality implies for its xy rows (sign taken from the
+    linear solution: the tilt sign), since only the helices inform it and one may be missing;
+    b is then solved again by least squares with A fixed.
+    """
+    a = np.array(a, float)
+    axy = a[:2]
+    u, sv, vt = np.linalg.svd(axy)
+    axy = u @ np.diag(np.clip(sv, 0.0, 1.0)) @ vt
+    g = axy.T @ axy                                          # = I - z zᵀ for the true z row
+    z = np.sqrt(np.clip(1.0 - np.diag(g), 0.0, None))
+    if z[0] * z[1] > 1e-9:
+        sign = np.sign(-g[0, 1]) if abs(g[0, 1]) > 1e-9 else np.sign(a[2, 0] * a[2, 1] or 1.0)
+        s0 = np.sign(a[2, 0]) or 1.0
+        z = np.array([s0 * z[0], s0 * sign * z[1]])
+    else:
+        z = np.where(np.sign(a[2]) == 0, 1.0, np.sign(a[2])) * z
+    a_full = np.vstack([axy, z])
+    pts, dirs = tube_lines(model)
+    tubes = np.asarray(tubes, int)
+    rows, rhs = [], []
+    for k, p in zip(tubes, np.asarray(uv, float)):
+        s = skew(dirs[k])
+        rows.append(s)
+        rhs.append(s @ (pts[k] - a_full @ p))
+    b_new = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+    return pose_from_plane_map(a_full, b_new)
 
 
 def tilt_sign_partner(fiducial_to_plane) -> np.ndarray:

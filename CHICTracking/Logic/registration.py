@@ -27,7 +27,7 @@ from .classification import ClassificationError, classify_general, classify_thes
 from .fiducial_check import find_symmetries
 from .fiducial_model import FiducialModel
 from .image_io import ImageError, SliceImage
-from .pose_model import (PoseFit, pose_from_plane_map, predict_spots, refine_pose,
+from .pose_model import (PoseFit, predict_spots, refine_pose, start_pose,
                          spot_jacobian, tilt_sign_partner)
 from .pose_thesis import thesis_pose
 from .spot_detection import centroids_gaussian, centroids_otsu, detect_spots
@@ -161,18 +161,18 @@ class Registrar:
             if assoc is not None:
                 starts.append((assoc[0], assoc[1], f2p_prev))
         if not starts:
-            hyps = classify_general(model, uv_all, keep=4)
-            for hyp in hyps:
-                if hyp.score > 1.5 * hyps[0].score + 0.3:
-                    break
+            for hyp in classify_general(model, uv_all, keep=8):
                 if not any(self._symmetric_labels(hyp, s) for s in starts):
-                    starts.append((hyp.spots, hyp.tubes, pose_from_plane_map(*hyp.plane_map)))
+                    starts.append((hyp.spots, hyp.tubes, start_pose(model, hyp.tubes, uv_all[hyp.spots], *hyp.plane_map)))
         timings["classification"] = (time.perf_counter() - t0) * 1e3 - timings["detection"]
         best = None
+        # Hypotheses in order of their linear fit; the first whose full fit the noise explains wins.
         for spots, tubes, start in starts:
             found = self._fit_from(image, pixels, uv_all, spots, tubes, start)
             if found is not None and (best is None or found[0].chi2 < best[0].chi2):
                 best = found
+            if best is not None and best[0].chi2 <= chi2_dist.isf(CHI2_P_REFUSE, max(best[0].dof, 1)):
+                break
         if best is None:
             raise Refusal(f"fewer than {self._min_spots()} spots are confirmed by the spot-profile fit")
         fit, rival, tubes, uv = best
@@ -206,8 +206,9 @@ class Registrar:
         if good.sum() < self._min_spots():
             return None
         tubes, uv, cov = np.asarray(tubes)[good], sf.uv_mm[good], sf.cov_mm2[good]
+        # Both tilt signs from the start: the linear solution's sign is the helices' weakest guess.
         fit = refine_pose(model, tubes, uv, cov, start, sigma_model=model.model_sigma_mm)
-        rival = refine_pose(model, tubes, uv, cov, tilt_sign_partner(fit.fiducial_to_plane), sigma_model=model.model_sigma_mm)
+        rival = refine_pose(model, tubes, uv, cov, tilt_sign_partner(start), sigma_model=model.model_sigma_mm)
         if rival.chi2 < fit.chi2:
             fit, rival = rival, fit
         return fit, rival, tubes, uv
@@ -272,8 +273,7 @@ class Registrar:
         if len(order) > 1 and scores[order[0]] - scores[order[1]] < HINT_MARGIN:
             raise Refusal(f"symmetric poses not resolved: the {hint} is nearly perpendicular to the fiducial axis")
         f2p, tubes = options[order[0]]
-        order_t = np.argsort(tubes)
-        return f2p, np.asarray(tubes)[order_t], hint
+        return f2p, np.asarray(tubes), hint
 
     def _verdict(self, fit: PoseFit, rival, image, f2p, tubes):
         model = self.model

@@ -113,7 +113,8 @@ def centroids_otsu(pixels, candidates: SpotCandidates, half_window_px: int) -> n
         win, i0, j0 = _window(pixels, ij, half_window_px)
         thr = threshold_otsu(win)
         lab, _ = ndimage.label(win > thr)
-        ci, cj = int(round(ij[0])) - i0, int(round(ij[1])) - j0
+        ci = min(max(int(round(ij[0])) - i0, 0), win.shape[1] - 1)
+        cj = min(max(int(round(ij[1])) - j0, 0), win.shape[0] - 1)
         target = lab[cj, ci] if lab[cj, ci] else np.bincount(lab.ravel())[1:].argmax() + 1
         w = np.where(lab == target, win, 0.0)
         gj, gi = np.mgrid[0:win.shape[0], 0:win.shape[1]]

@@ -1,0 +1,203 @@
+"""Registration core: round trips from known poses with seeded noise, refusals, ambiguities.
+
+Tolerances come from the noise injected: the Cramér–Rao bound of each simulated image (σ = 50)
+times 5, plus a small floor for what the straight-tube spot profile leaves out (0.01 mm, 0.05°).
+"""
+import numpy as np
+import pytest
+
+from CHICTracking.Logic.crlb import pose_crlb
+from CHICTracking.Logic.fiducial_model import FiducialModel
+from CHICTracking.Logic.image_io import ImageError, SliceImage, image_from_array
+from CHICTracking.Logic.pose_model import predict_spots, tilt_sign_partner
+from CHICTracking.Logic.registration import Registrar
+from CHICTracking.Logic.simulate import SimulationOptions, render_slice, simulate_slice, spot_truth, standard_geometry
+from CHICTracking.Logic.thesis_parameters import pose_from_thesis_parameters, thesis_parameters, wrap_deg
+from CHICTracking.Logic.transforms import angle_between_deg, invert_rigid, plane_to_scanner
+
+GEOM = standard_geometry()
+CHIC_POSES = [(0, 0, 0, 0), (6, 10, 70, -20), (-8, 20, 150, 35), (4, 30, 250, 80), (-3, 40, 320, -120)]
+
+
+@pytest.fixture(scope="module")
+def registrars():
+    return {m: Registrar("chic", m) for m in ("model", "thesis")}
+
+
+def _check(result, truth, geom, bound, factor=5.0, mm_floor=0.01, deg_floor=0.05):
+    assert result.ok, result.reason
+    te, tt = thesis_parameters(result.fiducial_to_scanner, geom), thesis_parameters(truth, geom)
+    assert abs(te.depth_mm - tt.depth_mm) < factor * bound["depth_mm"] + mm_floor
+    assert np.hypot(*np.subtract(te.centre_mm, tt.centre_mm)) < factor * np.hypot(bound["centre_x_mm"], bound["centre_y_mm"]) + mm_floor
+    assert angle_between_deg(result.fiducial_to_scanner[:3, 2], truth[:3, 2]) < factor * bound["axis_deg"] + deg_floor
+    assert abs(wrap_deg(te.twist_deg - tt.twist_deg)) < factor * bound["twist_deg"] + deg_floor
+
+
+@pytest.mark.parametrize("params", CHIC_POSES)
+def test_model_method_round_trip(registrars, params):
+    rng = np.random.default_rng(hash(params) % 2 ** 32)
+    truth = pose_from_thesis_parameters(*params, (40.0, 40.0), GEOM)
+    image = simulate_slice("chic", truth, GEOM, SimulationOptions(), rng)
+    result = registrars["model"].register(image)
+    _check(result, truth, GEOM, pose_crlb("chic", truth, GEOM))
+    assert result.spots == 9 and result.hint == "image normal"
+    assert sorted(result.spot_tubes) == sorted(FiducialModel.load("chic").names)
+
+
+def test_oblique_scanner_plane_and_256(registrars):
+    from scipy.spatial.transform import Rotation
+    geom = standard_geometry((256, 256), centre_ras=(12, -30, 40), rotation=Rotation.from_euler("xyz", [25, -35, 60], degrees=True).as_matrix())
+    truth = pose_from_thesis_parameters(3, 25, 200, 10, (50.0, 70.0), geom)
+    opts = SimulationOptions(shape=(256, 256))
+    image = simulate_slice("chic", truth, geom, opts, np.random.default_rng(5))
+    _check(registrars["model"].register(image), truth, geom, pose_crlb("chic", truth, geom, opts))
+
+
+def test_zframe_round_trip():
+    geom = standard_geometry((200, 200))
+    reg = Registrar("zframe", "model")
+    opts = SimulationOptions(shape=(200, 200))
+    for params in [(0, 0, 0, 10), (5, 12, 60, -15)]:
+        truth = pose_from_thesis_parameters(*params, (50.0, 50.0), geom)
+        image = simulate_slice("zframe", truth, geom, opts, np.random.default_rng(11))
+        result = reg.register(image)
+        # The z-frame's model floor (0.25 mm, for the real frame) dominates its spot weights.
+        _check(result, truth, geom, pose_crlb("zframe", truth, geom, opts), factor=8.0, mm_floor=0.05, deg_floor=0.1)
+
+
+def test_thesis_method_round_trip(registrars):
+    truth = pose_from_thesis_parameters(5, 30, 40, 10, (40.0, 40.0), GEOM)
+    image = simulate_slice("chic", truth, GEOM, SimulationOptions(), np.random.default_rng(2))
+    r = registrars["thesis"].register(image)
+    # The closed form uses each spot once and the Gaussian centroid: looser than the bound.
+    _check(r, truth, GEOM, pose_crlb("chic", truth, GEOM), factor=25.0)
+
+
+def test_thesis_closed_form_exact_on_true_spots():
+    from CHICTracking.Logic.classification import classify_thesis
+    from CHICTracking.Logic.pose_thesis import thesis_pose
+    model = FiducialModel.load("chic")
+    for params in [(5, 30, 40, 10), (-10, 20, 120, -30), (10, 40, 200, 15)]:
+        truth = pose_from_thesis_parameters(*params, (40.0, 40.0), GEOM)
+        spots = spot_truth(model, truth, GEOM)
+        uv = np.array([spots[n] for n in model.names]) * 0.5
+        labels = classify_thesis(model, uv)
+        assert labels == {n: k for k, n in enumerate(model.names)}
+        tp = thesis_pose(model, labels, uv)
+        assert np.allclose(tp.helix_depths_mm, thesis_parameters(truth, GEOM).depth_mm, atol=1e-9)
+        assert np.allclose(plane_to_scanner(GEOM) @ tp.fiducial_to_plane, truth, atol=1e-9)
+        assert (tp.elevation_deg, tp.twist_deg) == pytest.approx((params[1], params[3]), abs=1e-9)
+
+
+def test_standard_errors_are_consistent_with_crlb(registrars):
+    truth = pose_from_thesis_parameters(0, 20, 30, 0, (40.0, 40.0), GEOM)
+    r = registrars["model"].register(simulate_slice("chic", truth, GEOM, SimulationOptions(), np.random.default_rng(9)))
+    bound = pose_crlb("chic", truth, GEOM)
+    # The reported errors come from the same noise: within a factor of a few of the bound.
+    for k in ("depth_mm", "axis_deg", "twist_deg"):
+        assert 0.5 * bound[k] < r.standard_errors[k] < 6 * bound[k] + 0.01
+
+
+# ----------------------------------------------------------------------------- refusals
+def _noise(shape=(160, 160), seed=0):
+    rng = np.random.default_rng(seed)
+    return SliceImage(np.hypot(40 + rng.normal(0, 50, shape), rng.normal(0, 50, shape)), GEOM)
+
+
+def test_no_fiducial_is_refused(registrars):
+    for m, reg in registrars.items():
+        r = reg.register(_noise())
+        assert not r.ok and r.fiducial_to_scanner is None
+        assert "spots" in r.reason
+
+
+def test_four_spot_ring_is_refused(registrars):
+    model = FiducialModel.load("chic")
+    truth = pose_from_thesis_parameters(0, 10, 0, 0, (40.0, 40.0), GEOM)
+    opts = SimulationOptions(missing=tuple(n for n in model.names if not n.startswith("R")))
+    image = simulate_slice(model, truth, GEOM, opts, np.random.default_rng(1))
+    for reg in registrars.values():
+        r = reg.register(image)
+        assert not r.ok and ("4 spots" in r.reason or "needs" in r.reason)
+
+
+def test_one_missing_spot_still_registers(registrars):
+    truth = pose_from_thesis_parameters(2, 20, 100, 5, (40.0, 40.0), GEOM)
+    image = simulate_slice("chic", truth, GEOM, SimulationOptions(missing=("B2",)), np.random.default_rng(4))
+    r = registrars["model"].register(image)
+    _check(r, truth, GEOM, pose_crlb("chic", truth, GEOM), factor=8.0)
+    assert r.spots == 8 and "B2" not in r.spot_tubes
+    assert not registrars["thesis"].register(image).ok
+
+
+def test_uniform_and_nan_and_4d_inputs():
+    reg = Registrar("chic")
+    r = reg.register(SliceImage(np.full((64, 64), 7.0), GEOM))
+    assert not r.ok and "uniform" in r.reason
+    with pytest.raises(ImageError, match="NaN"):
+        image_from_array(np.full((64, 64), np.nan), GEOM)
+    with pytest.raises(ImageError, match="4-D"):
+        image_from_array(np.zeros((2, 3, 64, 64)), GEOM)
+    bad = np.zeros((64, 64))
+    bad[3, 3] = np.nan
+    r = reg.register(SliceImage(bad, GEOM))
+    assert not r.ok and "NaN" in r.reason
+
+
+def test_plane_outside_measurement_range_is_refused(registrars):
+    # Axis crossing 20 mm from the middle with a 30° tilt: some tubes are cut beyond their ends.
+    truth = pose_from_thesis_parameters(20, 30, 0, 0, (40.0, 40.0), GEOM)
+    image = simulate_slice("chic", truth, GEOM, SimulationOptions(), np.random.default_rng(6))
+    r = registrars["model"].register(image)
+    assert not r.ok
+
+
+# ----------------------------------------------------------------------------- ambiguities
+def test_flip_symmetry_resolved_by_hint():
+    model = FiducialModel.load("chic")
+    truth = pose_from_thesis_parameters(4, 15, 60, 20, (40.0, 40.0), GEOM)
+    image = simulate_slice(model, truth, GEOM, SimulationOptions(), np.random.default_rng(8))
+    default = Registrar(model).register(image)
+    flipped = Registrar(model, hint_ras=-GEOM[:3, 2]).register(image)
+    assert default.ok and flipped.ok
+    assert default.fiducial_to_scanner[:3, 2] @ GEOM[:3, 2] > 0 > flipped.fiducial_to_scanner[:3, 2] @ GEOM[:3, 2]
+    assert flipped.rms_residual_mm == pytest.approx(default.rms_residual_mm, rel=1e-6)
+    tube_at = lambda r: dict(zip(r.spot_tubes, map(tuple, np.round(r.spot_positions_ras, 6))))
+    a, b = tube_at(default), tube_at(flipped)
+    assert a["R0"] == b["R3"] and a["B1"] == b["B3"] and a["G1"] == b["G2"]
+    assert default.hint == "image normal" and flipped.hint == "given direction"
+
+
+def test_tilt_sign_partner_keeps_straight_tubes_and_moves_helices():
+    model = FiducialModel.load("chic")
+    truth = pose_from_thesis_parameters(0, 25, 40, 0, (40.0, 40.0), GEOM)
+    f2p = invert_rigid(plane_to_scanner(GEOM)) @ truth
+    uv, *_ = predict_spots(model, f2p)
+    uv2, *_ = predict_spots(model, tilt_sign_partner(f2p))
+    straight = np.array([t.w_deg_per_mm == 0 for t in model.tubes])
+    assert np.allclose(uv[straight], uv2[straight], atol=1e-9)
+    assert np.min(np.linalg.norm(uv[~straight] - uv2[~straight], axis=1)) > 0.1   # noise moves spots ~0.01 mm
+    reg = Registrar(model)
+    r = reg.register(simulate_slice(model, truth, GEOM, SimulationOptions(), np.random.default_rng(12)))
+    assert r.ok and angle_between_deg(r.fiducial_to_scanner[:3, 2], truth[:3, 2]) < 1.0
+
+
+def test_previous_pose_tracks_and_resolves_symmetry():
+    truth = pose_from_thesis_parameters(1, 12, 30, 5, (40.0, 40.0), GEOM)
+    reg = Registrar("chic")
+    first = reg.register(simulate_slice("chic", truth, GEOM, SimulationOptions(), np.random.default_rng(20)))
+    moved = pose_from_thesis_parameters(1.8, 13, 31, 6, (40.5, 39.6), GEOM)
+    second = reg.register(simulate_slice("chic", moved, GEOM, SimulationOptions(), np.random.default_rng(21)),
+                          previous=first.fiducial_to_scanner)
+    assert second.ok and second.hint == "previous pose"
+    _check(second, moved, GEOM, pose_crlb("chic", moved, GEOM))
+
+
+def test_bubbles_and_blobs(registrars):
+    truth = pose_from_thesis_parameters(-2, 15, 10, 30, (40.0, 40.0), GEOM)
+    opts = SimulationOptions(bubbles=1, blobs=2)
+    image = simulate_slice("chic", truth, GEOM, opts, np.random.default_rng(31))
+    r = registrars["model"].register(image)
+    assert r.ok, r.reason
+    err = invert_rigid(truth) @ r.fiducial_to_scanner
+    assert np.linalg.norm(err[:3, 3]) < 0.3
