@@ -18,6 +18,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/crlb.py
   Logic/demo.py
   Logic/dicom_intake.py
+  Logic/dicom_publish.py
   Logic/dicom_server.py
   Logic/fiducial_check.py
   Logic/fiducial_command.py
@@ -68,6 +69,7 @@ set(MODULE_PYTHON_RESOURCES
   Resources/Icons/CHICSimulatedSeries.png
   Resources/Icons/CHICTracking.png
   Resources/Icons/ZFrameCoverTemplate.png
+  Resources/SampleData/CoverTemplateMasked-ZFrameRegistration-baseline.tfm
   Resources/SampleData/CoverTemplateMasked.nrrd
   Resources/SampleData/License.txt
   Resources/UI/CHICTracking.ui

@@ -8,6 +8,7 @@ and 0.5 deg leave room for the spread across seeds while catching any frame or a
 (a swapped axis or a missed LPS flip is off by millimetres).
 """
 import csv
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -279,3 +280,24 @@ def test_session_table_rows_sequence_and_csv(logic, scene, tmp_path, axial):
         rows = list(csv.DictReader(f))
     assert len(rows) == table.GetNumberOfRows()
     assert rows[before]["ok"] == "1" and float(rows[before]["spots"]) == ok.spots
+
+
+def test_zframe_sample_agrees_with_the_zframe_registration_baseline(logic, scene):
+    """The module's Z-frame sample (real MR, 7 rods), each slice on its own, against what Slicer's
+    ZFrameRegistration test wrote for slices 6-11 together. The baseline is read by Slicer's own
+    transform storage node (ITK LPS, from-parent -> RAS to-parent). It is another algorithm on
+    six slices at once, not a truth: single slices differ from it by 0.5-0.7 mm and 0.4-0.9 deg,
+    so 1 mm / 1.5 deg catches a wrong model, frame or LPS flip (those are off by tens of mm)."""
+    sample = Path(__file__).resolve().parents[1] / "CHICTracking" / "Resources" / "SampleData"
+    volume = read_volume(scene, sample / "CoverTemplateMasked.nrrd", "ZFrameCoverTemplate")
+    baseline = scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", "ZFrameBaseline")
+    storage = scene.AddNewNodeByClass("vtkMRMLTransformStorageNode")
+    storage.SetFileName(str(sample / "CoverTemplateMasked-ZFrameRegistration-baseline.tfm"))
+    assert storage.ReadData(baseline)
+    truth = world(baseline)
+    output = logic.outputTransformNode("ZFramePose")
+    for k in (7, 9):
+        result = logic.register(volume, output, fiducial="zframe", sliceIndex=k)
+        assert result.ok and result.spots == 7, (k, result.reason)
+        assert np.linalg.norm(world(output)[:3, 3] - truth[:3, 3]) < 1.0
+        assert rotation_angle_deg(world(output), truth) < 1.5

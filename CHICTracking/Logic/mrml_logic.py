@@ -170,6 +170,14 @@ class CHICTrackingLogic:
         return self._models[fiducial]
 
     # ------------------------------------------------------------------ registration (any thread)
+    def _pose_gates(self, fiducial) -> PoseGates:
+        """`poseGates` with `min_spots` capped at the fiducial's tube count: the Z-frame has 7 rods,
+        fewer than the 8 spots the CHIC default asks for."""
+        tubes = len(self.fiducialModel(fiducial).tubes)
+        if tubes >= self.poseGates.min_spots:
+            return self.poseGates
+        return PoseGates(max_rms_residual_mm=self.poseGates.max_rms_residual_mm, min_spots=tubes)
+
     def _registrar(self, fiducial, method):
         key = (fiducial, method)
         if key not in self._registrars:
@@ -208,7 +216,7 @@ class CHICTrackingLogic:
         if not registration.ok or registration.fiducial_to_scanner is None:
             return TrackingResult(ok=False, reason=registration.reason or "registration refused",
                                   status_code=STATUS_NOT_FOUND, **details)
-        gate_ok, gate_reason = self.poseGates.check(registration)
+        gate_ok, gate_reason = self._pose_gates(fiducial).check(registration)
         if not gate_ok:
             return TrackingResult(ok=False, reason=f"pose refused: {gate_reason}",
                                   status_code=STATUS_ACCESS_DENIED, **details)
