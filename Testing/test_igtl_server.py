@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from CHICTracking.Logic.demo import demo_poses, pose_difference
-from CHICTracking.Logic.igtl_messages import ImageMessage, TransformMessage, image_message_from_slice
+from CHICTracking.Logic.igtl_messages import ImageMessage, RawMessage, TransformMessage, image_message_from_slice
 from CHICTracking.Logic.igtl_transport import IGTLClient
 from CHICTracking.Logic.simulate import SimulationOptions, simulate_slice, standard_geometry
 from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
@@ -158,6 +158,17 @@ def test_unusable_image_answered_and_server_keeps_serving(served, start_slice):
     got = collect(client, lambda g: named(g, "FiducialToScanner"))
     assert named(got, "FiducialToScanner")
     assert server.stats.bad_images == 1
+
+
+def test_pyigtl_two_d_image_gets_a_helpful_refusal(served):
+    import pyigtl
+
+    server, client = served
+    theirs = pyigtl.ImageMessage(np.zeros((8, 6), np.float32), device_name="Pyigtl")
+    client.send(RawMessage("IMAGE", theirs._pack_content(), device_name="Pyigtl"))
+    got = collect(client, lambda g: named(g, "CHICStatus"))
+    status = named(got, "CHICStatus")[0]
+    assert status.code == 10 and "pyigtl 0.3.4" in status.status_string
 
 
 def test_latest_wins_and_every_image_answered(served, start_slice):

@@ -229,7 +229,8 @@ def bench_serve(rates, seconds, size) -> list[dict]:
     return rows
 
 
-def run_bench(rates=(10.0, 30.0, 100.0), seconds=5.0, size=256, json_path=None, out=sys.stdout) -> list[dict]:
+def run_bench(rates=(10.0, 30.0, 100.0), seconds=5.0, size=256, json_path=None, out=None) -> list[dict]:
+    out = out or sys.stdout
     pixels = np.zeros((size, size), np.float32)
     rows = []
     for rate in rates:

@@ -12,7 +12,7 @@ COMMAND_MODULES = [
     "simulate_command",
     "fiducial_command",
     "bench",
-    "quick_demo",
+    "net_commands",
     "dicom_server",
     "history_command",
     "replay",

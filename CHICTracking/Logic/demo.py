@@ -61,7 +61,8 @@ class DemoSummary:
     link_states: list = field(default_factory=list)
 
 
-def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=sys.stdout) -> DemoSummary:
+def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -> DemoSummary:
+    out = out or sys.stdout
     geometry = standard_geometry()
     target, start = demo_poses(geometry)
     summary = DemoSummary()
@@ -72,6 +73,7 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=sys.std
     link = link_cls("127.0.0.1", robot.port)
     lock = threading.Lock()
     scanner_holder = {}
+    rows = [0]
 
     def row(output, verdict):
         scanner = scanner_holder.get("scanner")
@@ -83,8 +85,8 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=sys.std
             if err is not None:
                 summary.pose_errors_mm.append(err[0])
                 summary.pose_errors_deg.append(err[1])
-            n = len(summary.pose_errors_mm)
-            print(f"{n:5d} {_fmt(err)} {_fmt(dist)} "
+            rows[0] += 1
+            print(f"{rows[0]:5d} {_fmt(err)} {_fmt(dist)} "
                   f"{_fmt((corr.distance_mm, corr.angle_deg) if corr is not None else None)} "
                   f"{output.status_name:<10} {('-' if verdict is None else ('sent' if verdict.ok else verdict.reason))[:40]}",
                   file=out, flush=True)

@@ -291,8 +291,12 @@ def slice_from_image_message(message: ImageMessage):
     """The `SliceImage` of a one-slice IMAGE (first component). Raises ProtocolError for a volume."""
     from CHICTracking.Logic.image_io import SliceImage
 
-    if message.image.shape[0] != 1:
-        raise ProtocolError(f"IMAGE '{message.device_name}' has {message.image.shape[0]} slices; one expected")
+    nk, nj, ni = message.image.shape[:3]
+    if nk != 1 and ni == 1:
+        raise ProtocolError(f"IMAGE '{message.device_name}' is 1 x {nj} x {nk} (i, j, k): pyigtl 0.3.4 sends a "
+                            "2-D array that way; send a (1, rows, columns) array or our ImageMessage")
+    if nk != 1:
+        raise ProtocolError(f"IMAGE '{message.device_name}' has {nk} slices; one expected")
     pixels = message.image[0]
     if pixels.ndim == 3:
         pixels = pixels[..., 0]

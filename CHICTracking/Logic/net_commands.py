@@ -35,6 +35,9 @@ def _logging(args):
 
 
 def add_subcommand(subparsers) -> None:
+    from CHICTracking.Logic.tracking_pipeline import PipelineConfig
+
+    gates = PipelineConfig()
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
 
@@ -47,11 +50,15 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--fiducial", default="chic", help="chic, zframe or a model JSON file")
     p.add_argument("--method", choices=["model", "thesis"], default="model")
     p.add_argument("--allow", nargs="+", metavar="IP", help="accept only these peer addresses")
-    p.add_argument("--max-rms-mm", type=float, default=0.5, help="pose gate: RMS spot residual (mm)")
-    p.add_argument("--min-spots", type=int, default=8, help="pose gate: spots needed")
-    p.add_argument("--max-step-mm", type=float, default=10.0, help="robot gate: correction translation (mm)")
-    p.add_argument("--max-step-deg", type=float, default=10.0, help="robot gate: correction rotation (degrees)")
-    p.add_argument("--max-image-age-ms", type=float, default=1000.0, help="robot gate: image age (ms)")
+    p.add_argument("--max-rms-mm", type=float, default=gates.max_rms_residual_mm,
+                   help="pose gate: RMS spot residual (mm, default %(default)s)")
+    p.add_argument("--min-spots", type=int, default=gates.min_spots, help="pose gate: spots needed (%(default)s)")
+    p.add_argument("--max-step-mm", type=float, default=gates.max_translation_mm,
+                   help="robot gate: correction translation (mm, %(default)s)")
+    p.add_argument("--max-step-deg", type=float, default=gates.max_rotation_deg,
+                   help="robot gate: correction rotation (degrees, %(default)s)")
+    p.add_argument("--max-image-age-ms", type=float, default=gates.max_image_age_s * 1e3,
+                   help="robot gate: image age (ms, %(default)s)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
     p.set_defaults(func=run_serve)
 

@@ -65,13 +65,14 @@ class GateVerdict:
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    """Gate thresholds. Lengths mm, angles degrees, times seconds."""
+    """Gate thresholds. Lengths mm, angles degrees, times seconds. The pose and step defaults are
+    the core's (`PoseGates`, `StepLimits`): 0.3 mm RMS, 8 spots, 5 mm and 5 degrees per step."""
     fiducial: str = "chic"
     method: str = "model"
-    max_rms_residual_mm: float = 0.5
-    min_spots: int = 8
-    max_translation_mm: float = 10.0
-    max_rotation_deg: float = 10.0
+    max_rms_residual_mm: float = PoseGates.max_rms_residual_mm
+    min_spots: int = PoseGates.min_spots
+    max_translation_mm: float = StepLimits.max_translation_mm
+    max_rotation_deg: float = StepLimits.max_rotation_deg
     max_image_age_s: float = 1.0
 
 
