@@ -137,6 +137,7 @@ ZFRAME_SAMPLE_NAME = "ZFrameCoverTemplate"
 
 def _load_simulated_series(source=None):
     """SampleData downloader: renders the simulated series (sample_data) into Slicer's cache, loads it."""
+    ensurePythonDependencies()
     from CHICTracking.Logic.sample_data import write_simulated_series
 
     path = os.path.join(slicer.app.cachePath, f"{SIMULATED_SERIES_NAME}.nrrd")

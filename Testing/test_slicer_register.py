@@ -301,3 +301,22 @@ def test_zframe_sample_agrees_with_the_zframe_registration_baseline(logic, scene
         assert result.ok and result.spots == 7, (k, result.reason)
         assert np.linalg.norm(world(output)[:3, 3] - truth[:3, 3]) < 1.0
         assert rotation_angle_deg(world(output), truth) < 1.5
+
+
+def test_roi_limits_the_search_and_keeps_the_geometry(logic, scene, axial):
+    volume, _, truth = axial
+    roi = scene.AddNewNodeByClass("vtkMRMLMarkupsROINode", "FrameROI")
+    roi.SetCenter(*truth[:3, 3])
+    roi.SetSize(40.0, 40.0, 40.0)
+
+    output = logic.outputTransformNode("RoiPose")
+    logic.roiNode = roi
+    try:
+        result = logic.register(volume, output)
+        assert result.ok, result.reason
+        assert_pose_close(world(output), truth)
+        roi.SetCenter(500.0, 500.0, 0.0)
+        before = world(output)
+        _assert_refused_and_untouched(logic.register(volume, output), output, before, "does not overlap")
+    finally:
+        logic.roiNode = None
