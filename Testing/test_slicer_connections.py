@@ -17,7 +17,7 @@ from CHICTracking.Logic.igtl_messages import StatusMessage, TransformMessage, im
 from CHICTracking.Logic.igtl_transport import IGTLClient, IGTLServer
 from CHICTracking.Logic.mrml_connections import openigtlinkif_available
 from CHICTracking.Logic.mrml_logic import CHICTrackingLogic
-from CHICTracking.Logic.mrml_volume import slice_from_volume_node, vtk_matrix_from_array, world_matrix
+from CHICTracking.Logic.mrml_volume import slice_from_volume_node, world_matrix
 from CHICTracking.Logic.sample_data import simulated_slice
 
 TIMEOUT_S = 10.0

@@ -51,7 +51,7 @@ from CHICTracking.Logic.mrml_volume import (crop_to_roi, set_world_matrix, slice
                                             world_matrix)
 from CHICTracking.Logic.registration import Registrar
 from CHICTracking.Logic.tracking_pipeline import (STATUS_ACCESS_DENIED, STATUS_NOT_FOUND, STATUS_OK,
-                                                  STATUS_OVERFLOW, STATUS_UNKNOWN_ERROR, PipelineConfig)
+                                                  STATUS_UNKNOWN_ERROR, PipelineConfig)
 
 log = logging.getLogger(__name__)
 
