@@ -320,3 +320,13 @@ def test_roi_limits_the_search_and_keeps_the_geometry(logic, scene, axial):
         _assert_refused_and_untouched(logic.register(volume, output), output, before, "does not overlap")
     finally:
         logic.roiNode = None
+
+
+def test_display_visibility_switches_spots_and_model(logic, scene, axial_registered):
+    spots = scene.GetFirstNodeByName(f"{SPOTS_NODE_PREFIX} (cruciate)")
+    model = scene.GetFirstNodeByName(f"{load_model('chic').name} tubes")
+    logic.setDisplayVisibility(False, True)
+    assert not spots.GetDisplayNode().GetVisibility() and model.GetDisplayNode().GetVisibility()
+    logic.setDisplayVisibility(True, False)
+    assert spots.GetDisplayNode().GetVisibility() and not model.GetDisplayNode().GetVisibility()
+    logic.setDisplayVisibility(True, True)

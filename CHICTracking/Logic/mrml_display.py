@@ -123,3 +123,15 @@ def update_tube_model(scene, model, transform_node):
     display.SetOpacity(0.6)
     node.SetAndObserveTransformNodeID(transform_node.GetID() if transform_node is not None else None)
     return node
+
+
+def set_display_visibility(scene, show_spots: bool, show_model: bool) -> None:
+    """Show or hide every spot point list and tube model this module made."""
+    for cls, prefix_or_suffix, show in (("vtkMRMLMarkupsFiducialNode", SPOTS_NODE_PREFIX, show_spots),
+                                        ("vtkMRMLModelNode", MODEL_NODE_SUFFIX, show_model)):
+        for index in range(scene.GetNumberOfNodesByClass(cls)):
+            node = scene.GetNthNodeByClass(index, cls)
+            name = node.GetName() or ""
+            ours = name.startswith(prefix_or_suffix) if cls.endswith("FiducialNode") else name.endswith(" " + prefix_or_suffix)
+            if ours and node.GetDisplayNode() is not None:
+                node.GetDisplayNode().SetVisibility(bool(show))

@@ -43,7 +43,7 @@ from CHICTracking.Logic.image_io import ImageError
 from CHICTracking.Logic.live_tracking import LatestWinsWorker
 from CHICTracking.Logic.mrml_connections import (IMAGE_TIME_ATTRIBUTE, STATUS_CODE_ATTRIBUTE, STATUS_NAME_ATTRIBUTE,
                                                 make_connection)
-from CHICTracking.Logic.mrml_display import update_spot_markups, update_tube_model
+from CHICTracking.Logic.mrml_display import set_display_visibility, update_spot_markups, update_tube_model
 from CHICTracking.Logic.mrml_reslice import MODES as RESLICE_MODES
 from CHICTracking.Logic.mrml_reslice import apply_reslice, show_volume_in_slice_view
 from CHICTracking.Logic.mrml_session import SessionEntry, SessionRecord
@@ -168,6 +168,11 @@ class CHICTrackingLogic:
         if fiducial not in self._models:
             self._models[fiducial] = load_model(fiducial)
         return self._models[fiducial]
+
+    def setDisplayVisibility(self, showSpots: bool, showModel: bool) -> None:
+        """Show or hide the spot point lists and the tube model, now and for the next results."""
+        self.showSpots, self.showModel = bool(showSpots), bool(showModel)
+        set_display_visibility(self.scene, self.showSpots, self.showModel)
 
     # ------------------------------------------------------------------ registration (any thread)
     def _pose_gates(self, fiducial) -> PoseGates:

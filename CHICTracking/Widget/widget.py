@@ -58,7 +58,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             uiWidget.enabled = False
             return
         self.ui.connectionKindLabel.text = ("OpenIGTLinkIF connector nodes" if openigtlinkif_available()
-                                            else "CHICTracking built-in client (OpenIGTLinkIF not installed)")
+                                            else "CHICTracking built-in OpenIGTLink (OpenIGTLinkIF not installed)")
 
         self.ui.fiducialFileButton.connect("clicked()", self.onChooseFiducialFile)
         self.ui.registerButton.connect("clicked()", self.onRegister)
@@ -72,6 +72,8 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.inputVolumeSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.onInputChanged)
         self.ui.scannerConnectButton.connect("toggled(bool)", lambda on: self.onConnect("scanner", on))
         self.ui.robotConnectButton.connect("toggled(bool)", lambda on: self.onConnect("robot", on))
+        self.ui.showSpotsCheckBox.connect("toggled(bool)", self.onDisplayOptionChanged)
+        self.ui.showModelCheckBox.connect("toggled(bool)", self.onDisplayOptionChanged)
         self.ui.exportCsvButton.connect("clicked()", self.onExportCsv)
         self.ui.clearSessionButton.connect("clicked()", self.onClearSession)
 
@@ -154,9 +156,11 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         return self._parameterNode.outputTransform
 
     def _syncDisplayOptions(self):
-        self.logic.showSpots = self._parameterNode.showSpots
-        self.logic.showModel = self._parameterNode.showModel
         self.logic.roiNode = self._parameterNode.roi
+
+    def onDisplayOptionChanged(self, *unused):
+        if self._parameterNode is not None:
+            self.logic.setDisplayVisibility(self._parameterNode.showSpots, self._parameterNode.showModel)
 
     # ------------------------------------------------------------------ registration
     def onRegister(self):
