@@ -13,9 +13,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from .crlb import pose_crlb
 from .fiducial_model import FiducialModel
+from .image_io import SliceImage
 from .progress import Progress
 from .registration import Registrar
 from .simulate import SimulationOptions, add_rician_noise, render_slice, standard_geometry
@@ -34,7 +36,7 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--out", default="bench-out", help="folder for bench.json and the plots")
     p.add_argument("--draws", type=int, default=6, help="noise draws per pose")
     p.add_argument("--depths", type=int, default=10, help="slices per 25-protocol group (2 mm steps)")
-    p.add_argument("--harder", type=int, default=150, help="random poses in the harder conditions")
+    p.add_argument("--harder", type=int, default=400, help="random poses over the eight harder conditions")
     p.add_argument("--quick", action="store_true", help="a small run (2 draws, 3 depths, 30 harder poses)")
     p.add_argument("--seed", type=int, default=7)
     p.set_defaults(func=run)
@@ -61,7 +63,6 @@ def _run_set(poses, registrars, draws, rng, bar, options=None, geom=None, with_c
         clean = render_slice("chic", truth, geom, options, rng)
         bound = pose_crlb("chic", truth, geom, options) if with_crlb else None
         for _ in range(draws):
-            from .image_io import SliceImage
             image = SliceImage(add_rician_noise(clean, options.sigma, rng), geom, "bench")
             for name, reg in registrars.items():
                 r = reg.register(image)
@@ -118,7 +119,6 @@ def _timing(registrars, shape, n, rng):
     images = []
     for k in range(n):
         p = pose_from_thesis_parameters(rng.uniform(-10, 10), rng.uniform(0, 40), rng.uniform(0, 360), rng.uniform(-90, 90), centre, geom)
-        from .image_io import SliceImage
         images.append(SliceImage(add_rician_noise(render_slice("chic", p, geom, opts, rng), opts.sigma, rng), geom))
     for name, reg in registrars.items():
         reg.register(images[0])
@@ -128,6 +128,51 @@ def _timing(registrars, shape, n, rng):
             for s in stages:
                 stages[s].append(r.timings_ms.get(s, np.nan))
         out[name] = {s: {"median_ms": float(np.nanmedian(v)), "p95_ms": float(np.nanpercentile(v, 95))} for s, v in stages.items()}
+    return out
+
+
+def _harder(registrars, n_total, rng, bar):
+    """Registration rate and worst accepted error per harder condition (and all combined)."""
+    model = FiducialModel.load("chic")
+    conditions = ["sigma 100", "gain 55-100%", "bubbles", "missing spot", "blobs", "oblique plane", "256x256", "all combined"]
+    per = max(n_total // len(conditions), 1)
+    out = {}
+    for cond in conditions:
+        out[cond] = {m: {"n": 0, "ok": 0, "bad_ok": 0, "max_t": 0.0, "max_r": 0.0, "reasons": {}} for m in registrars}
+        for _ in range(per):
+            allc = cond == "all combined"
+            shape = (256, 256) if cond == "256x256" or allc else (160, 160)
+            rot = Rotation.from_euler("xyz", rng.uniform(-40, 40, 3), degrees=True).as_matrix() if cond == "oblique plane" or allc else None
+            geom = standard_geometry(shape, rotation=rot)
+            opts = SimulationOptions.harder(model, rng, shape=shape) if allc else SimulationOptions(shape=shape)
+            if cond == "sigma 100":
+                opts.sigma = 100.0
+            if cond == "gain 55-100%":
+                opts.tube_gain = {n: float(g) for n, g in zip(model.names, rng.uniform(0.55, 1.0, len(model.names)))}
+            if cond == "bubbles":
+                opts.bubbles = 2
+            if cond == "blobs":
+                opts.blobs = 2
+            if cond == "missing spot" or allc:
+                opts.missing = (str(rng.choice(model.names)),)
+            centre = (rng.uniform(20, 0.5 * shape[1] - 20), rng.uniform(20, 0.5 * shape[0] - 20))
+            truth = pose_from_thesis_parameters(rng.uniform(-15, 15), rng.uniform(0, 30), rng.uniform(0, 360),
+                                                rng.uniform(-180, 180), centre, geom)
+            image = SliceImage(add_rician_noise(render_slice(model, truth, geom, opts, rng), opts.sigma, rng), geom)
+            for m, reg in registrars.items():
+                r = reg.register(image)
+                h = out[cond][m]
+                h["n"] += 1
+                if r.ok:
+                    h["ok"] += 1
+                    e = _errors(r.fiducial_to_scanner, truth, geom)
+                    h["max_t"] = max(h["max_t"], e["translation"])
+                    h["max_r"] = max(h["max_r"], e["rotation"])
+                    h["bad_ok"] += e["translation"] > 1.0 or e["rotation"] > 2.0
+                else:
+                    key = r.reason.split(":")[0].split("(")[0].strip()
+                    h["reasons"][key] = h["reasons"].get(key, 0) + 1
+            bar.step()
     return out
 
 
@@ -158,7 +203,7 @@ def run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.quick:
-        args.draws, args.depths, args.harder = 2, 3, 30
+        args.draws, args.depths, args.harder = 2, 3, 80
     rng = np.random.default_rng(args.seed)
     registrars = {m: Registrar("chic", m) for m in ("model", "thesis")}
     report = {"draws": args.draws}
@@ -170,7 +215,7 @@ def run(args) -> int:
                      + [(f"twist {t}°", (0, 0, 0, t)) for t in (15, 30, 45, 60, 90)])
     depths = np.arange(args.depths) * 2.0 - (args.depths - 1)
     protocol = [(f"twist {tw} tilt {ti} depth {d:g}", (float(d), ti, ti, tw)) for tw in TWISTS_25 for ti in TILTS_25 for d in depths]
-    n_total = (len(thesis_groups) + len(protocol)) * args.draws + args.harder
+    n_total = (len(thesis_groups) + len(protocol)) * args.draws + 8 * max(args.harder // 8, 1)
     bar = Progress(n_total, "bench")
 
     rows = _run_set(thesis_groups, registrars, args.draws, rng, bar)
@@ -196,38 +241,17 @@ def run(args) -> int:
     report["axis_by_tilt"] = per_tilt
     _plots(rows25, out)
 
-    # Harder conditions: random poses in the measurement range, σ 100, gains, bubbles, blobs, missing spot.
-    model = FiducialModel.load("chic")
-    hard = {m: {"n": 0, "ok": 0, "bad_ok": 0, "max_t": 0.0, "max_r": 0.0} for m in registrars}
-    for n in range(args.harder):
-        geom_rot = None
-        if n % 3 == 1:
-            from scipy.spatial.transform import Rotation
-            geom_rot = Rotation.from_euler("xyz", rng.uniform(-40, 40, 3), degrees=True).as_matrix()
-        shape = (256, 256) if n % 4 == 3 else (160, 160)
-        geom = standard_geometry(shape, rotation=geom_rot)
-        opts = SimulationOptions.harder(model, rng, shape=shape, missing=(str(rng.choice(model.names)),) if n % 5 == 0 else ())
-        centre = (rng.uniform(25, 0.5 * shape[1] - 25), rng.uniform(25, 0.5 * shape[0] - 25))
-        tilt = rng.uniform(0, 30)
-        truth = pose_from_thesis_parameters(rng.uniform(-15, 15), tilt, rng.uniform(0, 360), rng.uniform(-180, 180), centre, geom)
-        from .image_io import SliceImage
-        image = SliceImage(add_rician_noise(render_slice(model, truth, geom, opts, rng), opts.sigma, rng), geom)
-        for m, reg in registrars.items():
-            r = reg.register(image)
-            h = hard[m]
-            h["n"] += 1
-            if r.ok:
-                h["ok"] += 1
-                e = _errors(r.fiducial_to_scanner, truth, geom)
-                h["max_t"] = max(h["max_t"], e["translation"])
-                h["max_r"] = max(h["max_r"], e["rotation"])
-                h["bad_ok"] += e["translation"] > 1.0 or e["rotation"] > 2.0
-        bar.step()
+    hard = _harder(registrars, args.harder, rng, bar)
     bar.close()
-    lines = ["Harder conditions (σ 100, tube gain 55-100 %, 2 bubbles, 2 blobs, a missing spot in 1/5, oblique planes in 1/3, 256² in 1/4)"]
-    for m, h in hard.items():
-        lines.append(f"  {m:7} registered {h['ok']}/{h['n']} ({100 * h['ok'] / max(h['n'], 1):.1f} %), ok but off by >1 mm or >2°: "
-                     f"{h['bad_ok']}, largest error among ok: {h['max_t']:.3f} mm, {h['max_r']:.3f}°")
+    lines = ["Harder conditions (DESIGN §4), each alone and all together; random poses in the central range",
+             f"  {'condition':16}{'method':8}{'registered':>12}{'ok but >1 mm/2°':>17}{'max err among ok':>20}"]
+    for cond, per in hard.items():
+        for m, h in per.items():
+            lines.append(f"  {cond:16}{m:8}{h['ok']:5d}/{h['n']:<3d}{100 * h['ok'] / max(h['n'], 1):5.1f}%{h['bad_ok']:12d}"
+                         f"{h['max_t']:11.3f} mm {h['max_r']:5.2f}°")
+        top = sorted(per["model"]["reasons"].items(), key=lambda kv: -kv[1])[:3]
+        if top:
+            lines.append("      model refusals: " + "; ".join(f"{n}x {r}" for r, n in top))
     text.append("\n".join(lines))
     report["harder"] = hard
 

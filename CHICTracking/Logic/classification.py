@@ -65,22 +65,19 @@ def _assignments(n_spots, order_tubes, drop, skip):
 
 
 def classify_general(model: FiducialModel, uv, max_hypotheses: int = 4000, keep: int = 6,
-                     max_missing: int = 1, max_extra: int = 4) -> list:
-    """Best hypotheses (at most ``keep``, best first) labelling spots ``uv`` (N,2, mm)."""
+                     max_missing: int = 1, max_extra: int = 4):
+    """Hypotheses labelling spots ``uv`` (N,2, mm), level by level: a level is a number of
+    dropped spots and skipped tubes, fewest first; each yields its best ``keep`` hypotheses by
+    linear fit (best first). The caller stops at the first hypothesis whose full fit passes."""
     uv = np.asarray(uv, float)
     n, m = len(uv), len(model.tubes)
     if n < m - max_missing:
         raise ClassificationError(f"{n} spots found; {model.name} needs at least {m - max_missing} of its {m}")
     order = angular_order(uv)
     tubes_ring = ring_order(model)
-    levels = []
-    for missing in range(0, max_missing + 1):
-        k = m - missing
-        drop = n - k
-        if 0 <= drop <= max_extra:
-            levels.append((drop, missing))
+    levels = [(n - (m - missing), missing) for missing in range(max_missing + 1) if 0 <= n - (m - missing) <= max_extra]
     levels.sort(key=lambda dm: dm[0] + dm[1])
-    best = []
+    produced = False
     for drop, skip in levels:
         spot_sets, tube_sets = [], []
         for kept, tubes in _assignments(n, list(tubes_ring), drop, skip):
@@ -88,24 +85,19 @@ def classify_general(model: FiducialModel, uv, max_hypotheses: int = 4000, keep:
             tube_sets.append(tubes)
             if len(spot_sets) >= max_hypotheses:
                 break
-        if not spot_sets:
-            continue
         spots = np.array(spot_sets)
         tubes = np.array(tube_sets)
         a, b, rms = linear_plane_poses(model, tubes, uv[spots])
         # The straight tubes fix A's xy rows exactly; its z row may be poorly determined (a
         # missing helix), so plausibility is judged on the xy block: singular values 1 and cos(tilt).
         sv = np.linalg.svd(a[:, :2, :], compute_uv=False)
-        plausible = (sv[:, 0] < 1.15) & (sv[:, 1] > 0.25)
-        for h in np.argsort(np.where(plausible, rms, np.inf))[:keep]:
-            if np.isfinite(rms[h]) and plausible[h]:
-                best.append(Hypothesis(spots[h], tubes[h], float(rms[h]), (a[h], b[h])))
-        if best and min(hp.score for hp in best) < 3.0:
-            break
-    if not best:
+        plausible = (sv[:, 0] < 1.15) & (sv[:, 1] > 0.25) & np.isfinite(rms)
+        ranked = [h for h in np.argsort(np.where(plausible, rms, np.inf))[:keep] if plausible[h]]
+        if ranked:
+            produced = True
+            yield [Hypothesis(spots[h], tubes[h], float(rms[h]), (a[h], b[h])) for h in ranked]
+    if not produced:
         raise ClassificationError(f"no assignment of the {n} spots to {model.name}'s tubes fits a plane section")
-    best.sort(key=lambda hp: hp.score)
-    return best[:keep]
 
 
 # ----------------------------------------------------------------------------- thesis method

@@ -79,7 +79,7 @@ def _weights(cov, sigma_model):
     return np.linalg.inv(c)
 
 
-def refine_pose(model: FiducialModel, tubes, uv, cov, fiducial_to_plane, iterations: int = 20,
+def refine_pose(model: FiducialModel, tubes, uv, cov, fiducial_to_plane, iterations: int = 50,
                 sigma_model: float = MODEL_SIGMA_MM) -> PoseFit:
     """Levenberg–Marquardt from ``fiducial_to_plane`` for spots ``uv`` (K,2, mm) on ``tubes``.
 

@@ -13,7 +13,10 @@ given. Checks (both methods unless said):
 * the plane is inside the measurement range: every matched tube is cut with the whole slab
   inside the tube's extent;
 * the symmetry hint decides between the model's self-symmetric poses (F's axis hint must point
-  along the previous pose's, else along the image normal) with a margin.
+  along the previous pose's, else along the image normal) with a margin;
+* the pose is precise enough: its standard errors (from the fit's Jacobian and the spots'
+  covariances) are within ``MAX_SE`` (axis direction and spin about it 0.6°, depth and centre 0.3 mm), so that an
+  error of 2° or 1 mm would be a 3σ event.
 """
 from __future__ import annotations
 
@@ -39,6 +42,8 @@ METHODS = ("model", "thesis")
 CHI2_P_REFUSE = 1e-4
 AMBIGUITY_DCHI2 = 9.0
 HINT_MARGIN = 0.05
+# A pose is only as good as its standard errors: 2° and 1 mm are at least 3.3 σ away.
+MAX_SE = {"axis_deg": 0.6, "spin_deg": 0.6, "depth_mm": 0.3, "centre_x_mm": 0.3, "centre_y_mm": 0.3}
 
 
 @dataclass
@@ -129,6 +134,10 @@ class Registrar:
             result.fiducial_to_scanner = f2s
             result.thesis = thesis_parameters(f2s, image.ijk_to_ras)
             result.standard_errors = thesis_standard_errors(f2p, image.ijk_to_ras, fit.covariance)
+            loose = [f"{k} {result.standard_errors[k]:.2f}" for k, v in MAX_SE.items() if result.standard_errors[k] > v]
+            if loose:
+                result.fiducial_to_scanner = None
+                raise Refusal("pose too imprecise to use: standard error " + ", ".join(loose))
             result.ok = True
         except (Refusal, ClassificationError, ImageError) as exc:
             result.reason = str(exc)
@@ -155,24 +164,30 @@ class Registrar:
         uv_all = cands.ij * spacing
         if len(uv_all) < self._min_spots():
             raise Refusal(f"{len(uv_all)} spots found; {model.name} needs at least {self._min_spots()} of its {len(model.tubes)}")
-        starts = []
+        limit = lambda fit: chi2_dist.isf(CHI2_P_REFUSE, max(fit.dof, 1))
+        best = None
         if f2p_prev is not None:
             assoc = self._associate(f2p_prev, uv_all, gate_mm=3.0)
             if assoc is not None:
-                starts.append((assoc[0], assoc[1], f2p_prev))
-        if not starts:
-            for hyp in classify_general(model, uv_all, keep=8):
-                if not any(self._symmetric_labels(hyp, s) for s in starts):
-                    starts.append((hyp.spots, hyp.tubes, start_pose(model, hyp.tubes, uv_all[hyp.spots], *hyp.plane_map)))
+                best = self._fit_from(image, pixels, uv_all, assoc[0], assoc[1], f2p_prev)
+        if best is None or best[0].chi2 > limit(best[0]):
+            # Hypotheses level by level, best linear fit first; the first whose full fit the
+            # noise explains wins.
+            tried = []
+            for level in classify_general(model, uv_all, keep=6):
+                for hyp in level:
+                    if any(self._symmetric_labels(hyp, s) for s in tried):
+                        continue
+                    tried.append((hyp.spots, hyp.tubes))
+                    start = start_pose(model, hyp.tubes, uv_all[hyp.spots], *hyp.plane_map)
+                    found = self._fit_from(image, pixels, uv_all, hyp.spots, hyp.tubes, start)
+                    if found is not None and (best is None or found[0].chi2 < best[0].chi2):
+                        best = found
+                    if best is not None and best[0].chi2 <= limit(best[0]):
+                        break
+                if best is not None and best[0].chi2 <= limit(best[0]):
+                    break
         timings["classification"] = (time.perf_counter() - t0) * 1e3 - timings["detection"]
-        best = None
-        # Hypotheses in order of their linear fit; the first whose full fit the noise explains wins.
-        for spots, tubes, start in starts:
-            found = self._fit_from(image, pixels, uv_all, spots, tubes, start)
-            if found is not None and (best is None or found[0].chi2 < best[0].chi2):
-                best = found
-            if best is not None and best[0].chi2 <= chi2_dist.isf(CHI2_P_REFUSE, max(best[0].dof, 1)):
-                break
         if best is None:
             raise Refusal(f"fewer than {self._min_spots()} spots are confirmed by the spot-profile fit")
         fit, rival, tubes, uv = best
@@ -186,8 +201,8 @@ class Registrar:
         timings["pose"] = (time.perf_counter() - t0) * 1e3 - timings["detection"] - timings["classification"]
         return fit, tubes, uv, rival
 
-    def _symmetric_labels(self, hyp, start) -> bool:
-        spots, tubes, _ = start
+    def _symmetric_labels(self, hyp, tried) -> bool:
+        spots, tubes = tried
         if set(hyp.spots.tolist()) != set(spots.tolist()):
             return False
         mine = dict(zip(hyp.spots.tolist(), hyp.tubes.tolist()))
@@ -195,23 +210,32 @@ class Registrar:
         return mine == theirs or any(all(s.permutation[theirs[k]] == v for k, v in mine.items()) for s in self.symmetries)
 
     def _fit_from(self, image, pixels, uv_all, spots, tubes, start):
-        """Spot-profile fit at the candidates with the start pose's tube directions, then the pose
-        fit from the start and from its tilt-sign partner. Returns (best, rival, tubes, uv)."""
+        """Spot-profile fit at the candidates with the start pose's tube directions, the pose fit
+        from the start and from its tilt-sign partner; then the profile fitted again where the
+        better pose puts each spot and with its tube directions (the template must match the spot:
+        a few degrees off in a helix's direction bias its centre), and both poses refined.
+        Returns (best, rival, tubes, uv) or None when too few spots are confirmed."""
         model = self.model
         _, _, tan, _, _, valid = predict_spots(model, start, tubes)
         if not valid.all():
             return None
-        sf = fit_spots(pixels, image.spacing_mm, image.thickness_mm, model.tube_radius_mm, uv_all[spots], tan)
+        args = (pixels, image.spacing_mm, image.thickness_mm, model.tube_radius_mm)
+        sf = fit_spots(*args, uv_all[spots], tan)
         good = (sf.amplitude > 0.3 * np.median(sf.amplitude)) & (np.linalg.norm(sf.uv_mm - uv_all[spots], axis=1) < 1.5)
         if good.sum() < self._min_spots():
             return None
         tubes, uv, cov = np.asarray(tubes)[good], sf.uv_mm[good], sf.cov_mm2[good]
-        # Both tilt signs from the start: the linear solution's sign is the helices' weakest guess.
-        fit = refine_pose(model, tubes, uv, cov, start, sigma_model=model.model_sigma_mm)
-        rival = refine_pose(model, tubes, uv, cov, tilt_sign_partner(start), sigma_model=model.model_sigma_mm)
-        if rival.chi2 < fit.chi2:
-            fit, rival = rival, fit
-        return fit, rival, tubes, uv
+        sig = model.model_sigma_mm
+        fits = [refine_pose(model, tubes, uv, cov, s, sigma_model=sig) for s in (start, tilt_sign_partner(start))]
+        best = min(fits, key=lambda f: f.chi2)
+        p_uv, _, p_tan, _, _, ok = predict_spots(model, best.fiducial_to_plane, tubes)
+        if not ok.all():
+            return None
+        sf = fit_spots(*args, p_uv, p_tan, iterations=3)
+        uv, cov = sf.uv_mm, sf.cov_mm2
+        fits = sorted((refine_pose(model, tubes, uv, cov, f.fiducial_to_plane, sigma_model=sig) for f in fits),
+                      key=lambda f: f.chi2)
+        return fits[0], fits[1], tubes, uv
 
     def _thesis_pose(self, image, pixels, cands, timings, t0):
         model = self.model
@@ -227,10 +251,13 @@ class Registrar:
         uv = uv_all[spots]
         p_uv, pts, tan, axial, inside, valid = predict_spots(model, tp.fiducial_to_plane, tubes)
         r = p_uv - uv
+        # The closed form carries no spot covariances: its precision is judged from the scatter
+        # of its own residuals (floored at the model's sigma).
+        dof = 2 * len(tubes) - 6
+        s2 = max(float(np.sum(r ** 2)) / max(dof, 1), model.model_sigma_mm ** 2)
         j = spot_jacobian(pts, tan)
-        h = np.einsum("kai,kaj->ij", j, j) / 0.1 ** 2
-        fit = PoseFit(tp.fiducial_to_plane, r, float(np.sum(r ** 2) / 0.1 ** 2), 2 * len(tubes) - 6,
-                      np.linalg.pinv(h), inside, axial, bool(np.all(valid)))
+        fit = PoseFit(tp.fiducial_to_plane, r, float(np.sum(r ** 2) / s2), dof,
+                      np.linalg.pinv(np.einsum("kai,kaj->ij", j, j)) * s2, inside, axial, bool(np.all(valid)))
         timings["pose"] = (time.perf_counter() - t0) * 1e3 - timings["detection"] - timings["classification"]
         if np.ptp(tp.helix_depths_mm) > 3.0:
             raise Refusal(f"the helix depths disagree by {np.ptp(tp.helix_depths_mm):.2f} mm")

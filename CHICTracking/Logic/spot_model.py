@@ -103,7 +103,7 @@ def render_spots(shape, spacing, thickness, radius, uv, directions, amplitude, b
     return img
 
 
-def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: int = 4,
+def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: int = 5,
               subsample: int = 3) -> SpotFit:
     """Fit the slab profile to each spot near ``uv0`` (K,2, mm) with tube ``directions`` (K,3)."""
     pixels = np.asarray(pixels, float)
@@ -134,7 +134,7 @@ def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: i
             first = False
         model = bg[:, None] + amp[:, None] * tmpl
         res = data - model
-        if it == 1:
+        if it == 2:
             s = np.sqrt((weight * res * res).sum(1) / np.maximum(weight.sum(1) - 4, 1))
             weight = np.where((res < -4 * s[:, None]) & (tmpl > 0.3), 0.0, weight)
         jac = np.stack([amp[:, None] * dt[..., 0], amp[:, None] * dt[..., 1], tmpl, np.ones_like(tmpl)], axis=-1)

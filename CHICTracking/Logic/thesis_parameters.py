@@ -73,7 +73,8 @@ SE_KEYS = ("depth_mm", "centre_x_mm", "centre_y_mm", "elevation_deg", "direction
 
 
 def thesis_standard_errors(fiducial_to_plane, ijk_to_ras, covariance) -> dict:
-    """1-σ of the thesis parameters (and ``axis_deg`` of the axis direction) for a pose covariance
+    """1-σ of the thesis parameters, of the axis direction (``axis_deg``) and of the rotation about
+    the axis (``spin_deg``) for a pose covariance
     (6,6) over a left perturbation (δθ rad, δt mm) of ``fiducial_to_plane`` in the plane frame."""
     p2s = plane_to_scanner(ijk_to_ras)
 
@@ -92,5 +93,8 @@ def thesis_standard_errors(fiducial_to_plane, ijk_to_ras, covariance) -> dict:
     ax = np.asarray(fiducial_to_plane)[:3, 2]
     axis_var = np.trace((np.eye(3) - np.outer(ax, ax)) @ covariance[:3, :3])
     out = {k: float(v) for k, v in zip(SE_KEYS, se)}
+    # Frame-free companions of elevation/direction and twist, defined at every elevation:
+    # the tilt of the axis and the spin about it.
     out["axis_deg"] = float(np.degrees(np.sqrt(max(axis_var, 0.0))))
+    out["spin_deg"] = float(np.degrees(np.sqrt(max(ax @ covariance[:3, :3] @ ax, 0.0))))
     return out
