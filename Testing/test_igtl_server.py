@@ -160,6 +160,17 @@ def test_unusable_image_answered_and_server_keeps_serving(served, start_slice):
     assert server.stats.bad_images == 1
 
 
+def test_nan_image_refused_with_reason(served, start_slice):
+    server, client = served
+    pixels = np.full((160, 160), np.nan, np.float32)
+    client.send(ImageMessage(pixels, GEOMETRY, device_name="Broken"))
+    got = collect(client, lambda g: named(g, "CHICStatus"))
+    status = named(got, "CHICStatus")[0]
+    assert status.code == 4 and "NaN" in status.status_string
+    client.send(image_message_from_slice(start_slice, device_name="Slice"))
+    assert named(collect(client, lambda g: named(g, "FiducialToScanner")), "FiducialToScanner")
+
+
 def test_pyigtl_two_d_image_gets_a_helpful_refusal(served):
     import pyigtl
 

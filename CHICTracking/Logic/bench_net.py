@@ -5,7 +5,10 @@ loopback, beside two round trips measured in the same run:
             TRANSFORM (no tracking) -- what the transport alone cost before;
 - `echo`    the same round trip over our transport (IGTLServer / IGTLClient);
 - `serve`   the real tracking server (registration + gates) in a child process, fed simulated
-            256x256 slices; its CPU use is read from /proc (percent of one core).
+            256x256 slices; its CPU use is read from /proc (percent of one core); at the highest
+            rate it is saturated, so its answers/s is the tracking throughput;
+- `track`   the pipeline alone (registration + gates, no network) on the same slices, in this
+            process, back to back: the floor under `serve`'s latency.
 
 Per rate: images sent, answers received, frames the server skipped (latest wins), latency p50 /
 p99 / max in ms (answer arrival minus IMAGE send, one clock), answers per second. Images are
@@ -229,6 +232,21 @@ def bench_serve(rates, seconds, size) -> list[dict]:
     return rows
 
 
+def bench_track(seconds, size) -> dict:
+    from CHICTracking.Logic.image_io import SliceImage
+    from CHICTracking.Logic.tracking_pipeline import TrackingPipeline
+
+    geometry, frames = _frames(size)
+    pipeline = TrackingPipeline()
+    times, t0 = [], time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        image = SliceImage(frames[len(times) % len(frames)].astype(float), geometry)
+        start = time.perf_counter()
+        pipeline.process(image)
+        times.append((time.perf_counter() - start) * 1e3)
+    return _stats("track", float("nan"), len(times), times, time.perf_counter() - t0)
+
+
 def run_bench(rates=(10.0, 30.0, 100.0), seconds=5.0, size=256, json_path=None, out=None) -> list[dict]:
     out = out or sys.stdout
     pixels = np.zeros((size, size), np.float32)
@@ -236,7 +254,8 @@ def run_bench(rates=(10.0, 30.0, 100.0), seconds=5.0, size=256, json_path=None, 
     for rate in rates:
         rows.append(bench_pyigtl(rate, seconds, pixels))
         rows.append(bench_echo(rate, seconds, pixels))
-    rows.extend(bench_serve(list(rates) + [float("inf")], seconds, size))
+    rows.extend(bench_serve(list(rates), seconds, size))
+    rows.append(bench_track(seconds, size))
     print(f"{'mode':<7} {'rate/s':>7} {'sent':>6} {'answered':>8} {'skipped':>7} {'p50 ms':>8} {'p99 ms':>8} "
           f"{'max ms':>8} {'answers/s':>9} {'cpu %':>6}", file=out)
     for r in rows:

@@ -60,7 +60,7 @@ class BRPSession:
         self.ack_timeout_s = ack_timeout_s
         self.status_timeout_s = status_timeout_s
         self.fault_retry_s = fault_retry_s
-        self._on_link_state = on_link_state or (lambda code, name, text: None)
+        self.on_link_state = on_link_state or (lambda code, name, text: None)
         self._ids = itertools.count(1)
         self._inbox: queue.Queue = queue.Queue(maxsize=1024)
         self._lock = threading.Lock()
@@ -95,7 +95,7 @@ class BRPSession:
 
     def _report(self, code, name, text):
         log.info("BRP %s: %s", name, text)
-        self._on_link_state(code, name, text)
+        self.on_link_state(code, name, text)
 
     def _state(self, state, detail):
         if state != "connected":

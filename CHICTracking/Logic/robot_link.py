@@ -36,7 +36,7 @@ class PlainRobotLink:
 
     def __init__(self, host: str, port: int, on_link_state=None, io=None):
         self.address = (host, int(port))
-        self._on_link_state = on_link_state or (lambda code, name, text: None)
+        self.on_link_state = on_link_state or (lambda code, name, text: None)
         self._lock = threading.Lock()
         self.robot_status: StatusMessage | None = None
         self.robot_position: np.ndarray | None = None
@@ -58,7 +58,7 @@ class PlainRobotLink:
 
     def _state(self, state, detail):
         log.info("robot link %s:%d %s %s", *self.address, state, detail)
-        self._on_link_state(_STATE_CODES.get(state, STATUS_TIME_OUT), state.upper(), detail)
+        self.on_link_state(_STATE_CODES.get(state, STATUS_TIME_OUT), state.upper(), detail)
 
     def _received(self, received):
         message = received.message

@@ -21,7 +21,7 @@ ended (its timestamp is the image acquisition time; a move takes `settle_s`, 50 
 as stale: it describes where the robot was.
 
 Faults to test the server with: `ack=False` never acknowledges, `disconnect_after_moves=N` drops
-every connection after N moves (mid-move for the tracker).
+every connection once, right after its N-th move (mid-move for the tracker).
 """
 from __future__ import annotations
 
@@ -139,7 +139,7 @@ class RobotSim:
         self._log("move", why)
         self.server.broadcast(TransformMessage(pose, device_name="CURRENT_POSITION"))
         n = self.config.disconnect_after_moves
-        if n is not None and self.moves >= n:
+        if n is not None and self.moves == n:
             self._log("disconnect", f"after {self.moves} moves")
             self.server.io.call(self._drop_all)
 

@@ -78,7 +78,7 @@ class TrackingServer:
                                  allow=allow, limits=limits)
         self._worker = threading.Thread(target=self._track_loop, name="tracker", daemon=True)
         if robot is not None:
-            robot._on_link_state = self._link_state
+            robot.on_link_state = self._link_state
 
     @property
     def port(self) -> int:
