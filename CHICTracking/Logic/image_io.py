@@ -105,7 +105,7 @@ def _check_pixels(a, what: str) -> np.ndarray:
     if a.dtype.kind not in "biuf":
         raise ImageError(f"{what}: pixel type {a.dtype} is not numeric")
     a = a.astype(float)
-    if a.size == 0 or min(a.shape) < 8:
+    if a.size == 0 or min(a.shape[-2:]) < 4:
         raise ImageError(f"{what}: image of shape {a.shape} is too small to hold a fiducial")
     if np.isnan(a).any():
         raise ImageError(f"{what}: image contains NaN values")
