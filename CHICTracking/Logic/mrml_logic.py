@@ -201,10 +201,6 @@ class CHICTrackingLogic:
                     self._previous_pose, self._previous_fiducial = None, fiducial
                 registrar = self._registrar(fiducial, method)
                 registration = registrar.register(image, previous=self._previous_pose)
-                if not registration.ok and self._previous_pose is not None:
-                    # The core starts its fit from `previous`; after a large move (skipped frames)
-                    # that start can end in a refused local minimum while a fresh start succeeds.
-                    registration = registrar.register(image)
         except (ImageError, ValueError, OSError) as exc:
             return TrackingResult(ok=False, reason=str(exc), status_code=STATUS_NOT_FOUND,
                                   processing_ms=(time.perf_counter() - started) * 1e3, **base)
