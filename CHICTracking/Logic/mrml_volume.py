@@ -8,8 +8,6 @@ Only linear parents are accepted; a warped volume has no single IJKToRAS.
 """
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import vtk
 from vtk.util import numpy_support
@@ -100,13 +98,8 @@ def slice_from_volume_node(volume_node, slice_index: int | None = None) -> Slice
         slice_index = 0
     if not 0 <= int(slice_index) < nk:
         raise ImageError(f"slice index {slice_index} out of range 0..{nk - 1}")
-    k = int(slice_index)
-    ijk_to_world = volume_ijk_to_world(volume_node)
-    slice_to_world = ijk_to_world.copy()
-    slice_to_world[:, 3] = ijk_to_world @ np.array([0.0, 0.0, k, 1.0])
-    # One slice goes in as a 2-D array: the core checks every axis of a stack for a minimum size.
-    image = image_from_array(voxels[k], slice_to_world, source=volume_node.GetName() or "volume").slice(0)
-    return dataclasses.replace(image, slice_index=k)
+    volume = image_from_array(voxels, volume_ijk_to_world(volume_node), source=volume_node.GetName() or "volume")
+    return volume.slice(int(slice_index))
 
 
 def update_volume_from_slice(volume_node, image: SliceImage) -> None:

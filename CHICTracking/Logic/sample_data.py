@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from CHICTracking.Logic.fiducial_model import load_model
-from CHICTracking.Logic.image_io import ImageVolume, SliceImage, write_nrrd
+from CHICTracking.Logic.image_io import SliceImage, image_from_array, write_nrrd
 from CHICTracking.Logic.simulate import SimulationOptions, simulate_slice, standard_geometry
 from CHICTracking.Logic.thesis_parameters import pose_from_thesis_parameters
 
@@ -51,15 +51,12 @@ def simulated_series(num_slices: int = 9, seed: int = 0):
     middle[:3, 3] += normal_step * (num_slices - 1) / 2
     pose = sample_pose(middle)
     rng = np.random.default_rng(seed)
-    geometries, stack = [], []
+    stack = []
     for k in range(num_slices):
         geometry = first.copy()
         geometry[:3, 3] += normal_step * k
-        geometries.append(geometry)
         stack.append(simulate_slice(model, pose, geometry, SimulationOptions(), rng).pixels)
-    # Built directly: image_from_array refuses stacks of fewer than 8 slices (its size check
-    # applies to every axis).
-    return ImageVolume(np.array(stack), np.array(geometries), "CHICSimulatedSeries"), pose
+    return image_from_array(np.array(stack), first, source="CHICSimulatedSeries"), pose
 
 
 def write_simulated_series(path, num_slices: int = 9, seed: int = 0) -> Path:
