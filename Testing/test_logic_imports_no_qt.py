@@ -9,6 +9,7 @@
    mrml_logic, ...) into sys.modules. Slicer's GUI modules that the slicer-core wheel lacks (qt,
    ctk, slicer.ScriptedLoadableModule, slicer.parameterNodeWrapper) are given as empty stand-ins:
    only their import-time use matters here.
+3. Loaded that way, the module's own CHICTrackingTest passes with slicer.mrmlScene a real scene.
 """
 import ast
 import json
@@ -69,44 +70,61 @@ def test_logic_sources_name_no_slicer_gui_helper():
     assert not offenders, offenders
 
 
+# Slicer's Python path (the module folder, not its parent), stand-ins for the GUI modules the
+# slicer-core wheel lacks, then CHICTracking.py executed as the module "CHICTracking", as Slicer's
+# scripted-module factory does.
+SLICER_LIKE_LOADING = f"""
+import importlib.util, json, sys, types, unittest
+module_dir = {str(MODULE_DIR)!r}
+sys.path = [p for p in sys.path if p not in ('', {str(ROOT)!r})] + [module_dir]
+for name in ('qt', 'ctk'):
+    sys.modules[name] = types.ModuleType(name)
+import slicer
+slm = types.ModuleType('slicer.ScriptedLoadableModule')
+for cls in ('ScriptedLoadableModule', 'ScriptedLoadableModuleWidget', 'ScriptedLoadableModuleLogic'):
+    setattr(slm, cls, type(cls, (), {{}}))
+slm.ScriptedLoadableModuleTest = type('ScriptedLoadableModuleTest', (unittest.TestCase,),
+                                      {{'delayDisplay': lambda self, message: None}})
+pnw = types.ModuleType('slicer.parameterNodeWrapper')
+pnw.parameterNodeWrapper = lambda cls: cls
+pnw.Choice = pnw.Minimum = lambda *a, **k: None
+sys.modules.update({{'slicer.ScriptedLoadableModule': slm, 'slicer.parameterNodeWrapper': pnw}})
+before = set(sys.modules)
+spec = importlib.util.spec_from_file_location('CHICTracking', module_dir + '/CHICTracking.py')
+module = importlib.util.module_from_spec(spec)
+sys.modules['CHICTracking'] = module
+spec.loader.exec_module(module)
+"""
+
+
 def test_slicer_style_loading_exposes_only_the_package_name():
     folder_names = sorted({p.stem for p in MODULE_DIR.iterdir() if p.suffix == ".py" or p.is_dir()}
                           | {p.stem for p in LOGIC_DIR.glob("*.py")} | {p.stem for p in (MODULE_DIR / "Widget").glob("*.py")})
-    result = _run(f"""
-        import importlib.util, json, sys, types
-        module_dir = {str(MODULE_DIR)!r}
-        # Slicer's Python path: the module folder, not its parent.
-        sys.path = [p for p in sys.path if p not in ('', {str(ROOT)!r})] + [module_dir]
-        for name in ('qt', 'ctk'):
-            sys.modules[name] = types.ModuleType(name)
-        import slicer
-        slm = types.ModuleType('slicer.ScriptedLoadableModule')
-        for cls in ('ScriptedLoadableModule', 'ScriptedLoadableModuleWidget', 'ScriptedLoadableModuleLogic',
-                    'ScriptedLoadableModuleTest'):
-            setattr(slm, cls, type(cls, (), {{}}))
-        pnw = types.ModuleType('slicer.parameterNodeWrapper')
-        pnw.parameterNodeWrapper = lambda cls: cls
-        pnw.Choice = pnw.Minimum = lambda *a, **k: None
-        sys.modules.update({{'slicer.ScriptedLoadableModule': slm, 'slicer.parameterNodeWrapper': pnw}})
-        before = set(sys.modules)
-        # What Slicer's scripted-module factory does with CHICTracking.py:
-        spec = importlib.util.spec_from_file_location('CHICTracking', module_dir + '/CHICTracking.py')
-        module = importlib.util.module_from_spec(spec)
-        sys.modules['CHICTracking'] = module
-        spec.loader.exec_module(module)
-        import CHICTracking.Logic.mrml_logic as ml
-        new = sorted(set(sys.modules) - before)
-        print(json.dumps({{'new_top_level': sorted({{n.split('.')[0] for n in new}}),
-                          'logic_file': ml.__file__, 'module_file': sys.modules['CHICTracking'].__file__,
-                          'widget': hasattr(module, 'CHICTrackingWidget'),
-                          'logic_class': hasattr(module, 'CHICTrackingLogic')}}))
-    """)
+    result = _run(SLICER_LIKE_LOADING + """
+import CHICTracking.Logic.mrml_logic as ml
+new = sorted(set(sys.modules) - before)
+print(json.dumps({'new_top_level': sorted({n.split('.')[0] for n in new}),
+                  'logic_file': ml.__file__, 'module_file': sys.modules['CHICTracking'].__file__,
+                  'widget': hasattr(module, 'CHICTrackingWidget'),
+                  'logic_class': hasattr(module, 'CHICTrackingLogic')}))
+""")
     assert Path(result["module_file"]) == MODULE_DIR / "CHICTracking.py"
     assert Path(result["logic_file"]) == LOGIC_DIR / "mrml_logic.py"
     assert result["widget"] and result["logic_class"]
     generic = sorted(set(result["new_top_level"]) & set(folder_names) - {"CHICTracking"})
     assert generic == [], f"generic top-level modules from the module folder: {generic}"
     assert "CHICTracking" in result["new_top_level"]
+
+
+def test_the_module_self_test_passes_on_a_real_scene():
+    # CHICTrackingTest as Slicer runs it, with slicer.mrmlScene a real vtkMRMLScene.
+    result = _run(SLICER_LIKE_LOADING + """
+slicer.mrmlScene = slicer.vtkMRMLScene()
+outcome = unittest.TextTestRunner(stream=sys.stderr).run(module.CHICTrackingTest('runTest'))
+print(json.dumps({'run': outcome.testsRun, 'ok': outcome.wasSuccessful(),
+                  'problems': [str(e[1])[-800:] for e in outcome.errors + outcome.failures]}))
+""")
+    assert result["run"] == 1 and result["ok"], result["problems"]
 
 
 def test_module_folder_has_no_init_that_slicer_would_load_as_a_module():
