@@ -103,3 +103,13 @@ def test_choice_combo_boxes_offer_exactly_the_parameter_choices(loaded_ui):
         choices = re.findall(r'"([^"]+)"', match.group(1))
         combo = loaded_ui.findChild(QtWidgets.QComboBox, widget_name)
         assert [combo.itemText(i) for i in range(combo.count())] == choices, widget_name
+
+
+def test_widget_code_uses_only_parameter_node_fields():
+    fields = set(re.findall(r"^    (\w+): ", PARAMETER_SOURCE.read_text().split("class CHICTrackingParameterNode")[1]
+                            .split("\nclass ")[0], flags=re.M))
+    source = WIDGET_SOURCE.read_text()
+    used = set(re.findall(r"self\._parameterNode\.(\w+)", source)) - {"connectGui", "disconnectGui"}
+    used |= {f"{role}{suffix}" for role in ("scanner", "robot") for suffix in re.findall(r'f"\{role\}(\w+)"', source)}
+    assert used, "the scan found no parameter use in widget.py"
+    assert used <= fields, sorted(used - fields)
