@@ -223,7 +223,10 @@ class FiducialModel:
         if len(self._helix_idx):
             r, t0, w = self._r[None], self._t0[None], self._w[None]
             nx, ny, nz = n[:, 0, None], n[:, 1, None], n[:, 2, None]
-            z = np.broadcast_to(off / np.where(np.abs(nz) > 1e-12, nz, 1e-12), (p_count, len(self._r))).copy()
+            nz_safe = np.where(np.abs(nz) > 1e-12, nz, 1e-12)
+            # Start every helix where its angle at z = 0 would put it: exact for straight tubes
+            # (w = 0), so Newton only has the true helices' slow turn to follow.
+            z = (off - r * (nx * np.cos(t0) + ny * np.sin(t0))) / nz_safe
             for it in range(newton_iterations + 1):
                 a = t0 + w * z
                 ca, sa = np.cos(a), np.sin(a)

@@ -112,13 +112,13 @@ def refine_pose(model: FiducialModel, tubes, uv, cov, fiducial_to_plane, iterati
             cand = to_pivot @ perturb(from_pivot @ x, step)
             c2 = cost_of(cand)
             if np.isfinite(c2[0]) and c2[0] <= cost and np.all(c2[6]):
-                small = cost - c2[0] <= 1e-10 * max(cost, 1e-12)
+                small = cost - c2[0] <= 1e-8 * max(cost, 1e-12)
                 x, (cost, r, pts, tan, axial, inside, valid) = cand, c2
                 lam = max(lam / 10, 1e-12)
                 improved = True
                 break
             lam *= 10
-        if not improved or small or (np.linalg.norm(step[:3]) < 1e-7 and np.linalg.norm(step[3:]) < 1e-5):
+        if not improved or small or (np.linalg.norm(step[:3]) < 1e-6 and np.linalg.norm(step[3:]) < 1e-4):
             converged = True
             break
     x = orthonormalize(x)

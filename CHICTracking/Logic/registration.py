@@ -220,7 +220,7 @@ class Registrar:
         if not valid.all():
             return None
         args = (pixels, image.spacing_mm, image.thickness_mm, model.tube_radius_mm)
-        sf = fit_spots(*args, uv_all[spots], tan)
+        sf = fit_spots(*args, uv_all[spots], tan, iterations=4)
         good = (sf.amplitude > 0.3 * np.median(sf.amplitude)) & (np.linalg.norm(sf.uv_mm - uv_all[spots], axis=1) < 1.5)
         if good.sum() < self._min_spots():
             return None
@@ -231,11 +231,17 @@ class Registrar:
         p_uv, _, p_tan, _, _, ok = predict_spots(model, best.fiducial_to_plane, tubes)
         if not ok.all():
             return None
-        sf = fit_spots(*args, p_uv, p_tan, iterations=3)
+        sf = fit_spots(*args, p_uv, p_tan, iterations=2)
         uv, cov = sf.uv_mm, sf.cov_mm2
-        fits = sorted((refine_pose(model, tubes, uv, cov, f.fiducial_to_plane, sigma_model=sig) for f in fits),
-                      key=lambda f: f.chi2)
-        return fits[0], fits[1], tubes, uv
+        rival = max(fits, key=lambda f: f.chi2)
+        final = refine_pose(model, tubes, uv, cov, best.fiducial_to_plane, sigma_model=sig)
+        # The mirrored tilt is refined again only if it was anywhere near: its χ² can only fall
+        # by about what the better centres change, far less than this margin.
+        if rival.chi2 - best.chi2 < 10 * AMBIGUITY_DCHI2:
+            rival = refine_pose(model, tubes, uv, cov, rival.fiducial_to_plane, sigma_model=sig)
+            if rival.chi2 < final.chi2:
+                final, rival = rival, final
+        return final, rival, tubes, uv
 
     def _thesis_pose(self, image, pixels, cands, timings, t0):
         model = self.model

@@ -10,7 +10,7 @@ point (a, b) (coordinates along e, f relative to c) is
     L = T·|d_xy|/|d_z|,
 
 which is continuous in the centre c; L is floored at the sub-sample spacing so a perpendicular
-cut stays continuous too. Each pixel averages ``subsample``² such points. The fit adjusts, per spot,
+cut stays continuous too. A pixel averages the profile over its area. The fit adjusts, per spot,
 the centre (2), amplitude and background by Gauss–Newton on all spots at once, drops pixels far
 darker than the model inside the tube (air bubbles) after two iterations, and returns the centre
 covariance from the Jacobian and the residual variance. All lengths in mm, plane frame.
@@ -103,55 +103,96 @@ def render_spots(shape, spacing, thickness, radius, uv, directions, amplitude, b
     return img
 
 
+def _pixel_templates(e, f, hscale, length, radius, spacing, reach_px, oversample):
+    """Each spot's pixel-integrated profile tabulated on a grid of offsets (pixel centre − spot
+    centre) with step spacing/oversample over ±reach_px pixels: (templates (K,Nv,Nu), steps)."""
+    si, sj = spacing
+    du, dv = si / oversample, sj / oversample
+    n = 2 * reach_px * oversample + 1                              # offsets m·step − reach
+    # Point samples at the centres of the fine cells that make up each pixel-sized box.
+    xs = (np.arange(n + oversample - 1) + 0.5 - oversample / 2) * du - reach_px * si
+    ys = (np.arange(n + oversample - 1) + 0.5 - oversample / 2) * dv - reach_px * sj
+    point, _ = _profile(np.broadcast_to(xs[None, None, :], (len(e), len(ys), len(xs))).reshape(len(e), -1, 1),
+                        np.broadcast_to(ys[None, :, None], (len(e), len(ys), len(xs))).reshape(len(e), -1, 1),
+                        e, f, hscale, length, radius, False)
+    point = point.reshape(len(e), len(ys), len(xs))
+    c = np.cumsum(np.pad(point, ((0, 0), (1, 0), (1, 0))), axis=1).cumsum(axis=2)
+    box = (c[:, oversample:, oversample:] - c[:, :-oversample, oversample:] - c[:, oversample:, :-oversample]
+           + c[:, :-oversample, :-oversample]) / oversample ** 2
+    return box, (du, dv)
+
+
+def _bilinear(tables, ou, ov, steps, reach):
+    """Values of each (K,Nv,Nu) table at offsets (ou, ov) (K,P), with clamping at the border."""
+    k, nv, nu = tables[0].shape
+    fu = np.clip((ou + reach[0]) / steps[0], 0, nu - 1.000001)
+    fv = np.clip((ov + reach[1]) / steps[1], 0, nv - 1.000001)
+    iu, iv = fu.astype(int), fv.astype(int)
+    wu, wv = fu - iu, fv - iv
+    base = (np.arange(k)[:, None] * nv + iv) * nu + iu
+    out = []
+    for t in tables:
+        flat = t.reshape(-1)
+        top = flat[base] * (1 - wu) + flat[base + 1] * wu
+        bot = flat[base + nu] * (1 - wu) + flat[base + nu + 1] * wu
+        out.append(top * (1 - wv) + bot * wv)
+    return out
+
+
 def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: int = 5,
-              subsample: int = 3) -> SpotFit:
-    """Fit the slab profile to each spot near ``uv0`` (K,2, mm) with tube ``directions`` (K,3)."""
+              oversample: int = 3) -> SpotFit:
+    """Fit the slab profile to each spot near ``uv0`` (K,2, mm) with tube ``directions`` (K,3).
+
+    The pixel-integrated profile of each spot is tabulated once (step 1/``oversample`` pixel) and
+    interpolated at every iteration, with its gradient, for the Gauss–Newton step.
+    """
     pixels = np.asarray(pixels, float)
     uv = np.array(uv0, float)
     k = len(uv)
-    eps = min(spacing) / subsample
+    si, sj = spacing
+    eps = min(spacing) / oversample
     e, f, hscale, length, extent = _geometry(directions, radius, thickness, eps)
     half_px = int(np.ceil(extent.max() / min(spacing))) + 1
-    ii, jj, u, v = _grid(uv, spacing, half_px, subsample)
+    reach_px = half_px + 1
+    table, steps = _pixel_templates(e, f, hscale, length, radius, spacing, reach_px, oversample)
+    grad_u = np.gradient(table, steps[0], axis=2)
+    grad_v = np.gradient(table, steps[1], axis=1)
+    reach = (reach_px * si, reach_px * sj)
+    ci = np.round(uv[:, 0] / si).astype(int)
+    cj = np.round(uv[:, 1] / sj).astype(int)
+    off = np.arange(-half_px, half_px + 1)
+    gj, gi = np.meshgrid(off, off, indexing="ij")
+    ii = ci[:, None] + gi.ravel()[None]
+    jj = cj[:, None] + gj.ravel()[None]
+    pu, pv = ii * si, jj * sj
     inside = (ii >= 0) & (ii < pixels.shape[1]) & (jj >= 0) & (jj < pixels.shape[0])
     data = np.where(inside, pixels[np.clip(jj, 0, pixels.shape[0] - 1), np.clip(ii, 0, pixels.shape[1] - 1)], 0.0)
     weight = inside.astype(float)
-    amp = np.zeros(k)
-    bg = np.zeros(k)
-    first = True
-    for it in range(iterations):
-        tmpl, dt = _profile(u - uv[:, 0, None, None], v - uv[:, 1, None, None], e, f, hscale, length, radius, True)
-        if first:
+    amp = bg = None
+    for it in range(iterations + 1):
+        tmpl, tu, tv = _bilinear((table, grad_u, grad_v), pu - uv[:, :1], pv - uv[:, 1:], steps, reach)
+        if amp is None:
             # Amplitude and background enter linearly: solve them before the first centre step.
-            a11 = (weight * tmpl * tmpl).sum(1)
-            a12 = (weight * tmpl).sum(1)
-            a22 = weight.sum(1)
-            b1 = (weight * tmpl * data).sum(1)
-            b2 = (weight * data).sum(1)
-            det = np.where(np.abs(a11 * a22 - a12 * a12) > 1e-12, a11 * a22 - a12 * a12, 1e-12)
-            amp = (a22 * b1 - a12 * b2) / det
-            bg = (a11 * b2 - a12 * b1) / det
-            first = False
-        model = bg[:, None] + amp[:, None] * tmpl
-        res = data - model
+            a11, a12, a22 = (weight * tmpl * tmpl).sum(1), (weight * tmpl).sum(1), weight.sum(1)
+            b1, b2 = (weight * tmpl * data).sum(1), (weight * data).sum(1)
+            det = a11 * a22 - a12 * a12
+            det = np.where(np.abs(det) > 1e-12, det, 1e-12)
+            amp, bg = (a22 * b1 - a12 * b2) / det, (a11 * b2 - a12 * b1) / det
+        res = data - (bg[:, None] + amp[:, None] * tmpl)
         if it == 2:
             s = np.sqrt((weight * res * res).sum(1) / np.maximum(weight.sum(1) - 4, 1))
             weight = np.where((res < -4 * s[:, None]) & (tmpl > 0.3), 0.0, weight)
-        jac = np.stack([amp[:, None] * dt[..., 0], amp[:, None] * dt[..., 1], tmpl, np.ones_like(tmpl)], axis=-1)
-        jw = jac * weight[..., None]
-        h = np.einsum("kpa,kpb->kab", jw, jac) + 1e-9 * np.eye(4)
-        g = np.einsum("kpa,kp->ka", jw, res)
-        step = np.linalg.solve(h, g[..., None])[..., 0]
+        # The template moves with the centre: d(model)/d(centre) = −amplitude · ∇template.
+        jac = np.stack([-amp[:, None] * tu, -amp[:, None] * tv, tmpl, np.ones_like(tmpl)], axis=-1)
+        h = np.einsum("kpa,kpb->kab", jac * weight[..., None], jac) + 1e-9 * np.eye(4)
+        if it == iterations:
+            break
+        step = np.linalg.solve(h, np.einsum("kpa,kp->ka", jac * weight[..., None], res)[..., None])[..., 0]
         shift = np.linalg.norm(step[:, :2], axis=1)
         scale = np.where(shift > 0.5, 0.5 / np.maximum(shift, 1e-12), 1.0)
         uv += step[:, :2] * scale[:, None]
-        amp += step[:, 2]
-        bg += step[:, 3]
-    tmpl, dt = _profile(u - uv[:, 0, None, None], v - uv[:, 1, None, None], e, f, hscale, length, radius, True)
-    res = data - (bg[:, None] + amp[:, None] * tmpl)
-    dof = np.maximum(weight.sum(1) - 4, 1)
-    s2 = (weight * res * res).sum(1) / dof
-    jac = np.stack([amp[:, None] * dt[..., 0], amp[:, None] * dt[..., 1], tmpl, np.ones_like(tmpl)], axis=-1)
-    h = np.einsum("kpa,kpb->kab", jac * weight[..., None], jac) + 1e-9 * np.eye(4)
+        amp = amp + step[:, 2]
+        bg = bg + step[:, 3]
+    s2 = (weight * res * res).sum(1) / np.maximum(weight.sum(1) - 4, 1)
     cov = np.linalg.inv(h)[:, :2, :2] * s2[:, None, None]
     return SpotFit(uv, cov, amp, bg, np.sqrt(s2), (inside & (weight == 0)).sum(1))
