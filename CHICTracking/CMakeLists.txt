@@ -39,7 +39,6 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/pose_model.py
   Logic/pose_thesis.py
   Logic/progress.py
-  Logic/quick_demo.py
   Logic/register_command.py
   Logic/registration.py
   Logic/replay.py
