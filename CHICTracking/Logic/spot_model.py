@@ -48,59 +48,14 @@ def _geometry(directions, radius, thickness, eps):
     return e, f, hscale, length, extent
 
 
-def _profile(du, dv, e, f, hscale, length, radius, derivative: bool):
-    """Slab profile at offsets (du, dv) from the centres, shapes (K, P, S); optionally d/dc."""
-    a = du * e[:, 0, None, None] + dv * e[:, 1, None, None]
-    b = du * f[:, 0, None, None] + dv * f[:, 1, None, None]
-    q = np.clip(1.0 - (b / radius) ** 2, 0.0, None)
-    h = hscale[:, None, None] * np.sqrt(q)
-    half = 0.5 * length[:, None, None]
-    hi_in = a + h < half
-    lo_in = a - h > -half
+def _profile(du, dv, e, f, hscale, length, radius):
+    """Slab profile at in-plane offsets (du, dv) (K,N, mm) from each spot's centre."""
+    a = du * e[:, 0, None] + dv * e[:, 1, None]
+    b = du * f[:, 0, None] + dv * f[:, 1, None]
+    h = hscale[:, None] * np.sqrt(np.clip(1.0 - (b / radius) ** 2, 0.0, None))
+    half = 0.5 * length[:, None]
     ov = np.minimum(a + h, half) - np.maximum(a - h, -half)
-    pos = ov > 0
-    val = np.where(pos, ov, 0.0) / length[:, None, None]
-    if not derivative:
-        return val.mean(axis=2), None
-    dov_da = np.where(pos, hi_in.astype(float) - lo_in, 0.0)
-    dov_dh = np.where(pos, hi_in.astype(float) + lo_in, 0.0)
-    dh_db = np.where(q > 0, -hscale[:, None, None] * (b / radius ** 2) / np.sqrt(np.maximum(q, 1e-3)), 0.0)
-    g_b = dov_dh * dh_db
-    # a and b fall as the centre moves along e and f respectively.
-    dcu = -(dov_da * e[:, 0, None, None] + g_b * f[:, 0, None, None]) / length[:, None, None]
-    dcv = -(dov_da * e[:, 1, None, None] + g_b * f[:, 1, None, None]) / length[:, None, None]
-    return val.mean(axis=2), np.stack([dcu.mean(axis=2), dcv.mean(axis=2)], axis=-1)
-
-
-def _grid(uv, spacing, half_px, subsample):
-    si, sj = spacing
-    ci = np.round(uv[:, 0] / si).astype(int)
-    cj = np.round(uv[:, 1] / sj).astype(int)
-    off = np.arange(-half_px, half_px + 1)
-    gj, gi = np.meshgrid(off, off, indexing="ij")
-    ii = ci[:, None] + gi.ravel()[None]
-    jj = cj[:, None] + gj.ravel()[None]
-    sub = (np.arange(subsample) + 0.5) / subsample - 0.5
-    sb, sa = np.meshgrid(sub, sub, indexing="ij")
-    u = (ii[:, :, None] + sa.ravel()[None, None]) * si
-    v = (jj[:, :, None] + sb.ravel()[None, None]) * sj
-    return ii, jj, u, v
-
-
-def render_spots(shape, spacing, thickness, radius, uv, directions, amplitude, background: float,
-                 subsample: int = 5) -> np.ndarray:
-    """Noise-free image [j, i] of the spots under the slab profile (the estimator's image model)."""
-    uv = np.asarray(uv, float)
-    eps = min(spacing) / subsample
-    e, f, hscale, length, extent = _geometry(directions, radius, thickness, eps)
-    half_px = int(np.ceil(extent.max() / min(spacing))) + 1
-    ii, jj, u, v = _grid(uv, spacing, half_px, subsample)
-    val, _ = _profile(u - uv[:, 0, None, None], v - uv[:, 1, None, None], e, f, hscale, length, radius, False)
-    img = np.full(shape, float(background))
-    ok = (ii >= 0) & (ii < shape[1]) & (jj >= 0) & (jj < shape[0])
-    amp = np.broadcast_to(np.asarray(amplitude, float), (len(uv),))
-    np.add.at(img, (jj[ok], ii[ok]), (amp[:, None] * val)[ok])
-    return img
+    return np.where(ov > 0, ov, 0.0) / length[:, None]
 
 
 def _pixel_templates(e, f, hscale, length, radius, spacing, reach_px, oversample):
@@ -112,10 +67,10 @@ def _pixel_templates(e, f, hscale, length, radius, spacing, reach_px, oversample
     # Point samples at the centres of the fine cells that make up each pixel-sized box.
     xs = (np.arange(n + oversample - 1) + 0.5 - oversample / 2) * du - reach_px * si
     ys = (np.arange(n + oversample - 1) + 0.5 - oversample / 2) * dv - reach_px * sj
-    point, _ = _profile(np.broadcast_to(xs[None, None, :], (len(e), len(ys), len(xs))).reshape(len(e), -1, 1),
-                        np.broadcast_to(ys[None, :, None], (len(e), len(ys), len(xs))).reshape(len(e), -1, 1),
-                        e, f, hscale, length, radius, False)
-    point = point.reshape(len(e), len(ys), len(xs))
+    gy, gx = np.meshgrid(ys, xs, indexing="ij")
+    k = len(e)
+    point = _profile(np.broadcast_to(gx.ravel(), (k, gx.size)), np.broadcast_to(gy.ravel(), (k, gy.size)),
+                     e, f, hscale, length, radius).reshape(k, len(ys), len(xs))
     c = np.cumsum(np.pad(point, ((0, 0), (1, 0), (1, 0))), axis=1).cumsum(axis=2)
     box = (c[:, oversample:, oversample:] - c[:, :-oversample, oversample:] - c[:, oversample:, :-oversample]
            + c[:, :-oversample, :-oversample]) / oversample ** 2
@@ -139,6 +94,42 @@ def _bilinear(tables, ou, ov, steps, reach):
     return out
 
 
+class _Spots:
+    """Tabulated templates of K spots and the pixel windows around their starting centres."""
+
+    def __init__(self, uv, spacing, thickness, radius, directions, oversample):
+        self.spacing = spacing
+        eps = min(spacing) / oversample
+        e, f, hscale, length, extent = _geometry(directions, radius, thickness, eps)
+        half_px = int(np.ceil(extent.max() / min(spacing))) + 1
+        reach_px = half_px + 1
+        self.table, self.steps = _pixel_templates(e, f, hscale, length, radius, spacing, reach_px, oversample)
+        self.reach = (reach_px * spacing[0], reach_px * spacing[1])
+        ci = np.round(uv[:, 0] / spacing[0]).astype(int)
+        cj = np.round(uv[:, 1] / spacing[1]).astype(int)
+        off = np.arange(-half_px, half_px + 1)
+        gj, gi = np.meshgrid(off, off, indexing="ij")
+        self.ii = ci[:, None] + gi.ravel()[None]
+        self.jj = cj[:, None] + gj.ravel()[None]
+
+    def values(self, uv, tables=None):
+        return _bilinear(tables or (self.table,), self.ii * self.spacing[0] - uv[:, :1],
+                         self.jj * self.spacing[1] - uv[:, 1:], self.steps, self.reach)
+
+
+def render_spots(shape, spacing, thickness, radius, uv, directions, amplitude, background: float,
+                 oversample: int = 5) -> np.ndarray:
+    """Noise-free image [j, i] of the spots under the slab profile (the estimator's image model)."""
+    uv = np.asarray(uv, float)
+    spots = _Spots(uv, spacing, thickness, radius, directions, oversample)
+    (val,) = spots.values(uv)
+    img = np.full(shape, float(background))
+    ok = (spots.ii >= 0) & (spots.ii < shape[1]) & (spots.jj >= 0) & (spots.jj < shape[0])
+    amp = np.broadcast_to(np.asarray(amplitude, float), (len(uv),))
+    np.add.at(img, (spots.jj[ok], spots.ii[ok]), (amp[:, None] * val)[ok])
+    return img
+
+
 def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: int = 5,
               oversample: int = 3) -> SpotFit:
     """Fit the slab profile to each spot near ``uv0`` (K,2, mm) with tube ``directions`` (K,3).
@@ -148,29 +139,15 @@ def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: i
     """
     pixels = np.asarray(pixels, float)
     uv = np.array(uv0, float)
-    k = len(uv)
-    si, sj = spacing
-    eps = min(spacing) / oversample
-    e, f, hscale, length, extent = _geometry(directions, radius, thickness, eps)
-    half_px = int(np.ceil(extent.max() / min(spacing))) + 1
-    reach_px = half_px + 1
-    table, steps = _pixel_templates(e, f, hscale, length, radius, spacing, reach_px, oversample)
-    grad_u = np.gradient(table, steps[0], axis=2)
-    grad_v = np.gradient(table, steps[1], axis=1)
-    reach = (reach_px * si, reach_px * sj)
-    ci = np.round(uv[:, 0] / si).astype(int)
-    cj = np.round(uv[:, 1] / sj).astype(int)
-    off = np.arange(-half_px, half_px + 1)
-    gj, gi = np.meshgrid(off, off, indexing="ij")
-    ii = ci[:, None] + gi.ravel()[None]
-    jj = cj[:, None] + gj.ravel()[None]
-    pu, pv = ii * si, jj * sj
+    spots = _Spots(uv, spacing, thickness, radius, directions, oversample)
+    tables = (spots.table, np.gradient(spots.table, spots.steps[0], axis=2), np.gradient(spots.table, spots.steps[1], axis=1))
+    ii, jj = spots.ii, spots.jj
     inside = (ii >= 0) & (ii < pixels.shape[1]) & (jj >= 0) & (jj < pixels.shape[0])
     data = np.where(inside, pixels[np.clip(jj, 0, pixels.shape[0] - 1), np.clip(ii, 0, pixels.shape[1] - 1)], 0.0)
     weight = inside.astype(float)
     amp = bg = None
     for it in range(iterations + 1):
-        tmpl, tu, tv = _bilinear((table, grad_u, grad_v), pu - uv[:, :1], pv - uv[:, 1:], steps, reach)
+        tmpl, tu, tv = spots.values(uv, tables)
         if amp is None:
             # Amplitude and background enter linearly: solve them before the first centre step.
             a11, a12, a22 = (weight * tmpl * tmpl).sum(1), (weight * tmpl).sum(1), weight.sum(1)
