@@ -87,12 +87,15 @@ def test_live_images_are_tracked_and_the_pose_goes_to_the_robot(setup):
     output = logic.outputTransformNode()
     logic.startTracking(volume, output)
     image, truth = simulated_slice(seed=32, depth_mm=2.0)
-    scanner.send(image_message_from_slice(image, device_name="ScannerImage"))
+    acquired = time.time() - 0.25
+    scanner.send(image_message_from_slice(image, device_name="ScannerImage", timestamp=acquired))
     assert pump(logic, lambda: robot.messages(TransformMessage, "FiducialToScanner"))
     assert logic.lastResult.ok, logic.lastResult.reason
     sent = robot.messages(TransformMessage, "FiducialToScanner")[-1]
     np.testing.assert_allclose(np.asarray(sent.matrix, float), world_matrix(output), atol=1e-4)
-    assert abs(sent.timestamp - logic.lastResult.time_s) < 1e-3
+    # The pose carries the image's acquisition time (OpenIGTLink 32.32 fixed point), not the send time.
+    assert abs(logic.lastResult.time_s - acquired) < 1e-6
+    assert abs(sent.timestamp - acquired) < 1e-6
     assert np.linalg.norm(world_matrix(output)[:3, 3] - truth[:3, 3]) < 0.2
     assert pump(logic, lambda: robot.messages(StatusMessage, "CHICStatus"))
     status = robot.messages(StatusMessage, "CHICStatus")[-1]

@@ -16,9 +16,10 @@ Two ways to connect, behind one interface (`connect(host, port, outgoing_nodes, 
 
 Device names are node names (DESIGN §5). The robot (BRP) is a server, so the robot connection is
 normally a client; a scanner bridge may be either (`chic-track scanner-sim` connects to a server).
-An outgoing TRANSFORM carries as timestamp the acquisition time of the image it was measured on
-(node attribute IMAGE_TIME_ATTRIBUTE, seconds since the epoch), so a robot can discard stale
-corrections; OpenIGTLinkIF stamps messages with their send time instead.
+Acquisition times travel as the node attribute IMAGE_TIME_ATTRIBUTE (seconds since the epoch):
+an incoming IMAGE's header timestamp is put on its volume node, tracking copies it to the pose
+and the correction, and an outgoing TRANSFORM carries it as its timestamp, so a robot can discard
+corrections measured before its last move. OpenIGTLinkIF stamps messages with their send time.
 """
 from __future__ import annotations
 
@@ -215,7 +216,10 @@ class BridgedConnection:
             except ValueError as exc:
                 log.warning("IMAGE %s refused: %s", message.device_name, exc)
                 return
-            update_volume_from_slice(self._node_named(message.device_name, "vtkMRMLScalarVolumeNode"), image)
+            volume = self._node_named(message.device_name, "vtkMRMLScalarVolumeNode")
+            # Set before the voxels: tracking reads it when the image-data change arrives.
+            volume.SetAttribute(IMAGE_TIME_ATTRIBUTE, repr(float(message.timestamp)))
+            update_volume_from_slice(volume, image)
         elif isinstance(message, TransformMessage):
             node = self._node_named(message.device_name, "vtkMRMLLinearTransformNode")
             node.SetMatrixTransformToParent(vtk_matrix_from_array(np.asarray(message.matrix, dtype=float)))

@@ -72,9 +72,9 @@ class TrackingResult:
     the output transform; then `matrix` is that FiducialToScanner (world RAS, orthonormalized),
     otherwise `matrix` is None and `reason` says why. `spots`, `rms_residual_mm`, `thesis` and
     `spot_positions_ras`/`spot_tubes` describe the registration even when the gates refused it.
-    `status_code` is the OpenIGTLink STATUS code sent as CHICStatus. `time_s` is when the image was
-    taken from its volume node (seconds since the epoch: the acquisition time as far as Slicer
-    knows it); `processing_ms` and `timings_ms` in ms.
+    `status_code` is the OpenIGTLink STATUS code sent as CHICStatus. `time_s` is the image's
+    acquisition time in seconds since the epoch: its IMAGE timestamp when the connection recorded
+    one, else when the image was taken from its volume node; `processing_ms`, `timings_ms` in ms.
     """
     ok: bool
     reason: str = ""
@@ -92,6 +92,7 @@ class TrackingResult:
     method: str = ""
     spot_positions_ras: np.ndarray | None = None
     spot_tubes: list | None = None
+    standard_errors: dict | None = None  # 1-sigma of the thesis parameters and axis (mm, degrees)
 
     @property
     def qualityText(self) -> str:
@@ -213,7 +214,8 @@ class CHICTrackingLogic:
         details = dict(spots=int(registration.spots), rms_residual_mm=float(rms) if rms is not None else float("nan"),
                        thesis=registration.thesis, timings_ms=dict(registration.timings_ms or {}),
                        processing_ms=elapsed, spot_positions_ras=registration.spot_positions_ras,
-                       spot_tubes=list(registration.spot_tubes or []), **base)
+                       spot_tubes=list(registration.spot_tubes or []),
+                       standard_errors=getattr(registration, "standard_errors", None), **base)
         if not registration.ok or registration.fiducial_to_scanner is None:
             return TrackingResult(ok=False, reason=registration.reason or "registration refused",
                                   status_code=STATUS_NOT_FOUND, **details)
@@ -235,7 +237,7 @@ class CHICTrackingLogic:
         world RAS only when the result is ok; otherwise it keeps its last good pose."""
         if outputTransformNode is None:
             outputTransformNode = self.outputTransformNode()
-        taken = time.time()
+        taken = self._acquisition_time(volumeNode)
         try:
             image = self._slice(volumeNode, sliceIndex)
         except ImageError as exc:
@@ -246,6 +248,12 @@ class CHICTrackingLogic:
             result = self._register_image(image, fiducial, method, time_s=taken)
         self._apply(result, outputTransformNode)
         return result
+
+    @staticmethod
+    def _acquisition_time(volume_node) -> float:
+        """The image's acquisition time when its connection recorded one (IMAGE timestamp), else now."""
+        stamp = volume_node.GetAttribute(IMAGE_TIME_ATTRIBUTE) if volume_node is not None else None
+        return float(stamp) if stamp else time.time()
 
     def _slice(self, volume_node, slice_index):
         image = slice_from_volume_node(volume_node, slice_index)
@@ -328,7 +336,7 @@ class CHICTrackingLogic:
             return
         self.processTrackingResults()
         live.frames += 1
-        taken = time.time()
+        taken = self._acquisition_time(live.volume)
         try:
             image = self._slice(live.volume, live.slice_index)
         except ImageError as exc:

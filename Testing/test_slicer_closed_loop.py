@@ -1,0 +1,91 @@
+"""The module in the closed loop with the project's simulators, as in the tutorial:
+
+    chic-track scanner-sim --follow-robot ... --target  -> IMAGE, TargetToScanner -> module (listening)
+    module: live tracking -> FiducialToScanner, Correction -> chic-track robot-sim (module connects)
+    robot-sim moves by each fresh Correction; scanner-sim images the fiducial where the robot is.
+
+Once the robot has made the first move, each correction is only what the robot's execution error
+and the tracking noise leave: robot-sim executes a step with a 5 % gain error plus 0.05 mm /
+0.05 deg noise (1 sigma), and each correction is the difference of two noisy tracked poses (the
+one it corrects and the one before, which moved the robot), so its rotation is bounded by
+4 * sqrt(2) * the per-image axis standard error the core reports (plus the robot noise), its
+translation by 0.5 mm (the core's depth/centre errors are hundredths; 5 % of a 3 mm step is 0.15).
+"""
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import slicer
+from CHICTracking.Logic.mrml_logic import CHICTrackingLogic
+
+ROOT = Path(__file__).resolve().parents[1]
+SCANNER_SECONDS = 3.0
+
+
+def _cli(*args):
+    return subprocess.Popen([sys.executable, "-m", "CHICTracking.Logic.cli", *args], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+@pytest.fixture(scope="module")
+def loop():
+    scene = slicer.vtkMRMLScene()
+    logic = CHICTrackingLogic(scene)
+    robot = _cli("robot-sim", "--listen", "127.0.0.1:0", "--duration", str(SCANNER_SECONDS + 8))
+    banner = robot.stdout.readline()
+    match = re.search(r":(\d+)\s*$", banner)
+    assert match, f"robot-sim did not say where it listens: {banner!r}"
+    scanner_link = logic.connect("scanner", "127.0.0.1", 0, server=True)
+    logic.connect("robot", "127.0.0.1", int(match.group(1)))
+    scanner = _cli("scanner-sim", "--connect", f"127.0.0.1:{scanner_link.port}",
+                   "--follow-robot", f"127.0.0.1:{match.group(1)}", "--target", "--rate", "4",
+                   "--duration", str(SCANNER_SECONDS))
+    deadline = time.monotonic() + SCANNER_SECONDS + 15
+    while scanner.poll() is None and time.monotonic() < deadline:
+        logic.processEvents()
+        if not logic.isTracking and scene.GetFirstNodeByName("ScannerSlice") is not None:
+            logic.startTracking(scene.GetFirstNodeByName("ScannerSlice"))
+        target = scene.GetFirstNodeByName("TargetToScanner")
+        if target is not None and logic.correctionStatus.reason == "no correction nodes set":
+            logic.setCorrectionNodes(logic.outputTransformNode(), target, logic.outputTransformNode("Correction"))
+        time.sleep(0.02)
+    logic.waitForTracking()
+    logic.processEvents()
+    yield logic
+    logic.cleanup()
+    scanner.kill()
+    robot.kill()
+    scanner.wait()
+    robot.wait()
+    scene.Clear(1)
+
+
+def _column(table, name):
+    index = table.GetColumnIndex(name)
+    return [table.GetCellText(row, index) for row in range(table.GetNumberOfRows())]
+
+
+def test_every_image_was_tracked(loop):
+    table = loop.session.tableNode
+    assert table.GetNumberOfRows() >= SCANNER_SECONDS * 4 - 3
+    assert set(_column(table, "ok")) == {"1"}, _column(table, "reason")
+
+
+def test_the_loop_converges_after_the_first_move(loop):
+    table = loop.session.tableNode
+    sent = [i for i, v in enumerate(_column(table, "correction_sent")) if v == "1"]
+    assert len(sent) >= 6
+    distance = np.array(_column(table, "correction_distance_mm"), float)[sent]
+    angle = np.array(_column(table, "correction_angle_deg"), float)[sent]
+    axis_se = loop.lastResult.standard_errors["axis_deg"]
+    angle_bound = 4 * np.sqrt(2) * axis_se + 3 * 0.05 * np.sqrt(3)
+    # Skip the first correction and the ones measured before the robot's first move arrived.
+    settled = slice(3, None)
+    assert distance[0] > 4 * 0.5, "the simulators start at the target: nothing to correct, the test proves nothing"
+    assert distance[settled].max() < 0.5, distance
+    assert angle[settled].max() < angle_bound, (angle, angle_bound)
