@@ -2,9 +2,11 @@
 
 Slicer installs only the files listed in slicerMacroBuildScriptedModule, so a Logic module or a
 resource missing from CHICTracking/CMakeLists.txt works from the source tree and breaks in the
-Extensions Manager build.
+Extensions Manager build. Compared with the committed files (a file not yet added to git is not
+part of a release).
 """
 import re
+import subprocess
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -17,9 +19,20 @@ def _cmake_list(text, variable):
     return {item.replace("${MODULE_NAME}", "CHICTracking") for item in match.group(1).split()}
 
 
+def _committed():
+    """Files of the module folder that git tracks (what a release ships); None outside a checkout."""
+    try:
+        out = subprocess.run(["git", "ls-files", "-z", "CHICTracking"], cwd=ROOT, capture_output=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return {Path(name).relative_to("CHICTracking").as_posix() for name in out.stdout.decode().split("\0") if name}
+
+
 def _tree(*patterns):
-    return {str(p.relative_to(MODULE_DIR)) for pattern in patterns for p in MODULE_DIR.glob(pattern)
-            if p.is_file() and "__pycache__" not in p.parts}
+    tracked = _committed()
+    return {p.relative_to(MODULE_DIR).as_posix() for pattern in patterns for p in MODULE_DIR.glob(pattern)
+            if p.is_file() and "__pycache__" not in p.parts
+            and (tracked is None or p.relative_to(MODULE_DIR).as_posix() in tracked)}
 
 
 def test_every_script_and_resource_is_listed():
