@@ -95,9 +95,8 @@ def test_instances_results_history_and_session_loading(tmp_path):
                       status={"code": 1, "text": "tracked", "published": True})
         db.add_result(ids[1], {"ok": False, "error": "too few spots"})
         assert [p.image_id for p in db.pending_images()] == [1, ids[2]]
-        cid = db.add_correction(result_id=1, recipient="robot@x", device_name="Correction",
-                                matrix=np.eye(4))
-        db.acknowledge_correction(cid)
+        db.add_correction(result_id=1, recipient="robot x", device_name="Correction",
+                          matrix=np.eye(4), delivered=False, reason="robot link connecting")
         db.end_session(s2)
 
     rows = load_session_poses(path)
@@ -112,7 +111,8 @@ def test_instances_results_history_and_session_loading(tmp_path):
     assert [r["sop_instance_uid"] for r in load_session_poses(path, s1)] == ["1.2.3.1"]
     conn = connect(path)
     assert len(history_rows(conn, all_sessions=True)) == 4
-    assert conn.execute("SELECT acknowledged FROM corrections").fetchone()[0] == 1
+    assert tuple(conn.execute("SELECT delivered, reason, acknowledged FROM corrections").fetchone()) == \
+        (0, "robot link connecting", 0)
     conn.close()
 
 

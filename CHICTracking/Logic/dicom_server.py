@@ -30,10 +30,13 @@ from pynetdicom import AE, ALL_TRANSFER_SYNTAXES, AllStoragePresentationContexts
 from pynetdicom.sop_class import Verification
 
 from CHICTracking.Logic.dicom_intake import Intake, IntakeOutcome
+from CHICTracking.Logic.dicom_publish import IGTLPublisher
 from CHICTracking.Logic.folder_watcher import FolderWatcher
+from CHICTracking.Logic.fiducial_model import ModelError
 from CHICTracking.Logic.tracking_area import TrackingArea
 from CHICTracking.Logic.tracking_db import DatabaseError, TrackingDB
 from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
+from CHICTracking.Logic.tracking_server import TrackingServer
 from CHICTracking.Logic.tracking_worker import TrackingWorker
 
 log = logging.getLogger(__name__)
@@ -64,20 +67,33 @@ class DicomServer:
                  host: str = "127.0.0.1", port: int = 11112, aet: str = "CHICTRACK",
                  watch_dir: str | Path | None = None, fiducial: str = "chic", method: str = "model",
                  crop: bool = True, pipeline: TrackingPipeline | None = None,
-                 publish=None, on_result=None, acse_timeout_s: float = 30.0):
+                 igtl_listen: tuple[str, int] | None = None, robot=None, allow=None,
+                 on_result=None, acse_timeout_s: float = 30.0):
+        self.pipeline = pipeline or TrackingPipeline(PipelineConfig(fiducial=fiducial, method=method))
         self.db = TrackingDB(db_path)
         self.store_dir = Path(store_dir) if store_dir else _default_store(Path(db_path))
         self.host, self.port, self.aet = host, port, aet
-        source = f"dicom-serve {aet}@{host}:{port}" + (f" watch {watch_dir}" if watch_dir else "")
-        self.session_id = self.db.start_session(source, fiducial, method)
-        self.pipeline = pipeline or TrackingPipeline(PipelineConfig(fiducial=fiducial, method=method))
+        source = (f"dicom-serve {aet}@{host}:{port}" + (f" watch {watch_dir}" if watch_dir else "")
+                  + (f" igtl {igtl_listen[0]}:{igtl_listen[1]}" if igtl_listen else ""))
+        self.session_id = self.db.start_session(source, self.pipeline.config.fiducial,
+                                                self.pipeline.config.method)
+        # The OpenIGTLink side is `serve`'s server on the same pipeline: its clients set the target
+        # and receive what DICOM images yield; a robot link sits behind the same gates.
+        self.tracking_server = None
+        publish = None
+        if igtl_listen is not None:
+            self.tracking_server = TrackingServer(self.pipeline, *igtl_listen, robot=robot, allow=allow)
+            publish = IGTLPublisher(self.tracking_server, self.db)
+        elif robot is not None:
+            raise ValueError("a robot link needs --igtl-listen: the target comes from its clients")
         self.worker = TrackingWorker(self.db, self.pipeline,
-                                     area=TrackingArea(fiducial) if crop else None,
+                                     area=TrackingArea(self.pipeline.config.fiducial) if crop else None,
                                      publish=publish, on_result=on_result)
         self.intake = Intake(self.db, self.store_dir, self.session_id, on_stored=self._stored)
         self.watcher = FolderWatcher(watch_dir, self.intake) if watch_dir else None
         self._acse_timeout_s = acse_timeout_s
         self._server = None
+        self._igtl_started = False
 
     def _stored(self, outcome: IntakeOutcome) -> None:
         self.worker.submit(outcome.image_ids, outcome.slices, outcome.acquired_unix)
@@ -102,7 +118,10 @@ class DicomServer:
 
     # --- life cycle ------------------------------------------------------------------------------
     def start(self) -> int:
-        """Start worker, watcher and SCP; returns the TCP port listened on."""
+        """Start the OpenIGTLink side, worker, watcher and SCP; returns the DICOM TCP port."""
+        if self.tracking_server is not None:
+            self.tracking_server.start()
+            self._igtl_started = True
         self.worker.start()
         if self.watcher is not None:
             self.watcher.start()
@@ -129,6 +148,8 @@ class DicomServer:
         if drain_s > 0 and not self.worker.wait_idle(drain_s):
             log.warning("stopping with images still untracked; they are tracked at the next start")
         self.worker.stop()
+        if self._igtl_started:
+            self.tracking_server.stop()
         self.db.end_session(self.session_id)
         self.db.close()
 
@@ -156,6 +177,18 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--fiducial", default="chic", help="chic | zframe | model JSON file")
     p.add_argument("--method", default="model", choices=("model", "thesis"))
     p.add_argument("--no-crop", action="store_true", help="always track the full image")
+    p.add_argument("--igtl-listen", metavar="HOST:PORT",
+                   help="also run the OpenIGTLink tracking server (as `serve`): clients get the poses, "
+                        "CHICStatus and corrections of DICOM images and may send TargetToScanner")
+    p.add_argument("--robot", metavar="HOST:PORT", help="robot controller (needs --igtl-listen)")
+    p.add_argument("--protocol", choices=["plain", "brp"], default="plain")
+    p.add_argument("--allow", nargs="+", metavar="IP", help="OpenIGTLink peers accepted (default any)")
+    p.add_argument("--max-rms-mm", type=float, default=0.5, help="pose gate: RMS spot residual (mm)")
+    p.add_argument("--min-spots", type=int, default=8, help="pose gate: spots needed")
+    p.add_argument("--max-step-mm", type=float, default=10.0, help="robot gate: correction translation (mm)")
+    p.add_argument("--max-step-deg", type=float, default=10.0, help="robot gate: correction rotation (degrees)")
+    p.add_argument("--max-image-age-ms", type=float, default=1000.0,
+                   help="robot gate: acquisition time to tracked (ms); DICOM transfer counts")
     p.add_argument("--drain-s", type=float, default=10.0,
                    help="on shutdown, wait this long for queued images to be tracked")
     p.add_argument("--log-level", default="INFO")
@@ -168,10 +201,20 @@ def run(args) -> int:
     logging.getLogger("pynetdicom").setLevel(logging.WARNING)
     try:
         host, port = parse_listen(args.listen)
+        igtl = parse_listen(args.igtl_listen) if args.igtl_listen else None
+        config = PipelineConfig(fiducial=args.fiducial, method=args.method,
+                                max_rms_residual_mm=args.max_rms_mm, min_spots=args.min_spots,
+                                max_translation_mm=args.max_step_mm, max_rotation_deg=args.max_step_deg,
+                                max_image_age_s=args.max_image_age_ms / 1e3)
+        robot = None
+        if args.robot:
+            from CHICTracking.Logic.brp_session import BRPSession
+            from CHICTracking.Logic.robot_link import PlainRobotLink
+            robot = (PlainRobotLink if args.protocol == "plain" else BRPSession)(*parse_listen(args.robot))
         server = DicomServer(args.db, args.store, host=host, port=port, aet=args.aet,
-                             watch_dir=args.watch, fiducial=args.fiducial, method=args.method,
-                             crop=not args.no_crop)
-    except (ValueError, OSError, DatabaseError) as exc:
+                             watch_dir=args.watch, pipeline=TrackingPipeline(config),
+                             crop=not args.no_crop, igtl_listen=igtl, robot=robot, allow=args.allow)
+    except (ValueError, OSError, DatabaseError, ModelError) as exc:
         print(f"chic-track dicom-serve: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
@@ -183,7 +226,8 @@ def run(args) -> int:
         print(f"chic-track dicom-serve: cannot listen on {args.listen}: {exc}", file=sys.stderr)
         server.stop(drain_s=0)
         return 2
-    print(f"dicom-serve listening on {host}:{bound} aet {args.aet} session {server.session_id}",
+    igtl_text = f" igtl {igtl[0]}:{server.tracking_server.port}" if igtl else ""
+    print(f"dicom-serve listening on {host}:{bound} aet {args.aet} session {server.session_id}{igtl_text}",
           flush=True)
     stop.wait()
     server.stop(drain_s=args.drain_s)

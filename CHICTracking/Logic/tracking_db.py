@@ -12,8 +12,9 @@ What is stored (schema version ``SCHEMA_VERSION``, kept in ``PRAGMA user_version
                   row-major, mm), residual (mm), spot count and RAS positions (mm), thesis parameters
                   (mm, degrees), method, fiducial, timings (ms), the crop used (valid tracking area,
                   pixel index bounds) and the commit time.
-- ``corrections`` what was sent to whom (OpenIGTLink client or robot), when, and whether it was
-                  acknowledged.
+- ``corrections`` what was offered to whom (OpenIGTLink clients, the robot), when, whether it went
+                  out or a robot-side gate held it back (and why), and whether the recipient
+                  acknowledged it (plain OpenIGTLink and BRP NPOS have no per-message ACK: 0).
 - ``refusals``    datasets answered with a failure status, with the status and the reason.
 
 Durability: WAL with ``synchronous=FULL`` so a transaction is on disk when ``commit`` returns; a
@@ -106,6 +107,8 @@ CREATE TABLE corrections (
     device_name     TEXT NOT NULL,
     matrix          TEXT NOT NULL,
     sent            TEXT NOT NULL,
+    delivered       INTEGER NOT NULL,
+    reason          TEXT,
     acknowledged    INTEGER NOT NULL DEFAULT 0,
     acknowledged_at TEXT
 );
@@ -349,17 +352,14 @@ class TrackingDB:
         return rid, time.time()
 
     def add_correction(self, *, result_id: int | None, recipient: str, device_name: str,
-                       matrix, acknowledged: bool = False) -> int:
+                       matrix, delivered: bool, reason: str = "") -> int:
+        """Record a correction (or pose) offered to ``recipient``: ``delivered`` says whether it
+        went out or a gate held it back (``reason``)."""
         sent, _ = utc_now()
         return self._write(lambda c: c.execute(
-            "INSERT INTO corrections(result_id, recipient, device_name, matrix, sent, acknowledged)"
-            " VALUES (?,?,?,?,?,?)",
-            (result_id, recipient, device_name, _json(matrix), sent, int(acknowledged))).lastrowid)
-
-    def acknowledge_correction(self, correction_id: int) -> None:
-        at, _ = utc_now()
-        self._write(lambda c: c.execute(
-            "UPDATE corrections SET acknowledged=1, acknowledged_at=? WHERE id=?", (at, correction_id)))
+            "INSERT INTO corrections(result_id, recipient, device_name, matrix, sent, delivered, reason)"
+            " VALUES (?,?,?,?,?,?,?)",
+            (result_id, recipient, device_name, _json(matrix), sent, int(delivered), reason)).lastrowid)
 
 
 def _spot_count(spots) -> int | None:

@@ -69,7 +69,8 @@ class TrackingWorker:
     def stop(self, timeout: float = 10.0) -> None:
         self._stop.set()
         self._wake.set()
-        self._thread.join(timeout)
+        if self._thread.ident is not None:  # started
+            self._thread.join(timeout)
 
     def submit(self, image_ids: list[int], slices: list[SliceImage], acquired_unix: float | None) -> None:
         """Hand over freshly committed frames (called by intake after its commit)."""

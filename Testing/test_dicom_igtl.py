@@ -1,0 +1,106 @@
+"""dicom-serve publishing over OpenIGTLink: clients get poses/corrections/CHICStatus of DICOM
+images, a plain robot gets corrections through the gates, and the database records who got what."""
+
+import json
+import time
+
+import numpy as np
+import pydicom
+import pytest
+
+from CHICTracking.Logic.bench_dicom import dcmtk_tool, simulated_slices, storescu, write_series
+from CHICTracking.Logic.dicom_server import DicomServer
+from CHICTracking.Logic.igtl_messages import TransformMessage
+from CHICTracking.Logic.igtl_transport import IGTLClient
+from CHICTracking.Logic.image_io import slices_from_dataset
+from CHICTracking.Logic.registration import Registrar
+from CHICTracking.Logic.robot_link import PlainRobotLink
+from CHICTracking.Logic.robot_sim import RobotSim
+from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
+
+pytestmark = pytest.mark.skipif(not dcmtk_tool("storescu"), reason="dcmtk storescu not installed")
+N = 3
+
+
+def _wait(predicate, timeout=20.0):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def _drain(client):
+    out = []
+    while (item := client.receive(timeout=0)) is not None:
+        out.append(item.message)
+    return out
+
+
+@pytest.fixture()
+def setup(tmp_path):
+    """Series acquired 'now' (a fresh AcquisitionDateTime) and one acquired an hour ago."""
+    slices = simulated_slices(2 * N, seed=21)
+    fresh = write_series(slices[:N], tmp_path / "fresh")
+    old = write_series(slices[N:], tmp_path / "old")
+    for path in fresh + old:
+        ds = pydicom.dcmread(path)
+        when = time.time() - (3600.0 if path in old else 0.0)
+        ds.AcquisitionDateTime = time.strftime("%Y%m%d%H%M%S", time.localtime(when)) + f"{when % 1:.6f}"[1:]
+        ds.save_as(path)
+    robot = RobotSim(np.eye(4), port=0)
+    robot.start()
+    link = PlainRobotLink("127.0.0.1", robot.port)
+    pipeline = TrackingPipeline(PipelineConfig(max_image_age_s=30.0))
+    server = DicomServer(tmp_path / "db.sqlite", tmp_path / "store", port=0, crop=False,
+                         pipeline=pipeline, igtl_listen=("127.0.0.1", 0), robot=link)
+    server.start()
+    client = IGTLClient(queue_size=4096)
+    client.connect("127.0.0.1", server.tracking_server.port)
+    assert _wait(lambda: link.connected)
+    yield server, client, robot, fresh, old
+    client.close()
+    server.stop(drain_s=10)
+    robot.stop()
+
+
+def test_dicom_results_reach_clients_and_robot_through_the_gates(setup):
+    server, client, robot, fresh, old = setup
+    # The robot is asked to move the fiducial 1 mm along x of where the first image shows it.
+    target = Registrar("chic").register(slices_from_dataset(pydicom.dcmread(fresh[0]))[0]).fiducial_to_scanner
+    target = target @ np.array([[1, 0, 0, 1.0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    # The target travels from the client into the shared pipeline, as with `serve`.
+    client.send(TransformMessage(target, device_name="TargetToScanner"))
+    assert _wait(lambda: server.pipeline.target is not None)
+
+    assert storescu("127.0.0.1", server.port, fresh).returncode == 0
+    assert server.worker.wait_idle(60)
+    assert _wait(lambda: len(robot.events_of("recv")) >= N)
+    messages = []
+    assert _wait(lambda: messages.extend(_drain(client)) or
+                 sum(m.device_name == "CHICStatus" for m in messages) >= N)
+    names = [m.device_name for m in messages]
+    assert names.count("FiducialToScanner") == N and names.count("Correction") == N
+    statuses = [m for m in messages if m.device_name == "CHICStatus"]
+    assert [s.code for s in statuses] == [1] * N
+    assert all("robot: Correction sent" in s.status_string for s in statuses)
+    rows = server.db.query("SELECT r.matrix, i.acquisition_time FROM results r JOIN images i"
+                           " ON i.id = r.image_id ORDER BY i.id")
+    poses = [m for m in messages if m.device_name == "FiducialToScanner"]
+    for pose, row in zip(poses, rows):
+        np.testing.assert_allclose(pose.matrix, json.loads(row["matrix"]), atol=1e-5)
+    corrections = server.db.query("SELECT recipient, device_name, delivered FROM corrections ORDER BY id")
+    assert [tuple(r) for r in corrections] == \
+        [("igtl-clients", "Correction", 1), (f"robot 127.0.0.1:{robot.port} (plain)", "Correction", 1)] * N
+
+    # Images an hour old: tracked and stored, but the image-age gate keeps them from the robot.
+    sent_before = len(robot.events_of("recv"))
+    assert storescu("127.0.0.1", server.port, old).returncode == 0
+    assert server.worker.wait_idle(60)
+    later = []
+    assert _wait(lambda: later.extend(_drain(client)) or
+                 sum(m.device_name == "CHICStatus" for m in later) >= N)
+    assert [m.code for m in later if m.device_name == "CHICStatus"] == [7] * N  # TIME_OUT
+    assert len(robot.events_of("recv")) == sent_before
+    assert server.db.query("SELECT COUNT(*) FROM corrections WHERE recipient LIKE 'robot%'")[0][0] == N
