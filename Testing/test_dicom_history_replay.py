@@ -16,10 +16,11 @@ from CHICTracking.Logic import history_command, replay
 from CHICTracking.Logic.bench_dicom import simulated_slices, write_series
 from CHICTracking.Logic.dicom_intake import Intake
 from CHICTracking.Logic.igtl_messages import slice_from_image_message
-from CHICTracking.Logic.igtl_transport import IGTLServer
+from CHICTracking.Logic.igtl_transport import IGTLClient, IGTLServer
 from CHICTracking.Logic.image_io import slices_from_dataset
 from CHICTracking.Logic.tracking_db import TrackingDB, load_session_poses
 from CHICTracking.Logic.tracking_pipeline import TrackingPipeline
+from CHICTracking.Logic.tracking_server import TrackingServer
 from CHICTracking.Logic.tracking_worker import TrackingWorker
 
 REGISTER_FIELDS = {"source", "slice", "ok", "matrix", "spots", "rms_residual_mm", "depth_mm",
@@ -135,3 +136,31 @@ def test_replay_without_a_peer_is_a_clear_error(session_db, capsys):
     args = parser.parse_args(["replay", "--db", str(db), "--to", "127.0.0.1:1"])
     assert args.func(args) == 2
     assert "cannot connect" in capsys.readouterr().err
+
+
+def test_replay_into_serve_reproduces_the_stored_poses(session_db):
+    """Replayed into `serve`'s TrackingServer, the images are tracked again to the stored poses."""
+    db, files = session_db
+    server = TrackingServer(TrackingPipeline(), port=0)
+    port = server.start()
+    observer = IGTLClient(queue_size=1024)
+    observer.connect("127.0.0.1", port)
+    try:
+        replay.replay(db, "127.0.0.1", port, speed=2.0)  # 100 ms apart: no image is skipped
+        deadline = time.time() + 20
+        got = []
+        while time.time() < deadline and sum(m.device_name == "CHICStatus" for m in got) < len(files):
+            item = observer.receive(timeout=0.1)
+            if item is not None:
+                got.append(item.message)
+    finally:
+        observer.close()
+        server.stop()
+    assert server.stats.skipped == 0
+    assert [m.code for m in got if m.device_name == "CHICStatus"] == [1, 1, 1, 4]
+    poses = [m for m in got if m.device_name == "FiducialToScanner"]
+    rows = load_session_poses(db)
+    assert len(poses) == 3
+    for pose, row in zip(poses, rows):
+        assert pose.timestamp == pytest.approx(_t(row), abs=1e-3)
+        np.testing.assert_allclose(pose.matrix, row["matrix"], atol=1e-3)
