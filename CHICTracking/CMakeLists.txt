@@ -18,6 +18,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/crlb.py
   Logic/demo.py
   Logic/dicom_intake.py
+  Logic/dicom_publish.py
   Logic/dicom_server.py
   Logic/fiducial_check.py
   Logic/fiducial_command.py
