@@ -152,7 +152,8 @@ class Intake:
         self.session_id = session_id
         self.on_stored = on_stored
         self._remove_stale_partials()
-        # The check-then-insert of the duplicate rule must not interleave between associations.
+        # Duplicate check, file write and commit of one UID must not interleave between
+        # associations; decoding and validation run outside it.
         self._uid_lock = threading.Lock()
 
     def _remove_stale_partials(self, min_age_s: float = 60.0) -> None:
@@ -166,9 +167,13 @@ class Intake:
             except OSError:
                 pass
 
-    def accept_part10(self, part10: bytes, *, sender: str,
-                      negotiated_sop_class: str | None = None) -> IntakeOutcome:
-        """Handle one instance given as DICOM Part 10 bytes (preamble + file meta + data set)."""
+    def accept_part10(self, part10: bytes, *, sender: str, negotiated_sop_class: str | None = None,
+                      received: tuple[str, float] | None = None) -> IntakeOutcome:
+        """Handle one instance given as DICOM Part 10 bytes (preamble + file meta + data set).
+
+        ``received`` is when its last byte arrived (``tracking_db.utc_now()``; default: now).
+        """
+        received = received or utc_now()
         sop_uid = sop_class = None
         try:
             try:
@@ -177,7 +182,8 @@ class Intake:
                 raise _Refused(CANNOT_UNDERSTAND, f"data set does not parse: {_one_line(exc)}")
             sop_uid = _text(dataset.get("SOPInstanceUID"))
             sop_class = _text(dataset.get("SOPClassUID"))
-            outcome = self._accept(part10, dataset, sop_uid, sop_class, sender, negotiated_sop_class)
+            outcome = self._accept(part10, dataset, sop_uid, sop_class, sender, negotiated_sop_class,
+                                   received)
         except _Refused as refusal:
             outcome = IntakeOutcome(refusal.status, refusal.reason)
         except Exception as exc:  # anything unforeseen is a refusal, never a dead server
@@ -200,7 +206,8 @@ class Intake:
         return outcome
 
     # ------------------------------------------------------------------------------------------
-    def _accept(self, part10, ds, sop_uid, sop_class, sender, negotiated_sop_class) -> IntakeOutcome:
+    def _accept(self, part10, ds, sop_uid, sop_class, sender, negotiated_sop_class,
+                received) -> IntakeOutcome:
         if sop_class not in ACCEPTED_SOP_CLASSES:
             name = UID(sop_class).name if sop_class else "no SOP Class UID"
             raise _Refused(SOP_CLASS_NOT_SUPPORTED, f"not an MR image: {name}")
@@ -213,6 +220,8 @@ class Intake:
         if series_uid is not None and not is_valid_uid(series_uid):
             raise _Refused(DATASET_DOES_NOT_MATCH, f"invalid Series Instance UID {series_uid!r}")
 
+        slices = self._frames(ds)
+        acquired = acquisition_datetime(ds)
         digest = hashlib.sha256(part10[_dataset_offset(part10):]).hexdigest()
         with self._uid_lock:
             stored = self.db.instance_digest(sop_uid)
@@ -221,9 +230,6 @@ class Intake:
                     return IntakeOutcome(SUCCESS, image_ids=[], duplicate=True)
                 raise _Refused(DUPLICATE_SOP_INSTANCE,
                                f"SOP Instance UID {sop_uid} already stored with different content")
-            slices = self._frames(ds)
-            received = utc_now()
-            acquired = acquisition_datetime(ds)
             path = self._write_file(part10, series_uid or "no-series", sop_uid)
             try:
                 ids = self.db.add_instance(

@@ -1,14 +1,16 @@
 """`chic-track dicom-serve`: the DICOM input server (thesis §3.2) — Storage SCP, C-ECHO, watcher.
 
     chic-track dicom-serve --listen 0.0.0.0:11112 --aet CHICTRACK --db tracking.sqlite \
-        [--store DIR] [--watch DIR] [--fiducial chic] [--method model] [--no-crop]
+        [--store DIR] [--watch DIR] [--fiducial chic] [--method model] [--no-crop] \
+        [--igtl-listen HOST:PORT [--robot HOST:PORT --protocol plain|brp]] [gate options]
 
 The SCP accepts every storage SOP class in every transfer syntax at negotiation, so that what it
 cannot use is answered with a C-STORE failure status and a reason (``ErrorComment``) rather than
 an opaque negotiation refusal; the rules and codes are in ``dicom_intake``.  A C-STORE is answered
 Success only after the file is on disk and its row is committed.  Tracking runs behind the
 acknowledgement in ``TrackingWorker`` (the database is its queue), through the same
-``TrackingPipeline`` as `chic-track serve`.
+``TrackingPipeline`` as `chic-track serve`; with ``--igtl-listen`` the results go out to OpenIGTLink
+clients and the robot through `serve`'s server and gates (``dicom_publish``).
 
 ``DicomServer`` is the embeddable object (tests, benchmark); ``add_subcommand`` wires the CLI.
 On start it prints one line ``dicom-serve listening on HOST:PORT aet AET session N`` to stdout
@@ -18,7 +20,6 @@ associations, the worker finishes what is queued (up to ``--drain-s``), the sess
 
 from __future__ import annotations
 
-import argparse
 import logging
 import signal
 import sys
@@ -34,7 +35,7 @@ from CHICTracking.Logic.dicom_publish import IGTLPublisher
 from CHICTracking.Logic.folder_watcher import FolderWatcher
 from CHICTracking.Logic.fiducial_model import ModelError
 from CHICTracking.Logic.tracking_area import TrackingArea
-from CHICTracking.Logic.tracking_db import DatabaseError, TrackingDB
+from CHICTracking.Logic.tracking_db import DatabaseError, TrackingDB, utc_now
 from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
 from CHICTracking.Logic.tracking_server import TrackingServer
 from CHICTracking.Logic.tracking_worker import TrackingWorker
@@ -46,21 +47,23 @@ def parse_listen(text: str) -> tuple[str, int]:
     """'HOST:PORT' → (host, port); raises ValueError with a one-line reason."""
     host, sep, port = text.rpartition(":")
     if not sep or not host:
-        raise ValueError(f"--listen {text!r}: expected HOST:PORT")
+        raise ValueError(f"{text!r}: expected HOST:PORT")
     try:
         value = int(port)
     except ValueError:
-        raise ValueError(f"--listen {text!r}: port is not a number") from None
+        raise ValueError(f"{text!r}: port is not a number") from None
     if not 0 <= value <= 65535:
-        raise ValueError(f"--listen {text!r}: port out of range")
+        raise ValueError(f"{text!r}: port out of range")
     return host.strip("[]"), value
 
 
 class DicomServer:
     """Storage SCP + folder watcher + tracking worker sharing one database and one session.
 
-    ``publish`` and ``on_result`` are passed to ``TrackingWorker``.  ``pipeline`` defaults to a
-    ``TrackingPipeline`` for ``fiducial``/``method``; ``crop`` enables the valid tracking area.
+    ``pipeline`` defaults to a ``TrackingPipeline`` for ``fiducial``/``method``; ``crop`` enables
+    the valid tracking area; ``igtl_listen`` (host, port) adds the OpenIGTLink side
+    (``dicom_publish``) with an optional ``robot`` link and peer ``allow``-list; ``on_result`` is
+    passed to ``TrackingWorker``.
     """
 
     def __init__(self, db_path: str | Path, store_dir: str | Path | None = None, *,
@@ -69,6 +72,8 @@ class DicomServer:
                  crop: bool = True, pipeline: TrackingPipeline | None = None,
                  igtl_listen: tuple[str, int] | None = None, robot=None, allow=None,
                  on_result=None, acse_timeout_s: float = 30.0):
+        if robot is not None and igtl_listen is None:
+            raise ValueError("a robot link needs --igtl-listen: the target comes from its clients")
         self.pipeline = pipeline or TrackingPipeline(PipelineConfig(fiducial=fiducial, method=method))
         self.db = TrackingDB(db_path)
         self.store_dir = Path(store_dir) if store_dir else _default_store(Path(db_path))
@@ -84,8 +89,6 @@ class DicomServer:
         if igtl_listen is not None:
             self.tracking_server = TrackingServer(self.pipeline, *igtl_listen, robot=robot, allow=allow)
             publish = IGTLPublisher(self.tracking_server, self.db)
-        elif robot is not None:
-            raise ValueError("a robot link needs --igtl-listen: the target comes from its clients")
         self.worker = TrackingWorker(self.db, self.pipeline,
                                      area=TrackingArea(self.pipeline.config.fiducial) if crop else None,
                                      publish=publish, on_result=on_result)
@@ -103,6 +106,7 @@ class DicomServer:
         return 0x0000
 
     def _on_store(self, event):
+        received = utc_now()  # the handler runs once the data set's last byte is in
         requestor = event.assoc.requestor
         sender = f"{requestor.ae_title}@{requestor.address}:{requestor.port}"
         try:
@@ -113,7 +117,8 @@ class DicomServer:
         # Parsed from the Part 10 bytes (not event.dataset) so the file meta, transfer syntax
         # included, is exactly what is stored.
         outcome = self.intake.accept_part10(part10, sender=sender,
-                                            negotiated_sop_class=event.context.abstract_syntax)
+                                            negotiated_sop_class=event.context.abstract_syntax,
+                                            received=received)
         return 0x0000 if outcome.ok else _failure(outcome.status, outcome.reason)
 
     # --- life cycle ------------------------------------------------------------------------------
