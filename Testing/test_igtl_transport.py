@@ -92,6 +92,25 @@ def test_truncated_header_then_close(server):
     assert still_serving(server)
 
 
+def test_stalled_message_times_out_idle_peer_stays():
+    reasons = []
+    srv = IGTLServer("127.0.0.1", 0, limits=Limits(message_timeout_s=0.3),
+                     on_disconnect=lambda conn: reasons.append(conn.close_reason))
+    srv.start()
+    try:
+        idle, stalled = raw_connection(srv.port), raw_connection(srv.port)
+        assert wait_for(lambda: srv.client_count() == 2)
+        stalled.sendall(encode(TransformMessage(np.eye(4), device_name="T"))[:70])
+        assert closed_by_peer(stalled, timeout=3)
+        assert reasons == ["message incomplete: timed out"]
+        time.sleep(0.4)
+        assert srv.client_count() == 1   # idle between messages is allowed
+        idle.close()
+        stalled.close()
+    finally:
+        srv.stop()
+
+
 def test_unknown_type_is_delivered_not_fatal(server):
     with raw_connection(server.port) as s:
         s.sendall(encode(RawMessage("SENSOR", b"12345678", device_name="Thing")))
@@ -107,9 +126,11 @@ def test_thousand_connect_disconnect_cycles(server):
         if i % 2:
             s.sendall(encode(StatusMessage(1, 0, "OK", "hi", device_name="S")))
         s.close()
+    # every connection was either served or, while the storm outran max_clients, refused
+    assert wait_for(lambda: server.accepted + server.refused == 1000, timeout=20)
     assert wait_for(lambda: server.client_count() == 0, timeout=10)
     assert still_serving(server)
-    # a close may race ahead of the last message, and a storm may meet max_clients: never more
+    # a close may race ahead of the last message: never more than were sent
     assert len([r for r in server.got if r.message.device_name == "S"]) <= 500
     assert wait_for(lambda: server.client_count() == 0)
     # nothing left behind per connection: only the server's own tasks remain on the loop

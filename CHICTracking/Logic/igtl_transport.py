@@ -43,7 +43,9 @@ Overflow policy (never silent):
   go to `on_message` only). The server has no incoming queue:
   its `on_message` decides (the tracking server keeps only the latest image).
 - connections beyond `Limits.max_clients` are refused (closed at once, logged); peers not in
-  `allow` (when given) likewise.
+  `allow` (when given) likewise. A message begun must be complete within
+  `Limits.message_timeout_s` or the connection is closed (a stalled sender cannot hold a slot).
+  Worst-case memory: max_clients x (send queue bytes + one body) = 32 x 16 MiB.
 """
 from __future__ import annotations
 
@@ -65,11 +67,12 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class Limits:
     """Per-connection bounds: bytes, message counts, seconds."""
-    max_body_bytes: int = 16 * 1024 * 1024
+    max_body_bytes: int = 8 * 1024 * 1024
     send_queue_messages: int = 256
-    send_queue_bytes: int = 32 * 1024 * 1024
+    send_queue_bytes: int = 8 * 1024 * 1024
     stall_timeout_s: float = 5.0
-    max_clients: int = 64
+    message_timeout_s: float = 10.0
+    max_clients: int = 32
     header_version: int = 1
 
 
@@ -201,11 +204,15 @@ class Connection:
     async def _read_loop(self):
         try:
             while not self._closed:
-                head = await self.reader.readexactly(HEADER_SIZE)
+                # a peer may stay idle between messages, but not in the middle of one
+                first = await self.reader.readexactly(1)
+                head = first + await asyncio.wait_for(self.reader.readexactly(HEADER_SIZE - 1),
+                                                      self.limits.message_timeout_s)
                 header = parse_header(head)
                 if header.body_size > self.limits.max_body_bytes:
                     raise ProtocolError(f"body size {header.body_size} exceeds limit {self.limits.max_body_bytes}")
-                body = await self.reader.readexactly(header.body_size)
+                body = await asyncio.wait_for(self.reader.readexactly(header.body_size),
+                                              self.limits.message_timeout_s)
                 received_time = time.time()
                 message = decode(header, body)
                 self.stats.received += 1
@@ -220,6 +227,9 @@ class Connection:
         except ProtocolError as exc:
             log.warning("%s: malformed message, closing: %s", self.peer, exc)
             self.close(f"protocol error: {exc}")
+        except asyncio.TimeoutError:
+            log.warning("%s: message incomplete after %.0f s, closing", self.peer, self.limits.message_timeout_s)
+            self.close("message incomplete: timed out")
         except (ConnectionError, OSError) as exc:
             self.close(f"read failed: {exc}")
         except asyncio.CancelledError:
@@ -258,33 +268,69 @@ class IGTLServer:
         self._on_disconnect = on_disconnect or (lambda c: None)
         self._own_io = io is None
         self.io = io or IOLoop("igtl-server")
-        self._server = None
+        self._listener = None
+        self._accept_task = None
+        self._pending: set[socket.socket] = set()
         self.connections: dict[int, Connection] = {}
+        self.accepted = 0
         self.refused = 0
         self._stopping = False
 
     def start(self) -> int:
-        self._server = self.io.run(asyncio.start_server(self._accept, self.host, self.port), timeout=10)
-        self.port = self._server.sockets[0].getsockname()[1]
+        """Bind and listen (OSError if the address cannot be used); returns the port."""
+        listener = socket.create_server((self.host, self.port), backlog=128)
+        listener.setblocking(False)
+        self._listener = listener
+        self.port = listener.getsockname()[1]
+        self._accept_task = self.io.run(self._start_accepting(), timeout=10)
         log.info("OpenIGTLink server listening on %s:%d", self.host, self.port)
         return self.port
 
-    async def _accept(self, reader, writer):
-        peer = writer.get_extra_info("peername")
+    async def _start_accepting(self):
+        return asyncio.ensure_future(self._accept_loop())
+
+    async def _accept_loop(self):
+        # our own accept loop, not asyncio.start_server: a socket accepted here is always either
+        # wrapped in a Connection or closed, also when the server stops in between
+        loop = asyncio.get_running_loop()
+        while not self._stopping:
+            try:
+                sock, peer = await loop.sock_accept(self._listener)
+            except asyncio.CancelledError:
+                return
+            except OSError as exc:
+                log.warning("accept failed: %s", exc)
+                await asyncio.sleep(0.01)
+                continue
+            self._pending.add(sock)
+            try:
+                await self._admit(sock, peer)
+            except asyncio.CancelledError:
+                sock.close()
+                return
+            except OSError as exc:
+                log.warning("%s: could not set up the connection: %s", peer, exc)
+                sock.close()
+            finally:
+                self._pending.discard(sock)
+
+    async def _admit(self, sock, peer):
         if self._stopping:
-            writer.close()
+            sock.close()
             return
         if self.allow is not None and peer[0] not in self.allow:
             self.refused += 1
             log.warning("refused %s: not in the allow-list", peer)
-            writer.close()
+            sock.close()
             return
         if len(self.connections) >= self.limits.max_clients:
             self.refused += 1
             log.warning("refused %s: %d clients already", peer, len(self.connections))
-            writer.close()
+            sock.close()
             return
+        reader, writer = await asyncio.open_connection(sock=sock)
         conn = Connection(reader, writer, self.limits, self._on_message, self._closed)
+        self.accepted += 1
         self.connections[conn.id] = conn
         log.info("client %s connected (%d now)", peer, len(self.connections))
         self._on_connect(conn)
@@ -315,16 +361,17 @@ class IGTLServer:
     def stop(self) -> None:
         async def shutdown():
             self._stopping = True
-            self._server.close()
-            # connections accepted by the kernel but not yet handed to _accept run first
-            await asyncio.sleep(0.01)
+            self._accept_task.cancel()
+            await asyncio.gather(self._accept_task, return_exceptions=True)
+            self._listener.close()
+            for sock in list(self._pending):
+                sock.close()
             for conn in list(self.connections.values()):
                 conn.close("server stopping")
-            await self._server.wait_closed()
 
-        if self._server is not None:
+        if self._listener is not None:
             self.io.run(shutdown(), timeout=10)
-            self._server = None
+            self._listener = None
         if self._own_io:
             self.io.stop()
 
