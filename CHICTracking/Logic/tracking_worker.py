@@ -14,7 +14,8 @@ track), and the area grows back to the full image until the next good pose.
 Stored per image (``results``): the ``RegistrationResult.as_json`` line of ``register --json``
 (for the full-size image: ``centre_mm`` is measured from the full image's origin even when a crop
 was tracked), the crop used, and the pipeline's STATUS and gate verdicts.  ``publish(output,
-image, result_id)`` — when given — then sends the verdict out (OpenIGTLink clients, robot).
+image, result_id)`` — when given — then sends the verdict out (OpenIGTLink clients, robot); the
+result is committed first, so whatever reached a client or the robot is in the database.
 Times: ``received``/``acquired`` are Unix seconds; the latency hook gets the commit time.
 """
 
@@ -113,6 +114,9 @@ class TrackingWorker:
     def _load(self, pending: PendingImage) -> tuple[SliceImage, float | None]:
         with self._cache_lock:
             cached = self._cache.pop(pending.image_id, None)
+            # Frames handed over after the worker had already read them from disk are stale.
+            while self._cache and next(iter(self._cache)) < pending.image_id:
+                self._cache.popitem(last=False)
         if cached is not None:
             return cached
         ds = pydicom.dcmread(pending.file_path)
