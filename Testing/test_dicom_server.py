@@ -1,10 +1,13 @@
 """`dicom-serve` with dcmtk's storescu/echoscu as the real sending clients.
 
 One in-process server for the module (full images, so its poses can be compared with `register`);
-the failure cases each get their status and leave the server serving.
+the failure cases each get their status and leave the server serving.  Disk-full and database
+failures are injected into the intake directly (no sender can cause them).
 """
 
+import errno
 import shutil
+import sqlite3
 import subprocess
 import time
 
@@ -14,12 +17,14 @@ import pytest
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.uid import ExplicitVRLittleEndian, generate_uid
 
+from CHICTracking.Logic import dicom_intake
 from CHICTracking.Logic.bench_dicom import dcmtk_tool, simulated_slices, storescu, write_series
 from CHICTracking.Logic.correction import orthonormalize
+from CHICTracking.Logic.dicom_intake import Intake
 from CHICTracking.Logic.dicom_server import DicomServer
 from CHICTracking.Logic.image_io import slices_from_dataset
 from CHICTracking.Logic.registration import Registrar
-from CHICTracking.Logic.tracking_db import connect, history_rows
+from CHICTracking.Logic.tracking_db import TrackingDB, connect, history_rows
 
 STORESCU, ECHOSCU = dcmtk_tool("storescu"), dcmtk_tool("echoscu")
 pytestmark = pytest.mark.skipif(not (STORESCU and ECHOSCU), reason="dcmtk storescu/echoscu not installed")
@@ -229,3 +234,45 @@ def test_folder_watcher(tmp_path, data):
         assert uids == {_uid(p) for p in data["series"][:2]}
     finally:
         srv.stop(drain_s=5)
+
+
+def test_two_associations_at_once(server, tmp_path, data):
+    series = [write_series(simulated_slices(3, shape=(64, 64), fiducial=None, seed=s), tmp_path / f"s{s}")
+              for s in (1, 2)]
+    procs = [subprocess.Popen([STORESCU, "-aec", server.aet, "127.0.0.1", str(server.port), *map(str, files)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for files in series]
+    assert [p.wait(60) for p in procs] == [0, 0]
+    rows = _rows(server)
+    for files in series:
+        assert all((_uid(p), 0) in rows for p in files)
+
+
+def _intake(tmp_path):
+    db = TrackingDB(tmp_path / "i.sqlite")
+    return db, Intake(db, tmp_path / "store", db.start_session("test"))
+
+
+def test_file_write_failure_is_out_of_resources_and_leaves_nothing(tmp_path, data, monkeypatch):
+    db, intake = _intake(tmp_path)
+
+    def disk_full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(dicom_intake.os, "fsync", disk_full)
+    outcome = intake.accept_part10(data["series"][0].read_bytes(), sender="test")
+    assert (outcome.status, outcome.ok) == (0xA700, False)
+    assert "No space left" in outcome.reason
+    assert db.query("SELECT COUNT(*) FROM images")[0][0] == 0
+    assert not [p for p in (tmp_path / "store").rglob("*") if p.is_file()]
+    db.close()
+
+
+def test_database_failure_is_out_of_resources_and_removes_the_file(tmp_path, data, monkeypatch):
+    db, intake = _intake(tmp_path)
+
+    def broken(**kwargs):
+        raise sqlite3.OperationalError("disk I/O error")
+    monkeypatch.setattr(db, "add_instance", broken)
+    outcome = intake.accept_part10(data["series"][0].read_bytes(), sender="test")
+    assert outcome.status == 0xA700 and "disk I/O error" in outcome.reason
+    assert not [p for p in (tmp_path / "store").rglob("*") if p.is_file()]
+    db.close()
