@@ -9,7 +9,9 @@ Wire names (DESIGN §5; all frames scanner RAS, mm):
                                 only when the robot gates pass too);
 - out STATUS CHICStatus         after every image: code 1 with the pose quality, else the code and
                                 reason of the refusal (see tracking_pipeline for the codes); an
-                                image skipped because a newer one arrived gets code 6 BUSY;
+                                image skipped because a newer one arrived gets code 6 BUSY, one
+                                that is not a single slice code 10 CONFIG_ERROR (BAD_IMAGE); a
+                                malformed TargetToScanner gets code 10 (BAD_TARGET), to its sender;
 - out STATUS CHICRobotLink      every change of the robot link or BRP workphase (code 1 OK,
                                 13 connecting, 7 disconnected, 2 fault, 14 robot halted); a client
                                 that connects is told the current one.
@@ -124,7 +126,7 @@ class TrackingServer:
         except ProtocolError as exc:
             self.stats.bad_images += 1
             log.warning("unusable IMAGE from %s: %s", conn.peer, exc)
-            self._status_to(conn, STATUS_CONFIG_ERROR, "BAD_IMAGE", str(exc))
+            self._broadcast_status(STATUS_CONFIG_ERROR, "BAD_IMAGE", str(exc), message.timestamp or None)
             return
         acquired = message.timestamp if message.timestamp > 0 else received_time
         with self._cond:
