@@ -159,22 +159,21 @@ def run_bench(images: int = 60, size: int = 160, crop: bool = True, fiducial: st
 def add_subcommand(subparsers) -> None:
     p = subparsers.add_parser("bench-dicom", help="DICOM intake benchmark (storescu over loopback)",
                               description=__doc__.split("\n\n")[0])
-    p.add_argument("--images", type=int, default=60)
+    p.add_argument("--images", type=int, default=60, help="simulated CHIC slices to send")
     p.add_argument("--size", type=int, default=160, help="image rows = columns (pixels of 0.5 mm)")
     p.add_argument("--no-crop", action="store_true", help="track full images (no tracking area)")
     p.add_argument("--rate", type=float, help="paced: one association per image at this rate (Hz); "
                                               "default: burst, all images in one association")
-    p.add_argument("--fiducial", default="chic")
     p.add_argument("--storescu-nagle", action="store_true",
                    help="run storescu without TCP_NODELAY=1 (its default; ~40 ms per C-STORE)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="one JSON object instead of the summary line")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     try:
-        out = run_bench(args.images, args.size, crop=not args.no_crop, fiducial=args.fiducial,
-                        nagle=args.storescu_nagle, rate_hz=args.rate)
+        out = run_bench(args.images, args.size, crop=not args.no_crop, nagle=args.storescu_nagle,
+                        rate_hz=args.rate)
     except (RuntimeError, FileNotFoundError) as exc:
         print(f"chic-track bench-dicom: {exc}", file=sys.stderr)
         return 1
