@@ -8,7 +8,7 @@ import pytest
 
 from CHICTracking.Logic.brp_session import BRPSession
 from CHICTracking.Logic.demo import demo_poses, pose_difference
-from CHICTracking.Logic.igtl_messages import TransformMessage
+from CHICTracking.Logic.igtl_messages import StatusMessage, TransformMessage
 from CHICTracking.Logic.igtl_transport import IGTLClient
 from CHICTracking.Logic.robot_link import PlainRobotLink
 from CHICTracking.Logic.robot_sim import RobotSim, RobotSimConfig
@@ -143,6 +143,17 @@ def test_plain_robot_down_is_refused_at_the_link(loops):
     loop.frames(3)
     statuses = [s for s in loop.received("CHICStatus") if s.code != 6]
     assert statuses and all(s.code == 13 and "robot link" in s.status_string for s in statuses)
+
+
+def test_plain_robot_in_manual_mode_gets_nothing(loops):
+    loop = loops("plain")
+    loop.target()
+    loop.robot.server.broadcast(StatusMessage(14, 0, "MANUAL", "operator took over", device_name="CURRENT_STATUS"))
+    assert wait_for(lambda: loop.link.robot_status is not None and loop.link.robot_status.code == 14)
+    loop.frames(3)
+    assert loop.robot.moves == 0
+    refusals = [s for s in loop.received("CHICStatus") if s.code not in (1, 6)]
+    assert refusals and all(s.code == 14 and "MANUAL" in s.status_string for s in refusals)
 
 
 def test_brp_full_session(loops):

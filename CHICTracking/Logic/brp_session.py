@@ -178,7 +178,10 @@ class BRPSession:
                            self.ack_timeout_s, f"ACK_{cmd_id} for {phase}")
         if ack.string != phase:
             raise BRPFault(f"ACK_{cmd_id} echoed '{ack.string}', not '{phase}'")
-        status = self._expect(lambda m: m.message_type == "STATUS" and m.device_name == "CURRENT_STATUS",
+        # a periodic CURRENT_STATUS of the old phase is not the answer; OK with the new phase
+        # is, and so is a refusal (code != OK, e.g. 13 DNR naming the phase the robot stays in)
+        status = self._expect(lambda m: m.message_type == "STATUS" and m.device_name == "CURRENT_STATUS"
+                              and (m.error_name == phase or m.code != STATUS_OK),
                               self.status_timeout_s, f"CURRENT_STATUS after {phase}")
         if status.code != STATUS_OK or status.error_name != phase:
             raise BRPFault(f"robot did not enter {phase}: code {status.code} {status.error_name} "

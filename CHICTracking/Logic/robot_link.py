@@ -7,8 +7,10 @@ the robot can refuse a correction measured before its last move. We read the rob
 `CURRENT_STATUS` and TRANSFORM `CURRENT_POSITION` (kept in `robot_status` / `robot_position`).
 
 Gates applied here, after the pipeline's (`TrackingOutput.robot_ok`: pose ok, residual, spots, step
-limits, image age): the link must be connected -- the plain protocol has no workphases, so "the
-robot accepts it" means "the robot is there". `offer()` returns the verdict as a `GateVerdict`.
+limits, image age): the link must be connected, and the robot's latest STATUS `CURRENT_STATUS`
+(if it sent one) must be code 1 OK -- the plain protocol has no workphases, so "the robot accepts
+it" means "the robot is there and does not report a fault, manual mode or a stop".
+`offer()` returns the verdict as a `GateVerdict`.
 
 `on_link_state(code, name, text)` reports every link change (OpenIGTLink STATUS code: 1 connected,
 13 NOT_READY connecting, 7 TIME_OUT disconnected) so the server can tell every client.
@@ -57,6 +59,9 @@ class PlainRobotLink:
         return self.client.state == "connected"
 
     def _state(self, state, detail):
+        if state == "connected":
+            with self._lock:
+                self.robot_status = None   # a new session: the robot has not said anything yet
         log.info("robot link %s:%d %s %s", *self.address, state, detail)
         self.on_link_state(_STATE_CODES.get(state, STATUS_TIME_OUT), state.upper(), detail)
 
@@ -80,6 +85,11 @@ class PlainRobotLink:
             return GateVerdict("robot", False, "not sent: tracking gates refused")
         if not self.connected:
             return GateVerdict("robot", False, f"robot link {self.client.state}")
+        with self._lock:
+            status = self.robot_status
+        if status is not None and status.code != STATUS_OK:
+            return GateVerdict("robot", False, f"robot reports {status.code} {status.error_name}: "
+                                               f"{status.status_string}")
         matrix = orthonormalize(np.asarray(output.correction.matrix, dtype=float))
         if not self.client.send(TransformMessage(matrix, device_name="Correction", timestamp=output.acquired_time)):
             return GateVerdict("robot", False, "robot link lost while sending")
