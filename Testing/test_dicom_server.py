@@ -15,6 +15,7 @@ import numpy as np
 import pydicom
 import pytest
 from pydicom.dataset import Dataset, FileMetaDataset
+from pydicom.encaps import encapsulate, generate_frames
 from pydicom.uid import ExplicitVRLittleEndian, generate_uid
 
 from CHICTracking.Logic import dicom_intake
@@ -164,6 +165,14 @@ def test_unusable_datasets_refused_with_their_status(server, data, tmp_path):
     plain = _save(_new_uid(_mr(src)), tmp_path / "plain.dcm")
     jpeg_ls = tmp_path / "jpegls.dcm"
     subprocess.run([dcmtk_tool("dcmcjpls"), str(plain), str(jpeg_ls)], check=True)
+    rle = tmp_path / "rle.dcm"
+    subprocess.run([dcmtk_tool("dcmcrle"), str(_save(_new_uid(_mr(src)), tmp_path / "p2.dcm")), str(rle)],
+                   check=True)
+    corrupt = pydicom.dcmread(rle)
+    frame = bytearray(next(generate_frames(corrupt.PixelData, number_of_frames=1)))
+    frame[0:4] = (9).to_bytes(4, "little")  # RLE header: 9 segments, where 16-bit grey has 2
+    corrupt.PixelData = encapsulate([bytes(frame)])
+    corrupt_rle = _save(corrupt, tmp_path / "rle-corrupt.dcm")
     cases = [
         (_basic_text_sr(tmp_path / "sr.dcm"), 0x0122, "Refused: SOPClassNotSupported", "not an MR image"),
         (_save(no_geometry, tmp_path / "nogeo.dcm"), 0xA900, "Error: DataSetDoesNotMatchSOPClass",
@@ -173,9 +182,10 @@ def test_unusable_datasets_refused_with_their_status(server, data, tmp_path):
         (_save(truncated, tmp_path / "trunc.dcm"), 0xC000, "Error: CannotUnderstand",
          "cannot decode pixel data"),
         (jpeg_ls, 0xC000, "Error: CannotUnderstand", "JPEG-LS"),
+        (corrupt_rle, 0xC000, "Error: CannotUnderstand", "RLE Lossless"),
     ]
-    # storescu proposes JPEG-LS only when asked to; the data then travel compressed.
-    extra = {jpeg_ls: ("-xt",)}
+    # storescu proposes a compressed syntax only when asked to; the data then travel compressed.
+    extra = {jpeg_ls: ("-xt",), corrupt_rle: ("-xr",)}
     before = server.db.query("SELECT COUNT(*) FROM images")[0][0]
     for path, status, text, reason in cases:
         proc = _send(server, [path], *extra.get(path, ()))

@@ -6,7 +6,9 @@
 
 The SCP accepts every storage SOP class in every transfer syntax at negotiation, so that what it
 cannot use is answered with a C-STORE failure status and a reason (``ErrorComment``) rather than
-an opaque negotiation refusal; the rules and codes are in ``dicom_intake``.  A C-STORE is answered
+an opaque negotiation refusal; the rules and codes are in ``dicom_intake``.  (Accepting only the
+syntaxes it can decode would leave a sender that cannot convert — dcmtk's storescu has no JPEG-LS
+decoder — failing on its side with no reason given.)  A C-STORE is answered
 Success only after the file is on disk and its row is committed.  Tracking runs behind the
 acknowledgement in ``TrackingWorker`` (the database is its queue), through the same
 ``TrackingPipeline`` as `chic-track serve`; with ``--igtl-listen`` the results go out to OpenIGTLink
