@@ -161,6 +161,43 @@ def test_status_client(cpp_bin, server):
     assert status.status_string == "This is a test to send status message."
 
 
+def test_reference_client_slice_tracked_by_serve(cpp_bin, tmp_path):
+    """A C++ client sends an oblique 256x256 CHIC slice (geometry as the library takes it: unit
+    directions, spacing, centre); serve must track it to the simulator's truth -- a wrong origin
+    convention would be off by half the field of view -- and the C++ side decodes the answers."""
+    from CHICTracking.Logic.demo import demo_poses, pose_difference
+    from CHICTracking.Logic.simulate import SimulationOptions, simulate_slice, standard_geometry
+    from CHICTracking.Logic.tracking_pipeline import TrackingPipeline
+    from CHICTracking.Logic.tracking_server import TrackingServer
+    from CHICTracking.Logic.transforms import exp_so3
+
+    shape = (256, 256)
+    geometry = standard_geometry(shape=shape, centre_ras=(12.0, -7.0, 30.0),
+                                 rotation=exp_so3(np.radians([20.0, -10.0, 35.0])))
+    truth, _ = demo_poses(geometry, shape)
+    image = simulate_slice("chic", truth, geometry, SimulationOptions(shape=shape), np.random.default_rng(3))
+    raw = tmp_path / "slice.raw"
+    image.pixels.astype("<f4").tofile(raw)
+    spacing = np.linalg.norm(geometry[:3, :3], axis=0)
+    directions = (geometry[:3, :3] / spacing).T.ravel()    # t, s, n
+    centre = geometry[:3, :3] @ [(shape[1] - 1) / 2, (shape[0] - 1) / 2, 0.0] + geometry[:3, 3]
+
+    server = TrackingServer(TrackingPipeline(), port=0)
+    server.start()
+    try:
+        proc = subprocess.run([str(cpp_bin / "igtl_checker"), "track", "127.0.0.1", str(server.port), str(raw),
+                               str(shape[1]), str(shape[0]),
+                               *(f"{x:.9g}" for x in (*spacing, *directions, *centre))], capture_output=True, text=True, timeout=30)
+    finally:
+        server.stop()
+    assert proc.returncode == 0, proc.stderr
+    answers = {m["name"]: m for m in map(json.loads, proc.stdout.splitlines())}
+    assert answers["CHICStatus"]["code"] == 1 and answers["CHICStatus"]["crc_ok"]
+    pose = np.array(answers["FiducialToScanner"]["matrix"]).reshape(4, 4)
+    err_mm, err_deg = pose_difference(pose, truth)
+    assert err_mm < 0.3 and err_deg < 0.5
+
+
 # -- we send, C++ decodes ----------------------------------------------------------------------
 
 def run_checker_receiver(cpp_bin, count, messages):
