@@ -23,6 +23,7 @@ from CHICTracking.Logic.bench_dicom import dcmtk_tool, simulated_slices, storesc
 from CHICTracking.Logic.correction import orthonormalize
 from CHICTracking.Logic.dicom_intake import Intake
 from CHICTracking.Logic.dicom_server import DicomServer
+from CHICTracking.Logic.folder_watcher import FolderWatcher
 from CHICTracking.Logic.image_io import slices_from_dataset
 from CHICTracking.Logic.registration import Registrar
 from CHICTracking.Logic.tracking_db import TrackingDB, connect, history_rows
@@ -285,4 +286,23 @@ def test_database_failure_is_out_of_resources_and_removes_the_file(tmp_path, dat
     outcome = intake.accept_part10(data["series"][0].read_bytes(), sender="test")
     assert outcome.status == 0xA700 and "disk I/O error" in outcome.reason
     assert not [p for p in (tmp_path / "store").rglob("*") if p.is_file()]
+    db.close()
+
+
+def test_watcher_takes_a_file_only_when_stable_and_again_when_it_changes(tmp_path, data):
+    db, intake = _intake(tmp_path)
+    watch = tmp_path / "export"
+    watch.mkdir()
+    watcher = FolderWatcher(watch, intake)
+    content = data["series"][2].read_bytes()
+    target = watch / "img.dcm"
+    target.write_bytes(content[: len(content) // 2])
+    assert watcher.poll() == []            # first sight: wait one poll
+    (path, first), = watcher.poll()        # unchanged since: taken, and it is truncated
+    assert path == target and first.status == 0xC000
+    assert watcher.poll() == []            # not retried while unchanged
+    target.write_bytes(content)            # the exporter finishes the file
+    assert watcher.poll() == []
+    (_, second), = watcher.poll()
+    assert second.ok and len(second.image_ids) == 1
     db.close()
