@@ -4,7 +4,8 @@ Polls a folder (recursively) every ``interval_s`` seconds.  A file is taken only
 modification time have stayed the same for one whole poll (the scanner may still be writing it);
 hidden files and ``*.part``/``*.tmp`` are skipped.  Each file goes through the same ``Intake`` as a
 C-STORE (same validation, same stored copy, same statuses); a refusal is logged once per file
-version.  The watched folder is never modified: files already handled are remembered by (path,
+version, and a file that changes afterwards (an export that stalled longer than one poll and then
+completed) is taken again.  The watched folder is never modified: files already handled are remembered by (path,
 size, mtime), and after a restart a file seen again is an identical resend, which intake
 recognises by its content digest and does not store twice.
 
