@@ -147,7 +147,8 @@ class Intake:
     def __init__(self, db: TrackingDB, store_dir: str | Path, session_id: int,
                  on_stored: Callable[[IntakeOutcome], None] | None = None):
         self.db = db
-        self.store_dir = Path(store_dir)
+        # Absolute, so the paths in the database still work from another working directory.
+        self.store_dir = Path(store_dir).resolve()
         self.store_dir.mkdir(parents=True, exist_ok=True)
         self.session_id = session_id
         self.on_stored = on_stored
