@@ -306,3 +306,13 @@ def test_watcher_takes_a_file_only_when_stable_and_again_when_it_changes(tmp_pat
     (_, second), = watcher.poll()
     assert second.ok and len(second.image_ids) == 1
     db.close()
+
+
+def test_stored_paths_are_absolute(tmp_path, data, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    db = TrackingDB("rel.sqlite")
+    intake = Intake(db, "rel-store", db.start_session("test"))
+    assert intake.accept_part10(data["series"][0].read_bytes(), sender="test").ok
+    (path,) = [r[0] for r in db.query("SELECT file_path FROM images")]
+    assert path.startswith(str(tmp_path)) and pydicom.dcmread(path).SOPInstanceUID
+    db.close()
