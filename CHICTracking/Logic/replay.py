@@ -57,7 +57,7 @@ def _wait_sent(client: IGTLClient, queued: int, allowed: int, timeout: float = 1
 
 
 def replay(db_path, host: str, port: int, session_id: int | None = None, speed: float = 1.0,
-           device: str = "Image", poses: bool = False, client: IGTLClient | None = None) -> dict:
+           device: str = "Image", poses: bool = False) -> dict:
     """Send one session; returns {"session", "images", "sent", "skipped", "poses"}.
 
     Raises DatabaseError for a missing database/session and ConnectionError when the peer cannot
@@ -76,10 +76,8 @@ def replay(db_path, host: str, port: int, session_id: int | None = None, speed: 
     finally:
         conn.close()
 
-    own_client = client is None
-    client = client or IGTLClient()
-    if own_client:
-        client.connect(host, port)
+    client = IGTLClient()
+    client.connect(host, port)
     queued = sent_poses = skipped = 0
     files: dict[str, list] = {}
     start_wall = first_t = None
@@ -114,8 +112,7 @@ def replay(db_path, host: str, port: int, session_id: int | None = None, speed: 
         if not _wait_sent(client, queued, 0):
             raise ConnectionError("connection lost before every message was sent")
     finally:
-        if own_client:
-            client.close()
+        client.close()
     return {"session": session_id, "images": len(rows), "sent": len(rows) - skipped,
             "skipped": skipped, "poses": sent_poses}
 
