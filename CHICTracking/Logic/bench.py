@@ -150,7 +150,7 @@ def _harder(registrars, n_total, rng, bar):
             if cond == "gain 55-100%":
                 opts.tube_gain = {n: float(g) for n, g in zip(model.names, rng.uniform(0.55, 1.0, len(model.names)))}
             if cond == "bubbles":
-                opts.bubbles = 2
+                opts.bubbles = 3
             if cond == "blobs":
                 opts.blobs = 2
             if cond == "missing spot" or allc:

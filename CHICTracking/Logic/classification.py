@@ -64,7 +64,7 @@ def _assignments(n_spots, order_tubes, drop, skip):
                     yield kept, [tubes[(rot + sign * i) % k] for i in range(k)]
 
 
-def classify_general(model: FiducialModel, uv, max_hypotheses: int = 4000, keep: int = 6,
+def classify_general(model: FiducialModel, uv, max_hypotheses: int = 12000, keep: int = 6,
                      max_missing: int = 1, max_extra: int = 4):
     """Hypotheses labelling spots ``uv`` (N,2, mm), level by level: a level is a number of
     dropped spots and skipped tubes, fewest first; each yields its best ``keep`` hypotheses by

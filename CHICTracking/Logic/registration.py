@@ -164,13 +164,15 @@ class Registrar:
         uv_all = cands.ij * spacing
         if len(uv_all) < self._min_spots():
             raise Refusal(f"{len(uv_all)} spots found; {model.name} needs at least {self._min_spots()} of its {len(model.tubes)}")
-        limit = lambda fit: chi2_dist.isf(CHI2_P_REFUSE, max(fit.dof, 1))
+        def acceptable(found):
+            fit = found[0] if found is not None else None
+            return fit is not None and fit.chi2 <= chi2_dist.isf(CHI2_P_REFUSE, max(fit.dof, 1)) and fit.rms_mm <= self.max_rms_mm
         best = None
         if f2p_prev is not None:
             assoc = self._associate(f2p_prev, uv_all, gate_mm=3.0)
             if assoc is not None:
                 best = self._fit_from(image, pixels, uv_all, assoc[0], assoc[1], f2p_prev)
-        if best is None or best[0].chi2 > limit(best[0]):
+        if not acceptable(best):
             # Hypotheses level by level, best linear fit first; the first whose full fit the
             # noise explains wins.
             tried = []
@@ -181,11 +183,12 @@ class Registrar:
                     tried.append((hyp.spots, hyp.tubes))
                     start = start_pose(model, hyp.tubes, uv_all[hyp.spots], *hyp.plane_map)
                     found = self._fit_from(image, pixels, uv_all, hyp.spots, hyp.tubes, start)
-                    if found is not None and (best is None or found[0].chi2 < best[0].chi2):
+                    if found is not None and (best is None or acceptable(found) or
+                                              (not acceptable(best) and found[0].chi2 < best[0].chi2)):
                         best = found
-                    if best is not None and best[0].chi2 <= limit(best[0]):
+                    if acceptable(best):
                         break
-                if best is not None and best[0].chi2 <= limit(best[0]):
+                if acceptable(best):
                     break
         timings["classification"] = (time.perf_counter() - t0) * 1e3 - timings["detection"]
         if best is None:
@@ -221,7 +224,7 @@ class Registrar:
             return None
         args = (pixels, image.spacing_mm, image.thickness_mm, model.tube_radius_mm)
         sf = fit_spots(*args, uv_all[spots], tan, iterations=4)
-        good = (sf.amplitude > 0.3 * np.median(sf.amplitude)) & (np.linalg.norm(sf.uv_mm - uv_all[spots], axis=1) < 1.5)
+        good = _tube_like(sf, loose=True) & (np.linalg.norm(sf.uv_mm - uv_all[spots], axis=1) < 1.5)
         if good.sum() < self._min_spots():
             return None
         tubes, uv, cov = np.asarray(tubes)[good], sf.uv_mm[good], sf.cov_mm2[good]
@@ -232,7 +235,10 @@ class Registrar:
         if not ok.all():
             return None
         sf = fit_spots(*args, p_uv, p_tan, iterations=2)
-        uv, cov = sf.uv_mm, sf.cov_mm2
+        tube_like = _tube_like(sf, loose=False)
+        if tube_like.sum() < self._min_spots():
+            return None
+        tubes, uv, cov = tubes[tube_like], sf.uv_mm[tube_like], sf.cov_mm2[tube_like]
         rival = max(fits, key=lambda f: f.chi2)
         final = refine_pose(model, tubes, uv, cov, best.fiducial_to_plane, sigma_model=sig)
         # The mirrored tilt is refined again only if it was anywhere near: its χ² can only fall
@@ -337,6 +343,19 @@ class Registrar:
         if out.any():
             names = ", ".join(model.names[k] for k in np.asarray(tubes)[out])
             raise Refusal(f"plane outside the measurement range: tube(s) {names} cut at or beyond their ends")
+
+def _tube_like(sf, loose: bool) -> np.ndarray:
+    """Which fitted spots look like tubes: as bright as the others. Once the template matches each
+    tube (``loose`` False: fitted where the pose puts the tube, with its direction), also a centre
+    no less certain than 9x the others' variance (a spot taken where nothing is gets a huge
+    covariance, which would otherwise hide it from the χ² test) and a fit no worse than twice the
+    others' residual (a blob taken for a tube)."""
+    ok = sf.amplitude > 0.3 * np.median(sf.amplitude)
+    if not loose:
+        var = np.trace(sf.cov_mm2, axis1=1, axis2=2)
+        ok &= (var < 9 * np.median(var)) & (sf.rms < 2.0 * np.median(sf.rms))
+    return ok
+
 
 def register_slice(image: SliceImage, fiducial="chic", method: str = "model", **kwargs) -> RegistrationResult:
     """One-shot registration of ``image`` (builds a :class:`Registrar` each call)."""

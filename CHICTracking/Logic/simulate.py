@@ -23,8 +23,8 @@ class SimulationOptions:
     """Image model of the standard slice (DESIGN §4) and the harder conditions.
 
     Lengths in mm; ``tube_gain`` maps tube names to a signal factor; ``missing`` names tubes with no
-    signal; ``bubbles`` air spheres (radius range ``bubble_radius_mm``) are placed inside tubes at
-    their crossing; ``blobs`` bright discs are placed at least 4 mm from every spot.
+    signal; ``bubbles`` air spheres (radius range ``bubble_radius_mm``) are placed inside randomly
+    chosen tubes near their crossing; ``blobs`` bright discs are placed at least 4 mm from every spot.
     """
     shape: tuple = (160, 160)
     signal: float = 1000.0
@@ -41,9 +41,9 @@ class SimulationOptions:
 
     @classmethod
     def harder(cls, model: FiducialModel, rng, **overrides) -> "SimulationOptions":
-        """DESIGN §4's harder conditions: σ = 100, per-tube gain 55–100 %, two bubbles, two blobs."""
+        """DESIGN §4's harder conditions: σ = 100, per-tube gain 55–100 %, three bubbles, two blobs."""
         opts = dict(sigma=100.0, tube_gain={n: float(g) for n, g in zip(model.names, rng.uniform(0.55, 1.0, len(model.names)))},
-                    bubbles=2, blobs=2)
+                    bubbles=3, blobs=2)
         opts.update(overrides)
         return cls(**opts)
 
@@ -126,6 +126,7 @@ def render_slice(model, fiducial_to_scanner, ijk_to_ras, options: SimulationOpti
     sub = (np.arange(ss) + 0.5) / ss - 0.5
     rad = model.tube_radius_mm
     spots_uv = []
+    bubbles_in = np.bincount(rng.integers(0, len(model.tubes), options.bubbles), minlength=len(model.tubes))
     for k, tube in enumerate(model.tubes):
         if not cross.valid[k]:
             continue
@@ -146,7 +147,7 @@ def render_slice(model, fiducial_to_scanner, ijk_to_ras, options: SimulationOpti
         pts_p = np.c_[((ii + a) * sp_i).ravel(), ((jj + b) * sp_j).ravel(), c.ravel()]
         xf = pts_p @ p2f[:3, :3].T + p2f[:3, 3]
         inside = _inside_tube(model, k, xf)
-        for _ in range(options.bubbles):
+        for _ in range(bubbles_in[k]):
             br = rng.uniform(*options.bubble_radius_mm)
             along = cross.tangents[k] / np.linalg.norm(cross.tangents[k])
             off = rng.normal(size=3)

@@ -139,12 +139,20 @@ def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: i
     """
     pixels = np.asarray(pixels, float)
     uv = np.array(uv0, float)
+    si, sj = spacing
     spots = _Spots(uv, spacing, thickness, radius, directions, oversample)
     tables = (spots.table, np.gradient(spots.table, spots.steps[0], axis=2), np.gradient(spots.table, spots.steps[1], axis=1))
     ii, jj = spots.ii, spots.jj
     inside = (ii >= 0) & (ii < pixels.shape[1]) & (jj >= 0) & (jj < pixels.shape[0])
     data = np.where(inside, pixels[np.clip(jj, 0, pixels.shape[0] - 1), np.clip(ii, 0, pixels.shape[1] - 1)], 0.0)
     weight = inside.astype(float)
+    # Pixels a neighbouring spot reaches belong to it, not to this window's spot.
+    for j in range(len(uv)):
+        others = np.arange(len(uv)) != j
+        if others.any():
+            reach = _bilinear((spots.table[j:j + 1],), spots.ii[others] * si - uv[j, 0], spots.jj[others] * sj - uv[j, 1],
+                              spots.steps, spots.reach)[0]
+            weight[others] = np.where(reach > 0.02, 0.0, weight[others])
     amp = bg = None
     for it in range(iterations + 1):
         tmpl, tu, tv = spots.values(uv, tables)
