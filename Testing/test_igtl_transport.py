@@ -120,14 +120,22 @@ def test_unknown_type_is_delivered_not_fatal(server):
     assert server.got[1].message.device_name == "After"
 
 
+def rss_mb():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
 def test_thousand_connect_disconnect_cycles(server):
+    assert still_serving(server)   # warm up: the first connection allocates the loop's buffers
+    before = rss_mb()
+    seen = server.accepted + server.refused
     for i in range(1000):
         s = socket.create_connection(("127.0.0.1", server.port))
         if i % 2:
             s.sendall(encode(StatusMessage(1, 0, "OK", "hi", device_name="S")))
         s.close()
     # every connection was either served or, while the storm outran max_clients, refused
-    assert wait_for(lambda: server.accepted + server.refused == 1000, timeout=20)
+    assert wait_for(lambda: server.accepted + server.refused == seen + 1000, timeout=20)
     assert wait_for(lambda: server.client_count() == 0, timeout=10)
     assert still_serving(server)
     # a close may race ahead of the last message: never more than were sent
@@ -136,6 +144,7 @@ def test_thousand_connect_disconnect_cycles(server):
     # nothing left behind per connection: only the server's own tasks remain on the loop
     tasks = server.io.run(_task_count(), timeout=5)
     assert tasks <= 3
+    assert rss_mb() - before < 20
 
 
 async def _task_count():
