@@ -90,6 +90,11 @@ def test_no_fiducial_and_registrar_error():
     assert out.status_code == 2 and "detector exploded" in out.status_text
 
 
+def test_min_spots_capped_at_the_model():
+    assert TrackingPipeline(PipelineConfig(fiducial="zframe")).pose_gates.min_spots == 7
+    assert TrackingPipeline(PipelineConfig(min_spots=6)).pose_gates.min_spots == 6
+
+
 def test_bad_target_refused():
     with pytest.raises(ValueError):
         TrackingPipeline().set_target(np.full((4, 4), np.nan))

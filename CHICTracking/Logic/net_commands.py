@@ -13,6 +13,8 @@ import threading
 
 import numpy as np
 
+from CHICTracking.Logic.igtl_transport import Limits
+
 log = logging.getLogger(__name__)
 
 
@@ -50,6 +52,8 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--fiducial", default="chic", help="chic, zframe or a model JSON file")
     p.add_argument("--method", choices=["model", "thesis"], default="model")
     p.add_argument("--allow", nargs="+", metavar="IP", help="accept only these peer addresses")
+    p.add_argument("--max-clients", type=int, default=Limits.max_clients,
+                   help="connections served at once; more are refused (%(default)s)")
     p.add_argument("--max-rms-mm", type=float, default=gates.max_rms_residual_mm,
                    help="pose gate: RMS spot residual (mm, default %(default)s)")
     p.add_argument("--min-spots", type=int, default=gates.min_spots, help="pose gate: spots needed (%(default)s)")
@@ -130,7 +134,8 @@ def run_serve(args) -> int:
     robot = None
     if args.robot is not None:
         robot = (PlainRobotLink if args.protocol == "plain" else BRPSession)(*args.robot)
-    server = TrackingServer(pipeline, *args.listen, robot=robot, allow=args.allow)
+    server = TrackingServer(pipeline, *args.listen, robot=robot, allow=args.allow,
+                            limits=Limits(max_clients=args.max_clients))
     try:
         port = server.start()
     except OSError as exc:

@@ -18,7 +18,8 @@ Gates, in order (each yields a `GateVerdict`; the first failure sets the STATUS 
 pose gates -- a pose is published (`FiducialToScanner`) only if all pass:
   1. ``registration``  the registrar returned ok (else STATUS 4 NOT_FOUND with its reason);
   2. ``quality``       `PoseGates`: RMS spot residual <= `max_rms_residual_mm` and at least
-                       `min_spots` spots (else STATUS 5 ACCESS_DENIED).
+                       `min_spots` spots, capped at the model's tube count (else STATUS 5
+                       ACCESS_DENIED).
 correction -- computed when the pose gates pass and a target is set (sent to every client);
 robot gates -- the correction may go to a robot only if these pass too:
   3. ``step``          `StepLimits`: translation <= `max_translation_mm` and rotation angle
@@ -113,8 +114,10 @@ class TrackingPipeline:
     def __init__(self, config: PipelineConfig | None = None, registrar=None, clock=time.time):
         self.config = config or PipelineConfig()
         self.registrar = registrar or Registrar(fiducial=self.config.fiducial, method=self.config.method)
+        # a model with fewer tubes than min_spots (the Z-frame has 7 rods) needs them all
+        tubes = len(getattr(getattr(self.registrar, "model", None), "tubes", ())) or self.config.min_spots
         self.pose_gates = PoseGates(max_rms_residual_mm=self.config.max_rms_residual_mm,
-                                    min_spots=self.config.min_spots)
+                                    min_spots=min(self.config.min_spots, tubes))
         self.step_limits = StepLimits(max_translation_mm=self.config.max_translation_mm,
                                       max_rotation_deg=self.config.max_rotation_deg)
         self._clock = clock
