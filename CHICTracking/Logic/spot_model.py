@@ -11,9 +11,9 @@ point (a, b) (coordinates along e, f relative to c) is
 
 which is continuous in the centre c; L is floored at the sub-sample spacing so a perpendicular
 cut stays continuous too. A pixel averages the profile over its area. The fit adjusts, per spot,
-the centre (2), amplitude and background by Gauss–Newton on all spots at once, drops pixels far
-darker than the model inside the tube (air bubbles) after two iterations, and returns the centre
-covariance from the Jacobian and the residual variance. All lengths in mm, plane frame.
+the centre (2), amplitude and background by Gauss–Newton on all spots at once, drops pixels inside
+the tube far darker than the model (air bubbles) against a robust noise scale, and returns the
+centre covariance from the Jacobian and the residual variance. All lengths in mm, plane frame.
 """
 from __future__ import annotations
 
@@ -153,6 +153,7 @@ def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: i
             reach = _bilinear((spots.table[j:j + 1],), spots.ii[others] * si - uv[j, 0], spots.jj[others] * sj - uv[j, 1],
                               spots.steps, spots.reach)[0]
             weight[others] = np.where(reach > 0.02, 0.0, weight[others])
+    base = weight.copy()
     amp = bg = None
     for it in range(iterations + 1):
         tmpl, tu, tv = spots.values(uv, tables)
@@ -164,9 +165,11 @@ def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: i
             det = np.where(np.abs(det) > 1e-12, det, 1e-12)
             amp, bg = (a22 * b1 - a12 * b2) / det, (a11 * b2 - a12 * b1) / det
         res = data - (bg[:, None] + amp[:, None] * tmpl)
-        if it == 2:
-            s = np.sqrt((weight * res * res).sum(1) / np.maximum(weight.sum(1) - 4, 1))
-            weight = np.where((res < -4 * s[:, None]) & (tmpl > 0.3), 0.0, weight)
+        if it >= 1:
+            # Air bubbles: pixels inside the tube far darker than the model, judged against a
+            # robust noise scale the bubble itself cannot inflate; re-judged every iteration.
+            scale = 1.4826 * np.nanmedian(np.where(base > 0, np.abs(res), np.nan), axis=1, keepdims=True)
+            weight = np.where((res < -3 * scale) & (tmpl > 0.2), 0.0, base)
         # The template moves with the centre: d(model)/d(centre) = −amplitude · ∇template.
         jac = np.stack([-amp[:, None] * tu, -amp[:, None] * tv, tmpl, np.ones_like(tmpl)], axis=-1)
         h = np.einsum("kpa,kpb->kab", jac * weight[..., None], jac) + 1e-9 * np.eye(4)
