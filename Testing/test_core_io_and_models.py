@@ -18,7 +18,7 @@ from CHICTracking.Logic.image_io import (ImageError, SliceImage, image_from_arra
 from CHICTracking.Logic.simulate import SimulationOptions, simulate_slice, standard_geometry
 from CHICTracking.Logic.thesis_parameters import pose_from_thesis_parameters
 from CHICTracking.Logic.transforms import rigid, rotation_angle_deg
-from CHICTracking.Logic.zframe_reference import REFERENCE_DIR, zframe_report
+from CHICTracking.Logic.zframe_reference import reference_files, zframe_report
 
 
 def _dicom(tmp_path, iop, ipp, spacing, thickness=2.0, shape=(12, 10), name="a.dcm"):
@@ -219,8 +219,8 @@ def test_console_script_simulate_and_register(tmp_path):
 
 
 # ----------------------------------------------------------------------------- real images
-@pytest.mark.skipif(not (Path(REFERENCE_DIR) / "zframe" / "CoverTemplateMasked.nrrd").exists(), reason="shared/reference not present")
 def test_zframe_real_images():
+    assert reference_files()[0].exists()
     rep = zframe_report()
     rows = {r["slice"]: r for r in rep["slices"]}
     for k in range(6, 12):

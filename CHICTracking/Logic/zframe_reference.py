@@ -19,6 +19,16 @@ from .registration import Registrar
 from .transforms import LPS_TO_RAS, invert_rigid, log_so3, rigid, rotation_angle_deg
 
 REFERENCE_DIR = Path(os.environ.get("CHIC_REFERENCE_DIR", Path(__file__).resolve().parents[2].parent / "shared" / "reference"))
+# The module ships the same volume and baseline as Slicer sample data (used when shared/ is absent).
+SAMPLE_DIR = Path(__file__).resolve().parents[1] / "Resources" / "SampleData"
+
+
+def reference_files(reference_dir=None) -> tuple:
+    """(volume, baseline) paths: from ``reference_dir``/zframe, else the module's sample data."""
+    ref = Path(reference_dir or REFERENCE_DIR) / "zframe"
+    if (ref / "CoverTemplateMasked.nrrd").exists():
+        return ref / "CoverTemplateMasked.nrrd", ref / "baseline.tfm"
+    return SAMPLE_DIR / "CoverTemplateMasked.nrrd", SAMPLE_DIR / "CoverTemplateMasked-ZFrameRegistration-baseline.tfm"
 
 
 def read_itk_affine(path) -> np.ndarray:
@@ -41,8 +51,7 @@ def baseline_zframe_to_ras(path) -> np.ndarray:
 
 
 def zframe_report(reference_dir=None, slices=range(5, 12)) -> dict:
-    ref = Path(reference_dir or REFERENCE_DIR) / "zframe"
-    volume_path, baseline_path = ref / "CoverTemplateMasked.nrrd", ref / "baseline.tfm"
+    volume_path, baseline_path = reference_files(reference_dir)
     if not volume_path.exists():
         return {"text": f"Z-frame reference: {volume_path} not found, skipped", "slices": []}
     try:
