@@ -3,7 +3,6 @@ the correction maths and the Z-frame real images."""
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pydicom
