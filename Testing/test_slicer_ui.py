@@ -77,9 +77,11 @@ def test_widget_code_uses_only_contract_widgets():
     assert used <= set(UI_WIDGETS), sorted(used - set(UI_WIDGETS))
 
 
-def test_session_panel_keeps_a_layout_for_the_dicom_loader(loaded_ui):
+def test_load_session_button_sits_in_the_session_actions_layout(loaded_ui):
     layout = loaded_ui.findChild(QtWidgets.QHBoxLayout, SESSION_ACTIONS_LAYOUT)
     assert layout is not None
+    in_layout = [layout.itemAt(i).widget() for i in range(layout.count())]
+    assert loaded_ui.findChild(QtWidgets.QPushButton, "loadSessionButton") in in_layout
 
 
 def test_parameter_bindings_match_the_ui_and_the_parameter_node(loaded_ui):

@@ -21,7 +21,8 @@ What the logic does with the scene:
   `StepLimits`; otherwise the node keeps its last value and `correctionStatus` says why. The gate
   sits before the node because OpenIGTLinkIF sends an outgoing node on every modification.
 - `connect()` opens the scanner or robot connection (mrml_connections) with the DESIGN §5 names.
-- `session` records every pose with time, quality and the correction sent (mrml_session).
+- `session` records every pose with time, quality and the correction sent (mrml_session);
+  `loadSession()` fills it instead from a session stored in the tracking database.
 
 Gate thresholds come from `tracking_pipeline.PipelineConfig`, so the module, the server and the
 CLI refuse the same poses.
@@ -46,7 +47,7 @@ from CHICTracking.Logic.mrml_connections import (IMAGE_TIME_ATTRIBUTE, STATUS_CO
 from CHICTracking.Logic.mrml_display import set_display_visibility, update_spot_markups, update_tube_model
 from CHICTracking.Logic.mrml_reslice import MODES as RESLICE_MODES
 from CHICTracking.Logic.mrml_reslice import apply_reslice, show_volume_in_slice_view
-from CHICTracking.Logic.mrml_session import SessionEntry, SessionRecord
+from CHICTracking.Logic.mrml_session import SessionEntry, SessionRecord, read_session_entries
 from CHICTracking.Logic.mrml_volume import (crop_to_roi, set_world_matrix, slice_from_volume_node, vtk_matrix_from_array,
                                             world_matrix)
 from CHICTracking.Logic.registration import Registrar
@@ -497,6 +498,21 @@ class CHICTrackingLogic:
     def connectionState(self, role: str) -> str:
         connection = self._connections.get(role)
         return "disconnected" if connection is None else connection.state
+
+    # ------------------------------------------------------------------ stored sessions
+    def loadSession(self, dbPath, sessionId: int | None = None) -> int:
+        """Replace the session table (and pose sequence) with session `sessionId` (None: the latest)
+        of the tracking database `dbPath`: one row per stored image, in received order, with the
+        columns the live session fills (see `mrml_session.entry_from_history`). Returns the row count.
+
+        Raises `tracking_db.DatabaseError` (missing or unreadable file, unknown session) and
+        RuntimeError during live tracking, whose rows would interleave with the stored ones; in
+        both cases the session is left as it was. Poses, transforms and connections are untouched:
+        this is a record to review or export, not a pose to act on.
+        """
+        if self.isTracking:
+            raise RuntimeError("stop live tracking before loading a stored session")
+        return self.session.replace(read_session_entries(dbPath, sessionId))
 
     # ------------------------------------------------------------------ teardown
     def cleanup(self) -> None:

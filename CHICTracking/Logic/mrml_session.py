@@ -12,17 +12,21 @@ OpenIGTLink connector sent it), 0 when a gate held it back. When the Sequences c
 scene (always in Slicer >= 5), every accepted pose is also added to a `vtkMRMLSequenceNode`
 indexed by time, so it can be replayed with a sequence browser. The table exports to CSV.
 
-The DICOM session loader (issue 5) appends rows through the same `append()`.
+A session stored in the tracking database (`dicom-serve`, the folder watcher) is read back by
+`read_session_entries()` and appended through the same `append()` (issue 5, "load session").
 """
 from __future__ import annotations
 
 import datetime as _dt
+import sqlite3
 from dataclasses import dataclass
 
 import numpy as np
 import vtk
 
 from CHICTracking.Logic.mrml_volume import vtk_matrix_from_array
+from CHICTracking.Logic.thesis_parameters import ThesisParameters
+from CHICTracking.Logic.tracking_db import DatabaseError, connect, latest_session_id, load_session_poses
 
 TABLE_NAME = "CHICTracking session"
 SEQUENCE_NAME = "CHICTracking poses"
@@ -61,6 +65,88 @@ def _matrix_text(matrix) -> str:
     if matrix is None:
         return ""
     return " ".join(f"{v:.9g}" for v in np.asarray(matrix, dtype=float).reshape(16))
+
+
+def _time_s(iso: str | None) -> float | None:
+    """Seconds since the epoch of an ISO-8601 time with zone (as the database stores them)."""
+    return _dt.datetime.fromisoformat(iso).timestamp() if iso else None
+
+
+def _nan_if_none(value) -> float:
+    return float("nan") if value is None else float(value)
+
+
+def entry_from_history(row: dict) -> SessionEntry:
+    """One `tracking_db.history_rows` record as a session row, with the live session's meaning.
+
+    `time_s` is the image's acquisition time, else its receipt time (seconds since the epoch).
+    `ok` means what it means live: the pose passed registration *and* the quality gates. The
+    database keeps the registration verdict (`ok`) and the gates' outcome (`published`) apart, so
+    a registered pose the gates refused becomes a refused row whose reason is the pipeline's status
+    text, and `pose` is filled only for accepted rows (live rows carry no pose when refused).
+    `published` is None for results stored without a pipeline status; the verdict alone decides.
+    The database does not return the correction sent per image, so those columns stay empty.
+    `processing_ms` is unknown (NaN): `latency_ms` (receipt to commit) is a different quantity.
+    Raises ValueError when a stored matrix is not a finite 4x4.
+    """
+    registered = bool(row.get("ok"))
+    accepted = registered and row.get("published") is not False
+    if accepted:
+        reason = ""
+    elif registered:
+        reason = row.get("status") or "pose not published by the pipeline"
+    else:
+        reason = row.get("error") or "registration refused"
+    pose = None
+    if accepted and row.get("matrix") is not None:
+        pose = np.asarray(row["matrix"], dtype=float)
+        if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+            raise ValueError(f"image {row.get('sop_instance_uid')}: stored pose is not a finite 4x4 matrix")
+    thesis = None
+    if row.get("depth_mm") is not None and row.get("centre_mm") is not None:
+        thesis = ThesisParameters(depth_mm=row["depth_mm"], centre_mm=tuple(row["centre_mm"]),
+                                  elevation_deg=_nan_if_none(row.get("elevation_deg")),
+                                  direction_deg=_nan_if_none(row.get("direction_deg")),
+                                  twist_deg=_nan_if_none(row.get("twist_deg")))
+    time_s = _time_s(row.get("acquisition_time"))
+    return SessionEntry(
+        time_s=time_s if time_s is not None else _time_s(row["received"]),
+        frame=int(row["frame"]), source=row.get("source") or "", ok=accepted, reason=reason,
+        spots=int(row.get("spots") or 0), rms_residual_mm=_nan_if_none(row.get("rms_residual_mm")),
+        thesis=thesis, pose=pose)
+
+
+def read_session_entries(db_path, session_id: int | None = None) -> list[SessionEntry]:
+    """The rows of one stored session (default: the latest), in received order.
+
+    Every failure is a `tracking_db.DatabaseError` with a one-line reason naming the file: no such
+    file, not a tracking database, no session recorded, unknown session id, unreadable record.
+    An existing session without images gives an empty list.
+    """
+    try:
+        rows = load_session_poses(db_path, session_id)
+        if not rows:
+            _require_session(db_path, session_id)
+        return [entry_from_history(row) for row in rows]
+    except DatabaseError:
+        raise
+    except (sqlite3.Error, KeyError, TypeError, ValueError) as exc:
+        # A foreign SQLite file or a hand-edited record: say so instead of half a table.
+        raise DatabaseError(f"{db_path}: unreadable tracking record ({exc})") from exc
+
+
+def _require_session(db_path, session_id) -> None:
+    # load_session_poses answers [] both for an empty session and for one that does not exist.
+    conn = connect(db_path)
+    try:
+        latest = latest_session_id(conn)
+        if latest is None:
+            raise DatabaseError(f"{db_path}: no tracking session recorded")
+        if session_id is not None and conn.execute("SELECT 1 FROM sessions WHERE id=?",
+                                                   (session_id,)).fetchone() is None:
+            raise DatabaseError(f"{db_path}: no session {session_id} (latest is {latest})")
+    finally:
+        conn.close()
 
 
 def _new_array(kind):
@@ -152,6 +238,14 @@ class SessionRecord:
             self._pose_scratch.SetName("FiducialToScanner")
         self._pose_scratch.SetMatrixTransformToParent(vtk_matrix_from_array(pose))
         sequence.SetDataNodeAtValue(self._pose_scratch, f"{time_s:.3f}")
+
+    def replace(self, entries) -> int:
+        """Make the session exactly `entries` (table rows, accepted poses in the sequence); returns
+        the row count. Entries are built before this is called, so a failed read changes nothing."""
+        self.clear()
+        for entry in entries:
+            self.append(entry)
+        return self.rowCount
 
     def clear(self) -> None:
         """Start a new session: empty the table and the sequence (nodes stay in the scene)."""

@@ -59,9 +59,10 @@ UI_WIDGETS = {
     "sessionRowsLabel": "QLabel",
     "exportCsvButton": "QPushButton",
     "clearSessionButton": "QPushButton",
+    "loadSessionButton": "QPushButton",
 }
 
-# The DICOM session loader (issue 5) adds its button to this (empty) layout of the Session panel.
+# The Session panel's row for actions on stored sessions; it holds loadSessionButton (issue 5).
 SESSION_ACTIONS_LAYOUT = "sessionActionsLayout"
 
 PARAMETER_BINDINGS = {

@@ -76,6 +76,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.showModelCheckBox.connect("toggled(bool)", self.onDisplayOptionChanged)
         self.ui.exportCsvButton.connect("clicked()", self.onExportCsv)
         self.ui.clearSessionButton.connect("clicked()", self.onClearSession)
+        self.ui.loadSessionButton.connect("clicked()", self.onLoadSession)
 
         self.addObserver(slicer.mrmlScene, slicer.mrmlScene.StartCloseEvent, self.onSceneStartClose)
         self.addObserver(slicer.mrmlScene, slicer.mrmlScene.EndCloseEvent, self.onSceneEndClose)
@@ -282,6 +283,23 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         if slicer.util.confirmOkCancelDisplay("Start a new session? The recorded poses are cleared."):
             self.logic.session.clear()
             self.refreshStatus()
+
+    def onLoadSession(self):
+        path = qt.QFileDialog.getOpenFileName(self.parent, "Load session from a tracking database", "",
+                                              "Tracking database (*.sqlite *.db)")
+        if not path:
+            return
+        if self.logic.session.rowCount and not slicer.util.confirmOkCancelDisplay(
+                "Replace the recorded poses with the latest session of this database?"):
+            return
+        try:
+            with slicer.util.WaitCursor():
+                rows = self.logic.loadSession(path)
+        except RuntimeError as exc:  # tracking_db.DatabaseError included: one-line reason
+            slicer.util.errorDisplay(f"Could not load the session: {exc}")
+            return
+        self.refreshStatus()
+        slicer.util.showStatusMessage(f"{rows} images loaded from {os.path.basename(path)}", 5000)
 
     # ------------------------------------------------------------------ status
     def onTimer(self):
