@@ -39,7 +39,7 @@ from CHICTracking.Logic.correction import orthonormalize
 from CHICTracking.Logic.igtl_messages import ProtocolError, StatusMessage, TransformMessage, slice_from_image_message
 from CHICTracking.Logic.igtl_transport import IGTLServer, Limits
 from CHICTracking.Logic.tracking_pipeline import (STATUS_BUSY, STATUS_MANUAL_MODE, STATUS_NOT_READY, STATUS_OK,
-                                                  TrackingPipeline)
+                                                  GateVerdict, TrackingOutput, TrackingPipeline)
 
 log = logging.getLogger(__name__)
 
@@ -59,11 +59,21 @@ class ServerStats:
     processing_ms: list = field(default_factory=list)
 
 
+@dataclass
+class Published:
+    """What `TrackingServer.publish` sent for one output."""
+    clients: int                          # clients connected when the TRANSFORMs were broadcast
+    correction: np.ndarray | None         # the Correction every client got, as sent; None: not sent
+    robot_verdict: GateVerdict | None     # the robot link's answer to the offer; None: no robot link
+    status_code: int                      # the CHICStatus code every client got
+
+
 class TrackingServer:
     """Owns the OpenIGTLink server, the tracker thread and the optional robot link.
 
     `on_output(output, robot_verdict)` (optional) is called on the tracker thread after each
-    tracked slice -- the demo prints its table from it.
+    tracked slice -- the demo prints its table from it.  `publish(output)` sends an output
+    tracked elsewhere (dicom-serve) to the clients and the robot exactly as a tracked slice's.
     """
 
     def __init__(self, pipeline: TrackingPipeline, host="127.0.0.1", port=18944, robot=None,
@@ -175,31 +185,51 @@ class TrackingServer:
         self.stats.processing_ms.append(output.processing_ms)
         if len(self.stats.processing_ms) > 10000:
             del self.stats.processing_ms[:5000]
+        published = self.publish(output)
+        # counted here rather than in publish: stats describe this server's own tracker, and
+        # outputs published for other callers (dicom-serve) are accounted for by those callers
+        self.stats.poses_sent += output.pose is not None
+        self.stats.corrections_sent += published.correction is not None
+        self.stats.robot_sent += published.robot_verdict is not None and published.robot_verdict.ok
+        self.stats.refused += published.status_code != STATUS_OK
+        if self._on_output is not None:
+            self._on_output(output, published.robot_verdict)
+
+    def publish(self, output: TrackingOutput) -> Published:
+        """Send one `TrackingOutput` (tracked here or elsewhere) out as `serve` does.
+
+        To every connected client: TRANSFORM FiducialToScanner when `output.pose` is set (the
+        pipeline's pose gates passed), TRANSFORM Correction (orthonormalized) when
+        `output.correction` is set, and always STATUS CHICStatus, all stamped with
+        `output.acquired_time`.  To the robot link, if there is one: its `offer(output)`, which
+        sends only when `output.robot_ok` (every tracking gate passed) and the link's own gates
+        pass (plain: link up and robot status OK, sends Correction; BRP: MOVE_TO_TARGET, sends
+        NPOS).  The CHICStatus carries the pipeline's verdict with the robot's answer appended; a
+        robot refusal of an output the tracking gates passed becomes the verdict (13 NOT_READY,
+        14 MANUAL_MODE).  Returns what was sent, so a caller can record each send.
+        """
+        acquired = output.acquired_time
         if output.pose is not None:
             self.server.broadcast(TransformMessage(output.pose, device_name="FiducialToScanner", timestamp=acquired))
-            self.stats.poses_sent += 1
+        correction = None
         if output.correction is not None:
-            matrix = orthonormalize(np.asarray(output.correction.matrix, dtype=float))
-            self.server.broadcast(TransformMessage(matrix, device_name="Correction", timestamp=acquired))
-            self.stats.corrections_sent += 1
+            correction = orthonormalize(np.asarray(output.correction.matrix, dtype=float))
+            self.server.broadcast(TransformMessage(correction, device_name="Correction", timestamp=acquired))
+        clients = self.server.client_count()
         robot_verdict = None
         text = output.status_text
         code, name = output.status_code, output.status_name
         if self.robot is not None:
             robot_verdict = self.robot.offer(output)
             if robot_verdict.ok:
-                self.stats.robot_sent += 1
                 text += "; robot: " + robot_verdict.reason
             elif output.robot_ok:
                 # every tracking gate passed, the robot side refused: that is this slice's verdict
                 code, name = _robot_refusal_code(robot_verdict), robot_verdict.name.upper()
                 text += f"; robot refused: {robot_verdict.reason}"
                 log.info("robot gate refused: %s", robot_verdict.reason)
-        if code != STATUS_OK:
-            self.stats.refused += 1
         self._broadcast_status(code, name, text, acquired)
-        if self._on_output is not None:
-            self._on_output(output, robot_verdict)
+        return Published(clients=clients, correction=correction, robot_verdict=robot_verdict, status_code=code)
 
 
 def _robot_refusal_code(verdict) -> int:
