@@ -229,7 +229,7 @@ class Registrar:
             return None
         tubes, uv, cov = np.asarray(tubes)[good], sf.uv_mm[good], sf.cov_mm2[good]
         sig = model.model_sigma_mm
-        fits = [refine_pose(model, tubes, uv, cov, s, sigma_model=sig) for s in (start, tilt_sign_partner(start))]
+        fits = [refine_pose(model, tubes, uv, cov, s, sigma_model=sig, iterations=10) for s in (start, tilt_sign_partner(start))]
         best = min(fits, key=lambda f: f.chi2)
         p_uv, _, p_tan, _, _, ok = predict_spots(model, best.fiducial_to_plane, tubes)
         if not ok.all():

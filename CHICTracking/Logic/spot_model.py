@@ -168,7 +168,9 @@ def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: i
         if it >= 1:
             # Air bubbles: pixels inside the tube far darker than the model, judged against a
             # robust noise scale the bubble itself cannot inflate; re-judged every iteration.
-            scale = 1.4826 * np.nanmedian(np.where(base > 0, np.abs(res), np.nan), axis=1, keepdims=True)
+            ordered = np.sort(np.where(base > 0, np.abs(res), np.inf), axis=1)
+            mid = np.maximum(base.sum(1).astype(int) - 1, 0) // 2
+            scale = 1.4826 * ordered[np.arange(len(uv)), mid][:, None]
             weight = np.where((res < -3 * scale) & (tmpl > 0.2), 0.0, base)
         # The template moves with the centre: d(model)/d(centre) = −amplitude · ∇template.
         jac = np.stack([-amp[:, None] * tu, -amp[:, None] * tv, tmpl, np.ones_like(tmpl)], axis=-1)
