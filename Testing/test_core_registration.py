@@ -11,7 +11,7 @@ from CHICTracking.Logic.fiducial_model import FiducialModel
 from CHICTracking.Logic.image_io import ImageError, SliceImage, image_from_array
 from CHICTracking.Logic.pose_model import predict_spots, tilt_sign_partner
 from CHICTracking.Logic.registration import Registrar
-from CHICTracking.Logic.simulate import SimulationOptions, render_slice, simulate_slice, spot_truth, standard_geometry
+from CHICTracking.Logic.simulate import SimulationOptions, simulate_slice, spot_truth, standard_geometry
 from CHICTracking.Logic.thesis_parameters import pose_from_thesis_parameters, thesis_parameters, wrap_deg
 from CHICTracking.Logic.transforms import angle_between_deg, invert_rigid, plane_to_scanner
 

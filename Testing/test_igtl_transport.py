@@ -3,7 +3,6 @@ serving with bounded memory, and queues overflow by dropping the oldest, counted
 import os
 import socket
 import struct
-import threading
 import time
 
 import numpy as np

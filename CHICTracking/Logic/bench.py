@@ -9,7 +9,6 @@ true axes ("axis"). Direction is undefined at zero tilt and left out of its stat
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np

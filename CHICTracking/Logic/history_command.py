@@ -18,9 +18,8 @@ from __future__ import annotations
 import csv
 import json
 import sys
-from pathlib import Path
 
-from CHICTracking.Logic.tracking_db import HISTORY_FIELDS, DatabaseError, connect, history_rows
+from CHICTracking.Logic.tracking_db import HISTORY_FIELDS, DatabaseError, connect_readonly, history_rows
 
 _CSV_MATRIX = [f"m{r}{c}" for r in range(4) for c in range(4)]
 
@@ -66,11 +65,8 @@ def add_subcommand(subparsers) -> None:
 
 def run(args, out=None) -> int:
     out = out or sys.stdout
-    if not Path(args.db).exists():
-        print(f"chic-track history: {args.db}: no such database", file=sys.stderr)
-        return 2
     try:
-        conn = connect(args.db)
+        conn = connect_readonly(args.db)
     except DatabaseError as exc:
         print(f"chic-track history: {exc}", file=sys.stderr)
         return 2

@@ -57,7 +57,7 @@ import queue
 import socket
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from CHICTracking.Logic.igtl_messages import HEADER_SIZE, ProtocolError, decode, encode, parse_header
 

@@ -9,7 +9,6 @@ Anything unusable raises :class:`ImageError` with a one-line reason.
 from __future__ import annotations
 
 import datetime
-import os
 from dataclasses import dataclass
 from pathlib import Path
 

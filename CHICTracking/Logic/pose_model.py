@@ -113,7 +113,7 @@ def refine_pose(model: FiducialModel, tubes, uv, cov, fiducial_to_plane, iterati
             c2 = cost_of(cand)
             if np.isfinite(c2[0]) and c2[0] <= cost and np.all(c2[6]):
                 small = cost - c2[0] <= 1e-8 * max(cost, 1e-12)
-                x, (cost, r, pts, tan, axial, inside, valid) = cand, c2
+                x, (cost, r, pts, tan, axial, inside, _) = cand, c2
                 lam = max(lam / 10, 1e-12)
                 improved = True
                 break

@@ -23,7 +23,6 @@ import datetime as _dt
 import logging
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pydicom
@@ -32,7 +31,7 @@ from CHICTracking.Logic.dicom_server import parse_listen
 from CHICTracking.Logic.igtl_messages import TransformMessage, image_message_from_slice
 from CHICTracking.Logic.igtl_transport import IGTLClient
 from CHICTracking.Logic.image_io import slices_from_dataset
-from CHICTracking.Logic.tracking_db import DatabaseError, connect, history_rows
+from CHICTracking.Logic.tracking_db import DatabaseError, connect_readonly, history_rows
 
 log = logging.getLogger(__name__)
 
@@ -63,9 +62,7 @@ def replay(db_path, host: str, port: int, session_id: int | None = None, speed: 
     Raises DatabaseError for a missing database/session and ConnectionError when the peer cannot
     be reached or goes away.
     """
-    if not Path(db_path).exists():
-        raise DatabaseError(f"{db_path}: no such database")
-    conn = connect(db_path)
+    conn = connect_readonly(db_path)
     try:
         if session_id is None:
             session_id = conn.execute("SELECT MAX(id) FROM sessions").fetchone()[0]

@@ -15,7 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .fiducial_model import FiducialModel, ModelError
-from .image_io import ImageError, SliceImage, image_from_array, read_image, write_dicom_series, write_nrrd
+from .image_io import ImageError, image_from_array, read_image, write_dicom_series, write_nrrd
 from .simulate import SimulationOptions, reslice, simulate_slice, standard_geometry, truth_record
 from .thesis_parameters import pose_from_thesis_parameters
 

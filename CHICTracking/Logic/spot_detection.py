@@ -18,19 +18,16 @@ from scipy import ndimage
 @dataclass(frozen=True)
 class SpotCandidates:
     """Candidates: ``ij`` (N,2) pixel coordinates (i, j); ``peak`` (N,) smoothed height above the
-    background; ``area_mm2`` (N,) half-maximum area; ``background`` and ``noise_sigma`` of the raw
-    image (intensity units)."""
+    background; ``area_mm2`` (N,) half-maximum area."""
     ij: np.ndarray
     peak: np.ndarray
     area_mm2: np.ndarray
-    background: float
-    noise_sigma: float
 
     def __len__(self):
         return len(self.ij)
 
     def subset(self, keep) -> "SpotCandidates":
-        return SpotCandidates(self.ij[keep], self.peak[keep], self.area_mm2[keep], self.background, self.noise_sigma)
+        return SpotCandidates(self.ij[keep], self.peak[keep], self.area_mm2[keep])
 
 
 def robust_background(pixels) -> tuple:
@@ -56,7 +53,6 @@ def detect_spots(pixels, spacing_mm, tube_diameter_mm: float, roi=None, k_sigma:
     rad = 0.5 * tube_diameter_mm
     smooth_px = (0.35 * tube_diameter_mm / sj, 0.35 * tube_diameter_mm / si)
     sm = ndimage.gaussian_filter(pixels, smooth_px, mode="nearest", truncate=3.0)
-    bg, sigma = robust_background(pixels)
     sbg, ssig = robust_background(sm)
     size = (2 * max(1, int(round(0.8 * rad / sj))) + 1, 2 * max(1, int(round(0.8 * rad / si))) + 1)
     peaks = (sm == ndimage.maximum_filter(sm, size=size, mode="nearest")) & (sm > sbg + k_sigma * ssig)
@@ -94,7 +90,7 @@ def detect_spots(pixels, spacing_mm, tube_diameter_mm: float, roi=None, k_sigma:
     tube_area = np.pi * rad * rad
     ok = (areas >= 0.25 * tube_area) & (areas <= 8.0 * tube_area)
     ok_idx = np.nonzero(ok)[0][:max_candidates]
-    return SpotCandidates(cents[ok_idx], height[ok_idx], areas[ok_idx], bg, sigma)
+    return SpotCandidates(cents[ok_idx], height[ok_idx], areas[ok_idx])
 
 
 def _window(pixels, ij, half_px):

@@ -444,14 +444,29 @@ def history_rows(conn: sqlite3.Connection, session_id: int | None = None,
     return out
 
 
+def connect_readonly(path: str | Path) -> sqlite3.Connection:
+    """Open an existing tracking database for reading only: nothing is created, migrated or
+    written, so choosing some other program's SQLite file cannot change it."""
+    if not Path(path).exists():
+        raise DatabaseError(f"{path}: no such database")
+    try:
+        conn = sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True, timeout=30.0,
+                               check_same_thread=False)
+        conn.row_factory = sqlite3.Row
+        version = conn.execute("PRAGMA user_version").fetchone()[0]
+    except sqlite3.DatabaseError as exc:
+        raise DatabaseError(f"{path}: {exc}") from exc
+    if version != SCHEMA_VERSION:
+        conn.close()
+        what = "not a tracking database" if version == 0 else f"schema version {version}, this program reads {SCHEMA_VERSION}"
+        raise DatabaseError(f"{path}: {what}")
+    return conn
+
+
 def load_session_poses(db_path: str | Path, session_id: int | None = None) -> list[dict]:
     """Rows of one session (default: the latest) for the Slicer pose table; see ``history_rows``.
-
-    Opens the file read-only-in-spirit (no writes besides a first-time migration) and closes it.
-    """
-    if not Path(db_path).exists():
-        raise DatabaseError(f"{db_path}: no such database")
-    conn = connect(db_path)
+    The file is opened read-only (:func:`connect_readonly`)."""
+    conn = connect_readonly(db_path)
     try:
         return history_rows(conn, session_id)
     finally:
