@@ -39,10 +39,13 @@ class Hypothesis:
 
 
 def ring_order(model: FiducialModel) -> np.ndarray:
-    """Tube indices in the order of their angle about F's z axis at mid-length."""
-    cross = model.intersect_plane([0, 0, 1.0], 0.0)
-    pts = np.where(cross.valid[:, None], cross.points, np.array([c.mean(0) for c in model.centreline_points(5)]))
-    return np.argsort(np.arctan2(pts[:, 1], pts[:, 0]))
+    """Tube indices in the order of their angle about F's z axis at mid-length (computed once per model)."""
+    cached = getattr(model, "_ring_order", None)
+    if cached is None:
+        cross = model.intersect_plane([0, 0, 1.0], 0.0)
+        pts = np.where(cross.valid[:, None], cross.points, np.array([c.mean(0) for c in model.centreline_points(5)]))
+        cached = model._ring_order = np.argsort(np.arctan2(pts[:, 1], pts[:, 0]))
+    return cached
 
 
 def angular_order(uv) -> np.ndarray:

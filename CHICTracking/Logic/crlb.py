@@ -48,4 +48,4 @@ def pose_crlb(model, fiducial_to_scanner, ijk_to_ras, options: SimulationOptions
     jac = np.array(cols).T
     fisher = jac.T @ jac / options.sigma ** 2
     cov = np.linalg.inv(fisher)[:6, :6]
-    return thesis_standard_errors(f2p, ijk_to_ras, cov)
+    return thesis_standard_errors(f2p, cov)

@@ -129,13 +129,15 @@ def refine_pose(model: FiducialModel, tubes, uv, cov, fiducial_to_plane, iterati
 
 
 def tube_lines(model: FiducialModel):
-    """Each tube as a line (point, unit direction) in F: straight tubes exactly, helices by chord."""
-    pts, dirs = [], []
-    for c in model.centreline_points(2):
-        d = c[1] - c[0]
-        pts.append(c[0])
-        dirs.append(d / np.linalg.norm(d))
-    return np.array(pts), np.array(dirs)
+    """Each tube as a line (point, unit direction) in F: straight tubes exactly, helices by chord.
+    Computed once per model (it is on the per-slice path)."""
+    cached = getattr(model, "_chord_lines", None)
+    if cached is None:
+        ends = np.array([c for c in model.centreline_points(2)])
+        d = ends[:, 1] - ends[:, 0]
+        cached = (ends[:, 0], d / np.linalg.norm(d, axis=1, keepdims=True))
+        model._chord_lines = cached
+    return cached
 
 
 def linear_plane_poses(model: FiducialModel, spot_tubes, uv_batch):

@@ -133,7 +133,7 @@ class Registrar:
             f2s = orthonormalize(p2s @ f2p)
             result.fiducial_to_scanner = f2s
             result.thesis = thesis_parameters(f2s, image.ijk_to_ras)
-            result.standard_errors = thesis_standard_errors(f2p, image.ijk_to_ras, fit.covariance)
+            result.standard_errors = thesis_standard_errors(f2p, fit.covariance)
             loose = [f"{k} {result.standard_errors[k]:.2f}" for k, v in MAX_SE.items() if result.standard_errors[k] > v]
             if loose:
                 result.fiducial_to_scanner = None

@@ -37,7 +37,12 @@ def wrap_deg(a):
 
 def thesis_parameters(fiducial_to_scanner, ijk_to_ras) -> ThesisParameters:
     """Thesis parameters of a pose seen in the slice with geometry ``ijk_to_ras``."""
-    f2p = invert_rigid(plane_to_scanner(ijk_to_ras)) @ np.asarray(fiducial_to_scanner, float)
+    return thesis_parameters_in_plane(invert_rigid(plane_to_scanner(ijk_to_ras)) @ np.asarray(fiducial_to_scanner, float))
+
+
+def thesis_parameters_in_plane(fiducial_to_plane) -> ThesisParameters:
+    """Thesis parameters of a FiducialToPlane pose (plane frame of the slice)."""
+    f2p = np.asarray(fiducial_to_plane, float)
     r, t = f2p[:3, :3], f2p[:3, 3]
     axis = r[:, 2]
     depth = -t[2] / axis[2] if abs(axis[2]) > 1e-12 else float("nan")
@@ -72,14 +77,12 @@ def pose_from_thesis_parameters(depth_mm, elevation_deg, direction_deg, twist_de
 SE_KEYS = ("depth_mm", "centre_x_mm", "centre_y_mm", "elevation_deg", "direction_deg", "twist_deg")
 
 
-def thesis_standard_errors(fiducial_to_plane, ijk_to_ras, covariance) -> dict:
+def thesis_standard_errors(fiducial_to_plane, covariance) -> dict:
     """1-σ of the thesis parameters, of the axis direction (``axis_deg``) and of the rotation about
     the axis (``spin_deg``) for a pose covariance
     (6,6) over a left perturbation (δθ rad, δt mm) of ``fiducial_to_plane`` in the plane frame."""
-    p2s = plane_to_scanner(ijk_to_ras)
-
     def vec(delta):
-        t = thesis_parameters(p2s @ perturb(fiducial_to_plane, delta), ijk_to_ras)
+        t = thesis_parameters_in_plane(perturb(fiducial_to_plane, delta))
         return np.array([t.depth_mm, t.centre_mm[0], t.centre_mm[1], t.elevation_deg, t.direction_deg, t.twist_deg])
     base = vec(np.zeros(6))
     jac = np.zeros((6, 6))
