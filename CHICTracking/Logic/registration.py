@@ -171,7 +171,7 @@ class Registrar:
         if f2p_prev is not None:
             assoc = self._associate(f2p_prev, uv_all, gate_mm=3.0)
             if assoc is not None:
-                best = self._fit_from(image, pixels, uv_all, assoc[0], assoc[1], f2p_prev)
+                best = self._fit_from(image, pixels, uv_all, assoc[0], assoc[1], f2p_prev, known_start=True)
         if not acceptable(best):
             # Hypotheses level by level, best linear fit first; the first whose full fit the
             # noise explains wins.
@@ -212,41 +212,52 @@ class Registrar:
         theirs = dict(zip(spots.tolist(), tubes.tolist()))
         return mine == theirs or any(all(s.permutation[theirs[k]] == v for k, v in mine.items()) for s in self.symmetries)
 
-    def _fit_from(self, image, pixels, uv_all, spots, tubes, start):
+    def _fit_from(self, image, pixels, uv_all, spots, tubes, start, known_start: bool = False):
         """Spot-profile fit at the candidates with the start pose's tube directions, the pose fit
         from the start and from its tilt-sign partner; then the profile fitted again where the
         better pose puts each spot and with its tube directions (the template must match the spot:
         a few degrees off in a helix's direction bias its centre), and both poses refined.
-        Returns (best, rival, tubes, uv) or None when too few spots are confirmed."""
+        A ``known_start`` (the previous pose while tracking) already gives the directions: the
+        first round is skipped. Returns (best, rival, tubes, uv) or None when too few spots are
+        confirmed."""
         model = self.model
-        _, _, tan, _, _, valid = predict_spots(model, start, tubes)
-        if not valid.all():
-            return None
-        args = (pixels, image.spacing_mm, image.thickness_mm, model.tube_radius_mm)
-        sf = fit_spots(*args, uv_all[spots], tan, iterations=4)
-        good = _tube_like(sf, loose=True) & (np.linalg.norm(sf.uv_mm - uv_all[spots], axis=1) < 1.5)
-        if good.sum() < self._min_spots():
-            return None
-        tubes, uv, cov = np.asarray(tubes)[good], sf.uv_mm[good], sf.cov_mm2[good]
         sig = model.model_sigma_mm
-        fits = [refine_pose(model, tubes, uv, cov, s, sigma_model=sig, iterations=10) for s in (start, tilt_sign_partner(start))]
-        best = min(fits, key=lambda f: f.chi2)
-        p_uv, _, p_tan, _, _, ok = predict_spots(model, best.fiducial_to_plane, tubes)
-        if not ok.all():
-            return None
-        sf = fit_spots(*args, p_uv, p_tan, iterations=2)
+        args = (pixels, image.spacing_mm, image.thickness_mm, model.tube_radius_mm)
+        tubes = np.asarray(tubes)
+        if known_start:
+            best, p_uv = None, uv_all[spots]
+            fits = [None]
+            p_tan = predict_spots(model, start, tubes)[2]
+        else:
+            _, _, tan, _, _, valid = predict_spots(model, start, tubes)
+            if not valid.all():
+                return None
+            sf = fit_spots(*args, uv_all[spots], tan, iterations=4)
+            good = _tube_like(sf, loose=True) & (np.linalg.norm(sf.uv_mm - uv_all[spots], axis=1) < 1.5)
+            if good.sum() < self._min_spots():
+                return None
+            tubes, uv, cov = tubes[good], sf.uv_mm[good], sf.cov_mm2[good]
+            fits = [refine_pose(model, tubes, uv, cov, s, sigma_model=sig, iterations=10) for s in (start, tilt_sign_partner(start))]
+            best = min(fits, key=lambda f: f.chi2)
+            p_uv, _, p_tan, _, _, ok = predict_spots(model, best.fiducial_to_plane, tubes)
+            if not ok.all():
+                return None
+        sf = fit_spots(*args, p_uv, p_tan, iterations=4 if known_start else 2)
         tube_like = _tube_like(sf, loose=False)
         if tube_like.sum() < self._min_spots():
             return None
         tubes, uv, cov = tubes[tube_like], sf.uv_mm[tube_like], sf.cov_mm2[tube_like]
-        rival = max(fits, key=lambda f: f.chi2)
-        final = refine_pose(model, tubes, uv, cov, best.fiducial_to_plane, sigma_model=sig)
-        # The mirrored tilt is refined again only if it was anywhere near: its χ² can only fall
-        # by about what the better centres change, far less than this margin.
-        if rival.chi2 - best.chi2 < 10 * AMBIGUITY_DCHI2:
-            rival = refine_pose(model, tubes, uv, cov, rival.fiducial_to_plane, sigma_model=sig)
-            if rival.chi2 < final.chi2:
-                final, rival = rival, final
+        final = refine_pose(model, tubes, uv, cov, start if known_start else best.fiducial_to_plane, sigma_model=sig)
+        if known_start:
+            rival = refine_pose(model, tubes, uv, cov, tilt_sign_partner(final.fiducial_to_plane), sigma_model=sig)
+        else:
+            rival = max(fits, key=lambda f: f.chi2)
+            # The mirrored tilt is refined again only if it was anywhere near: its χ² can only
+            # fall by about what the better centres change, far less than this margin.
+            if rival.chi2 - best.chi2 < 10 * AMBIGUITY_DCHI2:
+                rival = refine_pose(model, tubes, uv, cov, rival.fiducial_to_plane, sigma_model=sig)
+        if rival.chi2 < final.chi2:
+            final, rival = rival, final
         return final, rival, tubes, uv
 
     def _thesis_pose(self, image, pixels, cands, timings, t0):

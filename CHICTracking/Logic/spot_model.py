@@ -146,13 +146,14 @@ def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: i
     inside = (ii >= 0) & (ii < pixels.shape[1]) & (jj >= 0) & (jj < pixels.shape[0])
     data = np.where(inside, pixels[np.clip(jj, 0, pixels.shape[0] - 1), np.clip(ii, 0, pixels.shape[1] - 1)], 0.0)
     weight = inside.astype(float)
-    # Pixels a neighbouring spot reaches belong to it, not to this window's spot.
-    for j in range(len(uv)):
-        others = np.arange(len(uv)) != j
-        if others.any():
-            reach = _bilinear((spots.table[j:j + 1],), spots.ii[others] * si - uv[j, 0], spots.jj[others] * sj - uv[j, 1],
-                              spots.steps, spots.reach)[0]
-            weight[others] = np.where(reach > 0.02, 0.0, weight[others])
+    # Pixels a neighbouring spot reaches belong to it, not to this window's spot: every spot's
+    # template evaluated over every window at once, (K spots, K windows × P pixels).
+    k, p = ii.shape
+    every_u = np.broadcast_to((ii * si).ravel(), (k, k * p)) - uv[:, :1]
+    every_v = np.broadcast_to((jj * sj).ravel(), (k, k * p)) - uv[:, 1:]
+    reach = _bilinear((spots.table,), every_u, every_v, spots.steps, spots.reach)[0].reshape(k, k, p)
+    reach[np.arange(k), np.arange(k)] = 0.0
+    weight = np.where((reach > 0.02).any(axis=0), 0.0, weight)
     base = weight.copy()
     amp = bg = None
     for it in range(iterations + 1):
