@@ -37,6 +37,7 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--depths", type=int, default=10, help="slices per 25-protocol group (2 mm steps)")
     p.add_argument("--harder", type=int, default=400, help="random poses over the eight harder conditions")
     p.add_argument("--quick", action="store_true", help="a small run (2 draws, 3 depths, 30 harder poses)")
+    p.add_argument("--sections", nargs="+", choices=SECTIONS, help="run only these parts (default: all)")
     p.add_argument("--seed", type=int, default=7)
     p.set_defaults(func=run)
 
@@ -111,22 +112,29 @@ def _table(title, rows, methods):
 
 
 def _timing(registrars, shape, n, rng):
+    """Per-stage times of single-slice registration (both methods) and of tracking (model method,
+    each slice given the previous one's pose) on a slowly moving fiducial."""
     geom = standard_geometry(shape)
     opts = SimulationOptions(shape=shape)
     centre = (0.5 * 0.5 * (shape[1] - 1), 0.5 * 0.5 * (shape[0] - 1))
-    out = {}
     images = []
+    start = rng.uniform([-10, 0, 0, -90], [10, 40, 360, 90])
     for k in range(n):
-        p = pose_from_thesis_parameters(rng.uniform(-10, 10), rng.uniform(0, 40), rng.uniform(0, 360), rng.uniform(-90, 90), centre, geom)
+        params = start + k * np.array([0.1, 0.2, 0.5, 0.3])
+        p = pose_from_thesis_parameters(*params, centre, geom)
         images.append(SliceImage(add_rician_noise(render_slice("chic", p, geom, opts, rng), opts.sigma, rng), geom))
-    for name, reg in registrars.items():
+    out = {}
+    runs = [(name, reg, False) for name, reg in registrars.items()] + [("tracking", registrars["model"], True)]
+    for name, reg, track in runs:
         reg.register(images[0])
         stages = {"detection": [], "classification": [], "pose": [], "total": []}
+        previous = None
         for im in images:
-            r = reg.register(im)
-            for s in stages:
-                stages[s].append(r.timings_ms.get(s, np.nan))
-        out[name] = {s: {"median_ms": float(np.nanmedian(v)), "p95_ms": float(np.nanpercentile(v, 95))} for s, v in stages.items()}
+            r = reg.register(im, previous=previous if track else None)
+            previous = r.fiducial_to_scanner if r.ok else None
+            for st in stages:
+                stages[st].append(r.timings_ms.get(st, np.nan))
+        out[name] = {st: {"median_ms": float(np.nanmedian(v)), "p95_ms": float(np.nanpercentile(v, 95))} for st, v in stages.items()}
     return out
 
 
@@ -198,11 +206,15 @@ def _plots(rows, out: Path):
     plt.close(fig)
 
 
+SECTIONS = ("thesis-groups", "protocol", "harder", "timing", "zframe")
+
+
 def run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.quick:
         args.draws, args.depths, args.harder = 2, 3, 80
+    sections = args.sections or SECTIONS
     rng = np.random.default_rng(args.seed)
     registrars = {m: Registrar("chic", m) for m in ("model", "thesis")}
     report = {"draws": args.draws}
@@ -214,57 +226,63 @@ def run(args) -> int:
                      + [(f"twist {t}°", (0, 0, 0, t)) for t in (15, 30, 45, 60, 90)])
     depths = np.arange(args.depths) * 2.0 - (args.depths - 1)
     protocol = [(f"twist {tw} tilt {ti} depth {d:g}", (float(d), ti, ti, tw)) for tw in TWISTS_25 for ti in TILTS_25 for d in depths]
-    n_total = (len(thesis_groups) + len(protocol)) * args.draws + 8 * max(args.harder // 8, 1)
+    n_total = (("thesis-groups" in sections) * len(thesis_groups) + ("protocol" in sections) * len(protocol)) * args.draws \
+        + ("harder" in sections) * 8 * max(args.harder // 8, 1)
     bar = Progress(n_total, "bench")
 
-    rows = _run_set(thesis_groups, registrars, args.draws, rng, bar)
-    t, s = _table("Thesis §5.3.2 simulation groups (normal sections 5-40 mm from the end, 30° tilted, tilts 15-60°, twists 15-90°)",
-                  rows, registrars)
-    text.append(t)
-    report["thesis_groups"] = s
-    report["thesis_groups_refusals"] = [(r["label"], r["method"], r["reason"]) for r in rows if not r["ok"]]
+    if "thesis-groups" in sections:
+        rows = _run_set(thesis_groups, registrars, args.draws, rng, bar)
+        t, s = _table("Thesis §5.3.2 simulation groups (normal sections 5-40 mm from the end, 30° tilted, tilts 15-60°, twists 15-90°)",
+                      rows, registrars)
+        text.append(t)
+        report["thesis_groups"] = s
+        report["thesis_groups_refusals"] = [(r["label"], r["method"], r["reason"]) for r in rows if not r["ok"]]
 
-    rows25 = _run_set(protocol, registrars, args.draws, rng, bar)
-    t, s = _table("25-group protocol (Table 6-2: twist 0-20° x tilt 0-40°, 2 mm depth steps), Table 6-3 form", rows25, registrars)
-    text.append(t)
-    report["protocol_25"] = s
-    per_tilt = {}
-    lines = ["Axis direction RMS by tilt (model method) vs CRLB; target <= 0.5/0.3/0.2/0.15/0.1 deg"]
-    for ti in TILTS_25:
-        sub = [r for r in rows25 if r["method"] == "model" and r["params"][1] == ti]
-        st = _stats(sub, "axis")
-        bound = _crlb_rms(sub, "axis")
-        per_tilt[ti] = {"rms_deg": st["rms"], "crlb_deg": bound}
-        lines.append(f"  tilt {ti:2d}°: axis RMS {st['rms']:.3f}°  CRLB {bound:.3f}°  ratio {st['rms'] / bound:.2f}")
-    text.append("\n".join(lines))
-    report["axis_by_tilt"] = per_tilt
-    _plots(rows25, out)
+    if "protocol" in sections:
+        rows25 = _run_set(protocol, registrars, args.draws, rng, bar)
+        t, s = _table("25-group protocol (Table 6-2: twist 0-20° x tilt 0-40°, 2 mm depth steps), Table 6-3 form", rows25, registrars)
+        text.append(t)
+        report["protocol_25"] = s
+        per_tilt = {}
+        lines = ["Axis direction RMS by tilt (model method) vs CRLB; target <= 0.5/0.3/0.2/0.15/0.1 deg"]
+        for ti in TILTS_25:
+            sub = [r for r in rows25 if r["method"] == "model" and r["params"][1] == ti]
+            st = _stats(sub, "axis")
+            bound = _crlb_rms(sub, "axis")
+            per_tilt[ti] = {"rms_deg": st["rms"], "crlb_deg": bound}
+            lines.append(f"  tilt {ti:2d}°: axis RMS {st['rms']:.3f}°  CRLB {bound:.3f}°  ratio {st['rms'] / bound:.2f}")
+        text.append("\n".join(lines))
+        report["axis_by_tilt"] = per_tilt
+        _plots(rows25, out)
 
-    hard = _harder(registrars, args.harder, rng, bar)
+    if "harder" in sections:
+        hard = _harder(registrars, args.harder, rng, bar)
+        lines = ["Harder conditions (DESIGN §4), each alone and all together; random poses in the central range",
+                 f"  {'condition':16}{'method':8}{'registered':>12}{'ok but >1 mm/2°':>17}{'max err among ok':>20}"]
+        for cond, per in hard.items():
+            for m, h in per.items():
+                lines.append(f"  {cond:16}{m:8}{h['ok']:5d}/{h['n']:<3d}{100 * h['ok'] / max(h['n'], 1):5.1f}%{h['bad_ok']:12d}"
+                             f"{h['max_t']:11.3f} mm {h['max_r']:5.2f}°")
+            top = sorted(per["model"]["reasons"].items(), key=lambda kv: -kv[1])[:3]
+            if top:
+                lines.append("      model refusals: " + "; ".join(f"{n}x {r}" for r, n in top))
+        text.append("\n".join(lines))
+        report["harder"] = hard
     bar.close()
-    lines = ["Harder conditions (DESIGN §4), each alone and all together; random poses in the central range",
-             f"  {'condition':16}{'method':8}{'registered':>12}{'ok but >1 mm/2°':>17}{'max err among ok':>20}"]
-    for cond, per in hard.items():
-        for m, h in per.items():
-            lines.append(f"  {cond:16}{m:8}{h['ok']:5d}/{h['n']:<3d}{100 * h['ok'] / max(h['n'], 1):5.1f}%{h['bad_ok']:12d}"
-                         f"{h['max_t']:11.3f} mm {h['max_r']:5.2f}°")
-        top = sorted(per["model"]["reasons"].items(), key=lambda kv: -kv[1])[:3]
-        if top:
-            lines.append("      model refusals: " + "; ".join(f"{n}x {r}" for r, n in top))
-    text.append("\n".join(lines))
-    report["harder"] = hard
 
-    timing = {f"{s[0]}x{s[1]}": _timing(registrars, s, 40 if not args.quick else 10, rng) for s in ((160, 160), (256, 256))}
-    lines = ["Time per slice (ms, median / p95) on this machine"]
-    for size, per in timing.items():
-        for m, st in per.items():
-            lines.append(f"  {size} {m:7} " + "  ".join(f"{k} {v['median_ms']:.1f}/{v['p95_ms']:.1f}" for k, v in st.items()))
-    text.append("\n".join(lines))
-    report["timing"] = timing
+    if "timing" in sections:
+        timing = {f"{s[0]}x{s[1]}": _timing(registrars, s, 40 if not args.quick else 10, rng) for s in ((160, 160), (256, 256))}
+        lines = ["Time per slice (ms, median / p95) on this machine; 'tracking' = the model method given the previous pose"]
+        for size, per in timing.items():
+            for m, st in per.items():
+                lines.append(f"  {size} {m:8} " + "  ".join(f"{k} {v['median_ms']:.1f}/{v['p95_ms']:.1f}" for k, v in st.items()))
+        text.append("\n".join(lines))
+        report["timing"] = timing
 
-    z = zframe_report()
-    text.append(z["text"])
-    report["zframe"] = {k: v for k, v in z.items() if k != "text"}
+    if "zframe" in sections:
+        z = zframe_report()
+        text.append(z["text"])
+        report["zframe"] = {k: v for k, v in z.items() if k != "text"}
 
     full = "\n\n".join(text)
     print(full)

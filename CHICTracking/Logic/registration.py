@@ -168,10 +168,18 @@ class Registrar:
             fit = found[0] if found is not None else None
             return fit is not None and fit.chi2 <= chi2_dist.isf(CHI2_P_REFUSE, max(fit.dof, 1)) and fit.rms_mm <= self.max_rms_mm
         best = None
+        fit_ms = 0.0
+
+        def fit_from(*a, **k):
+            nonlocal fit_ms
+            t = time.perf_counter()
+            out = self._fit_from(image, pixels, uv_all, *a, **k)
+            fit_ms += (time.perf_counter() - t) * 1e3
+            return out
         if f2p_prev is not None:
             assoc = self._associate(f2p_prev, uv_all, gate_mm=3.0)
             if assoc is not None:
-                best = self._fit_from(image, pixels, uv_all, assoc[0], assoc[1], f2p_prev, known_start=True)
+                best = fit_from(assoc[0], assoc[1], f2p_prev, known_start=True)
         if not acceptable(best):
             # Hypotheses level by level, best linear fit first; the first whose full fit the
             # noise explains wins.
@@ -182,7 +190,7 @@ class Registrar:
                         continue
                     tried.append((hyp.spots, hyp.tubes))
                     start = start_pose(model, hyp.tubes, uv_all[hyp.spots], *hyp.plane_map)
-                    found = self._fit_from(image, pixels, uv_all, hyp.spots, hyp.tubes, start)
+                    found = fit_from(hyp.spots, hyp.tubes, start)
                     if found is not None and (best is None or acceptable(found) or
                                               (not acceptable(best) and found[0].chi2 < best[0].chi2)):
                         best = found
@@ -190,7 +198,8 @@ class Registrar:
                         break
                 if acceptable(best):
                     break
-        timings["classification"] = (time.perf_counter() - t0) * 1e3 - timings["detection"]
+        # Hypotheses are judged by their full fits: that time is pose time, the rest labelling.
+        timings["classification"] = (time.perf_counter() - t0) * 1e3 - timings["detection"] - fit_ms
         if best is None:
             raise Refusal(f"fewer than {self._min_spots()} spots are confirmed by the spot-profile fit")
         fit, rival, tubes, uv = best
@@ -198,7 +207,7 @@ class Registrar:
         # taken back when a candidate sits where the fitted pose puts it.
         assoc = self._associate(fit.fiducial_to_plane, uv_all, gate_mm=1.0)
         if assoc is not None and len(assoc[1]) > len(tubes):
-            again = self._fit_from(image, pixels, uv_all, assoc[0], assoc[1], fit.fiducial_to_plane)
+            again = fit_from(assoc[0], assoc[1], fit.fiducial_to_plane)
             if again is not None:
                 fit, rival, tubes, uv = again
         timings["pose"] = (time.perf_counter() - t0) * 1e3 - timings["detection"] - timings["classification"]
@@ -265,6 +274,7 @@ class Registrar:
         spacing = np.array(image.spacing_mm)
         half = int(np.ceil(2.5 * model.tube_radius_mm / min(spacing)))
         ij = (centroids_gaussian if self.centroid == "gaussian" else centroids_otsu)(pixels, cands, half)
+        timings["detection"] = (time.perf_counter() - t0) * 1e3     # centroids belong to detection
         uv_all = ij * spacing
         labels = classify_thesis(model, uv_all)
         timings["classification"] = (time.perf_counter() - t0) * 1e3 - timings["detection"]
