@@ -17,18 +17,16 @@ from CHICTracking.Logic.registration import Registrar
 from CHICTracking.Logic.robot_link import PlainRobotLink
 from CHICTracking.Logic.robot_sim import RobotSim
 from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
+from support import wait_for as _wait_for
+
+
+def wait_for(predicate, timeout=20.0):
+    return _wait_for(predicate, timeout)
 
 pytestmark = pytest.mark.skipif(not dcmtk_tool("storescu"), reason="dcmtk storescu not installed")
 N = 3
 
 
-def _wait(predicate, timeout=20.0):
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def _drain(client):
@@ -58,7 +56,7 @@ def setup(tmp_path):
     server.start()
     client = IGTLClient(queue_size=4096)
     client.connect("127.0.0.1", server.tracking_server.port)
-    assert _wait(lambda: link.connected)
+    assert wait_for(lambda: link.connected)
     yield server, client, robot, fresh, old
     client.close()
     server.stop(drain_s=10)
@@ -72,13 +70,13 @@ def test_dicom_results_reach_clients_and_robot_through_the_gates(setup):
     target = target @ np.array([[1, 0, 0, 1.0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
     # The target travels from the client into the shared pipeline, as with `serve`.
     client.send(TransformMessage(target, device_name="TargetToScanner"))
-    assert _wait(lambda: server.pipeline.target is not None)
+    assert wait_for(lambda: server.pipeline.target is not None)
 
     assert storescu("127.0.0.1", server.port, fresh).returncode == 0
     assert server.worker.wait_idle(60)
-    assert _wait(lambda: len(robot.events_of("recv")) >= N)
+    assert wait_for(lambda: len(robot.events_of("recv")) >= N)
     messages = []
-    assert _wait(lambda: messages.extend(_drain(client)) or
+    assert wait_for(lambda: messages.extend(_drain(client)) or
                  sum(m.device_name == "CHICStatus" for m in messages) >= N)
     names = [m.device_name for m in messages]
     assert names.count("FiducialToScanner") == N and names.count("Correction") == N
@@ -99,7 +97,7 @@ def test_dicom_results_reach_clients_and_robot_through_the_gates(setup):
     assert storescu("127.0.0.1", server.port, old).returncode == 0
     assert server.worker.wait_idle(60)
     later = []
-    assert _wait(lambda: later.extend(_drain(client)) or
+    assert wait_for(lambda: later.extend(_drain(client)) or
                  sum(m.device_name == "CHICStatus" for m in later) >= N)
     assert [m.code for m in later if m.device_name == "CHICStatus"] == [7] * N  # TIME_OUT
     assert len(robot.events_of("recv")) == sent_before

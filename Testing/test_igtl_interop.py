@@ -16,6 +16,7 @@ import pytest
 from CHICTracking.Logic.igtl_messages import (ImageMessage, StatusMessage, StringMessage,
                                               TransformMessage)
 from CHICTracking.Logic.igtl_transport import IGTLClient, IGTLServer
+from support import wait_for
 
 CPP_DIR = Path(__file__).parent / "cpp"
 EXAMPLES = Path("/usr/share/doc/openigtlink-examples/examples")
@@ -47,13 +48,6 @@ def server():
     srv.stop()
 
 
-def wait_for(predicate, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 def wait_listening(port, proc, timeout=5.0):

@@ -16,18 +16,16 @@ from CHICTracking.Logic.scanner_sim import ScannerSim, Trajectory
 from CHICTracking.Logic.simulate import standard_geometry
 from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
 from CHICTracking.Logic.tracking_server import TrackingServer
+from support import wait_for as _wait_for
+
+
+def wait_for(predicate, timeout=10.0):
+    return _wait_for(predicate, timeout)
 
 GEOMETRY = standard_geometry()
 TARGET, START = demo_poses(GEOMETRY)
 
 
-def wait_for(predicate, timeout=10.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 class Loop:

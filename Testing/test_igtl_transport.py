@@ -11,15 +11,9 @@ import pytest
 from CHICTracking.Logic.igtl_messages import (HEADER_SIZE, ImageMessage, RawMessage, StatusMessage,
                                               TransformMessage, encode)
 from CHICTracking.Logic.igtl_transport import IGTLClient, IGTLServer, Limits
+from support import wait_for
 
 
-def wait_for(predicate, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return False
 
 
 @pytest.fixture

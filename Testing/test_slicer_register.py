@@ -23,6 +23,7 @@ from CHICTracking.Logic.mrml_volume import array_from_vtk_matrix, update_volume_
 from CHICTracking.Logic.sample_data import simulated_series, simulated_slice, write_simulated_series
 from CHICTracking.Logic.simulate import SimulationOptions, simulate_slice, standard_geometry
 from CHICTracking.Logic.thesis_parameters import pose_from_thesis_parameters
+from support import rigid_about
 
 TRANSLATION_TOL_MM = 0.2
 ROTATION_TOL_DEG = 0.5
@@ -44,14 +45,6 @@ def world(node):
     return array_from_vtk_matrix(m)
 
 
-def rigid(axis, angle_deg, translation):
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    a = np.radians(angle_deg)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    m = np.eye(4)
-    m[:3, :3] = np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
-    m[:3, 3] = translation
-    return m
 
 
 def read_volume(scene, path, name):
@@ -141,7 +134,7 @@ def test_tube_model_follows_the_pose_and_lies_on_the_spots(scene, axial_register
 
 
 def test_oblique_plane(logic, scene):
-    tilt = rigid([1, 1, 0], 35, [0, 0, 0])[:3, :3]
+    tilt = rigid_about([1, 1, 0], 35, [0, 0, 0])[:3, :3]
     geometry = standard_geometry((160, 160), 0.5, 2.0, centre_ras=(12.0, -7.0, 30.0), rotation=tilt)
     truth = pose_from_thesis_parameters(-6.0, 20.0, 140.0, 75.0, (41.0, 38.0), geometry)
     image = simulate_slice(load_model("chic"), truth, geometry, SimulationOptions(sigma=50), np.random.default_rng(5))
@@ -154,7 +147,7 @@ def test_oblique_plane(logic, scene):
 
 
 def test_dicom_read_by_a_slicer_storage_node(logic, scene, tmp_path):
-    tilt = rigid([0.3, 1, 0.2], 25, [0, 0, 0])[:3, :3]
+    tilt = rigid_about([0.3, 1, 0.2], 25, [0, 0, 0])[:3, :3]
     geometry = standard_geometry((160, 160), 0.5, 2.0, centre_ras=(-20.0, 15.0, -40.0), rotation=tilt)
     truth = pose_from_thesis_parameters(4.0, 15.0, 250.0, 10.0, (40.0, 39.0), geometry)
     image = simulate_slice(load_model("chic"), truth, geometry, SimulationOptions(sigma=50), np.random.default_rng(9))
@@ -180,14 +173,14 @@ def test_sample_series_nrrd_every_slice_gives_the_one_pose(logic, scene, tmp_pat
 def test_volume_and_output_under_parent_transforms(logic, scene):
     image, truth = simulated_slice(seed=21)
     parent = scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", "VolumeParent")
-    to_world = rigid([0.2, -1, 0.5], 30, [15.0, -40.0, 25.0])
+    to_world = rigid_about([0.2, -1, 0.5], 30, [15.0, -40.0, 25.0])
     parent.SetMatrixTransformToParent(vtk_matrix_from_array(to_world))
     volume = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "under_parent")
     volume.SetAndObserveTransformNodeID(parent.GetID())
     # Local geometry such that the slice sits where the simulator put it in world.
     update_volume_from_slice(volume, SliceImage(image.pixels, np.linalg.inv(to_world) @ image.ijk_to_ras))
     output_parent = scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", "OutputParent")
-    output_parent.SetMatrixTransformToParent(vtk_matrix_from_array(rigid([1, 0, 0], -50, [5.0, 6.0, 7.0])))
+    output_parent.SetMatrixTransformToParent(vtk_matrix_from_array(rigid_about([1, 0, 0], -50, [5.0, 6.0, 7.0])))
     output = logic.outputTransformNode("ParentedPose")
     output.SetAndObserveTransformNodeID(output_parent.GetID())
     result = logic.register(volume, output)

@@ -16,16 +16,9 @@ from CHICTracking.Logic.mrml_logic import CHICTrackingLogic
 from CHICTracking.Logic.mrml_reslice import MODES
 from CHICTracking.Logic.mrml_volume import array_from_vtk_matrix, update_volume_from_slice, vtk_matrix_from_array
 from CHICTracking.Logic.sample_data import simulated_slice
+from support import rigid_about
 
 
-def rigid(axis, angle_deg, translation):
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    a = np.radians(angle_deg)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    m = np.eye(4)
-    m[:3, :3] = np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
-    m[:3, 3] = translation
-    return m
 
 
 def world(node):
@@ -64,7 +57,7 @@ def test_slice_to_ras_matches_the_pose_in_each_mode(scene, red, mode):
     slice_node, composite = red
     logic = CHICTrackingLogic(scene)
     transform = logic.outputTransformNode()
-    pose = rigid([0.3, -0.5, 0.8], 37, [12.0, -4.0, 20.0])
+    pose = rigid_about([0.3, -0.5, 0.8], 37, [12.0, -4.0, 20.0])
     transform.SetMatrixTransformToParent(vtk_matrix_from_array(pose))
     live = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "Live")
     logic.setResliceDriver(slice_node, transform, mode, live)
@@ -80,7 +73,7 @@ def test_slice_to_ras_matches_the_pose_in_each_mode(scene, red, mode):
 
     check(pose)
     assert composite.GetBackgroundVolumeID() == live.GetID()
-    moved = rigid([1, 0.2, 0], -20, [-3.0, 8.0, 1.0]) @ pose
+    moved = rigid_about([1, 0.2, 0], -20, [-3.0, 8.0, 1.0]) @ pose
     transform.SetMatrixTransformToParent(vtk_matrix_from_array(moved))
     check(moved)
     assert logic.resliceMode(slice_node) == mode
@@ -91,14 +84,14 @@ def test_reslice_follows_the_world_pose_of_a_parented_transform(scene, red):
     slice_node, _ = red
     logic = CHICTrackingLogic(scene)
     parent = scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", "Parent")
-    parent.SetMatrixTransformToParent(vtk_matrix_from_array(rigid([0, 0, 1], 90, [50.0, 0, 0])))
+    parent.SetMatrixTransformToParent(vtk_matrix_from_array(rigid_about([0, 0, 1], 90, [50.0, 0, 0])))
     transform = logic.outputTransformNode()
     transform.SetAndObserveTransformNodeID(parent.GetID())
-    transform.SetMatrixTransformToParent(vtk_matrix_from_array(rigid([1, 0, 0], 10, [0, 5.0, 0])))
+    transform.SetMatrixTransformToParent(vtk_matrix_from_array(rigid_about([1, 0, 0], 10, [0, 5.0, 0])))
     logic.setResliceDriver(slice_node, transform, "transverse")
     np.testing.assert_allclose(array_from_vtk_matrix(slice_node.GetSliceToRAS()), world(transform), atol=1e-9)
     # Moving the parent moves the fiducial in world: the view follows.
-    parent.SetMatrixTransformToParent(vtk_matrix_from_array(rigid([0, 0, 1], 45, [0, 20.0, 0])))
+    parent.SetMatrixTransformToParent(vtk_matrix_from_array(rigid_about([0, 0, 1], 45, [0, 20.0, 0])))
     np.testing.assert_allclose(array_from_vtk_matrix(slice_node.GetSliceToRAS()), world(transform), atol=1e-9)
     logic.cleanup()
 
@@ -110,7 +103,7 @@ def test_off_releases_the_view(scene, red):
     logic.setResliceDriver(slice_node, transform, "inplane")
     logic.setResliceDriver(slice_node, transform, "off")
     before = array_from_vtk_matrix(slice_node.GetSliceToRAS())
-    transform.SetMatrixTransformToParent(vtk_matrix_from_array(rigid([0, 1, 0], 30, [9.0, 9.0, 9.0])))
+    transform.SetMatrixTransformToParent(vtk_matrix_from_array(rigid_about([0, 1, 0], 30, [9.0, 9.0, 9.0])))
     np.testing.assert_array_equal(array_from_vtk_matrix(slice_node.GetSliceToRAS()), before)
     assert logic.resliceMode(slice_node) == "off"
     with pytest.raises(ValueError):
@@ -141,7 +134,7 @@ def set_target(target, track, delta):
 
 def test_correction_is_the_step_from_track_to_target_and_follows_the_target(tracked):
     logic, _, _, track, target, correction = tracked
-    for delta in (rigid([0, 0, 1], 3.0, [2.0, -1.0, 0.5]), rigid([1, 1, 0], -4.0, [0.0, 3.0, -2.0])):
+    for delta in (rigid_about([0, 0, 1], 3.0, [2.0, -1.0, 0.5]), rigid_about([1, 1, 0], -4.0, [0.0, 3.0, -2.0])):
         set_target(target, track, delta)
         assert logic.correctionStatus.ok, logic.correctionStatus.reason
         # inv(T) · (T · delta) = delta, up to float rounding and re-orthonormalization.
@@ -164,26 +157,26 @@ def test_correction_follows_a_new_pose(tracked, scene):
 
 def test_a_step_beyond_the_limits_is_held_back(tracked):
     logic, _, _, track, target, correction = tracked
-    set_target(target, track, rigid([0, 0, 1], 2.0, [1.0, 0, 0]))
+    set_target(target, track, rigid_about([0, 0, 1], 2.0, [1.0, 0, 0]))
     kept = array_from_vtk_matrix(correction.GetMatrixTransformToParent())
     far = logic.stepLimits.max_translation_mm * 3
-    set_target(target, track, rigid([0, 0, 1], 2.0, [far, 0, 0]))
+    set_target(target, track, rigid_about([0, 0, 1], 2.0, [far, 0, 0]))
     assert not logic.correctionStatus.ok
     assert "held back" in logic.correctionStatus.reason
     np.testing.assert_array_equal(array_from_vtk_matrix(correction.GetMatrixTransformToParent()), kept)
     turned = logic.stepLimits.max_rotation_deg * 2
-    set_target(target, track, rigid([1, 0, 0], turned, [0, 0, 0]))
+    set_target(target, track, rigid_about([1, 0, 0], turned, [0, 0, 0]))
     assert not logic.correctionStatus.ok
     np.testing.assert_array_equal(array_from_vtk_matrix(correction.GetMatrixTransformToParent()), kept)
 
 
 def test_after_a_refused_slice_the_target_does_not_move_the_correction(tracked):
     logic, volume, image, track, target, correction = tracked
-    set_target(target, track, rigid([0, 0, 1], 1.0, [1.0, 0, 0]))
+    set_target(target, track, rigid_about([0, 0, 1], 1.0, [1.0, 0, 0]))
     kept = array_from_vtk_matrix(correction.GetMatrixTransformToParent())
     update_volume_from_slice(volume, type(image)(np.full_like(image.pixels, 40.0), image.ijk_to_ras))
     assert not logic.register(volume, track).ok
-    set_target(target, track, rigid([0, 0, 1], 2.0, [2.0, 0, 0]))
+    set_target(target, track, rigid_about([0, 0, 1], 2.0, [2.0, 0, 0]))
     assert not logic.correctionStatus.ok and "refused" in logic.correctionStatus.reason
     np.testing.assert_array_equal(array_from_vtk_matrix(correction.GetMatrixTransformToParent()), kept)
 
@@ -192,7 +185,7 @@ def test_a_pose_not_written_by_tracking_gives_no_correction(tracked):
     logic, _, _, track, target, correction = tracked
     set_target(target, track, np.eye(4))
     kept = array_from_vtk_matrix(correction.GetMatrixTransformToParent())
-    track.SetMatrixTransformToParent(vtk_matrix_from_array(rigid([0, 1, 0], 1.0, [0.5, 0, 0]) @ world(track)))
+    track.SetMatrixTransformToParent(vtk_matrix_from_array(rigid_about([0, 1, 0], 1.0, [0.5, 0, 0]) @ world(track)))
     assert not logic.correctionStatus.ok and "outside tracking" in logic.correctionStatus.reason
     np.testing.assert_array_equal(array_from_vtk_matrix(correction.GetMatrixTransformToParent()), kept)
 
