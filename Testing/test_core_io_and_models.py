@@ -15,7 +15,7 @@ from CHICTracking.Logic.fiducial_model import FiducialModel, ModelError
 from CHICTracking.Logic.image_io import (ImageError, SliceImage, image_from_array, read_image, read_images,
                                          slices_from_dataset, write_dicom_series, write_nrrd)
 from CHICTracking.Logic.simulate import SimulationOptions, simulate_slice, standard_geometry
-from CHICTracking.Logic.thesis_parameters import pose_from_thesis_parameters
+from CHICTracking.Logic.thesis_parameters import pose_from_thesis_parameters, rotation_from_angles
 from CHICTracking.Logic.transforms import rigid, rotation_angle_deg
 from CHICTracking.Logic.zframe_reference import reference_files, zframe_report
 
@@ -165,6 +165,7 @@ def test_correction_maths():
     assert np.allclose(c.matrix[:3, :3] @ c.matrix[:3, :3].T, np.eye(3), atol=1e-12)
     assert c.distance_mm == pytest.approx(np.linalg.norm([1, -2, 0.5]), abs=1e-4)
     assert c.angle_deg == pytest.approx(np.degrees(np.linalg.norm([0.01, -0.02, 0.015])), abs=1e-4)
+    assert np.allclose(rotation_from_angles(c.elevation_deg, c.direction_deg, c.twist_deg), c.matrix[:3, :3], atol=1e-9)
     assert StepLimits(5, 5).check(c)[0]
     ok, reason = StepLimits(1.0, 5).check(c)
     assert not ok and "step limit" in reason

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .thesis_parameters import rotation_angles
 from .transforms import invert_rigid, log_so3, orthonormalize, rotation_angle_deg
 
 __all__ = ["Correction", "PoseGates", "StepLimits", "compute_correction", "orthonormalize"]
@@ -25,18 +26,24 @@ __all__ = ["Correction", "PoseGates", "StepLimits", "compute_correction", "ortho
 
 @dataclass(frozen=True)
 class Correction:
-    """``matrix`` (4x4 rigid); ``translation_mm`` (3,) and ``rotation_vector_deg`` (3,) its parts
-    (axis × angle, degrees); ``distance_mm`` and ``angle_deg`` their magnitudes."""
+    """``matrix`` (4x4 rigid, target → fiducial frame); ``translation_mm`` (3,) and
+    ``rotation_vector_deg`` (3,) its parts (axis × angle, degrees); ``distance_mm`` and
+    ``angle_deg`` their magnitudes; ``elevation_deg``, ``direction_deg``, ``twist_deg`` its rotation
+    in the thesis's angles, R = Rz(direction)·Rx(elevation)·Rz(twist − direction) (eqs 6–9)."""
     matrix: np.ndarray
     translation_mm: np.ndarray
     rotation_vector_deg: np.ndarray
     distance_mm: float
     angle_deg: float
+    elevation_deg: float
+    direction_deg: float
+    twist_deg: float
 
     def as_dict(self) -> dict:
         return {"matrix": self.matrix.tolist(), "translation_mm": self.translation_mm.tolist(),
                 "rotation_vector_deg": self.rotation_vector_deg.tolist(), "distance_mm": self.distance_mm,
-                "angle_deg": self.angle_deg}
+                "angle_deg": self.angle_deg, "elevation_deg": self.elevation_deg,
+                "direction_deg": self.direction_deg, "twist_deg": self.twist_deg}
 
 
 def compute_correction(fiducial_to_scanner, target_to_scanner) -> Correction:
@@ -45,7 +52,8 @@ def compute_correction(fiducial_to_scanner, target_to_scanner) -> Correction:
     target = orthonormalize(target_to_scanner)
     m = orthonormalize(invert_rigid(track) @ target)
     rv = np.degrees(log_so3(m[:3, :3]))
-    return Correction(m, m[:3, 3].copy(), rv, float(np.linalg.norm(m[:3, 3])), rotation_angle_deg(m))
+    return Correction(m, m[:3, 3].copy(), rv, float(np.linalg.norm(m[:3, 3])), rotation_angle_deg(m),
+                      *rotation_angles(m[:3, :3]))
 
 
 @dataclass(frozen=True)

@@ -47,16 +47,20 @@ def thesis_parameters_in_plane(fiducial_to_plane) -> ThesisParameters:
     axis = r[:, 2]
     depth = -t[2] / axis[2] if abs(axis[2]) > 1e-12 else float("nan")
     centre = t + axis * depth
-    elevation = np.degrees(np.arccos(np.clip(axis[2], -1, 1)))
+    elevation, direction, twist = rotation_angles(r)
+    return ThesisParameters(float(depth), (float(centre[0]), float(centre[1])), elevation, direction, twist)
+
+
+def rotation_angles(rotation) -> tuple:
+    """(elevation, direction, twist) in degrees with R = Rz(direction)·Rx(elevation)·Rz(twist − direction);
+    at zero elevation only the twist is defined and the direction is 0."""
+    r = np.asarray(rotation, float)
+    elevation = np.degrees(np.arccos(np.clip(r[2, 2], -1, 1)))
     if np.hypot(r[0, 2], r[1, 2]) < 1e-9:
-        direction = 0.0
-        twist = np.degrees(np.arctan2(r[1, 0], r[0, 0]))
-    else:
-        direction = np.degrees(np.arctan2(r[0, 2], -r[1, 2]))
-        psi = np.degrees(np.arctan2(r[2, 0], r[2, 1]))
-        twist = wrap_deg(psi + direction)
-    return ThesisParameters(float(depth), (float(centre[0]), float(centre[1])), float(elevation),
-                            float(direction), float(wrap_deg(twist)))
+        return float(elevation), 0.0, float(wrap_deg(np.degrees(np.arctan2(r[1, 0], r[0, 0]))))
+    direction = np.degrees(np.arctan2(r[0, 2], -r[1, 2]))
+    psi = np.degrees(np.arctan2(r[2, 0], r[2, 1]))
+    return float(elevation), float(direction), float(wrap_deg(psi + direction))
 
 
 def rotation_from_angles(elevation_deg, direction_deg, twist_deg) -> np.ndarray:
