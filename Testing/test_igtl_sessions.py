@@ -94,6 +94,8 @@ def test_plain_closed_loop_reaches_target(loops):
     assert any("robot: Correction sent" in s.status_string for s in statuses)
     links = loop.received("CHICRobotLink")
     assert links and links[0].error_name == "CONNECTED"
+    positions = loop.received("CURRENT_POSITION")
+    assert positions and np.allclose(positions[-1].matrix, loop.robot.pose, atol=1e-4)
 
 
 def test_robot_sim_ignores_corrections_measured_before_its_last_move():
@@ -172,6 +174,8 @@ def test_brp_full_session(loops):
     end_mm, end_deg = pose_difference(loop.robot.pose, TARGET)
     assert end_mm < 0.5 and end_deg < 0.5
     assert [s.error_name for s in loop.received("CHICRobotLink")][-1] == "MOVE_TO_TARGET"
+    reachable = loop.received("REACHABLE_TARGET")
+    assert reachable and np.allclose(reachable[-1].matrix, TARGET, atol=1e-4)
 
 
 def test_brp_before_move_phase_poses_are_refused(loops):

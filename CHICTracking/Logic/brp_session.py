@@ -61,6 +61,7 @@ class BRPSession:
         self.status_timeout_s = status_timeout_s
         self.fault_retry_s = fault_retry_s
         self.on_link_state = on_link_state or (lambda code, name, text: None)
+        self.on_robot_pose = lambda message: None   # CURRENT_POSITION / REACHABLE_TARGET, as received
         self._ids = itertools.count(1)
         self._inbox: queue.Queue = queue.Queue(maxsize=1024)
         self._lock = threading.Lock()
@@ -142,8 +143,10 @@ class BRPSession:
             self._wake.set()
         elif m.message_type == "TRANSFORM" and m.device_name == "CURRENT_POSITION":
             self.robot_position = np.asarray(m.matrix, dtype=float)
+            self.on_robot_pose(m)
         elif m.message_type == "TRANSFORM" and m.device_name == "REACHABLE_TARGET":
             self.reachable_target = np.asarray(m.matrix, dtype=float)
+            self.on_robot_pose(m)
         if m.message_type == "STATUS" or m.device_name.startswith("ACK_"):
             try:
                 self._inbox.put_nowait(m)

@@ -12,6 +12,7 @@ limits, image age): the link must be connected, and the robot's latest STATUS `C
 it" means "the robot is there and does not report a fault, manual mode or a stop".
 `offer()` returns the verdict as a `GateVerdict`.
 
+`on_robot_pose(message)` receives each TRANSFORM `CURRENT_POSITION` the robot sends.
 `on_link_state(code, name, text)` reports every link change (OpenIGTLink STATUS code: 1 connected,
 13 NOT_READY connecting, 7 TIME_OUT disconnected) so the server can tell every client.
 """
@@ -39,6 +40,7 @@ class PlainRobotLink:
     def __init__(self, host: str, port: int, on_link_state=None, io=None):
         self.address = (host, int(port))
         self.on_link_state = on_link_state or (lambda code, name, text: None)
+        self.on_robot_pose = lambda message: None   # the robot's CURRENT_POSITION, as received
         self._lock = threading.Lock()
         self.robot_status: StatusMessage | None = None
         self.robot_position: np.ndarray | None = None
@@ -75,6 +77,7 @@ class PlainRobotLink:
         elif message.message_type == "TRANSFORM" and message.device_name == "CURRENT_POSITION":
             with self._lock:
                 self.robot_position = np.asarray(message.matrix, dtype=float)
+            self.on_robot_pose(message)
 
     def on_target(self, target) -> None:
         """The plain robot is not told the target: it gets corrections."""

@@ -90,6 +90,9 @@ class TrackingServer:
         self._worker = threading.Thread(target=self._track_loop, name="tracker", daemon=True)
         if robot is not None:
             robot.on_link_state = self._link_state
+            # The robot's own poses go to every client under the robot's device names, so an
+            # operator sees where the robot says it is beside where the image says it is.
+            robot.on_robot_pose = self.server.broadcast
 
     @property
     def port(self) -> int:
