@@ -241,12 +241,12 @@ class Registrar:
             _, _, tan, _, _, valid = predict_spots(model, start, tubes)
             if not valid.all():
                 return None
-            sf = fit_spots(*args, uv_all[spots], tan, iterations=4)
+            sf = fit_spots(*args, uv_all[spots], tan, iterations=3, mask_neighbours=False)
             good = _tube_like(sf, loose=True) & (np.linalg.norm(sf.uv_mm - uv_all[spots], axis=1) < 1.5)
             if good.sum() < self._min_spots():
                 return None
             tubes, uv, cov = tubes[good], sf.uv_mm[good], sf.cov_mm2[good]
-            fits = [refine_pose(model, tubes, uv, cov, s, sigma_model=sig, iterations=10) for s in (start, tilt_sign_partner(start))]
+            fits = [refine_pose(model, tubes, uv, cov, s, sigma_model=sig, iterations=8) for s in (start, tilt_sign_partner(start))]
             best = min(fits, key=lambda f: f.chi2)
             p_uv, _, p_tan, _, _, ok = predict_spots(model, best.fiducial_to_plane, tubes)
             if not ok.all():

@@ -130,30 +130,35 @@ def render_spots(shape, spacing, thickness, radius, uv, directions, amplitude, b
     return img
 
 
+def _without_neighbours(spots, uv, weight):
+    """Pixels a neighbouring spot reaches belong to it, not to this window's spot: every spot's
+    template evaluated over every window at once, (K spots, K windows × P pixels)."""
+    k, p = spots.ii.shape
+    every_u = np.broadcast_to((spots.ii * spots.spacing[0]).ravel(), (k, k * p)) - uv[:, :1]
+    every_v = np.broadcast_to((spots.jj * spots.spacing[1]).ravel(), (k, k * p)) - uv[:, 1:]
+    reach = _bilinear((spots.table,), every_u, every_v, spots.steps, spots.reach)[0].reshape(k, k, p)
+    reach[np.arange(k), np.arange(k)] = 0.0
+    return np.where((reach > 0.02).any(axis=0), 0.0, weight)
+
+
 def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: int = 5,
-              oversample: int = 3) -> SpotFit:
+              oversample: int = 3, mask_neighbours: bool = True) -> SpotFit:
     """Fit the slab profile to each spot near ``uv0`` (K,2, mm) with tube ``directions`` (K,3).
 
     The pixel-integrated profile of each spot is tabulated once (step 1/``oversample`` pixel) and
     interpolated at every iteration, with its gradient, for the Gauss–Newton step.
+    ``mask_neighbours`` leaves out the pixels another spot reaches (skip it for a rough first fit).
     """
     pixels = np.asarray(pixels, float)
     uv = np.array(uv0, float)
-    si, sj = spacing
     spots = _Spots(uv, spacing, thickness, radius, directions, oversample)
     tables = (spots.table, np.gradient(spots.table, spots.steps[0], axis=2), np.gradient(spots.table, spots.steps[1], axis=1))
     ii, jj = spots.ii, spots.jj
     inside = (ii >= 0) & (ii < pixels.shape[1]) & (jj >= 0) & (jj < pixels.shape[0])
     data = np.where(inside, pixels[np.clip(jj, 0, pixels.shape[0] - 1), np.clip(ii, 0, pixels.shape[1] - 1)], 0.0)
     weight = inside.astype(float)
-    # Pixels a neighbouring spot reaches belong to it, not to this window's spot: every spot's
-    # template evaluated over every window at once, (K spots, K windows × P pixels).
-    k, p = ii.shape
-    every_u = np.broadcast_to((ii * si).ravel(), (k, k * p)) - uv[:, :1]
-    every_v = np.broadcast_to((jj * sj).ravel(), (k, k * p)) - uv[:, 1:]
-    reach = _bilinear((spots.table,), every_u, every_v, spots.steps, spots.reach)[0].reshape(k, k, p)
-    reach[np.arange(k), np.arange(k)] = 0.0
-    weight = np.where((reach > 0.02).any(axis=0), 0.0, weight)
+    if mask_neighbours:
+        weight = _without_neighbours(spots, uv, weight)
     base = weight.copy()
     amp = bg = None
     for it in range(iterations + 1):
