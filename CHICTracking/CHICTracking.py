@@ -78,7 +78,7 @@ class CHICTrackingParameterNode:
 # Python packages the logic needs beyond what Slicer ships: import name -> pip requirement
 # (pyproject.toml lists the same).
 PYTHON_REQUIREMENTS = {"scipy": "scipy", "skimage": "scikit-image", "pydicom": "pydicom", "nrrd": "pynrrd",
-                       "pyigtl": "pyigtl==0.3.4"}
+                       "pyigtl": "pyigtl==0.3.4", "numba": "numba"}
 
 
 def ensurePythonDependencies(interactive=True):

@@ -16,9 +16,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .fiducial_model import FiducialModel
-from .transforms import invert_rigid, orthonormalize, perturb, rigid, skew
+from .transforms import invert_rigid, orthonormalize, rigid, skew
 
 MODEL_SIGMA_MM = 0.02
 
@@ -79,53 +80,171 @@ def _weights(cov, sigma_model):
     return np.linalg.inv(c)
 
 
+def _kernel_arrays(model: FiducialModel):
+    """The model's centrelines as flat arrays for the compiled fit (cached on the model): kind
+    (0 line, 1 helix), line point and direction, helix radius, t0 and w (radians)."""
+    cached = getattr(model, "_kernel_arrays_cache", None)
+    if cached is None:
+        m = len(model.tubes)
+        kind = np.zeros(m, np.int64)
+        p0, d = np.zeros((m, 3)), np.zeros((m, 3))
+        helix = np.zeros((m, 3))
+        for k, t in enumerate(model.tubes):
+            if t.kind == "line":
+                p0[k], d[k] = t.p0_mm, np.subtract(t.p1_mm, t.p0_mm)
+            else:
+                kind[k] = 1
+                helix[k] = (t.radius_mm, np.radians(t.t0_deg), np.radians(t.w_deg_per_mm))
+        cached = model._kernel_arrays_cache = (kind, p0, d, helix)
+    return cached
+
+
+@njit(cache=True)
+def _crossings(kind, p0, d, helix, tubes, pose, points, tangents):
+    """Each listed tube's crossing with the plane z = 0 of ``pose`` (FiducialToPlane), written to
+    ``points``/``tangents`` in the plane frame; False if some tube does not cross it."""
+    n0, n1, n2, off = pose[2, 0], pose[2, 1], pose[2, 2], -pose[2, 3]
+    for q in range(len(tubes)):
+        k = tubes[q]
+        if kind[k] == 0:
+            nd = n0 * d[k, 0] + n1 * d[k, 1] + n2 * d[k, 2]
+            if abs(nd) < 1e-12:
+                return False
+            s = (off - (n0 * p0[k, 0] + n1 * p0[k, 1] + n2 * p0[k, 2])) / nd
+            c = p0[k] + s * d[k]
+            ct = d[k].copy()
+        else:
+            r, t0, w = helix[k, 0], helix[k, 1], helix[k, 2]
+            nz = n2 if abs(n2) > 1e-12 else 1e-12
+            z = (off - r * (n0 * np.cos(t0) + n1 * np.sin(t0))) / nz
+            f = 1.0
+            for _ in range(7):
+                ang = t0 + w * z
+                f = r * (n0 * np.cos(ang) + n1 * np.sin(ang)) + n2 * z - off
+                if abs(f) < 1e-10:
+                    break
+                fp = r * w * (-n0 * np.sin(ang) + n1 * np.cos(ang)) + n2
+                z -= f / (fp if abs(fp) > 1e-12 else 1e-12)
+            ang = t0 + w * z
+            f = r * (n0 * np.cos(ang) + n1 * np.sin(ang)) + n2 * z - off
+            if abs(f) > 1e-7:
+                return False
+            c = np.array([r * np.cos(ang), r * np.sin(ang), z])
+            ct = np.array([-r * w * np.sin(ang), r * w * np.cos(ang), 1.0])
+        for i in range(3):
+            points[q, i] = pose[i, 0] * c[0] + pose[i, 1] * c[1] + pose[i, 2] * c[2] + pose[i, 3]
+            tangents[q, i] = pose[i, 0] * ct[0] + pose[i, 1] * ct[1] + pose[i, 2] * ct[2]
+    return True
+
+
+@njit(cache=True)
+def _cost(points, uv, w):
+    total = 0.0
+    for q in range(len(uv)):
+        r0, r1 = points[q, 0] - uv[q, 0], points[q, 1] - uv[q, 1]
+        total += r0 * (w[q, 0, 0] * r0 + w[q, 0, 1] * r1) + r1 * (w[q, 1, 0] * r0 + w[q, 1, 1] * r1)
+    return total
+
+
+@njit(cache=True)
+def _step_pose(pose, step, pivot):
+    """pose ← T(pivot) · [exp(δθ) | δt] · T(−pivot) · pose."""
+    th = np.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2)
+    kx = np.array([[0.0, -step[2], step[1]], [step[2], 0.0, -step[0]], [-step[1], step[0], 0.0]])
+    if th < 1e-12:
+        rot = np.eye(3) + kx
+    else:
+        kn = kx / th
+        rot = np.eye(3) + np.sin(th) * kn + (1 - np.cos(th)) * (kn @ kn)
+    out = np.empty((4, 4))
+    out[3] = pose[3]
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = rot[i, 0] * pose[0, j] + rot[i, 1] * pose[1, j] + rot[i, 2] * pose[2, j]
+        out[i, 3] = (rot[i, 0] * (pose[0, 3] - pivot[0]) + rot[i, 1] * (pose[1, 3] - pivot[1])
+                     + rot[i, 2] * (pose[2, 3] - pivot[2]) + step[3 + i] + pivot[i])
+    return out
+
+
+@njit(cache=True)
+def _levenberg_marquardt(kind, p0, d, helix, tubes, uv, w, pose, iterations):
+    """The LM loop of :func:`refine_pose` (same steps, damping and stopping rules)."""
+    k_count = len(tubes)
+    pts = np.empty((k_count, 3))
+    tan = np.empty((k_count, 3))
+    if not _crossings(kind, p0, d, helix, tubes, pose, pts, tan):
+        return pose, False, np.inf
+    cost = _cost(pts, uv, w)
+    pivot = pose[:3, 3].copy()
+    lam = 1e-4
+    cand_pts = np.empty((k_count, 3))
+    cand_tan = np.empty((k_count, 3))
+    jac = np.zeros((2, 6))
+    for _ in range(iterations):
+        h = np.zeros((6, 6))
+        g = np.zeros(6)
+        for q in range(k_count):
+            x0, x1, x2 = pts[q, 0] - pivot[0], pts[q, 1] - pivot[1], pts[q, 2] - pivot[2]
+            gz = tan[q, 2] if abs(tan[q, 2]) > 1e-9 else 1e-9
+            s0, s1 = tan[q, 0] / gz, tan[q, 1] / gz
+            # rows of (δθ × x + δt) along u, v and the normal; the crossing slides back along g.
+            row_w = (x1, -x0, 0.0, 0.0, 0.0, 1.0)
+            row_u = (0.0, x2, -x1, 1.0, 0.0, 0.0)
+            row_v = (-x2, 0.0, x0, 0.0, 1.0, 0.0)
+            for i in range(6):
+                jac[0, i] = row_u[i] - s0 * row_w[i]
+                jac[1, i] = row_v[i] - s1 * row_w[i]
+            r0, r1 = pts[q, 0] - uv[q, 0], pts[q, 1] - uv[q, 1]
+            wr0 = w[q, 0, 0] * r0 + w[q, 0, 1] * r1
+            wr1 = w[q, 1, 0] * r0 + w[q, 1, 1] * r1
+            for i in range(6):
+                g[i] += jac[0, i] * wr0 + jac[1, i] * wr1
+                for j in range(6):
+                    h[i, j] += (jac[0, i] * (w[q, 0, 0] * jac[0, j] + w[q, 0, 1] * jac[1, j])
+                                + jac[1, i] * (w[q, 1, 0] * jac[0, j] + w[q, 1, 1] * jac[1, j]))
+        improved = small = False
+        step = np.zeros(6)
+        for _ in range(8):
+            damped = h.copy()
+            for i in range(6):
+                damped[i, i] += lam * (h[i, i] + 1e-9)
+            step = -np.linalg.solve(damped, g)
+            cand = _step_pose(pose, step, pivot)
+            if _crossings(kind, p0, d, helix, tubes, cand, cand_pts, cand_tan):
+                c2 = _cost(cand_pts, uv, w)
+                if np.isfinite(c2) and c2 <= cost:
+                    small = cost - c2 <= 1e-8 * max(cost, 1e-12)
+                    pose, cost = cand, c2
+                    pts[:], tan[:] = cand_pts, cand_tan
+                    lam = max(lam / 10, 1e-12)
+                    improved = True
+                    break
+            lam *= 10
+        if (not improved or small or (np.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) < 1e-6
+                                      and np.sqrt(step[3] ** 2 + step[4] ** 2 + step[5] ** 2) < 1e-4)):
+            return pose, True, cost
+    return pose, False, cost
+
+
 def refine_pose(model: FiducialModel, tubes, uv, cov, fiducial_to_plane, iterations: int = 50,
                 sigma_model: float = MODEL_SIGMA_MM) -> PoseFit:
     """Levenberg–Marquardt from ``fiducial_to_plane`` for spots ``uv`` (K,2, mm) on ``tubes``.
 
-    The returned covariance is over the left perturbation about the plane origin (module docstring).
+    It iterates on a perturbation about the fiducial origin: about the plane origin (tens of mm
+    away) rotation and translation are so correlated that damped steps crawl. The returned
+    covariance is over the left perturbation about the plane origin (module docstring).
     """
-    tubes = np.asarray(tubes, int)
+    tubes = np.asarray(tubes, np.int64)
     uv = np.asarray(uv, float)
     w = _weights(cov, sigma_model)
-    x = np.array(fiducial_to_plane, float)
-
-    def cost_of(pose):
-        p_uv, pts, tan, axial, inside, valid = predict_spots(model, pose, tubes)
-        r = p_uv - uv
-        return float(np.einsum("ka,kab,kb->", r, w, r)), r, pts, tan, axial, inside, valid
-
-    cost, r, pts, tan, axial, inside, valid = cost_of(x)
-    # Iterate on a perturbation about the fiducial origin: about the plane origin (tens of mm
-    # away) rotation and translation are so correlated that damped steps crawl.
-    pivot = x[:3, 3].copy()
-    to_pivot, from_pivot = rigid(np.eye(3), pivot), rigid(np.eye(3), -pivot)
-    lam = 1e-4
-    converged = False
-    for _ in range(iterations):
-        j = spot_jacobian(pts - pivot, tan)
-        h = np.einsum("kai,kab,kbj->ij", j, w, j)
-        g = np.einsum("kai,kab,kb->i", j, w, r)
-        improved = small = False
-        for _ in range(8):
-            step = -np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-9), g)
-            cand = to_pivot @ perturb(from_pivot @ x, step)
-            c2 = cost_of(cand)
-            if np.isfinite(c2[0]) and c2[0] <= cost and np.all(c2[6]):
-                small = cost - c2[0] <= 1e-8 * max(cost, 1e-12)
-                x, (cost, r, pts, tan, axial, inside, _) = cand, c2
-                lam = max(lam / 10, 1e-12)
-                improved = True
-                break
-            lam *= 10
-        if not improved or small or (np.linalg.norm(step[:3]) < 1e-6 and np.linalg.norm(step[3:]) < 1e-4):
-            converged = True
-            break
+    x, converged, cost = _levenberg_marquardt(*_kernel_arrays(model), tubes, uv, w,
+                                              np.array(fiducial_to_plane, float), iterations)
     x = orthonormalize(x)
+    p_uv, pts, tan, axial, inside, _ = predict_spots(model, x, tubes)
+    r = p_uv - uv
     j = spot_jacobian(pts, tan)
-    h = np.einsum("kai,kab,kbj->ij", j, w, j)
-    cov6 = np.linalg.pinv(h)
-    return PoseFit(x, r, cost, 2 * len(tubes) - 6, cov6, inside, axial, converged)
+    cov6 = np.linalg.pinv(np.einsum("kai,kab,kbj->ij", j, w, j))
+    return PoseFit(x, r, float(np.einsum("ka,kab,kb->", r, w, r)), 2 * len(tubes) - 6, cov6, inside, axial, converged)
 
 
 def tube_lines(model: FiducialModel):

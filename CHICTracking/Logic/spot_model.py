@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 @dataclass(frozen=True)
@@ -58,23 +59,38 @@ def _profile(du, dv, e, f, hscale, length, radius):
     return np.where(ov > 0, ov, 0.0) / length[:, None]
 
 
+@njit(cache=True)
 def _pixel_templates(e, f, hscale, length, radius, spacing, reach_px, oversample):
     """Each spot's pixel-integrated profile tabulated on a grid of offsets (pixel centre − spot
-    centre) with step spacing/oversample over ±reach_px pixels: (templates (K,Nv,Nu), steps)."""
-    si, sj = spacing
-    du, dv = si / oversample, sj / oversample
+    centre) with step spacing/oversample over ±reach_px pixels: (templates (K,N,N), steps).
+    Each entry averages the point profile (:func:`_profile`'s formula) over the oversample² cells
+    of one pixel-sized box."""
+    du, dv = spacing[0] / oversample, spacing[1] / oversample
     n = 2 * reach_px * oversample + 1                              # offsets m·step − reach
-    # Point samples at the centres of the fine cells that make up each pixel-sized box.
-    xs = (np.arange(n + oversample - 1) + 0.5 - oversample / 2) * du - reach_px * si
-    ys = (np.arange(n + oversample - 1) + 0.5 - oversample / 2) * dv - reach_px * sj
-    gy, gx = np.meshgrid(ys, xs, indexing="ij")
-    k = len(e)
-    point = _profile(np.broadcast_to(gx.ravel(), (k, gx.size)), np.broadcast_to(gy.ravel(), (k, gy.size)),
-                     e, f, hscale, length, radius).reshape(k, len(ys), len(xs))
-    c = np.cumsum(np.pad(point, ((0, 0), (1, 0), (1, 0))), axis=1).cumsum(axis=2)
-    box = (c[:, oversample:, oversample:] - c[:, :-oversample, oversample:] - c[:, oversample:, :-oversample]
-           + c[:, :-oversample, :-oversample]) / oversample ** 2
-    return box, (du, dv)
+    k_count = len(e)
+    out = np.zeros((k_count, n, n))
+    m = n + oversample - 1
+    point = np.empty((m, m))
+    for k in range(k_count):
+        half = 0.5 * length[k]
+        for jv in range(m):
+            y = (jv + 0.5 - oversample / 2) * dv - reach_px * spacing[1]
+            for iu in range(m):
+                x = (iu + 0.5 - oversample / 2) * du - reach_px * spacing[0]
+                a = x * e[k, 0] + y * e[k, 1]
+                b = x * f[k, 0] + y * f[k, 1]
+                q = 1.0 - (b / radius) ** 2
+                h = hscale[k] * np.sqrt(q) if q > 0 else 0.0
+                ov = min(a + h, half) - max(a - h, -half)
+                point[jv, iu] = ov / length[k] if ov > 0 else 0.0
+        for jv in range(n):
+            for iu in range(n):
+                acc = 0.0
+                for dj in range(oversample):
+                    for di in range(oversample):
+                        acc += point[jv + dj, iu + di]
+                out[k, jv, iu] = acc / (oversample * oversample)
+    return out, (du, dv)
 
 
 def _bilinear(tables, ou, ov, steps, reach):
@@ -103,7 +119,8 @@ class _Spots:
         e, f, hscale, length, extent = _geometry(directions, radius, thickness, eps)
         half_px = int(np.ceil(extent.max() / min(spacing))) + 1
         reach_px = half_px + 1
-        self.table, self.steps = _pixel_templates(e, f, hscale, length, radius, spacing, reach_px, oversample)
+        self.table, self.steps = _pixel_templates(e, f, hscale, length, float(radius), np.asarray(spacing, float),
+                                                  reach_px, oversample)
         self.reach = (reach_px * spacing[0], reach_px * spacing[1])
         ci = np.round(uv[:, 0] / spacing[0]).astype(int)
         cj = np.round(uv[:, 1] / spacing[1]).astype(int)
@@ -130,15 +147,129 @@ def render_spots(shape, spacing, thickness, radius, uv, directions, amplitude, b
     return img
 
 
-def _without_neighbours(spots, uv, weight):
-    """Pixels a neighbouring spot reaches belong to it, not to this window's spot: every spot's
-    template evaluated over every window at once, (K spots, K windows × P pixels)."""
-    k, p = spots.ii.shape
-    every_u = np.broadcast_to((spots.ii * spots.spacing[0]).ravel(), (k, k * p)) - uv[:, :1]
-    every_v = np.broadcast_to((spots.jj * spots.spacing[1]).ravel(), (k, k * p)) - uv[:, 1:]
-    reach = _bilinear((spots.table,), every_u, every_v, spots.steps, spots.reach)[0].reshape(k, k, p)
-    reach[np.arange(k), np.arange(k)] = 0.0
-    return np.where((reach > 0.02).any(axis=0), 0.0, weight)
+@njit(cache=True)
+def _lookup(table, k, fu, fv):
+    """Bilinear value of table[k] at fractional indices (fu, fv), clamped at the border."""
+    nv, nu = table.shape[1], table.shape[2]
+    fu = min(max(fu, 0.0), nu - 1.000001)
+    fv = min(max(fv, 0.0), nv - 1.000001)
+    iu, iv = int(fu), int(fv)
+    wu, wv = fu - iu, fv - iv
+    top = table[k, iv, iu] * (1 - wu) + table[k, iv, iu + 1] * wu
+    bot = table[k, iv + 1, iu] * (1 - wu) + table[k, iv + 1, iu + 1] * wu
+    return top * (1 - wv) + bot * wv
+
+
+@njit(cache=True)
+def _without_neighbours(table, pu, pv, uv, steps, reach, weight):
+    """Pixels a neighbouring spot reaches belong to it, not to this window's spot."""
+    k_count, p_count = pu.shape
+    out = weight.copy()
+    for k in range(k_count):
+        for j in range(k_count):
+            if j == k:
+                continue
+            for p in range(p_count):
+                if out[k, p] > 0 and _lookup(table, j, (pu[k, p] - uv[j, 0] + reach[0]) / steps[0],
+                                             (pv[k, p] - uv[j, 1] + reach[1]) / steps[1]) > 0.02:
+                    out[k, p] = 0.0
+    return out
+
+
+@njit(cache=True)
+def _gauss_newton(data, base, table, grad_u, grad_v, pu, pv, uv0, steps, reach, iterations):
+    """Per spot: amplitude and background solved linearly, then Gauss–Newton on (centre, amplitude,
+    background) with the tabulated template; air-bubble pixels (inside the tube, 3 robust σ darker
+    than the model) re-judged every iteration. Returns (uv, amplitude, background, normal matrices,
+    weights, residual variance)."""
+    k_count, p_count = data.shape
+    uv = uv0.copy()
+    amp = np.zeros(k_count)
+    bg = np.zeros(k_count)
+    normal = np.zeros((k_count, 4, 4))
+    weight = base.copy()
+    s2 = np.zeros(k_count)
+    tm = np.empty(p_count)
+    tu = np.empty(p_count)
+    tv = np.empty(p_count)
+    res = np.empty(p_count)
+    for k in range(k_count):
+        cu, cv = uv[k, 0], uv[k, 1]
+        w = base[k].copy()
+        a = 0.0
+        b = 0.0
+        h = np.zeros((4, 4))
+        for it in range(iterations + 1):
+            for p in range(p_count):
+                fu = (pu[k, p] - cu + reach[0]) / steps[0]
+                fv = (pv[k, p] - cv + reach[1]) / steps[1]
+                tm[p] = _lookup(table, k, fu, fv)
+                tu[p] = _lookup(grad_u, k, fu, fv)
+                tv[p] = _lookup(grad_v, k, fu, fv)
+            if it == 0:
+                a11 = a12 = a22 = b1 = b2 = 0.0
+                for p in range(p_count):
+                    a11 += w[p] * tm[p] * tm[p]
+                    a12 += w[p] * tm[p]
+                    a22 += w[p]
+                    b1 += w[p] * tm[p] * data[k, p]
+                    b2 += w[p] * data[k, p]
+                det = a11 * a22 - a12 * a12
+                if abs(det) < 1e-12:
+                    det = 1e-12
+                a = (a22 * b1 - a12 * b2) / det
+                b = (a11 * b2 - a12 * b1) / det
+            for p in range(p_count):
+                res[p] = data[k, p] - (b + a * tm[p])
+            if it >= 1:
+                n_in = 0
+                for p in range(p_count):
+                    if base[k, p] > 0:
+                        n_in += 1
+                magnitudes = np.empty(max(n_in, 1))
+                n = 0
+                for p in range(p_count):
+                    if base[k, p] > 0:
+                        magnitudes[n] = abs(res[p])
+                        n += 1
+                magnitudes = np.sort(magnitudes[:max(n_in, 1)])
+                # Floored at 2 % of the amplitude so that a noise-free image keeps its pixels.
+                scale = max(1.4826 * magnitudes[max(n_in - 1, 0) // 2], 0.02 * abs(a))
+                for p in range(p_count):
+                    w[p] = 0.0 if (res[p] < -3 * scale and tm[p] > 0.2) else base[k, p]
+            h = np.zeros((4, 4))
+            g = np.zeros(4)
+            jac = np.empty(4)
+            for p in range(p_count):
+                if w[p] > 0:
+                    # The template moves with the centre: d(model)/d(centre) = −amplitude · ∇template.
+                    jac[0], jac[1], jac[2], jac[3] = -a * tu[p], -a * tv[p], tm[p], 1.0
+                    for i in range(4):
+                        g[i] += w[p] * jac[i] * res[p]
+                        for j in range(4):
+                            h[i, j] += w[p] * jac[i] * jac[j]
+            for i in range(4):
+                h[i, i] += 1e-9
+            if it == iterations:
+                break
+            step = np.linalg.solve(h, g)
+            shift = np.hypot(step[0], step[1])
+            clamp = 0.5 / shift if shift > 0.5 else 1.0
+            cu += step[0] * clamp
+            cv += step[1] * clamp
+            a += step[2]
+            b += step[3]
+        uv[k, 0], uv[k, 1] = cu, cv
+        amp[k], bg[k] = a, b
+        normal[k] = h
+        weight[k] = w
+        sw = 0.0
+        sr = 0.0
+        for p in range(p_count):
+            sw += w[p]
+            sr += w[p] * res[p] * res[p]
+        s2[k] = sr / max(sw - 4.0, 1.0)
+    return uv, amp, bg, normal, weight, s2
 
 
 def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: int = 5,
@@ -152,43 +283,16 @@ def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: i
     pixels = np.asarray(pixels, float)
     uv = np.array(uv0, float)
     spots = _Spots(uv, spacing, thickness, radius, directions, oversample)
-    tables = (spots.table, np.gradient(spots.table, spots.steps[0], axis=2), np.gradient(spots.table, spots.steps[1], axis=1))
     ii, jj = spots.ii, spots.jj
     inside = (ii >= 0) & (ii < pixels.shape[1]) & (jj >= 0) & (jj < pixels.shape[0])
     data = np.where(inside, pixels[np.clip(jj, 0, pixels.shape[0] - 1), np.clip(ii, 0, pixels.shape[1] - 1)], 0.0)
+    pu, pv = ii * float(spacing[0]), jj * float(spacing[1])
+    steps, reach = np.array(spots.steps, float), np.array(spots.reach, float)
     weight = inside.astype(float)
     if mask_neighbours:
-        weight = _without_neighbours(spots, uv, weight)
-    base = weight.copy()
-    amp = bg = None
-    for it in range(iterations + 1):
-        tmpl, tu, tv = spots.values(uv, tables)
-        if amp is None:
-            # Amplitude and background enter linearly: solve them before the first centre step.
-            a11, a12, a22 = (weight * tmpl * tmpl).sum(1), (weight * tmpl).sum(1), weight.sum(1)
-            b1, b2 = (weight * tmpl * data).sum(1), (weight * data).sum(1)
-            det = a11 * a22 - a12 * a12
-            det = np.where(np.abs(det) > 1e-12, det, 1e-12)
-            amp, bg = (a22 * b1 - a12 * b2) / det, (a11 * b2 - a12 * b1) / det
-        res = data - (bg[:, None] + amp[:, None] * tmpl)
-        if it >= 1:
-            # Air bubbles: pixels inside the tube far darker than the model, judged against a
-            # robust noise scale the bubble itself cannot inflate; re-judged every iteration.
-            ordered = np.sort(np.where(base > 0, np.abs(res), np.inf), axis=1)
-            mid = np.maximum(base.sum(1).astype(int) - 1, 0) // 2
-            scale = 1.4826 * ordered[np.arange(len(uv)), mid][:, None]
-            weight = np.where((res < -3 * scale) & (tmpl > 0.2), 0.0, base)
-        # The template moves with the centre: d(model)/d(centre) = −amplitude · ∇template.
-        jac = np.stack([-amp[:, None] * tu, -amp[:, None] * tv, tmpl, np.ones_like(tmpl)], axis=-1)
-        h = np.einsum("kpa,kpb->kab", jac * weight[..., None], jac) + 1e-9 * np.eye(4)
-        if it == iterations:
-            break
-        step = np.linalg.solve(h, np.einsum("kpa,kp->ka", jac * weight[..., None], res)[..., None])[..., 0]
-        shift = np.linalg.norm(step[:, :2], axis=1)
-        scale = np.where(shift > 0.5, 0.5 / np.maximum(shift, 1e-12), 1.0)
-        uv += step[:, :2] * scale[:, None]
-        amp = amp + step[:, 2]
-        bg = bg + step[:, 3]
-    s2 = (weight * res * res).sum(1) / np.maximum(weight.sum(1) - 4, 1)
-    cov = np.linalg.inv(h)[:, :2, :2] * s2[:, None, None]
+        weight = _without_neighbours(spots.table, pu, pv, uv, steps, reach, weight)
+    uv, amp, bg, normal, weight, s2 = _gauss_newton(
+        data, weight, spots.table, np.gradient(spots.table, spots.steps[0], axis=2),
+        np.gradient(spots.table, spots.steps[1], axis=1), pu, pv, uv, steps, reach, iterations)
+    cov = np.linalg.inv(normal)[:, :2, :2] * s2[:, None, None]
     return SpotFit(uv, cov, amp, bg, np.sqrt(s2), (inside & (weight == 0)).sum(1))
