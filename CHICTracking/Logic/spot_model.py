@@ -49,22 +49,12 @@ def _geometry(directions, radius, thickness, eps):
     return e, f, hscale, length, extent
 
 
-def _profile(du, dv, e, f, hscale, length, radius):
-    """Slab profile at in-plane offsets (du, dv) (K,N, mm) from each spot's centre."""
-    a = du * e[:, 0, None] + dv * e[:, 1, None]
-    b = du * f[:, 0, None] + dv * f[:, 1, None]
-    h = hscale[:, None] * np.sqrt(np.clip(1.0 - (b / radius) ** 2, 0.0, None))
-    half = 0.5 * length[:, None]
-    ov = np.minimum(a + h, half) - np.maximum(a - h, -half)
-    return np.where(ov > 0, ov, 0.0) / length[:, None]
-
-
 @njit(cache=True)
 def _pixel_templates(e, f, hscale, length, radius, spacing, reach_px, oversample):
     """Each spot's pixel-integrated profile tabulated on a grid of offsets (pixel centre − spot
     centre) with step spacing/oversample over ±reach_px pixels: (templates (K,N,N), steps).
-    Each entry averages the point profile (:func:`_profile`'s formula) over the oversample² cells
-    of one pixel-sized box."""
+    Each entry averages the point profile (the module docstring's formula) over the oversample²
+    cells of one pixel-sized box."""
     du, dv = spacing[0] / oversample, spacing[1] / oversample
     n = 2 * reach_px * oversample + 1                              # offsets m·step − reach
     k_count = len(e)
