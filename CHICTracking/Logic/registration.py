@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from scipy.stats import chi2 as chi2_dist
@@ -79,6 +80,12 @@ class RegistrationResult:
                 "centre_mm": list(t.centre_mm), "elevation_deg": t.elevation_deg,
                 "direction_deg": t.direction_deg, "twist_deg": t.twist_deg, "method": self.method,
                 "fiducial": self.fiducial, "standard_errors": self.standard_errors, "hint": self.hint}
+
+
+@lru_cache(maxsize=None)
+def chi2_limit(dof: int) -> float:
+    """The χ² a fit with ``dof`` degrees of freedom may reach before it is refused."""
+    return float(chi2_dist.isf(CHI2_P_REFUSE, max(int(dof), 1)))
 
 
 class Refusal(Exception):
@@ -166,7 +173,7 @@ class Registrar:
             raise Refusal(f"{len(uv_all)} spots found; {model.name} needs at least {self._min_spots()} of its {len(model.tubes)}")
         def acceptable(found):
             fit = found[0] if found is not None else None
-            return fit is not None and fit.chi2 <= chi2_dist.isf(CHI2_P_REFUSE, max(fit.dof, 1)) and fit.rms_mm <= self.max_rms_mm
+            return fit is not None and fit.chi2 <= chi2_limit(fit.dof) and fit.rms_mm <= self.max_rms_mm
         best = None
         fit_ms = 0.0
 
@@ -342,7 +349,7 @@ class Registrar:
         if not fit.converged:
             raise Refusal("the pose fit did not converge")
         if self.method == "model" and fit.dof > 0:
-            limit = chi2_dist.isf(CHI2_P_REFUSE, fit.dof)
+            limit = chi2_limit(fit.dof)
             if fit.chi2 > limit:
                 raise Refusal(f"residual {fit.rms_mm:.3f} mm RMS is more than the noise explains "
                               f"(chi2 {fit.chi2:.1f} > {limit:.1f} for {fit.dof} dof)")
