@@ -27,14 +27,12 @@ MODEL_SIGMA_MM = 0.02
 @dataclass(frozen=True)
 class PoseFit:
     """Result of :func:`refine_pose`. ``covariance`` (6,6) is over (δθ rad, δt mm), a left
-    perturbation of ``fiducial_to_plane`` in the plane frame."""
+    perturbation of ``fiducial_to_plane`` in the plane frame; ``residuals_mm`` (K,2) predicted − measured."""
     fiducial_to_plane: np.ndarray
     residuals_mm: np.ndarray
     chi2: float
     dof: int
     covariance: np.ndarray
-    inside: np.ndarray
-    axial_mm: np.ndarray
     converged: bool
 
     @property
@@ -167,41 +165,49 @@ def _step_pose(pose, step, pivot):
 
 
 @njit(cache=True)
+def _normal_equations(pts, tan, uv, w, pivot):
+    """JᵀWJ and JᵀWr of the spots for a left perturbation about ``pivot`` (plane frame)."""
+    h = np.zeros((6, 6))
+    g = np.zeros(6)
+    jac = np.zeros((2, 6))
+    for q in range(len(uv)):
+        x0, x1, x2 = pts[q, 0] - pivot[0], pts[q, 1] - pivot[1], pts[q, 2] - pivot[2]
+        gz = tan[q, 2] if abs(tan[q, 2]) > 1e-9 else 1e-9
+        s0, s1 = tan[q, 0] / gz, tan[q, 1] / gz
+        # Rows of (δθ × x + δt) along u, v and the normal; the crossing slides back along g.
+        row_w = (x1, -x0, 0.0, 0.0, 0.0, 1.0)
+        row_u = (0.0, x2, -x1, 1.0, 0.0, 0.0)
+        row_v = (-x2, 0.0, x0, 0.0, 1.0, 0.0)
+        for i in range(6):
+            jac[0, i] = row_u[i] - s0 * row_w[i]
+            jac[1, i] = row_v[i] - s1 * row_w[i]
+        r0, r1 = pts[q, 0] - uv[q, 0], pts[q, 1] - uv[q, 1]
+        wr0 = w[q, 0, 0] * r0 + w[q, 0, 1] * r1
+        wr1 = w[q, 1, 0] * r0 + w[q, 1, 1] * r1
+        for i in range(6):
+            g[i] += jac[0, i] * wr0 + jac[1, i] * wr1
+            for j in range(6):
+                h[i, j] += (jac[0, i] * (w[q, 0, 0] * jac[0, j] + w[q, 0, 1] * jac[1, j])
+                            + jac[1, i] * (w[q, 1, 0] * jac[0, j] + w[q, 1, 1] * jac[1, j]))
+    return h, g
+
+
+@njit(cache=True)
 def _levenberg_marquardt(kind, p0, d, helix, tubes, uv, w, pose, iterations):
     """The LM loop of :func:`refine_pose` (same steps, damping and stopping rules)."""
     k_count = len(tubes)
     pts = np.empty((k_count, 3))
     tan = np.empty((k_count, 3))
     if not _crossings(kind, p0, d, helix, tubes, pose, pts, tan):
-        return pose, False, np.inf
+        return pose, False, np.inf, pts, np.full((6, 6), np.nan)
     cost = _cost(pts, uv, w)
+    converged = False
     pivot = pose[:3, 3].copy()
     lam = 1e-4
     cand_pts = np.empty((k_count, 3))
     cand_tan = np.empty((k_count, 3))
-    jac = np.zeros((2, 6))
     for _ in range(iterations):
-        h = np.zeros((6, 6))
-        g = np.zeros(6)
-        for q in range(k_count):
-            x0, x1, x2 = pts[q, 0] - pivot[0], pts[q, 1] - pivot[1], pts[q, 2] - pivot[2]
-            gz = tan[q, 2] if abs(tan[q, 2]) > 1e-9 else 1e-9
-            s0, s1 = tan[q, 0] / gz, tan[q, 1] / gz
-            # rows of (δθ × x + δt) along u, v and the normal; the crossing slides back along g.
-            row_w = (x1, -x0, 0.0, 0.0, 0.0, 1.0)
-            row_u = (0.0, x2, -x1, 1.0, 0.0, 0.0)
-            row_v = (-x2, 0.0, x0, 0.0, 1.0, 0.0)
-            for i in range(6):
-                jac[0, i] = row_u[i] - s0 * row_w[i]
-                jac[1, i] = row_v[i] - s1 * row_w[i]
-            r0, r1 = pts[q, 0] - uv[q, 0], pts[q, 1] - uv[q, 1]
-            wr0 = w[q, 0, 0] * r0 + w[q, 0, 1] * r1
-            wr1 = w[q, 1, 0] * r0 + w[q, 1, 1] * r1
-            for i in range(6):
-                g[i] += jac[0, i] * wr0 + jac[1, i] * wr1
-                for j in range(6):
-                    h[i, j] += (jac[0, i] * (w[q, 0, 0] * jac[0, j] + w[q, 0, 1] * jac[1, j])
-                                + jac[1, i] * (w[q, 1, 0] * jac[0, j] + w[q, 1, 1] * jac[1, j]))
+        h, g = _normal_equations(pts, tan, uv, w, pivot)
         improved = small = False
         step = np.zeros(6)
         for _ in range(8):
@@ -222,8 +228,10 @@ def _levenberg_marquardt(kind, p0, d, helix, tubes, uv, w, pose, iterations):
             lam *= 10
         if (not improved or small or (np.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) < 1e-6
                                       and np.sqrt(step[3] ** 2 + step[4] ** 2 + step[5] ** 2) < 1e-4)):
-            return pose, True, cost
-    return pose, False, cost
+            converged = True
+            break
+    h, _ = _normal_equations(pts, tan, uv, w, np.zeros(3))
+    return pose, converged, cost, pts, h
 
 
 def refine_pose(model: FiducialModel, tubes, uv, cov, fiducial_to_plane, iterations: int = 50,
@@ -237,14 +245,10 @@ def refine_pose(model: FiducialModel, tubes, uv, cov, fiducial_to_plane, iterati
     tubes = np.asarray(tubes, np.int64)
     uv = np.asarray(uv, float)
     w = _weights(cov, sigma_model)
-    x, converged, cost = _levenberg_marquardt(*_kernel_arrays(model), tubes, uv, w,
-                                              np.array(fiducial_to_plane, float), iterations)
-    x = orthonormalize(x)
-    p_uv, pts, tan, axial, inside, _ = predict_spots(model, x, tubes)
-    r = p_uv - uv
-    j = spot_jacobian(pts, tan)
-    cov6 = np.linalg.pinv(np.einsum("kai,kab,kbj->ij", j, w, j))
-    return PoseFit(x, r, float(np.einsum("ka,kab,kb->", r, w, r)), 2 * len(tubes) - 6, cov6, inside, axial, converged)
+    x, converged, cost, pts, h = _levenberg_marquardt(*_kernel_arrays(model), tubes, uv, w,
+                                                      np.array(fiducial_to_plane, float), iterations)
+    return PoseFit(orthonormalize(x), pts[:, :2] - uv, float(cost), 2 * len(tubes) - 6,
+                   np.linalg.pinv(h) if np.all(np.isfinite(h)) else np.full((6, 6), np.inf), converged)
 
 
 def tube_lines(model: FiducialModel):

@@ -289,7 +289,7 @@ class Registrar:
         tubes = np.array([model.names.index(n) for n in labels])
         spots = np.array(list(labels.values()))
         uv = uv_all[spots]
-        p_uv, pts, tan, axial, inside, valid = predict_spots(model, tp.fiducial_to_plane, tubes)
+        p_uv, pts, tan, _, _, valid = predict_spots(model, tp.fiducial_to_plane, tubes)
         r = p_uv - uv
         # The closed form carries no spot covariances: its precision is judged from the scatter
         # of its own residuals (floored at the model's sigma).
@@ -297,7 +297,7 @@ class Registrar:
         s2 = max(float(np.sum(r ** 2)) / max(dof, 1), model.model_sigma_mm ** 2)
         j = spot_jacobian(pts, tan)
         fit = PoseFit(tp.fiducial_to_plane, r, float(np.sum(r ** 2) / s2), dof,
-                      np.linalg.pinv(np.einsum("kai,kaj->ij", j, j)) * s2, inside, axial, bool(np.all(valid)))
+                      np.linalg.pinv(np.einsum("kai,kaj->ij", j, j)) * s2, bool(np.all(valid)))
         timings["pose"] = (time.perf_counter() - t0) * 1e3 - timings["detection"] - timings["classification"]
         if np.ptp(tp.helix_depths_mm) > 3.0:
             raise Refusal(f"the helix depths disagree by {np.ptp(tp.helix_depths_mm):.2f} mm")
