@@ -113,6 +113,16 @@ class Registrar:
         self.symmetries = find_symmetries(self.model)
 
     # ------------------------------------------------------------------ public
+    def warm_up(self) -> None:
+        """Register one simulated slice of this model, so the compiled kernels are loaded (or
+        compiled, the first time on a machine) before live images arrive."""
+        from .simulate import SimulationOptions, simulate_slice, standard_geometry
+        from .thesis_parameters import pose_from_thesis_parameters
+        geom = standard_geometry((256, 256))
+        pose = pose_from_thesis_parameters(0.0, 10.0, 30.0, 0.0, (64.0, 64.0), geom)
+        self.register(simulate_slice(self.model, pose, geom, SimulationOptions(shape=(256, 256)),
+                                     np.random.default_rng(0)))
+
     def register(self, image: SliceImage, previous=None) -> RegistrationResult:
         t0 = time.perf_counter()
         timings = {}

@@ -99,6 +99,11 @@ class TrackingServer:
         return self.server.port
 
     def start(self) -> int:
+        # The first registration loads (or compiles) the numeric kernels: do it before the first
+        # image, not on it.
+        warm_up = getattr(self.pipeline.registrar, "warm_up", None)
+        if warm_up is not None:
+            warm_up()
         port = self.server.start()
         self._worker.start()
         if self.robot is not None:
