@@ -222,7 +222,7 @@ class Registrar:
         fit, rival, tubes, uv = best
         # A tube left out by the classification (a weak spot, an extra dropped in its place) is
         # taken back when a candidate sits where the fitted pose puts it.
-        assoc = self._associate(fit.fiducial_to_plane, uv_all, gate_mm=1.0)
+        assoc = self._associate(fit.fiducial_to_plane, uv_all, gate_mm=1.0) if len(tubes) < len(model.tubes) else None
         if assoc is not None and len(assoc[1]) > len(tubes):
             again = fit_from(assoc[0], assoc[1], fit.fiducial_to_plane)
             if again is not None:
