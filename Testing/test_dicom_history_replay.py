@@ -14,14 +14,13 @@ import pytest
 
 from CHICTracking.Logic import history_command, replay
 from CHICTracking.Logic.bench_dicom import simulated_slices, write_series
-from CHICTracking.Logic.dicom_intake import Intake
 from CHICTracking.Logic.igtl_messages import slice_from_image_message
 from CHICTracking.Logic.igtl_transport import IGTLClient, IGTLServer
 from CHICTracking.Logic.image_io import slices_from_dataset
-from CHICTracking.Logic.tracking_db import TrackingDB, load_session_poses
+from CHICTracking.Logic.tracking_db import load_session_poses
 from CHICTracking.Logic.tracking_pipeline import TrackingPipeline
 from CHICTracking.Logic.tracking_server import TrackingServer
-from CHICTracking.Logic.tracking_worker import TrackingWorker
+from support import intake_and_track
 
 REGISTER_FIELDS = {"source", "slice", "ok", "matrix", "spots", "rms_residual_mm", "depth_mm",
                    "centre_mm", "elevation_deg", "direction_deg", "twist_deg", "method", "fiducial"}
@@ -37,16 +36,7 @@ def session_db(tmp_path_factory):
         ds = pydicom.dcmread(path)
         ds.AcquisitionDateTime = f"20261212101500.{200000 * k:06d}"
         ds.save_as(path)
-    db = TrackingDB(root / "h.sqlite")
-    session = db.start_session("test")
-    worker = TrackingWorker(db, TrackingPipeline())
-    intake = Intake(db, root / "store", session,
-                    on_stored=lambda o: worker.submit(o.image_ids, o.slices, o.acquired_unix))
-    worker.start()
-    for path in files:
-        assert intake.accept_part10(path.read_bytes(), sender="test").ok
-    assert worker.wait_idle(120)
-    worker.stop()
+    db, session = intake_and_track(root / "h.sqlite", root / "store", files)
     db.end_session(session)
     db.close()
     return root / "h.sqlite", files

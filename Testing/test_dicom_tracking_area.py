@@ -6,12 +6,9 @@ import numpy as np
 import pytest
 
 from CHICTracking.Logic.bench_dicom import simulated_slices, write_series
-from CHICTracking.Logic.dicom_intake import Intake
 from CHICTracking.Logic.registration import Registrar
 from CHICTracking.Logic.tracking_area import TrackingArea
-from CHICTracking.Logic.tracking_db import TrackingDB
-from CHICTracking.Logic.tracking_pipeline import TrackingPipeline
-from CHICTracking.Logic.tracking_worker import TrackingWorker
+from support import intake_and_track
 
 
 @pytest.fixture(scope="module")
@@ -66,16 +63,8 @@ def test_area_grows_back_when_lost_or_out_of_plane(slices, first_pose):
 
 
 def _track_all(tmp_path, files, crop):
-    db = TrackingDB(tmp_path / f"crop-{crop}.sqlite")
-    session = db.start_session("test")
-    worker = TrackingWorker(db, TrackingPipeline(), area=TrackingArea("chic") if crop else None)
-    intake = Intake(db, tmp_path / f"store-{crop}", session,
-                    on_stored=lambda o: worker.submit(o.image_ids, o.slices, o.acquired_unix))
-    worker.start()
-    for path in files:
-        assert intake.accept_part10(path.read_bytes(), sender="test").ok
-    assert worker.wait_idle(120)
-    worker.stop()
+    db, _ = intake_and_track(tmp_path / f"crop-{crop}.sqlite", tmp_path / f"store-{crop}", files,
+                             area=TrackingArea("chic") if crop else None)
     rows = db.query("SELECT r.matrix, r.crop FROM results r ORDER BY r.image_id")
     db.close()
     return rows
