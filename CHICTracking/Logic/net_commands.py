@@ -95,7 +95,7 @@ def add_subcommand(subparsers) -> None:
 
     p = subparsers.add_parser("demo", parents=[common], help="closed loop on loopback: scanner-sim -> serve -> robot-sim")
     p.add_argument("--protocol", choices=["plain", "brp"], default="plain")
-    p.add_argument("--duration", type=float, default=10.0, help="seconds (the demo ends by itself)")
+    p.add_argument("--duration", type=float, default=8.0, help="seconds (the demo ends by itself)")
     p.add_argument("--rate", type=float, default=5.0, help="images per second")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=run_demo_command)

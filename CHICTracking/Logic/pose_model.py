@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 from .fiducial_model import FiducialModel
-from .transforms import invert_rigid, orthonormalize, rigid, skew
+from .transforms import invert_rigid, orthonormalize, rigid, skew, solve_small
 
 MODEL_SIGMA_MM = 0.02
 
@@ -214,7 +214,7 @@ def _levenberg_marquardt(kind, p0, d, helix, tubes, uv, w, pose, iterations):
             damped = h.copy()
             for i in range(6):
                 damped[i, i] += lam * (h[i, i] + 1e-9)
-            step = -np.linalg.solve(damped, g)
+            step = -solve_small(damped, g)
             cand = _step_pose(pose, step, pivot)
             if _crossings(kind, p0, d, helix, tubes, cand, cand_pts, cand_tan):
                 c2 = _cost(cand_pts, uv, w)

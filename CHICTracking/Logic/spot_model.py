@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from .transforms import solve_small
+
 
 @dataclass(frozen=True)
 class SpotFit:
@@ -167,6 +169,32 @@ def _without_neighbours(table, pu, pv, uv, steps, reach, weight):
 
 
 @njit(cache=True)
+def _lower_median(values):
+    """The ((n − 1) // 2)-th smallest value (by selection; values is reordered)."""
+    k = (len(values) - 1) // 2
+    lo, hi = 0, len(values) - 1
+    while lo < hi:
+        pivot = values[(lo + hi) // 2]
+        i, j = lo, hi
+        while i <= j:
+            while values[i] < pivot:
+                i += 1
+            while values[j] > pivot:
+                j -= 1
+            if i <= j:
+                values[i], values[j] = values[j], values[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    return values[k]
+
+
+@njit(cache=True)
 def _gauss_newton(data, base, table, grad_u, grad_v, pu, pv, uv0, steps, reach, iterations):
     """Per spot: amplitude and background solved linearly, then Gauss–Newton on (centre, amplitude,
     background) with the tabulated template; air-bubble pixels (inside the tube, 3 robust σ darker
@@ -216,15 +244,14 @@ def _gauss_newton(data, base, table, grad_u, grad_v, pu, pv, uv0, steps, reach, 
                 for p in range(p_count):
                     if base[k, p] > 0:
                         n_in += 1
-                magnitudes = np.empty(max(n_in, 1))
+                magnitudes = np.zeros(max(n_in, 1))
                 n = 0
                 for p in range(p_count):
                     if base[k, p] > 0:
                         magnitudes[n] = abs(res[p])
                         n += 1
-                magnitudes = np.sort(magnitudes[:max(n_in, 1)])
                 # Floored at 2 % of the amplitude so that a noise-free image keeps its pixels.
-                scale = max(1.4826 * magnitudes[max(n_in - 1, 0) // 2], 0.02 * abs(a))
+                scale = max(1.4826 * _lower_median(magnitudes), 0.02 * abs(a))
                 for p in range(p_count):
                     w[p] = 0.0 if (res[p] < -3 * scale and tm[p] > 0.2) else base[k, p]
             h = np.zeros((4, 4))
@@ -242,8 +269,8 @@ def _gauss_newton(data, base, table, grad_u, grad_v, pu, pv, uv0, steps, reach, 
                 h[i, i] += 1e-9
             if it == iterations:
                 break
-            step = np.linalg.solve(h, g)
-            shift = np.hypot(step[0], step[1])
+            step = solve_small(h, g)
+            shift = np.sqrt(step[0] * step[0] + step[1] * step[1])
             clamp = 0.5 / shift if shift > 0.5 else 1.0
             cu += step[0] * clamp
             cv += step[1] * clamp

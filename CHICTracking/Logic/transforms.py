@@ -7,6 +7,7 @@ the image's i (column) direction, y along j (row) and z along the normal i × j,
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 
@@ -105,3 +106,34 @@ def angle_between_deg(a, b) -> float:
 
 def rotation_angle_deg(r) -> float:
     return float(np.degrees(np.linalg.norm(log_so3(np.asarray(r)[:3, :3]))))
+
+
+@njit(cache=True)
+def solve_small(a, b):
+    """x with a·x = b for a small dense system (Gaussian elimination, partial pivoting). Used in
+    the compiled kernels instead of np.linalg.solve, whose LAPACK binding takes seconds to compile."""
+    n = len(b)
+    m = a.copy()
+    x = b.copy()
+    for c in range(n):
+        p = c
+        for r in range(c + 1, n):
+            if abs(m[r, c]) > abs(m[p, c]):
+                p = r
+        if p != c:
+            for k in range(n):
+                m[c, k], m[p, k] = m[p, k], m[c, k]
+            x[c], x[p] = x[p], x[c]
+        piv = m[c, c] if m[c, c] != 0.0 else 1e-300
+        for r in range(c + 1, n):
+            f = m[r, c] / piv
+            if f != 0.0:
+                for k in range(c, n):
+                    m[r, k] -= f * m[c, k]
+                x[r] -= f * x[c]
+    for c in range(n - 1, -1, -1):
+        acc = x[c]
+        for k in range(c + 1, n):
+            acc -= m[c, k] * x[k]
+        x[c] = acc / (m[c, c] if m[c, c] != 0.0 else 1e-300)
+    return x

@@ -1,0 +1,10 @@
+"""Session set-up shared by every test file."""
+import pytest
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels():
+    """Compile (or load) the numba kernels once, before any test starts a `chic-track` subprocess
+    whose timing would otherwise include the first compile on a new machine."""
+    from CHICTracking.Logic.registration import Registrar
+    Registrar("chic").warm_up()
