@@ -75,12 +75,23 @@ def _pixel_templates(e, f, hscale, length, radius, spacing, reach_px, oversample
                 h = hscale[k] * np.sqrt(q) if q > 0 else 0.0
                 ov = min(a + h, half) - max(a - h, -half)
                 point[jv, iu] = ov / length[k] if ov > 0 else 0.0
-        for jv in range(n):
-            for iu in range(n):
-                acc = 0.0
-                for dj in range(oversample):
-                    for di in range(oversample):
-                        acc += point[jv + dj, iu + di]
+        # Box average by separable running sums: along u, then along v.
+        rows = np.zeros((m, n))
+        for jv in range(m):
+            acc = 0.0
+            for iu in range(oversample):
+                acc += point[jv, iu]
+            rows[jv, 0] = acc
+            for iu in range(1, n):
+                acc += point[jv, iu + oversample - 1] - point[jv, iu - 1]
+                rows[jv, iu] = acc
+        for iu in range(n):
+            acc = 0.0
+            for jv in range(oversample):
+                acc += rows[jv, iu]
+            out[k, 0, iu] = acc / (oversample * oversample)
+            for jv in range(1, n):
+                acc += rows[jv + oversample - 1, iu] - rows[jv - 1, iu]
                 out[k, jv, iu] = acc / (oversample * oversample)
     return out, (du, dv)
 
@@ -137,6 +148,27 @@ def render_spots(shape, spacing, thickness, radius, uv, directions, amplitude, b
     amp = np.broadcast_to(np.asarray(amplitude, float), (len(uv),))
     np.add.at(img, (spots.jj[ok], spots.ii[ok]), (amp[:, None] * val)[ok])
     return img
+
+
+@njit(cache=True)
+def _gradients(table, du, dv):
+    """∂/∂u and ∂/∂v of each (K,Nv,Nu) table: central differences inside, one-sided at the
+    edges (as numpy.gradient)."""
+    k_count, nv, nu = table.shape
+    gu = np.empty_like(table)
+    gv = np.empty_like(table)
+    for k in range(k_count):
+        for j in range(nv):
+            gu[k, j, 0] = (table[k, j, 1] - table[k, j, 0]) / du
+            gu[k, j, nu - 1] = (table[k, j, nu - 1] - table[k, j, nu - 2]) / du
+            for i in range(1, nu - 1):
+                gu[k, j, i] = (table[k, j, i + 1] - table[k, j, i - 1]) / (2 * du)
+        for i in range(nu):
+            gv[k, 0, i] = (table[k, 1, i] - table[k, 0, i]) / dv
+            gv[k, nv - 1, i] = (table[k, nv - 1, i] - table[k, nv - 2, i]) / dv
+            for j in range(1, nv - 1):
+                gv[k, j, i] = (table[k, j + 1, i] - table[k, j - 1, i]) / (2 * dv)
+    return gu, gv
 
 
 @njit(cache=True)
@@ -308,8 +340,8 @@ def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: i
     weight = inside.astype(float)
     if mask_neighbours:
         weight = _without_neighbours(spots.table, pu, pv, uv, steps, reach, weight)
-    uv, amp, bg, normal, weight, s2 = _gauss_newton(
-        data, weight, spots.table, np.gradient(spots.table, spots.steps[0], axis=2),
-        np.gradient(spots.table, spots.steps[1], axis=1), pu, pv, uv, steps, reach, iterations)
+    grad_u, grad_v = _gradients(spots.table, steps[0], steps[1])
+    uv, amp, bg, normal, weight, s2 = _gauss_newton(data, weight, spots.table, grad_u, grad_v, pu, pv, uv,
+                                                    steps, reach, iterations)
     cov = np.linalg.inv(normal)[:, :2, :2] * s2[:, None, None]
     return SpotFit(uv, cov, amp, bg, np.sqrt(s2), (inside & (weight == 0)).sum(1))
