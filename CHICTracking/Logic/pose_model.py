@@ -97,7 +97,7 @@ def _kernel_arrays(model: FiducialModel):
     return cached
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _crossings(kind, p0, d, helix, tubes, pose, points, tangents):
     """Each listed tube's crossing with the plane z = 0 of ``pose`` (FiducialToPlane), written to
     ``points``/``tangents`` in the plane frame; False if some tube does not cross it."""
@@ -135,7 +135,7 @@ def _crossings(kind, p0, d, helix, tubes, pose, points, tangents):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _cost(points, uv, w):
     total = 0.0
     for q in range(len(uv)):
@@ -144,7 +144,7 @@ def _cost(points, uv, w):
     return total
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _step_pose(pose, step, pivot):
     """pose ← T(pivot) · [exp(δθ) | δt] · T(−pivot) · pose."""
     th = np.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2)
@@ -164,7 +164,7 @@ def _step_pose(pose, step, pivot):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _normal_equations(pts, tan, uv, w, pivot):
     """JᵀWJ and JᵀWr of the spots for a left perturbation about ``pivot`` (plane frame)."""
     h = np.zeros((6, 6))
@@ -192,7 +192,7 @@ def _normal_equations(pts, tan, uv, w, pivot):
     return h, g
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _levenberg_marquardt(kind, p0, d, helix, tubes, uv, w, pose, iterations):
     """The LM loop of :func:`refine_pose` (same steps, damping and stopping rules)."""
     k_count = len(tubes)

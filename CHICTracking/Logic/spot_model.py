@@ -51,7 +51,7 @@ def _geometry(directions, radius, thickness, eps):
     return e, f, hscale, length, extent
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _pixel_templates(e, f, hscale, length, radius, spacing, reach_px, oversample):
     """Each spot's pixel-integrated profile tabulated on a grid of offsets (pixel centre − spot
     centre) with step spacing/oversample over ±reach_px pixels: (templates (K,N,N), steps).
@@ -150,7 +150,7 @@ def render_spots(shape, spacing, thickness, radius, uv, directions, amplitude, b
     return img
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _gradients(table, du, dv):
     """∂/∂u and ∂/∂v of each (K,Nv,Nu) table: central differences inside, one-sided at the
     edges (as numpy.gradient)."""
@@ -171,7 +171,7 @@ def _gradients(table, du, dv):
     return gu, gv
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _lookup(table, k, fu, fv):
     """Bilinear value of table[k] at fractional indices (fu, fv), clamped at the border."""
     nv, nu = table.shape[1], table.shape[2]
@@ -184,7 +184,7 @@ def _lookup(table, k, fu, fv):
     return top * (1 - wv) + bot * wv
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _without_neighbours(table, pu, pv, uv, steps, reach, weight):
     """Pixels a neighbouring spot reaches belong to it, not to this window's spot."""
     k_count, p_count = pu.shape
@@ -200,7 +200,7 @@ def _without_neighbours(table, pu, pv, uv, steps, reach, weight):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _lower_median(values):
     """The ((n − 1) // 2)-th smallest value (by selection; values is reordered)."""
     k = (len(values) - 1) // 2
@@ -226,7 +226,7 @@ def _lower_median(values):
     return values[k]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _gauss_newton(data, base, table, grad_u, grad_v, pu, pv, uv0, steps, reach, iterations):
     """Per spot: amplitude and background solved linearly, then Gauss–Newton on (centre, amplitude,
     background) with the tabulated template; air-bubble pixels (inside the tube, 3 robust σ darker

@@ -108,7 +108,7 @@ def rotation_angle_deg(r) -> float:
     return float(np.degrees(np.linalg.norm(log_so3(np.asarray(r)[:3, :3]))))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def solve_small(a, b):
     """x with a·x = b for a small dense system (Gaussian elimination, partial pivoting). Used in
     the compiled kernels instead of np.linalg.solve, whose LAPACK binding takes seconds to compile."""
