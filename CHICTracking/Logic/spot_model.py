@@ -96,45 +96,25 @@ def _pixel_templates(e, f, hscale, length, radius, spacing, reach_px, oversample
     return out, (du, dv)
 
 
-def _bilinear(tables, ou, ov, steps, reach):
-    """Values of each (K,Nv,Nu) table at offsets (ou, ov) (K,P), with clamping at the border."""
-    k, nv, nu = tables[0].shape
-    fu = np.clip((ou + reach[0]) / steps[0], 0, nu - 1.000001)
-    fv = np.clip((ov + reach[1]) / steps[1], 0, nv - 1.000001)
-    iu, iv = fu.astype(int), fv.astype(int)
-    wu, wv = fu - iu, fv - iv
-    base = (np.arange(k)[:, None] * nv + iv) * nu + iu
-    out = []
-    for t in tables:
-        flat = t.reshape(-1)
-        top = flat[base] * (1 - wu) + flat[base + 1] * wu
-        bot = flat[base + nu] * (1 - wu) + flat[base + nu + 1] * wu
-        out.append(top * (1 - wv) + bot * wv)
-    return out
-
-
 class _Spots:
     """Tabulated templates of K spots and the pixel windows around their starting centres."""
 
     def __init__(self, uv, spacing, thickness, radius, directions, oversample):
-        self.spacing = spacing
         eps = min(spacing) / oversample
         e, f, hscale, length, extent = _geometry(directions, radius, thickness, eps)
         half_px = int(np.ceil(extent.max() / min(spacing))) + 1
         reach_px = half_px + 1
         self.table, self.steps = _pixel_templates(e, f, hscale, length, float(radius), np.asarray(spacing, float),
                                                   reach_px, oversample)
-        self.reach = (reach_px * spacing[0], reach_px * spacing[1])
+        self.steps = np.array(self.steps, float)
+        self.reach = np.array([reach_px * spacing[0], reach_px * spacing[1]], float)
         ci = np.round(uv[:, 0] / spacing[0]).astype(int)
         cj = np.round(uv[:, 1] / spacing[1]).astype(int)
         off = np.arange(-half_px, half_px + 1)
         gj, gi = np.meshgrid(off, off, indexing="ij")
         self.ii = ci[:, None] + gi.ravel()[None]
         self.jj = cj[:, None] + gj.ravel()[None]
-
-    def values(self, uv, tables=None):
-        return _bilinear(tables or (self.table,), self.ii * self.spacing[0] - uv[:, :1],
-                         self.jj * self.spacing[1] - uv[:, 1:], self.steps, self.reach)
+        self.pu, self.pv = self.ii * float(spacing[0]), self.jj * float(spacing[1])
 
 
 def render_spots(shape, spacing, thickness, radius, uv, directions, amplitude, background: float,
@@ -142,7 +122,7 @@ def render_spots(shape, spacing, thickness, radius, uv, directions, amplitude, b
     """Noise-free image [j, i] of the spots under the slab profile (the estimator's image model)."""
     uv = np.asarray(uv, float)
     spots = _Spots(uv, spacing, thickness, radius, directions, oversample)
-    (val,) = spots.values(uv)
+    val = _template_values(spots.table, spots.pu, spots.pv, uv, spots.steps, spots.reach)
     img = np.full(shape, float(background))
     ok = (spots.ii >= 0) & (spots.ii < shape[1]) & (spots.jj >= 0) & (spots.jj < shape[0])
     amp = np.broadcast_to(np.asarray(amplitude, float), (len(uv),))
@@ -182,6 +162,18 @@ def _lookup(table, k, fu, fv):
     top = table[k, iv, iu] * (1 - wu) + table[k, iv, iu + 1] * wu
     bot = table[k, iv + 1, iu] * (1 - wu) + table[k, iv + 1, iu + 1] * wu
     return top * (1 - wv) + bot * wv
+
+
+@njit(cache=True, nogil=True)
+def _template_values(table, pu, pv, uv, steps, reach):
+    """Each spot's template (K,P) at its window pixels for centres ``uv``."""
+    k_count, p_count = pu.shape
+    out = np.empty((k_count, p_count))
+    for k in range(k_count):
+        for p in range(p_count):
+            out[k, p] = _lookup(table, k, (pu[k, p] - uv[k, 0] + reach[0]) / steps[0],
+                                (pv[k, p] - uv[k, 1] + reach[1]) / steps[1])
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -335,13 +327,11 @@ def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: i
     ii, jj = spots.ii, spots.jj
     inside = (ii >= 0) & (ii < pixels.shape[1]) & (jj >= 0) & (jj < pixels.shape[0])
     data = np.where(inside, pixels[np.clip(jj, 0, pixels.shape[0] - 1), np.clip(ii, 0, pixels.shape[1] - 1)], 0.0)
-    pu, pv = ii * float(spacing[0]), jj * float(spacing[1])
-    steps, reach = np.array(spots.steps, float), np.array(spots.reach, float)
     weight = inside.astype(float)
     if mask_neighbours:
-        weight = _without_neighbours(spots.table, pu, pv, uv, steps, reach, weight)
-    grad_u, grad_v = _gradients(spots.table, steps[0], steps[1])
-    uv, amp, bg, normal, weight, s2 = _gauss_newton(data, weight, spots.table, grad_u, grad_v, pu, pv, uv,
-                                                    steps, reach, iterations)
+        weight = _without_neighbours(spots.table, spots.pu, spots.pv, uv, spots.steps, spots.reach, weight)
+    grad_u, grad_v = _gradients(spots.table, spots.steps[0], spots.steps[1])
+    uv, amp, bg, normal, weight, s2 = _gauss_newton(data, weight, spots.table, grad_u, grad_v, spots.pu, spots.pv,
+                                                    uv, spots.steps, spots.reach, iterations)
     cov = np.linalg.inv(normal)[:, :2, :2] * s2[:, None, None]
     return SpotFit(uv, cov, amp, bg, np.sqrt(s2), (inside & (weight == 0)).sum(1))
