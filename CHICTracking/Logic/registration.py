@@ -252,7 +252,6 @@ class Registrar:
         tubes = np.asarray(tubes)
         if known_start:
             best, p_uv = None, uv_all[spots]
-            fits = [None]
             p_tan = predict_spots(model, start, tubes)[2]
         else:
             _, _, tan, _, _, valid = predict_spots(model, start, tubes)
@@ -370,12 +369,12 @@ class Registrar:
             f_ax = fit.fiducial_to_plane[:3, 2]
             if np.degrees(np.arccos(np.clip(r_ax @ f_ax, -1, 1))) > 0.5:
                 raise Refusal(f"tilt sign ambiguous: the mirrored tilt fits almost as well (dchi2 {rival.chi2 - fit.chi2:.1f})")
-        # Whole slab inside every matched tube: its centreline extent ± the slab's reach along it.
-        _, pts, tan, axial, inside, valid = predict_spots(model, f2p, tubes)
-        unit = tan / np.linalg.norm(tan, axis=1, keepdims=True)
+        # Whole slab inside every matched tube: its centreline extent ± the slab's reach along it
+        # (half the slab over the tube's slope to the plane, projected on F's z).
         cross = model.intersect_plane(f2p[2, :3], -f2p[2, 3])
-        ftan = cross.tangents[tubes]
-        reach = 0.5 * image.thickness_mm / np.maximum(np.abs(unit[:, 2]), 1e-3) * np.abs(ftan[:, 2]) / np.linalg.norm(ftan, axis=1)
+        ftan, axial, valid = cross.tangents[tubes], cross.axial_mm[tubes], cross.valid[tubes]
+        across = np.maximum(np.abs(ftan @ f2p[2, :3]), 1e-3 * np.linalg.norm(ftan, axis=1))
+        reach = 0.5 * image.thickness_mm * np.abs(ftan[:, 2]) / across
         ext = model.axial_extent_mm()[tubes]
         out = ~valid | (axial - reach < ext[:, 0]) | (axial + reach > ext[:, 1])
         if out.any():

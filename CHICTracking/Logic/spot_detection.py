@@ -26,9 +26,6 @@ class SpotCandidates:
     def __len__(self):
         return len(self.ij)
 
-    def subset(self, keep) -> "SpotCandidates":
-        return SpotCandidates(self.ij[keep], self.peak[keep], self.area_mm2[keep])
-
 
 def robust_background(pixels) -> tuple:
     """(median, 1.4826·MAD) of the image: the fiducial covers a few percent of any slice."""
