@@ -170,15 +170,20 @@ def test_client_that_never_reads_is_bounded_then_dropped(server):
     lazy.close()
 
 
+def broadcast_numbered(server, count, name):
+    """Broadcast ``count`` TRANSFORMs whose x translation is their sequence number."""
+    for k in range(count):
+        m = np.eye(4)
+        m[0, 3] = k
+        server.broadcast(TransformMessage(m, device_name=name))
+
+
 def test_many_clients_each_get_every_broadcast(server):
     clients = [IGTLClient() for _ in range(8)]
     for c in clients:
         c.connect("127.0.0.1", server.port)
     assert wait_for(lambda: server.client_count() == 8)
-    for k in range(20):
-        m = np.eye(4)
-        m[0, 3] = k
-        server.broadcast(TransformMessage(m, device_name="FiducialToScanner"))
+    broadcast_numbered(server, 20, "FiducialToScanner")
     for c in clients:
         xs = [c.receive(timeout=2).message.matrix[0, 3] for _ in range(20)]
         assert xs == list(range(20))
@@ -210,10 +215,7 @@ def test_client_receive_queue_drops_oldest_counted(server):
     client = IGTLClient(queue_size=5)
     client.connect("127.0.0.1", server.port)
     assert wait_for(lambda: server.client_count() == 1)
-    for k in range(12):
-        m = np.eye(4)
-        m[0, 3] = k
-        server.broadcast(TransformMessage(m, device_name="F"))
+    broadcast_numbered(server, 12, "F")
     assert wait_for(lambda: client.dropped_in == 7)
     xs = [client.receive(timeout=1).message.matrix[0, 3] for _ in range(5)]
     assert xs == [7, 8, 9, 10, 11]
