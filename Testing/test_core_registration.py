@@ -69,7 +69,8 @@ def test_thesis_method_round_trip(registrars):
     truth = pose_from_thesis_parameters(5, 30, 40, 10, (40.0, 40.0), GEOM)
     image = simulate_slice("chic", truth, GEOM, SimulationOptions(), np.random.default_rng(2))
     r = registrars["thesis"].register(image)
-    # The closed form uses each spot once and the Gaussian centroid: looser than the bound.
+    # The closed form with Gaussian centroids runs at 2-5x the bound (bench: axis 4x, direction
+    # 4.7x): 5 of its own sigmas is about 25 bounds.
     _check(r, truth, GEOM, pose_crlb("chic", truth, GEOM), factor=25.0)
 
 
@@ -144,12 +145,24 @@ def test_uniform_and_nan_and_4d_inputs():
     assert not r.ok and "NaN" in r.reason
 
 
-def test_plane_outside_measurement_range_is_refused(registrars):
-    # Axis crossing 20 mm from the middle with a 30° tilt: some tubes are cut beyond their ends.
+def test_plane_beyond_the_frame_end_is_refused(registrars):
+    # Axis crossing 20 mm from the middle with a 30° tilt: three tubes end before the plane.
     truth = pose_from_thesis_parameters(20, 30, 0, 0, (40.0, 40.0), GEOM)
     image = simulate_slice("chic", truth, GEOM, SimulationOptions(), np.random.default_rng(6))
     r = registrars["model"].register(image)
-    assert not r.ok
+    assert not r.ok and "spots found" in r.reason
+
+
+def test_slab_reaching_past_a_tube_end_is_refused():
+    # Every tube is cut, but at 17 mm depth and 30° tilt R3's slab runs past the frame's end. The
+    # truncated spot biases its centre, which the χ² test already catches at the model's own sigma;
+    # a looser model sigma lets the fit pass, so that the range check itself is what refuses.
+    model = FiducialModel.load("chic")
+    model.model_sigma_mm = 0.3
+    truth = pose_from_thesis_parameters(17, 30, 0, 0, (40.0, 40.0), GEOM)
+    r = Registrar(model).register(simulate_slice(model, truth, GEOM, SimulationOptions(), np.random.default_rng(6)))
+    assert not r.ok and r.spots == 9
+    assert r.reason.startswith("plane outside the measurement range") and "R3" in r.reason
 
 
 # ----------------------------------------------------------------------------- ambiguities
