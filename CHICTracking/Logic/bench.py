@@ -53,15 +53,15 @@ def _errors(est, truth, geom):
             "rotation": rotation_angle_deg(invert_rigid(truth) @ est)}
 
 
-def _run_set(poses, registrars, draws, rng, bar, options=None, geom=None, with_crlb=True):
-    """Register ``draws`` noisy images of every (label, pose) with every registrar."""
-    geom = standard_geometry() if geom is None else geom
-    options = options or SimulationOptions()
+def _run_set(poses, registrars, draws, rng, bar):
+    """Register ``draws`` noisy standard slices of every (label, pose) with every registrar."""
+    geom = standard_geometry()
+    options = SimulationOptions()
     rows = []
     for label, params in poses:
         truth = pose_from_thesis_parameters(*params, CENTRE, geom)
         clean = render_slice("chic", truth, geom, options, rng)
-        bound = pose_crlb("chic", truth, geom, options) if with_crlb else None
+        bound = pose_crlb("chic", truth, geom, options)
         for _ in range(draws):
             image = SliceImage(add_rician_noise(clean, options.sigma, rng), geom, "bench")
             for name, reg in registrars.items():

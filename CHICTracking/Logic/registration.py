@@ -392,8 +392,3 @@ def _tube_like(sf, loose: bool) -> np.ndarray:
         var = np.trace(sf.cov_mm2, axis1=1, axis2=2)
         ok &= (var < 9 * np.median(var)) & (sf.rms < 2.0 * np.median(sf.rms))
     return ok
-
-
-def register_slice(image: SliceImage, fiducial="chic", method: str = "model", **kwargs) -> RegistrationResult:
-    """One-shot registration of ``image`` (builds a :class:`Registrar` each call)."""
-    return Registrar(fiducial, method, **kwargs).register(image)
