@@ -14,7 +14,7 @@ Gates (both return ``(ok, reason)``; a pose or correction that fails one must no
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -75,6 +75,11 @@ class PoseGates:
     """Quality gates on a registration result before its pose may be used."""
     max_rms_residual_mm: float = 0.3
     min_spots: int = 8
+
+    def for_tubes(self, tube_count: int) -> "PoseGates":
+        """These gates for a model of ``tube_count`` tubes: one with fewer tubes than ``min_spots``
+        (the Z-frame has 7 rods) needs them all."""
+        return self if tube_count >= self.min_spots else replace(self, min_spots=int(tube_count))
 
     def check(self, result) -> tuple:
         if not result.ok:

@@ -178,12 +178,8 @@ class CHICTrackingLogic:
 
     # ------------------------------------------------------------------ registration (any thread)
     def _pose_gates(self, fiducial) -> PoseGates:
-        """`poseGates` with `min_spots` capped at the fiducial's tube count: the Z-frame has 7 rods,
-        fewer than the 8 spots the CHIC default asks for."""
-        tubes = len(self.fiducialModel(fiducial).tubes)
-        if tubes >= self.poseGates.min_spots:
-            return self.poseGates
-        return PoseGates(max_rms_residual_mm=self.poseGates.max_rms_residual_mm, min_spots=tubes)
+        """`poseGates` for the fiducial's tube count (the Z-frame has 7 rods)."""
+        return self.poseGates.for_tubes(len(self.fiducialModel(fiducial).tubes))
 
     def _registrar(self, fiducial, method):
         key = (fiducial, method)

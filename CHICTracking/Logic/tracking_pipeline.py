@@ -114,10 +114,9 @@ class TrackingPipeline:
     def __init__(self, config: PipelineConfig | None = None, registrar=None, clock=time.time):
         self.config = config or PipelineConfig()
         self.registrar = registrar or Registrar(fiducial=self.config.fiducial, method=self.config.method)
-        # a model with fewer tubes than min_spots (the Z-frame has 7 rods) needs them all
         tubes = len(getattr(getattr(self.registrar, "model", None), "tubes", ())) or self.config.min_spots
         self.pose_gates = PoseGates(max_rms_residual_mm=self.config.max_rms_residual_mm,
-                                    min_spots=min(self.config.min_spots, tubes))
+                                    min_spots=self.config.min_spots).for_tubes(tubes)
         self.step_limits = StepLimits(max_translation_mm=self.config.max_translation_mm,
                                       max_rotation_deg=self.config.max_rotation_deg)
         self._clock = clock
