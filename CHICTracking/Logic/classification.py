@@ -48,6 +48,14 @@ def ring_order(model: FiducialModel) -> np.ndarray:
     return cached
 
 
+def _singular_values_2x2(m) -> np.ndarray:
+    """(H,2) singular values, largest first, of (H,2,2) matrices: σ₁² + σ₂² = ‖M‖², σ₁σ₂ = |det M|."""
+    frob = np.sum(m * m, axis=(1, 2))
+    det = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
+    root = np.sqrt(np.maximum(frob * frob - 4 * det * det, 0.0))
+    return np.sqrt(np.c_[0.5 * (frob + root), np.maximum(0.5 * (frob - root), 0.0)])
+
+
 def angular_order(uv) -> np.ndarray:
     c = np.median(uv, axis=0)
     return np.argsort(np.arctan2(uv[:, 1] - c[1], uv[:, 0] - c[0]))
@@ -93,7 +101,7 @@ def classify_general(model: FiducialModel, uv, max_hypotheses: int = 12000, keep
         a, b, rms = linear_plane_poses(model, tubes, uv[spots])
         # The straight tubes fix A's xy rows exactly; its z row may be poorly determined (a
         # missing helix), so plausibility is judged on the xy block: singular values 1 and cos(tilt).
-        sv = np.linalg.svd(a[:, :2, :], compute_uv=False)
+        sv = _singular_values_2x2(a[:, :2, :])
         plausible = (sv[:, 0] < 1.15) & (sv[:, 1] > 0.25) & np.isfinite(rms)
         ranked = [h for h in np.argsort(np.where(plausible, rms, np.inf))[:keep] if plausible[h]]
         if ranked:

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 MODELS_DIR = Path(__file__).with_name("models")
 ROLES = ("cruciate", "helix", "twist", "rod")
@@ -89,16 +90,20 @@ class FiducialModel:
         if len(set(names)) != len(names):
             raise ModelError(f"model {self.name!r} has duplicate tube names")
         self.axis_hint = np.asarray(self.axis_hint, float)
-        lines = [t for t in self.tubes if t.kind == "line"]
-        helices = [t for t in self.tubes if t.kind == "helix"]
-        self._line_idx = np.array([i for i, t in enumerate(self.tubes) if t.kind == "line"], int)
-        self._helix_idx = np.array([i for i, t in enumerate(self.tubes) if t.kind == "helix"], int)
-        self._p0 = np.array([t.p0_mm for t in lines], float).reshape(-1, 3)
-        self._d = np.array([np.subtract(t.p1_mm, t.p0_mm) for t in lines], float).reshape(-1, 3)
-        self._r = np.array([t.radius_mm for t in helices], float)
-        self._t0 = np.radians([t.t0_deg for t in helices]).astype(float)
-        self._w = np.radians([t.w_deg_per_mm for t in helices]).astype(float)
-        self._zlim = np.array([t.z_range_mm for t in helices], float).reshape(-1, 2)
+        m = len(self.tubes)
+        kind = np.zeros(m, np.int64)
+        p0, d, helix, zlim = np.zeros((m, 3)), np.zeros((m, 3)), np.zeros((m, 3)), np.zeros((m, 2))
+        for k, t in enumerate(self.tubes):
+            if t.kind == "line":
+                p0[k], d[k] = t.p0_mm, np.subtract(t.p1_mm, t.p0_mm)
+                zlim[k] = sorted((t.p0_mm[2], t.p1_mm[2]))
+            else:
+                kind[k] = 1
+                helix[k] = (t.radius_mm, np.radians(t.t0_deg), np.radians(t.w_deg_per_mm))
+                zlim[k] = t.z_range_mm
+        # Flat arrays for the compiled crossing kernels: kind (0 line, 1 helix), a line's point and
+        # direction (p1 − p0), a helix's radius, t0 and w (radians), each tube's F-z extent.
+        self.kernel_arrays = (kind, p0, d, helix, zlim)
 
     # ---------------------------------------------------------------- construction / export
     @classmethod
@@ -185,63 +190,69 @@ class FiducialModel:
 
     def axial_extent_mm(self) -> np.ndarray:
         """(M,2) F-z range covered by each tube."""
-        ext = np.zeros((len(self.tubes), 2))
-        if len(self._line_idx):
-            z0, z1 = self._p0[:, 2], self._p0[:, 2] + self._d[:, 2]
-            ext[self._line_idx] = np.c_[np.minimum(z0, z1), np.maximum(z0, z1)]
-        if len(self._helix_idx):
-            ext[self._helix_idx] = self._zlim
-        return ext
+        return self.kernel_arrays[4].copy()
 
     def intersect_plane(self, normal, offset: float) -> PlaneCrossing:
         """Crossings of every centreline with the plane ``normal · x = offset`` (F, mm)."""
         c = self.intersect_planes(np.asarray(normal, float)[None], np.array([offset], float))
         return PlaneCrossing(c.points[0], c.tangents[0], c.axial_mm[0], c.inside[0], c.valid[0])
 
-    def intersect_planes(self, normals, offsets, newton_iterations: int = 6) -> PlaneCrossing:
-        """Crossings with P planes ``normals[p] · x = offsets[p]``: every array gains a leading P axis.
-
-        Lines in closed form; helices by Newton on z started at the axis crossing (it converges in a
-        few steps while the plane is steeper than the helix, as for any plane that cuts all tubes).
-        """
-        n = np.asarray(normals, float)
-        off = np.asarray(offsets, float)[:, None]
-        p_count, m = len(n), len(self.tubes)
-        pts = np.zeros((p_count, m, 3))
-        tan = np.zeros((p_count, m, 3))
-        inside = np.zeros((p_count, m), bool)
-        valid = np.zeros((p_count, m), bool)
-        if len(self._line_idx):
-            nd = n @ self._d.T
-            ok = np.abs(nd) > 1e-12
-            s = np.where(ok, (off - n @ self._p0.T) / np.where(ok, nd, 1.0), 0.0)
-            i = self._line_idx
-            pts[:, i] = self._p0[None] + s[..., None] * self._d[None]
-            tan[:, i] = self._d[None]
-            valid[:, i] = ok
-            inside[:, i] = ok & (s >= 0) & (s <= 1)
-        if len(self._helix_idx):
-            r, t0, w = self._r[None], self._t0[None], self._w[None]
-            nx, ny, nz = n[:, 0, None], n[:, 1, None], n[:, 2, None]
-            nz_safe = np.where(np.abs(nz) > 1e-12, nz, 1e-12)
-            # Start every helix where its angle at z = 0 would put it: exact for straight tubes
-            # (w = 0), so Newton only has the true helices' slow turn to follow.
-            z = (off - r * (nx * np.cos(t0) + ny * np.sin(t0))) / nz_safe
-            for it in range(newton_iterations + 1):
-                a = t0 + w * z
-                ca, sa = np.cos(a), np.sin(a)
-                f = r * (nx * ca + ny * sa) + nz * z - off
-                if it == newton_iterations or np.max(np.abs(f)) < 1e-10:
-                    break
-                fp = r * w * (-nx * sa + ny * ca) + nz
-                z = z - f / np.where(np.abs(fp) > 1e-12, fp, 1e-12)
-            i = self._helix_idx
-            pts[:, i] = np.stack([r * ca, r * sa, z], axis=-1)
-            tan[:, i] = np.stack([-r * w * sa, r * w * ca, np.ones_like(z)], axis=-1)
-            ok = np.abs(f) < 1e-7
-            valid[:, i] = ok
-            inside[:, i] = ok & (z >= self._zlim[None, :, 0]) & (z <= self._zlim[None, :, 1])
+    def intersect_planes(self, normals, offsets) -> PlaneCrossing:
+        """Crossings with P planes ``normals[p] · x = offsets[p]``: every array gains a leading P axis."""
+        pts, tan, inside, valid = _intersect_planes(*self.kernel_arrays, np.asarray(normals, float).reshape(-1, 3),
+                                                    np.asarray(offsets, float).ravel())
         return PlaneCrossing(pts, tan, pts[..., 2], inside, valid)
+
+
+@njit(cache=True, nogil=True)
+def tube_crossing(kind, p0, d, helix, k, n0, n1, n2, off):
+    """Where tube ``k`` (of the kernel arrays) meets the plane n·x = off, F frame:
+    (point, tangent, found, within the tube's extent). Lines in closed form; helices by Newton on
+    z started where the helix's angle at z = 0 would put it (exact for w = 0), which converges in a
+    few steps while the plane is steeper than the helix, as for any plane that cuts all tubes."""
+    c = np.zeros(3)
+    ct = np.zeros(3)
+    if kind[k] == 0:
+        nd = n0 * d[k, 0] + n1 * d[k, 1] + n2 * d[k, 2]
+        if abs(nd) < 1e-12:
+            return c, ct, False, False
+        s = (off - (n0 * p0[k, 0] + n1 * p0[k, 1] + n2 * p0[k, 2])) / nd
+        for i in range(3):
+            c[i] = p0[k, i] + s * d[k, i]
+            ct[i] = d[k, i]
+        return c, ct, True, 0.0 <= s <= 1.0
+    r, t0, w = helix[k, 0], helix[k, 1], helix[k, 2]
+    z = (off - r * (n0 * np.cos(t0) + n1 * np.sin(t0))) / (n2 if abs(n2) > 1e-12 else 1e-12)
+    for _ in range(7):
+        ang = t0 + w * z
+        f = r * (n0 * np.cos(ang) + n1 * np.sin(ang)) + n2 * z - off
+        if abs(f) < 1e-10:
+            break
+        fp = r * w * (-n0 * np.sin(ang) + n1 * np.cos(ang)) + n2
+        z -= f / (fp if abs(fp) > 1e-12 else 1e-12)
+    ang = t0 + w * z
+    f = r * (n0 * np.cos(ang) + n1 * np.sin(ang)) + n2 * z - off
+    c[0], c[1], c[2] = r * np.cos(ang), r * np.sin(ang), z
+    ct[0], ct[1], ct[2] = -r * w * np.sin(ang), r * w * np.cos(ang), 1.0
+    return c, ct, abs(f) < 1e-7, True
+
+
+@njit(cache=True, nogil=True)
+def _intersect_planes(kind, p0, d, helix, zlim, normals, offsets):
+    p_count, m = len(normals), len(kind)
+    pts = np.zeros((p_count, m, 3))
+    tan = np.zeros((p_count, m, 3))
+    inside = np.zeros((p_count, m), np.bool_)
+    valid = np.zeros((p_count, m), np.bool_)
+    for q in range(p_count):
+        for k in range(m):
+            c, ct, ok, within = tube_crossing(kind, p0, d, helix, k, normals[q, 0], normals[q, 1], normals[q, 2],
+                                              offsets[q])
+            if ok:
+                pts[q, k], tan[q, k] = c, ct
+                valid[q, k] = True
+                inside[q, k] = within and (kind[k] == 0 or zlim[k, 0] <= c[2] <= zlim[k, 1])
+    return pts, tan, inside, valid
 
 
 def builtin_models() -> list:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .fiducial_model import FiducialModel
+from .fiducial_model import FiducialModel, tube_crossing
 from .transforms import invert_rigid, orthonormalize, rigid, skew, solve_small
 
 MODEL_SIGMA_MM = 0.02
@@ -78,57 +78,14 @@ def _weights(cov, sigma_model):
     return np.linalg.inv(c)
 
 
-def _kernel_arrays(model: FiducialModel):
-    """The model's centrelines as flat arrays for the compiled fit (cached on the model): kind
-    (0 line, 1 helix), line point and direction, helix radius, t0 and w (radians)."""
-    cached = getattr(model, "_kernel_arrays_cache", None)
-    if cached is None:
-        m = len(model.tubes)
-        kind = np.zeros(m, np.int64)
-        p0, d = np.zeros((m, 3)), np.zeros((m, 3))
-        helix = np.zeros((m, 3))
-        for k, t in enumerate(model.tubes):
-            if t.kind == "line":
-                p0[k], d[k] = t.p0_mm, np.subtract(t.p1_mm, t.p0_mm)
-            else:
-                kind[k] = 1
-                helix[k] = (t.radius_mm, np.radians(t.t0_deg), np.radians(t.w_deg_per_mm))
-        cached = model._kernel_arrays_cache = (kind, p0, d, helix)
-    return cached
-
-
 @njit(cache=True, nogil=True)
 def _crossings(kind, p0, d, helix, tubes, pose, points, tangents):
     """Each listed tube's crossing with the plane z = 0 of ``pose`` (FiducialToPlane), written to
     ``points``/``tangents`` in the plane frame; False if some tube does not cross it."""
-    n0, n1, n2, off = pose[2, 0], pose[2, 1], pose[2, 2], -pose[2, 3]
     for q in range(len(tubes)):
-        k = tubes[q]
-        if kind[k] == 0:
-            nd = n0 * d[k, 0] + n1 * d[k, 1] + n2 * d[k, 2]
-            if abs(nd) < 1e-12:
-                return False
-            s = (off - (n0 * p0[k, 0] + n1 * p0[k, 1] + n2 * p0[k, 2])) / nd
-            c = p0[k] + s * d[k]
-            ct = d[k].copy()
-        else:
-            r, t0, w = helix[k, 0], helix[k, 1], helix[k, 2]
-            nz = n2 if abs(n2) > 1e-12 else 1e-12
-            z = (off - r * (n0 * np.cos(t0) + n1 * np.sin(t0))) / nz
-            f = 1.0
-            for _ in range(7):
-                ang = t0 + w * z
-                f = r * (n0 * np.cos(ang) + n1 * np.sin(ang)) + n2 * z - off
-                if abs(f) < 1e-10:
-                    break
-                fp = r * w * (-n0 * np.sin(ang) + n1 * np.cos(ang)) + n2
-                z -= f / (fp if abs(fp) > 1e-12 else 1e-12)
-            ang = t0 + w * z
-            f = r * (n0 * np.cos(ang) + n1 * np.sin(ang)) + n2 * z - off
-            if abs(f) > 1e-7:
-                return False
-            c = np.array([r * np.cos(ang), r * np.sin(ang), z])
-            ct = np.array([-r * w * np.sin(ang), r * w * np.cos(ang), 1.0])
+        c, ct, ok, _ = tube_crossing(kind, p0, d, helix, tubes[q], pose[2, 0], pose[2, 1], pose[2, 2], -pose[2, 3])
+        if not ok:
+            return False
         for i in range(3):
             points[q, i] = pose[i, 0] * c[0] + pose[i, 1] * c[1] + pose[i, 2] * c[2] + pose[i, 3]
             tangents[q, i] = pose[i, 0] * ct[0] + pose[i, 1] * ct[1] + pose[i, 2] * ct[2]
@@ -245,20 +202,23 @@ def refine_pose(model: FiducialModel, tubes, uv, cov, fiducial_to_plane, iterati
     tubes = np.asarray(tubes, np.int64)
     uv = np.asarray(uv, float)
     w = _weights(cov, sigma_model)
-    x, converged, cost, pts, h = _levenberg_marquardt(*_kernel_arrays(model), tubes, uv, w,
+    x, converged, cost, pts, h = _levenberg_marquardt(*model.kernel_arrays[:4], tubes, uv, w,
                                                       np.array(fiducial_to_plane, float), iterations)
     return PoseFit(orthonormalize(x), pts[:, :2] - uv, float(cost), 2 * len(tubes) - 6,
                    np.linalg.pinv(h) if np.all(np.isfinite(h)) else np.full((6, 6), np.inf), converged)
 
 
 def tube_lines(model: FiducialModel):
-    """Each tube as a line (point, unit direction) in F: straight tubes exactly, helices by chord.
-    Computed once per model (it is on the per-slice path)."""
+    """Each tube as a line in F: (points a (M,3), projectors P = I − ûûᵀ (M,3,3) onto the plane
+    across its unit direction û, P·a (M,3)); straight tubes exactly, helices by chord. Computed once per model (it is on the
+    per-slice path)."""
     cached = getattr(model, "_chord_lines", None)
     if cached is None:
         ends = np.array([c for c in model.centreline_points(2)])
         d = ends[:, 1] - ends[:, 0]
-        cached = (ends[:, 0], d / np.linalg.norm(d, axis=1, keepdims=True))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        proj = np.eye(3) - d[:, :, None] * d[:, None, :]
+        cached = (ends[:, 0], proj, np.einsum("mab,mb->ma", proj, ends[:, 0]))
         model._chord_lines = cached
     return cached
 
@@ -269,24 +229,20 @@ def linear_plane_poses(model: FiducialModel, spot_tubes, uv_batch):
 
     Returns (A (H,3,2), b (H,3), rms distance of the spots' F points from their tube lines (H,)).
     """
-    a_pts, dirs = tube_lines(model)
+    _, proj, proj_pts = tube_lines(model)
     spot_tubes = np.asarray(spot_tubes, int)
     uv_batch = np.asarray(uv_batch, float)
     h, k = spot_tubes.shape
-    s = np.array([skew(d) for d in dirs])[spot_tubes]                     # (H,K,3,3)
-    g = np.zeros((h, k, 3, 9))
-    eye = np.eye(3)
-    g[..., 0:3] = uv_batch[..., 0, None, None] * eye
-    g[..., 3:6] = uv_batch[..., 1, None, None] * eye
-    g[..., 6:9] = eye
-    m = np.einsum("hkab,hkbc->hkac", s, g).reshape(h, 3 * k, 9)
-    rhs = np.einsum("hkab,hkb->hka", s, a_pts[spot_tubes]).reshape(h, 3 * k)
-    n = np.einsum("hra,hrb->hab", m, m) + 1e-9 * np.eye(9)
-    theta = np.linalg.solve(n, np.einsum("hra,hr->ha", m, rhs)[..., None])[..., 0]
-    res = np.einsum("hra,ha->hr", m, theta) - rhs
-    rms = np.sqrt(np.sum(res ** 2, axis=1) / k)
-    a = np.stack([theta[:, 0:3], theta[:, 3:6]], axis=2)
-    return a, theta[:, 6:9], rms
+    # With θ = (A's columns, b) and w = (u, v, 1), a spot's distance from its line is
+    # |P (Σᵢ wᵢθᵢ − a)|, P the projector across it: rows P·wᵢ of a linear least-squares problem.
+    w = np.concatenate([uv_batch, np.ones((h, k, 1))], axis=2)
+    m = (proj[spot_tubes][:, :, :, None, :] * w[:, :, None, :, None]).reshape(h, 3 * k, 9)
+    pa = proj_pts[spot_tubes].reshape(h, 3 * k, 1)
+    mt = np.swapaxes(m, 1, 2)
+    theta = np.linalg.solve(mt @ m + 1e-9 * np.eye(9), mt @ pa)
+    rms = np.sqrt(np.sum((m @ theta - pa) ** 2, axis=(1, 2)) / k)
+    theta = theta.reshape(h, 3, 3)
+    return np.swapaxes(theta[:, :2], 1, 2), theta[:, 2], rms
 
 
 def pose_from_plane_map(a, b) -> np.ndarray:
@@ -318,15 +274,12 @@ def start_pose(model: FiducialModel, tubes, uv, a, b) -> np.ndarray:
     else:
         z = np.where(np.sign(a[2]) == 0, 1.0, np.sign(a[2])) * z
     a_full = np.vstack([axy, z])
-    pts, dirs = tube_lines(model)
+    pts, proj, _ = tube_lines(model)
     tubes = np.asarray(tubes, int)
-    rows, rhs = [], []
-    for k, p in zip(tubes, np.asarray(uv, float)):
-        s = skew(dirs[k])
-        rows.append(s)
-        rhs.append(s @ (pts[k] - a_full @ p))
-    b_new = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
-    return pose_from_plane_map(a_full, b_new)
+    # b minimising Σ distance²(A·uv + b, tube line): Σ P (A·uv + b − a) = 0.
+    p = proj[tubes]
+    rhs = np.einsum("kab,kb->a", p, pts[tubes] - np.asarray(uv, float) @ a_full.T)
+    return pose_from_plane_map(a_full, np.linalg.solve(p.sum(axis=0), rhs))
 
 
 def tilt_sign_partner(fiducial_to_plane) -> np.ndarray:

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy import ndimage
 
 
@@ -51,14 +52,9 @@ def detect_spots(pixels, spacing_mm, tube_diameter_mm: float, roi=None, k_sigma:
     smooth_px = (0.35 * tube_diameter_mm / sj, 0.35 * tube_diameter_mm / si)
     sm = ndimage.gaussian_filter(pixels, smooth_px, mode="nearest", truncate=3.0)
     sbg, ssig = robust_background(sm)
-    size = (2 * max(1, int(round(0.8 * rad / sj))) + 1, 2 * max(1, int(round(0.8 * rad / si))) + 1)
-    peaks = (sm == ndimage.maximum_filter(sm, size=size, mode="nearest")) & (sm > sbg + k_sigma * ssig)
-    if roi is not None:
-        i0, j0, i1, j1 = (int(v) for v in roi)
-        mask = np.zeros_like(peaks)
-        mask[max(j0, 0):j1, max(i0, 0):i1] = True
-        peaks &= mask
-    jj, ii = np.nonzero(peaks)
+    half = (max(1, int(round(0.8 * rad / sj))), max(1, int(round(0.8 * rad / si))))
+    box = np.array([0, 0, pixels.shape[1], pixels.shape[0]] if roi is None else [int(v) for v in roi], np.int64)
+    jj, ii = _local_maxima(sm, sbg + k_sigma * ssig, half[0], half[1], box)
     height = sm[jj, ii] - sbg
     order = np.argsort(-height)[: 4 * max_candidates]
     jj, ii, height = jj[order], ii[order], height[order]
@@ -70,24 +66,67 @@ def detect_spots(pixels, spacing_mm, tube_diameter_mm: float, roi=None, k_sigma:
         if not close[n, keep].any():
             keep.append(n)
     jj, ii, height = jj[keep], ii[keep], height[keep]
-    # Sub-pixel peak by a quadratic through the 3x3 neighbourhood of the smoothed image (the
-    # smoothing is symmetric, so a symmetric spot peaks at its centre), and the half-maximum area
-    # within 2.2 tube radii.
-    p = np.pad(sm, 1, mode="edge")
-    c0 = p[jj + 1, ii + 1]
-    di = 0.5 * (p[jj + 1, ii + 2] - p[jj + 1, ii]) / np.minimum(2 * c0 - p[jj + 1, ii + 2] - p[jj + 1, ii], -1e-12) * -1
-    dj = 0.5 * (p[jj + 2, ii + 1] - p[jj, ii + 1]) / np.minimum(2 * c0 - p[jj + 2, ii + 1] - p[jj, ii + 1], -1e-12) * -1
-    cents = np.c_[ii + np.clip(di, -0.5, 0.5), jj + np.clip(dj, -0.5, 0.5)]
-    hw_i, hw_j = int(np.ceil(2.2 * rad / si)), int(np.ceil(2.2 * rad / sj))
-    padded = np.pad(sm - sbg, ((hw_j, hw_j), (hw_i, hw_i)), mode="constant")
-    oj, oi = np.mgrid[-hw_j:hw_j + 1, -hw_i:hw_i + 1]
-    disc = (oi * si) ** 2 + (oj * sj) ** 2 <= (2.2 * rad) ** 2
-    win = padded[jj[:, None, None] + hw_j + oj[None], ii[:, None, None] + hw_i + oi[None]]
-    areas = ((win > 0.5 * height[:, None, None]) & disc).sum(axis=(1, 2)) * si * sj
+    cents, areas = _peak_shape(sm, sbg, jj, ii, height, si, sj, 2.2 * rad)
     tube_area = np.pi * rad * rad
     ok = (areas >= 0.25 * tube_area) & (areas <= 8.0 * tube_area)
     ok_idx = np.nonzero(ok)[0][:max_candidates]
     return SpotCandidates(cents[ok_idx], height[ok_idx], areas[ok_idx])
+
+
+@njit(cache=True, nogil=True)
+def _local_maxima(sm, threshold, half_j, half_i, box):
+    """Pixels of ``sm`` inside ``box`` (i0, j0, i1, j1) above ``threshold`` that no pixel within
+    ±half (the image's own pixels at its border) exceeds: (jj, ii)."""
+    nj, ni = sm.shape
+    jj, ii = [], []
+    for j in range(max(box[1], 0), min(box[3], nj)):
+        for i in range(max(box[0], 0), min(box[2], ni)):
+            v = sm[j, i]
+            if v <= threshold:
+                continue
+            peak = True
+            for b in range(max(j - half_j, 0), min(j + half_j + 1, nj)):
+                for a in range(max(i - half_i, 0), min(i + half_i + 1, ni)):
+                    if sm[b, a] > v:
+                        peak = False
+                        break
+                if not peak:
+                    break
+            if peak:
+                jj.append(j)
+                ii.append(i)
+    return np.array(jj, np.int64), np.array(ii, np.int64)
+
+
+@njit(cache=True, nogil=True)
+def _peak_shape(sm, background, jj, ii, height, si, sj, radius_mm):
+    """Sub-pixel peaks (i, j) by a quadratic through each maximum's 3x3 neighbourhood of the
+    smoothed image (the smoothing is symmetric, so a symmetric spot peaks at its centre), and the
+    half-maximum area (mm²) within ``radius_mm``."""
+    nj, ni = sm.shape
+    n = len(jj)
+    cents = np.empty((n, 2))
+    areas = np.empty(n)
+    hw_i, hw_j = int(np.ceil(radius_mm / si)), int(np.ceil(radius_mm / sj))
+    for q in range(n):
+        j, i = jj[q], ii[q]
+        c0 = sm[j, i]
+        left, right = sm[j, max(i - 1, 0)], sm[j, min(i + 1, ni - 1)]
+        up, down = sm[max(j - 1, 0), i], sm[min(j + 1, nj - 1), i]
+        di = 0.5 * (right - left) / max(2 * c0 - right - left, 1e-12)
+        dj = 0.5 * (down - up) / max(2 * c0 - down - up, 1e-12)
+        cents[q, 0] = i + min(max(di, -0.5), 0.5)
+        cents[q, 1] = j + min(max(dj, -0.5), 0.5)
+        count = 0
+        for b in range(-hw_j, hw_j + 1):
+            for a in range(-hw_i, hw_i + 1):
+                if (a * si) ** 2 + (b * sj) ** 2 > radius_mm ** 2:
+                    continue
+                y, x = j + b, i + a
+                if 0 <= y < nj and 0 <= x < ni and sm[y, x] - background > 0.5 * height[q]:
+                    count += 1
+        areas[q] = count * si * sj
+    return cents, areas
 
 
 def _window(pixels, ij, half_px):

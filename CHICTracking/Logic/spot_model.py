@@ -18,6 +18,7 @@ centre covariance from the Jacobian and the residual variance. All lengths in mm
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numba import njit
@@ -38,37 +39,53 @@ class SpotFit:
     bubble_pixels: np.ndarray
 
 
-def _geometry(directions, radius, thickness, eps):
-    d = np.asarray(directions, float)
-    d = d / np.linalg.norm(d, axis=1, keepdims=True)
-    dz = np.maximum(np.abs(d[:, 2]), 0.15)
-    dxy = np.hypot(d[:, 0], d[:, 1])
-    e = np.where(dxy[:, None] > 1e-9, d[:, :2] / np.maximum(dxy, 1e-12)[:, None], np.array([1.0, 0.0]))
-    f = np.c_[-e[:, 1], e[:, 0]]
-    hscale = radius / dz
-    length = np.maximum(thickness * dxy / dz, eps)
-    extent = hscale + 0.5 * length
+@njit(cache=True, nogil=True)
+def _geometry(d, radius, thickness, eps):
+    """Per spot: the in-plane unit vectors e (along the tube's projection) and f ⟂ e, the
+    half-width scale R/|d_z|, the slab's sweep L (floored at ``eps``) and the reach from the
+    centre (mm) of the module docstring's profile for tube directions ``d`` (K,3)."""
+    k_count = len(d)
+    e, f = np.zeros((k_count, 2)), np.zeros((k_count, 2))
+    hscale, length, extent = np.zeros(k_count), np.zeros(k_count), np.zeros(k_count)
+    for k in range(k_count):
+        norm = np.sqrt(d[k, 0] ** 2 + d[k, 1] ** 2 + d[k, 2] ** 2)
+        dz = max(abs(d[k, 2]) / norm, 0.15)
+        dxy = np.hypot(d[k, 0], d[k, 1]) / norm
+        if dxy > 1e-9:
+            e[k, 0], e[k, 1] = d[k, 0] / norm / dxy, d[k, 1] / norm / dxy
+        else:
+            e[k, 0], e[k, 1] = 1.0, 0.0
+        f[k, 0], f[k, 1] = -e[k, 1], e[k, 0]
+        hscale[k] = radius / dz
+        length[k] = max(thickness * dxy / dz, eps)
+        extent[k] = hscale[k] + 0.5 * length[k]
     return e, f, hscale, length, extent
 
 
 @njit(cache=True, nogil=True)
-def _pixel_templates(e, f, hscale, length, radius, spacing, reach_px, oversample):
+def _pixel_templates(e, f, hscale, length, radius, spacing, reach_px, spot_reach_px, oversample):
     """Each spot's pixel-integrated profile tabulated on a grid of offsets (pixel centre − spot
-    centre) with step spacing/oversample over ±reach_px pixels: (templates (K,N,N), steps).
-    Each entry averages the point profile (the module docstring's formula) over the oversample²
-    cells of one pixel-sized box."""
+    centre) with step spacing/oversample over ±reach_px pixels, with its gradient:
+    (templates, ∂/∂u, ∂/∂v (K,N,N), steps). Each entry averages the point profile (the module
+    docstring's formula) over the oversample² cells of one pixel-sized box. Spot k is computed
+    only within ±spot_reach_px[k] pixels, beyond which its profile is zero."""
     du, dv = spacing[0] / oversample, spacing[1] / oversample
     n = 2 * reach_px * oversample + 1                              # offsets m·step − reach
     k_count = len(e)
     out = np.zeros((k_count, n, n))
-    m = n + oversample - 1
-    point = np.empty((m, m))
+    grad_u = np.zeros((k_count, n, n))
+    grad_v = np.zeros((k_count, n, n))
+    norm = 1.0 / (oversample * oversample)
     for k in range(k_count):
+        lo = (reach_px - spot_reach_px[k]) * oversample
+        nk = 2 * spot_reach_px[k] * oversample + 1                 # table indices lo … lo + nk − 1
+        m = nk + oversample - 1
         half = 0.5 * length[k]
+        point = np.empty((m, m))
         for jv in range(m):
-            y = (jv + 0.5 - oversample / 2) * dv - reach_px * spacing[1]
+            y = (lo + jv + 0.5 - oversample / 2) * dv - reach_px * spacing[1]
             for iu in range(m):
-                x = (iu + 0.5 - oversample / 2) * du - reach_px * spacing[0]
+                x = (lo + iu + 0.5 - oversample / 2) * du - reach_px * spacing[0]
                 a = x * e[k, 0] + y * e[k, 1]
                 b = x * f[k, 0] + y * f[k, 1]
                 q = 1.0 - (b / radius) ** 2
@@ -76,45 +93,65 @@ def _pixel_templates(e, f, hscale, length, radius, spacing, reach_px, oversample
                 ov = min(a + h, half) - max(a - h, -half)
                 point[jv, iu] = ov / length[k] if ov > 0 else 0.0
         # Box average by separable running sums: along u, then along v.
-        rows = np.zeros((m, n))
+        rows = np.zeros((m, nk))
         for jv in range(m):
             acc = 0.0
             for iu in range(oversample):
                 acc += point[jv, iu]
             rows[jv, 0] = acc
-            for iu in range(1, n):
+            for iu in range(1, nk):
                 acc += point[jv, iu + oversample - 1] - point[jv, iu - 1]
                 rows[jv, iu] = acc
-        for iu in range(n):
+        for iu in range(nk):
             acc = 0.0
             for jv in range(oversample):
                 acc += rows[jv, iu]
-            out[k, 0, iu] = acc / (oversample * oversample)
-            for jv in range(1, n):
+            out[k, lo, lo + iu] = acc * norm
+            for jv in range(1, nk):
                 acc += rows[jv + oversample - 1, iu] - rows[jv - 1, iu]
-                out[k, jv, iu] = acc / (oversample * oversample)
-    return out, (du, dv)
+                out[k, lo + jv, lo + iu] = acc * norm
+        # Central differences inside the table, one-sided at its edges (as numpy.gradient).
+        for jv in range(lo, lo + nk):
+            for iu in range(lo, lo + nk):
+                i0, i1 = max(iu - 1, 0), min(iu + 1, n - 1)
+                j0, j1 = max(jv - 1, 0), min(jv + 1, n - 1)
+                grad_u[k, jv, iu] = (out[k, jv, i1] - out[k, jv, i0]) / ((i1 - i0) * du)
+                grad_v[k, jv, iu] = (out[k, j1, iu] - out[k, j0, iu]) / ((j1 - j0) * dv)
+    return out, grad_u, grad_v, (du, dv)
+
+
+@lru_cache(maxsize=32)
+def _ring_offsets(half_px: int):
+    """Pixel offsets (i, j) of the square window ±half_px, in square rings about the centre, so
+    that the first (2h + 1)² are the window ±h for every h ≤ half_px."""
+    off = np.arange(-half_px, half_px + 1)
+    gj, gi = (g.ravel() for g in np.meshgrid(off, off, indexing="ij"))
+    ring = np.argsort(np.maximum(np.abs(gi), np.abs(gj)), kind="stable")
+    return gi[ring], gj[ring]
 
 
 class _Spots:
-    """Tabulated templates of K spots and the pixel windows around their starting centres."""
+    """Tabulated templates of K spots and the pixel windows around their starting centres. Spot k
+    uses the first ``count[k]`` window pixels (its reach plus a pixel): a round spot needs far
+    fewer than a slanted one."""
 
     def __init__(self, uv, spacing, thickness, radius, directions, oversample):
-        eps = min(spacing) / oversample
-        e, f, hscale, length, extent = _geometry(directions, radius, thickness, eps)
-        half_px = int(np.ceil(extent.max() / min(spacing))) + 1
-        reach_px = half_px + 1
-        self.table, self.steps = _pixel_templates(e, f, hscale, length, float(radius), np.asarray(spacing, float),
-                                                  reach_px, oversample)
-        self.steps = np.array(self.steps, float)
-        self.reach = np.array([reach_px * spacing[0], reach_px * spacing[1]], float)
-        ci = np.round(uv[:, 0] / spacing[0]).astype(int)
-        cj = np.round(uv[:, 1] / spacing[1]).astype(int)
-        off = np.arange(-half_px, half_px + 1)
-        gj, gi = np.meshgrid(off, off, indexing="ij")
-        self.ii = ci[:, None] + gi.ravel()[None]
-        self.jj = cj[:, None] + gj.ravel()[None]
-        self.pu, self.pv = self.ii * float(spacing[0]), self.jj * float(spacing[1])
+        small = min(spacing)
+        e, f, hscale, length, extent = _geometry(np.asarray(directions, float), float(radius), float(thickness),
+                                                 small / oversample)
+        spot_reach = np.ceil(extent / small).astype(np.int64) + 2
+        reach_px = int(spot_reach.max())
+        spacing = np.asarray(spacing, float)
+        self.table, self.grad_u, self.grad_v, steps = _pixel_templates(
+            e, f, hscale, length, float(radius), spacing, reach_px, spot_reach, oversample)
+        self.steps = np.array(steps, float)
+        self.reach = reach_px * spacing
+        self.reach_mm = spot_reach * float(spacing.max()) * np.sqrt(2.0)
+        gi, gj = _ring_offsets(reach_px - 1)
+        self.count = (2 * spot_reach - 1) ** 2
+        self.ii = np.round(uv[:, 0] / spacing[0]).astype(np.int64)[:, None] + gi[None]
+        self.jj = np.round(uv[:, 1] / spacing[1]).astype(np.int64)[:, None] + gj[None]
+        self.pu, self.pv = self.ii * spacing[0], self.jj * spacing[1]
 
 
 def render_spots(shape, spacing, thickness, radius, uv, directions, amplitude, background: float,
@@ -128,27 +165,6 @@ def render_spots(shape, spacing, thickness, radius, uv, directions, amplitude, b
     amp = np.broadcast_to(np.asarray(amplitude, float), (len(uv),))
     np.add.at(img, (spots.jj[ok], spots.ii[ok]), (amp[:, None] * val)[ok])
     return img
-
-
-@njit(cache=True, nogil=True)
-def _gradients(table, du, dv):
-    """∂/∂u and ∂/∂v of each (K,Nv,Nu) table: central differences inside, one-sided at the
-    edges (as numpy.gradient)."""
-    k_count, nv, nu = table.shape
-    gu = np.empty_like(table)
-    gv = np.empty_like(table)
-    for k in range(k_count):
-        for j in range(nv):
-            gu[k, j, 0] = (table[k, j, 1] - table[k, j, 0]) / du
-            gu[k, j, nu - 1] = (table[k, j, nu - 1] - table[k, j, nu - 2]) / du
-            for i in range(1, nu - 1):
-                gu[k, j, i] = (table[k, j, i + 1] - table[k, j, i - 1]) / (2 * du)
-        for i in range(nu):
-            gv[k, 0, i] = (table[k, 1, i] - table[k, 0, i]) / dv
-            gv[k, nv - 1, i] = (table[k, nv - 1, i] - table[k, nv - 2, i]) / dv
-            for j in range(1, nv - 1):
-                gv[k, j, i] = (table[k, j + 1, i] - table[k, j - 1, i]) / (2 * dv)
-    return gu, gv
 
 
 @njit(cache=True, nogil=True)
@@ -177,19 +193,37 @@ def _template_values(table, pu, pv, uv, steps, reach):
 
 
 @njit(cache=True, nogil=True)
-def _without_neighbours(table, pu, pv, uv, steps, reach, weight):
-    """Pixels a neighbouring spot reaches belong to it, not to this window's spot."""
-    k_count, p_count = pu.shape
+def _without_neighbours(table, pu, pv, uv, steps, reach, weight, count, reach_mm):
+    """Pixels a neighbouring spot reaches belong to it, not to this window's spot. ``reach_mm``
+    bounds how far each spot's window and profile extend from its centre."""
+    k_count = pu.shape[0]
     out = weight.copy()
     for k in range(k_count):
         for j in range(k_count):
-            if j == k:
+            if j == k or np.hypot(uv[j, 0] - uv[k, 0], uv[j, 1] - uv[k, 1]) > reach_mm[j] + reach_mm[k]:
                 continue
-            for p in range(p_count):
+            for p in range(count[k]):
                 if out[k, p] > 0 and _lookup(table, j, (pu[k, p] - uv[j, 0] + reach[0]) / steps[0],
                                              (pv[k, p] - uv[j, 1] + reach[1]) / steps[1]) > 0.02:
                     out[k, p] = 0.0
     return out
+
+
+@njit(cache=True, nogil=True)
+def _window_pixels(pixels, ii, jj, count):
+    """Each spot's first ``count[k]`` window pixels [j, i] and weights 1 (0 outside the image
+    and beyond the spot's own window)."""
+    k_count, p_count = ii.shape
+    nj, ni = pixels.shape
+    data = np.zeros((k_count, p_count))
+    weight = np.zeros((k_count, p_count))
+    for k in range(k_count):
+        for p in range(count[k]):
+            i, j = ii[k, p], jj[k, p]
+            if 0 <= i < ni and 0 <= j < nj:
+                data[k, p] = pixels[j, i]
+                weight[k, p] = 1.0
+    return data, weight
 
 
 @njit(cache=True, nogil=True)
@@ -219,38 +253,56 @@ def _lower_median(values):
 
 
 @njit(cache=True, nogil=True)
-def _gauss_newton(data, base, table, grad_u, grad_v, pu, pv, uv0, steps, reach, iterations):
+def _lookup3(table, grad_u, grad_v, k, fu, fv):
+    """:func:`_lookup` of the template and its two gradients at one point (shared weights)."""
+    nv, nu = table.shape[1], table.shape[2]
+    fu = min(max(fu, 0.0), nu - 1.000001)
+    fv = min(max(fv, 0.0), nv - 1.000001)
+    iu, iv = int(fu), int(fv)
+    wu, wv = fu - iu, fv - iv
+    w00, w01, w10, w11 = (1 - wu) * (1 - wv), wu * (1 - wv), (1 - wu) * wv, wu * wv
+    t = (table[k, iv, iu] * w00 + table[k, iv, iu + 1] * w01
+         + table[k, iv + 1, iu] * w10 + table[k, iv + 1, iu + 1] * w11)
+    gu = (grad_u[k, iv, iu] * w00 + grad_u[k, iv, iu + 1] * w01
+          + grad_u[k, iv + 1, iu] * w10 + grad_u[k, iv + 1, iu + 1] * w11)
+    gv = (grad_v[k, iv, iu] * w00 + grad_v[k, iv, iu + 1] * w01
+          + grad_v[k, iv + 1, iu] * w10 + grad_v[k, iv + 1, iu + 1] * w11)
+    return t, gu, gv
+
+
+@njit(cache=True, nogil=True)
+def _gauss_newton(data, base, table, grad_u, grad_v, pu, pv, uv0, steps, reach, count, iterations):
     """Per spot: amplitude and background solved linearly, then Gauss–Newton on (centre, amplitude,
     background) with the tabulated template; air-bubble pixels (inside the tube, 3 robust σ darker
-    than the model) re-judged every iteration. Returns (uv, amplitude, background, normal matrices,
-    weights, residual variance)."""
+    than the model) re-judged every iteration. Returns (uv, amplitude, background, centre
+    covariance (K,2,2), weights, residual variance). Spot k uses its first ``count[k]`` window pixels."""
     k_count, p_count = data.shape
     uv = uv0.copy()
     amp = np.zeros(k_count)
     bg = np.zeros(k_count)
-    normal = np.zeros((k_count, 4, 4))
+    cov = np.zeros((k_count, 2, 2))
     weight = base.copy()
     s2 = np.zeros(k_count)
     tm = np.empty(p_count)
     tu = np.empty(p_count)
     tv = np.empty(p_count)
     res = np.empty(p_count)
+    magnitudes = np.empty(p_count)
+    h = np.zeros((4, 4))
+    g = np.zeros(4)
     for k in range(k_count):
+        n_pix = count[k]
         cu, cv = uv[k, 0], uv[k, 1]
-        w = base[k].copy()
+        w = weight[k]
         a = 0.0
         b = 0.0
-        h = np.zeros((4, 4))
         for it in range(iterations + 1):
-            for p in range(p_count):
-                fu = (pu[k, p] - cu + reach[0]) / steps[0]
-                fv = (pv[k, p] - cv + reach[1]) / steps[1]
-                tm[p] = _lookup(table, k, fu, fv)
-                tu[p] = _lookup(grad_u, k, fu, fv)
-                tv[p] = _lookup(grad_v, k, fu, fv)
+            for p in range(n_pix):
+                tm[p], tu[p], tv[p] = _lookup3(table, grad_u, grad_v, k, (pu[k, p] - cu + reach[0]) / steps[0],
+                                               (pv[k, p] - cv + reach[1]) / steps[1])
             if it == 0:
                 a11 = a12 = a22 = b1 = b2 = 0.0
-                for p in range(p_count):
+                for p in range(n_pix):
                     a11 += w[p] * tm[p] * tm[p]
                     a12 += w[p] * tm[p]
                     a22 += w[p]
@@ -261,36 +313,48 @@ def _gauss_newton(data, base, table, grad_u, grad_v, pu, pv, uv0, steps, reach, 
                     det = 1e-12
                 a = (a22 * b1 - a12 * b2) / det
                 b = (a11 * b2 - a12 * b1) / det
-            for p in range(p_count):
+            for p in range(n_pix):
                 res[p] = data[k, p] - (b + a * tm[p])
             if it >= 1:
-                n_in = 0
-                for p in range(p_count):
-                    if base[k, p] > 0:
-                        n_in += 1
-                magnitudes = np.zeros(max(n_in, 1))
                 n = 0
-                for p in range(p_count):
+                for p in range(n_pix):
                     if base[k, p] > 0:
                         magnitudes[n] = abs(res[p])
                         n += 1
                 # Floored at 2 % of the amplitude so that a noise-free image keeps its pixels.
-                scale = max(1.4826 * _lower_median(magnitudes), 0.02 * abs(a))
-                for p in range(p_count):
+                scale = max(1.4826 * _lower_median(magnitudes[:max(n, 1)]), 0.02 * abs(a))
+                for p in range(n_pix):
                     w[p] = 0.0 if (res[p] < -3 * scale and tm[p] > 0.2) else base[k, p]
-            h = np.zeros((4, 4))
-            g = np.zeros(4)
-            jac = np.empty(4)
-            for p in range(p_count):
-                if w[p] > 0:
-                    # The template moves with the centre: d(model)/d(centre) = −amplitude · ∇template.
-                    jac[0], jac[1], jac[2], jac[3] = -a * tu[p], -a * tv[p], tm[p], 1.0
-                    for i in range(4):
-                        g[i] += w[p] * jac[i] * res[p]
-                        for j in range(4):
-                            h[i, j] += w[p] * jac[i] * jac[j]
+            # Normal equations of the Jacobian (−a·∂u, −a·∂v, template, 1): the template moves
+            # with the centre. Sums over pixels first, the amplitude factored out after.
+            suu = suv = svv = sut = svt = su = sv = stt = st = s1 = 0.0
+            ru = rv = rt = r1 = 0.0
+            for p in range(n_pix):
+                wp = w[p]
+                if wp > 0:
+                    x, y, t, r = tu[p], tv[p], tm[p], res[p]
+                    suu += wp * x * x
+                    suv += wp * x * y
+                    svv += wp * y * y
+                    sut += wp * x * t
+                    svt += wp * y * t
+                    su += wp * x
+                    sv += wp * y
+                    stt += wp * t * t
+                    st += wp * t
+                    s1 += wp
+                    ru += wp * x * r
+                    rv += wp * y * r
+                    rt += wp * t * r
+                    r1 += wp * r
+            h[0, 0], h[0, 1], h[0, 2], h[0, 3] = a * a * suu, a * a * suv, -a * sut, -a * su
+            h[1, 1], h[1, 2], h[1, 3] = a * a * svv, -a * svt, -a * sv
+            h[2, 2], h[2, 3], h[3, 3] = stt, st, s1
             for i in range(4):
                 h[i, i] += 1e-9
+                for j in range(i):
+                    h[i, j] = h[j, i]
+            g[0], g[1], g[2], g[3] = -a * ru, -a * rv, rt, r1
             if it == iterations:
                 break
             step = solve_small(h, g)
@@ -302,15 +366,18 @@ def _gauss_newton(data, base, table, grad_u, grad_v, pu, pv, uv0, steps, reach, 
             b += step[3]
         uv[k, 0], uv[k, 1] = cu, cv
         amp[k], bg[k] = a, b
-        normal[k] = h
-        weight[k] = w
         sw = 0.0
         sr = 0.0
-        for p in range(p_count):
+        for p in range(n_pix):
             sw += w[p]
             sr += w[p] * res[p] * res[p]
         s2[k] = sr / max(sw - 4.0, 1.0)
-    return uv, amp, bg, normal, weight, s2
+        for c in range(2):
+            unit = np.zeros(4)
+            unit[c] = 1.0
+            column = solve_small(h, unit)
+            cov[k, 0, c], cov[k, 1, c] = column[0] * s2[k], column[1] * s2[k]
+    return uv, amp, bg, cov, weight, s2
 
 
 def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: int = 5,
@@ -324,14 +391,11 @@ def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: i
     pixels = np.asarray(pixels, float)
     uv = np.array(uv0, float)
     spots = _Spots(uv, spacing, thickness, radius, directions, oversample)
-    ii, jj = spots.ii, spots.jj
-    inside = (ii >= 0) & (ii < pixels.shape[1]) & (jj >= 0) & (jj < pixels.shape[0])
-    data = np.where(inside, pixels[np.clip(jj, 0, pixels.shape[0] - 1), np.clip(ii, 0, pixels.shape[1] - 1)], 0.0)
-    weight = inside.astype(float)
+    data, weight = _window_pixels(pixels, spots.ii, spots.jj, spots.count)
+    inside = weight > 0
     if mask_neighbours:
-        weight = _without_neighbours(spots.table, spots.pu, spots.pv, uv, spots.steps, spots.reach, weight)
-    grad_u, grad_v = _gradients(spots.table, spots.steps[0], spots.steps[1])
-    uv, amp, bg, normal, weight, s2 = _gauss_newton(data, weight, spots.table, grad_u, grad_v, spots.pu, spots.pv,
-                                                    uv, spots.steps, spots.reach, iterations)
-    cov = np.linalg.inv(normal)[:, :2, :2] * s2[:, None, None]
+        weight = _without_neighbours(spots.table, spots.pu, spots.pv, uv, spots.steps, spots.reach, weight, spots.count,
+                                     spots.reach_mm)
+    uv, amp, bg, cov, weight, s2 = _gauss_newton(data, weight, spots.table, spots.grad_u, spots.grad_v, spots.pu, spots.pv,
+                                                    uv, spots.steps, spots.reach, spots.count, iterations)
     return SpotFit(uv, cov, amp, bg, np.sqrt(s2), (inside & (weight == 0)).sum(1))

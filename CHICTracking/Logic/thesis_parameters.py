@@ -13,7 +13,7 @@ from dataclasses import dataclass, asdict
 
 import numpy as np
 
-from .transforms import invert_rigid, perturb, plane_to_scanner, rigid, rot_x, rot_z
+from .transforms import invert_rigid, plane_to_scanner, rigid, rot_x, rot_z, skew
 
 
 @dataclass(frozen=True)
@@ -42,25 +42,35 @@ def thesis_parameters(fiducial_to_scanner, ijk_to_ras) -> ThesisParameters:
 
 def thesis_parameters_in_plane(fiducial_to_plane) -> ThesisParameters:
     """Thesis parameters of a FiducialToPlane pose (plane frame of the slice)."""
+    depth, cx, cy, elevation, direction, twist = (float(v) for v in _parameter_rows(fiducial_to_plane))
+    return ThesisParameters(depth, (cx, cy), elevation, direction, twist)
+
+
+def _parameter_rows(fiducial_to_plane) -> np.ndarray:
+    """(…,6) depth, centre x, centre y (mm), elevation, direction, twist (degrees) of (…,4,4)
+    FiducialToPlane poses."""
     f2p = np.asarray(fiducial_to_plane, float)
-    r, t = f2p[:3, :3], f2p[:3, 3]
-    axis = r[:, 2]
-    depth = -t[2] / axis[2] if abs(axis[2]) > 1e-12 else float("nan")
-    centre = t + axis * depth
-    elevation, direction, twist = rotation_angles(r)
-    return ThesisParameters(float(depth), (float(centre[0]), float(centre[1])), elevation, direction, twist)
+    axis, t = f2p[..., :3, 2], f2p[..., :3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = np.where(np.abs(axis[..., 2]) > 1e-12, -t[..., 2] / axis[..., 2], np.nan)
+    centre = t + axis * depth[..., None]
+    return np.concatenate([depth[..., None], centre[..., :2], _angle_rows(f2p[..., :3, :3])], axis=-1)
+
+
+def _angle_rows(r) -> np.ndarray:
+    """(…,3) elevation, direction, twist (degrees) of (…,3,3) rotations: see :func:`rotation_angles`."""
+    elevation = np.degrees(np.arccos(np.clip(r[..., 2, 2], -1, 1)))
+    tilted = np.hypot(r[..., 0, 2], r[..., 1, 2]) >= 1e-9
+    direction = np.where(tilted, np.degrees(np.arctan2(r[..., 0, 2], -r[..., 1, 2])), 0.0)
+    twist = np.where(tilted, np.degrees(np.arctan2(r[..., 2, 0], r[..., 2, 1])) + direction,
+                     np.degrees(np.arctan2(r[..., 1, 0], r[..., 0, 0])))
+    return np.stack([elevation, direction, wrap_deg(twist)], axis=-1)
 
 
 def rotation_angles(rotation) -> tuple:
     """(elevation, direction, twist) in degrees with R = Rz(direction)·Rx(elevation)·Rz(twist − direction);
     at zero elevation only the twist is defined and the direction is 0."""
-    r = np.asarray(rotation, float)
-    elevation = np.degrees(np.arccos(np.clip(r[2, 2], -1, 1)))
-    if np.hypot(r[0, 2], r[1, 2]) < 1e-9:
-        return float(elevation), 0.0, float(wrap_deg(np.degrees(np.arctan2(r[1, 0], r[0, 0]))))
-    direction = np.degrees(np.arctan2(r[0, 2], -r[1, 2]))
-    psi = np.degrees(np.arctan2(r[2, 0], r[2, 1]))
-    return float(elevation), float(direction), float(wrap_deg(psi + direction))
+    return tuple(float(v) for v in _angle_rows(np.asarray(rotation, float)))
 
 
 def rotation_from_angles(elevation_deg, direction_deg, twist_deg) -> np.ndarray:
@@ -85,17 +95,17 @@ def thesis_standard_errors(fiducial_to_plane, covariance) -> dict:
     """1-σ of the thesis parameters, of the axis direction (``axis_deg``) and of the rotation about
     the axis (``spin_deg``) for a pose covariance
     (6,6) over a left perturbation (δθ rad, δt mm) of ``fiducial_to_plane`` in the plane frame."""
-    def vec(delta):
-        t = thesis_parameters_in_plane(perturb(fiducial_to_plane, delta))
-        return np.array([t.depth_mm, t.centre_mm[0], t.centre_mm[1], t.elevation_deg, t.direction_deg, t.twist_deg])
-    base = vec(np.zeros(6))
-    jac = np.zeros((6, 6))
-    for i in range(6):
-        d = np.zeros(6)
-        d[i] = 1e-6
-        diff = vec(d) - base
-        diff[4:] = wrap_deg(diff[4:])
-        jac[:, i] = diff / 1e-6
+    f2p = np.asarray(fiducial_to_plane, float)
+    # Forward differences, the 1e-6 perturbations to first order (the exp's next term is 1e-12).
+    h = 1e-6
+    steps = np.zeros((7, 4, 4))
+    for i in range(3):
+        steps[i + 1, :3, :3] = skew(np.eye(3)[i] * h)
+        steps[i + 4, i, 3] = h
+    rows = _parameter_rows(f2p + steps @ f2p)
+    diff = rows[1:] - rows[0]
+    diff[:, 4:] = wrap_deg(diff[:, 4:])
+    jac = diff.T / h
     se = np.sqrt(np.clip(np.diag(jac @ covariance @ jac.T), 0, None))
     ax = np.asarray(fiducial_to_plane)[:3, 2]
     axis_var = np.trace((np.eye(3) - np.outer(ax, ax)) @ covariance[:3, :3])
