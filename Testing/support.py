@@ -22,16 +22,16 @@ def rigid_about(axis, angle_deg, translation) -> np.ndarray:
     return rigid(exp_so3(axis * np.radians(angle_deg)), translation)
 
 
-def intake_and_track(db_path, store_dir, files, area=None, session_name: str = "test"):
-    """Take DICOM ``files`` in through the intake and track them all with the worker (``area``: a
-    TrackingArea to crop with). Returns (open TrackingDB, session id)."""
+def intake_and_track(db_path, store_dir, files, crop: bool = False, session_name: str = "test"):
+    """Take DICOM ``files`` in through the intake and track them all with the worker (``crop``:
+    in the valid tracking area). Returns (open TrackingDB, session id)."""
     from CHICTracking.Logic.dicom_intake import Intake
     from CHICTracking.Logic.tracking_db import TrackingDB
-    from CHICTracking.Logic.tracking_pipeline import TrackingPipeline
+    from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
     from CHICTracking.Logic.tracking_worker import TrackingWorker
     db = TrackingDB(db_path)
     session = db.start_session(session_name)
-    worker = TrackingWorker(db, TrackingPipeline(), area=area)
+    worker = TrackingWorker(db, TrackingPipeline(PipelineConfig(crop=crop)))
     intake = Intake(db, store_dir, session, on_stored=lambda o: worker.submit(o.image_ids, o.slices, o.acquired_unix))
     worker.start()
     for path in files:

@@ -8,6 +8,7 @@ import pytest
 from CHICTracking.Logic.bench_dicom import simulated_slices, write_series
 from CHICTracking.Logic.registration import Registrar
 from CHICTracking.Logic.tracking_area import TrackingArea
+from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
 from support import intake_and_track
 
 
@@ -37,18 +38,43 @@ def test_crop_is_small_and_gives_the_full_image_pose(slices, first_pose):
     full = registrar.register(slices[1], previous=first_pose)
     cropped = registrar.register(crop.image, previous=first_pose)
     assert full.ok and cropped.ok
+    np.testing.assert_allclose(cropped.fiducial_to_scanner, full.fiducial_to_scanner, atol=0.02)
+    # The crop's own centre is measured from its corner.
+    assert cropped.as_json("x", None)["centre_mm"] != pytest.approx(full.as_json("x", None)["centre_mm"], abs=0.1)
+
+
+def test_pipeline_tracks_in_the_area_and_reports_the_full_image(slices):
+    cropping, whole = TrackingPipeline(), TrackingPipeline(PipelineConfig(crop=False))
+    for image in slices[:3]:
+        a, b = cropping.process(image), whole.process(image)
+        assert a.pose is not None and b.pose is not None
+    assert a.crop_bounds is not None and b.crop_bounds is None
     # "Same pose": indistinguishable at the scale of the measurement's own standard error (the
     # background statistics of a crop differ, so bit-identity is not expected).
-    line = crop.to_full_image(cropped.as_json("x", None))
-    expected = full.as_json("x", None)
+    line, expected = a.result.as_json("x", None), b.result.as_json("x", None)
     se = expected["standard_errors"]
     for key in ("depth_mm", "elevation_deg", "direction_deg", "twist_deg"):
         assert abs(line[key] - expected[key]) <= 0.2 * se[key], key
     for axis, key in enumerate(("centre_x_mm", "centre_y_mm")):
         assert abs(line["centre_mm"][axis] - expected["centre_mm"][axis]) <= 0.2 * se[key], key
-    np.testing.assert_allclose(cropped.fiducial_to_scanner, full.fiducial_to_scanner, atol=0.02)
-    # The crop's own centre is measured from its corner, so the conversion is not a no-op.
-    assert cropped.as_json("x", None)["centre_mm"] != pytest.approx(expected["centre_mm"], abs=0.1)
+
+
+def test_a_crop_that_loses_the_fiducial_is_retried_at_full_size(slices, first_pose):
+    pipeline = TrackingPipeline()
+    assert pipeline.process(slices[0]).pose is not None
+    # The previous pose claims the fiducial sits 30 mm away in-plane: the crop misses the spots.
+    shifted = pipeline.previous_pose
+    shifted[:3, 3] += 30.0 * slices[1].ijk_to_ras[:3, 0] / np.linalg.norm(slices[1].ijk_to_ras[:3, 0])
+    with pipeline._lock:
+        pipeline._previous = shifted
+    seen = []
+    register = pipeline.registrar.register
+    pipeline.registrar.register = lambda image, previous=None: seen.append(image.pixels.shape) or register(image, previous)
+    out = pipeline.process(slices[1])
+    assert len(seen) == 2 and seen[0] != slices[1].pixels.shape and seen[1] == slices[1].pixels.shape
+    assert out.pose is not None and out.crop_bounds is None
+    np.testing.assert_allclose(out.pose, Registrar("chic").register(slices[1], previous=first_pose).fiducial_to_scanner,
+                               atol=0.02)
 
 
 def test_area_grows_back_when_lost_or_out_of_plane(slices, first_pose):
@@ -63,8 +89,7 @@ def test_area_grows_back_when_lost_or_out_of_plane(slices, first_pose):
 
 
 def _track_all(tmp_path, files, crop):
-    db, _ = intake_and_track(tmp_path / f"crop-{crop}.sqlite", tmp_path / f"store-{crop}", files,
-                             area=TrackingArea("chic") if crop else None)
+    db, _ = intake_and_track(tmp_path / f"crop-{crop}.sqlite", tmp_path / f"store-{crop}", files, crop=crop)
     rows = db.query("SELECT r.matrix, r.crop FROM results r ORDER BY r.image_id")
     db.close()
     return rows

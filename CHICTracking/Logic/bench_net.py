@@ -8,7 +8,13 @@ loopback, beside two round trips measured in the same run:
             256x256 slices; its CPU use is read from /proc (percent of one core); at the highest
             rate it is saturated, so its answers/s is the tracking throughput;
 - `track`   the pipeline alone (registration + gates, no network) on the same slices, in this
-            process, back to back: the floor under `serve`'s latency.
+            process, back to back: the floor under `serve`'s latency;
+- `machine` measured in its own process while `serve` runs at each rate: a loop of 1 ms sleeps
+            adds up how late its wake-ups are in every 5 ms of the run (about one slice's work). The
+            row's p50/p99/max are over those 5 ms windows: the time this machine was not running a
+            ready process. A virtual machine's vCPU is sometimes not scheduled for tens of ms; no
+            server on it can have a p99 below its work plus this row's p99, so read `serve`'s tail
+            beside it.
 
 Per rate: images sent, answers received, frames the server skipped (latest wins), latency p50 /
 p99 / max in ms (answer arrival minus IMAGE send, one clock), answers per second. Images are
@@ -26,7 +32,7 @@ import time
 
 import numpy as np
 
-from CHICTracking.Logic.igtl_messages import ImageMessage, TransformMessage
+from CHICTracking.Logic.igtl_messages import HEADER_SIZE, ImageMessage, TransformMessage, encode, parse_header, restamp
 from CHICTracking.Logic.igtl_transport import IGTLClient, IGTLServer
 
 
@@ -127,13 +133,12 @@ def bench_echo(rate, seconds, pixels) -> dict:
 
     client = IGTLClient(on_message=got, queue_size=0)
     client.connect("127.0.0.1", server.port)
-    geometry = np.diag([0.5, 0.5, 2.0, 1.0])
+    encoded = [encode(ImageMessage(pixels, np.diag([0.5, 0.5, 2.0, 1.0]), device_name="Slice"))]
 
     def send(k):
-        stamp = time.time()
-        message = ImageMessage(pixels, geometry, device_name="Slice", timestamp=stamp)
-        sent_at[_rounded(stamp)] = stamp
-        client.send(message)
+        data, stamp = _stamped(encoded, k)
+        sent_at[round(parse_header(data[:HEADER_SIZE]).timestamp, 6)] = stamp
+        client.send_encoded(data)
 
     sent, elapsed = _paced(rate, seconds, send)
     time.sleep(0.3)
@@ -142,10 +147,10 @@ def bench_echo(rate, seconds, pixels) -> dict:
     return _stats("echo", rate, sent, lat, elapsed)
 
 
-def _rounded(stamp):
-    from CHICTracking.Logic.igtl_messages import parse_header
-
-    return round(parse_header(_stamp_header(stamp)).timestamp, 6)
+def _stamped(encoded, k):
+    """Pre-encoded frame k (cyclic) stamped now: (bytes, the stamp)."""
+    stamp = time.time()
+    return restamp(encoded[k % len(encoded)], stamp), stamp
 
 
 def _proc_cpu_s(pid) -> float:
@@ -182,13 +187,29 @@ def _frames(size, count=8, seed=0):
     return geometry, frames
 
 
+def _wake_up_delays(seconds: float, window_s: float = 0.005) -> None:
+    """Entry point of the jitter probe: sleep 1 ms over and over for `seconds`; print, as JSON, the
+    summed lateness of the wake-ups (ms) in each `window_s` of the run."""
+    t0 = time.perf_counter()
+    woke, late = [], []
+    while (now := time.perf_counter()) - t0 < seconds:
+        time.sleep(0.001)
+        woke.append(time.perf_counter() - t0)
+        late.append((woke[-1] - (now - t0) - 0.001) * 1e3)
+    per_window = np.bincount((np.asarray(woke) / window_s).astype(int), weights=np.maximum(late, 0.0))
+    print(json.dumps(per_window.tolist()), flush=True)
+
+
+def _child(env, call: str, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", f"from CHICTracking.Logic.bench_net import {call.split('(')[0]}; {call}"],
+                            stdout=subprocess.PIPE, env=env, text=True, **kwargs)
+
+
 def bench_serve(rates, seconds, size) -> list[dict]:
     geometry, frames = _frames(size)
     port = _free_port()
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
-    child = subprocess.Popen([sys.executable, "-c", f"from CHICTracking.Logic.bench_net import _serve_child; "
-                              f"_serve_child({port})"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
-                             text=True)
+    child = _child(env, f"_serve_child({port})", stdin=subprocess.PIPE)
     rows = []
     try:
         assert child.stdout.readline().strip() == "ready"
@@ -207,24 +228,28 @@ def bench_serve(rates, seconds, size) -> list[dict]:
 
         client = IGTLClient(on_message=got, queue_size=0)
         client.connect("127.0.0.1", port)
+        encoded = [encode(ImageMessage(f, geometry, device_name="Slice")) for f in frames]
         for rate in rates:
             lat.clear()
             skipped[0] = 0
             with lock:
                 sent_at.clear()
             cpu0 = _proc_cpu_s(child.pid)
+            probe = _child(env, f"_wake_up_delays({seconds})")
 
             def send(k):
-                stamp = time.time()
+                data, stamp = _stamped(encoded, k)
                 with lock:
-                    sent_at[_rounded(stamp)] = stamp
-                client.send(ImageMessage(frames[k % len(frames)], geometry, device_name="Slice", timestamp=stamp))
+                    sent_at[round(parse_header(data[:HEADER_SIZE]).timestamp, 6)] = stamp
+                client.send_encoded(data)
 
             sent, elapsed = _paced(rate, seconds, send)
             time.sleep(0.5)
             cpu = (_proc_cpu_s(child.pid) - cpu0) / (elapsed + 0.5) * 100.0
             rows.append(_stats("serve", rate, sent, list(lat), elapsed,
                                {"skipped": skipped[0], "server_cpu_percent": cpu}))
+            late = json.loads(probe.communicate(timeout=seconds + 30)[0])
+            rows.append(_stats("machine", rate, len(late), late, seconds))
         client.close()
     finally:
         child.stdin.close()

@@ -36,7 +36,6 @@ from CHICTracking.Logic.dicom_intake import Intake, IntakeOutcome
 from CHICTracking.Logic.dicom_publish import IGTLPublisher
 from CHICTracking.Logic.folder_watcher import FolderWatcher
 from CHICTracking.Logic.fiducial_model import ModelError
-from CHICTracking.Logic.tracking_area import TrackingArea
 from CHICTracking.Logic.tracking_db import DatabaseError, TrackingDB, utc_now
 from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
 from CHICTracking.Logic.tracking_server import TrackingServer
@@ -63,7 +62,7 @@ class DicomServer:
     """Storage SCP + folder watcher + tracking worker sharing one database and one session.
 
     ``pipeline`` defaults to a ``TrackingPipeline`` for ``fiducial``/``method``; ``crop`` enables
-    the valid tracking area; ``igtl_listen`` (host, port) adds the OpenIGTLink side
+    the valid tracking area in the pipeline it makes; ``igtl_listen`` (host, port) adds the OpenIGTLink side
     (``dicom_publish``) with an optional ``robot`` link and peer ``allow``-list; ``on_result`` is
     passed to ``TrackingWorker``.
     """
@@ -76,7 +75,7 @@ class DicomServer:
                  on_result=None, acse_timeout_s: float = 30.0):
         if robot is not None and igtl_listen is None:
             raise ValueError("a robot link needs --igtl-listen: the target comes from its clients")
-        self.pipeline = pipeline or TrackingPipeline(PipelineConfig(fiducial=fiducial, method=method))
+        self.pipeline = pipeline or TrackingPipeline(PipelineConfig(fiducial=fiducial, method=method, crop=crop))
         self.db = TrackingDB(db_path)
         self.store_dir = Path(store_dir) if store_dir else _default_store(Path(db_path))
         self.host, self.port, self.aet = host, port, aet
@@ -91,9 +90,7 @@ class DicomServer:
         if igtl_listen is not None:
             self.tracking_server = TrackingServer(self.pipeline, *igtl_listen, robot=robot, allow=allow)
             publish = IGTLPublisher(self.tracking_server, self.db)
-        self.worker = TrackingWorker(self.db, self.pipeline,
-                                     area=TrackingArea(self.pipeline.config.fiducial) if crop else None,
-                                     publish=publish, on_result=on_result)
+        self.worker = TrackingWorker(self.db, self.pipeline, publish=publish, on_result=on_result)
         self.intake = Intake(self.db, self.store_dir, self.session_id, on_stored=self._stored)
         self.watcher = FolderWatcher(watch_dir, self.intake) if watch_dir else None
         self._acse_timeout_s = acse_timeout_s

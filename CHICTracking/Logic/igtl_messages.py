@@ -1,6 +1,8 @@
 """OpenIGTLink messages: pyigtl's classes where they are right, ours where they are not.
 
-Kept from pyigtl 0.3.4: `TransformMessage`, `PointMessage`, the header v1/v2 packing and CRC-64.
+Kept from pyigtl 0.3.4: `TransformMessage`, `PointMessage` and the header v2 packing (extended
+header, metadata). Header v1 is packed here, and every CRC-64 is computed by `igtl_crc` (compiled,
+GIL released) rather than crcmod.
 Ours:
 - `StringMessage`  -- UTF-8 (IANA 106) when the text is not ASCII (pyigtl raises on it), decoding
   that never raises anything but `ProtocolError`;
@@ -24,7 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyigtl
-from pyigtl.messages import CRC64, MessageBase, _igtl_frac_to_nanosec
+from pyigtl.messages import MessageBase, _igtl_frac_to_nanosec, _igtl_nanosec_to_frac
+
+from CHICTracking.Logic.igtl_crc import crc64
 
 HEADER_SIZE = 58
 MAX_DEVICE_NAME_BYTES = 20
@@ -255,7 +259,7 @@ def decode(header: Header, body: bytes, check_crc: bool = True) -> MessageBase:
     """Build the message for `header` and its `body`. Raises ProtocolError on CRC or content errors."""
     if len(body) != header.body_size:
         raise ProtocolError(f"body is {len(body)} bytes, header says {header.body_size}")
-    if check_crc and CRC64(body) != header.crc:
+    if check_crc and crc64(body) != header.crc:
         raise ProtocolError(f"CRC mismatch in {header.type} '{header.device_name}'")
     cls = _DECODERS.get(header.type)
     message = cls() if cls is not None else RawMessage(header.type)
@@ -275,7 +279,18 @@ def encode(message: MessageBase) -> bytes:
         raise ValueError(f"device name '{message.device_name}' is over {MAX_DEVICE_NAME_BYTES} bytes")
     if not message.message_type or len(message.message_type) > MAX_TYPE_BYTES:
         raise ValueError(f"bad message type '{message.message_type}'")
-    return message.pack()
+    if message.header_version != 1:
+        return message.pack()
+    body = message._pack_content()
+    head = _HEADER.pack(1, message.message_type.encode("ascii"), name, 0, 0, len(body), crc64(body))
+    return restamp(head, message.timestamp) + body
+
+
+def restamp(data: bytes, timestamp: float) -> bytes:
+    """An encoded message with its header timestamp replaced (the CRC covers the body only)."""
+    sec = int(timestamp)
+    frac = _igtl_nanosec_to_frac(int((timestamp - sec) * 1e9))
+    return data[:34] + struct.pack(">II", sec, frac) + data[42:]
 
 
 def image_message_from_slice(image, device_name="Image", timestamp=None, dtype=np.float32) -> ImageMessage:

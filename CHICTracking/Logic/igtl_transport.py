@@ -497,7 +497,14 @@ class IGTLClient:
         if conn is None or conn.closed:
             return False
         message.header_version = self.limits.header_version
-        data = encode(message)
+        return self.send_encoded(encode(message))
+
+    def send_encoded(self, data: bytes) -> bool:
+        """Queue an already encoded message (thread-safe): a bridge forwarding messages, or a
+        sender that encodes a slice once and restamps it (`igtl_messages.restamp`)."""
+        conn = self._conn
+        if conn is None or conn.closed:
+            return False
         self.io.call(conn.enqueue, data)
         return True
 

@@ -63,6 +63,8 @@ def add_subcommand(subparsers) -> None:
                    help="robot gate: correction rotation (degrees, %(default)s)")
     p.add_argument("--max-image-age-ms", type=float, default=gates.max_image_age_s * 1e3,
                    help="robot gate: image age (ms, %(default)s)")
+    p.add_argument("--no-crop", action="store_true",
+                   help="always track the full image (default: the valid tracking area after a pose)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
     p.set_defaults(func=run_serve)
 
@@ -125,7 +127,8 @@ def run_serve(args) -> int:
     _logging(args)
     config = PipelineConfig(fiducial=args.fiducial, method=args.method, max_rms_residual_mm=args.max_rms_mm,
                             min_spots=args.min_spots, max_translation_mm=args.max_step_mm,
-                            max_rotation_deg=args.max_step_deg, max_image_age_s=args.max_image_age_ms / 1e3)
+                            max_rotation_deg=args.max_step_deg, max_image_age_s=args.max_image_age_ms / 1e3,
+                            crop=not args.no_crop)
     try:
         pipeline = TrackingPipeline(config)
     except Exception as exc:  # an unknown fiducial or method is a usage error

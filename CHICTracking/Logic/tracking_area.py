@@ -11,8 +11,8 @@ lost (the last image gave no accepted pose, until the next one does), when fewer
 the pixels (no gain).
 
 Units: mm for margins and positions, pixel indices (i = column, j = row, half-open bounds) for
-crops.  ``Crop.to_full_image`` re-expresses a ``register --json`` line of the cropped image in the
-full image (``centre_mm`` is measured from pixel (0,0) of the image, so it changes with a crop).
+crops.  ``TrackingPipeline`` uses it, retries a crop that fails at full size and re-expresses the
+thesis parameters in the full image (``centre_mm`` is measured from pixel (0,0)).
 """
 
 from __future__ import annotations
@@ -23,27 +23,14 @@ import numpy as np
 
 from CHICTracking.Logic.fiducial_model import FiducialModel, load_model
 from CHICTracking.Logic.image_io import SliceImage
-from CHICTracking.Logic.thesis_parameters import thesis_parameters
 
 
 @dataclass(frozen=True)
 class Crop:
     """A cropped image and where it came from: ``bounds`` = (i0, i1, j0, j1), half-open pixel
-    indices in the full image; ``full_ijk_to_ras`` the full image's geometry (4x4, mm)."""
+    indices in the full image."""
     image: SliceImage
     bounds: tuple[int, int, int, int]
-    full_ijk_to_ras: np.ndarray
-
-    def to_full_image(self, line: dict) -> dict:
-        """The same result with thesis parameters relative to the full image's pixel (0,0)."""
-        if not line.get("ok") or line.get("matrix") is None:
-            return dict(line)
-        params = thesis_parameters(np.asarray(line["matrix"], float), self.full_ijk_to_ras).as_dict()
-        out = dict(line)
-        for key in ("depth_mm", "centre_mm", "elevation_deg", "direction_deg", "twist_deg"):
-            if key in out and key in params:
-                out[key] = params[key]
-        return out
 
 
 def footprint_bounds(model: FiducialModel, fiducial_to_scanner: np.ndarray, ijk_to_ras: np.ndarray,
@@ -104,4 +91,4 @@ class TrackingArea:
         i0, i1, j0, j1 = bounds
         if (i1 - i0) * (j1 - j0) > self.max_fraction * image.pixels.size:
             return None
-        return Crop(image.cropped(i0, j0, i1, j1), bounds, np.asarray(image.ijk_to_ras, float))
+        return Crop(image.cropped(i0, j0, i1, j1), bounds)

@@ -5,7 +5,10 @@
 keeps the robot's requested pose (`TargetToScanner`), computes the correction and judges it
 against the robot gates. It returns a `TrackingOutput` carrying the registration result, the
 STATUS to send (OpenIGTLink code + text), the pose to publish or None, the correction or None and
-every gate verdict. It does no networking and no queueing: "latest image wins" is the server's
+every gate verdict. After an accepted pose the next slice is registered in the valid tracking
+area (thesis §3.2, `TrackingArea`: the crop around the fiducial's predicted footprint); a crop
+that gives no accepted pose is retried at full size, so a crop never loses a slice the full image
+would track (`PipelineConfig.crop` False: always the full image). It does no networking and no queueing: "latest image wins" is the server's
 job; the DICOM server (issue 5) calls the same class.
 
 Frames: every matrix is a 4x4 in scanner RAS, mm. `FiducialToScanner` maps fiducial coordinates
@@ -41,6 +44,8 @@ import numpy as np
 
 from CHICTracking.Logic.correction import PoseGates, StepLimits, compute_correction, orthonormalize
 from CHICTracking.Logic.registration import Registrar
+from CHICTracking.Logic.thesis_parameters import thesis_parameters
+from CHICTracking.Logic.tracking_area import TrackingArea
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +80,7 @@ class PipelineConfig:
     max_translation_mm: float = StepLimits.max_translation_mm
     max_rotation_deg: float = StepLimits.max_rotation_deg
     max_image_age_s: float = 1.0
+    crop: bool = True
 
 
 @dataclass
@@ -86,6 +92,8 @@ class TrackingOutput:
     gates passed and a target exists, else None. `robot_ok` is True only when the correction exists
     and every robot gate passed. `status_code`/`status_text` are the CHICStatus to send.
     Times: `received_time` and `acquired_time` in seconds since the epoch, `processing_ms` wall time.
+    `crop_bounds` (i0, i1, j0, j1), half-open pixel indices: the tracking area the result came
+    from, None for the full image; the result's thesis parameters are those of the full image.
     """
     result: object | None
     status_code: int
@@ -98,6 +106,7 @@ class TrackingOutput:
     received_time: float = 0.0
     acquired_time: float = 0.0
     processing_ms: float = 0.0
+    crop_bounds: tuple | None = None
 
     def verdict(self, name: str) -> GateVerdict | None:
         return next((v for v in self.verdicts if v.name == name), None)
@@ -119,6 +128,7 @@ class TrackingPipeline:
                                     min_spots=self.config.min_spots).for_tubes(tubes)
         self.step_limits = StepLimits(max_translation_mm=self.config.max_translation_mm,
                                       max_rotation_deg=self.config.max_rotation_deg)
+        self.area = TrackingArea(getattr(self.registrar, "model", None) or self.config.fiducial) if self.config.crop else None
         self._clock = clock
         self._lock = threading.Lock()
         self._target: np.ndarray | None = None
@@ -159,6 +169,23 @@ class TrackingPipeline:
         """Track one `SliceImage`. `acquired_time` defaults to `received_time`, which defaults to now."""
         received_time = self._clock() if received_time is None else float(received_time)
         acquired_time = received_time if acquired_time is None else float(acquired_time)
+        t0 = time.perf_counter()
+        crop = self.area.crop_for(image, self.previous_pose) if self.area is not None else None
+        output = self._process(crop.image if crop else image, received_time, acquired_time)
+        if crop is not None and output.pose is None:
+            log.info("no pose in the tracking area, retrying the full image")
+            crop = None
+            output = self._process(image, received_time, acquired_time)
+        if self.area is not None:
+            self.area.update(output.pose is not None)
+        if crop is not None:
+            output.crop_bounds = crop.bounds
+            # centre_mm is measured from pixel (0,0): the full image's, not the crop's
+            output.result.thesis = thesis_parameters(output.result.fiducial_to_scanner, image.ijk_to_ras)
+        output.processing_ms = (time.perf_counter() - t0) * 1e3
+        return output
+
+    def _process(self, image, received_time, acquired_time) -> TrackingOutput:
         t0 = time.perf_counter()
         with self._lock:
             previous = self._previous

@@ -6,10 +6,8 @@ images acknowledged before a crash are tracked after the restart.  One thread, i
 because each pose is the hint and start value for the next (``TrackingPipeline`` keeps it).
 
 Each image goes through ``TrackingPipeline.process`` (registration, pose gates, correction, robot
-gates, STATUS — the same code the OpenIGTLink server runs).  With a ``TrackingArea`` the image is
-first cropped to the fiducial's predicted footprint; if the cropped image yields no accepted pose
-the same image is tracked again at full size (a crop must never lose an image the full image would
-track), and the area grows back to the full image until the next good pose.
+gates, STATUS, and the valid tracking area with its full-image retry — the same code the
+OpenIGTLink server runs).
 
 Stored per image (``results``): the ``RegistrationResult.as_json`` line of ``register --json``
 (for the full-size image: ``centre_mm`` is measured from the full image's origin even when a crop
@@ -31,7 +29,6 @@ from typing import Callable
 import pydicom
 
 from CHICTracking.Logic.image_io import SliceImage, slices_from_dataset
-from CHICTracking.Logic.tracking_area import TrackingArea
 from CHICTracking.Logic.tracking_db import PendingImage, TrackingDB
 from CHICTracking.Logic.tracking_pipeline import STATUS_UNKNOWN_ERROR, TrackingOutput, TrackingPipeline
 
@@ -46,13 +43,12 @@ class TrackingWorker:
     them back from disk; beyond that (a backlog) it reads the stored file.
     """
 
-    def __init__(self, db: TrackingDB, pipeline: TrackingPipeline, area: TrackingArea | None = None,
+    def __init__(self, db: TrackingDB, pipeline: TrackingPipeline,
                  publish: Callable[[TrackingOutput, SliceImage, int], None] | None = None,
                  on_result: Callable[[PendingImage, int, float], None] | None = None,
                  cache_size: int = 64):
         self.db = db
         self.pipeline = pipeline
-        self.area = area
         self.publish = publish
         self.on_result = on_result
         self._cache: OrderedDict[int, tuple[SliceImage, float | None]] = OrderedDict()
@@ -134,29 +130,18 @@ class TrackingWorker:
             self._store(pending, {"ok": False, "error": f"cannot reload stored image: {exc}"}, None,
                         {"code": STATUS_UNKNOWN_ERROR, "name": "ERROR", "text": str(exc)}, None, None)
             return
-        crop = self.area.crop_for(image, self.pipeline.previous_pose) if self.area else None
-        output = self.pipeline.process(crop.image if crop else image,
-                                       received_time=pending.received_unix, acquired_time=acquired)
-        if crop is not None and output.pose is None:
-            log.info("image %d: no pose in the tracking area, retrying the full image", pending.image_id)
-            crop = None
-            output = self.pipeline.process(image, received_time=pending.received_unix,
-                                           acquired_time=acquired)
-        if self.area is not None:
-            self.area.update(output.pose is not None)
+        output = self.pipeline.process(image, received_time=pending.received_unix, acquired_time=acquired)
         source = pending.file_path
         slice_index = pending.frame if pending.n_frames > 1 else None
         if output.result is not None:
             line = output.result.as_json(source, slice_index)
-            if crop is not None:
-                line = crop.to_full_image(line)
         else:
             line = {"source": source, "slice": slice_index, "ok": False, "error": output.status_text}
         status = {"code": output.status_code, "name": output.status_name, "text": output.status_text,
                   "published": output.pose is not None, "robot_ok": output.robot_ok,
                   "verdicts": [{"name": v.name, "ok": v.ok, "reason": v.reason} for v in output.verdicts],
                   "processing_ms": output.processing_ms}
-        self._store(pending, line, crop.bounds if crop else None, status, output, image)
+        self._store(pending, line, output.crop_bounds, status, output, image)
 
     def _store(self, pending, line, bounds, status, output, image) -> None:
         try:
