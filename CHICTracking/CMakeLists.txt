@@ -25,6 +25,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/fiducial_model.py
   Logic/folder_watcher.py
   Logic/history_command.py
+  Logic/igtl_crc.py
   Logic/igtl_messages.py
   Logic/igtl_transport.py
   Logic/image_io.py
