@@ -13,7 +13,7 @@ from dataclasses import dataclass, asdict
 
 import numpy as np
 
-from .transforms import invert_rigid, plane_to_scanner, rigid, rot_x, rot_z, skew
+from .transforms import exp_so3, invert_rigid, plane_to_scanner, rigid, rot_x, rot_z
 
 
 @dataclass(frozen=True)
@@ -91,21 +91,23 @@ def pose_from_thesis_parameters(depth_mm, elevation_deg, direction_deg, twist_de
 SE_KEYS = ("depth_mm", "centre_x_mm", "centre_y_mm", "elevation_deg", "direction_deg", "twist_deg")
 
 
+# Forward differences: the identity, then left perturbations by 1e-6 rad about x, y, z and 1e-6 mm
+# along them. The rotations are exact: at zero elevation arccos(r22) is not differentiable, and a
+# first-order perturbation would leave r22 at 1.
+_STEP = 1e-6
+_STEPS = np.stack([np.eye(4)] + [rigid(exp_so3(_STEP * e), np.zeros(3)) for e in np.eye(3)]
+                  + [rigid(np.eye(3), _STEP * e) for e in np.eye(3)])
+
+
 def thesis_standard_errors(fiducial_to_plane, covariance) -> dict:
     """1-σ of the thesis parameters, of the axis direction (``axis_deg``) and of the rotation about
     the axis (``spin_deg``) for a pose covariance
     (6,6) over a left perturbation (δθ rad, δt mm) of ``fiducial_to_plane`` in the plane frame."""
     f2p = np.asarray(fiducial_to_plane, float)
-    # Forward differences, the 1e-6 perturbations to first order (the exp's next term is 1e-12).
-    h = 1e-6
-    steps = np.zeros((7, 4, 4))
-    for i in range(3):
-        steps[i + 1, :3, :3] = skew(np.eye(3)[i] * h)
-        steps[i + 4, i, 3] = h
-    rows = _parameter_rows(f2p + steps @ f2p)
+    rows = _parameter_rows(_STEPS @ f2p)
     diff = rows[1:] - rows[0]
     diff[:, 4:] = wrap_deg(diff[:, 4:])
-    jac = diff.T / h
+    jac = diff.T / _STEP
     se = np.sqrt(np.clip(np.diag(jac @ covariance @ jac.T), 0, None))
     ax = np.asarray(fiducial_to_plane)[:3, 2]
     axis_var = np.trace((np.eye(3) - np.outer(ax, ax)) @ covariance[:3, :3])
