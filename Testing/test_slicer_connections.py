@@ -71,22 +71,27 @@ def test_states(setup):
     assert logic.connectionState("robot") == "connected"
 
 
+def scanner_volume(scene, logic, scanner, image):
+    """The volume node the scanner's IMAGE `ScannerImage` becomes (sent now)."""
+    scanner.send(image_message_from_slice(image, device_name="ScannerImage"))
+    assert pump(logic, lambda: scene.GetFirstNodeByName("ScannerImage") is not None)
+    return scene.GetFirstNodeByName("ScannerImage")
+
+
 def test_incoming_image_becomes_a_volume_with_its_geometry(setup):
     scene, logic, scanner, _ = setup
     image, _ = simulated_slice(seed=31)
-    scanner.send(image_message_from_slice(image, device_name="ScannerImage"))
-    assert pump(logic, lambda: scene.GetFirstNodeByName("ScannerImage") is not None)
-    received = slice_from_volume_node(scene.GetFirstNodeByName("ScannerImage"))
+    received = slice_from_volume_node(scanner_volume(scene, logic, scanner, image))
     np.testing.assert_allclose(received.ijk_to_ras, image.ijk_to_ras, atol=1e-4)
     np.testing.assert_allclose(received.pixels, image.pixels.astype(np.float32), rtol=0, atol=1e-3)
 
 
 def test_live_images_are_tracked_and_the_pose_goes_to_the_robot(setup):
     scene, logic, scanner, robot = setup
-    volume = scene.GetFirstNodeByName("ScannerImage")
+    image, truth = simulated_slice(seed=32, depth_mm=2.0)
+    volume = scene.GetFirstNodeByName("ScannerImage") or scanner_volume(scene, logic, scanner, image)
     output = logic.outputTransformNode()
     logic.startTracking(volume, output)
-    image, truth = simulated_slice(seed=32, depth_mm=2.0)
     acquired = time.time() - 0.25
     scanner.send(image_message_from_slice(image, device_name="ScannerImage", timestamp=acquired))
     assert pump(logic, lambda: robot.messages(TransformMessage, "FiducialToScanner"))

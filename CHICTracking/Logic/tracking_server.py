@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from CHICTracking.Logic.correction import orthonormalize
+from CHICTracking.Logic.igtl_crc import crc64
 from CHICTracking.Logic.igtl_messages import ProtocolError, StatusMessage, TransformMessage, slice_from_image_message
 from CHICTracking.Logic.igtl_transport import IGTLServer, Limits
 from CHICTracking.Logic.tracking_pipeline import (STATUS_BUSY, STATUS_MANUAL_MODE, STATUS_NOT_READY, STATUS_OK,
@@ -104,6 +105,7 @@ class TrackingServer:
         warm_up = getattr(self.pipeline.registrar, "warm_up", None)
         if warm_up is not None:
             warm_up()
+        crc64(b"")
         port = self.server.start()
         self._worker.start()
         if self.robot is not None:
