@@ -66,6 +66,10 @@ from CHICTracking.Logic.igtl_messages import HEADER_SIZE, ProtocolError, decode,
 
 log = logging.getLogger(__name__)
 
+# asyncio's reader pauses the socket at twice this: at its 64 KiB default a 256 KiB IMAGE costs
+# several pause/resume turns of the loop.
+_READ_BUFFER = 1 << 20
+
 
 @dataclass(frozen=True)
 class Limits:
@@ -367,7 +371,7 @@ class IGTLServer:
             log.warning("refused %s: %d clients already", peer, len(self.connections))
             sock.close()
             return
-        reader, writer = await asyncio.open_connection(sock=sock)
+        reader, writer = await asyncio.open_connection(sock=sock, limit=_READ_BUFFER)
         conn = Connection(reader, writer, self.limits, self._on_message, self._closed)
         self.accepted += 1
         self.connections[conn.id] = conn
@@ -481,7 +485,7 @@ class IGTLClient:
 
     async def _open(self, timeout):
         self._set_state("connecting", f"{self._target[0]}:{self._target[1]}")
-        reader, writer = await asyncio.wait_for(asyncio.open_connection(*self._target), timeout)
+        reader, writer = await asyncio.wait_for(asyncio.open_connection(*self._target, limit=_READ_BUFFER), timeout)
         self._conn = Connection(reader, writer, self.limits, self._received, self._lost)
         self._set_state("connected", f"{self._target[0]}:{self._target[1]}")
 
