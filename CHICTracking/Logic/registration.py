@@ -114,14 +114,15 @@ class Registrar:
 
     # ------------------------------------------------------------------ public
     def warm_up(self) -> None:
-        """Register one simulated slice of this model, so the compiled kernels are loaded (or
-        compiled, the first time on a machine) before live images arrive."""
+        """Register one simulated slice of this model, alone and then tracked, so the compiled
+        kernels are loaded (or compiled, the first time on a machine) before live images arrive."""
         from .simulate import SimulationOptions, simulate_slice, standard_geometry
         from .thesis_parameters import pose_from_thesis_parameters
         geom = standard_geometry((256, 256))
         pose = pose_from_thesis_parameters(0.0, 10.0, 30.0, 0.0, (64.0, 64.0), geom)
-        self.register(simulate_slice(self.model, pose, geom, SimulationOptions(shape=(256, 256)),
-                                     np.random.default_rng(0)))
+        image = simulate_slice(self.model, pose, geom, SimulationOptions(shape=(256, 256)), np.random.default_rng(0))
+        first = self.register(image)
+        self.register(image, previous=first.fiducial_to_scanner)   # the tracking path
 
     def register(self, image: SliceImage, previous=None) -> RegistrationResult:
         t0 = time.perf_counter()
@@ -170,7 +171,7 @@ class Registrar:
             raise ImageError("image contains NaN or infinite values")
         if float(np.ptp(px)) <= 0:
             raise Refusal("the image is uniform: no fiducial")
-        return px.astype(float, copy=False)
+        return np.ascontiguousarray(px, dtype=float)
 
     def _min_spots(self) -> int:
         return max(len(self.model.tubes) - 1, 6)
