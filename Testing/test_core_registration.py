@@ -214,3 +214,15 @@ def test_bubbles_and_blobs(registrars):
     assert r.ok, r.reason
     err = invert_rigid(truth) @ r.fiducial_to_scanner
     assert np.linalg.norm(err[:3, 3]) < 0.3
+
+
+@pytest.mark.parametrize("centre", [(20.3, 31.7), (40.0, 12.45), (9.8, 50.2)])
+def test_detection_peak_is_sub_pixel(centre):
+    """Candidates sit at the smoothed peak to a fraction of a pixel (noise-free round blob), not
+    on the pixel grid: the spot fit starts from them and its window is sized around them."""
+    from CHICTracking.Logic.spot_detection import detect_spots
+    jj, ii = np.mgrid[0:64, 0:64]
+    pixels = 40.0 + 1000.0 * np.exp(-((ii - centre[0]) ** 2 + (jj - centre[1]) ** 2) / (2 * 2.5 ** 2))
+    found = detect_spots(pixels, (0.5, 0.5), 3.0)
+    assert len(found) == 1
+    np.testing.assert_allclose(found.ij[0], centre, atol=0.1)

@@ -50,8 +50,8 @@ def setup(tmp_path):
     robot = RobotSim(np.eye(4), port=0)
     robot.start()
     link = PlainRobotLink("127.0.0.1", robot.port)
-    pipeline = TrackingPipeline(PipelineConfig(max_image_age_s=30.0))
-    server = DicomServer(tmp_path / "db.sqlite", tmp_path / "store", port=0, crop=False,
+    pipeline = TrackingPipeline(PipelineConfig(max_image_age_s=30.0, crop=False))
+    server = DicomServer(tmp_path / "db.sqlite", tmp_path / "store", port=0,
                          pipeline=pipeline, igtl_listen=("127.0.0.1", 0), robot=link)
     server.start()
     client = IGTLClient(queue_size=4096)

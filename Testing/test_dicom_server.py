@@ -27,6 +27,7 @@ from CHICTracking.Logic.folder_watcher import FolderWatcher
 from CHICTracking.Logic.image_io import slices_from_dataset
 from CHICTracking.Logic.registration import Registrar
 from CHICTracking.Logic.tracking_db import TrackingDB, connect, history_rows
+from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
 
 STORESCU, ECHOSCU = dcmtk_tool("storescu"), dcmtk_tool("echoscu")
 pytestmark = pytest.mark.skipif(not (STORESCU and ECHOSCU), reason="dcmtk storescu/echoscu not installed")
@@ -42,10 +43,14 @@ def data(tmp_path_factory):
             "multiframe": write_series(slices[N_SERIES:], root / "multiframe", multiframe=True)}
 
 
+def full_image_pipeline():
+    return TrackingPipeline(PipelineConfig(crop=False))
+
+
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     root = tmp_path_factory.mktemp("dicom-server")
-    srv = DicomServer(root / "db.sqlite", root / "store", host="127.0.0.1", port=0, crop=False)
+    srv = DicomServer(root / "db.sqlite", root / "store", host="127.0.0.1", port=0, pipeline=full_image_pipeline())
     srv.start()
     yield srv
     srv.stop(drain_s=30)
@@ -222,7 +227,7 @@ def test_folder_watcher(tmp_path, data):
     watch = tmp_path / "export"
     watch.mkdir()
     srv = DicomServer(tmp_path / "w.sqlite", tmp_path / "store", host="127.0.0.1", port=0,
-                      watch_dir=watch, crop=False)
+                      watch_dir=watch, pipeline=full_image_pipeline())
     srv.watcher.interval_s = 0.05
     srv.start()
     try:

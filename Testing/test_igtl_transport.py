@@ -273,41 +273,19 @@ def test_sends_header_version_1(server):
     listener.close()
 
 
-@pytest.mark.parametrize("answers", [True, False], ids=["answering", "silent"])
-def test_peer_that_stops_answering_is_dropped(answers):
-    """A robot-like peer speaks once on connect; with reply_timeout_s, going silent while we keep
-    sending closes the link, answering keeps it."""
-    srv = IGTLServer("127.0.0.1", 0, on_connect=lambda conn: srv.send(conn, StatusMessage(1, 0, "OK", "hello",
-                                                                                           device_name="CURRENT_STATUS")),
-                     on_message=lambda conn, r: answers and srv.send(conn, StatusMessage(1, 0, "OK", "got it",
-                                                                                       device_name="CURRENT_STATUS")))
-    srv.start()
-    client = IGTLClient(limits=Limits(reply_timeout_s=0.5))
-    try:
-        client.connect("127.0.0.1", srv.port)
-        assert wait_for(lambda: client.receive(0) is not None)
-        sock = client.connection.writer.get_extra_info("socket")
-        assert sock.getsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE) == 1
-        end = time.monotonic() + 1.5
-        while time.monotonic() < end and client.state == "connected":
-            client.send(TransformMessage(np.eye(4), device_name="NPOS_0001"))
-            time.sleep(0.1)
-        if answers:
-            assert client.state == "connected"
-        else:
-            assert client.state == "disconnected"
-    finally:
-        client.close()
-        srv.stop()
-
-
-def test_peer_that_never_spoke_is_not_expected_to_answer(server):
-    client = IGTLClient(limits=Limits(reply_timeout_s=0.3))
+def test_links_notice_a_vanished_peer(server):
+    """Keep-alive and the unacknowledged-data limit are set on both ends (a vanished host cannot be
+    simulated on loopback without a firewall; the kernel does the rest)."""
+    client = IGTLClient(limits=Limits(keepalive_idle_s=7, unacknowledged_timeout_s=4.0))
     try:
         client.connect("127.0.0.1", server.port)
-        for _ in range(8):
-            client.send(TransformMessage(np.eye(4), device_name="T"))
-            time.sleep(0.1)
-        assert client.state == "connected"
+        assert wait_for(lambda: server.client_count() == 1)
+        ends = [(client.connection.writer.get_extra_info("socket"), 7, 4000),
+                (next(iter(server.connections.values())).writer.get_extra_info("socket"), 5, 10000)]
+        for sock, idle, user_timeout in ends:
+            assert sock.getsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE) == 1
+            if hasattr(socket, "TCP_KEEPIDLE"):
+                assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_KEEPIDLE) == idle
+                assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_USER_TIMEOUT) == user_timeout
     finally:
         client.close()

@@ -37,6 +37,7 @@ from CHICTracking.Logic.fiducial_model import load_model
 from CHICTracking.Logic.image_io import SliceImage, write_dicom_series
 from CHICTracking.Logic.simulate import SimulationOptions, simulate_slice, standard_geometry
 from CHICTracking.Logic.thesis_parameters import pose_from_thesis_parameters
+from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
 
 
 def dcmtk_tool(name: str) -> str | None:
@@ -118,7 +119,8 @@ def run_bench(images: int = 60, size: int = 160, crop: bool = True, fiducial: st
                     done.set()
 
         server = DicomServer(tmp / "bench.sqlite", tmp / "store", host="127.0.0.1", port=0,
-                             fiducial=fiducial, crop=crop, on_result=on_result)
+                             pipeline=TrackingPipeline(PipelineConfig(fiducial=fiducial, crop=crop)),
+                             on_result=on_result)
         port = server.start()
         failed = []
         try:

@@ -2,16 +2,19 @@
 loopback, beside two round trips measured in the same run:
 
 - `pyigtl`  stock pyigtl 0.3.4 client -> server -> client: the server answers each IMAGE with a
-            TRANSFORM (no tracking) -- what the transport alone cost before;
+            TRANSFORM (no tracking) -- what the transport alone cost before; used as a pyigtl user
+            would, so its times include building and packing each IMAGE (the others send slices
+            encoded beforehand and only restamped);
 - `echo`    the same round trip over our transport (IGTLServer / IGTLClient);
 - `serve`   the real tracking server (registration + gates) in a child process, fed simulated
             256x256 slices; its CPU use is read from /proc (percent of one core); at the highest
             rate it is saturated, so its answers/s is the tracking throughput;
-- `track`   the pipeline alone (registration + gates, no network) on the same slices, in this
-            process, back to back: the floor under `serve`'s latency;
+- `track`   the pipeline alone (registration + gates, no network; after the first pose in the
+            valid tracking area, as `serve`) on the same slices, in this process, back to back:
+            the floor under `serve`'s latency;
 - `machine` measured in its own process while `serve` runs at each rate: a loop of 1 ms sleeps
             adds up how late its wake-ups are in every 5 ms of the run (about one slice's work). The
-            row's p50/p99/max are over those 5 ms windows: the time this machine was not running a
+            row's p50/p99/max are over those 5 ms windows (sent = answered = their number): the time this machine was not running a
             ready process. A virtual machine's vCPU is sometimes not scheduled for tens of ms; no
             server on it can have a p99 below its work plus this row's p99, so read `serve`'s tail
             beside it.
@@ -188,8 +191,11 @@ def _frames(size, count=8, seed=0):
 
 
 def _wake_up_delays(seconds: float, window_s: float = 0.005) -> None:
-    """Entry point of the jitter probe: sleep 1 ms over and over for `seconds`; print, as JSON, the
-    summed lateness of the wake-ups (ms) in each `window_s` of the run."""
+    """Entry point of the jitter probe: once told to start (a line on stdin, after its imports),
+    sleep 1 ms over and over for `seconds`; print, as JSON, the summed lateness of the wake-ups
+    (ms) in each `window_s` of the run."""
+    print("ready", flush=True)
+    sys.stdin.readline()
     t0 = time.perf_counter()
     woke, late = [], []
     while (now := time.perf_counter()) - t0 < seconds:
@@ -200,19 +206,23 @@ def _wake_up_delays(seconds: float, window_s: float = 0.005) -> None:
     print(json.dumps(per_window.tolist()), flush=True)
 
 
-def _child(env, call: str, **kwargs) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", f"from CHICTracking.Logic.bench_net import {call.split('(')[0]}; {call}"],
-                            stdout=subprocess.PIPE, env=env, text=True, **kwargs)
+def _child(env, call: str) -> subprocess.Popen:
+    """A Python child running `call` from this module, returned once it has printed "ready"."""
+    child = subprocess.Popen([sys.executable, "-c", f"from CHICTracking.Logic.bench_net import {call.split('(')[0]}; {call}"],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True)
+    if child.stdout.readline().strip() != "ready":
+        child.kill()
+        raise RuntimeError(f"benchmark child {call} did not start")
+    return child
 
 
 def bench_serve(rates, seconds, size) -> list[dict]:
     geometry, frames = _frames(size)
     port = _free_port()
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
-    child = _child(env, f"_serve_child({port})", stdin=subprocess.PIPE)
-    rows = []
+    child = _child(env, f"_serve_child({port})")
+    rows, probe = [], None
     try:
-        assert child.stdout.readline().strip() == "ready"
         sent_at, lat, skipped = {}, [], [0]
         lock = threading.Lock()
 
@@ -234,8 +244,10 @@ def bench_serve(rates, seconds, size) -> list[dict]:
             skipped[0] = 0
             with lock:
                 sent_at.clear()
-            cpu0 = _proc_cpu_s(child.pid)
             probe = _child(env, f"_wake_up_delays({seconds})")
+            probe.stdin.write("start\n")
+            probe.stdin.flush()
+            cpu0 = _proc_cpu_s(child.pid)
 
             def send(k):
                 data, stamp = _stamped(encoded, k)
@@ -249,9 +261,11 @@ def bench_serve(rates, seconds, size) -> list[dict]:
             rows.append(_stats("serve", rate, sent, list(lat), elapsed,
                                {"skipped": skipped[0], "server_cpu_percent": cpu}))
             late = json.loads(probe.communicate(timeout=seconds + 30)[0])
-            rows.append(_stats("machine", rate, len(late), late, seconds))
+            rows.append(_stats("machine", rate, len(late), late, seconds, {"answers_per_s": None}))
         client.close()
     finally:
+        if probe is not None and probe.poll() is None:
+            probe.kill()
         child.stdin.close()
         child.wait(timeout=15)
     return rows
@@ -286,7 +300,8 @@ def run_bench(rates=(10.0, 30.0, 100.0), seconds=5.0, size=256, json_path=None, 
     for r in rows:
         f = (lambda v: f"{v:8.2f}" if v is not None else f"{'-':>8}")
         print(f"{r['mode']:<7} {r['rate_hz']:>7.0f} {r['sent']:>6} {r['answered']:>8} {r.get('skipped', '-'):>7} "
-              f"{f(r['p50_ms'])} {f(r['p99_ms'])} {f(r['max_ms'])} {r['answers_per_s']:>9.1f} "
+              f"{f(r['p50_ms'])} {f(r['p99_ms'])} {f(r['max_ms'])} "
+              f"{'-' if r['answers_per_s'] is None else format(r['answers_per_s'], '.1f'):>9} "
               f"{r.get('server_cpu_percent', float('nan')):>6.0f}", file=out)
     if json_path:
         with open(json_path, "w") as fh:

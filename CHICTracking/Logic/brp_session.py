@@ -15,8 +15,8 @@ link is lost and comes back):
 4. `MOVE_TO_TARGET`: from now on every slice whose gates passed sends its measured pose as
    TRANSFORM `NPOS_<id>` (timestamp = image acquisition time). A new target sends us back to 3.
 
-A robot that has sent anything and then answers nothing we send for `status_timeout_s` loses
-the link (it is reconnected), as one whose host vanished does (TCP keep-alive, about 8 s idle).
+A robot whose host vanished without closing loses the link (TCP keep-alive on an idle link,
+about 8 s; unacknowledged data, 10 s) and is reconnected with back-off.
 A missing or wrong ACK/STATUS is a fault: it is reported through `on_link_state`, the session
 waits `fault_retry_s` and starts again from START_UP (the robot may have been reset); the link
 itself reconnects with back-off. The robot's STATUS `CURRENT_STATUS` with error name STOP, MANUAL
@@ -38,7 +38,7 @@ import numpy as np
 
 from CHICTracking.Logic.correction import orthonormalize
 from CHICTracking.Logic.igtl_messages import StringMessage, TransformMessage
-from CHICTracking.Logic.igtl_transport import IGTLClient, Limits
+from CHICTracking.Logic.igtl_transport import IGTLClient
 from CHICTracking.Logic.tracking_pipeline import (STATUS_MANUAL_MODE, STATUS_NOT_READY, STATUS_OK,
                                                   STATUS_TIME_OUT, STATUS_UNKNOWN_ERROR, GateVerdict)
 
@@ -79,10 +79,7 @@ class BRPSession:
         self.robot_position: np.ndarray | None = None
         self.sent_npos = 0
         self.inbox_dropped = 0
-        # A robot that has spoken and then leaves what we send unanswered for the STATUS timeout
-        # is gone even if its socket is open: the link is dropped and reconnected.
-        self.client = IGTLClient(on_message=self._received, on_state=self._state, reconnect=True, io=io,
-                                 limits=Limits(reply_timeout_s=status_timeout_s))
+        self.client = IGTLClient(on_message=self._received, on_state=self._state, reconnect=True, io=io)
         self._thread = threading.Thread(target=self._run, name="brp-session", daemon=True)
 
     # -- lifecycle ---------------------------------------------------------------------------

@@ -61,21 +61,21 @@ def parse_listen(text: str) -> tuple[str, int]:
 class DicomServer:
     """Storage SCP + folder watcher + tracking worker sharing one database and one session.
 
-    ``pipeline`` defaults to a ``TrackingPipeline`` for ``fiducial``/``method``; ``crop`` enables
-    the valid tracking area in the pipeline it makes; ``igtl_listen`` (host, port) adds the OpenIGTLink side
-    (``dicom_publish``) with an optional ``robot`` link and peer ``allow``-list; ``on_result`` is
-    passed to ``TrackingWorker``.
+    ``pipeline`` defaults to a ``TrackingPipeline`` for ``fiducial``/``method`` (with the valid
+    tracking area; a pipeline with ``PipelineConfig(crop=False)`` tracks full images);
+    ``igtl_listen`` (host, port) adds the OpenIGTLink side (``dicom_publish``) with an optional
+    ``robot`` link and peer ``allow``-list; ``on_result`` is passed to ``TrackingWorker``.
     """
 
     def __init__(self, db_path: str | Path, store_dir: str | Path | None = None, *,
                  host: str = "127.0.0.1", port: int = 11112, aet: str = "CHICTRACK",
                  watch_dir: str | Path | None = None, fiducial: str = "chic", method: str = "model",
-                 crop: bool = True, pipeline: TrackingPipeline | None = None,
+                 pipeline: TrackingPipeline | None = None,
                  igtl_listen: tuple[str, int] | None = None, robot=None, allow=None,
                  on_result=None, acse_timeout_s: float = 30.0):
         if robot is not None and igtl_listen is None:
             raise ValueError("a robot link needs --igtl-listen: the target comes from its clients")
-        self.pipeline = pipeline or TrackingPipeline(PipelineConfig(fiducial=fiducial, method=method, crop=crop))
+        self.pipeline = pipeline or TrackingPipeline(PipelineConfig(fiducial=fiducial, method=method))
         self.db = TrackingDB(db_path)
         self.store_dir = Path(store_dir) if store_dir else _default_store(Path(db_path))
         self.host, self.port, self.aet = host, port, aet
@@ -209,7 +209,7 @@ def run(args) -> int:
         config = PipelineConfig(fiducial=args.fiducial, method=args.method,
                                 max_rms_residual_mm=args.max_rms_mm, min_spots=args.min_spots,
                                 max_translation_mm=args.max_step_mm, max_rotation_deg=args.max_step_deg,
-                                max_image_age_s=args.max_image_age_ms / 1e3)
+                                max_image_age_s=args.max_image_age_ms / 1e3, crop=not args.no_crop)
         robot = None
         if args.robot:
             from CHICTracking.Logic.brp_session import BRPSession
@@ -217,7 +217,7 @@ def run(args) -> int:
             robot = (PlainRobotLink if args.protocol == "plain" else BRPSession)(*parse_listen(args.robot))
         server = DicomServer(args.db, args.store, host=host, port=port, aet=args.aet,
                              watch_dir=args.watch, pipeline=TrackingPipeline(config),
-                             crop=not args.no_crop, igtl_listen=igtl, robot=robot, allow=args.allow)
+                             igtl_listen=igtl, robot=robot, allow=args.allow)
     except (ValueError, OSError, DatabaseError, ModelError) as exc:
         print(f"chic-track dicom-serve: {exc}", file=sys.stderr)
         return 2

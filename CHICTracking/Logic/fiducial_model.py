@@ -205,22 +205,23 @@ class FiducialModel:
 
 
 @njit(cache=True, nogil=True)
-def tube_crossing(kind, p0, d, helix, k, n0, n1, n2, off):
+def tube_crossing(kind, p0, d, helix, zlim, k, n0, n1, n2, off):
     """Where tube ``k`` (of the kernel arrays) meets the plane n·x = off, F frame:
-    (point, tangent, found, within the tube's extent). Lines in closed form; helices by Newton on
-    z started where the helix's angle at z = 0 would put it (exact for w = 0), which converges in a
-    few steps while the plane is steeper than the helix, as for any plane that cuts all tubes."""
+    (point, tangent, found, within the tube's extent). Lines in closed form (parallel to the
+    plane: not found, the point is p0); helices by Newton on z started where the helix's angle at
+    z = 0 would put it (exact for w = 0), which converges in a few steps while the plane is steeper
+    than the helix, as for any plane that cuts all tubes (not converged: not found, the point is
+    the last iterate)."""
     c = np.zeros(3)
     ct = np.zeros(3)
     if kind[k] == 0:
         nd = n0 * d[k, 0] + n1 * d[k, 1] + n2 * d[k, 2]
-        if abs(nd) < 1e-12:
-            return c, ct, False, False
-        s = (off - (n0 * p0[k, 0] + n1 * p0[k, 1] + n2 * p0[k, 2])) / nd
+        s = (off - (n0 * p0[k, 0] + n1 * p0[k, 1] + n2 * p0[k, 2])) / nd if abs(nd) >= 1e-12 else 0.0
         for i in range(3):
             c[i] = p0[k, i] + s * d[k, i]
             ct[i] = d[k, i]
-        return c, ct, True, 0.0 <= s <= 1.0
+        found = abs(nd) >= 1e-12
+        return c, ct, found, found and 0.0 <= s <= 1.0
     r, t0, w = helix[k, 0], helix[k, 1], helix[k, 2]
     z = (off - r * (n0 * np.cos(t0) + n1 * np.sin(t0))) / (n2 if abs(n2) > 1e-12 else 1e-12)
     for _ in range(7):
@@ -234,7 +235,8 @@ def tube_crossing(kind, p0, d, helix, k, n0, n1, n2, off):
     f = r * (n0 * np.cos(ang) + n1 * np.sin(ang)) + n2 * z - off
     c[0], c[1], c[2] = r * np.cos(ang), r * np.sin(ang), z
     ct[0], ct[1], ct[2] = -r * w * np.sin(ang), r * w * np.cos(ang), 1.0
-    return c, ct, abs(f) < 1e-7, True
+    found = abs(f) < 1e-7
+    return c, ct, found, found and zlim[k, 0] <= z <= zlim[k, 1]
 
 
 @njit(cache=True, nogil=True)
@@ -246,12 +248,10 @@ def _intersect_planes(kind, p0, d, helix, zlim, normals, offsets):
     valid = np.zeros((p_count, m), np.bool_)
     for q in range(p_count):
         for k in range(m):
-            c, ct, ok, within = tube_crossing(kind, p0, d, helix, k, normals[q, 0], normals[q, 1], normals[q, 2],
-                                              offsets[q])
-            if ok:
-                pts[q, k], tan[q, k] = c, ct
-                valid[q, k] = True
-                inside[q, k] = within and (kind[k] == 0 or zlim[k, 0] <= c[2] <= zlim[k, 1])
+            c, ct, ok, within = tube_crossing(kind, p0, d, helix, zlim, k, normals[q, 0], normals[q, 1],
+                                              normals[q, 2], offsets[q])
+            pts[q, k], tan[q, k] = c, ct
+            valid[q, k], inside[q, k] = ok, within
     return pts, tan, inside, valid
 
 

@@ -1,8 +1,8 @@
 """OpenIGTLink messages: pyigtl's classes where they are right, ours where they are not.
 
 Kept from pyigtl 0.3.4: `TransformMessage`, `PointMessage` and the header v2 packing (extended
-header, metadata). Header v1 is packed here, and every CRC-64 is computed by `igtl_crc` (compiled,
-GIL released) rather than crcmod.
+header, metadata, with pyigtl's crcmod CRC). Header v1 — what we send — is packed here, and its
+CRC-64, like every CRC checked on receive, is computed by `igtl_crc` (compiled, GIL released).
 Ours:
 - `StringMessage`  -- UTF-8 (IANA 106) when the text is not ASCII (pyigtl raises on it), decoding
   that never raises anything but `ProtocolError`;
@@ -21,6 +21,7 @@ carried with the OpenIGTLink 32.32 fixed-point resolution.
 """
 from __future__ import annotations
 
+import logging
 import struct
 from dataclasses import dataclass
 
@@ -29,6 +30,8 @@ import pyigtl
 from pyigtl.messages import MessageBase, _igtl_frac_to_nanosec, _igtl_nanosec_to_frac
 
 from CHICTracking.Logic.igtl_crc import crc64
+
+log = logging.getLogger(__name__)
 
 HEADER_SIZE = 58
 MAX_DEVICE_NAME_BYTES = 20
@@ -281,6 +284,8 @@ def encode(message: MessageBase) -> bytes:
         raise ValueError(f"bad message type '{message.message_type}'")
     if message.header_version != 1:
         return message.pack()
+    if message.metadata:
+        log.warning("'%s': metadata is not sent with header version 1", message.device_name)
     body = message._pack_content()
     head = _HEADER.pack(1, message.message_type.encode("ascii"), name, 0, 0, len(body), crc64(body))
     return restamp(head, message.timestamp) + body

@@ -29,9 +29,8 @@ Rules on every connection:
   connection only -- the server keeps serving everyone else;
 - messages we send use header version 1 (`Limits.header_version`) -- DESIGN §5;
 - TCP_NODELAY is set: a 100-byte TRANSFORM must not wait for Nagle's algorithm;
-- TCP keep-alive is on (5 s idle, 3 probes 1 s apart): a peer that vanished without closing is
-  noticed on an idle link too; with `Limits.reply_timeout_s` (the robot links: 10 s) a peer that
-  has spoken and then leaves a message of ours unanswered that long is disconnected;
+- a peer that vanished without closing is noticed: TCP keep-alive on an idle link (5 s idle, 3
+  probes 1 s apart), TCP_USER_TIMEOUT (10 s) for data it never acknowledges (Linux);
 - received messages keep the sender's timestamp (`message.timestamp`) and get `received_time`
   (time.time() when the last body byte arrived).
 
@@ -81,15 +80,15 @@ class Limits:
     message_timeout_s: float = 10.0
     max_clients: int = 32
     header_version: int = 1
-    # A peer that answers what it is sent (a robot controller): once it has sent anything, a
-    # message of ours left without any message back for this long closes the connection. None:
-    # peers that only listen (Slicer, scanner bridges) are never expected to answer.
-    reply_timeout_s: float | None = None
-    # TCP keep-alive: an idle link whose peer vanished (power off, cable) is closed after about
-    # idle + interval x probes seconds, even when nothing is being sent.
+    # A peer that vanished (power off, cable) without closing: on an idle link TCP keep-alive
+    # notices after about idle + interval x probes seconds; data we sent that stays unacknowledged
+    # for `unacknowledged_timeout_s` closes the link (TCP_USER_TIMEOUT). Both Linux only; other
+    # systems keep their own keep-alive timing. (Plain OpenIGTLink has no per-message reply, so an
+    # application-level answer timeout would drop robots that just listen.)
     keepalive_idle_s: int = 5
     keepalive_interval_s: int = 1
     keepalive_probes: int = 3
+    unacknowledged_timeout_s: float = 10.0
 
 
 @dataclass
@@ -144,11 +143,16 @@ class IOLoop:
 
 
 def _set_keepalive(sock, limits: Limits) -> None:
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
-    for name, value in (("TCP_KEEPIDLE", limits.keepalive_idle_s), ("TCP_KEEPINTVL", limits.keepalive_interval_s),
-                        ("TCP_KEEPCNT", limits.keepalive_probes)):
-        if hasattr(socket, name):   # Linux; elsewhere the system's keep-alive timing applies
-            sock.setsockopt(socket.IPPROTO_TCP, getattr(socket, name), int(value))
+    options = [(socket.SOL_SOCKET, "SO_KEEPALIVE", 1), (socket.IPPROTO_TCP, "TCP_KEEPIDLE", limits.keepalive_idle_s),
+               (socket.IPPROTO_TCP, "TCP_KEEPINTVL", limits.keepalive_interval_s),
+               (socket.IPPROTO_TCP, "TCP_KEEPCNT", limits.keepalive_probes),
+               (socket.IPPROTO_TCP, "TCP_USER_TIMEOUT", int(limits.unacknowledged_timeout_s * 1000))]
+    for level, name, value in options:
+        if hasattr(socket, name):
+            try:
+                sock.setsockopt(level, getattr(socket, name), int(value))
+            except OSError as exc:   # not supported here: the system's defaults apply
+                log.debug("%s not set: %s", name, exc)
 
 
 def _warn_counted(count: int, what: str, peer) -> None:
@@ -174,15 +178,11 @@ class Connection:
         self._wakeup = asyncio.Event()
         self._last_progress = time.monotonic()
         self._closed = False
-        self._heard = False
-        self._unanswered_since = None
         sock = writer.get_extra_info("socket")
         if sock is not None:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             _set_keepalive(sock, limits)
         self._tasks = [asyncio.ensure_future(self._read_loop()), asyncio.ensure_future(self._write_loop())]
-        if limits.reply_timeout_s is not None:
-            self._tasks.append(asyncio.ensure_future(self._reply_watchdog(limits.reply_timeout_s)))
 
     @property
     def closed(self) -> bool:
@@ -206,8 +206,6 @@ class Connection:
             _warn_counted(self.stats.dropped_out, "send queue full, oldest dropped", self.peer)
         if not self._queue:
             self._last_progress = now
-        if self._unanswered_since is None:
-            self._unanswered_since = now
         self._queue.append(data)
         self._queued_bytes += len(data)
         self._wakeup.set()
@@ -247,7 +245,6 @@ class Connection:
                 received_time = time.time()
                 message = decode(header, body)
                 self.stats.received += 1
-                self._heard, self._unanswered_since = True, None
                 self.stats.bytes_in += HEADER_SIZE + len(body)
                 try:
                     self._on_message(self, Received(message, received_time))
@@ -264,17 +261,6 @@ class Connection:
             self.close("message incomplete: timed out")
         except (ConnectionError, OSError) as exc:
             self.close(f"read failed: {exc}")
-        except asyncio.CancelledError:
-            pass
-
-    async def _reply_watchdog(self, timeout):
-        try:
-            while not self._closed:
-                await asyncio.sleep(min(1.0, timeout / 4))
-                since = self._unanswered_since
-                if self._heard and since is not None and time.monotonic() - since > timeout:
-                    log.warning("%s: no message back for %.1f s, closing", self.peer, timeout)
-                    self.close(f"no reply for {timeout:.1f} s")
         except asyncio.CancelledError:
             pass
 

@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 from .fiducial_model import FiducialModel, tube_crossing
-from .transforms import invert_rigid, orthonormalize, rigid, skew, solve_small
+from .transforms import invert_rigid, orthonormalize, rigid, solve_small
 
 MODEL_SIGMA_MM = 0.02
 
@@ -79,11 +79,11 @@ def _weights(cov, sigma_model):
 
 
 @njit(cache=True, nogil=True)
-def _crossings(kind, p0, d, helix, tubes, pose, points, tangents):
+def _crossings(kind, p0, d, helix, zlim, tubes, pose, points, tangents):
     """Each listed tube's crossing with the plane z = 0 of ``pose`` (FiducialToPlane), written to
     ``points``/``tangents`` in the plane frame; False if some tube does not cross it."""
     for q in range(len(tubes)):
-        c, ct, ok, _ = tube_crossing(kind, p0, d, helix, tubes[q], pose[2, 0], pose[2, 1], pose[2, 2], -pose[2, 3])
+        c, ct, ok, _ = tube_crossing(kind, p0, d, helix, zlim, tubes[q], pose[2, 0], pose[2, 1], pose[2, 2], -pose[2, 3])
         if not ok:
             return False
         for i in range(3):
@@ -150,12 +150,12 @@ def _normal_equations(pts, tan, uv, w, pivot):
 
 
 @njit(cache=True, nogil=True)
-def _levenberg_marquardt(kind, p0, d, helix, tubes, uv, w, pose, iterations):
+def _levenberg_marquardt(kind, p0, d, helix, zlim, tubes, uv, w, pose, iterations):
     """The LM loop of :func:`refine_pose` (same steps, damping and stopping rules)."""
     k_count = len(tubes)
     pts = np.empty((k_count, 3))
     tan = np.empty((k_count, 3))
-    if not _crossings(kind, p0, d, helix, tubes, pose, pts, tan):
+    if not _crossings(kind, p0, d, helix, zlim, tubes, pose, pts, tan):
         return pose, False, np.inf, pts, np.full((6, 6), np.nan)
     cost = _cost(pts, uv, w)
     converged = False
@@ -173,7 +173,7 @@ def _levenberg_marquardt(kind, p0, d, helix, tubes, uv, w, pose, iterations):
                 damped[i, i] += lam * (h[i, i] + 1e-9)
             step = -solve_small(damped, g)
             cand = _step_pose(pose, step, pivot)
-            if _crossings(kind, p0, d, helix, tubes, cand, cand_pts, cand_tan):
+            if _crossings(kind, p0, d, helix, zlim, tubes, cand, cand_pts, cand_tan):
                 c2 = _cost(cand_pts, uv, w)
                 if np.isfinite(c2) and c2 <= cost:
                     small = cost - c2 <= 1e-8 * max(cost, 1e-12)
@@ -202,7 +202,7 @@ def refine_pose(model: FiducialModel, tubes, uv, cov, fiducial_to_plane, iterati
     tubes = np.asarray(tubes, np.int64)
     uv = np.asarray(uv, float)
     w = _weights(cov, sigma_model)
-    x, converged, cost, pts, h = _levenberg_marquardt(*model.kernel_arrays[:4], tubes, uv, w,
+    x, converged, cost, pts, h = _levenberg_marquardt(*model.kernel_arrays, tubes, uv, w,
                                                       np.array(fiducial_to_plane, float), iterations)
     return PoseFit(orthonormalize(x), pts[:, :2] - uv, float(cost), 2 * len(tubes) - 6,
                    np.linalg.pinv(h) if np.all(np.isfinite(h)) else np.full((6, 6), np.inf), converged)
@@ -279,7 +279,8 @@ def start_pose(model: FiducialModel, tubes, uv, a, b) -> np.ndarray:
     # b minimising Σ distance²(A·uv + b, tube line): Σ P (A·uv + b − a) = 0.
     p = proj[tubes]
     rhs = np.einsum("kab,kb->a", p, pts[tubes] - np.asarray(uv, float) @ a_full.T)
-    return pose_from_plane_map(a_full, np.linalg.solve(p.sum(axis=0), rhs))
+    # lstsq: a user model whose listed tubes are all parallel leaves b's component along them free
+    return pose_from_plane_map(a_full, np.linalg.lstsq(p.sum(axis=0), rhs, rcond=None)[0])
 
 
 def tilt_sign_partner(fiducial_to_plane) -> np.ndarray:

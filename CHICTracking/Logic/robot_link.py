@@ -12,9 +12,9 @@ limits, image age): the link must be connected, and the robot's latest STATUS `C
 it" means "the robot is there and does not report a fault, manual mode or a stop".
 `offer()` returns the verdict as a `GateVerdict`.
 
-Liveness: a robot that has sent anything on the connection and then answers none of what we send
-for `reply_timeout_s` (10 s) is disconnected and reconnected; TCP keep-alive notices a vanished
-host on an idle link.
+Liveness: a robot host that vanished without closing is noticed by TCP keep-alive on an idle link
+(about 8 s) and by the 10 s limit on unacknowledged data while sending (Linux; `igtl_transport`);
+the link then reconnects with back-off.
 
 `on_robot_pose(message)` receives each TRANSFORM `CURRENT_POSITION` the robot sends.
 `on_link_state(code, name, text)` reports every link change (OpenIGTLink STATUS code: 1 connected,
@@ -29,7 +29,7 @@ import numpy as np
 
 from CHICTracking.Logic.correction import orthonormalize
 from CHICTracking.Logic.igtl_messages import StatusMessage, TransformMessage
-from CHICTracking.Logic.igtl_transport import IGTLClient, Limits
+from CHICTracking.Logic.igtl_transport import IGTLClient
 from CHICTracking.Logic.tracking_pipeline import (STATUS_NOT_READY, STATUS_OK, STATUS_TIME_OUT,
                                                   GateVerdict)
 
@@ -41,7 +41,7 @@ _STATE_CODES = {"connected": STATUS_OK, "connecting": STATUS_NOT_READY}
 class PlainRobotLink:
     protocol = "plain"
 
-    def __init__(self, host: str, port: int, on_link_state=None, io=None, reply_timeout_s: float = 10.0):
+    def __init__(self, host: str, port: int, on_link_state=None, io=None):
         self.address = (host, int(port))
         self.on_link_state = on_link_state or (lambda code, name, text: None)
         self.on_robot_pose = lambda message: None   # the robot's CURRENT_POSITION, as received
@@ -49,8 +49,7 @@ class PlainRobotLink:
         self.robot_status: StatusMessage | None = None
         self.robot_position: np.ndarray | None = None
         self.sent = 0
-        self.client = IGTLClient(on_message=self._received, on_state=self._state, reconnect=True, io=io,
-                                 limits=Limits(reply_timeout_s=reply_timeout_s))
+        self.client = IGTLClient(on_message=self._received, on_state=self._state, reconnect=True, io=io)
 
     def start(self) -> None:
         try:

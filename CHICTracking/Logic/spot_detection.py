@@ -82,7 +82,7 @@ def _local_maxima(sm, threshold, half_j, half_i, box):
     for j in range(max(box[1], 0), min(box[3], nj)):
         for i in range(max(box[0], 0), min(box[2], ni)):
             v = sm[j, i]
-            if v <= threshold:
+            if not v > threshold:   # NaN is no peak either
                 continue
             peak = True
             for b in range(max(j - half_j, 0), min(j + half_j + 1, nj)):

@@ -132,14 +132,16 @@ def _ring_offsets(half_px: int):
 
 class _Spots:
     """Tabulated templates of K spots and the pixel windows around their starting centres. Spot k
-    uses the first ``count[k]`` window pixels (its reach plus a pixel): a round spot needs far
-    fewer than a slanted one."""
+    uses the first ``count[k]`` window pixels (its own reach): a round spot needs far fewer than a
+    slanted one."""
 
     def __init__(self, uv, spacing, thickness, radius, directions, oversample):
         small = min(spacing)
         e, f, hscale, length, extent = _geometry(np.asarray(directions, float), float(radius), float(thickness),
                                                  small / oversample)
-        spot_reach = np.ceil(extent / small).astype(np.int64) + 2
+        # The window reaches a pixel past the profile plus one for the centre's drift during the
+        # fit; the table one more, so a lookup anywhere in the window stays inside it.
+        spot_reach = np.ceil(extent / small).astype(np.int64) + 3
         reach_px = int(spot_reach.max())
         spacing = np.asarray(spacing, float)
         self.table, self.grad_u, self.grad_v, steps = _pixel_templates(
@@ -322,6 +324,8 @@ def _gauss_newton(data, base, table, grad_u, grad_v, pu, pv, uv0, steps, reach, 
                         magnitudes[n] = abs(res[p])
                         n += 1
                 # Floored at 2 % of the amplitude so that a noise-free image keeps its pixels.
+                if n == 0:   # no pixel of this spot is in the image: all its weights are 0 anyway
+                    magnitudes[0] = 0.0
                 scale = max(1.4826 * _lower_median(magnitudes[:max(n, 1)]), 0.02 * abs(a))
                 for p in range(n_pix):
                     w[p] = 0.0 if (res[p] < -3 * scale and tm[p] > 0.2) else base[k, p]

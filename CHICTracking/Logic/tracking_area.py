@@ -66,7 +66,8 @@ def footprint_bounds(model: FiducialModel, fiducial_to_scanner: np.ndarray, ijk_
 
 
 class TrackingArea:
-    """Decides, image by image, whether to crop and where.  Used by one worker thread."""
+    """Decides, image by image, whether to crop and where.  Not thread-safe: the pipeline calls
+    it for one slice at a time."""
 
     def __init__(self, fiducial: str | FiducialModel = "chic", margin_mm: float = 10.0,
                  min_crossings: int = 3, max_fraction: float = 0.8):

@@ -128,9 +128,15 @@ class TrackingPipeline:
                                     min_spots=self.config.min_spots).for_tubes(tubes)
         self.step_limits = StepLimits(max_translation_mm=self.config.max_translation_mm,
                                       max_rotation_deg=self.config.max_rotation_deg)
-        self.area = TrackingArea(getattr(self.registrar, "model", None) or self.config.fiducial) if self.config.crop else None
+        # The area needs the registrar's model to predict where the spots fall: a registrar
+        # without one tracks full images.
+        model = getattr(self.registrar, "model", None)
+        self.area = TrackingArea(model) if self.config.crop and model is not None else None
         self._clock = clock
         self._lock = threading.Lock()
+        # Slices from several front ends (dicom-serve's worker and its OpenIGTLink clients) are
+        # tracked one at a time: each accepted pose is the next one's hint, start and crop.
+        self._serial = threading.Lock()
         self._target: np.ndarray | None = None
         self._previous: np.ndarray | None = None
 
@@ -170,18 +176,24 @@ class TrackingPipeline:
         received_time = self._clock() if received_time is None else float(received_time)
         acquired_time = received_time if acquired_time is None else float(acquired_time)
         t0 = time.perf_counter()
-        crop = self.area.crop_for(image, self.previous_pose) if self.area is not None else None
-        output = self._process(crop.image if crop else image, received_time, acquired_time)
-        if crop is not None and output.pose is None:
-            log.info("no pose in the tracking area, retrying the full image")
+        with self._serial:
             crop = None
-            output = self._process(image, received_time, acquired_time)
-        if self.area is not None:
-            self.area.update(output.pose is not None)
+            if self.area is not None:
+                try:
+                    crop = self.area.crop_for(image, self.previous_pose)
+                except Exception:  # a geometry the area cannot handle: the full image will do
+                    log.exception("no tracking area for this slice")
+            output = self._process(crop.image if crop else image, received_time, acquired_time)
+            if crop is not None and output.pose is None:
+                log.info("no pose in the tracking area, retrying the full image")
+                crop = None
+                output = self._process(image, received_time, acquired_time)
+            if self.area is not None:
+                self.area.update(output.pose is not None)
         if crop is not None:
             output.crop_bounds = crop.bounds
             # centre_mm is measured from pixel (0,0): the full image's, not the crop's
-            output.result.thesis = thesis_parameters(output.result.fiducial_to_scanner, image.ijk_to_ras)
+            output.result.thesis = thesis_parameters(output.pose, image.ijk_to_ras)
         output.processing_ms = (time.perf_counter() - t0) * 1e3
         return output
 
