@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 from .fiducial_model import FiducialModel, tube_crossing
-from .transforms import invert_rigid, orthonormalize, rigid, solve_small
+from .transforms import cross3, invert_rigid, orthonormalize, rigid, solve_small
 
 MODEL_SIGMA_MM = 0.02
 
@@ -249,7 +249,7 @@ def pose_from_plane_map(a, b) -> np.ndarray:
     """FiducialToPlane from x_F = A·uv + b, A made orthonormal (nearest 3x2 by SVD)."""
     u, _, vt = np.linalg.svd(a, full_matrices=False)
     q = u @ vt
-    n = np.cross(q[:, 0], q[:, 1])
+    n = cross3(q[:, 0], q[:, 1])
     plane_to_f = rigid(np.column_stack([q[:, 0], q[:, 1], n]), b)
     return invert_rigid(plane_to_f)
 

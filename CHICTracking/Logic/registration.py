@@ -36,7 +36,7 @@ from .pose_model import (PoseFit, predict_spots, refine_pose, start_pose,
 from .pose_thesis import thesis_pose
 from .spot_detection import centroids_gaussian, centroids_otsu, detect_spots
 from .spot_model import fit_spots
-from .thesis_parameters import ThesisParameters, thesis_parameters, thesis_standard_errors
+from .thesis_parameters import ThesisParameters, thesis_parameters_in_plane, thesis_standard_errors
 from .transforms import invert_rigid, orthonormalize, plane_to_scanner
 
 METHODS = ("model", "thesis")
@@ -150,7 +150,7 @@ class Registrar:
             self._verdict(fit, rival, image, f2p, tubes)
             f2s = orthonormalize(p2s @ f2p)
             result.fiducial_to_scanner = f2s
-            result.thesis = thesis_parameters(f2s, image.ijk_to_ras)
+            result.thesis = thesis_parameters_in_plane(invert_rigid(p2s) @ f2s)
             result.standard_errors = thesis_standard_errors(f2p, fit.covariance)
             loose = [f"{k} {result.standard_errors[k]:.2f}" for k, v in MAX_SE.items() if result.standard_errors[k] > v]
             if loose:
@@ -268,7 +268,8 @@ class Registrar:
             p_uv, _, p_tan, _, _, ok = predict_spots(model, best.fiducial_to_plane, tubes)
             if not ok.all():
                 return None
-        sf = fit_spots(*args, p_uv, p_tan, iterations=4 if known_start else 2)
+        # Tracking starts from the candidates, which may sit a pixel off; otherwise the pose does.
+        sf = fit_spots(*args, p_uv, p_tan, iterations=4 if known_start else 2, drift_px=1 if known_start else 0)
         tube_like = _tube_like(sf, loose=False)
         if tube_like.sum() < self._min_spots():
             return None

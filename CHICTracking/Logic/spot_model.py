@@ -135,13 +135,14 @@ class _Spots:
     uses the first ``count[k]`` window pixels (its own reach): a round spot needs far fewer than a
     slanted one."""
 
-    def __init__(self, uv, spacing, thickness, radius, directions, oversample):
+    def __init__(self, uv, spacing, thickness, radius, directions, oversample, drift_px=0):
         small = min(spacing)
         e, f, hscale, length, extent = _geometry(np.asarray(directions, float), float(radius), float(thickness),
                                                  small / oversample)
-        # The window reaches a pixel past the profile plus one for the centre's drift during the
-        # fit; the table one more, so a lookup anywhere in the window stays inside it.
-        spot_reach = np.ceil(extent / small).astype(np.int64) + 3
+        # The window reaches a pixel past the profile plus ``drift_px`` for how far the centre may
+        # move from its start during the fit; the table one more, so a lookup anywhere in the
+        # window stays inside it.
+        spot_reach = np.ceil(extent / small).astype(np.int64) + 2 + int(drift_px)
         reach_px = int(spot_reach.max())
         spacing = np.asarray(spacing, float)
         self.table, self.grad_u, self.grad_v, steps = _pixel_templates(
@@ -385,16 +386,18 @@ def _gauss_newton(data, base, table, grad_u, grad_v, pu, pv, uv0, steps, reach, 
 
 
 def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: int = 5,
-              oversample: int = 3, mask_neighbours: bool = True) -> SpotFit:
+              oversample: int = 3, mask_neighbours: bool = True, drift_px: int = 1) -> SpotFit:
     """Fit the slab profile to each spot near ``uv0`` (K,2, mm) with tube ``directions`` (K,3).
 
     The pixel-integrated profile of each spot is tabulated once (step 1/``oversample`` pixel) and
     interpolated at every iteration, with its gradient, for the Gauss–Newton step.
     ``mask_neighbours`` leaves out the pixels another spot reaches (skip it for a rough first fit).
+    ``drift_px``: pixels the window reaches beyond each profile for the centre's move from ``uv0``
+    (1 for starts from detection; 0 where a fitted pose already puts each spot).
     """
     pixels = np.asarray(pixels, float)
     uv = np.array(uv0, float)
-    spots = _Spots(uv, spacing, thickness, radius, directions, oversample)
+    spots = _Spots(uv, spacing, thickness, radius, directions, oversample, drift_px)
     data, weight = _window_pixels(pixels, spots.ii, spots.jj, spots.count)
     inside = weight > 0
     if mask_neighbours:

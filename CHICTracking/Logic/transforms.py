@@ -89,13 +89,21 @@ def perturb(matrix, delta) -> np.ndarray:
     return rigid(exp_so3(delta[:3]), delta[3:6]) @ matrix
 
 
+def cross3(a, b) -> np.ndarray:
+    """a × b of two 3-vectors (np.cross costs more than the arithmetic on the per-slice path)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def plane_to_scanner(ijk_to_ras) -> np.ndarray:
     """The orthonormal plane frame of a slice geometry (see module docstring)."""
     m = np.asarray(ijk_to_ras, float)
-    ei = m[:3, 0] / np.linalg.norm(m[:3, 0])
-    ej = m[:3, 1] / np.linalg.norm(m[:3, 1])
-    n = np.cross(ei, ej)
-    return np.column_stack([np.r_[ei, 0], np.r_[ej, 0], np.r_[n / np.linalg.norm(n), 0], m[:, 3]])
+    out = np.zeros((4, 4))
+    out[:3, 0] = m[:3, 0] / np.sqrt(m[:3, 0] @ m[:3, 0])
+    out[:3, 1] = m[:3, 1] / np.sqrt(m[:3, 1] @ m[:3, 1])
+    n = cross3(out[:3, 0], out[:3, 1])
+    out[:3, 2] = n / np.sqrt(n @ n)
+    out[:, 3] = m[:, 3]
+    return out
 
 
 def angle_between_deg(a, b) -> float:
