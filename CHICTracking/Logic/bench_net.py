@@ -14,10 +14,10 @@ loopback, beside two round trips measured in the same run:
             the floor under `serve`'s latency;
 - `machine` measured in its own process while `serve` runs at each rate: a loop of 1 ms sleeps
             adds up how late its wake-ups are in every 5 ms of the run (about one slice's work). The
-            row's p50/p99/max are over those 5 ms windows (sent = answered = their number): the time this machine was not running a
-            ready process. A virtual machine's vCPU is sometimes not scheduled for tens of ms; no
-            server on it can have a p99 below its work plus this row's p99, so read `serve`'s tail
-            beside it.
+            row's p50/p99/max are over those 5 ms windows (sent = answered = their number): the
+            time this machine was not running a ready process. A virtual machine's vCPU is
+            sometimes not scheduled for tens of ms; no server on it can have a p99 below its work
+            plus this row's p99, so read `serve`'s tail beside it.
 
 Per rate: images sent, answers received, frames the server skipped (latest wins), latency p50 /
 p99 / max in ms (answer arrival minus IMAGE send, one clock), answers per second. Images are
