@@ -37,7 +37,8 @@ from CHICTracking.Logic.dicom_publish import IGTLPublisher
 from CHICTracking.Logic.folder_watcher import FolderWatcher
 from CHICTracking.Logic.fiducial_model import ModelError
 from CHICTracking.Logic.tracking_db import DatabaseError, TrackingDB, utc_now
-from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
+from CHICTracking.Logic.tracking_pipeline import (PipelineConfig, TrackingPipeline, add_gate_arguments,
+                                                  config_from_arguments)
 from CHICTracking.Logic.tracking_server import TrackingServer
 from CHICTracking.Logic.tracking_worker import TrackingWorker
 
@@ -178,21 +179,14 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--db", required=True, help="tracking database (SQLite, created if missing)")
     p.add_argument("--store", help="folder for received files (default: <db stem>-images beside the db)")
     p.add_argument("--watch", help="also take DICOM files appearing in this folder")
-    p.add_argument("--fiducial", default="chic", help="chic | zframe | model JSON file")
-    p.add_argument("--method", default="model", choices=("model", "thesis"))
-    p.add_argument("--no-crop", action="store_true", help="always track the full image")
     p.add_argument("--igtl-listen", metavar="HOST:PORT",
                    help="also run the OpenIGTLink tracking server (as `serve`): clients get the poses, "
                         "CHICStatus and corrections of DICOM images and may send TargetToScanner")
     p.add_argument("--robot", metavar="HOST:PORT", help="robot controller (needs --igtl-listen)")
     p.add_argument("--protocol", choices=["plain", "brp"], default="plain")
     p.add_argument("--allow", nargs="+", metavar="IP", help="OpenIGTLink peers accepted (default any)")
-    p.add_argument("--max-rms-mm", type=float, default=0.5, help="pose gate: RMS spot residual (mm)")
-    p.add_argument("--min-spots", type=int, default=8, help="pose gate: spots needed")
-    p.add_argument("--max-step-mm", type=float, default=10.0, help="robot gate: correction translation (mm)")
-    p.add_argument("--max-step-deg", type=float, default=10.0, help="robot gate: correction rotation (degrees)")
-    p.add_argument("--max-image-age-ms", type=float, default=1000.0,
-                   help="robot gate: acquisition time to tracked (ms); DICOM transfer counts")
+    # the looser defaults dicom-serve has always documented (README): 0.5 mm, 10 mm, 10 degrees
+    add_gate_arguments(p, PipelineConfig(max_rms_residual_mm=0.5, max_translation_mm=10.0, max_rotation_deg=10.0))
     p.add_argument("--drain-s", type=float, default=10.0,
                    help="on shutdown, wait this long for queued images to be tracked")
     p.add_argument("--log-level", default="INFO")
@@ -206,10 +200,7 @@ def run(args) -> int:
     try:
         host, port = parse_listen(args.listen)
         igtl = parse_listen(args.igtl_listen) if args.igtl_listen else None
-        config = PipelineConfig(fiducial=args.fiducial, method=args.method,
-                                max_rms_residual_mm=args.max_rms_mm, min_spots=args.min_spots,
-                                max_translation_mm=args.max_step_mm, max_rotation_deg=args.max_step_deg,
-                                max_image_age_s=args.max_image_age_ms / 1e3, crop=not args.no_crop)
+        config = config_from_arguments(args)
         robot = None
         if args.robot:
             from CHICTracking.Logic.brp_session import BRPSession

@@ -37,9 +37,8 @@ def _logging(args):
 
 
 def add_subcommand(subparsers) -> None:
-    from CHICTracking.Logic.tracking_pipeline import PipelineConfig
+    from CHICTracking.Logic.tracking_pipeline import PipelineConfig, add_gate_arguments
 
-    gates = PipelineConfig()
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
 
@@ -49,22 +48,10 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--listen", type=parse_address, default=("127.0.0.1", 18944), metavar="HOST:PORT")
     p.add_argument("--robot", type=parse_address, metavar="HOST:PORT", help="robot controller (it is the server)")
     p.add_argument("--protocol", choices=["plain", "brp"], default="plain")
-    p.add_argument("--fiducial", default="chic", help="chic, zframe or a model JSON file")
-    p.add_argument("--method", choices=["model", "thesis"], default="model")
     p.add_argument("--allow", nargs="+", metavar="IP", help="accept only these peer addresses")
     p.add_argument("--max-clients", type=int, default=Limits.max_clients,
                    help="connections served at once; more are refused (%(default)s)")
-    p.add_argument("--max-rms-mm", type=float, default=gates.max_rms_residual_mm,
-                   help="pose gate: RMS spot residual (mm, default %(default)s)")
-    p.add_argument("--min-spots", type=int, default=gates.min_spots, help="pose gate: spots needed (%(default)s)")
-    p.add_argument("--max-step-mm", type=float, default=gates.max_translation_mm,
-                   help="robot gate: correction translation (mm, %(default)s)")
-    p.add_argument("--max-step-deg", type=float, default=gates.max_rotation_deg,
-                   help="robot gate: correction rotation (degrees, %(default)s)")
-    p.add_argument("--max-image-age-ms", type=float, default=gates.max_image_age_s * 1e3,
-                   help="robot gate: image age (ms, %(default)s)")
-    p.add_argument("--no-crop", action="store_true",
-                   help="always track the full image (default: the valid tracking area after a pose)")
+    add_gate_arguments(p, PipelineConfig())
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
     p.set_defaults(func=run_serve)
 
@@ -121,14 +108,11 @@ def _wait(duration):
 def run_serve(args) -> int:
     from CHICTracking.Logic.brp_session import BRPSession
     from CHICTracking.Logic.robot_link import PlainRobotLink
-    from CHICTracking.Logic.tracking_pipeline import PipelineConfig, TrackingPipeline
+    from CHICTracking.Logic.tracking_pipeline import TrackingPipeline, config_from_arguments
     from CHICTracking.Logic.tracking_server import TrackingServer
 
     _logging(args)
-    config = PipelineConfig(fiducial=args.fiducial, method=args.method, max_rms_residual_mm=args.max_rms_mm,
-                            min_spots=args.min_spots, max_translation_mm=args.max_step_mm,
-                            max_rotation_deg=args.max_step_deg, max_image_age_s=args.max_image_age_ms / 1e3,
-                            crop=not args.no_crop)
+    config = config_from_arguments(args)
     try:
         pipeline = TrackingPipeline(config)
     except Exception as exc:  # an unknown fiducial or method is a usage error

@@ -83,6 +83,32 @@ class PipelineConfig:
     crop: bool = True
 
 
+def add_gate_arguments(parser, defaults: PipelineConfig) -> None:
+    """The fiducial, method, gate and crop options of `serve` and `dicom-serve`, with `defaults`."""
+    parser.add_argument("--fiducial", default=defaults.fiducial, help="chic, zframe or a model JSON file")
+    parser.add_argument("--method", choices=["model", "thesis"], default=defaults.method)
+    parser.add_argument("--max-rms-mm", type=float, default=defaults.max_rms_residual_mm,
+                        help="pose gate: RMS spot residual (mm, %(default)s)")
+    parser.add_argument("--min-spots", type=int, default=defaults.min_spots,
+                        help="pose gate: spots needed (%(default)s)")
+    parser.add_argument("--max-step-mm", type=float, default=defaults.max_translation_mm,
+                        help="robot gate: correction translation (mm, %(default)s)")
+    parser.add_argument("--max-step-deg", type=float, default=defaults.max_rotation_deg,
+                        help="robot gate: correction rotation (degrees, %(default)s)")
+    parser.add_argument("--max-image-age-ms", type=float, default=defaults.max_image_age_s * 1e3,
+                        help="robot gate: acquisition time to tracked (ms, %(default)s)")
+    parser.add_argument("--no-crop", action="store_true",
+                        help="always track the full image (default: the valid tracking area after a pose)")
+
+
+def config_from_arguments(args) -> PipelineConfig:
+    """The `PipelineConfig` of options added by `add_gate_arguments`."""
+    return PipelineConfig(fiducial=args.fiducial, method=args.method, max_rms_residual_mm=args.max_rms_mm,
+                          min_spots=args.min_spots, max_translation_mm=args.max_step_mm,
+                          max_rotation_deg=args.max_step_deg, max_image_age_s=args.max_image_age_ms / 1e3,
+                          crop=not args.no_crop)
+
+
 @dataclass
 class TrackingOutput:
     """What one slice produced.
