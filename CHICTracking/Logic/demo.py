@@ -16,10 +16,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from CHICTracking.Logic.brp_session import BRPSession
 from CHICTracking.Logic.igtl_messages import TransformMessage
 from CHICTracking.Logic.igtl_transport import IGTLClient
-from CHICTracking.Logic.robot_link import PlainRobotLink
+from CHICTracking.Logic.robot_link import robot_link
 from CHICTracking.Logic.robot_sim import RobotSim, RobotSimConfig
 from CHICTracking.Logic.scanner_sim import ScannerSim
 from CHICTracking.Logic.simulate import SimulationOptions, standard_geometry
@@ -69,8 +68,7 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
     robot = RobotSim(start, port=0, config=RobotSimConfig(protocol=protocol, seed=seed))
     robot.start()
     summary.start_distance = pose_difference(robot.pose, target)
-    link_cls = PlainRobotLink if protocol == "plain" else BRPSession
-    link = link_cls("127.0.0.1", robot.port)
+    link = robot_link(protocol, "127.0.0.1", robot.port)
     lock = threading.Lock()
     scanner_holder = {}
     rows = [0]

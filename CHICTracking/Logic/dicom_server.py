@@ -203,9 +203,8 @@ def run(args) -> int:
         config = config_from_arguments(args)
         robot = None
         if args.robot:
-            from CHICTracking.Logic.brp_session import BRPSession
-            from CHICTracking.Logic.robot_link import PlainRobotLink
-            robot = (PlainRobotLink if args.protocol == "plain" else BRPSession)(*parse_listen(args.robot))
+            from CHICTracking.Logic.robot_link import robot_link
+            robot = robot_link(args.protocol, *parse_listen(args.robot))
         server = DicomServer(args.db, args.store, host=host, port=port, aet=args.aet,
                              watch_dir=args.watch, pipeline=TrackingPipeline(config),
                              igtl_listen=igtl, robot=robot, allow=args.allow)

@@ -106,8 +106,7 @@ def _wait(duration):
 
 
 def run_serve(args) -> int:
-    from CHICTracking.Logic.brp_session import BRPSession
-    from CHICTracking.Logic.robot_link import PlainRobotLink
+    from CHICTracking.Logic.robot_link import robot_link
     from CHICTracking.Logic.tracking_pipeline import TrackingPipeline, config_from_arguments
     from CHICTracking.Logic.tracking_server import TrackingServer
 
@@ -120,7 +119,7 @@ def run_serve(args) -> int:
         return 2
     robot = None
     if args.robot is not None:
-        robot = (PlainRobotLink if args.protocol == "plain" else BRPSession)(*args.robot)
+        robot = robot_link(args.protocol, *args.robot)
     server = TrackingServer(pipeline, *args.listen, robot=robot, allow=args.allow,
                             limits=Limits(max_clients=args.max_clients))
     try:

@@ -102,3 +102,13 @@ class PlainRobotLink:
             return GateVerdict("robot", False, "robot link lost while sending")
         self.sent += 1
         return GateVerdict("robot", True, "Correction sent")
+
+
+def robot_link(protocol: str, host: str, port: int):
+    """The robot session for ``protocol``: ``plain`` (`PlainRobotLink`) or ``brp`` (`BRPSession`)."""
+    if protocol == "plain":
+        return PlainRobotLink(host, port)
+    if protocol == "brp":
+        from CHICTracking.Logic.brp_session import BRPSession
+        return BRPSession(host, port)
+    raise ValueError(f"robot protocol {protocol!r} is not 'plain' or 'brp'")
