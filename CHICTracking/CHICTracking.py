@@ -57,7 +57,8 @@ class CHICTracking(ScriptedLoadableModule):
 @parameterNodeWrapper
 class CHICTrackingParameterNode:
     """The module's GUI state, saved with the scene. Ports are TCP ports; `*Listen` makes that
-    connection a server on the port (else a client of host:port); sliceIndex is 0-based."""
+    connection a server on the port (else a client of host:port); sliceIndex is 0-based;
+    scanPlaneFollow sends the scan plane in scanPlaneMode to the scanner during live tracking."""
     inputVolume: slicer.vtkMRMLScalarVolumeNode
     sliceIndex: Annotated[int, Minimum(0)] = 0
     method: Annotated[str, Choice(["model", "thesis"])] = "model"
@@ -76,6 +77,8 @@ class CHICTrackingParameterNode:
     robotPort: Annotated[int, Minimum(1)] = 18945
     robotListen: bool = False
     robotProtocol: Annotated[str, Choice(["plain", "brp"])] = "plain"
+    scanPlaneFollow: bool = False
+    scanPlaneMode: Annotated[str, Choice(["transverse", "best"])] = "transverse"
 
 
 # The Python packages the logic needs beyond what Slicer bundles (numpy, vtk, pydicom, and slicer, qt,

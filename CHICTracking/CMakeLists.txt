@@ -71,7 +71,9 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/mrml/connections.py
   Logic/mrml/display.py
   Logic/mrml/logic.py
+  Logic/mrml/plot.py
   Logic/mrml/reslice.py
+  Logic/mrml/scan_plane_link.py
   Logic/mrml/session.py
   Logic/mrml/volume.py
   Logic/sim/__init__.py
@@ -92,6 +94,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/web/feed.py
   Logic/web/server.py
   Logic/web/snapshot.py
+  Widget/panel_text.py
   Widget/ui_contract.py
   Widget/widget.py
   )

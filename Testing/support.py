@@ -49,3 +49,18 @@ def chic_track(*args) -> list:
     script = Path(sys.executable).with_name("chic-track")
     assert script.exists(), f"{script}: the package is not installed (pip install -e .)"
     return [str(script), *args]
+
+
+CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
+
+
+def headless_chromium():
+    """Debian's chromium through its chromium-driver (Selenium), headless, with a window large
+    enough for the whole supervision page; nothing is downloaded."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for argument in ("--headless=new", "--no-sandbox", "--disable-gpu", "--window-size=1600,1100"):
+        options.add_argument(argument)
+    return webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)

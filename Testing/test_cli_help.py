@@ -8,7 +8,6 @@ import subprocess
 from pathlib import Path
 
 import pytest
-
 from support import chic_track
 
 from CHICTracking.Logic.bench.accuracy import HARDER_CONDITIONS, BenchOptions, harder_conditions

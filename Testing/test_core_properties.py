@@ -11,8 +11,8 @@ from CHICTracking.Logic.core.correction import compute_correction
 from CHICTracking.Logic.core.errors import PoseError
 from CHICTracking.Logic.core.thesis_parameters import (pose_from_thesis_parameters, rotation_angles,
                                                        rotation_from_angles, thesis_parameters, wrap_deg)
-from CHICTracking.Logic.core.transforms import (exp_so3, invert_rigid, orthonormalize, pose_difference, require_rigid,
-                                                rigid)
+from CHICTracking.Logic.core.transforms import (MAX_TRANSLATION_MM, exp_so3, invert_rigid, orthonormalize,
+                                                pose_difference, require_rigid, rigid)
 
 settings.register_profile("chic", max_examples=150, deadline=None)
 settings.load_profile("chic")
@@ -78,7 +78,7 @@ def test_require_rigid_accepts_poses_as_they_are(t):
     np.testing.assert_array_equal(require_rigid(t), t)
 
 
-@given(rigids, st.sampled_from(["scaled", "sheared", "reflected", "nan", "last row"]))
+@given(rigids, st.sampled_from(["scaled", "sheared", "reflected", "nan", "last row", "far"]))
 def test_require_rigid_refuses_what_is_not_a_pose(t, defect):
     bad = t.copy()
     if defect == "scaled":
@@ -89,10 +89,22 @@ def test_require_rigid_refuses_what_is_not_a_pose(t, defect):
         bad[:3, 2] *= -1.0
     elif defect == "nan":
         bad[1, 3] = np.nan
+    elif defect == "far":
+        bad[:3, 3] += 1e12   # a target at 1e12 mm: finite, rigid, and no pose in any scanner room
     else:
         bad[3, 0] = 1e-3
     with pytest.raises(PoseError):
         require_rigid(bad)
+
+
+@given(_rotation_vector(), st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: np.linalg.norm(v) > 1e-3))
+def test_require_rigid_bounds_the_translation_at_10_m(w, direction):
+    """Up to 10 m from the origin (in any direction) is a pose; a micrometre beyond is refused."""
+    unit = np.asarray(direction) / np.linalg.norm(direction)
+    inside = rigid(exp_so3(w), MAX_TRANSLATION_MM * unit * (1 - 1e-12))
+    np.testing.assert_array_equal(require_rigid(inside), inside)
+    with pytest.raises(PoseError, match="target translation is 1e\\+04 mm, beyond 10 m"):
+        require_rigid(rigid(exp_so3(w), (MAX_TRANSLATION_MM + 1e-3) * unit), "target")
 
 
 @given(rigids, _rotation_vector(np.pi * 0.99), translations, rigids)

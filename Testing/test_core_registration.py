@@ -27,10 +27,17 @@ def registrars():
 
 
 # One draw of an error whose RMS is ratio x CRLB stays under SIGMAS x that in all but ~1e-4 of
-# draws (per parameter, Gaussian). The ratios are the bench's RMS/CRLB (README, 1500 slices).
+# draws (per parameter, Gaussian). The ratios are the bench's RMS/CRLB (README; `chic-track bench
+# --sections protocol`, 1500 slices, with the bound of the spot centres, core.crlb).
 SIGMAS = 4.0
-MODEL_RATIO = {"depth_mm": 1.15, "centre": 1.07, "axis_deg": 1.06, "twist_deg": 1.24}
-THESIS_RATIO = {"depth_mm": 1.5, "centre": 2.0, "axis_deg": 1.9, "twist_deg": 1.74}
+MODEL_RATIO = {"depth_mm": 1.14, "centre": 1.08, "axis_deg": 1.06, "twist_deg": 1.29}
+THESIS_RATIO = {"depth_mm": 1.55, "centre": 1.92, "axis_deg": 3.0, "twist_deg": 1.63}
+# One spot missing, against the bound of the spots present (core.crlb leaves out the tubes
+# SimulationOptions.missing names): RMS/CRLB of the model method over the 558 registered of 600
+# seeded slices (one random tube missing; depth +-10 mm, tilt 0-30 deg, any direction and twist,
+# centre 20-60 mm; sigma 50), each known to +-3 % (1/sqrt(2 x 558)). They are near the nine-spot
+# ratios: what the lost spot costs is in the bound, not in a worse fit.
+MISSING_RATIO = {"depth_mm": 1.14, "centre": 1.10, "axis_deg": 1.17, "twist_deg": 1.14}
 
 
 def _check(result, truth, geom, bound, ratio=None, mm_floor=0.01, deg_floor=0.05):
@@ -155,10 +162,21 @@ def test_one_missing_spot_still_registers(registrars):
     truth = pose_from_thesis_parameters(2, 20, 100, 5, (40.0, 40.0), GEOM)
     image = simulate_slice("chic", truth, GEOM, SimulationOptions(missing=("B2",)), np.random.default_rng(4))
     r = registrars["model"].register(image)
-    # The bound counts all nine spots; without one the errors grow: 1.5x the nine-spot ratios.
-    _check(r, truth, GEOM, pose_crlb("chic", truth, GEOM), ratio={k: 1.5 * v for k, v in MODEL_RATIO.items()})
+    _check(r, truth, GEOM, pose_crlb("chic", truth, GEOM, SimulationOptions(missing=("B2",))), ratio=MISSING_RATIO)
     assert r.spots == 8 and "B2" not in r.spot_tubes
     assert not registrars["thesis"].register(image).ok
+
+
+def test_the_bound_counts_only_the_spots_present():
+    """A spot the image does not hold carries no information: the bound without B2 is above the
+    nine-spot bound in every parameter (by more than rounding in depth and axis, which lean on
+    every helix), and naming a tube the model does not have changes nothing."""
+    truth = pose_from_thesis_parameters(2, 20, 100, 5, (40.0, 40.0), GEOM)
+    nine = pose_crlb("chic", truth, GEOM)
+    eight = pose_crlb("chic", truth, GEOM, SimulationOptions(missing=("B2",)))
+    assert all(eight[k] >= nine[k] * (1 - 1e-9) for k in nine), (eight, nine)
+    assert eight["depth_mm"] > 1.01 * nine["depth_mm"] and eight["axis_deg"] > 1.01 * nine["axis_deg"]
+    assert pose_crlb("chic", truth, GEOM, SimulationOptions(missing=("nonesuch",))) == pytest.approx(nine, rel=1e-12)
 
 
 def test_uniform_and_nan_and_4d_inputs():

@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pydicom
 import pytest
 from pydicom.encaps import encapsulate
@@ -118,6 +119,23 @@ def test_each_tracked_image_gets_one_info_log_line(server, files, caplog):
         assert len(mine) == 1 and mine[0].levelno == logging.INFO
         assert re.fullmatch(rf"tracked {ds.SOPInstanceUID} frame 0: OK .*; 9 spots, rms 0\.0\d\d mm, "
                             r"[0-9.]+ ms, published", mine[0].getMessage()), mine[0].getMessage()
+
+
+def test_a_refused_image_gets_one_info_log_line_saying_what_and_why(server, files, caplog):
+    """An image intake stores but registration refuses (noise, no fiducial): one INFO line, from
+    the worker, naming the image and the reason; the pipeline adds none."""
+    caplog.set_level(logging.INFO)
+    noise = variant(files[0], SeriesInstanceUID=generate_uid())
+    pixels = noise.pixel_array
+    noise.PixelData = np.random.default_rng(3).integers(0, 100, pixels.shape).astype(pixels.dtype).tobytes()
+    caplog.clear()
+    assert [a.Status for a in send(server, [noise])] == [0]
+    assert server.worker.wait_idle(60)
+    lines = [r for r in caplog.records if r.name.startswith("CHICTracking") and r.levelno >= logging.INFO]
+    assert len(lines) == 1 and lines[0].levelno == logging.INFO, [r.getMessage() for r in lines]
+    assert re.fullmatch(rf"refused {noise.SOPInstanceUID} frame 0: NOT_FOUND not tracked: 0 spots found; "
+                        r"chic needs at least 8 of its 9, [0-9.]+ ms, not published", lines[0].getMessage()), \
+        lines[0].getMessage()
 
 
 def test_a_start_that_fails_leaves_no_database_or_store_it_created(tmp_path):

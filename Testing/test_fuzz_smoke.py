@@ -2,8 +2,9 @@
 and each target survives a short coverage-guided run from its seed corpus.
 
 `Testing/fuzz/run.sh` is the campaign itself (10^5 executions and more per target); this is its
-smoke run, a few seconds per target. Each runs in its own process: the targets trace memory,
-write temporary stores and are instrumented for coverage.
+smoke run, about 10 s per target (40 s of the CI run for the four, plus their start-up). Each runs
+in its own process: the targets trace memory, write temporary stores and are instrumented for
+coverage.
 """
 import subprocess
 import sys
@@ -13,7 +14,7 @@ import pytest
 
 FUZZ = Path(__file__).with_name("fuzz")
 TARGETS = ["igtl", "dicom", "nrrd", "model"]
-SMOKE_SECONDS = 5
+SMOKE_SECONDS = 10
 
 pytest.importorskip("atheris", reason="atheris has wheels for x86_64 Linux only")
 

@@ -46,13 +46,15 @@ def test_three_processes_closed_loop():
     from CHICTracking.Logic.core.simulate import standard_geometry
     from CHICTracking.Logic.core.transforms import pose_difference
     from CHICTracking.Logic.sim.demo import demo_poses
-    robot = subprocess.Popen(chic("robot-sim", "--listen", "127.0.0.1:0", "--duration", "9"),
-                             stdout=subprocess.PIPE, text=True)
+
+    # robot-sim and serve run until SIGTERM once scanner-sim is done: a fixed duration would race a
+    # slow start of scanner-sim on a loaded machine.
+    robot = subprocess.Popen(chic("robot-sim", "--listen", "127.0.0.1:0"), stdout=subprocess.PIPE, text=True)
     line = robot.stdout.readline()
     assert line.startswith("robot-sim (plain)"), line
     robot_port = _port(line)
-    serve = subprocess.Popen(chic("serve", "--listen", "127.0.0.1:0", "--robot", f"127.0.0.1:{robot_port}",
-                                  "--duration", "7"), stdout=subprocess.PIPE, text=True)
+    serve = subprocess.Popen(chic("serve", "--listen", "127.0.0.1:0", "--robot", f"127.0.0.1:{robot_port}"),
+                             stdout=subprocess.PIPE, text=True)
     line = serve.stdout.readline()
     assert line.startswith("serving on 127.0.0.1:"), line
     serve_port = _port(line.replace("serving on", "serving x on"))
@@ -61,8 +63,12 @@ def test_three_processes_closed_loop():
                              capture_output=True, text=True, timeout=60)
     assert scanner.returncode == 0, scanner.stderr
     sent = int(re.search(r"sent (\d+) images", scanner.stdout).group(1))
+    serve.terminate()
     serve_out = serve.communicate(timeout=30)[0]
+    assert serve.returncode == 0, serve_out
+    robot.terminate()
     robot_out = robot.communicate(timeout=30)[0]
+    assert robot.returncode == 0, robot_out
     tracked = int(re.search(r"tracked (\d+)", serve_out).group(1))
     to_robot = int(re.search(r"to robot (\d+)", serve_out).group(1))
     assert sent >= 10 and tracked >= sent - 2 and to_robot >= 1

@@ -5,8 +5,10 @@ into a temporary folder. A missing compiler or library fails these tests: CI ins
 (Testing/install-test-deps.sh).
 """
 import json
+import os
 import socket
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -31,10 +33,47 @@ def cpp_bin(tmp_path_factory):
     return build
 
 
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def listening_ports(pid) -> set:
+    """The TCP ports process `pid` listens on (its own sockets, from /proc: Linux)."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:   # closed meanwhile
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    ports = set()
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[3] == "0A" and fields[9] in inodes:   # LISTEN
+                ports.add(int(fields[1].rsplit(":", 1)[1], 16))
+    return ports
+
+
+def start_listening(command, attempts=5, timeout=10.0, **popen):
+    """Start the reference server `command(port)` on a port of its own. A port the kernel hands out
+    (bind to port 0) can be taken again before the server binds it, so a server that could not bind
+    (it exits) is started again on another; it is ready once its own socket listens there -- seen
+    in /proc, not by a probe connection, which these one-client-at-a-time servers would take as
+    their client. Returns (process, port)."""
+    for _ in range(attempts):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        proc = subprocess.Popen(command(port), **popen)
+        end = time.monotonic() + timeout
+        while proc.poll() is None and time.monotonic() < end:
+            if port in listening_ports(proc.pid):
+                return proc, port
+            time.sleep(0.01)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+            raise AssertionError(f"{command(port)[0]} not listening on {port} after {timeout:.0f} s")
+        proc.communicate()   # it could not bind: another port
+    raise AssertionError(f"{command(0)[0]} could not listen on any of {attempts} ports")
 
 
 @pytest.fixture
@@ -47,18 +86,6 @@ def server():
     srv.stop()
 
 
-
-
-def wait_listening(port, proc, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        assert proc.poll() is None, "reference server exited"
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return
-        except OSError:
-            time.sleep(0.05)
-    raise AssertionError(f"nothing listening on {port}")
 
 
 def expected_checker_ijk_to_ras():
@@ -195,9 +222,8 @@ def test_reference_client_slice_tracked_by_serve(cpp_bin, tmp_path):
 # -- we send, C++ decodes ----------------------------------------------------------------------
 
 def run_checker_receiver(cpp_bin, count, messages):
-    port = free_port()
-    proc = subprocess.Popen([str(cpp_bin / "igtl_checker"), "receive", str(port), str(count)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc, port = start_listening(lambda port: [str(cpp_bin / "igtl_checker"), "receive", str(port), str(count)],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert json.loads(proc.stdout.readline()) == {"listening": port}
         client = IGTLClient()
@@ -244,12 +270,14 @@ def test_our_messages_decoded_by_reference(cpp_bin):
 
 
 def test_reference_receive_server_prints_our_messages(cpp_bin):
-    port = free_port()
-    proc = subprocess.Popen([str(cpp_bin / "ReceiveServer"), str(port)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc, port = start_listening(lambda port: [str(cpp_bin / "ReceiveServer"), str(port)],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    printed = {"out": [], "err": []}
+    readers = [threading.Thread(target=lambda name, stream: printed[name].extend(stream), args=(name, stream),
+                                daemon=True) for name, stream in (("out", proc.stdout), ("err", proc.stderr))]
+    for reader in readers:
+        reader.start()
     try:
-        wait_listening(port, proc)
-        time.sleep(1.2)   # it accepts once a second; the probe connection above used up one turn
         client = IGTLClient()
         client.connect("127.0.0.1", port)
         m = np.eye(4)
@@ -258,12 +286,15 @@ def test_reference_receive_server_prints_our_messages(cpp_bin):
         client.send(ImageMessage(np.zeros((4, 6), np.float32), np.diag([0.5, 0.5, 2.0, 1.0]),
                                  device_name="Slice"))
         client.send(StatusMessage(1, 0, "OK", "tracked", device_name="CHICStatus"))
-        time.sleep(0.5)
+        # the last message sent is the last printed (one connection, in order)
+        assert wait_for(lambda: " Status    : tracked" in "".join(printed["out"] + printed["err"]), 10.0), printed
         client.close()
-        time.sleep(0.2)
     finally:
         proc.kill()
-    out, err = proc.communicate()
+        proc.wait()
+        for reader in readers:
+            reader.join(timeout=5)
+    out, err = "".join(printed["out"]), "".join(printed["err"])
     text = out + err
     assert "Receiving TRANSFORM data type." in text
     (printed,) = parse_printed_matrices(out)
@@ -274,12 +305,9 @@ def test_reference_receive_server_prints_our_messages(cpp_bin):
 
 
 def test_reference_string_echo_server(cpp_bin):
-    port = free_port()
-    proc = subprocess.Popen([str(cpp_bin / "StringEchoServer"), str(port)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc, port = start_listening(lambda port: [str(cpp_bin / "StringEchoServer"), str(port)],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        wait_listening(port, proc)
-        time.sleep(1.2)
         client = IGTLClient()
         client.connect("127.0.0.1", port)
         client.send(StringMessage("START_UP ✓", device_name="CMD_0001"))

@@ -46,6 +46,12 @@ def with_nan(pose):
     return m
 
 
+def far_away(pose, mm=1e12):
+    m = np.array(pose, dtype=float)   # rigid and finite in float32: only the 10 m bound refuses it
+    m[:3, 3] = mm
+    return m
+
+
 def drain(client, into):
     while (received := client.receive(timeout=0)) is not None:
         into.append(received.message)
@@ -203,6 +209,7 @@ def served():
     (scaled_rotation(TARGET), "not orthonormal"),
     (with_nan(TARGET), "non-finite"),
     (TARGET @ np.diag([1.0, 1.0, -1.0, 1.0]), "reflection"),
+    (far_away(TARGET), "beyond 10 m"),
 ])
 def test_non_rigid_target_answered_bad_target_and_sets_nothing(served, bad, reason, caplog):
     server, sender, other = served

@@ -4,7 +4,6 @@ import time
 
 import numpy as np
 import pytest
-
 from support import wait_for
 
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry

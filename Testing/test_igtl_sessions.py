@@ -53,8 +53,11 @@ class Loop:
         assert wait_for(lambda: self.server.pipeline.target is not None, 5)
 
     def frames(self, n):
+        """Send `n` more slices and wait until the operator has heard each one's verdict (the server
+        answers every IMAGE with one CHICStatus: tracked, refused or skipped)."""
+        answered = len(self.received("CHICStatus")) + n
         self.scanner.run(frames=self.scanner.sent + n)
-        time.sleep(0.2)
+        assert wait_for(lambda: len(self.received("CHICStatus")) >= answered, 30), self.server.stats
 
     def received(self, name=None):
         while True:
@@ -179,7 +182,8 @@ def commands(loop):
 def test_brp_full_session(loops):
     loop = brp_loop(loops)
     loop.frames(2)   # a gated pose for CALIBRATION
-    assert wait_for(lambda: loop.robot.calibration is not None)
+    # the robot keeps the CLB, then its STATUS CALIBRATION tells the link it was accepted
+    assert wait_for(lambda: loop.robot.calibration is not None and loop.link.calibration is not None)
     np.testing.assert_allclose(loop.robot.calibration, loop.link.calibration, atol=1e-5)
     loop.target()
     assert wait_for(lambda: moving(loop))
@@ -261,7 +265,11 @@ def test_brp_garbage_robot_position_is_dropped_not_forwarded(loops):
     garbage[3] = [0, 0, 0, 1]
     loop.robot.server.broadcast(TransformMessage(garbage, device_name="CURRENT_POSITION"))
     assert wait_for(lambda: loop.link.invalid_matrices == 1)
-    time.sleep(0.3)
+    # a rigid one sent after it is forwarded: had the garbage been, it would have arrived first
+    marker = np.eye(4)
+    marker[:3, 3] = [7.25, -3.5, 1.0]
+    loop.robot.server.broadcast(TransformMessage(marker, device_name="CURRENT_POSITION"))
+    assert wait_for(lambda: any(np.allclose(m.matrix, marker) for m in loop.received("CURRENT_POSITION")))
     assert not any(np.abs(m.matrix).max() > 1e6 for m in loop.received("CURRENT_POSITION"))
     assert any("invalid robot matrix" in s.status_string for s in loop.received("CHICRobotLink"))
 

@@ -5,18 +5,23 @@ server)."""
 import re
 import signal
 import subprocess
+import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from support import chic_track, rigid_about, wait_for
 
 from CHICTracking.Logic.core.crlb import pose_covariance
+from CHICTracking.Logic.core.errors import ConfigurationError
 from CHICTracking.Logic.core.fiducial_model import FiducialModel
 from CHICTracking.Logic.core.image_io import SliceImage
 from CHICTracking.Logic.core.simulate import SimulationOptions, add_rician_noise, simulate_slice, standard_geometry
 from CHICTracking.Logic.core.transforms import pose_difference
-from CHICTracking.Logic.igtl.messages import StringMessage, TransformMessage, slice_from_image_message
-from CHICTracking.Logic.igtl.transport import IGTLServer
+from CHICTracking.Logic.igtl.messages import (StringMessage, TransformMessage, image_message_from_slice,
+                                              slice_from_image_message)
+from CHICTracking.Logic.igtl.tracking_server import TrackingServer
+from CHICTracking.Logic.igtl.transport import IGTLClient, IGTLServer
 from CHICTracking.Logic.sim.demo import demo_poses
 from CHICTracking.Logic.sim.plane_following import point_error_sigma_mm, run_plane_following
 from CHICTracking.Logic.sim.scanner_sim import ScannerSim, Trajectory
@@ -94,6 +99,24 @@ def test_the_best_plane_predicts_the_bound_and_tilts_for_a_distant_target():
     assert np.argmin(errors) != 0 and errors.min() < errors[0] / 3
 
 
+def test_best_sizes_its_candidate_slice_to_the_model_or_refuses():
+    # The Z-frame's rods cross 30-35 mm from its axis, past the standard 96x96 slice of 0.5 mm pixels:
+    # there the spots are off the image, their amplitudes carry nothing and the bound was singular.
+    zframe = FiducialModel.load("zframe")
+    with pytest.raises(ConfigurationError, match="past the 96x96 slice of 0.5 mm pixels"):
+        PlaneCandidates(zframe, depths_mm=(0.0,), tilts_deg=(0.0,), options=SimulationOptions(shape=(96, 96)))
+    candidates = PlaneCandidates(zframe, depths_mm=(0.0,), tilts_deg=(0.0, 30.0), directions=4)
+    assert candidates.slice_shape == (192, 192)   # profiles reach 45 mm from the axis at 30° of tilt
+    assert len(candidates.planes) == 5 and np.all(np.isfinite(candidates.covariances))
+    errors = candidates.predicted_error_mm(np.zeros(3))
+    assert np.all((errors > 0) & (errors < 0.1)), errors
+    follower = ScanPlaneFollower("best", zframe, candidates=candidates)
+    decision = follower.update(SimpleNamespace(pose=POSES.start, result=SimpleNamespace(ok=True, hint=""), stream="z"))
+    np.testing.assert_allclose(decision.plane, POSES.start @ candidates.planes[np.argmin(errors)], atol=1e-9)
+    # the CHIC frame keeps the standard slice (its spots reach 17 mm)
+    assert PlaneCandidates(MODEL, depths_mm=(0.0,), tilts_deg=(0.0,)).slice_shape == (96, 96)
+
+
 def test_the_scanner_simulator_takes_the_plane_and_the_sequence_commands():
     images = []
     server = IGTLServer(port=0, on_message=lambda conn, r: images.append(r.message)
@@ -154,3 +177,75 @@ def test_serve_sends_the_plane_to_the_image_sender():
     finally:
         serve.send_signal(signal.SIGTERM)
         assert serve.wait(30) == 0
+
+
+def test_tracking_lost_holds_the_plane_and_the_status_says_so():
+    """Through the server, as the image's sender sees it: PLANE_0 and CHICScanPlane FOLLOWED after a
+    tracked slice; after slices with no pose no PLANE_0, CHICScanPlane 13 HELD and why, the last
+    plane kept; tracked again, it follows again."""
+    server = TrackingServer(TrackingPipeline(), port=0)
+    server.scan_plane = ScanPlaneFollower("transverse", MODEL)
+    server.start()
+    received = []
+    sender = IGTLClient(on_message=lambda r: received.append(r.message), queue_size=0)
+
+    def send(image) -> dict:
+        """One slice; the newest message of each device name the server sent back, once CHICScanPlane came."""
+        start = len(received)
+        sender.send(image_message_from_slice(image, device_name="ScannerSlice", timestamp=time.time()))
+        assert wait_for(lambda: any(m.device_name == "CHICScanPlane" for m in received[start:]), 10)
+        return {m.device_name: m for m in received[start:]}
+
+    try:
+        sender.connect("127.0.0.1", server.port)
+        tracked = lambda seed: simulate_slice("chic", POSES.start, GEOMETRY, SimulationOptions(),  # noqa: E731
+                                              np.random.default_rng(seed))
+        first = send(tracked(0))
+        assert (first["CHICScanPlane"].code, first["CHICScanPlane"].error_name) == (1, "FOLLOWED")
+        plane = first["PLANE_0"].matrix
+        for _ in range(2):
+            held = send(blank_slice())
+            assert "PLANE_0" not in held and held["CHICStatus"].error_name != "OK"
+            status = held["CHICScanPlane"]
+            assert (status.code, status.error_name) == (13, "HELD")
+            assert status.status_string == "scan plane held: no accepted pose"
+            np.testing.assert_allclose(server.scan_plane.plane, plane, atol=1e-5)   # PLANE_0 is float32
+        again = send(tracked(1))
+        assert again["CHICScanPlane"].error_name == "FOLLOWED" and "PLANE_0" in again
+        assert server.stats.planes_sent == 2
+    finally:
+        sender.close()
+        server.stop()
+
+
+def summary_lines(stdout: str) -> dict:
+    """`chic-track demo --travel`'s summary: mode -> (tracked, slices, pose mm, CRLB mm, pose deg,
+    CRLB deg, target mm, CRLB mm), the numbers None when nothing was tracked."""
+    found = {}
+    summary = stdout.split("\nsummary:\n")[1]
+    for m in re.finditer(r"^  (off|transverse|best) +tracked (\d+)/(\d+) \(\d+%\)(.*)$", summary, re.M):
+        numbers = [float(v) for v in re.findall(r"\d+\.\d+", m.group(4))]
+        found[m.group(1)] = (int(m.group(2)), int(m.group(3)), *(numbers or [None] * 6))
+    return found
+
+
+def test_the_travel_demo_loses_a_fixed_plane_and_keeps_a_following_one():
+    """`chic-track demo --travel` through the console script, short: the frame travels 40 mm and tilts
+    25 degrees in 16 slices (2.7 mm per slice, within best's 3 mm motion margin)."""
+    slices = 16
+    done = subprocess.run(chic_track("demo", "--travel", "--slices", str(slices)), capture_output=True, text=True,
+                          timeout=900)
+    assert done.returncode == 0, done.stdout + done.stderr
+    rows = re.findall(r"^ +\d+ +\d+\.\d +\d+\.\d (\S+)", done.stdout, re.M)
+    assert len(rows) == 3 * slices
+    runs = summary_lines(done.stdout)
+    assert set(runs) == {"off", "transverse", "best"}
+    off = runs["off"]
+    assert off[0] < slices and off[1] == slices                  # it left the measurement range
+    assert re.search(r"^  off .*; lost from slice \d+$", done.stdout, re.M)
+    for mode in ("transverse", "best"):
+        tracked, total, pose_mm, crlb_mm, pose_deg, crlb_deg, target_mm, crlb_target = runs[mode]
+        assert tracked == total == slices, mode
+        # the estimator's RMS is 0.7-1.05x the bound here, and an RMS of 16 3-D errors stays within
+        # 1.5x of its expectation but for a chance far below 1e-6: 2.5x the bound, from the injected noise
+        assert pose_mm <= 2.5 * crlb_mm and pose_deg <= 2.5 * crlb_deg and target_mm <= 2.5 * crlb_target, runs[mode]

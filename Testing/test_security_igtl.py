@@ -246,10 +246,13 @@ def test_robot_reports_come_only_from_the_robot_link_and_corrections_name_their_
         operator.send(image_message_from_slice(start_slice, device_name="Scanner"))
         assert "robot: Correction sent" in operator.wait("CHICStatus").status_string
         assert wait_for(lambda: len(robot.events_of("recv")) >= 1)
+        # The operator connected after the robot's first report, so its first CURRENT_POSITION is
+        # the one the robot sends once it has moved: robot -> link -> server -> operator, which
+        # under load arrives well after the robot logged the correction.
+        operator.wait("CURRENT_POSITION")
         # every CURRENT_POSITION a client saw is the robot's own, never the impostor's
         for position in operator.named("CURRENT_POSITION"):
             assert abs(position.matrix[0, 3] - shifted(POSES.start, 9.0)[0, 3]) > 1.0
-        assert operator.named("CURRENT_POSITION")
         for peer in (operator, impostor):
             peer.close()
         rows = audited.rows(capsys)

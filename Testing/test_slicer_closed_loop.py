@@ -36,7 +36,8 @@ def _cli(*args):
 def loop():
     scene = slicer.vtkMRMLScene()
     logic = CHICTrackingLogic(scene)
-    robot = _cli("robot-sim", "--listen", "127.0.0.1:0", "--duration", str(SCANNER_SECONDS + 8))
+    # The robot runs until the fixture ends it: a duration would race a slow start of scanner-sim.
+    robot = _cli("robot-sim", "--listen", "127.0.0.1:0")
     banner = robot.stdout.readline()
     match = re.search(r":(\d+)\s*$", banner)
     assert match, f"robot-sim did not say where it listens: {banner!r}"
@@ -45,7 +46,9 @@ def loop():
     scanner = _cli("scanner-sim", "--connect", f"127.0.0.1:{scanner_link.port}",
                    "--follow-robot", f"127.0.0.1:{match.group(1)}", "--target", "--rate", "4",
                    "--duration", str(SCANNER_SECONDS))
-    deadline = time.monotonic() + SCANNER_SECONDS + 15
+    # The loop ends when scanner-sim does; the deadline only guards against a hung simulator, so it
+    # allows for a loaded machine where starting a Python process with numba takes tens of seconds.
+    deadline = time.monotonic() + SCANNER_SECONDS + 120
     while scanner.poll() is None and time.monotonic() < deadline:
         logic.processEvents()
         if not logic.isTracking and scene.GetFirstNodeByName("ScannerSlice") is not None:

@@ -5,7 +5,10 @@ watches a real `TrackingServer` fed by the scanner simulator, with a BRP robot s
 and reads what a person sees: where the spot markers and the predicted tube crossings are drawn on
 screen, mapped back to slice pixels and compared with the simulated truth (within a pixel, before
 and after zooming); the thesis parameters against the truth (within 5 of the standard errors shown),
-the correction, the gates, the robot's BRP phase, the frame counters, a refusal and its reason.
+the correction, the gates, the robot's BRP phase, the frame counters, a refusal and its reason;
+with `--scan-plane transverse`, the plane's state (FOLLOWED, HELD and why) and numbers against the
+PLANE_0 and CHICScanPlane the image's sender got, and an image refused unread (BAD_IMAGE) in the
+refusals with its reason.
 Without a browser: the access token on a non-local bind (HTTP and the event stream), a stalled page
 that never slows the tracker, dicom-serve's feed, and both commands' --web option.
 """
@@ -24,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import chic_track, wait_for
+import support
+from support import chic_track, headless_chromium, wait_for
 
 from CHICTracking.Logic.core.correction import compute_correction
 from CHICTracking.Logic.core.fiducial_model import FiducialModel
@@ -32,17 +36,19 @@ from CHICTracking.Logic.core.image_io import SliceImage, write_dicom_series
 from CHICTracking.Logic.core.simulate import (SimulationOptions, add_rician_noise, simulate_slice, spot_truth,
                                               standard_geometry)
 from CHICTracking.Logic.core.thesis_parameters import thesis_parameters
-from CHICTracking.Logic.igtl.messages import TransformMessage, image_message_from_slice
+from CHICTracking.Logic.igtl.messages import ImageMessage, TransformMessage, image_message_from_slice
 from CHICTracking.Logic.igtl.robot_link import robot_link
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
+from CHICTracking.Logic.igtl.transport import IGTLClient
 from CHICTracking.Logic.sim.demo import demo_poses
 from CHICTracking.Logic.sim.robot_sim import RobotSim, RobotSimConfig
 from CHICTracking.Logic.sim.scanner_sim import ScannerSim, Trajectory
 from CHICTracking.Logic.tracking.pipeline import TrackingPipeline
+from CHICTracking.Logic.tracking.scan_plane import ScanPlaneFollower
 from CHICTracking.Logic.web.feed import PageCursor, SupervisionFeed, follow_dicom_server, follow_tracking_server
 from CHICTracking.Logic.web.server import SupervisionServer
 
-CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
+CHROMIUM, CHROMEDRIVER = Path(support.CHROMIUM), Path(support.CHROMEDRIVER)
 GEOMETRY = standard_geometry()
 POSES = demo_poses(GEOMETRY)
 MODEL = FiducialModel.load("chic")
@@ -87,13 +93,8 @@ def status(url, headers=None) -> int:
 def browser():
     if not (CHROMIUM.exists() and CHROMEDRIVER.exists()):
         pytest.skip("Debian's chromium and chromium-driver are not installed (Testing/install-test-deps.sh)")
-    webdriver = pytest.importorskip("selenium.webdriver")
-    from selenium.webdriver.chrome.service import Service
-    options = webdriver.ChromeOptions()
-    options.binary_location = str(CHROMIUM)
-    for argument in ("--headless=new", "--no-sandbox", "--disable-gpu", "--window-size=1600,1000"):
-        options.add_argument(argument)
-    driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=options)
+    pytest.importorskip("selenium.webdriver")
+    driver = headless_chromium()
     yield driver
     driver.quit()
 
@@ -130,7 +131,7 @@ def send_and_wait(feed, scanner, t) -> np.ndarray:
     return scanner._truth_poses[-1]
 
 
-def test_the_page_shows_the_live_session(browser, session, tmp_path):
+def test_the_page_shows_the_live_session(browser, session):
     server, feed, web, scanner = session
     assert web.token is None and web.url == f"http://127.0.0.1:{web.port}/"
     for k in range(3):
@@ -215,9 +216,75 @@ def test_the_page_shows_the_live_session(browser, session, tmp_path):
     assert len(latencies) >= 10 and np.median(latencies) < 100
     browser.find_element("id", "reset-view").click()
     assert browser.execute_script(READ_OVERLAY)["width"] == pytest.approx(unzoomed["width"])
-    browser.save_screenshot(str(tmp_path / "supervision.png"))
-    if os.environ.get("CHIC_SUPERVISION_SCREENSHOT"):   # README's picture: docs/supervision.png
-        shutil.copy(tmp_path / "supervision.png", os.environ["CHIC_SUPERVISION_SCREENSHOT"])
+
+
+def numbers(text_shown) -> np.ndarray:
+    return np.array([float(v) for v in re.findall(r"-?\d+\.\d+", text_shown)])
+
+
+def test_the_page_shows_the_scan_plane_and_every_refusal(browser, session, tmp_path):
+    server, feed, web, scanner = session
+    received = []   # what the server sends this image sender (PLANE_0, CHICScanPlane go only to it)
+    sender = IGTLClient(on_message=lambda r: received.append(r.message), queue_size=0)
+    sender.connect("127.0.0.1", server.port)
+    server.scan_plane = ScanPlaneFollower("transverse", MODEL)
+    browser.get(web.url)
+
+    def send(message, answer="CHICScanPlane") -> dict:
+        """`message` to the server; the newest of each device name it sent back, once `answer` came."""
+        start = len(received)
+        sender.send(message)
+        assert wait_for(lambda: any(m.device_name == answer for m in received[start:]), 10)
+        return {m.device_name: m for m in received[start:]}
+
+    def plane_shown() -> dict:
+        return {k: text(browser, f"plane-{k}") for k in ("mode", "state", "reason", "centre", "normal", "tilt", "frame")}
+
+    try:
+        image = simulate_slice("chic", POSES.start, GEOMETRY, SimulationOptions(), np.random.default_rng(11))
+        sent = send(image_message_from_slice(image, device_name="ScannerSlice", timestamp=time.time()))
+        followed, frame = sent["CHICScanPlane"], feed.frame
+        assert followed.error_name == "FOLLOWED", followed.status_string
+        plane, pose = sent["PLANE_0"].matrix, sent["FiducialToScanner"].matrix
+        assert wait_for(lambda: plane_shown()["frame"] == f"#{frame}", 5), plane_shown()
+        shown = plane_shown()
+        assert shown["mode"] == "transverse" and shown["state"] == "FOLLOWED" and shown["reason"] == followed.status_string
+        # the plane as PLANE_0 carried it, to the digits shown (rounded twice: the view's JSON, the
+        # page's text); its tilt from the axis of the pose sent
+        assert np.abs(numbers(shown["centre"]) - plane[:3, 3]).max() <= 0.0056
+        assert np.abs(numbers(shown["normal"]) - plane[:3, 2]).max() <= 5.6e-5
+        tilt = np.degrees(np.arccos(np.clip(plane[:3, 2] @ pose[:3, 2], -1, 1)))
+        assert abs(float(shown["tilt"]) - tilt) <= 0.0056
+
+        # tracking lost: the last plane is held, and the page says why, as CHICScanPlane did
+        held = send(image_message_from_slice(blank_slice(1), device_name="ScannerSlice", timestamp=time.time()))
+        assert "PLANE_0" not in held and held["CHICScanPlane"].error_name == "HELD", \
+            {name: getattr(m, "status_string", "") for name, m in held.items()}
+        assert wait_for(lambda: plane_shown()["state"] == "HELD", 5), plane_shown()
+        assert plane_shown() == {**shown, "state": "HELD", "reason": held["CHICScanPlane"].status_string,
+                                 "frame": f"#{frame} (held)"}
+        assert held["CHICScanPlane"].status_string.startswith("scan plane held: ")
+
+        # an image refused before tracking (not one slice): in the refusals with CHICStatus's reason
+        volume = ImageMessage(np.zeros((3, 16, 16), np.float32), ijk_to_world_matrix=GEOMETRY,
+                              device_name="ScannerSlice", timestamp=time.time())
+        bad = send(volume, answer="CHICStatus")["CHICStatus"]
+        assert bad.error_name == "BAD_IMAGE" and "3 slices" in bad.status_string
+        rows = lambda: browser.execute_script(  # noqa: E731
+            "return [...document.querySelectorAll('#refusals tr')].map(r => [...r.cells].map(c => c.textContent))")
+        assert wait_for(lambda: rows() and rows()[0][0] == "image" and rows()[0][2:] == ["BAD_IMAGE", bad.status_string], 5), rows()
+        assert feed.frame == frame + 1 and text(browser, "counter-bad_images") == str(server.stats.bad_images)
+
+        # tracked again, for README's picture
+        image = simulate_slice("chic", POSES.start, GEOMETRY, SimulationOptions(), np.random.default_rng(12))
+        send(image_message_from_slice(image, device_name="ScannerSlice", timestamp=time.time()))
+        assert wait_for(lambda: browser.execute_script("return window.chicSupervision.shown") == frame + 2, 5)
+        browser.save_screenshot(str(tmp_path / "supervision.png"))
+        if os.environ.get("CHIC_SUPERVISION_SCREENSHOT"):   # README's picture: docs/supervision.png
+            shutil.copy(tmp_path / "supervision.png", os.environ["CHIC_SUPERVISION_SCREENSHOT"])
+    finally:
+        server.scan_plane = None
+        sender.close()
 
 
 def tracked_output():
@@ -279,9 +346,11 @@ def test_a_stalled_page_never_slows_the_tracker():
         thread = threading.Thread(target=tracker, daemon=True)
         thread.start()
         thread.join(10)
-        # what the tracker thread pays per frame, with the page stalled: a few attribute reads
+        # what the tracker thread pays per frame, with the page stalled: a few attribute reads. A
+        # frame that waited on the page would wait for the whole stall (seconds); one preemption of
+        # this thread on a loaded 2-core machine is tens of ms, hence the bounds
         assert not thread.is_alive() and len(took) == 300
-        assert max(took) < 0.02 and sum(took) < 0.5, (max(took), sum(took))
+        assert max(took) < 0.25 and sum(took) < 0.5, (max(took), sum(took))
         data, messages = data[data.index(b"\n\n") + 2:], []   # from the second message on
         deadline = time.monotonic() + 10
         while not (messages and messages[-1]["frame"] and messages[-1]["frame"]["frame"] == 300):

@@ -56,6 +56,9 @@ UI_WIDGETS = {
     "robotServerCheckBox": "QCheckBox",
     "robotConnectButton": "QPushButton",
     "robotStateLabel": "QLabel",
+    "scanPlaneCheckBox": "QCheckBox",
+    "scanPlaneModeComboBox": "QComboBox",
+    "scanPlaneStateLabel": "QLabel",
     "robotProtocolComboBox": "QComboBox",
     "brpPhaseLabel": "QLabel",
     "brpReplyLabel": "QLabel",
@@ -73,6 +76,7 @@ UI_WIDGETS = {
     "exportCsvButton": "QPushButton",
     "clearSessionButton": "QPushButton",
     "loadSessionButton": "QPushButton",
+    "showPlotButton": "QPushButton",
 }
 
 # The Session panel's row for actions on stored sessions; it holds loadSessionButton.
@@ -97,4 +101,6 @@ PARAMETER_BINDINGS = {
     "robotPortSpinBox": "robotPort",
     "robotServerCheckBox": "robotListen",
     "robotProtocolComboBox": "robotProtocol",
+    "scanPlaneCheckBox": "scanPlaneFollow",
+    "scanPlaneModeComboBox": "scanPlaneMode",
 }

@@ -17,6 +17,7 @@ import slicer
 from slicer.ScriptedLoadableModule import ScriptedLoadableModuleWidget
 from slicer.util import VTKObservationMixin
 
+from CHICTracking.Widget.panel_text import thesis_texts
 from CHICTracking.Widget.ui_contract import UI_WIDGETS
 
 REFRESH_INTERVAL_MS = 50
@@ -24,13 +25,6 @@ REFRESH_INTERVAL_MS = 50
 BRP_BUTTONS = {"brpStartUpButton": "START_UP", "brpPlanningButton": "PLANNING", "brpCalibrationButton": "CALIBRATION",
                "brpTargetingButton": "TARGETING", "brpMoveButton": "MOVE_TO_TARGET", "brpManualButton": "MANUAL",
                "brpStopButton": "STOP", "brpEmergencyButton": "EMERGENCY"}
-
-
-def _format_thesis(thesis):
-    if thesis is None:
-        return ("-",) * 5
-    return (f"{thesis.depth_mm:.2f}", f"({thesis.centre_mm[0]:.2f}, {thesis.centre_mm[1]:.2f})",
-            f"{thesis.elevation_deg:.2f}", f"{thesis.direction_deg:.2f}", f"{thesis.twist_deg:.2f}")
 
 
 class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
@@ -82,6 +76,8 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.inputVolumeSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.onInputChanged)
         self.ui.scannerConnectButton.connect("toggled(bool)", lambda on: self.onConnect("scanner", on))
         self.ui.robotConnectButton.connect("toggled(bool)", lambda on: self.onConnect("robot", on))
+        self.ui.scanPlaneCheckBox.connect("toggled(bool)", self.onScanPlaneChanged)
+        self.ui.scanPlaneModeComboBox.connect("currentIndexChanged(int)", self.onScanPlaneChanged)
         for button, phase in BRP_BUTTONS.items():
             getattr(self.ui, button).connect("clicked()", lambda phase=phase: self.onRobotCommand(phase))
         self.ui.showSpotsCheckBox.connect("toggled(bool)", self.onDisplayOptionChanged)
@@ -89,6 +85,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.exportCsvButton.connect("clicked()", self.onExportCsv)
         self.ui.clearSessionButton.connect("clicked()", self.onClearSession)
         self.ui.loadSessionButton.connect("clicked()", self.onLoadSession)
+        self.ui.showPlotButton.connect("clicked()", self.onShowPlot)
 
         self.addObserver(slicer.mrmlScene, slicer.mrmlScene.StartCloseEvent, self.onSceneStartClose)
         self.addObserver(slicer.mrmlScene, slicer.mrmlScene.EndCloseEvent, self.onSceneEndClose)
@@ -286,6 +283,17 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             return
         button.text = "Disconnect"
 
+    def onScanPlaneChanged(self, *unused):
+        # the widgets, not the parameter node: this slot may run before the binding updates it
+        mode = self.ui.scanPlaneModeComboBox.currentText if self.ui.scanPlaneCheckBox.checked else "off"
+        try:
+            with slicer.util.WaitCursor():
+                self.logic.setScanPlaneMode(mode, self._fiducial())
+        except ValueError as exc:   # ConfigurationError: this model cannot have the mode; it stays off
+            slicer.util.errorDisplay(f"Could not follow the frame with the {mode} scan plane: {exc}")
+            self.ui.scanPlaneCheckBox.checked = False
+        self.ui.scanPlaneStateLabel.text = self.logic.scanPlaneState.text
+
     def onRobotCommand(self, phase):
         slicer.util.showStatusMessage(f"BRP {phase}: {self.logic.robotCommand(phase)}", 3000)
 
@@ -300,7 +308,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
 
     def onClearSession(self):
         if slicer.util.confirmOkCancelDisplay("Start a new session? The recorded poses are cleared."):
-            self.logic.session.clear()
+            self.logic.newSession()
             self.refreshStatus()
 
     def onLoadSession(self):
@@ -320,6 +328,10 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.refreshStatus()
         slicer.util.showStatusMessage(f"{rows} images loaded from {os.path.basename(path)}", 5000)
 
+    def onShowPlot(self):
+        if not self.logic.sessionPlot.show():
+            slicer.util.showStatusMessage("No plot view here; the chart is the node 'CHICTracking plot'", 5000)
+
     # ------------------------------------------------------------------ status
     def onTimer(self):
         self.logic.processEvents()
@@ -329,6 +341,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
                                                                  self.logic.remoteTargetRefusal)))
         self.ui.scannerStateLabel.text = self.logic.connectionState("scanner")
         self.ui.robotStateLabel.text = self.logic.connectionState("robot")
+        self.ui.scanPlaneStateLabel.text = self.logic.scanPlaneState.text
         brp = self.logic.robotLinkInfo()
         self.ui.brpPhaseLabel.text = (f"{brp['phase']}" + (f"; last fault: {brp['faults'][-1]}" if brp["faults"] else "")
                                       if brp else "-")
@@ -347,10 +360,12 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             else:
                 self.ui.statusLabel.text = f"Refused ({result.qualityText})"
                 self.ui.lastRefusalLabel.text = f"{result.source or 'slice'}: {result.reason}"
-            labels = (self.ui.depthLabel, self.ui.centreLabel, self.ui.elevationLabel, self.ui.directionLabel,
-                      self.ui.twistLabel)
-            for label, text in zip(labels, _format_thesis(result.thesis if result.ok else None)):
-                label.text = text
+            texts = thesis_texts(result.thesis, result.standard_errors) if result.ok else thesis_texts(None)
+            self.ui.depthLabel.text = texts.depth
+            self.ui.centreLabel.text = texts.centre
+            self.ui.elevationLabel.text = texts.elevation
+            self.ui.directionLabel.text = texts.direction
+            self.ui.twistLabel.text = texts.twist
         status = self.logic.correctionStatus
         self.ui.correctionStatusLabel.text = ("Correction up to date" if status.ok else status.reason)
         self.ui.sessionRowsLabel.text = str(self.logic.session.rowCount)

@@ -87,6 +87,7 @@ def _instrument_functions(atheris, module) -> None:
 
 def run(name: str, options: list) -> None:
     import atheris
+
     # a refusal is logged at WARNING: once per input would be most of what a campaign prints
     logging.disable(logging.CRITICAL)
     module = load(name, instrumented=True)

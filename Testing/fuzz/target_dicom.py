@@ -8,7 +8,12 @@ with a real database and store in a temporary folder, on tmpfs when there is one
   validation did not foresee, logged as "intake failed"); a refused image leaves the store
   exactly as it was; a stored one is exactly one new file holding the bytes received;
 - register: volumes or an `ImageError`; an image the intake stored must also read, to the same
-  frames and geometry.
+  frames and geometry;
+- memory (`memory.py`): each of the two may allocate at most `MEMORY.bytes_factor` x the file's
+  bytes (its data set inflated, when deflated) + `MEMORY.pixel_factor` x 8 bytes per pixel the
+  header declares (Rows x Columns x frames x samples), the declared pixels counting for nothing
+  past `image_io.MAX_IMAGE_PIXELS`: such an image is refused before its pixel data are decoded
+  (0xA700 at the intake).
 
 `mutate` changes what the validation looks at, on a parsed data set: tags removed (at the top or
 inside a functional group), wrong VRs (the two VR letters on the wire), absurd Rows / Columns /
@@ -25,19 +30,25 @@ import random
 import shutil
 import tempfile
 import warnings
+import zlib
 from pathlib import Path
 
 import numpy as np
 import pydicom
+from memory import Bound, bounded
+from pydicom.filereader import _read_file_meta_info, read_preamble
 from pydicom.uid import (CTImageStorage, DeflatedExplicitVRLittleEndian, ExplicitVRBigEndian, ExplicitVRLittleEndian,
                          ImplicitVRLittleEndian, JPEGBaseline8Bit, RLELossless)
 
 from CHICTracking.Logic.core.errors import ImageError
-from CHICTracking.Logic.core.image_io import read_images, write_dicom_series
+from CHICTracking.Logic.core.image_io import MAX_IMAGE_PIXELS, read_images, write_dicom_series
 from CHICTracking.Logic.dicom.database import TrackingDB
 from CHICTracking.Logic.dicom.intake import Intake
 
 CATCH_ALL = "cannot process data set"
+# the decoded frames in float64 (8 bytes a pixel) and their stack; pydicom's pixel array and the
+# data set's copies of the file's bytes
+MEMORY = Bound(bytes_factor=6, pixel_factor=4)
 _ROOT = Path(tempfile.mkdtemp(prefix="chic-fuzz-dicom-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None))
 atexit.register(shutil.rmtree, _ROOT, True)
 
@@ -74,7 +85,10 @@ def _check(data: bytes) -> None:
     if _session is None:
         _session = _Session()
     before = _session.files()
-    outcome = _session.intake.accept_part10(data, sender="fuzz")
+    size, pixels = _declared(data)
+    limit, what = MEMORY.bytes(size, pixels), f"{size} bytes declaring {pixels} pixels"
+    outcome = bounded(lambda: _session.intake.accept_part10(data, sender="fuzz"), limit, f"intake of {what}",
+                      again=lambda: _accepted_afresh(data))
     if outcome.reason.startswith(CATCH_ALL):
         raise AssertionError(f"intake did not foresee this data set: {outcome.reason}")
     added = _session.files() - before
@@ -84,10 +98,7 @@ def _check(data: bytes) -> None:
     else:
         assert not added, f"refused or resent image (0x{outcome.status:04X} {outcome.reason}) wrote {added}"
     _register_file.write_bytes(data)
-    try:
-        volumes = read_images(_register_file)
-    except ImageError:
-        volumes = None
+    volumes = bounded(_read_for_register, limit, f"register of {what}")
     if outcome.ok and not outcome.duplicate:
         assert volumes is not None, "an image the intake stored does not read for register"
         read = [volume.slice(k) for volume in volumes for k in range(volume.num_slices)]
@@ -97,6 +108,45 @@ def _check(data: bytes) -> None:
             np.testing.assert_array_equal(a.pixels, b.pixels)
         _session.close()
         _session = None
+
+
+def _accepted_afresh(data: bytes):
+    """The intake's outcome for `data` in a session of its own (the first one may have stored it)."""
+    session = _Session()
+    try:
+        return session.intake.accept_part10(data, sender="fuzz")
+    finally:
+        session.close()
+
+
+def _read_for_register():
+    try:
+        return read_images(_register_file)
+    except ImageError:
+        return None
+
+
+def _declared(data: bytes) -> tuple:
+    """(bytes, pixels) the memory bound allows `data`: its length, plus its data set's inflated
+    length when it is deflated; Rows x Columns x frames x samples as its header declares them (0 if
+    it does not parse, or if they exceed MAX_IMAGE_PIXELS)."""
+    size = len(data)
+    fh = io.BytesIO(data)
+    try:
+        read_preamble(fh, False)
+        if _read_file_meta_info(fh).get("TransferSyntaxUID") == DeflatedExplicitVRLittleEndian:
+            size += len(zlib.decompressobj(-zlib.MAX_WBITS).decompress(data[fh.tell():]))
+    except Exception:  # no file meta, or data that do not inflate: nothing more is allowed
+        pass
+    try:
+        ds = pydicom.dcmread(io.BytesIO(data), stop_before_pixels=True)
+        pixels = 1
+        for keyword in ("Rows", "Columns", "NumberOfFrames", "SamplesPerPixel"):
+            value = ds.get(keyword)
+            pixels *= max(int(value), 1) if value not in (None, "") else 1
+    except Exception:  # what does not parse declares no pixels
+        pixels = 0
+    return size, pixels if pixels <= MAX_IMAGE_PIXELS else 0
 
 
 def _order(image):

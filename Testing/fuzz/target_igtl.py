@@ -11,6 +11,8 @@ Allowed outcomes for every message: a message, or `ProtocolError` (the transport
 connection, so the rest of the stream is not read). Anything else is a crash, and so is:
 - a decoded TRANSFORM that cannot be sent on as `serve` forwards the robot's (header v1), or
   whose matrix is not the 12 numbers of its body;
+- a decoded STRING that is not text, or does not name the character set it came in (only
+  US-ASCII, ISO-8859-1 and UTF-8 are read; any other is a `ProtocolError`);
 - decoding that allocates more than `MEMORY_FACTOR` x the body plus `MEMORY_SLACK_BYTES`
   (tracemalloc peak): a small message claiming a huge image must be refused before any pixel
   buffer exists. The factor is 8 + 2: the float64 slice of uint8 pixels, and the copies of the
@@ -25,9 +27,9 @@ import numpy as np
 import pyigtl
 
 import CHICTracking.Logic.core.image_io  # noqa: F401  (imported by the first IMAGE otherwise: not the decoder's memory)
-from CHICTracking.Logic.igtl.messages import (HEADER_SIZE, ImageMessage, ProtocolError, RawMessage, StatusMessage,
-                                              StringMessage, TransformMessage, decode, encode, parse_header,
-                                              slice_from_image_message)
+from CHICTracking.Logic.igtl.messages import (HEADER_SIZE, IANA_ASCII, IANA_LATIN1, IANA_UTF8, ImageMessage,
+                                              ProtocolError, RawMessage, StatusMessage, StringMessage, TransformMessage,
+                                              decode, encode, parse_header, slice_from_image_message, split_body)
 from CHICTracking.Logic.igtl.transport import Limits
 
 LIMITS = Limits()
@@ -96,6 +98,9 @@ def _check_message(header, body, message, image):
         assert isinstance(message.code, int) and isinstance(message.status_string, str)
     elif isinstance(message, StringMessage):
         assert isinstance(message.string, str)
+        assert message.encoding in (IANA_ASCII, IANA_LATIN1, IANA_UTF8)
+        content = body if header.version == 1 else split_body(header, body).content
+        assert message.encoding == struct.unpack(">H", content[:2])[0]
     elif isinstance(message, RawMessage):
         assert header.type not in ("TRANSFORM", "IMAGE", "STATUS", "STRING", "POINT")
 
@@ -118,6 +123,10 @@ def seeds() -> dict:
         "string_utf8": StringMessage("½ mm Größe", device_name="Note"),
         "point": pyigtl.PointMessage(positions=[[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]], names=["a", "b"], device_name="Pts"),
         "raw_capability": RawMessage("CAPABILITY", struct.pack(">H", 1) + b"IMAGE".ljust(12, b"\0"), device_name="Cap"),
+        "string_latin1": RawMessage("STRING", struct.pack(">HH", IANA_LATIN1, 5) + "Größe".encode("latin-1"),
+                                    device_name="Note"),
+        "string_utf16_refused": RawMessage("STRING", struct.pack(">HH", 1015, 16) + "START_UP".encode("utf-16-be"),
+                                           device_name="CMD_0001"),
     }
     out = {f"v1_{name}": encode(m) for name, m in messages.items()}
     for name in ("transform", "status", "string_utf8", "image_uint16"):

@@ -4,7 +4,8 @@ Allowed outcomes: a model, or a `ModelError`. A model must be usable as the regi
 every number finite, a positive tube diameter and model sigma, a unit-length-able axis hint, each
 tube with an extent (a line's ends apart, a helix's radius positive and z range increasing); its
 plane crossings computed without error; and `as_dict()` must be JSON without NaN that loads back
-to the same model.
+to the same model. Loading may allocate at most `MEMORY.bytes_factor` x the file's bytes (+ slack,
+`memory.py`): parsed JSON holds a Python object for every number and string of the text.
 
 `mutate` replaces, removes or adds one value anywhere in the parsed JSON (numbers, strings, null,
 lists, objects, NaN and infinities, deep nesting), the bytes being left to libFuzzer's own
@@ -21,9 +22,12 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from memory import Bound, bounded
 
 from CHICTracking.Logic.core.errors import ModelError
 from CHICTracking.Logic.core.fiducial_model import FiducialModel
+
+MEMORY = Bound(bytes_factor=64, pixel_factor=0)
 
 _ROOT = Path(tempfile.mkdtemp(prefix="chic-fuzz-model-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None))
 atexit.register(shutil.rmtree, _ROOT, True)
@@ -32,9 +36,8 @@ _FILE = _ROOT / "model.json"
 
 def check(data: bytes) -> None:
     _FILE.write_bytes(data)
-    try:
-        model = FiducialModel.load(_FILE)
-    except ModelError:
+    model = bounded(_load, MEMORY.bytes(len(data), 0), f"model of {len(data)} bytes")
+    if model is None:
         return
     assert np.isfinite(model.tube_diameter_mm) and model.tube_diameter_mm > 0, "tube diameter"
     assert np.isfinite(model.model_sigma_mm) and model.model_sigma_mm > 0, "model sigma"
@@ -49,6 +52,13 @@ def check(data: bytes) -> None:
     model.intersect_plane([0.0, 0.0, 1.0], 0.0)
     exported = json.dumps(model.as_dict(), allow_nan=False)
     assert FiducialModel.from_dict(json.loads(exported)).as_dict() == model.as_dict(), "as_dict does not load back"
+
+
+def _load():
+    try:
+        return FiducialModel.load(_FILE)
+    except ModelError:
+        return None
 
 
 # ----------------------------------------------------------------------------------------- seeds

@@ -2,7 +2,10 @@
 
 Allowed outcomes: one volume, or an `ImageError`. A volume must be usable: finite geometry in every
 slice, rows and columns perpendicular, and it must write back (`write_nrrd`) and read again to the
-same geometry.
+same geometry. Reading may allocate at most `MEMORY.bytes_factor` x the file's bytes (its data
+inflated, when gzip or bzip2) + `MEMORY.pixel_factor` x 8 bytes per pixel the header's sizes declare
+(`memory.py`), the declared pixels counting for nothing past `image_io.MAX_IMAGE_PIXELS`: such a
+file, a gzip bomb, a data file that is not a regular file are refused before the data are read.
 
 `mutate` rewrites the header a line at a time (a field's value replaced by an absurd one, a line
 removed, a field added), the data being left to libFuzzer's byte mutations on the other turns.
@@ -10,21 +13,29 @@ removed, a field added), the data being left to libFuzzer's byte mutations on th
 from __future__ import annotations
 
 import atexit
+import bz2
+import io
 import os
 import random
 import shutil
 import tempfile
 import warnings
+import zlib
 from pathlib import Path
 
+import nrrd
 import numpy as np
+from memory import Bound, bounded
 
 from CHICTracking.Logic.core.errors import ImageError
-from CHICTracking.Logic.core.image_io import image_from_array, read_images, write_nrrd
+from CHICTracking.Logic.core.image_io import (MAX_IMAGE_FILE_BYTES, MAX_IMAGE_PIXELS, image_from_array, read_images,
+                                              write_nrrd)
 
 _ROOT = Path(tempfile.mkdtemp(prefix="chic-fuzz-nrrd-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None))
 atexit.register(shutil.rmtree, _ROOT, True)
 _FILE, _AGAIN = _ROOT / "input.nrrd", _ROOT / "again.nrrd"
+# the data as read and in float64, the stack of slices; for ASCII data, numpy's parse of the text
+MEMORY = Bound(bytes_factor=6, pixel_factor=4)
 
 
 def check(data: bytes) -> None:
@@ -35,9 +46,9 @@ def check(data: bytes) -> None:
 
 def _check(data: bytes) -> None:
     _FILE.write_bytes(data)
-    try:
-        volumes = read_images(_FILE)
-    except ImageError:
+    size, pixels = _declared(data)
+    volumes = bounded(_read, MEMORY.bytes(size, pixels), f"reading {size} bytes declaring {pixels} pixels")
+    if volumes is None:
         return
     assert len(volumes) == 1, f"an NRRD file read as {len(volumes)} volumes"
     volume = volumes[0]
@@ -50,6 +61,41 @@ def _check(data: bytes) -> None:
     write_nrrd(volume, _AGAIN, compress=False)
     again = read_images(_AGAIN)[0]
     np.testing.assert_allclose(again.slice_to_ras, volume.slice_to_ras, rtol=1e-6, atol=1e-6)
+
+
+def _read():
+    try:
+        return read_images(_FILE)
+    except ImageError:
+        return None
+
+
+def _declared(data: bytes) -> tuple:
+    """(bytes, pixels) the memory bound allows `data`: its length, plus its data file's (a regular
+    file within MAX_IMAGE_FILE_BYTES: another is refused unread), plus the data inflated for gzip or
+    bzip2; the product of the header's sizes (0 if the header does not parse or it exceeds
+    MAX_IMAGE_PIXELS)."""
+    fh = io.BytesIO(data)
+    try:
+        header = nrrd.read_header(fh)
+        pixels = int(np.prod([max(int(n), 0) for n in header["sizes"]], dtype=object))
+    except Exception:  # what does not parse declares nothing
+        return len(data), 0
+    size, encoding = len(data), str(header.get("encoding", "")).lower()
+    try:
+        stored = fh.read()
+        data_file = header.get("datafile", header.get("data file"))
+        if data_file is not None:
+            path = _FILE.parent / str(data_file)
+            stored = path.read_bytes() if path.is_file() and path.stat().st_size <= MAX_IMAGE_FILE_BYTES else b""
+            size += len(stored)
+        if encoding in ("gzip", "gz"):
+            size += len(zlib.decompressobj(zlib.MAX_WBITS | 16).decompress(stored))
+        elif encoding in ("bzip2", "bz2"):
+            size += len(bz2.BZ2Decompressor().decompress(stored))
+    except Exception:  # unreadable or corrupt data: nothing more is allowed
+        pass
+    return size, pixels if pixels <= MAX_IMAGE_PIXELS else 0
 
 
 # ----------------------------------------------------------------------------------------- seeds

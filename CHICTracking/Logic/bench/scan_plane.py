@@ -3,8 +3,8 @@
 On `sim.plane_following.AxialTravel` (the frame travels 40 mm along its axis and tilts by 25°,
 40 slices, one at a time through `serve`'s server and the scanner simulator), for each mode: the
 share of slices with a published pose, the RMS error of the pose (mm, degrees) and of the target
-point (TargetToScanner's origin, mm) against the truth, and the Cramér–Rao bound of the target point
-in the planes that were imaged (RMS over the tracked slices of its 1-σ error).
+point (TargetToScanner's origin, mm) against the truth, each next to its Cramér–Rao bound in the
+planes that were imaged (RMS over the tracked slices of the 1-σ error).
 """
 from __future__ import annotations
 
@@ -23,12 +23,14 @@ def run_bench(slices: int = 40, travel_mm: float = 40.0, tilt_deg: float = 25.0,
     out = out or sys.stdout
     print(f"scan plane following: the frame travels {travel_mm:g} mm along its axis and tilts {tilt_deg:g} deg "
           f"over {slices} slices", file=out)
-    print("| scan plane | tracked | pose RMS (mm) | pose RMS (°) | target RMS (mm) | target CRLB (mm) |", file=out)
-    print("|---|---|---|---|---|---|", file=out)
+    print("| scan plane | tracked | pose RMS (mm) | CRLB (mm) | pose RMS (°) | CRLB (°) | target RMS (mm) | "
+          "target CRLB (mm) |", file=out)
+    print("|---|---|---|---|---|---|---|---|", file=out)
     runs = []
     for mode in MODES:
         run = run_plane_following(mode, slices=slices, travel_mm=travel_mm, tilt_deg=tilt_deg, predict=True, seed=seed)
         runs.append(run)
-        print(f"| `{mode}` | {run.tracked}/{run.slices} ({run.fraction:.0%}) | {_cell(run.rms_mm)} | {_cell(run.rms_deg)} | "
-              f"{_cell(run.target_rms_mm)} | {_cell(run.target_crlb_mm)} |", file=out, flush=True)
+        cells = (run.rms_mm, run.crlb_mm, run.rms_deg, run.crlb_deg, run.target_rms_mm, run.target_crlb_mm)
+        print(f"| `{mode}` | {run.tracked}/{run.slices} ({run.fraction:.0%}) | " + " | ".join(map(_cell, cells)) + " |",
+              file=out, flush=True)
     return runs

@@ -87,7 +87,6 @@ def run_streams(args) -> int:
 
 def run_soak_command(args) -> int:
     import json
-
     import tempfile
 
     from ..bench.soak import run_dicom_soak, run_soak

@@ -110,6 +110,12 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--duration", type=float, default=8.0, help="seconds (the demo ends by itself)")
     p.add_argument("--rate", type=float, default=5.0, help="images per second")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--travel", action="store_true",
+                   help="instead: the frame travels 40 mm along its axis and tilts 25 degrees, one slice at a time "
+                        "through serve; the scan plane stays (off) or follows the frame (transverse, best)")
+    p.add_argument("--scan-plane", choices=SCAN_PLANE_MODES,
+                   help="--travel: only this mode (default: off, transverse and best in turn)")
+    p.add_argument("--slices", type=int, default=40, help="--travel: slices per mode (%(default)s)")
     p.set_defaults(func=run_demo_command)
 
     p = subparsers.add_parser("bench-net", parents=[common], help="network latency/throughput benchmark")
@@ -255,11 +261,22 @@ def run_robot_sim(args) -> int:
 
 def run_demo_command(args) -> int:
     from ..sim.demo import run_demo
+    from ..sim.plane_following import run_travel_demo
 
     setup_logging(args.log_level)
+    if args.scan_plane and not args.travel:
+        print("chic-track demo: --scan-plane goes with --travel", file=sys.stderr)
+        return 2
+    if args.travel and args.slices < 2:
+        print("chic-track demo: --slices must be at least 2", file=sys.stderr)
+        return 2
     # the demo's server loads the kernels again in no time once this process has them
     with notify_first_compile(lambda: say_compiling("demo")):
         Registrar("chic").warm_up()
+    if args.travel:
+        runs = run_travel_demo((args.scan_plane,) if args.scan_plane else SCAN_PLANE_MODES, args.slices, seed=args.seed)
+        # its purpose: a plane that follows keeps every slice tracked
+        return 0 if all(run.fraction == 1.0 for run in runs if run.mode != "off") else 1
     summary = run_demo(duration_s=args.duration, rate_hz=args.rate, protocol=args.protocol, seed=args.seed)
     converged = summary.final_distance.distance_mm < summary.start_distance.distance_mm / 2
     return 0 if converged and summary.tracked > 0 else 1

@@ -29,6 +29,9 @@ from numba import njit
 from .errors import ModelError
 
 MODELS_DIR = Path(__file__).with_name("models")
+# A model file is a few kilobytes; past this it is not one, and it is refused on its size before it
+# is read: parsing JSON allocates a few tens of times the text (docs/design.md §9, "Input limits").
+MAX_MODEL_FILE_BYTES = 1 << 20
 ROLES = ("cruciate", "helix", "twist", "rod")
 
 
@@ -146,6 +149,9 @@ class FiducialModel:
         if not path.exists():
             raise ModelError(f"no built-in fiducial {text!r} and no such file "
                              f"(built-ins: {', '.join(builtin_models())})")
+        if not path.is_file() or path.stat().st_size > MAX_MODEL_FILE_BYTES:
+            raise ModelError(f"{path} is not a fiducial model file: a model is a regular file of at most "
+                             f"{MAX_MODEL_FILE_BYTES} bytes")
         try:
             data = json.loads(path.read_bytes())
         except (OSError, ValueError, RecursionError) as exc:   # ValueError: not JSON, or not UTF-8

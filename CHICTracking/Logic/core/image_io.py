@@ -9,10 +9,13 @@ what it can of a folder or file list and gives each file it cannot read its own 
 """
 from __future__ import annotations
 
+import bz2
 import datetime
+import io
 import logging
 import re
 import warnings
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +31,12 @@ DEFAULT_2D_THICKNESS_MM = 2.0     # used only for a 2-D NRRD that carries no "th
 # past them a file is corrupt, and the slice positions would lose their precision to rounding.
 MAX_SPACING_MM = 1000.0
 MAX_COORDINATE_MM = 1.0e6
+# Declared limits on one image input (docs/design.md §9, "Input limits"). Past them an input is
+# refused before its data is read or decoded, so that reading any input allocates at most a few
+# times its bytes (inflated, if deflated) plus a few times 8 bytes per declared pixel (the float64
+# frames): a small file claiming a huge image costs nothing.
+MAX_IMAGE_FILE_BYTES = 256 << 20   # a DICOM or NRRD file, an NRRD's data file, a data set once inflated
+MAX_IMAGE_PIXELS = 1 << 24         # rows x columns x frames x samples: 64 frames of 512 x 512
 MR_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.4"
 ENHANCED_MR_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.4.1"
 
@@ -162,6 +171,41 @@ def _check_pixels(a, what: str) -> np.ndarray:
     return a
 
 
+def check_file_size(size: int, what: str) -> None:
+    """Refuse an image input of ``size`` bytes over MAX_IMAGE_FILE_BYTES (ImageError)."""
+    if size > MAX_IMAGE_FILE_BYTES:
+        raise ImageError(f"{what}: {size} bytes, over the {MAX_IMAGE_FILE_BYTES} bytes an image file may have")
+
+
+def check_declared_pixels(count: int, what: str) -> None:
+    """Refuse an image whose header declares ``count`` pixels, over MAX_IMAGE_PIXELS (ImageError)."""
+    if count > MAX_IMAGE_PIXELS:
+        raise ImageError(f"{what}: {count} pixels declared, over the {MAX_IMAGE_PIXELS} an image may have")
+
+
+def inflated_size(data: bytes, decompressor, limit: int) -> int:
+    """How many bytes ``data`` inflates to through ``decompressor`` (a fresh ``zlib.decompressobj``
+    or ``bz2.BZ2Decompressor``), counted 64 KiB at a time and kept nowhere: ``limit`` + 1 as soon as
+    it is past ``limit``. Corrupt data count up to where they fail (the reader then refuses them)."""
+    total, chunk = 0, 1 << 16
+    try:
+        if isinstance(decompressor, bz2.BZ2Decompressor):
+            out = decompressor.decompress(data, chunk)
+            while True:
+                total += len(out)
+                if total > limit or decompressor.eof or decompressor.needs_input:
+                    break
+                out = decompressor.decompress(b"", chunk)
+        else:
+            while data and total <= limit:
+                total += len(decompressor.decompress(data, chunk))
+                data = decompressor.unconsumed_tail
+            total += len(decompressor.flush()) if total <= limit else 0
+    except (zlib.error, OSError, EOFError, ValueError):
+        pass
+    return min(total, limit + 1)
+
+
 def _slice_geometry(ei, ej, spacing_i, spacing_j, thickness, origin) -> np.ndarray:
     ei = np.asarray(ei, float) / np.linalg.norm(ei)
     ej = np.asarray(ej, float) / np.linalg.norm(ej)
@@ -280,6 +324,36 @@ def pixel_decode_failure(ds, exc: BaseException) -> str:
             "the decoder cannot read")
 
 
+def declared_dicom_pixels(ds, what: str) -> int:
+    """Rows x Columns x NumberOfFrames x SamplesPerPixel of the pydicom data set ``ds``, as its
+    header declares them (what decoding its pixel data allocates, times the bytes per sample)."""
+    rows, columns = _number(ds, "Rows", 0, what, int), _number(ds, "Columns", 0, what, int)
+    frames, samples = _number(ds, "NumberOfFrames", 1, what, int), _number(ds, "SamplesPerPixel", 1, what, int)
+    return max(rows, 0) * max(columns, 0) * max(frames, 1) * max(samples, 1)
+
+
+DEFLATED_TRANSFER_SYNTAX = "1.2.840.10008.1.2.1.99"
+
+
+def check_dicom_inflation(part10: bytes, what: str) -> None:
+    """Refuse (ImageError) a Deflated Explicit VR Little Endian file whose data set inflates past
+    MAX_IMAGE_FILE_BYTES, before pydicom inflates it whole. Other files pass untouched; so does one
+    whose file meta does not parse (pydicom then refuses it)."""
+    from pydicom.filereader import _read_file_meta_info, read_preamble
+    fh = io.BytesIO(part10)
+    try:   # the meta's values are converted on first access, the transfer syntax's too
+        read_preamble(fh, False)
+        syntax = str(_read_file_meta_info(fh).get("TransferSyntaxUID", ""))
+    except Exception:  # pydicom raises many types for a broken file meta; dcmread will say why
+        return
+    if syntax != DEFLATED_TRANSFER_SYNTAX:
+        return
+    size = inflated_size(part10[fh.tell():], zlib.decompressobj(-zlib.MAX_WBITS), MAX_IMAGE_FILE_BYTES)
+    if size > MAX_IMAGE_FILE_BYTES:
+        raise ImageError(f"{what}: the deflated data set inflates past the {MAX_IMAGE_FILE_BYTES} bytes "
+                         "an image file may have")
+
+
 def _decoded_pixels(ds, what) -> np.ndarray:
     if "PixelData" not in ds and "FloatPixelData" not in ds:
         sop = ds.get("SOPClassUID")
@@ -291,6 +365,7 @@ def _decoded_pixels(ds, what) -> np.ndarray:
         raise ImageError(f"{what}: no pixel data: {name} is not an image")
     if _number(ds, "SamplesPerPixel", 1, what, int) != 1:
         raise ImageError(f"{what}: colour image (SamplesPerPixel {ds.SamplesPerPixel}); a grey MR image is needed")
+    check_declared_pixels(declared_dicom_pixels(ds, what), what)
     try:
         return np.asarray(ds.pixel_array)
     except Exception as exc:  # pydicom raises many types for truncated or undecodable data
@@ -417,8 +492,15 @@ def _dicom_file(p: Path, named: bool) -> tuple:
     size = p.stat().st_size
     if size == 0:
         raise ImageError(f"{p}: empty file (0 bytes)")
+    if size > MAX_IMAGE_FILE_BYTES and not named:
+        with open(p, "rb") as fh:
+            if fh.read(132)[128:132] != b"DICM":
+                raise _NotDicom   # some other large file in the folder, not a DICOM file too large
+    check_file_size(size, str(p))
+    data = p.read_bytes()
+    check_dicom_inflation(data, str(p))
     try:
-        ds = pydicom.dcmread(str(p))
+        ds = pydicom.dcmread(io.BytesIO(data))
     except InvalidDicomError:
         if not named:
             raise _NotDicom from None
@@ -492,10 +574,49 @@ _NRRD_SPACES = {"right-anterior-superior": np.eye(3), "ras": np.eye(3),
                 "left-anterior-superior": np.diag([-1.0, 1, 1]), "las": np.diag([-1.0, 1, 1])}
 
 
+def _nrrd_limits(hdr, fh, path) -> None:
+    """Refuse an NRRD whose header declares more than MAX_IMAGE_PIXELS, whose data file is not a
+    regular file within MAX_IMAGE_FILE_BYTES, whose line skip passes more lines than its data have
+    bytes, or whose gzip or bzip2 data inflate to more than 8 bytes per declared pixel plus the byte
+    skip (at most MAX_IMAGE_FILE_BYTES): checked on the header and by counting, before pynrrd reads
+    (and inflates) the data whole. ``fh``: the file, just past the header."""
+    sizes = [int(n) for n in np.atleast_1d(hdr.get("sizes", []))]
+    pixels = int(np.prod([max(n, 0) for n in sizes], dtype=object)) if sizes else 0
+    check_declared_pixels(pixels, str(path))
+    data_file = hdr.get("datafile", hdr.get("data file"))
+    if data_file is not None:
+        data_path = Path(path).parent / str(data_file)
+        if not data_path.is_file():
+            raise ImageError(f"{path}: the data file {str(data_file)[:80]!r} is not a regular file")
+        check_file_size(data_path.stat().st_size, f"{path}: data file {data_path.name}")
+    available = data_path.stat().st_size if data_file is not None else Path(path).stat().st_size - fh.tell()
+    line_skip = int(hdr.get("lineskip", hdr.get("line skip", 0)))
+    if line_skip > available:   # pynrrd would read that many lines, one call each, past the end
+        raise ImageError(f"{path}: line skip {line_skip} passes more lines than the {available} bytes of data hold")
+    encoding = str(hdr.get("encoding", "")).lower()
+    if encoding not in ("gzip", "gz", "bzip2", "bz2"):
+        return
+    skip = hdr.get("byteskip", hdr.get("byte skip", 0))
+    # 8 bytes: the widest NRRD type (double, int64); a byte skip of -1 (data at the end) skips nothing
+    limit = min(pixels * 8 + max(int(skip), 0), MAX_IMAGE_FILE_BYTES)
+    compressed = data_path.read_bytes() if data_file is not None else fh.read()
+    decompressor = zlib.decompressobj(zlib.MAX_WBITS | 16) if encoding.startswith("g") else bz2.BZ2Decompressor()
+    if inflated_size(compressed, decompressor, limit) > limit:
+        raise ImageError(f"{path}: the {encoding} data inflate past the {limit} bytes the header declares")
+
+
 def _read_nrrd(path) -> ImageVolume:
     import nrrd
+    check_file_size(Path(path).stat().st_size, str(path))
     try:
-        data, hdr = nrrd.read(str(path), index_order="C")
+        with open(path, "rb") as fh:
+            hdr = nrrd.read_header(fh)
+            start = fh.tell()
+            _nrrd_limits(hdr, fh, path)
+            fh.seek(start)
+            data = nrrd.read_data(hdr, fh, str(path), index_order="C")
+    except ImageError:
+        raise
     except Exception as exc:
         raise ImageError(f"{path}: unreadable NRRD ({_one_line(exc)})") from None
     if data.ndim not in (2, 3):

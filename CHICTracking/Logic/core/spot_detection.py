@@ -131,10 +131,15 @@ def _peak_shape(sm, background, jj, ii, height, si, sj, radius_mm):
 
 
 def _window(pixels, ij, half_px):
+    """The pixels within ``half_px`` of ``ij``, divided by their largest magnitude, and the window's
+    first column and row. A centroid does not depend on the intensity scale, but the sums and the
+    fit's squared residuals of intensities near 1e300 overflow to inf."""
     i, j = int(round(ij[0])), int(round(ij[1]))
     j0, j1 = max(j - half_px, 0), min(j + half_px + 1, pixels.shape[0])
     i0, i1 = max(i - half_px, 0), min(i + half_px + 1, pixels.shape[1])
-    return pixels[j0:j1, i0:i1], i0, j0
+    win = pixels[j0:j1, i0:i1]
+    scale = float(np.max(np.abs(win))) if win.size else 0.0
+    return (win / scale if scale > 0 else win), i0, j0
 
 
 def centroids_otsu(pixels, candidates: SpotCandidates, half_window_px: int) -> np.ndarray:

@@ -47,13 +47,17 @@ def invert_rigid(matrix) -> np.ndarray:
 
 
 RIGID_TOLERANCE = 1e-4
+# Every pose this software exchanges (fiducial, target, robot, calibration) lies within a scanner
+# room: a translation beyond 10 m is garbage on the wire (finite in float32 up to 3e38), not a pose.
+MAX_TRANSLATION_MM = 10_000.0
 
 
 def require_rigid(matrix, what: str = "matrix", tolerance: float = RIGID_TOLERANCE) -> np.ndarray:
     """``matrix`` as a float 4x4 if it is a rigid transform: finite, last row (0, 0, 0, 1), rotation
-    orthonormal within ``tolerance`` (|RᵀR − I| entries) with det +1. Otherwise PoseError naming
-    ``what`` and the defect; nothing is repaired, because a matrix that is not a pose was not
-    meant as one (a scaled or sheared matrix, or garbage on the wire)."""
+    orthonormal within ``tolerance`` (|RᵀR − I| entries) with det +1, translation no longer than
+    ``MAX_TRANSLATION_MM`` (10 m). Otherwise PoseError naming ``what`` and the defect; nothing is
+    repaired, because a matrix that is not a pose was not meant as one (a scaled or sheared
+    matrix, or garbage on the wire)."""
     m = np.asarray(matrix, dtype=float)
     if m.shape != (4, 4):
         raise PoseError(f"{what} is not a 4x4 matrix (shape {m.shape})")
@@ -67,6 +71,9 @@ def require_rigid(matrix, what: str = "matrix", tolerance: float = RIGID_TOLERAN
         raise PoseError(f"{what} rotation is not orthonormal (|RᵀR − I| up to {defect:.2g} > {tolerance:g})")
     if np.linalg.det(r) < 0:
         raise PoseError(f"{what} rotation is a reflection (det −1)")
+    reach = float(np.linalg.norm(m[:3, 3]))
+    if reach > MAX_TRANSLATION_MM:
+        raise PoseError(f"{what} translation is {reach:.3g} mm, beyond {MAX_TRANSLATION_MM / 1000:g} m")
     return m
 
 

@@ -14,7 +14,10 @@ inputs apply the same rules and answer with the same DICOM status codes (PS3.4 B
 ``0xC000``  cannot understand: the data set does not parse, or its pixel data cannot be decoded
             (e.g. a compressed transfer syntax with no decoder installed, corrupt fragments).
 ``0x0111``  duplicate SOP instance: this SOP Instance UID was stored before with different content.
-``0xA700``  out of resources: the file or the database row could not be written.
+``0xA700``  out of resources: the file or the database row could not be written, or the instance
+            is over the input limits (docs/design.md §9): more than ``MAX_IMAGE_FILE_BYTES`` (inflated,
+            if deflated) or a header declaring more than ``MAX_IMAGE_PIXELS``, refused before its
+            data set is inflated or its pixel data decoded.
 ==========  =====================================================================================
 
 Every refusal is logged and recorded in the ``refusals`` table with its reason; the caller (the
@@ -47,7 +50,8 @@ from pydicom.dataset import Dataset
 from pydicom.uid import UID, EnhancedMRImageStorage, LegacyConvertedEnhancedMRImageStorage, MRImageStorage
 
 from ..core.errors import CHICTrackingError, ImageError
-from ..core.image_io import SliceImage, parse_elements, pixel_decode_failure, slices_from_dataset
+from ..core.image_io import (SliceImage, check_declared_pixels, check_dicom_inflation, check_file_size,
+                             declared_dicom_pixels, parse_elements, pixel_decode_failure, slices_from_dataset)
 from .database import FrameRecord, Instant, TrackingDB, utc_now
 
 log = logging.getLogger(__name__)
@@ -204,6 +208,11 @@ class Intake:
         sop_uid = sop_class = None
         try:
             try:
+                check_file_size(len(part10), "data set")
+                check_dicom_inflation(part10, "data set")
+            except ImageError as exc:
+                raise _Refused(OUT_OF_RESOURCES, _one_line(exc).removeprefix("data set: "), "over the input limits")
+            try:
                 dataset = pydicom.dcmread(io.BytesIO(part10))
                 parse_elements(dataset, "data set")
             except Exception as exc:
@@ -286,6 +295,14 @@ class Intake:
     def _frames(ds: Dataset) -> list[SliceImage]:
         if "PixelData" not in ds and "FloatPixelData" not in ds and "DoubleFloatPixelData" not in ds:
             raise _Refused(DATASET_DOES_NOT_MATCH, "no pixel data")
+        try:
+            pixels = declared_dicom_pixels(ds, "data set")
+        except ImageError as exc:
+            raise _Refused(DATASET_DOES_NOT_MATCH, _one_line(exc).removeprefix("data set: "))
+        try:   # before a byte is decoded: a small data set may declare a huge image
+            check_declared_pixels(pixels, "data set")
+        except ImageError as exc:
+            raise _Refused(OUT_OF_RESOURCES, _one_line(exc).removeprefix("data set: "), "over the input limits")
         ts = getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", None)
         try:
             ds.pixel_array  # decoded once here, cached by pydicom for slices_from_dataset

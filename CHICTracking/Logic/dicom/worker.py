@@ -139,8 +139,9 @@ class TrackingWorker:
             self._store(pending, {"ok": False, "error": f"cannot reload stored image: {exc}"}, None,
                         {"code": VERDICT_CODES["ERROR"], "name": "ERROR", "text": str(exc)}, None, None)
             return
+        # this worker's own line names the image and says why it was refused: the pipeline's is not needed
         output = self.pipeline.process(image, received_time=pending.received_unix, acquired_time=acquired,
-                                       stream=series_stream(pending))
+                                       stream=series_stream(pending), log_refusal=False)
         source = pending.file_path
         slice_index = pending.frame if pending.n_frames > 1 else None
         if output.result is not None:
@@ -161,7 +162,8 @@ class TrackingWorker:
             # The row stays pending; it is retried after a restart rather than lost.
             log.exception("cannot commit the result of image %d", pending.image_id)
             return
-        log.info("tracked %s frame %d: %s", pending.sop_instance_uid, pending.frame, describe_result(line, status))
+        log.info("%s %s frame %d: %s", "tracked" if status["code"] == VERDICT_CODES["OK"] else "refused",
+                 pending.sop_instance_uid, pending.frame, describe_result(line, status))
         published = None
         if self.publish is not None and output is not None:
             try:

@@ -4,8 +4,9 @@ Kept from pyigtl 0.3.4: `TransformMessage`, `PointMessage` and the header v2 pac
 header, metadata, with pyigtl's crcmod CRC). Header v1 — what we send — is packed here, and its
 CRC-64, like every CRC checked on receive, is computed by `crc` (compiled, GIL released).
 Ours:
-- `StringMessage`  -- UTF-8 (IANA 106) when the text is not ASCII (pyigtl raises on it), decoding
-  that never raises anything but `ProtocolError`;
+- `StringMessage`  -- UTF-8 (IANA 106) when the text is not ASCII (pyigtl raises on it); the
+  character set received is kept (`encoding`), and one we do not decode exactly (anything but
+  US-ASCII, ISO-8859-1 and UTF-8) is a `ProtocolError`, as in metadata values;
 - `ImageMessage`   -- a 2-D array (j, i) is sent as size (i, j, 1) (pyigtl sends (1, j, i)); the
   matrix carries direction x spacing and the **image centre** ((size-1)/2 along each axis, as
   OpenIGTLinkIO does) and we convert to/from the corner-pixel `ijk_to_ras` of `SliceImage`;
@@ -42,7 +43,11 @@ MAX_TYPE_BYTES = 12
 _HEADER = struct.Struct(">H12s20sIIQQ")
 
 IANA_ASCII = 3
+IANA_LATIN1 = 4
 IANA_UTF8 = 106
+# The IANA character sets (MIBenum) decoded exactly; text in any other would be read as the wrong
+# characters (a UTF-16 or Shift_JIS command is not the command it looks like in Latin-1).
+_CODECS = {IANA_ASCII: "utf-8", IANA_LATIN1: "latin-1", IANA_UTF8: "utf-8"}
 
 COORD_RAS = 1
 COORD_LPS = 2
@@ -83,8 +88,10 @@ def _text_field(raw: bytes, what: str) -> str:
 
 
 def _decode_text(data: bytes, encoding: int, what: str) -> str:
-    # ASCII is a subset of UTF-8; other IANA sets are rare enough to accept lossily.
-    codec = "utf-8" if encoding in (IANA_ASCII, IANA_UTF8) else "latin-1"
+    codec = _CODECS.get(encoding)
+    if codec is None:
+        raise ProtocolError(f"{what} is in IANA character set {encoding}; only US-ASCII (3), ISO-8859-1 (4) "
+                            "and UTF-8 (106) are read")
     try:
         return data.decode(codec)
     except UnicodeDecodeError:
@@ -108,7 +115,10 @@ def parse_header(data: bytes) -> Header:
 
 # ----------------------------------------------------------------------------------------------
 class StringMessage(pyigtl.StringMessage):
-    """STRING: ASCII when possible, else UTF-8; at most 65535 encoded bytes."""
+    """STRING: ASCII when possible, else UTF-8; at most 65535 encoded bytes. `encoding` is the IANA
+    character set (MIBenum) it arrived in or was last sent in, None before either."""
+
+    encoding = None
 
     def _pack_content(self):
         try:
@@ -117,6 +127,7 @@ class StringMessage(pyigtl.StringMessage):
             data, encoding = self.string.encode("utf-8"), IANA_UTF8
         if len(data) > 0xFFFF:
             raise ValueError(f"STRING of {len(data)} bytes exceeds 65535")
+        self.encoding = encoding
         return struct.pack(">HH", encoding, len(data)) + data
 
     def _unpack_content(self, content):
@@ -127,6 +138,7 @@ class StringMessage(pyigtl.StringMessage):
         if len(data) != length:
             raise ProtocolError(f"STRING says {length} bytes, has {len(data)}")
         self.string = _decode_text(data, encoding, "STRING")
+        self.encoding = encoding
 
 
 class StatusMessage(MessageBase):

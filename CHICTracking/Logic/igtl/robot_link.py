@@ -12,9 +12,11 @@ limits, image age): the link must be connected, and the robot's latest STATUS `C
 it" means "the robot is there and does not report a fault, manual mode or a stop".
 `offer()` returns the verdict as a `GateVerdict`.
 
-Liveness: a robot host that vanished without closing is noticed by TCP keep-alive on an idle link
-(about 8 s) and by the 10 s limit on unacknowledged data while sending (Linux; `transport`);
-the link then reconnects with back-off.
+Liveness (`transport`, Linux): a robot host that vanished without closing is noticed within about
+10 s (keep-alive on an idle link, the 10 s limit on unacknowledged data), or 5 s after the last byte
+it took while corrections keep going out; a robot that accepts but never reads, 5 s after its
+buffers are full (the plain protocol has no reply to time out on). The link then reports
+DISCONNECTED and reconnects with back-off.
 
 `on_robot_pose(message)` receives each TRANSFORM `CURRENT_POSITION` the robot sends, once it
 passed the matrix check below.
@@ -23,8 +25,8 @@ passed the matrix check below.
 
 Matrices from a robot (both protocols, `LinkReports.rigid`): each must be rigid
 (`core.transforms.require_rigid`: finite, last row 0 0 0 1, rotation orthonormal within 1e-4,
-det +1) before it is kept, answered or passed on. One that is not is dropped -- never repaired:
-a scaled or garbage matrix is no statement of where the robot is -- counted in
+det +1, translation within 10 m) before it is kept, answered or passed on. One that is not is
+dropped -- never repaired: a scaled or garbage matrix is no statement of where the robot is -- counted in
 `invalid_matrices`, logged, and reported through `on_link_state` with the current link state, its
 text extended by the count and the last reason (the first drop and every 100th; every later state
 report carries the count too).

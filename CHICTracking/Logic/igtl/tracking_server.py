@@ -102,9 +102,13 @@ class TrackingServer:
     """Owns the OpenIGTLink server, the tracker thread and the optional robot link.
 
     `on_output(output, robot_verdict)` (optional) is called on the tracker thread after each
-    tracked slice -- the demo prints its table from it.  `on_slice(image, output, published)`
-    (an attribute, None by default) is called there too, with the full `SliceImage` that was tracked
-    and what `publish` sent -- the supervision page (``web``) follows the session through it.
+    tracked slice -- the demo prints its table from it.  `on_slice(image, output, published, plane)`
+    (an attribute, None by default) is called there too, with the full `SliceImage` that was tracked,
+    what `publish` sent and the scan plane's `PlaneDecision` (None without `scan_plane`) -- the
+    supervision page (``web``) follows the session through it, and through `on_untracked(name, text,
+    timestamp)` (an attribute, None by default; on the I/O thread, it must not block): an IMAGE
+    answered BAD_IMAGE or SKIPPED without being tracked, its CHICStatus name and text, and its
+    acquisition timestamp (None when the sender left it 0).
     `publish(output)` sends an output tracked elsewhere (dicom-serve) to the clients and the robot
     exactly as a tracked slice's.
     """
@@ -121,6 +125,7 @@ class TrackingServer:
         self._target_source = ""   # the peer whose target the pipeline holds
         self._on_output = on_output
         self.on_slice = None
+        self.on_untracked = None
         self.scan_plane = None   # a tracking.scan_plane.ScanPlaneFollower: PLANE_0 to the image's sender
         self._mailbox = None
         self._cond = threading.Condition()
@@ -270,7 +275,7 @@ class TrackingServer:
         except ProtocolError as exc:
             self.stats.bad_images += 1
             log.warning("unusable IMAGE from %s: %s", conn.peer, exc)
-            self._broadcast_status(VERDICT_CODES["BAD_IMAGE"], "BAD_IMAGE", str(exc), message.timestamp or None)
+            self._untracked("BAD_IMAGE", str(exc), message.timestamp or None)
             return
         acquired = message.timestamp if message.timestamp > 0 else received_time
         with self._cond:
@@ -281,8 +286,12 @@ class TrackingServer:
             self._cond.notify()
         if replaced is not None:
             self.stats.skipped += 1
-            self._broadcast_status(VERDICT_CODES["SKIPPED"], "SKIPPED", "skipped: a newer image arrived before it was tracked",
-                                   replaced[2])
+            self._untracked("SKIPPED", "skipped: a newer image arrived before it was tracked", replaced[2])
+
+    def _untracked(self, name, text, timestamp):
+        self._broadcast_status(VERDICT_CODES[name], name, text, timestamp)
+        if self.on_untracked is not None:
+            self.on_untracked(name, text, timestamp)
 
     def _status_to(self, conn, code, name, text):
         self.server.send(conn, StatusMessage(code, 0, name[:20], text, device_name="CHICStatus"))
@@ -335,20 +344,20 @@ class TrackingServer:
         self.stats.corrections_sent += published.correction is not None
         self.stats.robot_sent += published.robot_verdict is not None and published.robot_verdict.ok
         self.stats.refused += published.status_code != StatusCode.OK
-        if self.scan_plane is not None:
-            self._send_plane(output, stream)
+        plane = self._send_plane(output, stream) if self.scan_plane is not None else None
         if self._on_output is not None:
             self._on_output(output, published.robot_verdict)
         if self.on_slice is not None:
-            self.on_slice(image, output, published)
+            self.on_slice(image, output, published, plane)
 
     def _send_plane(self, output, stream):
         """The scan plane after this slice, to the connection that sent its image: TRANSFORM PLANE_0
-        when the plane moves, and STATUS CHICScanPlane (1 followed, 13 held) with the reason."""
+        when the plane moves, and STATUS CHICScanPlane (1 followed, 13 held) with the reason.
+        Returns the `PlaneDecision`."""
         decision = self.scan_plane.update(output, self.pipeline.target)
         conn = self.server.connections.get(stream[0])
         if conn is None:
-            return
+            return decision
         if decision.plane is not None:
             self.server.send(conn, TransformMessage(orthonormalize(decision.plane), device_name="PLANE_0",
                                                     timestamp=output.acquired_time))
@@ -356,6 +365,7 @@ class TrackingServer:
         code = StatusCode.NOT_READY if decision.held else StatusCode.OK
         self.server.send(conn, StatusMessage(code, 0, "HELD" if decision.held else "FOLLOWED", decision.reason,
                                              device_name="CHICScanPlane", timestamp=output.acquired_time))
+        return decision
 
     def publish(self, output: TrackingOutput) -> Published:
         """Send one `TrackingOutput` (tracked here or elsewhere) out as `serve` does.

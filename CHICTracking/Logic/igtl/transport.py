@@ -30,8 +30,9 @@ Rules on every connection:
   address and closes that connection only -- the server keeps serving everyone else;
 - messages we send use header version 1 (`Limits.header_version`) -- docs/design.md §5;
 - TCP_NODELAY is set: a 100-byte TRANSFORM must not wait for Nagle's algorithm;
-- a peer that vanished without closing is noticed: TCP keep-alive on an idle link (5 s idle, 3
-  probes 1 s apart), TCP_USER_TIMEOUT (10 s) for data it never acknowledges (Linux);
+- a peer that vanished without closing is noticed within about 10 s: TCP keep-alive on an idle
+  link (probes 1 s apart after 5 s idle), TCP_USER_TIMEOUT (10 s) for data it never acknowledges
+  (Linux; the user timeout also decides when unanswered probes give up, so the probe count does not);
 - received messages keep the sender's timestamp (`message.timestamp`) and get `received_time`
   (time.time() when the last body byte arrived).
 
@@ -40,8 +41,9 @@ Overflow policy (never silent):
   `Limits.send_queue_bytes` bytes wait; a new message that does not fit pushes out the OLDEST
   queued ones (the newest pose matters, a stale one does not), each drop counted in
   `stats.dropped_out` and logged (first one, then every 100th). A peer that has not taken a byte
-  for `Limits.stall_timeout_s` while messages wait is disconnected (it is not reading; on Linux
-  the bytes are seen leaving the socket's send queue, elsewhere only whole messages); what
+  for `Limits.stall_timeout_s` while bytes wait is disconnected (it is not reading, or it
+  vanished; on Linux a byte is taken when the peer acknowledged it, elsewhere when it left the
+  transport's buffer); what
   waits in a queue when its connection closes is counted in `stats.dropped_out` too.
   `IGTLServer.totals()` sums these over every connection the server has had.
 - incoming on the client: `receive()` reads a queue of `queue_size` messages; when full the oldest
@@ -97,8 +99,9 @@ class Limits:
     max_clients: int = 32
     header_version: int = 1
     # A peer that vanished (power off, cable) without closing: on an idle link TCP keep-alive
-    # notices after about idle + interval x probes seconds; data we sent that stays unacknowledged
-    # for `unacknowledged_timeout_s` closes the link (TCP_USER_TIMEOUT). Both Linux only; other
+    # probes it after `keepalive_idle_s`; data we sent, or probes, left unacknowledged for
+    # `unacknowledged_timeout_s` close the link (TCP_USER_TIMEOUT: with it set, Linux ignores
+    # `keepalive_probes`, so an idle link too is given up after about 10 s). Both Linux only; other
     # systems keep their own keep-alive timing. (Plain OpenIGTLink has no per-message reply, so an
     # application-level answer timeout would drop robots that just listen.)
     keepalive_idle_s: int = 5
@@ -195,7 +198,8 @@ class Connection:
         self._last_progress = time.monotonic()
         self._closed = False
         self._in_flight = False   # a message taken from the queue whose write has not drained
-        self._unsent_seen = 0     # `_unsent_bytes()` at the last enqueue
+        self._written = 0         # bytes handed to the transport so far
+        self._taken_seen = 0      # of those, the bytes the peer had taken at the last enqueue
         sock = writer.get_extra_info("socket")
         self._fileno = sock.fileno() if sock is not None else None
         if sock is not None:
@@ -238,13 +242,16 @@ class Connection:
             self.stats.dropped_out += 1
             return False
         now = time.monotonic()
-        # Behind full kernel buffers a write completes only when megabytes have gone: a slow
-        # reader takes bytes for many seconds before a message completes. Bytes taken are progress.
+        # Progress is bytes the peer took (acknowledged, on Linux), not messages completed: behind
+        # full kernel buffers a slow reader takes bytes for seconds before a write completes, and
+        # small messages written into the transport's 64 KiB buffer complete at once even when the
+        # peer vanished or stopped reading.
         unsent = self._unsent_bytes()
-        if unsent < self._unsent_seen:
+        taken = self._written - unsent
+        if taken > self._taken_seen or (not unsent and not self._queue):
             self._last_progress = now
-        self._unsent_seen = unsent
-        if self._queue and now - self._last_progress > self.limits.stall_timeout_s:
+        self._taken_seen = taken
+        if now - self._last_progress > self.limits.stall_timeout_s:
             self.stats.dropped_out += 1   # this one, and (in close) every one still queued
             self.close(f"peer not reading for {now - self._last_progress:.1f} s")
             return False
@@ -253,8 +260,6 @@ class Connection:
             self._queued_bytes -= len(self._queue.popleft())
             self.stats.dropped_out += 1
             _warn_counted(self.stats.dropped_out, "send queue full, oldest dropped", self.peer)
-        if not self._queue:
-            self._last_progress = now
         self._queue.append(data)
         self._queued_bytes += len(data)
         self._wakeup.set()
@@ -271,9 +276,9 @@ class Connection:
                 self._queued_bytes -= len(data)
                 self._in_flight = True
                 self.writer.write(data)
+                self._written += len(data)
                 await self.writer.drain()
                 self._in_flight = False
-                self._last_progress = time.monotonic()
                 self.stats.sent += 1
                 self.stats.bytes_out += len(data)
         except (ConnectionError, OSError) as exc:

@@ -1,7 +1,7 @@
 """Scanner and robot OpenIGTLink connections for the Slicer module.
 
 Two ways to connect, behind one interface (`connect(host, port, outgoing_nodes, server)`,
-`disconnect()`, `state`, `port`, `poll()`):
+`add_outgoing(node)`, `disconnect()`, `state`, `port`, `poll()`):
 
 - `ConnectorNodeConnection` -- when the OpenIGTLinkIF extension is loaded, a
   `vtkMRMLIGTLConnectorNode` (created, or reused by name) does everything: incoming IMAGE and
@@ -77,8 +77,12 @@ class ConnectorNodeConnection:
         else:
             self.node.SetTypeClient(host, int(port))
         for outgoing in outgoing_nodes:
-            self.node.RegisterOutgoingMRMLNode(outgoing)
+            self.add_outgoing(outgoing)
         self.node.Start()
+
+    def add_outgoing(self, node) -> None:
+        """Push `node` from now on whenever it is modified (its name is the device name)."""
+        self.node.RegisterOutgoingMRMLNode(node)
 
     def disconnect(self) -> None:
         self.node.Stop()
@@ -168,13 +172,19 @@ class BridgedConnection:
     def connect(self, host: str, port: int, outgoing_nodes=(), server: bool = False) -> None:
         self.disconnect()
         self._transport = _ServerTransport(host, int(port)) if server else _ClientTransport(host, int(port))
-        # Nothing is sent until a node changes: a Correction left over from before must not
-        # reach a robot that has just connected.
         for node in outgoing_nodes:
-            event = (slicer.vtkMRMLTransformableNode.TransformModifiedEvent
-                     if node.IsA("vtkMRMLTransformNode") else vtk.vtkCommand.ModifiedEvent)
-            tag = node.AddObserver(event, lambda caller, _event, n=node: self._dirty.add(n.GetID()))
-            self._observations.append((node, tag))
+            self.add_outgoing(node)
+
+    def add_outgoing(self, node) -> None:
+        """Send `node` (its name is the device name) at the next poll after each modification, until
+        `disconnect`. Nothing is sent until it changes: a Correction left over from before must not
+        reach a robot that has just connected."""
+        if any(observed is node for observed, _ in self._observations):
+            return
+        event = (slicer.vtkMRMLTransformableNode.TransformModifiedEvent
+                 if node.IsA("vtkMRMLTransformNode") else vtk.vtkCommand.ModifiedEvent)
+        tag = node.AddObserver(event, lambda caller, _event, n=node: self._dirty.add(n.GetID()))
+        self._observations.append((node, tag))
 
     def disconnect(self) -> None:
         for node, tag in self._observations:

@@ -31,7 +31,12 @@ What the logic does with the scene:
   `allowRemoteTarget`; `remoteTargetRefusal` says what was refused last. (With OpenIGTLinkIF the
   connector node writes the node itself, so this check is the built-in connection's only.)
 - `session` records every pose with time, quality and the correction sent (``session``);
-  `loadSession()` fills it instead from a session stored in the tracking database.
+  `loadSession()` fills it instead from a session stored in the tracking database. `sessionPlot`
+  plots its accepted poses (thesis parameters, correction size) in a plot chart (``plot``);
+  `newSession()` empties both.
+- `setScanPlaneMode()` (``off`` by default, ``transverse``, ``best``): after each live result the
+  next scan plane goes to the scanner connection as PLANE_0, with CHICScanPlane saying FOLLOWED or
+  HELD and why (``scan_plane_link``); `scanPlaneState` is the last of these.
 
 Gate thresholds come from `tracking.pipeline.PipelineConfig`, so the module, the server and the
 CLI refuse the same poses. Image age: the IMAGE timestamp when the image came over OpenIGTLink,
@@ -57,8 +62,10 @@ from .brp_link import BRPConnection
 from .connections import (IMAGE_TIME_ATTRIBUTE, SENDER_ATTRIBUTE, STATUS_CODE_ATTRIBUTE, STATUS_NAME_ATTRIBUTE,
                           make_connection)
 from .display import set_display_visibility, update_spot_markups, update_tube_model
+from .plot import SessionPlot
 from .reslice import MODES as RESLICE_MODES
 from .reslice import apply_reslice, show_volume_in_slice_view
+from .scan_plane_link import ScanPlaneLink
 from .session import SessionEntry, SessionRecord, read_session_entries
 from .volume import (crop_to_roi, node_named, set_world_matrix, slice_from_volume_node, vtk_matrix_from_array,
                      world_matrix)
@@ -188,6 +195,8 @@ class CHICTrackingLogic:
         self.showModel = True
         self.roiNode = None  # a markups ROI: only the slice's pixels inside it are registered
         self.session = SessionRecord(scene)
+        self.sessionPlot = SessionPlot(scene)
+        self._scan_plane = ScanPlaneLink(scene, self._write_status, self.fiducialModel)
         self.lastResult: TrackingResult | None = None
         self.correctionStatus = CorrectionStatus(False, "no correction nodes set")
         self._pipelines: dict = {}      # (fiducial, method) -> TrackingPipeline
@@ -323,8 +332,9 @@ class CHICTrackingLogic:
         image = slice_from_volume_node(volume_node, slice_index)
         return crop_to_roi(image, self.roiNode) if self.roiNode is not None else image
 
-    def _apply(self, result: TrackingResult, output_node) -> None:
-        """Put one result into the scene: pose, spots, tube model, CHICStatus, session row."""
+    def _apply(self, result: TrackingResult, output_node, live: bool = False) -> None:
+        """Put one result into the scene: pose, spots, tube model, CHICStatus, session row and plot,
+        and after a `live` one the scan plane."""
         self.lastResult = result
         previous = self._written_poses.get(output_node.GetID())
         if result.ok:
@@ -348,16 +358,20 @@ class CHICTrackingLogic:
             update_tube_model(self.scene, model, output_node)
         self._update_status(result)
         self._offer_to_brp_robot(result)
+        if live:
+            self._scan_plane.update(result, self._target)
         correction = self.correctionStatus if result.ok and self._correction_nodes is not None else None
         sent = correction is not None and correction.ok
         corr = correction.correction if sent else None
-        self.session.append(SessionEntry(
+        entry = SessionEntry(
             time_s=result.time_s, frame=result.frame if result.frame is not None else -1, source=result.source,
             ok=result.ok, reason=result.reason, spots=result.spots, rms_residual_mm=result.rms_residual_mm,
             processing_ms=result.processing_ms, thesis=result.thesis, pose=result.matrix, correction_sent=sent,
             correction=corr.matrix if corr is not None else None,
             correction_distance_mm=corr.distance_mm if corr is not None else float("nan"),
-            correction_angle_deg=corr.angle_deg if corr is not None else float("nan")))
+            correction_angle_deg=corr.angle_deg if corr is not None else float("nan"))
+        self.session.append(entry)
+        self.sessionPlot.append(entry)
 
     def _offer_to_brp_robot(self, result: TrackingResult) -> None:
         """A BRP robot gets each slice as `serve` offers it: the pipeline's verdict against the
@@ -402,7 +416,7 @@ class CHICTrackingLogic:
         live.frames += 1
         unusable = self._track_volume(live.volume, live.stream, live.slice_index, live.frames, worker=live.worker)
         if unusable is not None:
-            self._apply(unusable, live.output)
+            self._apply(unusable, live.output, live=True)
 
     def processTrackingResults(self) -> int:
         """Apply every finished live result to the scene (scene thread); returns how many."""
@@ -414,7 +428,7 @@ class CHICTrackingLogic:
             if isinstance(result, Exception):
                 result = TrackingResult(None, error=f"registration error: {result}", error_status="ERROR",
                                         time_s=time.time(), fiducial=live.stream[0], method=live.stream[1])
-            self._apply(result, live.output)
+            self._apply(result, live.output, live=True)
         return len(results)
 
     def waitForTracking(self, timeoutS: float = 30.0) -> bool:
@@ -609,7 +623,37 @@ class CHICTrackingLogic:
                 connection.accept_transform = lambda name, peer, role=role: self._accept_remote_transform(role, name,
                                                                                                           peer)
         connection.connect(host, int(port), outgoingNodes, server=server)
+        if role == "scanner":
+            self._register_scan_plane_nodes()
         return connection
+
+    # ------------------------------------------------------------------ scan plane
+    def setScanPlaneMode(self, mode: str, fiducial: str | None = None) -> None:
+        """Follow the frame with the scan plane in `mode` (``off``, ``transverse``, ``best``; see
+        ``tracking.scan_plane``) after each live result, through the scanner connection (PLANE_0 and
+        CHICScanPlane become its outgoing nodes). A new mode starts without a plane. With `fiducial`,
+        its follower is built now (``best`` takes a few seconds) rather than at the first live slice;
+        ConfigurationError, and the mode left off, when that model cannot have the mode."""
+        self._scan_plane.set_mode(mode)
+        if mode != "off":
+            self._register_scan_plane_nodes()
+            if fiducial is not None:
+                try:
+                    self._scan_plane.follower(fiducial)
+                except ConfigurationError:
+                    self._scan_plane.set_mode("off")
+                    raise
+
+    @property
+    def scanPlaneState(self):
+        """The scan plane after the last live slice (``scan_plane_link.ScanPlaneState``; `text` for the panel)."""
+        return self._scan_plane.state
+
+    def _register_scan_plane_nodes(self) -> None:
+        scanner = self._connections.get("scanner")
+        if scanner is not None and self._scan_plane.mode != "off":
+            for node in self._scan_plane.nodes():
+                scanner.add_outgoing(node)
 
     def disconnect(self, role: str) -> None:
         connection = self._connections.get(role)
@@ -635,7 +679,7 @@ class CHICTrackingLogic:
 
     # ------------------------------------------------------------------ stored sessions
     def loadSession(self, dbPath, sessionId: int | None = None) -> int:
-        """Replace the session table (and pose sequence) with session `sessionId` (None: the latest)
+        """Replace the session table (pose sequence, plot) with session `sessionId` (None: the latest)
         of the tracking database `dbPath`: one row per stored image, in received order, with the
         columns the live session fills (see `session.entry_from_history`). Returns the row count.
 
@@ -646,7 +690,14 @@ class CHICTrackingLogic:
         """
         if self.isTracking:
             raise StateError("stop live tracking before loading a stored session")
-        return self.session.replace(read_session_entries(dbPath, sessionId))
+        entries = read_session_entries(dbPath, sessionId)
+        self.sessionPlot.replace(entries)
+        return self.session.replace(entries)
+
+    def newSession(self) -> None:
+        """Empty the session table, its pose sequence and its plot."""
+        self.session.clear()
+        self.sessionPlot.clear()
 
     # ------------------------------------------------------------------ teardown
     def cleanup(self) -> None:

@@ -6,6 +6,8 @@ tracks each slice and sends the correction (plain) or the measured pose (BRP, NP
 through the gates; an operator client sends the TargetToScanner. A live table shows, per tracked
 frame: the pose error against the simulator's truth, the true remaining distance to the target,
 the correction and the gate verdict; then a summary. It ends by itself after `duration_s`.
+(``chic-track demo --travel``, the scan plane following a travelling frame, is
+``sim.plane_following.run_travel_demo``.)
 """
 from __future__ import annotations
 

@@ -7,13 +7,18 @@ in the plane it was last given (PLANE_0), and waits for the server's answer befo
 With ``off`` the plane stays the standard axial slice and the frame leaves its measurement range;
 ``transverse`` and ``best`` move the plane with the frame.
 
+`run_travel_demo` is ``chic-track demo --travel``: the same runs with a table of every slice and a
+summary per mode.
+
 Reported (`PlaneRun`): the slices, the share with a published pose, the RMS error of the pose
 (translation mm, rotation degrees) and of the target point (TargetToScanner's origin, mm) against
-the truth, and -- with `predict` -- the Cramér–Rao bound of the target point in the planes actually
-imaged (RMS over the tracked slices of the 1-σ error, ``core.crlb.pose_covariance``).
+the truth, and -- with `predict` -- the Cramér–Rao bounds of the same in the planes actually
+imaged (RMS over the tracked slices of the 1-σ error, ``core.crlb.pose_covariance``); each slice
+as a `PlaneSlice` (`PlaneRun.rows`, and to `on_slice` as it comes: the demo's table).
 """
 from __future__ import annotations
 
+import sys
 import threading
 from dataclasses import dataclass
 
@@ -21,7 +26,7 @@ import numpy as np
 
 from ..core.crlb import pose_covariance
 from ..core.simulate import SimulationOptions, standard_geometry
-from ..core.transforms import exp_so3, invert_rigid, plane_to_scanner, pose_difference, skew
+from ..core.transforms import PoseDifference, exp_so3, invert_rigid, plane_to_scanner, pose_difference, skew
 from ..igtl.messages import TransformMessage
 from ..igtl.tracking_server import TrackingServer
 from ..tracking.pipeline import TrackingPipeline
@@ -46,6 +51,25 @@ class AxialTravel:
 
 
 @dataclass(frozen=True)
+class PlaneSlice:
+    """One slice of a run: its `index`, how far along the trajectory the frame was (`travelled_mm`
+    along its axis, `tilted_deg`), the CHICStatus verdict (`status`, `status_text` its reason), the
+    pose's `error` against the truth and the target point's (`target_error_mm`; None: no pose
+    published), that point's 1-σ bound in the plane imaged (`target_crlb_mm`; None: not predicted
+    or no pose), and what the scan plane did after it (`plane`: the CHICScanPlane text; "fixed"
+    with ``off``)."""
+    index: int
+    travelled_mm: float
+    tilted_deg: float
+    status: str
+    status_text: str
+    error: PoseDifference | None
+    target_error_mm: float | None
+    target_crlb_mm: float | None
+    plane: str
+
+
+@dataclass(frozen=True)
 class PlaneRun:
     mode: str
     slices: int
@@ -54,6 +78,9 @@ class PlaneRun:
     rms_deg: float | None         # pose rotation error
     target_rms_mm: float | None   # the target point's error
     target_crlb_mm: float | None  # its Cramér–Rao bound in the planes imaged (None: not predicted)
+    crlb_mm: float | None = None  # the bound of the pose translation (the F origin), RMS as above
+    crlb_deg: float | None = None  # ... and of its rotation (RMS over the three axes' quadrature sum)
+    rows: tuple = ()              # the PlaneSlice of every slice
 
     @property
     def fraction(self) -> float:
@@ -74,8 +101,9 @@ def point_error_sigma_mm(covariance, fiducial_to_scanner, ijk_to_ras, point_ras)
 
 def run_plane_following(mode: str, slices: int = 40, travel_mm: float = 40.0, tilt_deg: float = 25.0,
                         predict: bool = False, candidates: PlaneCandidates | None = None, seed: int = 0,
-                        timeout_s: float = 10.0) -> PlaneRun:
-    """One run of `slices` slices over the trajectory (see the module docstring)."""
+                        timeout_s: float = 10.0, on_slice=None) -> PlaneRun:
+    """One run of `slices` slices over the trajectory (see the module docstring); `on_slice(PlaneSlice)`
+    after each."""
     geometry = standard_geometry()
     poses = demo_poses(geometry)
     target = poses.target
@@ -90,18 +118,19 @@ def run_plane_following(mode: str, slices: int = 40, travel_mm: float = 40.0, ti
             done.notify_all()
 
     server = TrackingServer(pipeline, port=0, on_output=on_output)
-    if mode != "off":
-        server.scan_plane = ScanPlaneFollower(mode, pipeline.registrar.model, candidates=candidates)
+    follower = None if mode == "off" else ScanPlaneFollower(mode, pipeline.registrar.model, candidates=candidates)
+    server.scan_plane = follower
     server.start()
     options = SimulationOptions()
     scanner = ScannerSim("127.0.0.1", server.port, trajectory=trajectory, geometry=geometry, options=options, seed=seed)
-    errors_mm, errors_deg, target_errors, bounds = [], [], [], []
+    errors_mm, errors_deg, target_errors, bounds, pose_bounds, rows = [], [], [], [], [], []
     try:
         scanner.connect()
         scanner.client.send(TransformMessage(target, device_name="TargetToScanner"))
         for k in range(slices):
             imaged_in = scanner.geometry
-            stamp = scanner.send_frame(k / max(slices - 1, 1))
+            s = k / max(slices - 1, 1)
+            stamp = scanner.send_frame(s)
             truth = scanner.truth_at(stamp)
             with done:
                 if not done.wait_for(lambda: len(outputs) > k, timeout_s):
@@ -110,21 +139,32 @@ def run_plane_following(mode: str, slices: int = 40, travel_mm: float = 40.0, ti
             # the next slice is taken in the plane this one yielded
             if not _wait(lambda: scanner.planes_received >= server.stats.planes_sent, timeout_s):
                 raise TimeoutError(f"PLANE_0 after slice {k} did not arrive within {timeout_s} s")
-            if output.pose is None:
-                continue
-            difference = pose_difference(output.pose, truth)
-            errors_mm.append(difference.distance_mm)
-            errors_deg.append(difference.angle_deg)
-            point_f = (invert_rigid(truth) @ np.r_[target[:3, 3], 1.0])
-            target_errors.append(float(np.linalg.norm((np.asarray(output.pose) @ point_f - truth @ point_f)[:3])))
-            if predict:
-                covariance = pose_covariance("chic", truth, imaged_in, options)
-                bounds.append(point_error_sigma_mm(covariance, truth, imaged_in, target[:3, 3]))
+            difference, target_error, bound = None, None, None
+            if output.pose is not None:
+                difference = pose_difference(output.pose, truth)
+                errors_mm.append(difference.distance_mm)
+                errors_deg.append(difference.angle_deg)
+                point_f = (invert_rigid(truth) @ np.r_[target[:3, 3], 1.0])
+                target_error = float(np.linalg.norm((np.asarray(output.pose) @ point_f - truth @ point_f)[:3]))
+                target_errors.append(target_error)
+                if predict:
+                    covariance = pose_covariance("chic", truth, imaged_in, options)
+                    bound = point_error_sigma_mm(covariance, truth, imaged_in, target[:3, 3])
+                    bounds.append(bound)
+                    pose_bounds.append((point_error_sigma_mm(covariance, truth, imaged_in, truth[:3, 3]),
+                                        float(np.degrees(np.sqrt(np.trace(covariance[:3, :3]))))))
+            row = PlaneSlice(k, travel_mm * s, tilt_deg * s, output.status_name, output.status_text, difference,
+                             target_error, bound, "fixed" if follower is None else follower.last_decision.reason)
+            rows.append(row)
+            if on_slice is not None:
+                on_slice(row)
     finally:
         scanner.close()
         server.stop(flush_s=0.2)
+    pose_bounds = np.reshape(pose_bounds, (-1, 2))
     return PlaneRun(mode, slices, len(errors_mm), _rms(errors_mm), _rms(errors_deg), _rms(target_errors),
-                    _rms(bounds) if predict else None)
+                    _rms(bounds) if predict else None, _rms(pose_bounds[:, 0]) if predict else None,
+                    _rms(pose_bounds[:, 1]) if predict else None, tuple(rows))
 
 
 def _wait(predicate, timeout_s: float) -> bool:
@@ -134,3 +174,44 @@ def _wait(predicate, timeout_s: float) -> bool:
             return True
         event.wait(0.002)
     return bool(predicate())
+
+
+def run_travel_demo(modes=("off", "transverse", "best"), slices: int = 40, travel_mm: float = 40.0,
+                    tilt_deg: float = 25.0, seed: int = 0, out=None) -> list[PlaneRun]:
+    """`run_plane_following` for each of `modes`, printing one row per slice as it is tracked and a
+    summary per mode (tracked share, pose and target RMS against the truth next to their bounds)."""
+    out = out or sys.stdout
+    print(f"CHICTracking demo, scan plane following: the frame travels {travel_mm:g} mm along its axis and "
+          f"tilts {tilt_deg:g} deg over {slices} slices, through serve --scan-plane {'|'.join(modes)}", file=out)
+    runs = []
+    for mode in modes:
+        print(f"\n--scan-plane {mode}", file=out)
+        print(f"{'slice':>5} {'along mm':>8} {'tilt deg':>8} {'status':<10} {'pose err mm/deg':>16} "
+              f"{'target err mm (CRLB)':>20}  scan plane", file=out, flush=True)
+        run = run_plane_following(mode, slices, travel_mm, tilt_deg, predict=True, seed=seed,
+                                  on_slice=lambda row: print(_travel_row(row), file=out, flush=True))
+        runs.append(run)
+    print("\nsummary:", file=out)
+    for run in runs:
+        print(f"  {run.mode:<10} {_travel_summary(run)}", file=out)
+    return runs
+
+
+def _travel_row(row: PlaneSlice) -> str:
+    if row.error is None:   # no pose: why, after what the plane did
+        errors, tail = f"{'-':>16} {'-':>20}", f"; {row.status_text[:70]}"
+    else:
+        errors, tail = (f"{row.error.distance_mm:8.3f}/{row.error.angle_deg:7.3f} "
+                        f"{row.target_error_mm:12.3f} ({row.target_crlb_mm:.3f})"), ""
+    return f"{row.index:5d} {row.travelled_mm:8.1f} {row.tilted_deg:8.1f} {row.status:<10} {errors}  {row.plane}{tail}"
+
+
+def _travel_summary(run: PlaneRun) -> str:
+    text = f"tracked {run.tracked}/{run.slices} ({run.fraction:.0%})"
+    if run.tracked:
+        text += (f", pose RMS {run.rms_mm:.3f} mm / {run.rms_deg:.3f} deg (CRLB {run.crlb_mm:.3f} mm / "
+                 f"{run.crlb_deg:.3f} deg), target RMS {run.target_rms_mm:.3f} mm (CRLB {run.target_crlb_mm:.3f} mm)")
+    lost = [row.index for row in run.rows if row.error is None]
+    if lost:
+        text += f"; lost from slice {lost[0]}" if lost == list(range(lost[0], run.slices)) else f"; lost slices {lost}"
+    return text

@@ -34,8 +34,7 @@ import numpy as np
 
 from ..core.errors import ConfigurationError
 from ..core.simulate import SimulationOptions, simulate_slice, standard_geometry
-from ..core.transforms import exp_so3
-from ..core.transforms import orthonormalize
+from ..core.transforms import exp_so3, orthonormalize
 from ..igtl.messages import StringMessage, image_message_from_slice
 from ..igtl.transport import IGTLClient
 from ..tracking.scan_plane import plane_geometry

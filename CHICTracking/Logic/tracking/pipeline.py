@@ -126,12 +126,14 @@ class TrackingOutput:
 
 @dataclass
 class _StreamState:
-    """A stream's last accepted pose, the image and received times (s) of its slice, and whether
-    the stream's latest slice was accepted (the tracking area is lost until one is)."""
+    """A stream's last accepted pose, the image and received times (s) of its slice, whether the
+    stream's latest slice was accepted (the tracking area is lost until one is) and whether it was
+    re-acquired (the log says so once per loss of continuity, not for every slice)."""
     pose: np.ndarray
     acquired_time: float
     received_time: float
     last_accepted: bool = True
+    reacquired: bool = False
 
 
 class TrackingPipeline:
@@ -224,23 +226,33 @@ class TrackingPipeline:
             return None, None
         return state, age
 
-    def _record(self, stream, output: TrackingOutput) -> None:
+    def _record(self, stream, output: TrackingOutput) -> bool:
+        """Keep `output` as `stream`'s latest slice; True when it is the stream's first
+        re-acquisition since a slice that was not re-acquired (what the log reports at INFO)."""
         if stream is None:
-            return
+            return False
+        reacquired = output.result is not None and bool(getattr(output.result, "reacquired", ""))
         with self._lock:
+            before = self._streams.get(stream)
+            first = reacquired and not (before is not None and before.reacquired)
             if output.pose is not None:
-                self._streams[stream] = _StreamState(output.pose, output.acquired_time, output.received_time)
+                self._streams[stream] = _StreamState(output.pose, output.acquired_time, output.received_time,
+                                                     reacquired=reacquired)
                 self._streams.move_to_end(stream)
                 while len(self._streams) > self.max_streams:
                     self._streams.popitem(last=False)
-            elif stream in self._streams:
-                self._streams[stream].last_accepted = False
+            elif before is not None:
+                before.last_accepted = False
+                before.reacquired = reacquired
+        return first
 
     # -- the pipeline --------------------------------------------------------------------------
     def process(self, image, received_time: float | None = None,
-                acquired_time: float | None = None, stream=None) -> TrackingOutput:
+                acquired_time: float | None = None, stream=None, log_refusal: bool = True) -> TrackingOutput:
         """Track one `SliceImage` of `stream` (None: a lone slice). `acquired_time` defaults to
-        `received_time`, which defaults to now (seconds since the epoch)."""
+        `received_time`, which defaults to now (seconds since the epoch). A refusal is logged at
+        INFO once per slice; a front end that logs its own line for every slice, naming the image
+        (``dicom.worker``), passes `log_refusal` False so that a refused image is one line."""
         received_time = self._clock() if received_time is None else float(received_time)
         acquired_time = received_time if acquired_time is None else float(acquired_time)
         t0 = time.perf_counter()
@@ -255,13 +267,17 @@ class TrackingPipeline:
                     log.exception("no tracking area for this slice")
             output = self._process(crop.image if crop else image, received_time, acquired_time, previous)
             if crop is not None and output.pose is None:
-                log.info("no pose in the tracking area, retrying the full image")
+                log.debug("no pose in the tracking area, retrying the full image")
                 crop = None
                 output = self._process(image, received_time, acquired_time, previous)
             output.stream, output.previous_age_s = stream, age
-            self._record(stream, output)
+            first_reacquisition = self._record(stream, output)
         if output.result is not None and getattr(output.result, "reacquired", ""):
-            log.info("stream %s re-acquired: %s", stream, output.result.reacquired)
+            # a stream of unrelated slices re-acquires every slice: INFO when continuity is lost
+            log.log(logging.INFO if first_reacquisition else logging.DEBUG, "stream %s re-acquired: %s", stream,
+                    output.result.reacquired)
+        if log_refusal:
+            _log_refusal(output)
         if crop is not None:
             output.crop_bounds = crop.bounds
             # centre_mm is measured from pixel (0,0): the full image's, not the crop's
@@ -279,17 +295,15 @@ class TrackingPipeline:
         t0 = time.perf_counter()
         judged = self._judge(output.result, output.pose, kept, output.received_time, output.acquired_time, t0)
         judged.stream, judged.previous_age_s, judged.crop_bounds = output.stream, output.previous_age_s, output.crop_bounds
+        _log_refusal(judged)
         return judged
 
     def _finish(self, name, text, verdicts, received_time, acquired_time, t0, result=None, pose=None,
                 correction=None, robot_ok=False) -> TrackingOutput:
-        out = TrackingOutput(result=result, status_name=name, status_text=text,
-                             pose=pose, correction=correction, robot_ok=robot_ok, verdicts=verdicts,
-                             received_time=received_time, acquired_time=acquired_time,
-                             processing_ms=(time.perf_counter() - t0) * 1e3)
-        if out.status_code != StatusCode.OK:
-            log.info("slice refused (%s): %s", name, text)
-        return out
+        return TrackingOutput(result=result, status_name=name, status_text=text,
+                              pose=pose, correction=correction, robot_ok=robot_ok, verdicts=verdicts,
+                              received_time=received_time, acquired_time=acquired_time,
+                              processing_ms=(time.perf_counter() - t0) * 1e3)
 
     def _process(self, image, received_time, acquired_time, previous) -> TrackingOutput:
         t0 = time.perf_counter()
@@ -349,6 +363,12 @@ class TrackingPipeline:
         if age < -limit:
             return GateVerdict("image_age", False, f"image time {-age * 1e3:.0f} ms in the future: clocks out of step")
         return GateVerdict("image_age", True)
+
+
+def _log_refusal(output: TrackingOutput) -> None:
+    # once per slice, for its final verdict: not for a tracking area that the full image then retried
+    if output.status_code != StatusCode.OK:
+        log.info("slice refused (%s): %s", output.status_name, output.status_text)
 
 
 def _quality_text(result) -> str:

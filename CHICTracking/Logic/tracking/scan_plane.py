@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.crlb import pose_covariance
+from ..core.errors import ConfigurationError
 from ..core.fiducial_model import FiducialModel
 from ..core.simulate import SimulationOptions
 from ..core.transforms import exp_so3, invert_rigid, log_so3, orthonormalize, plane_to_scanner, rigid
@@ -99,28 +100,54 @@ class PlaneCandidates:
     feasible ones (every tube cut inside its extent with the plane moved `margin_mm` either way).
 
     Depths `depths_mm` (F-z of the axis crossing), tilts `tilts_deg` from the transverse plane,
-    `directions` tilt directions; the covariance of a slice of `options` (the standard slice by
-    default) with `pixel_mm` pixels and a `slab_mm` slab.
+    `directions` tilt directions; the covariance of a slice of `options` (by default the standard
+    slice, 96x96, or the smallest multiple of 32 pixels square that holds the model's spots) with
+    `pixel_mm` pixels and a `slab_mm` slab. A candidate whose spots do not all lie inside its slice is
+    left out: a spot off the image carries no information, and the bound would be singular. With no
+    candidate left, ConfigurationError.
     """
 
     def __init__(self, model: FiducialModel, depths_mm=(-8.0, 0.0, 8.0), tilts_deg=(0.0, 15.0, 30.0), directions: int = 8, margin_mm: float = 3.0, options: SimulationOptions | None = None,
                  pixel_mm: float = 0.5, slab_mm: float = 2.0):
         self.model = model
-        options = options or SimulationOptions(shape=(96, 96))
+        cut = [plane_f for depth in depths_mm for tilt in tilts_deg for k in range(directions if tilt > 0 else 1)
+               for plane_f in [_tilted_plane(depth, np.radians(tilt), 2 * np.pi * k / directions)]
+               if self._feasible(plane_f, margin_mm + slab_mm / 2)]
+        reach = np.array([self._spot_reach_mm(plane_f, slab_mm) for plane_f in cut])
+        if options is None:
+            needed = 2 * (float(reach.max(initial=0.0)) + pixel_mm) / pixel_mm
+            options = SimulationOptions(shape=(max(96, 32 * int(np.ceil(needed / 32))),) * 2)
+        half_mm = (np.array(options.shape[::-1]) - 1) / 2 * pixel_mm   # (x, y) from the slice centre
         planes, frames, covariances = [], [], []
-        for depth in depths_mm:
-            for tilt in tilts_deg:
-                for k in range(directions if tilt > 0 else 1):
-                    plane_f = _tilted_plane(depth, np.radians(tilt), 2 * np.pi * k / directions)
-                    if not self._feasible(plane_f, margin_mm + slab_mm / 2):
-                        continue
-                    geometry = plane_geometry(plane_f, options.shape, pixel_mm, slab_mm)
-                    planes.append(plane_f)
-                    frames.append(invert_rigid(plane_to_scanner(geometry)))
-                    covariances.append(pose_covariance(model, np.eye(4), geometry, options))
+        for plane_f, (reach_x, reach_y) in zip(cut, reach.reshape(-1, 2)):
+            if reach_x + pixel_mm > half_mm[0] or reach_y + pixel_mm > half_mm[1]:
+                continue
+            geometry = plane_geometry(plane_f, options.shape, pixel_mm, slab_mm)
+            planes.append(plane_f)
+            frames.append(invert_rigid(plane_to_scanner(geometry)))
+            covariances.append(pose_covariance(model, np.eye(4), geometry, options))
+        if not planes:
+            raise ConfigurationError(
+                f"no 'best' scan plane candidate for this {len(model.names)}-tube model: "
+                + ("no candidate plane cuts every tube inside its extent" if not cut else
+                   f"its spots reach {reach.max(axis=1).min():.0f} mm or more from the axis, past the "
+                   f"{options.shape[1]}x{options.shape[0]} slice of {pixel_mm:g} mm pixels; "
+                   "use a larger slice (options.shape)"))
+        self.slice_shape = tuple(options.shape)   # (rows, cols) of the slice each bound is of
         self.planes = np.array(planes)            # (C, 4, 4): PlaneToFiducial of each candidate
         self._to_plane_frame = np.array(frames)   # (C, 4, 4): F -> its slice's plane frame (pixel (0,0))
         self.covariances = np.array(covariances)  # (C, 6, 6), about that plane frame's origin
+
+    def _spot_reach_mm(self, plane_f, slab_mm) -> np.ndarray:
+        """(x, y): how far (mm) the farthest spot's slab profile reaches from the slice centre along
+        the plane's x and y, at the candidate PlaneToFiducial `plane_f`."""
+        n, c = plane_f[:3, 2], plane_f[:3, 3]
+        crossing = self.model.intersect_plane(n, float(n @ c))
+        tangents = crossing.tangents / np.linalg.norm(crossing.tangents, axis=1, keepdims=True)
+        dz = np.clip(np.abs(tangents @ n), 0.15, 1.0)
+        extent = self.model.tube_radius_mm / dz + 0.5 * slab_mm * np.sqrt(1 - dz ** 2) / dz
+        offset = np.abs((crossing.points - c) @ plane_f[:3, :2])
+        return (offset + extent[:, None]).max(axis=0)
 
     def _feasible(self, plane_f, margin_mm) -> bool:
         n, c = plane_f[:3, 2], plane_f[:3, 3]
@@ -166,11 +193,16 @@ class ScanPlaneFollower:
         self.candidates = candidates if candidates is not None or mode != "best" else PlaneCandidates(model)
         self.hysteresis = hysteresis
         self.plane: np.ndarray | None = None   # the last plane sent
+        self.last_decision: PlaneDecision | None = None   # what the last `update` said
         self._choice: int | None = None
         self._streams: set = set()
 
     def update(self, output, target=None) -> PlaneDecision:
         """After one `TrackingOutput`; `target` the TargetToScanner (4x4) or None."""
+        self.last_decision = self._decide(output, target)
+        return self.last_decision
+
+    def _decide(self, output, target) -> PlaneDecision:
         result = output.result
         if output.pose is None:
             return self._hold("no accepted pose" if result is None or not result.ok else "pose refused by the gates")

@@ -1,9 +1,16 @@
 """The supervision page's view of a session: fed by the tracker, read by the pages, never blocking.
 
-`SupervisionFeed.observe(image, output, published)` is the observer a front end calls on its
+`SupervisionFeed.observe(image, output, published, plane)` is the observer a front end calls on its
 tracker thread after each slice (`TrackingServer.on_slice`, `TrackingWorker.on_slice`). It only
-keeps references to the newest few frames and appends the frame's small history record (time
-plots, refusals), then wakes the listeners: no image work, no JSON, no I/O, no waiting on a page.
+keeps references to the newest few frames (and to the scan plane's decision and the last plane
+sent) and appends the frame's small history record (time plots, refusals), then wakes the
+listeners: no image work, no JSON, no I/O, no waiting on a page. `untracked(name, text, timestamp)`
+(`TrackingServer.on_untracked`, on its I/O thread) adds an image that never reached the tracker
+(BAD_IMAGE, SKIPPED) to the refusals, as cheaply, without waking the pages: the next frame or
+heartbeat brings it (a SKIPPED image's newer one is about to be observed; at 30 images/s, half of
+them skipped, a wake-up each would double the messages a loaded browser must keep up with). The
+refusals are every frame that gave no published pose or a CHICStatus other than OK, and every image
+that was not tracked.
 The page's view of a frame (`snapshot.frame_view`: pixel coordinates, window, …) is built when a
 page asks for it, on the web server's thread, once per frame, and only for the newest.
 
@@ -26,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.fiducial_model import FiducialModel
-from .snapshot import frame_view, history_point
+from .snapshot import frame_view, history_point, scan_plane_view
 
 
 @dataclass
@@ -46,7 +53,8 @@ class SupervisionFeed:
 
     `counters()` (settable) returns the front end's frame counters, a dict of ints (e.g. received,
     tracked, skipped); `link()` (settable) returns the robot link as a dict (code, name, text,
-    protocol, phase) or None without a robot.
+    protocol, phase) or None without a robot; `plane_mode()` (settable) the scan plane's mode
+    (transverse, best) or None when it is off.
     """
 
     def __init__(self, model: FiducialModel, history_size: int = 600, refusal_size: int = 200,
@@ -54,38 +62,57 @@ class SupervisionFeed:
         self.model = model
         self.counters = lambda: {}
         self.link = lambda: None
+        self.plane_mode = lambda: None
         self._clock = clock
         self._lock = threading.Lock()
-        self._frames: OrderedDict = OrderedDict()   # frame -> (image, output, published, observed_time)
+        # frame -> (image, output, published, observed_time, plane decision, last plane sent)
+        self._frames: OrderedDict = OrderedDict()
+        self._plane = None   # the last plane sent: (plane 4x4, the pose it came from, its frame)
         self._frames_kept = frames_kept
         self._views: OrderedDict = OrderedDict()    # frame -> its view, built on demand
         self._frame = 0
         self._history: deque = deque(maxlen=history_size)   # (seq, record)
-        self._refusals: deque = deque(maxlen=refusal_size)
+        self._refusals: deque = deque(maxlen=refusal_size)   # (seq, record)
+        self._refusal_seq = 0
         self._refusal_count = 0
         self._coalesced = 0
         self._listeners: list = []
 
     # -- the tracker's side ------------------------------------------------------------------
-    def observe(self, image, output, published=None) -> None:
-        """One tracked slice: the full `SliceImage`, its `TrackingOutput` and what was published
-        (`igtl.tracking_server.Published`, or None)."""
+    def observe(self, image, output, published=None, plane=None) -> None:
+        """One tracked slice: the full `SliceImage`, its `TrackingOutput`, what was published
+        (`igtl.tracking_server.Published`, or None) and the scan plane's decision after it
+        (`tracking.scan_plane.PlaneDecision`, or None when the plane does not follow)."""
         now = self._clock()
         with self._lock:
             self._frame += 1
             frame = self._frame
-            self._frames[frame] = (image, output, published, now)
+            if plane is not None and plane.plane is not None:
+                self._plane = (plane.plane, output.pose, frame)
+            self._frames[frame] = (image, output, published, now, plane, self._plane)
             while len(self._frames) > self._frames_kept:
                 old, _ = self._frames.popitem(last=False)
                 self._views.pop(old, None)
             record = history_point(output, published, frame)
             self._history.append((frame, record))
-            if not record["ok"]:
+            if not (record["ok"] and record["published"]):
                 self._refusal_count += 1
-                self._refusals.append((frame, record))
+                self._add_refusal(record)
             listeners = list(self._listeners)
         for wake in listeners:
             wake()
+
+    def untracked(self, name: str, text: str, timestamp: float | None = None) -> None:
+        """An image that was answered without being tracked: its CHICStatus `name` and `text`, and
+        its acquisition `timestamp` (s since the epoch; None: now)."""
+        record = {"frame": None, "t": timestamp or self._clock(), "ok": False, "published": False,
+                  "status": name, "text": text}
+        with self._lock:
+            self._add_refusal(record)
+
+    def _add_refusal(self, record) -> None:   # with the lock held
+        self._refusal_seq += 1
+        self._refusals.append((self._refusal_seq, record))
 
     # -- the pages' side -------------------------------------------------------------------------
     def add_listener(self, wake) -> None:
@@ -113,8 +140,9 @@ class SupervisionFeed:
             kept = self._frames.get(frame)
         if kept is None:
             return None
-        image, output, published, observed = kept
+        image, output, published, observed, decision, plane = kept
         view = frame_view(image, output, published, self.model, frame, observed)
+        view["scan_plane"] = scan_plane_view(self.plane_mode(), decision, plane)
         with self._lock:
             if frame in self._frames:
                 self._views[frame] = view
@@ -158,8 +186,11 @@ class SupervisionFeed:
 
 
 def follow_tracking_server(feed: SupervisionFeed, server) -> None:
-    """Feed `feed` from `serve`'s `TrackingServer`: its observer hook, stats and robot link."""
+    """Feed `feed` from `serve`'s `TrackingServer`: its observer hooks, stats, robot link and scan
+    plane mode."""
     server.on_slice = feed.observe
+    server.on_untracked = feed.untracked
+    feed.plane_mode = lambda: getattr(server.scan_plane, "mode", None)
     stats = server.stats
     feed.counters = lambda: {"received": stats.images, "tracked": stats.tracked, "skipped": stats.skipped,
                              "bad_images": stats.bad_images, "refused": stats.refused}

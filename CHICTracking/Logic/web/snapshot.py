@@ -13,7 +13,9 @@ dicom-serve without OpenIGTLink) into the page's view of that frame:
   (the 1st and 99.8th percentiles of the pixels, so that the bright tubes do not wash out the
   background).
 `history_point(output, published, frame)` is the small record of one frame that the page's time
-plots and refusal list keep.
+plots and refusal list keep. `scan_plane_view(mode, decision, plane)` is the scan plane after a
+frame (``serve --scan-plane``): FOLLOWED or HELD and why, and the last plane sent (its centre, unit
+normal, and tilt from the frame's axis).
 Times are seconds since the epoch.
 """
 from __future__ import annotations
@@ -24,6 +26,7 @@ import numpy as np
 
 from ..core.fiducial_model import FiducialModel
 from ..core.image_io import SliceImage
+from ..core.transforms import orthonormalize
 from ..tracking.tracking_area import ras_to_pixels, slice_crossings
 
 THESIS_KEYS = ("depth_mm", "centre_x_mm", "centre_y_mm", "elevation_deg", "direction_deg", "twist_deg")
@@ -136,3 +139,27 @@ def history_point(output, published, frame: int) -> dict:
             "direction_deg": thesis.get("direction_deg"), "twist_deg": thesis.get("twist_deg"),
             "correction_mm": None if correction is None else _number(correction.distance_mm),
             "correction_deg": None if correction is None else _number(correction.angle_deg)}
+
+
+def scan_plane_view(mode: str | None, decision, plane) -> dict | None:
+    """The scan plane after one frame, None when it does not follow the frame. `decision` is that
+    frame's `tracking.scan_plane.PlaneDecision`; `plane` the last plane sent, (PLANE_0 4x4 in scanner
+    RAS, the FiducialToScanner it was chosen from, its frame), or None before the first. The page gets
+    ``state`` FOLLOWED or HELD, ``reason`` (CHICScanPlane's text), ``moved`` (this frame sent a
+    plane), and ``plane``: ``centre_mm`` (RAS), ``normal`` (unit, RAS) as PLANE_0 carried them, and
+    ``tilt_deg``, the angle between the normal and the frame's axis (F's +z) at that pose."""
+    if decision is None:
+        return None
+    view = {"mode": mode, "state": "HELD" if decision.held else "FOLLOWED", "reason": decision.reason,
+            "moved": decision.plane is not None, "plane": None}
+    if plane is not None:
+        matrix, pose, frame = plane
+        sent = orthonormalize(np.asarray(matrix, float))   # what PLANE_0 carried
+        normal = sent[:3, 2]
+        tilt = None
+        if pose is not None:
+            axis = np.asarray(pose, float)[:3, 2]
+            tilt = math.degrees(math.acos(min(1.0, max(-1.0, float(normal @ axis / np.linalg.norm(axis))))))
+        view["plane"] = {"centre_mm": [_number(v, 3) for v in sent[:3, 3]], "normal": [_number(v, 5) for v in normal],
+                         "tilt_deg": _number(tilt, 3), "frame": int(frame)}
+    return view

@@ -60,7 +60,7 @@ function receive(message) {
   if (page.history.length > KEEP_POINTS) page.history.splice(0, page.history.length - KEEP_POINTS);
   for (const r of message.refusals) page.refusals.unshift(r);
   if (page.refusals.length > 200) page.refusals.length = 200;
-  if (message.refusals.length) showRefusals();
+  if (message.refusals.length) showRefusals(message.refusals);
   showCounters(message.counters);
   showLink(message.link);
   if (message.history.length) drawPlots();
@@ -105,8 +105,24 @@ function showNumbers(view) {
     row.cells[2].textContent = v.reason;
     return row;
   }));
+  showScanPlane(view.scan_plane);
   const time = new Date(view.acquired_time * 1000).toLocaleTimeString();
   setText("frame-info", `frame ${view.frame} · ${time} · ${fmt(view.processing_ms, 1)} ms` + (view.image.crop ? " · tracking area" : ""));
+}
+
+// the scan plane after the newest frame (serve --scan-plane): FOLLOWED or HELD and why, and the last
+// plane sent; while tracking is lost it is the plane held
+function showScanPlane(sp) {
+  setText("plane-mode", sp ? sp.mode || "" : "off");
+  const state = $("plane-state");
+  state.className = "plane-state" + (sp ? (sp.state === "HELD" ? " held" : " followed") : "");
+  setText("plane-state", sp ? sp.state : "–");
+  setText("plane-reason", sp ? sp.reason : "");
+  const p = sp && sp.plane;
+  setText("plane-centre", p ? `(${p.centre_mm.map((v) => fmt(v, 2)).join(", ")})` : "–");
+  setText("plane-normal", p ? `(${p.normal.map((v) => fmt(v, 4)).join(", ")})` : "–");
+  setText("plane-tilt", p ? fmt(p.tilt_deg, 2) : "–");
+  setText("plane-frame", p ? `#${p.frame}` + (sp.moved ? "" : " (held)") : "–");
 }
 
 function showCounters(c) {
@@ -120,18 +136,20 @@ function showLink(link) {
   setText("phase", link.phase || "–");
 }
 
-function showRefusals() {
+// the new ones on top, the list cut at 50 rows (not redrawn: at 30 images/s most messages bring one)
+function showRefusals(added) {
   const body = $("refusals").tBodies[0];
-  body.replaceChildren(...page.refusals.slice(0, 50).map((r) => {
+  body.prepend(...added.slice(-50).reverse().map((r) => {
     const row = document.createElement("tr");
     row.dataset.frame = r.frame;
     row.innerHTML = "<td></td><td></td><td class='name'></td><td></td>";
-    row.cells[0].textContent = `#${r.frame}`;
+    row.cells[0].textContent = r.frame === null ? "image" : `#${r.frame}`;   // null: never tracked
     row.cells[1].textContent = new Date(r.t * 1000).toLocaleTimeString();
     row.cells[2].textContent = r.status;
     row.cells[3].textContent = r.text;
     return row;
   }));
+  while (body.rows.length > 50) body.lastElementChild.remove();
 }
 
 // ---- the slice and its overlay ---------------------------------------------------------------

@@ -1,0 +1,66 @@
+"""The module widget's scan-plane and plot controls are wired to the logic (issue 13 B, C).
+
+In a subprocess, the module is loaded as Slicer loads it (test_logic_layers' SLICER_LIKE_LOADING,
+test_slicer_fresh_load's GUI stand-ins) with the real scene logic; every widget of the .ui is a
+stand-in that records the slots connected to it, so the test fires a signal as Qt would and reads
+what the logic and the labels show.
+"""
+import textwrap
+
+from test_logic_layers import SLICER_LIKE_LOADING
+from test_slicer_fresh_load import GUI_STUBS, _run
+
+WIRED_WIDGET = textwrap.dedent("""
+    class Control(Anything):
+        # a widget of the .ui: remembers its connected slots, emit() calls them
+        def connect(self, signal, slot):
+            self.__dict__.setdefault('slots', {})[signal] = slot
+
+        def emit(self, signal, *args):
+            self.__dict__['slots'][signal](*args)
+
+    slicer.util.childWidgetVariables = lambda widget: types.SimpleNamespace(**{n: Control() for n in UI_WIDGETS})
+    import qt
+    qt.Qt, qt.QTimer = Anything(), Anything
+    status_messages = []
+    slicer.util.showStatusMessage = lambda text, *args: status_messages.append(text)
+    module.CHICTrackingWidget.initializeParameterNode = lambda self: None   # no parameter node without Slicer
+    widget = module.CHICTrackingWidget()
+    widget.setup()
+    ui, logic = widget.ui, widget.logic
+""")
+
+
+def test_scan_plane_controls_set_the_mode_and_show_its_state():
+    result = _run(SLICER_LIKE_LOADING + GUI_STUBS + WIRED_WIDGET + textwrap.dedent("""
+        ui.fiducialComboBox.currentText = 'chic'
+        ui.scanPlaneModeComboBox.currentText = 'transverse'
+        ui.scanPlaneCheckBox.checked = True
+        ui.scanPlaneCheckBox.emit('toggled(bool)', True)
+        on = [logic.scanPlaneState.mode, ui.scanPlaneStateLabel.text]
+        ui.scanPlaneCheckBox.checked = False
+        ui.scanPlaneCheckBox.emit('toggled(bool)', False)
+        off = [logic.scanPlaneState.mode, ui.scanPlaneStateLabel.text]
+        print(json.dumps({'on': on, 'off': off}))
+        """))
+    assert result["on"] == ["transverse", "transverse: waiting for a live slice"]
+    assert result["off"] == ["off", "off"]
+
+
+def test_show_plot_button_and_thesis_labels_with_standard_errors():
+    result = _run(SLICER_LIKE_LOADING + GUI_STUBS + WIRED_WIDGET + textwrap.dedent("""
+        from CHICTracking.Logic.core.thesis_parameters import ThesisParameters
+        ui.showPlotButton.emit('clicked()')
+        se = {'depth_mm': 0.02, 'centre_x_mm': 0.01, 'centre_y_mm': 0.03, 'elevation_deg': 0.04,
+              'direction_deg': 0.25, 'twist_deg': 0.06}
+        logic.lastResult = types.SimpleNamespace(ok=True, qualityText='9 spots', standard_errors=se,
+                                                 thesis=ThesisParameters(1.5, (39.75, 40.0), 12.0, 30.0, 20.0))
+        widget.refreshStatus()
+        print(json.dumps({'messages': status_messages, 'chart': slicer.mrmlScene.GetFirstNodeByName('CHICTracking plot')
+                          is not None, 'labels': [ui.depthLabel.text, ui.centreLabel.text, ui.elevationLabel.text,
+                                                  ui.directionLabel.text, ui.twistLabel.text]}))
+        """))
+    # no Plots module here: the button says where the chart is, and the chart node exists
+    assert result["chart"] and result["messages"] and "CHICTracking plot" in result["messages"][0]
+    assert result["labels"] == ["1.50 ± 0.02", "(39.75 ± 0.01, 40.00 ± 0.03)", "12.00 ± 0.04", "30.00 ± 0.25",
+                                "20.00 ± 0.06"]
