@@ -170,15 +170,22 @@ def test_closed_or_full_stdout_gives_one_line(folder):
 
 
 def test_numeric_trouble_on_a_refused_slice_reaches_the_user_as_its_reason_only(tmp_path):
-    # intensities near the float range: the thesis method's Gaussian fits overflow (numpy warns,
-    # scipy raises); each slice is refused with a reason, the run goes on, nothing raw is printed
+    # intensities near the float range: scaled to 1e300 the thesis method registers as at any
+    # scale; up to the largest finite double its smoothing overflows (numpy warns), and each slice
+    # is refused with a reason, the run goes on, nothing raw is printed
     slices = simulated(2, 10.0, 9)
     geom = slices[0].ijk_to_ras.copy()
     geom[:3, 2] = slices[1].ijk_to_ras[:3, 3] - slices[0].ijk_to_ras[:3, 3]
     path = write_nrrd(image_from_array(np.stack([s.pixels for s in slices]), geom, thickness_mm=2.0),
                       tmp_path / "huge.nrrd")
     data, header = nrrd.read(str(path))              # write_nrrd writes float32: 1e300 needs float64
-    nrrd.write(str(path), data.astype(np.float64) * 1e300, header)
+    unit = data.astype(np.float64) / data.max()
+    nrrd.write(str(path), unit * 1e300, header)
+    out = run("register", path, "--method", "thesis")
+    assert out.returncode == 0, out.stdout
+    assert [line.split(": ", 1)[1].startswith("ok, ") for line in out.stdout.splitlines()] == [True, True]
+    assert out.stderr == ""
+    nrrd.write(str(path), unit * np.finfo(np.float64).max, header)
     out = run("register", path, "--method", "thesis")
     assert out.returncode == 1
     assert [line.split(": ", 1)[1].startswith("refused: ") for line in out.stdout.splitlines()] == [True, True]

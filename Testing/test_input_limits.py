@@ -61,11 +61,11 @@ def _refused_cheaply(intake, data, tmp_path, reason):
 
 
 def test_a_dicom_declaring_more_pixels_than_the_limit_is_refused_before_decoding(intake, tmp_path):
-    """RLE pixel data of 32 x 32 under a header saying 5000 x 5000: decoding would allocate the
-    declared 50 MB before finding the segments short."""
+    """RLE pixel data of 32 x 32 under a header saying 9000 x 9000: decoding would allocate the
+    declared 162 MB before finding the segments short."""
     ds = _seed("mr_rle")
-    ds.Rows = ds.Columns = 5000
-    assert 5000 * 5000 > MAX_IMAGE_PIXELS
+    ds.Rows = ds.Columns = 9000
+    assert 9000 * 9000 > MAX_IMAGE_PIXELS
     _refused_cheaply(intake, _part10(ds, RLELossless), tmp_path, "pixels declared")
 
 

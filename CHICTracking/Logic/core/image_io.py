@@ -36,7 +36,8 @@ MAX_COORDINATE_MM = 1.0e6
 # times its bytes (inflated, if deflated) plus a few times 8 bytes per declared pixel (the float64
 # frames): a small file claiming a huge image costs nothing.
 MAX_IMAGE_FILE_BYTES = 256 << 20   # a DICOM or NRRD file, an NRRD's data file, a data set once inflated
-MAX_IMAGE_PIXELS = 1 << 24         # rows x columns x frames x samples: 64 frames of 512 x 512
+# rows x columns x frames x samples: 256 frames of 512 x 512, a whole MR volume; 512 MiB as float64
+MAX_IMAGE_PIXELS = 1 << 26
 MR_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.4"
 ENHANCED_MR_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.4.1"
 
