@@ -169,8 +169,12 @@ def _serve(args, pipeline, roles, audit) -> int:
     server = TrackingServer(pipeline, args.listen.host, args.listen.port, robot=robot, roles=roles,
                             limits=Limits(max_clients=args.max_clients), audit=audit and audit.trail)
     if args.scan_plane != "off":
-        server.scan_plane = ScanPlaneFollower(args.scan_plane, pipeline.registrar.model, args.plane_depth,
-                                              PlaneStep(args.plane_step_mm, args.plane_step_deg))
+        try:
+            server.scan_plane = ScanPlaneFollower(args.scan_plane, pipeline.registrar.model, args.plane_depth,
+                                                  PlaneStep(args.plane_step_mm, args.plane_step_deg))
+        except ConfigurationError as exc:   # e.g. a model no candidate plane keeps inside the slice
+            print(f"chic-track serve: --scan-plane {args.scan_plane}: {exc}", file=sys.stderr)
+            return 2
     web = supervision_from_arguments(args, pipeline.registrar.model)
     if web is not None:
         from ..web.feed import follow_tracking_server
@@ -274,7 +278,12 @@ def run_demo_command(args) -> int:
     with notify_first_compile(lambda: say_compiling("demo")):
         Registrar("chic").warm_up()
     if args.travel:
-        runs = run_travel_demo((args.scan_plane,) if args.scan_plane else SCAN_PLANE_MODES, args.slices, seed=args.seed)
+        try:
+            runs = run_travel_demo((args.scan_plane,) if args.scan_plane else SCAN_PLANE_MODES, args.slices,
+                                   seed=args.seed)
+        except TimeoutError as exc:   # a slice the server never answered: say so, not a traceback
+            print(f"chic-track demo: {exc}", file=sys.stderr)
+            return 1
         # its purpose: a plane that follows keeps every slice tracked
         return 0 if all(run.fraction == 1.0 for run in runs if run.mode != "off") else 1
     summary = run_demo(duration_s=args.duration, rate_hz=args.rate, protocol=args.protocol, seed=args.seed)

@@ -363,7 +363,7 @@ class TrackingServer:
                                                     timestamp=output.acquired_time))
             self.stats.planes_sent += 1
         code = StatusCode.NOT_READY if decision.held else StatusCode.OK
-        self.server.send(conn, StatusMessage(code, 0, "HELD" if decision.held else "FOLLOWED", decision.reason,
+        self.server.send(conn, StatusMessage(code, 0, decision.state, decision.reason,
                                              device_name="CHICScanPlane", timestamp=output.acquired_time))
         return decision
 

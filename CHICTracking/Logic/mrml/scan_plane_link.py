@@ -17,14 +17,13 @@ import numpy as np
 
 from ..core.errors import ConfigurationError
 from ..core.transforms import orthonormalize
-from ..tracking.scan_plane import MODES, ScanPlaneFollower
+from ..tracking.scan_plane import FOLLOWED, HELD, MODES, ScanPlaneFollower
 from ..tracking.status import StatusCode
 from .connections import IMAGE_TIME_ATTRIBUTE
 from .volume import node_named, vtk_matrix_from_array
 
 PLANE_NODE_NAME = "PLANE_0"
 PLANE_STATUS_NAME = "CHICScanPlane"
-FOLLOWED, HELD = "FOLLOWED", "HELD"
 
 
 @dataclass(frozen=True)

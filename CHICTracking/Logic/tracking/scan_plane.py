@@ -84,6 +84,9 @@ def step_towards(current, wanted, step: PlaneStep) -> np.ndarray:
     return orthonormalize(rigid(exp_so3(rotation * fraction) @ current[:3, :3], current[:3, 3] + shift * fraction))
 
 
+FOLLOWED, HELD = "FOLLOWED", "HELD"   # CHICScanPlane status names (docs/design.md §5)
+
+
 @dataclass(frozen=True)
 class PlaneDecision:
     """What to do after one slice: `plane` to send (None: nothing new), `held` when the last plane
@@ -91,6 +94,11 @@ class PlaneDecision:
     plane: np.ndarray | None
     held: bool
     reason: str
+
+    @property
+    def state(self) -> str:
+        """The CHICScanPlane status name: HELD or FOLLOWED."""
+        return HELD if self.held else FOLLOWED
 
 
 class PlaneCandidates:

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..core.fiducial_model import FiducialModel
 from ..core.image_io import SliceImage
-from ..core.transforms import orthonormalize
+from ..core.transforms import angle_between_deg, orthonormalize
 from ..tracking.tracking_area import ras_to_pixels, slice_crossings
 
 THESIS_KEYS = ("depth_mm", "centre_x_mm", "centre_y_mm", "elevation_deg", "direction_deg", "twist_deg")
@@ -150,7 +150,7 @@ def scan_plane_view(mode: str | None, decision, plane) -> dict | None:
     ``tilt_deg``, the angle between the normal and the frame's axis (F's +z) at that pose."""
     if decision is None:
         return None
-    view = {"mode": mode, "state": "HELD" if decision.held else "FOLLOWED", "reason": decision.reason,
+    view = {"mode": mode, "state": decision.state, "reason": decision.reason,
             "moved": decision.plane is not None, "plane": None}
     if plane is not None:
         matrix, pose, frame = plane
@@ -158,8 +158,7 @@ def scan_plane_view(mode: str | None, decision, plane) -> dict | None:
         normal = sent[:3, 2]
         tilt = None
         if pose is not None:
-            axis = np.asarray(pose, float)[:3, 2]
-            tilt = math.degrees(math.acos(min(1.0, max(-1.0, float(normal @ axis / np.linalg.norm(axis))))))
+            tilt = angle_between_deg(normal, np.asarray(pose, float)[:3, 2])
         view["plane"] = {"centre_mm": [_number(v, 3) for v in sent[:3, 3]], "normal": [_number(v, 5) for v in normal],
                          "tilt_deg": _number(tilt, 3), "frame": int(frame)}
     return view
