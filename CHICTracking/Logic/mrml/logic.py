@@ -400,6 +400,7 @@ class CHICTrackingLogic:
         if outputTransformNode is None:
             outputTransformNode = self.outputTransformNode()
         stream = self._begin_stream(volumeNode, fiducial, method)
+        self._scan_plane.prepare(fiducial)
         worker = LatestWinsWorker(lambda job: self._track_image(*job))
         tag = volumeNode.AddObserver(slicer.vtkMRMLVolumeNode.ImageDataModifiedEvent, self._on_image_modified)
         self._live = _LiveSession(volumeNode, outputTransformNode, stream, sliceIndex, worker, tag)

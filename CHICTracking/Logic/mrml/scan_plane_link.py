@@ -90,6 +90,16 @@ class ScanPlaneLink:
             raise ConfigurationError(follower)
         return follower
 
+    def prepare(self, fiducial: str) -> None:
+        """Build `fiducial`'s follower now, when live tracking starts, rather than in the first live
+        slice's update on the scene thread (``best``: seconds). A mode the model cannot have is kept
+        as its reason and shows as HELD once slices arrive."""
+        if self.mode != "off":
+            try:
+                self.follower(fiducial)
+            except ConfigurationError:
+                pass
+
     def update(self, result, target) -> ScanPlaneState:
         """After one live `TrackingResult` (logic), with the current TargetToScanner (4x4 or None)."""
         if self.mode == "off":
