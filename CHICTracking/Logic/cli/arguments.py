@@ -148,6 +148,9 @@ def add_role_arguments(parser) -> None:
                         help="... that may also send IMAGE (default: loopback)")
     parser.add_argument("--target-from", nargs="+", metavar="IP/CIDR",
                         help="... that may also send TargetToScanner and RELEASE_TARGET (default: loopback)")
+    parser.add_argument("--operator-from", nargs="+", metavar="IP/CIDR",
+                        help="... that may also send STRING CHIC_OPERATOR: approve the robot's START_UP, TARGETING "
+                             "and MOVE_TO_TARGET, halt it, retract the needle (default: loopback)")
 
 
 def roles_from_arguments(args):
@@ -156,7 +159,8 @@ def roles_from_arguments(args):
     from ..igtl.access import LOOPBACK, PeerRoles, PeerSet
     def peers(given):
         return PeerSet.parse(given) if given else LOOPBACK
-    return PeerRoles(clients=peers(args.client), images=peers(args.image_from), targets=peers(args.target_from))
+    return PeerRoles(clients=peers(args.client), images=peers(args.image_from), targets=peers(args.target_from),
+                     operators=peers(args.operator_from))
 
 
 def add_log_level_argument(parser, default: str = "warning") -> None:

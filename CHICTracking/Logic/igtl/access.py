@@ -8,7 +8,8 @@ address.
 - `PeerSet`: IP addresses and networks (``10.0.0.5``, ``10.0.0.0/24``, ``::1``; ``0.0.0.0/0`` and
   ``::/0`` for anyone), `LOOPBACK` (127.0.0.0/8 and ::1) the default of every list;
 - `PeerRoles`: the `serve` roles -- ``clients`` may connect and receive what is broadcast,
-  ``images`` may also send IMAGE, ``targets`` may also send TargetToScanner and RELEASE_TARGET;
+  ``images`` may also send IMAGE, ``targets`` may also send TargetToScanner and RELEASE_TARGET,
+  ``operators`` may also send STRING CHIC_OPERATOR (approve a robot phase, halt, retract);
   a peer in any role may connect;
 - `TargetOwner`: the first peer whose target was taken owns the target until it disconnects or
   releases it; another peer's target is refused meanwhile.
@@ -71,9 +72,10 @@ class PeerRoles:
     clients: PeerSet = LOOPBACK   # may connect and receive poses, corrections, STATUS
     images: PeerSet = LOOPBACK    # ... and send IMAGE
     targets: PeerSet = LOOPBACK   # ... and send TargetToScanner and RELEASE_TARGET
+    operators: PeerSet = LOOPBACK  # ... and send CHIC_OPERATOR (the robot procedure's approvals)
 
     def may_connect(self, host) -> bool:
-        return host in self.clients or host in self.images or host in self.targets
+        return host in self.clients or host in self.images or host in self.targets or host in self.operators
 
     def __contains__(self, host) -> bool:
         # the transport's allow-list test: who may connect at all
