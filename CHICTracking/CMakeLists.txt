@@ -59,11 +59,14 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/igtl/__init__.py
   Logic/igtl/access.py
   Logic/igtl/audit.py
+  Logic/igtl/brp_procedure.py
   Logic/igtl/brp_protocol.py
   Logic/igtl/brp_session.py
   Logic/igtl/crc.py
   Logic/igtl/messages.py
+  Logic/igtl/plain_robot.py
   Logic/igtl/robot_link.py
+  Logic/igtl/robot_reports.py
   Logic/igtl/tracking_server.py
   Logic/igtl/transport.py
   Logic/mrml/__init__.py

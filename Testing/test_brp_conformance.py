@@ -32,7 +32,7 @@ IDENTITY = np.eye(4)
 MOVE_TARGET = rigid_about([0, 0, 1], 0.0, [20.0, 40.0, 50.0])
 OUT_OF_RANGE = rigid_about([0, 0, 1], 0.0, [0.0, 0.0, 5000.0])
 # Small delays keep the tests fast; the reference timeouts above stay as they are.
-FAST = {"ack_delay_s": 0.02, "completion_delay_s": 0.05, "move_s": 0.3, "report_period_s": 0.05}
+FAST = {"ack_delay_s": 0.02, "completion_delay_s": 0.05, "move_s": 0.3, "report_period_s": 0.05, "travel_s": 0.0}
 QUIET_S = 0.3                                  # "nothing more arrives": a wait this long, then none
 
 
@@ -171,7 +171,7 @@ def test_normal_operation(brp):
 def test_default_delays_keep_the_order(brp):
     """Reference test 1 with the default delays (a few hundred ms): the same sequence, each ACK
     no sooner than its delay."""
-    robot, nav = brp(fast=False)
+    robot, nav = brp(fast=False, travel_s=0.0)
     config = robot.config
     sent = time.monotonic()
     nav.start_up()
@@ -367,9 +367,14 @@ def test_current_position_poll_and_reports_to_every_connection(brp):
     watcher.connect("127.0.0.1", robot.port)
     try:
         watcher.send(StringMessage("CURRENT_POSITION", device_name="CURRENT_POSITION"))
-        polled = watcher.receive(MEDIUM)
-        assert polled is not None and polled.message.device_name == "CURRENT_POSITION"
-        assert np.allclose(polled.message.matrix, START, atol=1e-4)
+        polled = [watcher.receive(MEDIUM) for _ in range(3)]
+        assert all(r is not None for r in polled)
+        position, in_position, reached = (r.message for r in polled)
+        assert (position.message_type, position.device_name) == ("TRANSFORM", "CURRENT_POSITION")
+        assert np.allclose(position.matrix, START, atol=1e-4)
+        # as the later robots: where it stands, then the two flags (no target yet: "0", "0")
+        assert [(m.message_type, m.device_name, m.string) for m in (in_position, reached)] == [
+            ("STRING", "IS_IN_TARGETING_POS", "0"), ("STRING", "HAS_REACHED_TARGET", "0")]
         nav.quiet()                                  # the poll's answer went to the poller alone
         _at_target(nav)
         reports = []

@@ -4,8 +4,10 @@ import pytest
 
 from CHICTracking.Logic.core.errors import StateError
 from CHICTracking.Logic.igtl.brp_protocol import (Acknowledged, Arrived, BRPNavigation, BRPTimeouts, Completed, Fault,
-                                                  Halted, PhaseEntered, PoseAcknowledged, PoseUnacknowledged,
-                                                  ReachableTarget, Refused)
+                                                  Halted, NotReady, PhaseEntered, PoseAcknowledged, PoseUnacknowledged,
+                                                  PositionFlag, QueryRefused, ReachableTarget, Refused,
+                                                  RetractAnswered, StateReported)
+from CHICTracking.Logic.igtl.robot_reports import RobotRefusal
 from CHICTracking.Logic.igtl.messages import StatusMessage, StringMessage, TransformMessage
 
 T = BRPTimeouts(ack_s=2.0, completion_s=10.0, npos_ack_s=2.0, npos_window=2, missing_acks_fault=3)
@@ -54,6 +56,14 @@ def to_targeting(nav):
     enter(nav, "TARGETING", 40)
 
 
+def to_move_ready(nav):
+    """... and TGT taken (t = 51 s): MOVE_TO_TARGET is next."""
+    to_targeting(nav)
+    (tgt,) = nav.transfer("TGT", POSE, 50)
+    nav.receive(echo(tgt), 50.5)
+    nav.receive(status("TARGET"), 51)
+
+
 def to_move(nav):
     to_targeting(nav)
     (tgt,) = nav.transfer("TGT", POSE, 50)
@@ -90,9 +100,27 @@ def test_refusal_stops_the_phase():
     nav = BRPNavigation(T)
     (cmd,) = nav.command("START_UP", 0)
     nav.receive(ack(cmd), 0.2)
-    events = nav.receive(status("START_UP", 13, "device not ready"), 0.4)
-    assert kinds(events) == [Refused] and events[0].code == 13 and events[0].text == "device not ready"
+    events = nav.receive(status("START_UP", 10, "bad configuration"), 0.4)
+    assert kinds(events) == [Refused] and events[0].code == 10 and events[0].text == "bad configuration"
     assert nav.idle and nav.refused is not None and "START_UP" not in nav.completed
+
+
+def test_not_ready_is_not_a_refusal_and_the_phase_may_be_asked_again():
+    nav = BRPNavigation(T)
+    to_move_ready(nav)
+    (cmd,) = nav.command("MOVE_TO_TARGET", 60)
+    nav.receive(ack(cmd), 60.2)
+    nav.receive(current("MOVE_TO_TARGET"), 60.3)
+    (event,) = nav.receive(status("MOVE_TO_TARGET", 13, "not in the targeting position"), 60.4)
+    assert isinstance(event, NotReady) and event.name == "MOVE_TO_TARGET"
+    assert nav.idle and nav.refused is None and "MOVE_TO_TARGET" not in nav.completed
+    offer = nav.send_pose(POSE, 1.0, 60.5)
+    assert offer.messages == [] and offer.refusal is RobotRefusal.NOT_IN_PHASE   # no NPOS before it completed
+    (again,) = nav.command("MOVE_TO_TARGET", 61)
+    assert again.device_name != cmd.device_name and again.string == "MOVE_TO_TARGET"    # a new id
+    nav.receive(ack(again), 61.2)
+    assert kinds(nav.receive(status("MOVE_TO_TARGET"), 62)) == [Completed]
+    assert nav.not_ready is None and nav.send_pose(POSE, 1.0, 62.1).messages
 
 
 def test_ack_and_completion_timeouts_are_faults():
@@ -154,10 +182,10 @@ def test_reachable_target_before_or_after_the_status():
 def test_npos_window_acks_and_missing_acks():
     nav = BRPNavigation(T)
     to_move(nav)
-    (m1,), _ = nav.send_pose(POSE, 1.0, 100.0)
-    (m2,), _ = nav.send_pose(POSE, 1.0, 100.1)
-    none, reason = nav.send_pose(POSE, 1.0, 100.2)
-    assert none == [] and "skipped" in reason and nav.stats.npos_skipped == 1
+    (m1,) = nav.send_pose(POSE, 1.0, 100.0).messages
+    (m2,) = nav.send_pose(POSE, 1.0, 100.1).messages
+    full = nav.send_pose(POSE, 1.0, 100.2)
+    assert full.messages == [] and full.refusal is RobotRefusal.WINDOW_FULL and nav.stats.npos_skipped == 1
     assert m1.device_name.startswith("NPOS_") and m1.timestamp == pytest.approx(1.0)
     (acked,) = nav.receive(echo(m1), 100.3)
     assert isinstance(acked, PoseAcknowledged) and acked.latency_s == pytest.approx(0.3)
@@ -174,10 +202,11 @@ def test_status_move_to_target_not_ok_stops_npos_and_ok_changes_nothing():
     nav = BRPNavigation(T)
     to_move(nav)
     assert kinds(nav.receive(status("MOVE_TO_TARGET"), 70)) == [Arrived]
-    assert nav.send_pose(POSE, 1.0, 71)[0]
+    assert nav.send_pose(POSE, 1.0, 71).messages
     assert kinds(nav.receive(status("MOVE_TO_TARGET", 13, "collision"), 72)) == [Refused]
-    messages, reason = nav.send_pose(POSE, 1.0, 73)
-    assert messages == [] and "collision" in reason
+    offer = nav.send_pose(POSE, 1.0, 73)
+    assert offer.messages == [] and "collision" in offer.reason
+    assert "MOVE_TO_TARGET" not in nav.completed      # to be commanded again
 
 
 @pytest.mark.parametrize("phase", ["STOP", "EMERGENCY", "MANUAL"])
@@ -187,7 +216,7 @@ def test_robot_halt_stops_everything_at_once(phase):
     nav.send_pose(POSE, 1.0, 80)
     (halt,) = nav.receive(current(phase), 80.1)
     assert isinstance(halt, Halted) and nav.phase == phase
-    assert nav.send_pose(POSE, 1.0, 81)[0] == []
+    assert nav.send_pose(POSE, 1.0, 81).refusal is RobotRefusal.HALTED
     with pytest.raises(StateError):
         nav.command("TARGETING", 82)
     assert nav.command("START_UP", 83)        # a new session
@@ -209,7 +238,7 @@ def test_a_new_target_asks_for_targeting_again():
     nav.retarget()
     assert "TGT" not in nav.transferred and "TARGETING" not in nav.completed
     enter(nav, "TARGETING", 91)
-    assert nav.send_pose(POSE, 1.0, 96)[0] == []   # not in MOVE_TO_TARGET any more
+    assert nav.send_pose(POSE, 1.0, 96).messages == []   # not in MOVE_TO_TARGET any more
 
 
 def test_replies_to_an_old_session_are_ignored_after_reset():
@@ -219,3 +248,52 @@ def test_replies_to_an_old_session_are_ignored_after_reset():
     (new,) = nav.command("START_UP", 1)
     assert new.device_name != old.device_name
     assert nav.receive(ack(old), 1.1) == []
+
+
+def test_the_state_query_is_answered_either_way_and_only_while_nothing_is_pending():
+    nav = BRPNavigation(T)
+    nav.command("START_UP", 0)
+    with pytest.raises(StateError):
+        nav.query_state(0.1)          # its answer would look like START_UP's completion
+    nav.reset()
+    (query,) = nav.query_state(1)
+    assert (query.message_type, query.device_name) == ("STRING", "CURRENT_STATUS")
+    # the later robots answer with a STATUS named after their phase, code 1 ...
+    (reported,) = nav.receive(status("MOVE_TO_TARGET"), 1.1)
+    assert reported == StateReported("MOVE_TO_TARGET") and not nav.querying_state
+    # ... robot-sim style robots with CURRENT_STATUS and the phase in the error name
+    nav.query_state(2)
+    assert nav.receive(current("TARGETING"), 2.1) == [StateReported("TARGETING")]
+    # a robot that does not know the query: STATUS ACK_CURRENT_STATUS, another code; or silence
+    nav.query_state(3)
+    assert kinds(nav.receive(StatusMessage(3, 0, "", "", device_name="ACK_CURRENT_STATUS"), 3.1)) == [QueryRefused]
+    nav.query_state(4)
+    assert nav.tick(5.9) == []
+    (silent,) = nav.tick(6.1)
+    assert isinstance(silent, QueryRefused) and silent.code == 0 and not nav.querying_state
+
+
+def test_resume_keeps_start_up_and_redoes_calibration_target_and_move():
+    nav = BRPNavigation(T)
+    to_move(nav)
+    nav.resume("MOVE_TO_TARGET")
+    assert nav.completed == {"START_UP", "PLANNING"} and not nav.transferred and nav.phase == "MOVE_TO_TARGET"
+    assert nav.send_pose(POSE, 1.0, 100).messages == []          # no NPOS before MOVE_TO_TARGET anew
+    nav.resume("START_UP")
+    assert nav.completed == {"START_UP"}
+    nav.resume("EMERGENCY")
+    assert nav.halted and nav.send_pose(POSE, 1.0, 101).refusal is RobotRefusal.HALTED
+
+
+def test_position_flags_and_retract_answers():
+    nav = BRPNavigation(T)
+    (poll,) = nav.query_position()
+    assert (poll.message_type, poll.device_name) == ("STRING", "CURRENT_POSITION")
+    assert nav.receive(StringMessage("1", device_name="IS_IN_TARGETING_POS"), 0) == [
+        PositionFlag("IS_IN_TARGETING_POS", True)]
+    assert nav.receive(StringMessage("0", device_name="HAS_REACHED_TARGET"), 0) == [
+        PositionFlag("HAS_REACHED_TARGET", False)]
+    (retract,) = nav.retract_needle()
+    assert (retract.message_type, retract.device_name) == ("STRING", "RETRACT_NEEDLE")
+    assert nav.receive(status("RETRACT_NEEDLE", 13, "no needle"), 0) == [RetractAnswered(13, "no needle")]
+    assert kinds(nav.receive(StatusMessage(3, 0, "", "", device_name="ACK_RETRACT_NEEDLE"), 0)) == [QueryRefused]

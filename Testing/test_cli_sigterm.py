@@ -15,7 +15,7 @@ from CHICTracking.Logic.bench.dicom_intake import dcmtk_tool, simulated_slices, 
 from CHICTracking.Logic.core.registration import Registrar
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
 from CHICTracking.Logic.igtl.messages import TransformMessage, image_message_from_slice
-from CHICTracking.Logic.igtl.robot_link import PlainRobotLink
+from CHICTracking.Logic.igtl.robot_link import RobotLinkSpec
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
 from CHICTracking.Logic.igtl.transport import IGTLClient
 from CHICTracking.Logic.sim.demo import demo_poses
@@ -138,9 +138,10 @@ class HeldRegistrar:
 def test_stop_sends_the_robot_nothing_new_while_the_slice_in_hand_finishes():
     robot = RobotSim(START, port=0)
     robot.start()
-    link = PlainRobotLink("127.0.0.1", robot.port)
     registrar = HeldRegistrar()
-    server = TrackingServer(TrackingPipeline(registrar=registrar), port=0, robot=link)
+    server = TrackingServer(TrackingPipeline(registrar=registrar), port=0, robot=RobotLinkSpec("plain", "127.0.0.1",
+                                                                                             robot.port))
+    link = server.robot
     server.start()
     client = IGTLClient(queue_size=64)
     try:

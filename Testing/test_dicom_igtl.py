@@ -14,7 +14,7 @@ from CHICTracking.Logic.core.image_io import slices_from_dataset
 from CHICTracking.Logic.core.registration import Registrar
 from CHICTracking.Logic.dicom.server import DicomServer
 from CHICTracking.Logic.igtl.messages import TransformMessage
-from CHICTracking.Logic.igtl.robot_link import PlainRobotLink
+from CHICTracking.Logic.igtl.robot_link import RobotLinkSpec
 from CHICTracking.Logic.igtl.transport import IGTLClient
 from CHICTracking.Logic.sim.robot_sim import RobotSim
 from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipeline
@@ -49,10 +49,10 @@ def setup(tmp_path):
         ds.save_as(path)
     robot = RobotSim(np.eye(4), port=0)
     robot.start()
-    link = PlainRobotLink("127.0.0.1", robot.port)
     pipeline = TrackingPipeline(PipelineConfig(max_image_age_s=30.0, crop=False))
-    server = DicomServer(tmp_path / "db.sqlite", tmp_path / "store", port=0,
-                         pipeline=pipeline, igtl_listen=("127.0.0.1", 0), robot=link)
+    server = DicomServer(tmp_path / "db.sqlite", tmp_path / "store", port=0, pipeline=pipeline,
+                         igtl_listen=("127.0.0.1", 0), robot=RobotLinkSpec("plain", "127.0.0.1", robot.port))
+    link = server.tracking_server.robot
     server.start()
     client = IGTLClient(queue_size=4096)
     client.connect("127.0.0.1", server.tracking_server.port)

@@ -332,7 +332,9 @@ def test_serve_brp_session_with_cpp_brp_robot(cpp_bin):
     import threading
 
     from CHICTracking.Logic.core.simulate import standard_geometry
-    from CHICTracking.Logic.igtl.brp_session import BRPSession
+    from CHICTracking.Logic.igtl.brp_procedure import Pace
+    from CHICTracking.Logic.igtl.brp_session import BRPSettings
+    from CHICTracking.Logic.igtl.robot_link import RobotLinkSpec
     from CHICTracking.Logic.igtl.tracking_server import TrackingServer
     from CHICTracking.Logic.sim.demo import demo_poses
     from CHICTracking.Logic.sim.scanner_sim import ScannerSim, Trajectory
@@ -353,8 +355,9 @@ def test_serve_brp_session_with_cpp_brp_robot(cpp_bin):
                                   daemon=True)
         reader.start()
 
-        link = BRPSession("127.0.0.1", port)
-        server = TrackingServer(TrackingPipeline(), port=0, robot=link)
+        server = TrackingServer(TrackingPipeline(), port=0,
+                                robot=RobotLinkSpec("brp", "127.0.0.1", port, BRPSettings(pace=Pace.AUTO)))
+        link = server.robot
         server.start()
         operator = IGTLClient(queue_size=4096)
         operator.connect("127.0.0.1", server.port)

@@ -28,8 +28,11 @@ from support import chic_track, wait_for
 from CHICTracking.Logic.core.simulate import standard_geometry
 from CHICTracking.Logic.igtl.access import PeerRoles, PeerSet
 from CHICTracking.Logic.igtl.brp_protocol import BRPTimeouts
-from CHICTracking.Logic.igtl.brp_session import BRPSession
-from CHICTracking.Logic.igtl.robot_link import PlainRobotLink
+from CHICTracking.Logic.igtl.brp_procedure import Pace
+from CHICTracking.Logic.igtl.brp_session import BRPSettings
+from CHICTracking.Logic.igtl.plain_robot import PlainRobotLink
+from CHICTracking.Logic.igtl.robot_link import RobotLinkSpec
+from CHICTracking.Logic.igtl.robot_reports import RobotCallbacks
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
 from CHICTracking.Logic.igtl.transport import IGTLClient, Limits
 from CHICTracking.Logic.sim.demo import demo_poses
@@ -122,17 +125,14 @@ def netns():
 
 
 class LinkRecorder:
-    """Every link state a robot link reports (monotonic time, code, name, text), passed on to the
-    server (which tells every client as CHICRobotLink)."""
+    """Every link state a robot link reports (monotonic time, code, name, text): a server's
+    `on_link_state` observer, or a link's own callback."""
 
-    def __init__(self, link):
+    def __init__(self):
         self.events = []
-        self._forward = link.on_link_state
-        link.on_link_state = self
 
-    def __call__(self, code, name, text):
-        self.events.append((time.monotonic(), code, name, text))
-        self._forward(code, name, text)
+    def __call__(self, state):
+        self.events.append((time.monotonic(), state.code, state.name, state.text))
 
     def after(self, t0):
         return [e for e in list(self.events) if e[0] >= t0]
@@ -149,7 +149,8 @@ def served():
 
     def serve(robot):
         server = TrackingServer(TrackingPipeline(), port=0, robot=robot)
-        recorder = LinkRecorder(robot)
+        recorder = LinkRecorder()
+        server.on_link_state = recorder
         server.start()
         seen = []
         operator = IGTLClient(queue_size=0, on_message=lambda r: seen.append((time.monotonic(), r.message)))
@@ -235,8 +236,8 @@ def test_plain_robot_that_vanished_is_reported_and_reconnected_with_backoff(netn
     the clients again and a correction is executed."""
     ns, spawn = netns
     spawn(*chic_track("robot-sim", "--listen", f"{ns.peer_ip}:{ROBOT_PORT}"))
-    link = PlainRobotLink(ns.peer_ip, ROBOT_PORT)
-    server, recorder, operator, seen = served(link)
+    server, recorder, operator, seen = served(RobotLinkSpec("plain", ns.peer_ip, ROBOT_PORT))
+    link = server.robot
     assert wait_for(lambda: link.connected, 30.0), recorder.events
     assert link.offer(_correction()).ok
     assert wait_for(lambda: link.robot_status is not None and link.robot_status.error_name == "MOVED", 10.0)
@@ -269,13 +270,14 @@ def test_plain_robot_that_vanished_is_reported_and_reconnected_with_backoff(netn
 def test_brp_robot_that_vanished_faults_reconnects_and_resumes_the_workflow(netns, served):
     """`serve --robot --protocol brp`: the robot vanishes in MOVE_TO_TARGET while NPOS go out; the
     missing ACKs are a FAULT, the link is dropped within the stated time, and once the robot is
-    back the session starts again from START_UP and reaches MOVE_TO_TARGET, its NPOS acknowledged."""
+    back the session resumes -- no second START_UP: the robot reports its phase -- and reaches
+    MOVE_TO_TARGET anew, its NPOS acknowledged."""
     ns, spawn = netns
     spawn(*chic_track("robot-sim", "--listen", f"{ns.peer_ip}:{ROBOT_PORT}", "--protocol", "brp"))
     poses = demo_poses(standard_geometry())
-    link = BRPSession(ns.peer_ip, ROBOT_PORT)
-    server, recorder, operator, seen = served(link)
-    assert wait_for(lambda: link.phase == "PLANNING", 30.0), recorder.events
+    server, recorder, operator, seen = served(RobotLinkSpec("brp", ns.peer_ip, ROBOT_PORT, BRPSettings(pace=Pace.AUTO)))
+    link = server.robot
+    assert wait_for(lambda: "START_UP" in link.protocol_state.completed, 30.0), recorder.events
     stop = threading.Event()
 
     def scanner():   # a gated pose every 100 ms, as tracked slices would give
@@ -305,11 +307,11 @@ def test_brp_robot_that_vanished_faults_reconnects_and_resumes_the_workflow(netn
         ns.come_back()
         t1 = time.monotonic()
         back_s = CONNECT_TIMEOUT_S + MAX_BACKOFF_S + CONNECT_TIMEOUT_S + MARGIN_S
-        assert wait_for(lambda: recorder.first(t1, "CONNECTED") or recorder.first(t1, "START_UP"), back_s), \
-            recorder.after(t1)
+        assert wait_for(lambda: recorder.first(t1, "MOVE_TO_TARGET"), back_s + 30.0), recorder.after(t1)
         assert wait_for(lambda: link.stats.npos_acked >= acked + 3, 60.0), (recorder.after(t1)[-10:], link.faults)
         phases = [e[2] for e in recorder.after(t1)]
-        assert phases.index("START_UP") < phases.index("MOVE_TO_TARGET"), phases
+        assert "START_UP" not in phases and phases.index("CALIBRATION") < phases.index("MOVE_TO_TARGET"), phases
+        assert link.procedure.start_ups_sent == 1
     finally:
         stop.set()
         feeder.join(timeout=5)
@@ -328,8 +330,8 @@ def test_plain_robot_that_never_reads_is_dropped_from_the_send_side():
     accepted = []
     acceptor = threading.Thread(target=lambda: [accepted.append(listener.accept()[0]) for _ in range(2)], daemon=True)
     acceptor.start()
-    link = PlainRobotLink("127.0.0.1", listener.getsockname()[1])
-    recorder = LinkRecorder(link)
+    recorder = LinkRecorder()
+    link = PlainRobotLink("127.0.0.1", listener.getsockname()[1], RobotCallbacks(recorder))
     link.start()
     try:
         assert wait_for(lambda: link.connected and accepted, 10.0)

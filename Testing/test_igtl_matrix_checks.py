@@ -13,9 +13,11 @@ from support import rigid_about, wait_for
 from CHICTracking.Logic.core.errors import PoseError
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
 from CHICTracking.Logic.igtl.brp_protocol import BRPTimeouts
-from CHICTracking.Logic.igtl.brp_session import BRPSession
+from CHICTracking.Logic.igtl.brp_procedure import Pace
+from CHICTracking.Logic.igtl.brp_session import BRPSession, BRPSettings
 from CHICTracking.Logic.igtl.messages import StatusMessage, StringMessage, TransformMessage, image_message_from_slice
-from CHICTracking.Logic.igtl.robot_link import PlainRobotLink
+from CHICTracking.Logic.igtl.robot_link import RobotLinkSpec
+from CHICTracking.Logic.igtl.robot_reports import RobotCallbacks
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
 from CHICTracking.Logic.igtl.transport import IGTLClient, IGTLServer
 from CHICTracking.Logic.sim.demo import demo_poses
@@ -68,8 +70,8 @@ def named(messages, name):
 def plain_loop():
     robot = RobotSim(START, port=0)
     robot.start()
-    link = PlainRobotLink("127.0.0.1", robot.port)
-    server = TrackingServer(TrackingPipeline(), port=0, robot=link)
+    server = TrackingServer(TrackingPipeline(), port=0, robot=RobotLinkSpec("plain", "127.0.0.1", robot.port))
+    link = server.robot
     server.start()
     operator = IGTLClient(queue_size=1024)
     operator.connect("127.0.0.1", server.port)
@@ -142,13 +144,15 @@ def brp():
 
     def make(echo=lambda matrix: matrix):
         robot = EchoRobot(echo)
-        link = BRPSession("127.0.0.1", robot.server.port, fault_retry_s=5.0, timeouts=BRPTimeouts(ack_s=0.5))
-        link.reports_seen, link.forwarded = [], []
-        link.on_link_state = lambda code, name, text: link.reports_seen.append((code, name, text))
-        link.on_robot_pose = link.forwarded.append
+        reports_seen, forwarded = [], []
+        link = BRPSession("127.0.0.1", robot.server.port,
+                          RobotCallbacks(lambda state: reports_seen.append((state.code, state.name, state.text)),
+                                         forwarded.append),
+                          BRPSettings(timeouts=BRPTimeouts(ack_s=0.5), pace=Pace.AUTO, fault_retry_s=5.0))
+        link.reports_seen, link.forwarded = reports_seen, forwarded
         link.start()
         made.append((robot, link))
-        assert wait_for(lambda: link.phase == "PLANNING")
+        assert wait_for(lambda: "START_UP" in link.protocol_state.completed)   # then it waits for a pose
         return robot, link
 
     yield make
@@ -165,9 +169,10 @@ def test_brp_invalid_robot_poses_dropped_valid_one_kept_and_forwarded(brp):
     assert wait_for(lambda: link.forwarded)
     assert link.invalid_matrices == 2 and link.robot_position is None
     assert [m.device_name for m in link.forwarded] == ["REACHABLE_TARGET"]
-    np.testing.assert_allclose(link.reachable_target, TARGET, atol=1e-5)
+    np.testing.assert_allclose(link.forwarded[0].matrix, TARGET, atol=1e-5)
+    assert link.reachable_target is None   # no TGT was sent: not the target's (BRPRobotComm sends one after CLB)
     (report,) = [r for r in link.reports_seen if "invalid" in r[2]]
-    assert report[:2] == (1, "PLANNING")   # the current state, told again with the drop
+    assert report[:2] == (1, "START_UP")   # the current state, told again with the drop
     assert "1 invalid robot matrix dropped (last: robot REACHABLE_TARGET rotation is not orthonormal" in report[2]
 
 
@@ -176,9 +181,9 @@ def test_brp_ack_echo_that_is_not_rigid_is_no_echo(brp):
     link.offer(SimpleNamespace(pose=START, robot_ok=False))   # a gated pose: the session calibrates
     assert wait_for(lambda: link.faults)
     assert link.invalid_matrices == 1 and link.calibration is None
-    assert "no ACK_0004 for CLB_0004 within 500 ms" in link.faults[0]
+    assert "no ACK_0003 for CLB_0003 within 500 ms" in link.faults[0]
     texts = [text for _, _, text in link.reports_seen]
-    assert any("robot ACK_0004 rotation is not orthonormal" in text for text in texts)
+    assert any("robot ACK_0003 rotation is not orthonormal" in text for text in texts)
     assert link.reports_seen[-1][:2] == (2, "FAULT")
 
 

@@ -9,10 +9,11 @@ from support import wait_for as _wait_for
 
 from CHICTracking.Logic.core.simulate import standard_geometry
 from CHICTracking.Logic.core.transforms import pose_difference
+from CHICTracking.Logic.igtl.brp_procedure import Pace
 from CHICTracking.Logic.igtl.brp_protocol import BRPTimeouts
-from CHICTracking.Logic.igtl.brp_session import BRPSession
+from CHICTracking.Logic.igtl.brp_session import BRPSettings
 from CHICTracking.Logic.igtl.messages import StatusMessage, TransformMessage
-from CHICTracking.Logic.igtl.robot_link import PlainRobotLink
+from CHICTracking.Logic.igtl.robot_link import RobotLinkSpec
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
 from CHICTracking.Logic.igtl.transport import IGTLClient
 from CHICTracking.Logic.sim.demo import demo_poses
@@ -37,9 +38,11 @@ class Loop:
     def __init__(self, protocol, robot_config=None, pipeline_config=None, link_kwargs=None):
         self.robot = RobotSim(START, port=0, config=robot_config or RobotSimConfig(protocol=protocol))
         self.robot.start()
-        cls = PlainRobotLink if protocol == "plain" else BRPSession
-        self.link = cls("127.0.0.1", self.robot.port, **(link_kwargs or {}))
-        self.server = TrackingServer(TrackingPipeline(pipeline_config), port=0, robot=self.link)
+        # a test is a simulation: the BRP phases are paced automatically
+        settings = BRPSettings(**{"pace": Pace.AUTO, **(link_kwargs or {})})
+        self.server = TrackingServer(TrackingPipeline(pipeline_config), port=0,
+                                     robot=RobotLinkSpec(protocol, "127.0.0.1", self.robot.port, settings))
+        self.link = self.server.robot
         self.server.start()
         self.operator = IGTLClient(queue_size=4096)
         self.operator.connect("127.0.0.1", self.server.port)
@@ -165,9 +168,14 @@ def test_plain_robot_in_manual_mode_gets_nothing(loops):
 
 
 def brp_loop(loops, robot=None, link=None, **kwargs):
-    """A BRP loop with fast robot delays (unless `robot` says otherwise) and the default session."""
-    config = RobotSimConfig(protocol="brp", **{**dict(ack_delay_s=0.05, completion_delay_s=0.1, move_s=0.3), **(robot or {})})
+    """A BRP loop with fast robot delays and a short travel (unless `robot` says otherwise) and the
+    default session in auto pace."""
+    fast = dict(ack_delay_s=0.05, completion_delay_s=0.1, move_s=0.3, travel_s=0.5)
+    config = RobotSimConfig(protocol="brp", **{**fast, **(robot or {})})
     return loops("brp", robot_config=config, link_kwargs=link, **kwargs)
+
+
+PHASES = ("START_UP", "CALIBRATION", "PLANNING", "TARGETING", "MOVE_TO_TARGET", "STOP", "EMERGENCY", "MANUAL")
 
 
 def moving(loop):
@@ -187,8 +195,12 @@ def test_brp_full_session(loops):
     np.testing.assert_allclose(loop.robot.calibration, loop.link.calibration, atol=1e-5)
     loop.target()
     assert wait_for(lambda: moving(loop))
-    assert [e.detail for e in loop.robot.events_of("phase")] == [
-        "START_UP", "PLANNING", "CALIBRATION", "TARGETING", "MOVE_TO_TARGET"]
+    phases = [e.detail for e in loop.robot.events_of("phase") if e.detail in PHASES]
+    # in the order every robot takes (CALIBRATION before PLANNING); a MOVE_TO_TARGET the travelling
+    # robot was not ready for goes back through TARGETING
+    assert phases[:4] == ["START_UP", "CALIBRATION", "PLANNING", "TARGETING"], phases
+    assert phases[-1] == "MOVE_TO_TARGET" and set(phases[4:]) <= {"TARGETING", "MOVE_TO_TARGET"}, phases
+    assert loop.robot.start_ups == 1
     np.testing.assert_allclose(loop.link.reachable_target, TARGET, atol=1e-5)
     assert pose_difference(loop.robot.pose, TARGET).distance_mm > 1.0   # the simulated calibration error
     loop.frames(12)
@@ -215,13 +227,14 @@ def test_brp_slow_robot_acks_late_and_completes_later(loops):
     assert not loop.link.faults
     received = [(e.time, e.detail.split()[-1].split("_")[0]) for e in loop.robot.events_of("recv")
                 if e.detail.startswith(("STRING CMD_", "TRANSFORM CLB_", "TRANSFORM TGT_"))]
-    assert [kind for _, kind in received][:7] == ["CMD", "CMD", "CMD", "CLB", "CMD", "TGT", "CMD"]
+    assert [kind for _, kind in received][:7] == ["CMD", "CMD", "CLB", "CMD", "CMD", "TGT", "CMD"]
     assert [e.detail for e in loop.robot.events_of("phase")][:5] == [
-        "START_UP", "PLANNING", "CALIBRATION", "TARGETING", "MOVE_TO_TARGET"]
+        "START_UP", "CALIBRATION", "PLANNING", "TARGETING", "MOVE_TO_TARGET"]
     t = [when for when, _ in received]
     # The next step goes out only after the ACK (1.5 s) and, where there is one, the completion (3 s):
-    # START_UP -> PLANNING, PLANNING -> CALIBRATION, CLB -> TARGETING, TARGETING -> TGT.
-    assert t[1] - t[0] >= 4.5 and t[2] - t[1] >= 1.5 and t[4] - t[3] >= 4.5 and t[5] - t[4] >= 4.5
+    # START_UP -> CALIBRATION, CALIBRATION -> CLB, CLB -> PLANNING, PLANNING -> TARGETING, TARGETING -> TGT.
+    assert t[1] - t[0] >= 4.5 and t[2] - t[1] >= 1.5 and t[3] - t[2] >= 4.5 and t[4] - t[3] >= 1.5
+    assert t[5] - t[4] >= 4.5
     assert min(loop.link.stats.ack_latencies_s) >= 1.5
 
 
@@ -229,19 +242,21 @@ def test_brp_slow_robot_acks_late_and_completes_later(loops):
                                            ("TARGETING", "TARGETING"), ("TARGET", "TGT"),
                                            ("MOVE_TO_TARGET", "MOVE_TO_TARGET")])
 def test_brp_refusal_is_reported_and_nothing_more_goes_out(loops, refused, name):
-    """A completion with code 13 at each step (PLANNING has none to refuse): reported with the
-    robot's code and text, and nothing more goes out in that phase."""
-    loop = brp_loop(loops, robot=dict(refuse=(refused,)), link=dict(retry_s=30.0))
+    """A completion with code 10 at each step (PLANNING has none to refuse): reported with the
+    robot's code and text, and nothing more goes out in that phase: the operator decides."""
+    loop = brp_loop(loops, robot=dict(refuse=(refused,)))
     loop.frames(2)
     loop.target()
 
     def refusals():
-        return [s for s in loop.received("CHICRobotLink") if s.error_name == name and s.code == 13]
-    assert wait_for(refusals)
+        return [s for s in loop.received("CHICRobotLink") if s.error_name == name and s.code == 10]
+    assert wait_for(refusals, 20)
     assert "robot refused" in refusals()[0].status_string and "fault injection" in refusals()[0].status_string
+    assert "awaiting operator" in refusals()[0].status_string
     sent = list(commands(loop))
     loop.frames(6)
-    assert commands(loop) == sent      # nothing more (the next session is 30 s away)
+    assert commands(loop) == sent      # nothing more: the operator decides
+    assert loop.robot.start_ups == 1
     assert loop.link.stats.npos_sent == 0
     assert not [e for e in loop.robot.events_of("move") if e.detail.startswith("NPOS_")]
 
@@ -285,17 +300,18 @@ def test_brp_robot_that_does_not_ack(loops):
     assert loop.robot.moves == 0 and loop.link.sent_npos == 0
 
 
-def test_brp_robot_disconnects_mid_move_and_session_restarts(loops):
+def test_brp_robot_disconnects_mid_move_and_the_session_resumes_without_start_up(loops):
     loop = brp_loop(loops, robot=dict(disconnect_after_moves=2), link=dict(fault_retry_s=0.1))
     loop.frames(2)
     loop.target()
     assert wait_for(lambda: moving(loop))
-    loop.frames(8)   # the open-loop move is 1, the first NPOS move is 2: then the robot hangs up
+    loop.frames(8)   # the travel is move 1, the first NPOS move is 2: then the robot hangs up
     assert loop.robot.events_of("disconnect")
     cut = loop.robot.events_of("disconnect")[0].time
-    assert wait_for(lambda: len([e for e in loop.robot.events_of("phase") if e.detail == "START_UP"]) >= 2)
     assert "DISCONNECTED" in [s.error_name for s in loop.received("CHICRobotLink")]
-    assert wait_for(lambda: moving(loop), 20)   # back in the loop after reconnecting
+    # asked its state, the robot says MOVE_TO_TARGET: CALIBRATION, the target and MOVE_TO_TARGET again
+    assert wait_for(lambda: loop.robot.events_of("query") and moving(loop), 20)
+    assert loop.robot.start_ups == 1 and loop.link.procedure.start_ups_sent == 1
     # no NPOS between the cut and the new session's MOVE_TO_TARGET completion
     after = [e for e in loop.robot.events if e.time > cut]
     first_move = next(k for k, e in enumerate(after) if e.kind == "phase" and e.detail == "MOVE_TO_TARGET")

@@ -269,5 +269,5 @@ def test_every_error_the_logic_defines_has_one_base():
             if issubclass(cls, BaseException) and cls.__module__ == module.__name__:
                 defined[f"{module.__name__}.{name}"] = cls
     assert {"CHICTracking.Logic.core.errors.ImageError", "CHICTracking.Logic.igtl.messages.ProtocolError",
-            "CHICTracking.Logic.dicom.database.DatabaseError", "CHICTracking.Logic.igtl.brp_session.BRPFault"} <= set(defined)
+            "CHICTracking.Logic.dicom.database.DatabaseError"} <= set(defined)
     assert [name for name, cls in defined.items() if not issubclass(cls, CHICTrackingError)] == []

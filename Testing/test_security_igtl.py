@@ -21,7 +21,7 @@ from CHICTracking.Logic.dicom.audit_store import AuditSession
 from CHICTracking.Logic.igtl.access import PeerRoles, PeerSet
 from CHICTracking.Logic.igtl.messages import (HEADER_SIZE, StatusMessage, StringMessage, TransformMessage, decode,
                                               encode, image_message_from_slice, parse_header)
-from CHICTracking.Logic.igtl.robot_link import PlainRobotLink
+from CHICTracking.Logic.igtl.robot_link import RobotLinkSpec
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
 from CHICTracking.Logic.sim.demo import demo_poses
 from CHICTracking.Logic.sim.robot_sim import RobotSim
@@ -215,7 +215,7 @@ def test_release_target_frees_the_target_for_another_peer_and_only_the_owner_may
 
 def test_a_host_in_no_role_cannot_connect_and_the_refusal_is_audited(audited, capsys):
     only_here = PeerSet.parse(["127.0.0.1"])
-    server = audited.server(PeerRoles(clients=only_here, images=only_here, targets=only_here))
+    server = audited.server(PeerRoles(clients=only_here, images=only_here, targets=only_here, operators=only_here))
     outsider = Peer(server.port, "127.0.0.2")
     assert outsider.closed.wait(5) and server.server.client_count() == 0
     allowed = Peer(server.port, "127.0.0.1")
@@ -230,9 +230,9 @@ def test_robot_reports_come_only_from_the_robot_link_and_corrections_name_their_
                                                                                        capsys):
     robot = RobotSim(POSES.start, port=0)
     robot.start()
-    link = PlainRobotLink("127.0.0.1", robot.port)
     try:
-        server = audited.server(robot=link)
+        server = audited.server(robot=RobotLinkSpec("plain", "127.0.0.1", robot.port))
+        link = server.robot
         operator, impostor = Peer(server.port, "127.0.0.2"), Peer(server.port, "127.0.0.3")
         assert wait_for(lambda: link.connected and link.robot_position is not None)
         impostor.send(StatusMessage(2, 0, "FAULT", "forged", device_name="CURRENT_STATUS"))

@@ -37,7 +37,9 @@ from CHICTracking.Logic.core.simulate import (SimulationOptions, add_rician_nois
                                               standard_geometry)
 from CHICTracking.Logic.core.thesis_parameters import thesis_parameters
 from CHICTracking.Logic.igtl.messages import ImageMessage, TransformMessage, image_message_from_slice
-from CHICTracking.Logic.igtl.robot_link import robot_link
+from CHICTracking.Logic.igtl.brp_procedure import Pace
+from CHICTracking.Logic.igtl.brp_session import BRPSettings
+from CHICTracking.Logic.igtl.robot_link import RobotLinkSpec
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
 from CHICTracking.Logic.igtl.transport import IGTLClient
 from CHICTracking.Logic.sim.demo import demo_poses
@@ -107,7 +109,8 @@ def session():
                                                                 completion_delay_s=0.02, move_s=0.2))
     robot.start()
     pipeline = TrackingPipeline()
-    server = TrackingServer(pipeline, port=0, robot=robot_link("brp", "127.0.0.1", robot.port))
+    server = TrackingServer(pipeline, port=0, robot=RobotLinkSpec("brp", "127.0.0.1", robot.port,
+                                                                  BRPSettings(pace=Pace.AUTO)))
     feed = SupervisionFeed(pipeline.registrar.model)
     follow_tracking_server(feed, server)
     web = SupervisionServer(feed, port=0)

@@ -34,3 +34,48 @@ def thesis_texts(thesis, standard_errors=None) -> ThesisTexts:
         elevation=_with_error(thesis.elevation_deg, se, "elevation_deg"),
         direction=_with_error(thesis.direction_deg, se, "direction_deg"),
         twist=_with_error(thesis.twist_deg, se, "twist_deg"))
+
+
+# The robot panel's buttons: the command each sends (the procedure's order; the halts apart).
+BRP_PROCEDURE_BUTTONS = {"brpStartUpButton": "START_UP", "brpCalibrationButton": "CALIBRATION",
+                         "brpPlanningButton": "PLANNING", "brpTargetingButton": "TARGETING",
+                         "brpMoveButton": "MOVE_TO_TARGET", "brpRetractButton": "RETRACT_NEEDLE"}
+BRP_HALT_BUTTONS = {"brpStopButton": "STOP", "brpEmergencyButton": "EMERGENCY", "brpManualButton": "MANUAL"}
+AWAITED_STYLE = "QPushButton { background-color: #f9a825; font-weight: bold; }"
+
+
+@dataclass(frozen=True)
+class RobotPanelTexts:
+    """What the BRP part of the panel shows: the phase line, the robot's last reply with the
+    statistics, what the procedure waits for, each procedure button's text (what pressing it
+    will do) and the button of the phase awaiting approval (None: none)."""
+    phase: str = NO_VALUE
+    reply: str = ""
+    awaiting: str = NO_VALUE
+    buttons: tuple = ()          # (button name, text) for BRP_PROCEDURE_BUTTONS
+    highlighted: str | None = None
+
+
+def _where(view) -> str:
+    target = view.target_ras
+    if target is None:
+        return "no target yet"
+    to_go = "" if view.remaining_mm is None else f"; robot {view.remaining_mm:.1f} mm from it"
+    return f"target R {target[0]:.1f} A {target[1]:.1f} S {target[2]:.1f}{to_go}"
+
+
+def robot_panel_texts(view) -> RobotPanelTexts:
+    """The texts for a BRP link's `view` (``igtl.robot_reports.RobotView``; None: not BRP)."""
+    if view is None:
+        return RobotPanelTexts(buttons=tuple((name, command) for name, command in BRP_PROCEDURE_BUTTONS.items()))
+    what = {"START_UP": "initialise the robot", "TARGETING": f"travel: {_where(view)}",
+            "MOVE_TO_TARGET": f"insert: {_where(view)}"}
+    buttons = tuple((name, f"{command}\n{what[command]}" if command in what else command)
+                    for name, command in BRP_PROCEDURE_BUTTONS.items())
+    awaiting = "nothing: the procedure runs" if not view.waiting else view.waiting
+    if view.awaiting is not None:
+        awaiting = f"AWAITING YOUR APPROVAL: {view.awaiting} ({what.get(view.awaiting, view.awaiting)})"
+    highlighted = next((name for name, command in BRP_PROCEDURE_BUTTONS.items() if command == view.awaiting), None)
+    fault = f"; last fault: {view.faults[-1]}" if view.faults else ""
+    return RobotPanelTexts(phase=f"{view.phase} (pace {view.pace}){fault}", reply=f"{view.last_reply}\n{view.statistics}",
+                           awaiting=awaiting, buttons=buttons, highlighted=highlighted)

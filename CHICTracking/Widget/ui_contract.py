@@ -62,6 +62,8 @@ UI_WIDGETS = {
     "robotProtocolComboBox": "QComboBox",
     "brpPhaseLabel": "QLabel",
     "brpReplyLabel": "QLabel",
+    "brpAwaitingLabel": "QLabel",
+    "brpRetractButton": "QPushButton",
     "brpStartUpButton": "QPushButton",
     "brpPlanningButton": "QPushButton",
     "brpCalibrationButton": "QPushButton",

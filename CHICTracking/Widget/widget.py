@@ -17,14 +17,11 @@ import slicer
 from slicer.ScriptedLoadableModule import ScriptedLoadableModuleWidget
 from slicer.util import VTKObservationMixin
 
-from CHICTracking.Widget.panel_text import thesis_texts
+from CHICTracking.Widget.panel_text import (AWAITED_STYLE, BRP_HALT_BUTTONS, BRP_PROCEDURE_BUTTONS, robot_panel_texts,
+                                            thesis_texts)
 from CHICTracking.Widget.ui_contract import UI_WIDGETS
 
 REFRESH_INTERVAL_MS = 50
-# The BRP panel's buttons and the phase each commands.
-BRP_BUTTONS = {"brpStartUpButton": "START_UP", "brpPlanningButton": "PLANNING", "brpCalibrationButton": "CALIBRATION",
-               "brpTargetingButton": "TARGETING", "brpMoveButton": "MOVE_TO_TARGET", "brpManualButton": "MANUAL",
-               "brpStopButton": "STOP", "brpEmergencyButton": "EMERGENCY"}
 
 
 class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
@@ -78,8 +75,8 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.robotConnectButton.connect("toggled(bool)", lambda on: self.onConnect("robot", on))
         self.ui.scanPlaneCheckBox.connect("toggled(bool)", self.onScanPlaneChanged)
         self.ui.scanPlaneModeComboBox.connect("currentIndexChanged(int)", self.onScanPlaneChanged)
-        for button, phase in BRP_BUTTONS.items():
-            getattr(self.ui, button).connect("clicked()", lambda phase=phase: self.onRobotCommand(phase))
+        for button, command in {**BRP_PROCEDURE_BUTTONS, **BRP_HALT_BUTTONS}.items():
+            getattr(self.ui, button).connect("clicked()", lambda command=command: self.onRobotCommand(command))
         self.ui.showSpotsCheckBox.connect("toggled(bool)", self.onDisplayOptionChanged)
         self.ui.showModelCheckBox.connect("toggled(bool)", self.onDisplayOptionChanged)
         self.ui.exportCsvButton.connect("clicked()", self.onExportCsv)
@@ -342,14 +339,23 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.scannerStateLabel.text = self.logic.connectionState("scanner")
         self.ui.robotStateLabel.text = self.logic.connectionState("robot")
         self.ui.scanPlaneStateLabel.text = self.logic.scanPlaneState.text
-        brp = self.logic.robotLinkInfo()
-        self.ui.brpPhaseLabel.text = (f"{brp['phase']}" + (f"; last fault: {brp['faults'][-1]}" if brp["faults"] else "")
-                                      if brp else "-")
-        self.ui.brpReplyLabel.text = f"{brp['last_reply']}\n{brp['statistics']}" if brp else ""
+        self.refreshRobotPanel()
         if self.logic.isTracking:
             stats = self.logic.trackingStatistics()
             self.ui.liveStatsLabel.text = (f"{stats['frames']} images, {stats['processed']} registered, "
                                            f"{stats['skipped']} skipped (newer image arrived)")
+
+    def refreshRobotPanel(self):
+        """The BRP buttons say what each will do; the one awaiting approval stands out. The halt
+        buttons keep their own (red) style and stay enabled whatever the state."""
+        texts = robot_panel_texts(self.logic.robotLinkInfo())
+        self.ui.brpPhaseLabel.text = texts.phase
+        self.ui.brpReplyLabel.text = texts.reply
+        self.ui.brpAwaitingLabel.text = texts.awaiting
+        for name, text in texts.buttons:
+            button = getattr(self.ui, name)
+            button.text = text
+            button.styleSheet = AWAITED_STYLE if name == texts.highlighted else ""
 
     def refreshStatus(self):
         result = self.logic.lastResult

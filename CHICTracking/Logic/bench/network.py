@@ -288,12 +288,14 @@ def bench_track(seconds, size) -> dict:
 
 
 def bench_brp(seconds: float, ack_delay_s: float = 0.2, completion_delay_s: float = 0.3) -> dict:
-    """A BRP session of `serve` with robot-sim (the reference robot's behaviour, these delays),
-    scanner-sim following it at 10 images/s: the handshake time of each phase and transfer (ms),
+    """A BRP session of `serve` (pace auto) with robot-sim (these delays, its default travel to the
+    targeting position), scanner-sim following it at 10 images/s: the handshake time of each phase and transfer (ms),
     ACK latency p50/p99 (ms) over commands, transfers and NPOS, and the NPOS counts."""
     from ..core.simulate import standard_geometry
-    from ..igtl.brp_session import BRPSession
+    from ..igtl.brp_procedure import Pace
+    from ..igtl.brp_session import BRPSettings
     from ..igtl.messages import TransformMessage
+    from ..igtl.robot_link import RobotLinkSpec
     from ..igtl.tracking_server import TrackingServer
     from ..igtl.transport import IGTLClient
     from ..sim.demo import demo_poses
@@ -306,8 +308,10 @@ def bench_brp(seconds: float, ack_delay_s: float = 0.2, completion_delay_s: floa
     robot = RobotSim(poses.start, port=0, config=RobotSimConfig(protocol="brp", ack_delay_s=ack_delay_s,
                                                                 completion_delay_s=completion_delay_s))
     robot.start()
-    link = BRPSession("127.0.0.1", robot.port)
-    server = TrackingServer(TrackingPipeline(), port=0, robot=link)
+    # a benchmark: the phases are paced automatically (no operator)
+    server = TrackingServer(TrackingPipeline(), port=0,
+                            robot=RobotLinkSpec("brp", "127.0.0.1", robot.port, BRPSettings(pace=Pace.AUTO)))
+    link = server.robot
     server.start()
     operator = IGTLClient()
     operator.connect("127.0.0.1", server.port)

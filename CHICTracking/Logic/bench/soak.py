@@ -106,14 +106,14 @@ def _serve_child(port: int, robot_port: int, max_step_mm: float) -> None:
     input stops it in order and prints its statistics (JSON)."""
     import logging
 
-    from ..igtl.robot_link import PlainRobotLink
+    from ..igtl.robot_link import RobotLinkSpec
     from ..igtl.tracking_server import TrackingServer
     from ..tracking.pipeline import PipelineConfig, TrackingPipeline
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    robot = PlainRobotLink("127.0.0.1", robot_port)
     server = TrackingServer(TrackingPipeline(PipelineConfig(max_translation_mm=max_step_mm)), "127.0.0.1", port,
-                            robot=robot)
+                            robot=RobotLinkSpec("plain", "127.0.0.1", robot_port))
+    robot = server.robot
     server.start()
     print("ready", flush=True)
 

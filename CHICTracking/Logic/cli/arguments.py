@@ -8,7 +8,9 @@ import sys
 import time
 from typing import NamedTuple
 
+from ..igtl.brp_procedure import Pace
 from ..igtl.brp_protocol import BRPTimeouts
+from ..igtl.brp_session import BRPSettings
 from ..tracking.pipeline import PipelineConfig
 
 log = logging.getLogger(__name__)
@@ -92,17 +94,26 @@ def add_robot_arguments(parser, robot_help: str = "robot controller (it is the s
                         help="BRP: NPOS awaiting their ACK at most; a pose beyond it is skipped (%(default)s)")
     parser.add_argument("--brp-missing-acks", type=int, default=defaults.missing_acks_fault,
                         help="BRP: NPOS ACKs missing in a row that are a fault (%(default)s)")
+    settings = BRPSettings()
+    parser.add_argument("--brp-pace", choices=[p.value for p in Pace], default=settings.pace.value,
+                        help="BRP: operator (default): START_UP, TARGETING and MOVE_TO_TARGET each wait for an "
+                             "operator's approval (STRING CHIC_OPERATOR from an --operator-from peer); auto: no "
+                             "approval is asked -- for simulations, demos and tests only")
+    parser.add_argument("--brp-ready-timeout-s", type=float, default=settings.ready_timeout_s,
+                        help="BRP: a robot that answers 13 NOT_READY is asked again (back-off 0.5 s doubling to "
+                             "4 s) for this long, then the operator decides (s, %(default)g)")
 
 
 def robot_from_arguments(args):
-    """The robot link of `add_robot_arguments` options, or None without --robot."""
+    """The `RobotLinkSpec` of `add_robot_arguments` options, or None without --robot."""
     if args.robot is None:
         return None
-    from ..igtl.robot_link import robot_link
+    from ..igtl.robot_link import RobotLinkSpec
     timeouts = BRPTimeouts(ack_s=args.brp_ack_timeout_ms / 1e3, completion_s=args.brp_completion_timeout_ms / 1e3,
                            npos_ack_s=args.brp_ack_timeout_ms / 1e3, npos_window=args.brp_npos_window,
                            missing_acks_fault=args.brp_missing_acks)
-    return robot_link(args.protocol, args.robot.host, args.robot.port, timeouts)
+    settings = BRPSettings(timeouts=timeouts, pace=Pace(args.brp_pace), ready_timeout_s=args.brp_ready_timeout_s)
+    return RobotLinkSpec(args.protocol, args.robot.host, args.robot.port, settings)
 
 
 def add_web_arguments(parser) -> None:

@@ -181,7 +181,7 @@ def _serve(args, pipeline, roles, audit) -> int:
         follow_tracking_server(web.feed, server)
         if not start_supervision("serve", web):
             return 2
-    robot_text = f", robot {args.robot} ({args.protocol})" if robot else ""
+    robot_text = f", {robot}" if robot else ""
     if not serve_until_stopped("serve", server.start, lambda port: f"serving on {args.listen._replace(port=port)}{robot_text}",
                                args.listen, args.duration):
         if web is not None:
@@ -195,7 +195,7 @@ def _serve(args, pipeline, roles, audit) -> int:
     print(f"images {s.images}, tracked {s.tracked}, skipped {s.skipped}, refused {s.refused}, "
           f"poses sent {s.poses_sent}, corrections {s.corrections_sent}, to robot {s.robot_sent}, "
           f"not permitted {s.not_permitted}, targets refused {s.targets_refused}"
-          + (f"; BRP {robot.stats.describe()}" if getattr(robot, "protocol", "") == "brp" else ""), flush=True)
+          + (f"; {server.robot.describe()}" if server.robot is not None else ""), flush=True)
     return 0
 
 

@@ -38,8 +38,8 @@ class IGTLPublisher:
 
     def _robot_name(self) -> str:
         robot = self.tracking_server.robot
-        host, port = getattr(robot, "address", ("?", 0))
-        return f"robot {host}:{port} ({getattr(robot, 'protocol', type(robot).__name__)})"
+        host, port = robot.address
+        return f"robot {host}:{port} ({robot.protocol})"
 
     def __call__(self, output: TrackingOutput, image, result_id: int):
         """Publish `output` and record what went where; returns the server's `Published`."""
@@ -51,11 +51,10 @@ class IGTLPublisher:
         verdict = published.robot_verdict
         # an output the tracking gates refused was never meant for the robot: nothing to record
         if verdict is not None and (verdict.ok or output.robot_ok):
-            plain = getattr(self.tracking_server.robot, "protocol", "") == "plain"
+            sends = self.tracking_server.robot.sends
             # plain robots get the correction, BRP robots the measured pose (NPOS)
-            sent = output.correction.matrix if plain else output.pose
-            self.db.add_correction(result_id=result_id, recipient=self._robot_name(),
-                                   device_name="Correction" if plain else "NPOS",
+            sent = output.correction.matrix if sends == "Correction" else output.pose
+            self.db.add_correction(result_id=result_id, recipient=self._robot_name(), device_name=sends,
                                    matrix=orthonormalize(np.asarray(sent, dtype=float)),
                                    delivered=verdict.ok, reason=verdict.reason)
         return published

@@ -2,7 +2,8 @@
 
 What is recorded (README "Security"): every TargetToScanner taken or refused and every
 RELEASE_TARGET, every correction (plain) or pose (BRP NPOS) sent to a robot with the peer whose
-target it was computed from, every OpenIGTLink connection and DICOM association refused. Each is an
+target it was computed from, every operator command (approved or refused, with the phase, the
+target and the pose in use), every OpenIGTLink connection and DICOM association refused. Each is an
 `AuditEvent`; `AuditTrail.record` logs it (INFO when accepted or sent, WARNING when refused),
 counts it by (action, outcome) and passes it to the sink -- `dicom-serve`, and `serve --db`, write
 it to the tracking database's ``audit`` table (``dicom.audit_store``). Without a sink the log is the
@@ -20,12 +21,13 @@ log = logging.getLogger(__name__)
 
 # outcomes: what happened to the request
 ACCEPTED, REFUSED, SENT, RELEASED = "accepted", "refused", "sent", "released"
+APPROVED = "approved"   # an operator's command the robot procedure took (igtl.brp_session)
 
 
 @dataclass(frozen=True)
 class AuditEvent:
-    """One decision. ``action``: association, connection, target, release or correction;
-    ``outcome``: accepted, refused, sent or released; ``peer``: ``IP:port`` of the sender (the
+    """One decision. ``action``: association, connection, target, release, correction or operator;
+    ``outcome``: accepted, refused, sent, released or approved; ``peer``: ``IP:port`` of the sender (the
     robot's address for a correction); ``identity``: the calling AE title or the OpenIGTLink
     device name; ``reason``: why (a refusal's reason, a correction's target source); ``time_unix``:
     seconds since the epoch."""

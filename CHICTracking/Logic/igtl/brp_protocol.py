@@ -23,6 +23,19 @@ The protocol (docs/design.md §8; the NA-MIC page "ProstateBRP OpenIGTLink Commu
   code 1 (arrived) changes nothing; any other code stops NPOS.
 - **Halts**: STOP, EMERGENCY and MANUAL — a CURRENT_STATUS naming one of them from the robot, or
   the operator's command — halt all sending at once: `send_pose` refuses until a new session.
+- **Not ready yet**: a completion with code 13 NOT_READY (a robot still travelling to its
+  targeting position says it to MOVE_TO_TARGET) is `NotReady`, not a refusal: the phase stays
+  undone and may be asked again (same command, a new id); what decides when is the procedure's
+  (``brp_procedure``).
+- **Queries** the navigation may send at any time, answered by the later robots: STRING
+  `CURRENT_POSITION` (TRANSFORM `CURRENT_POSITION`, and on some STRING `IS_IN_TARGETING_POS` and
+  `HAS_REACHED_TARGET`, "1" or "0"); STRING `CURRENT_STATUS` (a STATUS named after the robot's
+  phase, code 1 — or, from a robot that reports it that way, STATUS `CURRENT_STATUS` with the phase
+  in the error-name field). That answer is indistinguishable from a phase's completion, so the
+  state is asked only while nothing is pending (`query_state`), and its answer is `StateReported`.
+  STRING `RETRACT_NEEDLE` (the operator's) is answered by a STATUS `RETRACT_NEEDLE`
+  (`RetractAnswered`); a robot that does not know a STRING may answer STATUS `ACK_<name>` with
+  another code (`QueryRefused`) — never a fault.
 - Never a command before the previous one completed or failed (`StateError`), except a halt.
 
 Ids are 4-digit counters shared by every command and transfer (at most 16 bytes, docs/design.md
@@ -40,12 +53,15 @@ import numpy as np
 from ..core.errors import StateError
 from ..tracking.status import HALT_PHASES, StatusCode
 from .messages import StringMessage, TransformMessage
+from .robot_reports import RobotRefusal
 
 PHASES = ("START_UP", "PLANNING", "CALIBRATION", "TARGETING", "MOVE_TO_TARGET") + HALT_PHASES
 # Phases the reference robot enters without a completion STATUS of their own.
 NO_COMPLETION = ("PLANNING", "CALIBRATION")
+MOTION_PHASES = ("START_UP", "TARGETING", "MOVE_TO_TARGET")   # the robot moves (homing, travel, insertion)
 TRANSFERS = {"CLB": "CALIBRATION", "TGT": "TARGET"}     # prefix -> the STATUS that completes it
 REACHABLE_NAMES = ("TARGET", "REACHABLE_TARGET")
+POSITION_FLAGS = ("IS_IN_TARGETING_POS", "HAS_REACHED_TARGET")
 ECHO_TOLERANCE = 1e-4
 
 
@@ -90,6 +106,43 @@ class Refused:
 
 
 @dataclass(frozen=True)
+class NotReady:
+    """The robot answered `name` (a phase, or CLB/TGT) with 13 NOT_READY: not yet. Nothing is
+    pending; the phase stays undone and may be asked again."""
+    name: str
+    text: str
+
+
+@dataclass(frozen=True)
+class StateReported:
+    """The robot's answer to `query_state`: the phase it says it is in (its own word for it)."""
+    phase: str
+
+
+@dataclass(frozen=True)
+class QueryRefused:
+    """The robot answered the STRING `name` (a query or RETRACT_NEEDLE) with STATUS ACK_<name>
+    and a code other than 1, or did not answer `query_state` within the ACK timeout (code 0)."""
+    name: str
+    code: int
+    text: str = ""
+
+
+@dataclass(frozen=True)
+class PositionFlag:
+    """STRING IS_IN_TARGETING_POS or HAS_REACHED_TARGET from the robot: ``name`` and its value."""
+    name: str
+    value: bool
+
+
+@dataclass(frozen=True)
+class RetractAnswered:
+    """STATUS RETRACT_NEEDLE: code 1, the robot retracts; any other, it refused."""
+    code: int
+    text: str = ""
+
+
+@dataclass(frozen=True)
 class Halted:
     """The robot (or the operator's command) went to STOP, EMERGENCY or MANUAL."""
     phase: str
@@ -127,6 +180,14 @@ class PoseUnacknowledged:
 class Arrived:
     """STATUS MOVE_TO_TARGET code 1: the robot says it reached the target."""
     text: str = ""
+
+
+@dataclass(frozen=True)
+class PoseOffer:
+    """What `send_pose` did: the NPOS to send (none, or one), and what kind of refusal it was if none."""
+    messages: list
+    refusal: RobotRefusal
+    reason: str
 
 
 # -- the machine ---------------------------------------------------------------------------------
@@ -179,7 +240,10 @@ class BRPNavigation:
         self.completed: set[str] = set()      # phases whose command completed (or was entered)
         self.transferred: set[str] = set()    # CLB, TGT once their STATUS said 1
         self.refused: Refused | None = None
+        self.not_ready: NotReady | None = None
         self.halted = False
+        self._state_query: float | None = None   # the deadline of a CURRENT_STATUS query
+        self._arrived = False                     # STATUS MOVE_TO_TARGET 1 after its completion
         self.pending: _Pending | None = None
         self._npos: dict[str, float] = {}
         self._missing_in_row = 0
@@ -195,6 +259,24 @@ class BRPNavigation:
         self._npos.clear()
         if self.refused is not None and self.refused.name in ("TARGETING", "TGT", "MOVE_TO_TARGET"):
             self.refused = None
+        if self.not_ready is not None and self.not_ready.name in ("TARGETING", "TGT", "MOVE_TO_TARGET"):
+            self.not_ready = None
+
+    def resume(self, robot_phase: str) -> None:
+        """After a reconnect or a fault, the robot reports `robot_phase`: a robot that has started up
+        (START_UP … MOVE_TO_TARGET) resumes without a new START_UP — PLANNING is done where it is past
+        it; CALIBRATION, the target and MOVE_TO_TARGET are to be done again, so no NPOS goes out
+        before MOVE_TO_TARGET is entered and completed anew. A halt phase leaves it halted."""
+        self.reset()
+        self.phase = robot_phase
+        if robot_phase in HALT_PHASES:
+            self.halted = True
+        elif robot_phase in PHASES:
+            self.completed = {"START_UP"} if robot_phase == "START_UP" else {"START_UP", "PLANNING"}
+
+    @property
+    def querying_state(self) -> bool:
+        return self._state_query is not None
 
     def _next_id(self) -> str:
         return f"{next(self._ids):04d}"
@@ -213,6 +295,13 @@ class BRPNavigation:
             elif self.halted:
                 raise StateError(f"the robot is in {self.phase}: a new session starts from START_UP")
         ident = self._next_id()
+        self._state_query = None
+        self._arrived = False
+        # asked again: the last answer to it is history
+        if self.not_ready is not None and self.not_ready.name == phase:
+            self.not_ready = None
+        if self.refused is not None and self.refused.name == phase:
+            self.refused = None
         self.pending = _Pending("command", phase, ident, now, now + self.timeouts.ack_s,
                                 completes="" if phase in NO_COMPLETION else phase)
         if phase in HALT_PHASES:
@@ -230,26 +319,53 @@ class BRPNavigation:
         if self.phase != needed or (prefix == "TGT" and "TARGETING" not in self.completed):
             raise StateError(f"{prefix} needs the robot in {needed}, it is in {self.phase}")
         ident = self._next_id()
+        if self.not_ready is not None and self.not_ready.name == prefix:
+            self.not_ready = None
+        if self.refused is not None and self.refused.name == prefix:
+            self.refused = None
         m = np.asarray(matrix, dtype=float)
         self.pending = _Pending("transfer", prefix, ident, now, now + self.timeouts.ack_s, matrix=m,
                                 completes=TRANSFERS[prefix])
         return [TransformMessage(m, device_name=f"{prefix}_{ident}")]
 
-    def send_pose(self, matrix, timestamp: float, now: float) -> tuple[list, str]:
+    def send_pose(self, matrix, timestamp: float, now: float) -> PoseOffer:
         """An NPOS for a gated pose, or no message and why not."""
         if self.halted:
-            return [], f"robot in {self.phase}: halted"
-        if self.phase != "MOVE_TO_TARGET" or self.pending is not None:
-            return [], f"robot in {self._state_text()}; poses go out only in MOVE_TO_TARGET"
+            return PoseOffer([], RobotRefusal.HALTED, f"robot in {self.phase}: halted")
         if self.refused is not None:
-            return [], f"robot refused MOVE_TO_TARGET (code {self.refused.code}): {self.refused.text}"
+            return PoseOffer([], RobotRefusal.NOT_IN_PHASE,
+                             f"robot refused {self.refused.name} (code {self.refused.code}): {self.refused.text}")
+        if self.phase != "MOVE_TO_TARGET" or self.pending is not None or "MOVE_TO_TARGET" not in self.completed:
+            return PoseOffer([], RobotRefusal.NOT_IN_PHASE,
+                             f"robot in {self._state_text()}; poses go out only in MOVE_TO_TARGET, once completed")
         if len(self._npos) >= self.timeouts.npos_window:
             self.stats.npos_skipped += 1
-            return [], f"{len(self._npos)} NPOS awaiting their ACK: skipped (latest wins)"
+            return PoseOffer([], RobotRefusal.WINDOW_FULL, f"{len(self._npos)} NPOS awaiting their ACK: skipped "
+                                                           "(latest wins)")
         name = f"NPOS_{self._next_id()}"
         self._npos[name] = now
         self.stats.npos_sent += 1
-        return [TransformMessage(np.asarray(matrix, dtype=float), device_name=name, timestamp=timestamp)], f"{name} sent"
+        message = TransformMessage(np.asarray(matrix, dtype=float), device_name=name, timestamp=timestamp)
+        return PoseOffer([message], RobotRefusal.SENT, f"{name} sent")
+
+    def query_state(self, now: float) -> list:
+        """STRING CURRENT_STATUS: the robot is to say its phase (`StateReported`, or `QueryRefused`
+        after the ACK timeout). Only while nothing is pending: its answer looks like a completion."""
+        if self.pending is not None:
+            raise StateError(f"{self.pending.name} is still awaiting the robot; its state is asked afterwards")
+        self._state_query = now + self.timeouts.ack_s
+        return [StringMessage("CURRENT_STATUS", device_name="CURRENT_STATUS")]
+
+    @staticmethod
+    def query_position() -> list:
+        """STRING CURRENT_POSITION: the robot answers TRANSFORM CURRENT_POSITION (and, on some,
+        IS_IN_TARGETING_POS and HAS_REACHED_TARGET)."""
+        return [StringMessage("CURRENT_POSITION", device_name="CURRENT_POSITION")]
+
+    @staticmethod
+    def retract_needle() -> list:
+        """STRING RETRACT_NEEDLE (the operator's): answered by STATUS RETRACT_NEEDLE."""
+        return [StringMessage("RETRACT_NEEDLE", device_name="RETRACT_NEEDLE")]
 
     def _state_text(self) -> str:
         if self.pending is not None:
@@ -270,11 +386,26 @@ class BRPNavigation:
             return []
         if kind == "STRING" and name.startswith("ACK_"):
             return self._command_ack(message, now)
+        if kind == "STRING" and name in POSITION_FLAGS:
+            return [PositionFlag(name, message.string.strip() == "1")]
         if kind == "STATUS":
+            if name.startswith("ACK_") and message.code != StatusCode.OK:
+                return self._query_refused(name[4:], message)
+            if name == "RETRACT_NEEDLE":
+                return [RetractAnswered(int(message.code), message.status_string)]
+            if self._state_query is not None and self.pending is None and name not in TRANSFERS.values():
+                self._state_query = None
+                # a robot that reports its state as CURRENT_STATUS puts the phase in the error name
+                return [StateReported(message.error_name if name == "CURRENT_STATUS" else name)]
             if name == "CURRENT_STATUS":
                 return self._state_report(message, now)
             return self._completion(message, now)
         return []
+
+    def _query_refused(self, name, message) -> list:
+        if name == "CURRENT_STATUS":
+            self._state_query = None
+        return [QueryRefused(name, int(message.code), message.status_string)]
 
     def _command_ack(self, message, now) -> list:
         p = self.pending
@@ -329,6 +460,9 @@ class BRPNavigation:
             self.pending = None
             if p.kind == "command" and self.phase != p.name:
                 self.phase = p.name   # a robot that completes without a CURRENT_STATUS first
+            if code == StatusCode.NOT_READY:
+                self.not_ready = NotReady(p.name, message.status_string)
+                return [self.not_ready]
             if code != StatusCode.OK:
                 return self._refuse(p.name, code, message.status_string)
             (self.completed if p.kind == "command" else self.transferred).add(p.name)
@@ -339,6 +473,10 @@ class BRPNavigation:
             return events
         if name == "MOVE_TO_TARGET" and self.phase == "MOVE_TO_TARGET" and p is None:
             if code == StatusCode.OK:
+                # some robots say it again after every NPOS: once is news
+                if self._arrived:
+                    return []
+                self._arrived = True
                 return [Arrived(message.status_string)]
             self._npos.clear()
             return self._refuse(name, code, message.status_string)
@@ -346,6 +484,7 @@ class BRPNavigation:
 
     def _refuse(self, name, code, text) -> list:
         self.pending = None
+        self.completed.discard(name)   # refused after it completed (MOVE_TO_TARGET): to be done again
         self.refused = Refused(name, int(code), text)
         self._npos.clear()
         return [self.refused]
@@ -368,6 +507,9 @@ class BRPNavigation:
             self._missing_in_row = 0
             events += self._fault(f"{self.timeouts.missing_acks_fault} NPOS in a row without an ACK "
                                   f"within {self.timeouts.npos_ack_s * 1e3:.0f} ms")
+        if self._state_query is not None and now > self._state_query:
+            self._state_query = None
+            events.append(QueryRefused("CURRENT_STATUS", 0, f"no answer within {self.timeouts.ack_s * 1e3:.0f} ms"))
         p = self.pending
         if p is not None and now > p.deadline:
             label = f"{p.name}_{p.ident}" if p.kind == "transfer" else f"CMD_{p.ident} {p.name}"

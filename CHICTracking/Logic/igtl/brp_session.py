@@ -1,89 +1,107 @@
-"""The tracking side's session with a BRP robot controller: `brp_protocol.BRPNavigation` (the pure
-protocol) driven over an `IGTLClient` (the robot is the server) by one thread.
+"""The tracking side's session with a BRP robot controller: the procedure (``brp_procedure``) on
+the pure protocol (``brp_protocol``), driven over an `IGTLClient` (the robot is the server) by
+one thread.
 
-The workflow, from START_UP again whenever the link comes (back) up, after a fault, or after a
-refusal once `retry_s` passed (the robot may have become ready):
+What goes out and when is the procedure's (START_UP once, PLANNING and CALIBRATION on their own,
+TARGETING and MOVE_TO_TARGET for the current target; in ``operator`` pace START_UP, TARGETING and
+MOVE_TO_TARGET wait for the operator's approval; a robot that says 13 NOT_READY is asked again; a
+reconnect or a fault resumes from the phase the robot reports). Every tracked slice is offered
+(`offer`): the latest gated pose is kept for CLB, and in MOVE_TO_TARGET (entered and completed)
+goes out as `NPOS_<id>` (timestamp = image acquisition time).
 
-1. START_UP, then PLANNING;
-2. CALIBRATION once a pose has passed the gates, then `CLB_<id>` with that FiducialToScanner;
-3. TARGETING once a TargetToScanner exists, then `TGT_<id>` with it (the reachable target the
-   robot answers is kept in `reachable_target` and passed to the clients);
-4. MOVE_TO_TARGET; from then on every slice whose gates passed is offered as `NPOS_<id>`
-   (timestamp = image acquisition time). A new target goes back to 3.
+The operator (`operator`: STRING CHIC_OPERATOR through `serve`, the Slicer panel's buttons)
+approves a phase, halts the robot (STOP, EMERGENCY, MANUAL: at any time), re-initialises it
+(START_UP) or retracts the needle (RETRACT_NEEDLE, passed on; a robot that refuses it is
+reported, not faulted). Every decision is audited with who sent it, the phase, the target and
+the pose in use.
 
-Each step waits for the previous one's completion (`brp_protocol`): an ACK within `ack_s`
-(default 2 s), then the phase's STATUS within `completion_s` (10 s). A timeout or a broken echo
-is a fault (CHICRobotLink code 2 FAULT, in `faults`); a STATUS with another code is the robot's
-refusal (CHICRobotLink carries its code, the phase and its text; nothing more goes out in that
-phase). STOP, EMERGENCY or MANUAL — the robot's own CURRENT_STATUS, or `command()` from the
-operator — halts all sending until the operator commands START_UP or the link is reset.
+Reports (`RobotCallbacks.on_link_state`, CHICRobotLink): code 1 with the phase on each phase
+entered; 13 AWAITING_OPERATOR "awaiting operator: <phase> ..." with what it will do (the target's
+position, how far the robot is from it); 13 with the step while the robot is not ready, with the
+back-off; the robot's code and text for a refusal; 2 FAULT (timeout, broken echo); 14 for a halt;
+13/7 while connecting / disconnected. While the robot travels its position is polled (2/s) and
+the remaining distance to the reachable target is reported.
 
-Every TRANSFORM from the robot must be rigid (`robot_link.LinkReports.rigid`) before the protocol
-sees it: one that is not is dropped, counted in `invalid_matrices` and reported.
-
-Gate applied here after the pipeline's (`robot_ok`): the protocol's — MOVE_TO_TARGET entered and
-completed, not halted or refused, fewer than `npos_window` NPOS awaiting their ACK; `offer()`
-returns that verdict as a `GateVerdict`. `stats` (`BRPStatistics`): handshake time per phase,
-ACK latency, NPOS sent / acknowledged / skipped / unacknowledged.
+Every TRANSFORM from the robot must be rigid (``robot_reports.LinkReports.rigid``) before the
+protocol sees it: one that is not is dropped, counted in `invalid_matrices` and reported.
 """
 from __future__ import annotations
 
 import logging
 import threading
 import time
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.correction import GateVerdict
-from ..core.errors import CHICTrackingError, StateError
 from ..core.transforms import orthonormalize
 from ..tracking.status import HALT_PHASES, StatusCode
+from .audit import APPROVED, REFUSED
+from .brp_procedure import BRPProcedure, Decision, OperatorCommand, Pace, ProcedureState, Wait
 from .brp_protocol import (REACHABLE_NAMES, Acknowledged, Arrived, BRPNavigation, BRPTimeouts, Completed, Fault, Halted,
-                           PhaseEntered, PoseUnacknowledged, ReachableTarget, Refused, RobotPosition)
-from .robot_link import LinkReports
+                           NotReady, PhaseEntered, PoseUnacknowledged, QueryRefused, ReachableTarget, Refused,
+                           RetractAnswered, RobotPosition, StateReported)
+from .robot_reports import (TRACKING_GATES_REFUSED, LinkReports, RobotCallbacks, RobotProtocol, RobotRefusal,
+                            RobotVerdict, RobotView)
 from .transport import IGTLClient
 
 log = logging.getLogger(__name__)
 
 ROBOT_POSES = ("CURRENT_POSITION",) + REACHABLE_NAMES   # the robot's TRANSFORMs for the clients
+AWAITING_OPERATOR = "AWAITING_OPERATOR"
+_WHAT_IT_DOES = {"START_UP": "initialises the robot (homing, checks)",
+                 "TARGETING": "the robot travels to its targeting position",
+                 "MOVE_TO_TARGET": "the robot inserts to the target"}
 
 
-class BRPFault(CHICTrackingError, RuntimeError):
-    """The robot broke the protocol or the link went down; the message says how."""
+@dataclass(frozen=True)
+class BRPSettings:
+    """How a BRP session runs: the protocol's timeouts, who paces the motion phases, how long a
+    robot that says NOT_READY is waited for (s), and the pause after a fault (s)."""
+    timeouts: BRPTimeouts = field(default_factory=BRPTimeouts)
+    pace: Pace = Pace.OPERATOR
+    ready_timeout_s: float = 60.0
+    fault_retry_s: float = 1.0
+
+
+def _position(matrix) -> tuple | None:
+    return None if matrix is None else tuple(round(float(v), 3) for v in np.asarray(matrix)[:3, 3])
+
+
+def _matrix_text(matrix) -> str:
+    if matrix is None:
+        return "none"
+    return "[" + ", ".join("[" + ", ".join(f"{v:.4f}" for v in row) + "]" for row in np.asarray(matrix)[:3]) + "]"
 
 
 class BRPSession:
-    """A BRP robot link for `TrackingServer` (and the Slicer logic). `phase` is the robot's phase
-    as the protocol established it ("DISCONNECTED" while the link is down, "FAULT" after a fault);
+    """A BRP robot link for `TrackingServer` and the Slicer logic. `phase` is the robot's phase as
+    the protocol established it ("DISCONNECTED" while the link is down, "FAULT" after a fault);
     `last_reply` the robot's last ACK or STATUS in words."""
-    protocol = "brp"
+    protocol = RobotProtocol.BRP
+    sends = "NPOS"
 
-    def __init__(self, host: str, port: int, on_link_state=None, timeouts: BRPTimeouts | None = None,
-                 fault_retry_s: float = 1.0, retry_s: float = 5.0, io=None):
+    def __init__(self, host: str, port: int, callbacks: RobotCallbacks | None = None,
+                 settings: BRPSettings | None = None, io=None):
         self.address = (host, int(port))
-        self.timeouts = timeouts or BRPTimeouts()
-        self.fault_retry_s = fault_retry_s
-        self.retry_s = retry_s
-        self.on_link_state = on_link_state or (lambda code, name, text: None)
-        self.on_robot_pose = lambda message: None   # CURRENT_POSITION / REACHABLE_TARGET, as received
+        self.settings = settings or BRPSettings()
+        self.timeouts = self.settings.timeouts
+        self.callbacks = callbacks or RobotCallbacks()
         self.protocol_state = BRPNavigation(self.timeouts)
+        self.procedure = BRPProcedure(self.protocol_state, self.settings.pace, self.settings.ready_timeout_s,
+                                      self.settings.fault_retry_s)
         self._lock = threading.RLock()
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self._phase = "DISCONNECTED"
+        self._link = "DISCONNECTED"      # or FAULT until the procedure resumes
         self.faults: list[str] = []
         self.last_reply = ""
-        self.pose: np.ndarray | None = None
-        self.target: np.ndarray | None = None
-        self._target_version = 0
-        self._sent_target_version = -1
         self.calibration: np.ndarray | None = None   # the CLB the robot accepted
-        self._sent_calibration: np.ndarray | None = None
         self.reachable_target: np.ndarray | None = None
         self.robot_position: np.ndarray | None = None
-        self._resume_at = 0.0          # after a fault or refusal: when the next session may start
-        self._halted_by_robot = False
-        self.reports = LinkReports(self)
+        self._reported_state: ProcedureState | None = None
+        self._reported_remaining: float | None = None
+        self.reports = LinkReports(self.callbacks)
         self.client = IGTLClient(on_message=self._received, on_state=self._state, reconnect=True, io=io)
         self._thread = threading.Thread(target=self._run, name="brp-session", daemon=True)
 
@@ -91,7 +109,15 @@ class BRPSession:
     @property
     def phase(self) -> str:
         with self._lock:
-            return self._phase
+            return self._link or self.protocol_state.phase
+
+    @property
+    def pose(self) -> np.ndarray | None:
+        return self.procedure.pose
+
+    @property
+    def target(self) -> np.ndarray | None:
+        return self.procedure.target
 
     @property
     def stats(self):
@@ -106,12 +132,38 @@ class BRPSession:
         """TRANSFORMs from the robot dropped because their matrix is not rigid."""
         return self.reports.dropped
 
+    def describe(self) -> str:
+        return f"BRP (pace {self.settings.pace}, START_UP sent {self.procedure.start_ups_sent}) {self.stats.describe()}"
+
+    def remaining_mm(self) -> float | None:
+        """From the robot's last reported position to the reachable target (or our target), mm."""
+        with self._lock:
+            goal = self.reachable_target if self.reachable_target is not None else self.procedure.target
+            if goal is None or self.robot_position is None:
+                return None
+            return float(np.linalg.norm(self.robot_position[:3, 3] - goal[:3, 3]))
+
+    def view(self) -> RobotView:
+        with self._lock:
+            state = self.procedure.state(time.monotonic())
+            waiting = "" if state.wait is None else f"{state.wait}: {state.step}" + (
+                f" ({state.detail})" if state.detail else "")
+            return RobotView(RobotProtocol.BRP, self.phase, pace=str(self.settings.pace),
+                             awaiting=state.step if state.awaits_operator else None, waiting=waiting,
+                             target_ras=_position(self.procedure.target), robot_ras=_position(self.robot_position),
+                             remaining_mm=self.remaining_mm(), last_reply=self.last_reply,
+                             faults=tuple(self.faults[-5:]), statistics=self.stats.describe(),
+                             start_ups_sent=self.procedure.start_ups_sent)
+
     def _report(self, code, name, text):
         log.info("BRP %s: %s", name, text)
         self.reports.state(code, name, text)
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
+        if self.settings.pace is Pace.AUTO:
+            log.warning("BRP pace auto: START_UP, TARGETING and MOVE_TO_TARGET go out without an operator's "
+                        "approval -- for simulations, demos, benchmarks and tests only")
         try:
             self.client.connect(*self.address, timeout=2.0)
         except ConnectionError as exc:
@@ -126,13 +178,14 @@ class BRPSession:
         self._thread.join(timeout=5.0)
 
     def _state(self, state, detail):
-        # Lost or (re)made, the link starts a new session: nothing pending carries over.
         with self._lock:
-            self.protocol_state.reset()
             if state == "connected":
-                self._halted_by_robot, self._resume_at = False, 0.0
+                self._link = ""
+                self.procedure.connected(time.monotonic())
             else:
-                self._phase = "DISCONNECTED"
+                self._link = "DISCONNECTED"
+                self.procedure.disconnected()
+            self._reported_state = None
         if state != "connected":
             self._report(StatusCode.TIME_OUT if state != "connecting" else StatusCode.NOT_READY, state.upper(), detail)
         self._wake.set()
@@ -140,50 +193,57 @@ class BRPSession:
     # -- from the tracking side ------------------------------------------------------------------
     def on_target(self, target) -> None:
         """A new TargetToScanner (4x4 RAS mm, rigid; None: none). The same one again changes
-        nothing; another one sends the robot through TARGETING again."""
-        new = None if target is None else np.asarray(target, dtype=float)
+        nothing; another one sends the robot through TARGETING again (approved again)."""
         with self._lock:
-            if (new is None and self.target is None) or (
-                    new is not None and self.target is not None and np.array_equal(new, self.target)):
-                return
-            self.target = new
-            self._target_version += 1
-        self._wake.set()
+            changed = self.procedure.set_target(target)
+        if changed:
+            self._wake.set()
 
-    def offer(self, output) -> GateVerdict:
+    def offer(self, output) -> RobotVerdict:
         """Keep the latest gated pose (for CALIBRATION); in MOVE_TO_TARGET send it as NPOS."""
         if output.pose is not None:
             with self._lock:
-                self.pose = output.pose
+                self.procedure.pose = output.pose
             self._wake.set()
         if output.pose is None or not output.robot_ok:
-            return GateVerdict("robot", False, "not sent: tracking gates refused")
+            return TRACKING_GATES_REFUSED
         if self._stop.is_set():
-            return GateVerdict("workphase", False, "robot link stopping")
+            return RobotVerdict.refused(RobotRefusal.STOPPING, "robot link stopping", "workphase")
         with self._lock:
-            messages, reason = self.protocol_state.send_pose(orthonormalize(output.pose), output.acquired_time,
-                                                             time.monotonic())
-            if not messages:
-                return GateVerdict("workphase", False, reason)
-            if not self._send(messages):
-                return GateVerdict("workphase", False, "robot link lost while sending")
-        return GateVerdict("workphase", True, reason)
+            state = self.procedure.state(time.monotonic())
+            if state.wait is Wait.APPROVAL:
+                return RobotVerdict.refused(RobotRefusal.AWAITING_OPERATOR, f"awaiting operator: {state.step}",
+                                            "workphase")
+            held = self.procedure.may_send_pose()
+            if held:
+                return RobotVerdict.refused(RobotRefusal.NOT_IN_PHASE, held, "workphase")
+            offer = self.protocol_state.send_pose(orthonormalize(output.pose), output.acquired_time, time.monotonic())
+            if not offer.messages:
+                return RobotVerdict.refused(offer.refusal, offer.reason, "workphase")
+            if not self._send(offer.messages):
+                return RobotVerdict.refused(RobotRefusal.LINK_DOWN, "robot link lost while sending", "workphase")
+        return RobotVerdict.sent(offer.reason, "workphase")
 
-    def command(self, phase: str) -> str:
-        """The operator's phase command (the Slicer panel): sent now, or why not. A halt (STOP,
-        EMERGENCY, MANUAL) interrupts whatever is awaited; START_UP starts a new session."""
+    def operator(self, command: OperatorCommand, who: str) -> Decision:
+        """The operator's command (`who`: the peer or the panel that sent it): decided by the
+        procedure, sent if it goes out at once, audited in every case."""
         with self._lock:
+            pose, target = self.procedure.pose, self.procedure.target
+            remaining = self.remaining_mm()
             if self.client.state != "connected":
-                return "not connected"
-            try:
-                messages = self.protocol_state.command(phase, time.monotonic())
-            except StateError as exc:
-                return str(exc)
-            if phase == "START_UP":
-                self._halted_by_robot = False
-            sent = self._send(messages)
+                decision = Decision(command, False, f"robot link {self.client.state}")
+            else:
+                decision = self.procedure.operator(command, time.monotonic())
+                if decision.messages and not self._send(list(decision.messages)):
+                    decision = Decision(command, False, "robot link lost while sending")
+            self._reported_state = None
+        distance = "" if remaining is None else f"; robot {remaining:.1f} mm from the target"
+        self.callbacks.audit.record(
+            "operator", APPROVED if decision.accepted else REFUSED, who, command.value,
+            f"{'approved' if decision.accepted else 'not approved'} {command}: {decision.text}; "
+            f"target {_matrix_text(target)}; pose {_matrix_text(pose)}{distance}")
         self._wake.set()
-        return f"{phase} sent" if sent else "robot link lost while sending"
+        return decision
 
     # -- messages from the robot -----------------------------------------------------------------
     def _received(self, received):
@@ -196,88 +256,97 @@ class BRPSession:
             events = self.protocol_state.receive(m, now)
             if m.message_type == "STATUS" or (m.message_type in ("STRING", "TRANSFORM") and m.device_name.startswith("ACK_")):
                 self.last_reply = _describe(m)
-            self._handle(events)
+            self._handle(events, now)
         if m.message_type == "TRANSFORM" and m.device_name in ROBOT_POSES:
-            self.on_robot_pose(m)
+            self.callbacks.on_robot_pose(m)
         self._wake.set()
 
-    def _handle(self, events) -> None:
-        """What each protocol event does to the link's state and reports (lock held)."""
+    def _handle(self, events, now) -> None:
+        """What each protocol event does to the session and its reports (lock held)."""
+        self.procedure.on_events(events, now)
         for e in events:
             if isinstance(e, RobotPosition):
                 self.robot_position = e.matrix
             elif isinstance(e, ReachableTarget):
-                self.reachable_target = e.matrix
+                # a robot may answer the CLB with one too: only the TGT's is the target's
+                pending = self.protocol_state.pending
+                if "TGT" in self.protocol_state.transferred or (pending is not None and pending.name == "TGT"):
+                    self.reachable_target = e.matrix
             elif isinstance(e, (PhaseEntered, Completed)):
                 name = e.phase if isinstance(e, PhaseEntered) else e.name
+                self._link = ""
                 if name == "CLB":
-                    self.calibration = self._sent_calibration
+                    self.calibration = self.procedure.sent_calibration
                 if name in ("CLB", "TGT"):
                     self._report(StatusCode.OK, self.protocol_state.phase, f"{name} accepted by the robot")
-                    continue
-                self._phase = name
-                if isinstance(e, PhaseEntered) or name not in HALT_PHASES:
+                elif isinstance(e, PhaseEntered) or name not in HALT_PHASES:
                     self._report(StatusCode.OK, name, f"robot in {name}")
             elif isinstance(e, Refused):
-                self._resume_at = time.monotonic() + self.retry_s
-                self._phase = self.protocol_state.phase
                 self._report(e.code, e.name, f"robot refused {e.name} (code {e.code}): {e.text}; "
-                                             f"a new session in {self.retry_s:g} s")
+                                             "awaiting operator")
+            elif isinstance(e, NotReady):
+                log.info("BRP %s: robot not ready (%s)", e.name, e.text)
             elif isinstance(e, Halted):
-                self._phase = e.phase
-                self._halted_by_robot = True
-                self._report(StatusCode.MANUAL_MODE, e.phase, f"robot in {e.phase}: nothing is sent; {e.text}".rstrip("; "))
+                self._report(StatusCode.MANUAL_MODE, e.phase,
+                             f"robot in {e.phase}: nothing is sent; {e.text}".rstrip("; "))
             elif isinstance(e, Fault):
-                self._fault(e.reason)
+                self.faults.append(e.reason)
+                self._link = "FAULT"
+                self._report(StatusCode.UNKNOWN_ERROR, "FAULT", e.reason)
+            elif isinstance(e, StateReported):
+                self._link = ""
+                self._report(StatusCode.OK, e.phase[:20], f"robot reports {e.phase}: resuming there, no START_UP")
             elif isinstance(e, Arrived):
                 self._report(StatusCode.OK, "MOVE_TO_TARGET", "robot reports the target reached")
+            elif isinstance(e, RetractAnswered):
+                self._report(e.code, "RETRACT_NEEDLE", "robot retracts the needle" if e.code == StatusCode.OK else
+                             f"robot refused RETRACT_NEEDLE (code {e.code}): {e.text}".rstrip(": "))
+            elif isinstance(e, QueryRefused) and e.name == "RETRACT_NEEDLE":
+                self._report(e.code, "RETRACT_NEEDLE", f"robot does not offer RETRACT_NEEDLE (code {e.code})")
             elif isinstance(e, PoseUnacknowledged):
                 log.info("BRP %s: no ACK within %.0f ms", e.name, self.timeouts.npos_ack_s * 1e3)
             elif isinstance(e, Acknowledged):
                 log.debug("BRP %s acknowledged after %.0f ms", e.name, e.latency_s * 1e3)
 
-    def _fault(self, reason) -> None:
-        self.faults.append(reason)
-        self._phase = "FAULT"
-        self._resume_at = time.monotonic() + self.fault_retry_s
-        self._report(StatusCode.UNKNOWN_ERROR, "FAULT", reason)
+    def _report_state(self, now) -> None:
+        """CHICRobotLink when what the procedure waits for changed (lock held)."""
+        state = self.procedure.state(now)
+        if self._link == "DISCONNECTED" or state == self._reported_state:
+            return
+        previous, self._reported_state = self._reported_state, state
+        remaining = self.remaining_mm()
+        to_go = "" if remaining is None else f"; robot {remaining:.1f} mm from the target"
+        if state.wait is Wait.APPROVAL:
+            self._report(StatusCode.NOT_READY, AWAITING_OPERATOR,
+                         f"awaiting operator: {state.step} ({self._what(state.step)}){to_go}")
+        elif state.wait is Wait.NOT_READY:
+            if previous is None or previous.wait is not Wait.NOT_READY:
+                self._report(StatusCode.NOT_READY, state.step, f"robot not ready for {state.step}: {state.detail}")
+        elif state.wait in (Wait.READY_TIMEOUT, Wait.STATE_UNKNOWN):
+            self._report(StatusCode.NOT_READY, AWAITING_OPERATOR, f"{state.detail}; awaiting operator: {state.step}")
+
+    def _what(self, phase) -> str:
+        what = _WHAT_IT_DOES.get(phase, phase)
+        target = _position(self.procedure.target)
+        if phase in ("TARGETING", "MOVE_TO_TARGET") and target is not None:
+            what += f"; target at R {target[0]:.1f} A {target[1]:.1f} S {target[2]:.1f} mm"
+        return what
+
+    def _report_travel(self, now) -> None:
+        """The remaining distance while the robot travels (lock held), at most once per poll."""
+        remaining = self.remaining_mm()
+        if remaining is None or not self.procedure.travelling:
+            return
+        if self._reported_remaining is not None and abs(self._reported_remaining - remaining) < 0.1:
+            return
+        self._reported_remaining = remaining
+        self._report(StatusCode.OK, self.protocol_state.phase,
+                     f"robot in {self.protocol_state.phase}: {remaining:.1f} mm from the target")
 
     def _send(self, messages) -> bool:
         return all(self.client.send(m) for m in messages)
 
     # -- the workflow ------------------------------------------------------------------------------
-    def _next(self, now) -> list:
-        """The messages of the workflow's next step, if one is due (lock held)."""
-        p = self.protocol_state
-        if not p.idle or self._halted_by_robot or now < self._resume_at:
-            return []
-        if p.refused is not None or self._phase == "FAULT":
-            p.reset()   # retry_s / fault_retry_s passed: a new session
-        if p.halted:
-            return []   # halted by the operator: the operator starts again
-        if self._target_version != self._sent_target_version and "TGT" in p.transferred:
-            p.retarget()
-        for phase in ("START_UP", "PLANNING"):
-            if phase not in p.completed:
-                return p.command(phase, now)
-        if self.pose is None:
-            return []
-        if "CALIBRATION" not in p.completed:
-            return p.command("CALIBRATION", now)
-        if "CLB" not in p.transferred:
-            self._sent_calibration = orthonormalize(self.pose)
-            return p.transfer("CLB", self._sent_calibration, now)
-        if self.target is None:
-            return []
-        if "TARGETING" not in p.completed:
-            return p.command("TARGETING", now)
-        if "TGT" not in p.transferred:
-            self._sent_target_version = self._target_version
-            return p.transfer("TGT", orthonormalize(self.target), now)
-        if "MOVE_TO_TARGET" not in p.completed:
-            return p.command("MOVE_TO_TARGET", now)
-        return []
-
     def _run(self):
         while not self._stop.is_set():
             self._wake.wait(0.05)
@@ -286,10 +355,12 @@ class BRPSession:
                 continue
             now = time.monotonic()
             with self._lock:
-                self._handle(self.protocol_state.tick(now))
-                messages = self._next(now)
+                self._handle(self.protocol_state.tick(now), now)
+                messages = self.procedure.step(now)
                 if messages and not self._send(messages):
-                    log.info("BRP link lost while sending %s", messages[0].device_name)
+                    log.info("BRP link lost while sending %s", messages[-1].device_name)
+                self._report_state(now)
+                self._report_travel(now)
 
 
 def _describe(m) -> str:

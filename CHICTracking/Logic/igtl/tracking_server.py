@@ -7,6 +7,11 @@ Wire names (docs/design.md §5; all frames scanner RAS, mm):
                                 STRING RELEASE_TARGET, and another peer's target is refused
                                 meanwhile (code 5, TARGET_OWNED, to its sender);
 - in  STRING RELEASE_TARGET     the owner gives the target up (the target itself stays);
+- in  STRING CHIC_OPERATOR      from a peer with the operator role: the text is a robot phase to
+                                approve (START_UP, TARGETING, MOVE_TO_TARGET, …), a halt (STOP,
+                                EMERGENCY, MANUAL) or RETRACT_NEEDLE; answered to its sender by
+                                STATUS CHIC_OPERATOR (1 done, 13 not now and why, 10 unknown
+                                command, 5 NOT_PERMITTED without the role); audited;
 - out TRANSFORM FiducialToScanner  the tracked pose, only when the pose gates passed;
 - out TRANSFORM Correction      inv(FiducialToScanner) @ TargetToScanner, when a fresh pose passed
                                 the pose gates and a target exists (to every client; to the robot
@@ -17,9 +22,10 @@ Wire names (docs/design.md §5; all frames scanner RAS, mm):
                                 that is not a single slice code 10 CONFIG_ERROR (BAD_IMAGE); a
                                 TargetToScanner that is not rigid gets code 10 (BAD_TARGET), to
                                 its sender, and the previous target stays;
-- out STATUS CHICRobotLink      every change of the robot link or BRP workphase (code 1 OK,
-                                13 connecting, 7 disconnected, 2 fault, 14 robot halted); a client
-                                that connects is told the current one;
+- out STATUS CHICRobotLink      every change of the robot link or BRP procedure (code 1 OK,
+                                13 connecting, not ready or AWAITING_OPERATOR, 7 disconnected,
+                                2 fault, 14 robot halted); a client that connects is told the
+                                current one;
 - out STATUS CHICTarget         who owns the target (code 1, error name TARGET_OWNER, text
                                 "target owned by IP:PORT" or "no target owner ..."): to every
                                 client when it changes, and to each client on connect;
@@ -29,8 +35,8 @@ Wire names (docs/design.md §5; all frames scanner RAS, mm):
 - out STATUS CHICScanPlane      then, to that connection: code 1 FOLLOWED, or 13 HELD with why the
                                 last plane stays (no accepted or no continuous pose).
 Roles (``access.PeerRoles``, loopback by default): a peer in any role may connect and receives what
-is broadcast; only `images` peers may send IMAGE and only `targets` peers TargetToScanner and
-RELEASE_TARGET. A message outside its sender's role, and a robot report (CURRENT_POSITION,
+is broadcast; only `images` peers may send IMAGE, only `targets` peers TargetToScanner and
+RELEASE_TARGET, and only `operators` peers CHIC_OPERATOR. A message outside its sender's role, and a robot report (CURRENT_POSITION,
 CURRENT_STATUS, REACHABLE_TARGET, TARGET) from a client -- robot reports are taken only from the
 robot link this server opened -- is answered with CHICStatus code 5 NOT_PERMITTED, counted in
 `stats.not_permitted`, logged, and changes nothing. Targets taken and refused, releases, refused
@@ -55,20 +61,24 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.correction import GateVerdict
+from ..core.errors import ConfigurationError
 from ..core.transforms import orthonormalize
 from ..tracking.pipeline import TrackingOutput, TrackingPipeline
-from ..tracking.status import VERDICT_CODES, StatusCode, robot_refusal_code
+from ..tracking.status import VERDICT_CODES, StatusCode
 from .access import PeerRoles, TargetOwner
 from .audit import ACCEPTED, REFUSED, RELEASED, SENT, AuditTrail, peer_text
+from .brp_procedure import OperatorCommand
 from .crc import crc64
 from .messages import ProtocolError, StatusMessage, TransformMessage, slice_from_image_message
+from .robot_link import RobotLinkSpec
+from .robot_reports import LinkState, RobotCallbacks, RobotVerdict
 from .transport import IGTLServer, Limits
 
 log = logging.getLogger(__name__)
 
 # What only the robot says; from a client such a message is an impostor's, never a robot report.
 ROBOT_REPORTS = ("CURRENT_POSITION", "CURRENT_STATUS", "REACHABLE_TARGET", "TARGET")
+OPERATOR_DEVICE = "CHIC_OPERATOR"
 
 
 @dataclass
@@ -92,7 +102,7 @@ class Published:
     """What `TrackingServer.publish` sent for one output."""
     clients: int                          # clients connected when the TRANSFORMs were broadcast
     correction: np.ndarray | None         # the Correction every client got, as sent; None: not sent
-    robot_verdict: GateVerdict | None     # the robot link's answer to the offer; None: no robot link
+    robot_verdict: RobotVerdict | None    # the robot link's answer to the offer; None: no robot link
     status_code: int                      # the CHICStatus code every client got
     status_name: str = ""                 # ... its verdict name and text, the robot's answer included
     status_text: str = ""
@@ -110,14 +120,15 @@ class TrackingServer:
     answered BAD_IMAGE or SKIPPED without being tracked, its CHICStatus name and text, and its
     acquisition timestamp (None when the sender left it 0).
     `publish(output)` sends an output tracked elsewhere (dicom-serve) to the clients and the robot
-    exactly as a tracked slice's.
+    exactly as a tracked slice's. `robot` (a `RobotLinkSpec`) is opened here, reporting to this
+    server; `self.robot` is the link. `on_link_state(LinkState)` (an attribute, None by default)
+    sees every link state the robot link reports, as the clients are told it.
     """
 
-    def __init__(self, pipeline: TrackingPipeline, host="127.0.0.1", port=18944, robot=None,
+    def __init__(self, pipeline: TrackingPipeline, host="127.0.0.1", port=18944, robot: RobotLinkSpec | None = None,
                  roles: PeerRoles | None = None, limits: Limits | None = None, on_output=None,
                  audit: AuditTrail | None = None):
         self.pipeline = pipeline
-        self.robot = robot
         self.roles = roles or PeerRoles()
         self.audit = audit or AuditTrail()
         self.stats = ServerStats()
@@ -126,6 +137,7 @@ class TrackingServer:
         self._on_output = on_output
         self.on_slice = None
         self.on_untracked = None
+        self.on_link_state = None
         self.scan_plane = None   # a tracking.scan_plane.ScanPlaneFollower: PLANE_0 to the image's sender
         self._mailbox = None
         self._cond = threading.Condition()
@@ -136,19 +148,18 @@ class TrackingServer:
                                  on_disconnect=self._disconnected, allow=self.roles, limits=limits,
                                  on_refused=self._refused)
         self._worker = threading.Thread(target=self._track_loop, name="tracker", daemon=True)
-        if robot is not None:
-            robot.on_link_state = self._link_state
-            # The robot's own poses go to every client under the robot's device names, so an
-            # operator sees where the robot says it is beside where the image says it is.
-            robot.on_robot_pose = self.server.broadcast
+        # The robot's own poses go to every client under the robot's device names, so an
+        # operator sees where the robot says it is beside where the image says it is.
+        self.robot = None if robot is None else robot.open(RobotCallbacks(self._link_state, self.server.broadcast,
+                                                                          self.audit))
 
     @property
     def port(self) -> int:
         return self.server.port
 
     @property
-    def link_state(self) -> tuple | None:
-        """The last CHICRobotLink sent: (code, name, text), or None before the first."""
+    def link_state(self) -> LinkState | None:
+        """The last CHICRobotLink sent, or None before the first."""
         return self._link
 
     def start(self) -> int:
@@ -195,6 +206,8 @@ class TrackingServer:
         elif m.message_type == "STRING" and m.device_name == "RELEASE_TARGET":
             if self._permitted(conn, m, self.roles.targets, "target"):
                 self._release(conn)
+        elif m.message_type == "STRING" and m.device_name == OPERATOR_DEVICE:
+            self._operator(conn, m)
         elif m.device_name in ROBOT_REPORTS:
             self._not_permitted(conn, m, f"{m.message_type} {m.device_name}: robot reports are taken only "
                                          "from the robot link")
@@ -219,6 +232,33 @@ class TrackingServer:
             # images can come 30 a second: the first refusal and every 100th, as drops are logged
             log.warning("%s: refused (NOT_PERMITTED, %d so far): %s", peer_text(conn.peer),
                         self.stats.not_permitted, reason)
+
+    def _operator(self, conn, message) -> None:
+        """A CHIC_OPERATOR command: from an operator peer, to the robot link's procedure; the answer
+        (STATUS CHIC_OPERATOR) goes to its sender. The robot link audits what it decides."""
+        who = peer_text(conn.peer)
+        if conn.peer[0] not in self.roles.operators:
+            self.stats.not_permitted += 1
+            reason = f"{conn.peer[0]} has no operator role (--operator-from)"
+            self._answer_operator(conn, VERDICT_CODES["NOT_PERMITTED"], "NOT_PERMITTED", reason)
+            self.audit.record("operator", REFUSED, conn.peer, message.string.strip()[:40], f"NOT_PERMITTED: {reason}")
+            return
+        try:
+            command = OperatorCommand.parse(message.string)
+        except ConfigurationError as exc:
+            self._answer_operator(conn, StatusCode.CONFIG_ERROR, "UNKNOWN_COMMAND", str(exc))
+            self.audit.record("operator", REFUSED, conn.peer, message.string.strip()[:40], str(exc))
+            return
+        if self.robot is None:
+            self._answer_operator(conn, StatusCode.NOT_READY, command.value, "no robot link (--robot)")
+            self.audit.record("operator", REFUSED, conn.peer, command.value, "no robot link")
+            return
+        decision = self.robot.operator(command, who)
+        self._answer_operator(conn, StatusCode.OK if decision.accepted else StatusCode.NOT_READY, command.value,
+                              decision.text)
+
+    def _answer_operator(self, conn, code, name, text) -> None:
+        self.server.send(conn, StatusMessage(code, 0, name[:20], text, device_name=OPERATOR_DEVICE))
 
     def _target(self, conn, message) -> None:
         owner = self._owner.other_than(conn)
@@ -300,9 +340,11 @@ class TrackingServer:
         self.server.broadcast(StatusMessage(code, 0, name[:20], text, device_name="CHICStatus",
                                             timestamp=timestamp))
 
-    def _link_state(self, code, name, text):
-        self._link = (code, name[:20], text)
-        self.server.broadcast(StatusMessage(code, 0, name[:20], text, device_name="CHICRobotLink"))
+    def _link_state(self, state: LinkState):
+        self._link = LinkState(state.code, state.name[:20], state.text)
+        self.server.broadcast(StatusMessage(state.code, 0, state.name[:20], state.text, device_name="CHICRobotLink"))
+        if self.on_link_state is not None:
+            self.on_link_state(self._link)
 
     def _disconnected(self, conn):
         self.pipeline.forget_where(lambda stream: isinstance(stream, tuple) and stream[0] == conn.id)
@@ -312,8 +354,8 @@ class TrackingServer:
 
     def _connected(self, conn):
         if self._link is not None:
-            code, name, text = self._link
-            self.server.send(conn, StatusMessage(code, 0, name, text, device_name="CHICRobotLink"))
+            link = self._link
+            self.server.send(conn, StatusMessage(link.code, 0, link.name, link.text, device_name="CHICRobotLink"))
         self.server.send(conn, self._owner_status())
 
     # -- tracker thread ------------------------------------------------------------------------
@@ -398,7 +440,7 @@ class TrackingServer:
                 self._audit_robot_send(output, robot_verdict)
             elif output.robot_ok:
                 # every tracking gate passed, the robot side refused: that is this slice's verdict
-                code, name = robot_refusal_code(robot_verdict.reason), robot_verdict.name.upper()
+                code, name = robot_verdict.code, robot_verdict.gate.upper()
                 text += f"; robot refused: {robot_verdict.reason}"
                 log.info("robot gate refused: %s", robot_verdict.reason)
         self._broadcast_status(code, name, text, acquired)
@@ -409,7 +451,6 @@ class TrackingServer:
         # plain robots get the correction, BRP robots the measured pose (NPOS): both were computed
         # against the target of the peer named here
         sent = output.correction
-        what = "Correction" if getattr(self.robot, "protocol", "") == "plain" else "NPOS"
-        self.audit.record("correction", SENT, getattr(self.robot, "address", "robot"), what,
+        self.audit.record("correction", SENT, self.robot.address, self.robot.sends,
                           f"{sent.distance_mm:.2f} mm, {sent.angle_deg:.2f} deg toward the target of "
                           f"{self._target_source or 'nobody'}; {verdict.reason}")

@@ -4,10 +4,12 @@ OpenIGTLink client.
 
 It has the interface of ``connections`` (`connect`, `disconnect`, `state`, `port`, `poll`) plus
 what BRP needs: `offer(output)` for each tracked slice (NPOS in MOVE_TO_TARGET), `on_target` for
-the TargetToScanner, `command(phase)` for the operator's buttons and `info()` for the panel. The
-session runs on its own threads; the scene is touched only in `poll()` (the module's timer): the
-link state goes to the `CHICRobotLink` status node, the robot's CURRENT_POSITION and
-REACHABLE_TARGET to linear transform nodes of those names (world RAS, mm).
+the TargetToScanner, `command(phase)` for the operator's buttons (the panel is the operator: in
+operator pace START_UP, TARGETING and MOVE_TO_TARGET go out only when its button is pressed, each
+press audited) and `view()` for the panel. The session runs on its own threads; the scene is
+touched only in `poll()` (the module's timer): the link state goes to the `CHICRobotLink` status
+node, the robot's CURRENT_POSITION and REACHABLE_TARGET to linear transform nodes of those names
+(world RAS, mm).
 
 Not yet: carrying BRP over an OpenIGTLinkIF connector node; with the extension loaded the robot
 still gets this built-in client (the scanner connection uses the connector node).
@@ -15,23 +17,39 @@ still gets this built-in client (the scanner connection uses the connector node)
 from __future__ import annotations
 
 import collections
+import getpass
 import threading
 
 from ..core.errors import ConfigurationError
-from ..igtl.brp_session import BRPSession
+from ..igtl.audit import AuditTrail
+from ..igtl.brp_procedure import Decision, OperatorCommand
+from ..igtl.brp_session import BRPSession, BRPSettings
+from ..igtl.robot_reports import LinkState, RobotCallbacks, RobotProtocol, RobotView
 from .volume import node_named, set_world_matrix
 
 ROBOT_LINK_NODE_NAME = "CHICRobotLink"
 
 
+def panel_operator() -> str:
+    """Who pressed a button of the panel, for the audit trail."""
+    try:
+        user = getpass.getuser()
+    except (KeyError, OSError):   # no user name in this environment
+        user = "unknown user"
+    return f"Slicer panel ({user})"
+
+
 class BRPConnection:
     """A BRP robot link in a scene. `write_status(node name, code, error name, text)` fills a
-    status node (the logic's, an OpenIGTLinkIF status node when that extension is loaded)."""
+    status node (the logic's, an OpenIGTLinkIF status node when that extension is loaded);
+    `audit` records the operator's commands; `settings` (``brp_session.BRPSettings``) the pace
+    (operator by default), timeouts and ready timeout."""
 
-    def __init__(self, scene, write_status, timeouts=None):
+    def __init__(self, scene, write_status, audit: AuditTrail | None = None, settings: BRPSettings | None = None):
         self.scene = scene
         self._write_status = write_status
-        self.timeouts = timeouts
+        self.audit = audit or AuditTrail()
+        self.settings = settings or BRPSettings()
         self.session: BRPSession | None = None
         self._lock = threading.Lock()
         self._link_states = collections.deque(maxlen=64)
@@ -41,8 +59,8 @@ class BRPConnection:
         if server:
             raise ConfigurationError("a BRP robot controller is the server: connect to it")
         self.disconnect()
-        self.session = BRPSession(host, int(port), on_link_state=self._link_state, timeouts=self.timeouts)
-        self.session.on_robot_pose = self._robot_pose
+        self.session = BRPSession(host, int(port), RobotCallbacks(self._link_state, self._robot_pose, self.audit),
+                                  self.settings)
         self.session.start()
 
     def disconnect(self) -> None:
@@ -59,9 +77,9 @@ class BRPConnection:
         return "disconnected" if self.session is None else self.session.client.state
 
     # -- from the session's threads ---------------------------------------------------------------
-    def _link_state(self, code, name, text):
+    def _link_state(self, state: LinkState):
         with self._lock:
-            self._link_states.append((code, name, text))
+            self._link_states.append(state)
 
     def _robot_pose(self, message):
         with self._lock:
@@ -72,8 +90,8 @@ class BRPConnection:
         with self._lock:
             states, self._link_states = list(self._link_states), collections.deque(maxlen=64)
             poses, self._poses = self._poses, {}
-        for code, name, text in states[-1:]:
-            self._write_status(ROBOT_LINK_NODE_NAME, code, name, text)
+        for state in states[-1:]:
+            self._write_status(ROBOT_LINK_NODE_NAME, state.code, state.name, state.text)
         for device, matrix in poses.items():
             set_world_matrix(node_named(self.scene, device, "vtkMRMLLinearTransformNode"), matrix)
 
@@ -86,15 +104,15 @@ class BRPConnection:
         if self.session is not None:
             self.session.on_target(target)
 
-    def command(self, phase: str) -> str:
+    def command(self, command: OperatorCommand, who: str | None = None) -> Decision:
+        """The operator's command from the panel (`who`: the panel's user by default), audited."""
         if self.session is None:
-            return "not connected"
-        return self.session.command(phase)
+            return Decision(command, False, "not connected")
+        return self.session.operator(command, who or panel_operator())
 
-    def info(self) -> dict:
-        """For the panel: phase, last reply, faults (latest last), statistics in words."""
-        s = self.session
-        if s is None:
-            return {"phase": "DISCONNECTED", "last_reply": "", "faults": [], "statistics": ""}
-        return {"phase": s.phase, "last_reply": s.last_reply, "faults": list(s.faults[-5:]),
-                "statistics": s.stats.describe()}
+    def view(self) -> RobotView:
+        """For the panel: the phase, what awaits the operator, the distance to the target, the
+        last reply, faults, statistics."""
+        if self.session is None:
+            return RobotView(RobotProtocol.BRP, "DISCONNECTED", pace=str(self.settings.pace))
+        return self.session.view()

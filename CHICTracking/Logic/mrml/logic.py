@@ -55,6 +55,9 @@ import slicer
 from ..core.errors import CHICTrackingError, ConfigurationError, ImageError, PoseError, StateError
 from ..core.fiducial_model import FiducialModel
 from ..core.transforms import orthonormalize, require_rigid
+from ..dicom.audit_store import AuditSession
+from ..igtl.audit import AuditTrail
+from ..igtl.brp_procedure import OperatorCommand, Pace
 from ..tracking.latest_wins import LatestWinsWorker
 from ..tracking.pipeline import PipelineConfig, TrackingOutput, TrackingPipeline
 from ..tracking.status import VERDICT_CODES
@@ -215,6 +218,9 @@ class CHICTrackingLogic:
         self.targetOwner = ""           # who set the target node last ("" without correction nodes)
         self.remoteTargetRefusal = ""   # the last remote target refused, and why
         self._remote_writers: dict = {}  # node name -> the connection peer that wrote it last
+        self.audit = AuditTrail()       # the operator's commands (the log; a database with setAuditDatabase)
+        self._audit_session = None
+        self.brpPace = Pace.OPERATOR    # who paces a BRP robot's motion phases (auto: simulations only)
 
     # ------------------------------------------------------------------ nodes
     def outputTransformNode(self, name: str = OUTPUT_TRANSFORM_NAME):
@@ -607,7 +613,8 @@ class CHICTrackingLogic:
         if protocol == "brp":
             connection = self._connections.get(role)
             if connection is None:
-                connection = self._connections[role] = BRPConnection(self.scene, self._write_status)
+                connection = self._connections[role] = BRPConnection(self.scene, self._write_status, self.audit)
+            connection.settings = replace(connection.settings, pace=Pace(self.brpPace))
             connection.connect(host, int(port), server=server)
             connection.on_target(self._target)
             return connection
@@ -665,18 +672,30 @@ class CHICTrackingLogic:
         connection = self._connections.get(role)
         return "disconnected" if connection is None else connection.state
 
-    def robotCommand(self, phase: str) -> str:
-        """The operator's BRP phase command (START_UP … MOVE_TO_TARGET, STOP, EMERGENCY, MANUAL):
-        what happened, in words."""
+    def robotCommand(self, command: str) -> str:
+        """The operator's command from the panel (a BRP phase: START_UP … MOVE_TO_TARGET; a halt:
+        STOP, EMERGENCY, MANUAL; RETRACT_NEEDLE): what happened, in words. Audited (`audit`)."""
         robot = self._connections.get("robot")
         if not isinstance(robot, BRPConnection):
             return "the robot connection is not BRP"
-        return robot.command(phase)
+        return robot.command(OperatorCommand.parse(command)).text
 
-    def robotLinkInfo(self) -> dict:
-        """The BRP link for the panel: phase, last reply, faults, statistics (empty when plain)."""
+    def robotLinkInfo(self):
+        """The BRP link for the panel (``igtl.robot_reports.RobotView``), None when not BRP."""
         robot = self._connections.get("robot")
-        return robot.info() if isinstance(robot, BRPConnection) else {}
+        return robot.view() if isinstance(robot, BRPConnection) else None
+
+    def setAuditDatabase(self, path) -> None:
+        """Also write the audit trail (the operator's commands: who, when, what, the target and the
+        pose in use) to the tracking database `path` (SQLite, created if missing; `chic-track
+        history --audit --db path` lists it); None: the log only."""
+        if self._audit_session is not None:
+            self.audit.sink = None
+            self._audit_session.close()
+            self._audit_session = None
+        if path:
+            self._audit_session = AuditSession(path, "Slicer CHICTracking", self.config.fiducial, self.config.method)
+            self.audit.sink = self._audit_session.store
 
     # ------------------------------------------------------------------ stored sessions
     def loadSession(self, dbPath, sessionId: int | None = None) -> int:
@@ -710,3 +729,4 @@ class CHICTrackingLogic:
         self.clearCorrectionNodes()
         for role in list(self._connections):
             self._connections.pop(role).disconnect()
+        self.setAuditDatabase(None)

@@ -22,7 +22,9 @@ from ..core.simulate import SimulationOptions, standard_geometry
 from ..core.thesis_parameters import pose_from_thesis_parameters
 from ..core.transforms import PoseDifference, exp_so3, pose_difference
 from ..igtl.messages import TransformMessage
-from ..igtl.robot_link import robot_link
+from ..igtl.brp_procedure import Pace
+from ..igtl.brp_session import BRPSettings
+from ..igtl.robot_link import RobotLinkSpec
 from ..igtl.tracking_server import TrackingServer
 from ..igtl.transport import IGTLClient
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
@@ -69,12 +71,14 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
     poses = demo_poses(geometry)
     target, start = poses.target, poses.start
     summary = DemoSummary()
-    # A brisk robot: the demo shows the closed loop, not how long a BRP handshake may take.
+    # A brisk robot: the demo shows the closed loop, not how long a BRP handshake may take (it
+    # still travels to its targeting position, robot-sim's default 2 s).
     robot = RobotSim(start, port=0, config=RobotSimConfig(protocol=protocol, seed=seed, ack_delay_s=0.02,
                                                           completion_delay_s=0.05, move_s=0.3))
     robot.start()
     summary.start_distance = pose_difference(robot.pose, target)
-    link = robot_link(protocol, "127.0.0.1", robot.port)
+    # a simulation: nobody approves the BRP phases, so they are paced automatically (and it says so)
+    link = RobotLinkSpec(protocol, "127.0.0.1", robot.port, BRPSettings(pace=Pace.AUTO))
     lock = threading.Lock()
     scanner_holder = {}
     rows = [0]
@@ -105,7 +109,8 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
                          geometry=geometry, options=SimulationOptions(), seed=seed)
     scanner.connect()
     scanner_holder["scanner"] = scanner
-    print(f"CHICTracking demo: {protocol} robot, {rate_hz:g} images/s for {duration_s:g} s; "
+    pace = "; BRP pace auto (a simulation: no operator approves the phases)" if protocol == "brp" else ""
+    print(f"CHICTracking demo: {protocol} robot, {rate_hz:g} images/s for {duration_s:g} s{pace}; "
           f"start {summary.start_distance.distance_mm:.2f} mm / {summary.start_distance.angle_deg:.2f} deg off target", file=out)
     print(f"{'frame':>5} {'pose err mm/deg':>16} {'to target mm/deg':>16} {'correction mm/deg':>17} "
           f"{'status':<10} robot", file=out)

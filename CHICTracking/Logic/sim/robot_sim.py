@@ -5,7 +5,10 @@ The robot is the server. Its state is the true FiducialToScanner of the fiducial
 effector (scanner RAS, mm); every TRANSFORM `CURRENT_POSITION` it reports goes to every
 connection, so a scanner simulator connected beside the navigation images the fiducial where the
 robot really put it (closing the loop). A STRING whose device name is `CURRENT_POSITION` is a poll:
-the poller alone gets a TRANSFORM `CURRENT_POSITION` at once (either protocol).
+the poller alone gets a TRANSFORM `CURRENT_POSITION` at once (either protocol; BRP adds STRING
+`IS_IN_TARGETING_POS` and `HAS_REACHED_TARGET`, "1" or "0", as the later robots do). The robot's
+state (phase, calibration, target, position) belongs to the robot, not to a connection: a
+navigation that reconnects finds it as it left it.
 
 Motion model (`MotionModel`): a commanded relative motion C (4x4 in the fiducial frame) is
 executed as C with its translation scaled by (1 + `gain_error`), followed by a random error of
@@ -22,19 +25,31 @@ a phase is answered, `ack_delay_s` later, by STRING `ACK_<id>` = the phase and S
 `CURRENT_STATUS` (code 1, error name = the phase, status ""), then:
 
 - START_UP: `completion_delay_s` later STATUS `START_UP` 1 (13 NOT_READY with `start_up_not_ready`);
-  the robot starts uncalibrated, without a target.
+  the robot starts uncalibrated, without a target. Every START_UP is counted (`start_ups`): on a
+  real robot it initialises the hardware.
 - PLANNING, CALIBRATION: nothing more (the reference sends no completion for them).
 - TARGETING: `completion_delay_s` later STATUS `TARGETING` 1, or 13 when not calibrated.
-- MOVE_TO_TARGET: without a target STATUS `MOVE_TO_TARGET` 13 and a `CURRENT_POSITION`; with one,
-  the robot moves to it through its (imperfect) calibration in `move_s`, reporting
-  `CURRENT_POSITION` every `report_period_s`, then STATUS `MOVE_TO_TARGET` 1 and a last
-  `CURRENT_POSITION`.
+- MOVE_TO_TARGET: without a target STATUS `MOVE_TO_TARGET` 13 and a `CURRENT_POSITION`. With one:
+  - `travel_s` 0 (the reference robot): the robot moves to it through its (imperfect) calibration
+    in `move_s`, reporting `CURRENT_POSITION` every `report_period_s`, then STATUS
+    `MOVE_TO_TARGET` 1 and a last `CURRENT_POSITION`;
+  - `travel_s` > 0 (robots that travel, as the later prostate robots): the move through the
+    calibration happened after the target was taken -- the robot *travels* to its targeting
+    position in `travel_s`, reporting `CURRENT_POSITION` as it goes -- and MOVE_TO_TARGET before it
+    is there is answered STATUS `MOVE_TO_TARGET` 13 NOT_READY -- the robot is in MOVE_TO_TARGET
+    all the same, and, as the robots measured, travels only while in TARGETING: it stands still
+    until TARGETING is commanded again; once there, MOVE_TO_TARGET is the insertion: `move_s` with
+    `CURRENT_POSITION` reports (the frame on the end effector stays put), then STATUS
+    `MOVE_TO_TARGET` 1 and a last `CURRENT_POSITION`.
 - STOP, EMERGENCY, MANUAL: any motion stops the moment the command arrives (before its ACK, unlike
   the reference robot, which reads nothing while it moves), the target is forgotten (a new
   MOVE_TO_TARGET needs a new TARGETING), then ACK, `CURRENT_STATUS`, and `completion_delay_s` later
   STATUS `<phase>` 1. `halt(phase)` does the same on the robot's own initiative, announced by
   STATUS `CURRENT_STATUS` (code 1, error name = the phase) to every connection.
 - An unknown phase gets no reply (as the reference), only a log line.
+- STRING `CURRENT_STATUS` (a query): STATUS named after the current phase, code 1 (IDLE before
+  the first START_UP). STRING `RETRACT_NEEDLE`: STATUS `RETRACT_NEEDLE` 1 once MOVE_TO_TARGET
+  completed (the needle is out again: `HAS_REACHED_TARGET` "0"), else 13.
 
 TRANSFORM `CLB_<id>` (the calibration, ZFrameToScanner, in CALIBRATION) and `TGT_<id>` (the
 target, a FiducialToScanner, in TARGETING once calibrated) are echoed `ack_delay_s` later as
@@ -55,7 +70,8 @@ ended + `settle_s` (or while it moves) is ignored as stale: it describes where t
 
 Faults to test the navigation with: `ack=False` ignores every command and transfer (no ACK),
 `disconnect_after_moves=N` drops every connection once, right after its N-th move (the move to the
-target counts as one; mid-move for the tracker).
+target counts as one; mid-move for the tracker); `refuse` names completions answered with 10
+CONFIG_ERROR "refused (fault injection)".
 """
 from __future__ import annotations
 
@@ -77,6 +93,7 @@ log = logging.getLogger(__name__)
 
 PHASES = ("START_UP", "PLANNING", "CALIBRATION", "TARGETING", "MOVE_TO_TARGET") + HALT_PHASES
 POLL = "CURRENT_POSITION"
+QUERIES = ("CURRENT_STATUS", "RETRACT_NEEDLE")
 
 
 @dataclass(frozen=True)
@@ -122,7 +139,8 @@ class RobotSimConfig:
     completion_delay_s: float = 0.3
     start_up_not_ready: bool = False
     npos_ack_loss: float = 0.0
-    refuse: tuple = ()   # completions (START_UP, CALIBRATION, TARGETING, TARGET, MOVE_TO_TARGET) answered 13
+    refuse: tuple = ()   # completions (START_UP, CALIBRATION, TARGETING, TARGET, MOVE_TO_TARGET) answered 10
+    travel_s: float = 2.0
     reachable_name: str = "TARGET"
     workspace_mm: float = 200.0
     move_s: float = 1.0
@@ -137,14 +155,16 @@ class RobotSimConfig:
             raise ConfigurationError(f"npos_ack_loss {self.npos_ack_loss} is not a fraction in [0, 1]")
         if self.reachable_name not in ("TARGET", "REACHABLE_TARGET"):
             raise ConfigurationError(f"reachable_name {self.reachable_name!r} is not TARGET or REACHABLE_TARGET")
-        if min(self.ack_delay_s, self.completion_delay_s, self.move_s, self.settle_s) < 0 or self.report_period_s <= 0:
+        if min(self.ack_delay_s, self.completion_delay_s, self.move_s, self.settle_s, self.travel_s) < 0 \
+                or self.report_period_s <= 0:
             raise ConfigurationError("delays must be >= 0 s and the report period > 0 s")
 
 
 class RobotSim:
     """Simulated robot controller. `pose` is the true FiducialToScanner; `events` logs what it got
-    and did (kinds: connect, recv, poll, phase, refuse, unknown, no-ack, move, stopped, stale,
-    npos-ack, npos-ack-lost, halt, disconnect)."""
+    and did (kinds: connect, recv, poll, query, phase, refuse, not-ready, unknown, no-ack, move,
+    travel, stopped, stale, npos-ack, npos-ack-lost, halt, retract, disconnect). `start_ups` counts
+    the START_UPs it was sent; `in_position` says it reached its targeting position (BRP)."""
 
     def __init__(self, initial_pose, host="127.0.0.1", port=18945, config: RobotSimConfig | None = None):
         self.config = config or RobotSimConfig()
@@ -154,6 +174,9 @@ class RobotSim:
         self.calibration = None
         self.target = None
         self.moving = False
+        self.in_position = False     # at the targeting position of the current target
+        self.reached_target = False  # MOVE_TO_TARGET completed, needle not retracted
+        self.start_ups = 0
         self.moves = 0
         self.last_move_time = 0.0
         self.events: list[RobotEvent] = []
@@ -163,6 +186,8 @@ class RobotSim:
         self._jobs: collections.deque = collections.deque()
         self._wake = threading.Condition()
         self._abort = threading.Event()   # a halt: the job in hand stops at its next wait
+        self._travel_abort = threading.Event()   # a halt or a new target: the travel stops
+        self._travel: threading.Thread | None = None
         self._stopping = False
         self._worker = threading.Thread(target=self._work, name="robot-sim", daemon=True)
         self.server = IGTLServer(host, port, on_message=self._received, on_connect=self._connected)
@@ -180,9 +205,12 @@ class RobotSim:
         with self._wake:
             self._stopping = True
             self._abort.set()
+            self._travel_abort.set()
             self._wake.notify()
         if self._worker.is_alive():
             self._worker.join(timeout=5.0)
+        if self._travel is not None:
+            self._travel.join(timeout=5.0)
         self.server.stop()
 
     def _log(self, kind, detail=""):
@@ -288,14 +316,102 @@ class RobotSim:
         self._report_position()
         self._disconnect_check()
 
+    # -- travel (BRP robots that travel to a targeting position) ---------------------------------
+    def _targeting_position(self) -> np.ndarray:
+        """Where the open-loop move through the (imperfect) calibration puts the frame (lock held)."""
+        return self.target @ self.config.motion.calibration_error()
+
+    def _ready_to_insert(self) -> bool:
+        """In position for MOVE_TO_TARGET (lock held): at the targeting position once travelled, or,
+        for a robot that does not travel, as soon as it has a target."""
+        if self.target is None:
+            return False
+        return self.in_position if self.config.travel_s > 0 else not self.moving
+
+    def _start_travel(self) -> None:
+        if self._travel is not None:
+            self._travel_abort.set()
+            self._travel.join(timeout=5.0)
+        self._travel_abort.clear()
+        self._travel = threading.Thread(target=self._travel_to_position, name="robot-sim-travel", daemon=True)
+        self._travel.start()
+
+    def _travel_to_position(self) -> None:
+        """The open-loop move to the targeting position in `travel_s`, a CURRENT_POSITION every
+        `report_period_s`; a halt (or a new target) leaves the robot where the last step put it."""
+        with self._lock:
+            start = self.pose.copy()
+            motion = self.config.motion.execute(invert_rigid(start) @ self._targeting_position(), self._rng)
+            self.moving = True
+        self._log("travel", f"to the targeting position in {self.config.travel_s:g} s")
+        rotation, translation = log_so3(motion[:3, :3]), motion[:3, 3]
+        steps = max(1, int(np.ceil(self.config.travel_s / self.config.report_period_s)))
+        k = 0
+        while k < steps:
+            if self._travel_abort.wait(self.config.report_period_s):
+                with self._lock:
+                    self.moving = False
+                    self.last_move_time = time.time()
+                self._log("stopped", f"travel after {k} of {steps} steps")
+                return
+            with self._lock:
+                if self.phase != "TARGETING":   # the motors run in TARGETING only
+                    continue
+                k += 1
+                self.pose = orthonormalize(start @ rigid(exp_so3(rotation * k / steps), translation * k / steps))
+            self._report_position()
+        with self._lock:
+            self.in_position = True
+        self._moved("travel to the targeting position")
+        self._report_position()
+        self._disconnect_check()
+
+    def _insert(self, conn):
+        """MOVE_TO_TARGET at the targeting position: the needle goes in over `move_s` (the frame on
+        the end effector stays put), a CURRENT_POSITION every `report_period_s`."""
+        steps = max(1, int(np.ceil(self.config.move_s / self.config.report_period_s)))
+        for k in range(1, steps + 1):
+            if not self._wait(self.config.report_period_s):
+                self._log("stopped", f"insertion after {k - 1} of {steps} steps")
+                return
+            self._report_position()
+        with self._lock:
+            self.reached_target = True
+        self._log("phase", "MOVE_TO_TARGET reached the target")
+        self.server.send(conn, StatusMessage(StatusCode.OK, 0, "", "", device_name="MOVE_TO_TARGET"))
+        self._report_position()
+
+    # -- queries ----------------------------------------------------------------------------------
+    def _query(self, conn, name):
+        with self._lock:
+            phase, reached = self.phase, self.reached_target
+        self._log("query", f"{name} in {phase}")
+        if name == "CURRENT_STATUS":
+            self.server.send(conn, StatusMessage(StatusCode.OK, 0, "", "", device_name=phase))
+            return
+        if reached and phase == "MOVE_TO_TARGET":   # RETRACT_NEEDLE
+            with self._lock:
+                self.reached_target = False
+            self._log("retract", "needle retracted")
+            self.server.send(conn, StatusMessage(StatusCode.OK, 0, "", "", device_name="RETRACT_NEEDLE"))
+        else:
+            self.server.send(conn, StatusMessage(StatusCode.NOT_READY, 0, "", "no needle inserted",
+                                                 device_name="RETRACT_NEEDLE"))
+
     # -- protocol --------------------------------------------------------------------------------
     def _received(self, conn, received):
         m = received.message
         if m.message_type == "STRING" and m.device_name == POLL:
             self._log("poll", str(conn.peer))
             with self._lock:
-                pose = self.pose.copy()
+                pose, in_position, reached = self.pose.copy(), self._ready_to_insert(), self.reached_target
             self.server.send(conn, TransformMessage(pose, device_name="CURRENT_POSITION"))
+            if self.config.protocol == "brp":
+                self.server.send(conn, StringMessage(str(int(in_position)), device_name="IS_IN_TARGETING_POS"))
+                self.server.send(conn, StringMessage(str(int(reached)), device_name="HAS_REACHED_TARGET"))
+            return
+        if self.config.protocol == "brp" and m.message_type == "STRING" and m.device_name in QUERIES:
+            self._query(conn, m.device_name)
             return
         self._log("recv", f"{m.message_type} {m.device_name}")
         if self.config.protocol == "plain":
@@ -332,9 +448,11 @@ class RobotSim:
             self._queue(lambda: self._phase(conn, ident, phase))
 
     def _halt_now(self, phase):
+        self._travel_abort.set()
         with self._lock:
             self.phase = phase
             self.target = None
+            self.in_position = False
 
     def halt(self, phase: str) -> None:
         """Go to STOP, EMERGENCY or MANUAL on the robot's own initiative (its operator, a hardware
@@ -352,7 +470,7 @@ class RobotSim:
 
     def _complete(self, conn, phase, code=StatusCode.OK, reason=""):
         if code == StatusCode.OK and phase in self.config.refuse:
-            code, reason = StatusCode.NOT_READY, "refused (fault injection)"
+            code, reason = StatusCode.CONFIG_ERROR, "refused (fault injection)"
         if code != StatusCode.OK:
             self._log("refuse", f"{phase} {int(code)}: {reason}")
         self.server.send(conn, StatusMessage(code, 0, "", reason, device_name=phase))
@@ -365,20 +483,34 @@ class RobotSim:
             # again for a halt: a job past its last wait when the halt arrived may have set them
             self.phase = phase
             if phase == "START_UP":
+                self.start_ups += 1
                 self.calibration = self.target = None
             elif phase in HALT_PHASES:
                 self.target = None
-            calibrated, has_target = self.calibration is not None, self.target is not None
+            if phase in ("START_UP",) + HALT_PHASES:
+                self.in_position = self.reached_target = False
+            calibrated, has_target, ready = self.calibration is not None, self.target is not None, self._ready_to_insert()
         self.server.send(conn, StatusMessage(StatusCode.OK, 0, phase, "", device_name="CURRENT_STATUS"))
         self._log("phase", phase)
         if phase in ("PLANNING", "CALIBRATION"):
             return
         if phase == "MOVE_TO_TARGET":
-            if has_target and phase not in self.config.refuse:
-                self._move_to_target(conn)
-            else:   # no target, or a refusal injected (`_complete` makes it 13)
-                self._complete(conn, phase, *(() if has_target else (StatusCode.NOT_READY, "no target: TARGETING first")))
+            if not has_target:
+                self._complete(conn, phase, StatusCode.NOT_READY, "no target: TARGETING first")
                 self._report_position()
+            elif not ready:
+                with self._lock:
+                    to_go = float(np.linalg.norm(self.pose[:3, 3] - self._targeting_position()[:3, 3]))
+                self._log("not-ready", f"MOVE_TO_TARGET {to_go:.1f} mm from the targeting position")
+                self._complete(conn, phase, StatusCode.NOT_READY,
+                               f"not in the targeting position yet ({to_go:.1f} mm to go)")
+            elif phase in self.config.refuse:
+                self._complete(conn, phase)   # `_complete` makes it the injected refusal
+                self._report_position()
+            elif self.config.travel_s > 0:
+                self._insert(conn)
+            else:
+                self._move_to_target(conn)
             return
         if not self._wait(self.config.completion_delay_s):
             return
@@ -441,9 +573,15 @@ class RobotSim:
             self._complete(conn, "TARGET")   # refused by fault injection: the target is not taken
             return
         with self._lock:
+            # the same target again (a navigation that reconnected): a robot already there stays
+            travel = not (self.in_position and self.target is not None and np.allclose(self.target, target, atol=1e-4))
             self.target = target
+            if travel:
+                self.in_position = self.reached_target = False
         self._complete(conn, "TARGET")
         self.server.send(conn, TransformMessage(target, device_name=self.config.reachable_name))
+        if self.config.travel_s > 0 and travel:
+            self._start_travel()
 
     def _npos(self, conn, ident, m):
         with self._lock:

@@ -4,8 +4,8 @@
 OpenIGTLink status code (``igtl_status.h``) and its error-name field says which verdict chose the
 code. :data:`VERDICT_CODES` pairs each verdict of the pipeline with its code, so a name is never
 sent with another code. A robot link that refuses a slice every tracking gate passed sends its own
-gate's name instead (``ROBOT`` for the plain link, ``WORKPHASE`` for BRP), with the code of
-:func:`robot_refusal_code`.
+gate's name instead (``ROBOT`` for the plain link, ``WORKPHASE`` for BRP), with the code its
+verdict's kind gives (``igtl.robot_reports.RobotVerdict.code``: 14 halted, else 13).
 """
 from __future__ import annotations
 
@@ -43,8 +43,3 @@ VERDICT_CODES = {
 # The robot states (BRP workphases) in which a robot takes no motion command.
 HALT_PHASES = ("STOP", "MANUAL", "EMERGENCY")
 
-
-def robot_refusal_code(reason: str) -> StatusCode:
-    """14 MANUAL_MODE when the refusal says the robot is halted (STOP, MANUAL, EMERGENCY), else
-    13 NOT_READY: a robot that is not, or not yet, accepting."""
-    return StatusCode.MANUAL_MODE if any(word in reason for word in HALT_PHASES) else StatusCode.NOT_READY

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.fiducial_model import FiducialModel
+from ..igtl.robot_reports import LinkState
 from .snapshot import frame_view, history_point, scan_plane_view
 
 
@@ -210,10 +211,13 @@ def follow_dicom_server(feed: SupervisionFeed, dicom_server) -> None:
 
 
 def robot_link_view(robot, link_state) -> dict | None:
-    """The robot link as the page shows it: the last CHICRobotLink (code, name, text), the
-    protocol, and the BRP workphase; None without a robot link."""
+    """The robot link as the page shows it (read-only): the last CHICRobotLink (code, name, text),
+    the protocol, the BRP workphase, the phase awaiting the operator and why nothing goes out, the
+    distance from the robot to the target (mm); None without a robot link."""
     if robot is None:
         return None
-    code, name, text = link_state if link_state is not None else (13, "CONNECTING", "no link state yet")
-    return {"code": int(code), "name": name, "text": text, "protocol": getattr(robot, "protocol", ""),
-            "phase": getattr(robot, "phase", None)}
+    link = link_state if link_state is not None else LinkState(13, "CONNECTING", "no link state yet")
+    view = robot.view()
+    return {"code": int(link.code), "name": link.name, "text": link.text, "protocol": str(view.protocol),
+            "phase": view.phase, "pace": view.pace, "awaiting": view.awaiting, "waiting": view.waiting,
+            "remaining_mm": view.remaining_mm}

@@ -131,9 +131,18 @@ function showCounters(c) {
 }
 
 function showLink(link) {
-  if (!link) { setText("link", "no robot link"); setText("phase", "–"); return; }
+  if (!link) {
+    for (const id of ["phase", "awaiting", "remaining"]) setText(id, "–");
+    setText("link", "no robot link");
+    setText("waiting", "");
+    return;
+  }
   setText("link", `${link.protocol}: ${link.name} (${link.code}) ${link.text}`);
   setText("phase", link.phase || "–");
+  // read-only: the page shows what awaits the operator, it never approves
+  setText("awaiting", link.awaiting || "–");
+  setText("waiting", link.waiting || "");
+  setText("remaining", link.remaining_mm == null ? "–" : `${link.remaining_mm.toFixed(1)} mm`);
 }
 
 // the new ones on top, the list cut at 50 rows (not redrawn: at 30 images/s most messages bring one)

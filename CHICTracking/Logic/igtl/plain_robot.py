@@ -1,0 +1,137 @@
+"""The robot link for a controller that speaks plain OpenIGTLink.
+
+The robot is the server; we connect to it (reconnecting with back-off: 0.1 s doubling to 2 s) and
+send TRANSFORM `Correction` = inv(FiducialToScanner) @ TargetToScanner (fiducial frame, mm),
+re-orthonormalized, whose timestamp is the acquisition time of the image it was measured on, so
+the robot can refuse a correction measured before its last move. We read the robot's STATUS
+`CURRENT_STATUS` and TRANSFORM `CURRENT_POSITION` (kept in `robot_status` / `robot_position`).
+
+Gates applied here, after the pipeline's (`TrackingOutput.robot_ok`: pose ok, residual, spots, step
+limits, image age): the link must be connected, and the robot's latest STATUS `CURRENT_STATUS`
+(if it sent one) must be code 1 OK -- the plain protocol has no workphases, so "the robot accepts
+it" means "the robot is there and does not report a fault, manual mode or a stop".
+`offer()` returns the verdict as a `RobotVerdict`. The plain protocol has no phases for an
+operator to approve: `operator()` declines every command.
+
+Liveness (`transport`, Linux): a robot host that vanished without closing is noticed within about
+10 s (keep-alive on an idle link, the 10 s limit on unacknowledged data), or 5 s after the last byte
+it took while corrections keep going out; a robot that accepts but never reads, 5 s after its
+buffers are full (the plain protocol has no reply to time out on). The link then reports
+DISCONNECTED and reconnects with back-off.
+
+Link states (`RobotCallbacks.on_link_state`): code 1 connected, 13 NOT_READY connecting, 7 TIME_OUT
+disconnected. Every matrix from the robot is checked first (``robot_reports.LinkReports.rigid``).
+"""
+from __future__ import annotations
+
+import logging
+import threading
+
+import numpy as np
+
+from ..core.transforms import orthonormalize
+from ..tracking.status import HALT_PHASES, StatusCode
+from .brp_procedure import Decision, OperatorCommand
+from .messages import StatusMessage, TransformMessage
+from .robot_reports import (TRACKING_GATES_REFUSED, LinkReports, RobotCallbacks, RobotProtocol, RobotRefusal,
+                            RobotVerdict, RobotView)
+from .transport import IGTLClient
+
+log = logging.getLogger(__name__)
+
+_STATE_CODES = {"connected": StatusCode.OK, "connecting": StatusCode.NOT_READY}
+
+
+class PlainRobotLink:
+    protocol = RobotProtocol.PLAIN
+    sends = "Correction"
+
+    def __init__(self, host: str, port: int, callbacks: RobotCallbacks | None = None, io=None):
+        self.address = (host, int(port))
+        self.callbacks = callbacks or RobotCallbacks()
+        self._lock = threading.Lock()
+        self.robot_status: StatusMessage | None = None
+        self.robot_position: np.ndarray | None = None
+        self.sent = 0
+        self._stopping = False
+        self.reports = LinkReports(self.callbacks)
+        self.client = IGTLClient(on_message=self._received, on_state=self._state, reconnect=True, io=io)
+
+    def start(self) -> None:
+        try:
+            self.client.connect(*self.address, timeout=2.0)
+        except ConnectionError as exc:
+            log.warning("robot link: %s; retrying in the background", exc)
+
+    def stop(self, flush_s: float = 0.0) -> None:
+        """Send nothing more; a Correction already queued gets up to `flush_s` s to go out."""
+        self._stopping = True
+        self.client.close(flush_s)
+
+    @property
+    def connected(self) -> bool:
+        return self.client.state == "connected"
+
+    @property
+    def phase(self) -> str | None:
+        """The plain protocol has no workphases."""
+        return None
+
+    @property
+    def invalid_matrices(self) -> int:
+        """TRANSFORMs from the robot dropped because their matrix is not rigid."""
+        return self.reports.dropped
+
+    def describe(self) -> str:
+        return f"plain: {self.sent} Correction(s) sent"
+
+    def view(self) -> RobotView:
+        return RobotView(RobotProtocol.PLAIN, None, statistics=self.describe())
+
+    def _state(self, state, detail):
+        if state == "connected":
+            with self._lock:
+                self.robot_status = None   # a new session: the robot has not said anything yet
+        log.info("robot link %s:%d %s %s", *self.address, state, detail)
+        self.reports.state(_STATE_CODES.get(state, StatusCode.TIME_OUT), state.upper(), detail)
+
+    def _received(self, received):
+        message = received.message
+        if message.message_type == "STATUS" and message.device_name == "CURRENT_STATUS":
+            with self._lock:
+                self.robot_status = message
+            if message.code != StatusCode.OK:
+                log.warning("robot status %d %s: %s", message.code, message.error_name, message.status_string)
+        elif message.message_type == "TRANSFORM" and message.device_name == "CURRENT_POSITION":
+            position = self.reports.rigid(message)
+            if position is None:
+                return
+            with self._lock:
+                self.robot_position = position
+            self.callbacks.on_robot_pose(message)
+
+    def on_target(self, target) -> None:
+        """The plain robot is not told the target: it gets corrections."""
+
+    def operator(self, command: OperatorCommand, who: str) -> Decision:
+        return Decision(command, False, "the plain robot protocol has no phases to command (BRP has)")
+
+    def offer(self, output) -> RobotVerdict:
+        """Send the correction of `output` if every gate passed; the verdict says why not."""
+        if output.correction is None or not output.robot_ok:
+            return TRACKING_GATES_REFUSED
+        if self._stopping:
+            return RobotVerdict.refused(RobotRefusal.STOPPING, "robot link stopping")
+        if not self.connected:
+            return RobotVerdict.refused(RobotRefusal.LINK_DOWN, f"robot link {self.client.state}")
+        with self._lock:
+            status = self.robot_status
+        if status is not None and status.code != StatusCode.OK:
+            halted = status.code == StatusCode.MANUAL_MODE or status.error_name in HALT_PHASES
+            return RobotVerdict.refused(RobotRefusal.HALTED if halted else RobotRefusal.ROBOT_STATUS,
+                                        f"robot reports {status.code} {status.error_name}: {status.status_string}")
+        matrix = orthonormalize(np.asarray(output.correction.matrix, dtype=float))
+        if not self.client.send(TransformMessage(matrix, device_name="Correction", timestamp=output.acquired_time)):
+            return RobotVerdict.refused(RobotRefusal.LINK_DOWN, "robot link lost while sending")
+        self.sent += 1
+        return RobotVerdict.sent("Correction sent")
