@@ -18,6 +18,7 @@ from support import chic_track, rigid_about, wait_for
 
 from CHICTracking.Logic.cli.main import main
 from CHICTracking.Logic.core.simulate import standard_geometry
+from CHICTracking.Logic.core.transforms import pose_difference
 from CHICTracking.Logic.igtl.messages import StringMessage, TransformMessage
 from CHICTracking.Logic.igtl.transport import IGTLClient, IGTLServer
 from CHICTracking.Logic.sim.demo import demo_poses
@@ -386,6 +387,121 @@ def test_current_position_poll_and_reports_to_every_connection(brp):
         watcher.close()
 
 
+# -- a robot that takes its time (the later prostate robots, robot-sim --travel-s) ------------------
+
+def poll(nav):
+    """STRING CURRENT_POSITION (name and text, as the later robots read either): the position and
+    the two flags, in that order."""
+    nav.client.send(StringMessage("CURRENT_POSITION", device_name="CURRENT_POSITION"))
+    position = nav.transform("CURRENT_POSITION", MEDIUM)
+    flags = {}
+    for name in ("IS_IN_TARGETING_POS", "HAS_REACHED_TARGET"):
+        m = nav.read(MEDIUM)
+        assert (m.message_type, m.device_name) == ("STRING", name) and m.string in ("0", "1")
+        flags[name] = m.string == "1"
+    return np.array(position.matrix), flags
+
+
+def target_with_travel(nav, target=MOVE_TARGET):
+    """TARGETING and TGT; after the reachable target the robot reports its travel as it goes."""
+    nav.command("TARGETING")
+    nav.status("TARGETING", OK, LONG)
+    ident = nav.next_id()
+    nav.client.send(TransformMessage(target, device_name=f"TGT_{ident}"))
+    nav.transform(f"ACK_{ident}", MEDIUM, target)
+    nav.status("TARGET", OK, LONG)
+    nav.transform("TARGET", MEDIUM, target)
+
+
+def drain_positions(nav):
+    """Read CURRENT_POSITION reports until something else arrives; returns that message."""
+    while (m := nav.read(LONG)).message_type == "TRANSFORM" and m.device_name == "CURRENT_POSITION":
+        pass
+    return m
+
+
+def test_a_travelling_robot_is_not_ready_to_move_until_it_is_in_its_targeting_position(brp):
+    """After TGT it travels (in TARGETING only); MOVE_TO_TARGET before it is there: 13 NOT_READY, the
+    robot in MOVE_TO_TARGET all the same and standing still; TARGETING again resumes the travel;
+    IS_IN_TARGETING_POS turns "1" on arrival, and MOVE_TO_TARGET (a new id) then inserts."""
+    robot, nav = brp(travel_s=1.5, report_period_s=0.05)
+    nav.start_up()
+    nav.calibrate()
+    target_with_travel(nav)
+    nav.command("MOVE_TO_TARGET")        # early: ACK and CURRENT_STATUS naming it, then 13
+    m = drain_positions(nav)
+    assert (m.message_type, m.device_name, m.code) == ("STATUS", "MOVE_TO_TARGET", NOT_READY), m
+    assert "targeting position" in m.status_string and robot.events_of("not-ready")
+    assert robot.phase == "MOVE_TO_TARGET" and not robot.in_position
+    while nav.client.receive(QUIET_S) is not None:   # reports already on their way
+        pass
+    still, flags = poll(nav)
+    assert flags == {"IS_IN_TARGETING_POS": False, "HAS_REACHED_TARGET": False}
+    nav.quiet()                                        # it stands: no report while in MOVE_TO_TARGET
+    assert np.allclose(poll(nav)[0], still, atol=1e-9)
+    nav.command("TARGETING")
+    m = drain_positions(nav)                           # the travel goes on at once
+    assert (m.message_type, m.device_name, m.code) == ("STATUS", "TARGETING", OK)
+    assert wait_for(lambda: robot.in_position, 30)
+    while nav.client.receive(QUIET_S) is not None:
+        pass
+    arrived, flags = poll(nav)
+    assert flags["IS_IN_TARGETING_POS"] and not np.allclose(arrived, still, atol=1e-3)
+    assert pose_difference(arrived, MOVE_TARGET).distance_mm > 1.0   # the simulated calibration error
+    nav.command("MOVE_TO_TARGET")
+    m = drain_positions(nav)
+    assert (m.message_type, m.device_name, m.code) == ("STATUS", "MOVE_TO_TARGET", OK)
+    nav.transform("CURRENT_POSITION", MEDIUM, arrived)      # the insertion moved the needle, not the frame
+    assert poll(nav)[1] == {"IS_IN_TARGETING_POS": True, "HAS_REACHED_TARGET": True}
+    assert robot.moves == 1 and robot.start_ups == 1
+
+
+def test_status_and_retract_queries(brp):
+    """STRING CURRENT_STATUS: STATUS named after the phase, code 1 (IDLE before START_UP); STRING
+    RETRACT_NEEDLE: 13 until the needle is in, then STATUS RETRACT_NEEDLE 1 and the needle is out."""
+    robot, nav = brp(travel_s=0.2)
+
+    def query(name):
+        nav.client.send(StringMessage(name, device_name=name))
+        return nav.read(MEDIUM)
+
+    assert (query("CURRENT_STATUS").device_name, robot.phase) == ("IDLE", "IDLE")
+    nav.start_up()
+    m = query("CURRENT_STATUS")
+    assert (m.message_type, m.device_name, m.code) == ("STATUS", "START_UP", OK)
+    m = query("RETRACT_NEEDLE")
+    assert (m.device_name, m.code) == ("RETRACT_NEEDLE", NOT_READY)
+    nav.calibrate()
+    target_with_travel(nav)
+    assert wait_for(lambda: robot.in_position, 30)
+    while nav.client.receive(QUIET_S) is not None:   # the travel's reports
+        pass
+    nav.command("MOVE_TO_TARGET")
+    assert drain_positions(nav).code == OK
+    nav.transform("CURRENT_POSITION", MEDIUM)
+    m = query("RETRACT_NEEDLE")
+    assert (m.message_type, m.device_name, m.code) == ("STATUS", "RETRACT_NEEDLE", OK)
+    assert not robot.reached_target and robot.events_of("retract")
+
+
+def test_the_robot_keeps_its_phase_across_a_reconnect_of_the_navigation(brp):
+    robot, nav = brp(travel_s=0.2)
+    nav.start_up()
+    nav.calibrate()
+    target_with_travel(nav)
+    assert wait_for(lambda: robot.in_position, 30)
+    nav.close()
+    again = Navigation(robot.port)
+    try:
+        again.client.send(StringMessage("CURRENT_STATUS", device_name="CURRENT_STATUS"))
+        m = again.read(MEDIUM)
+        assert (m.device_name, m.code) == ("TARGETING", OK)
+        assert robot.calibration is not None and robot.target is not None and robot.in_position
+        assert robot.start_ups == 1
+    finally:
+        again.close()
+
+
 def test_scanner_sim_follows_a_brp_robot():
     """The scanner simulator learns the pose by polling (a BRP robot sends nothing on connect)."""
     robot = RobotSim(START, port=0, config=RobotSimConfig(protocol="brp", **FAST))
@@ -403,10 +519,11 @@ def test_scanner_sim_follows_a_brp_robot():
 
 
 def test_command_line_options_reach_the_robot():
-    """`chic-track robot-sim --protocol brp --not-ready` with 600 ms delays (the defaults are shorter)."""
+    """`chic-track robot-sim --protocol brp --not-ready` with 600 ms delays (the defaults are shorter);
+    its statistics line counts the START_UPs it was sent."""
     proc = subprocess.Popen(chic_track("robot-sim", "--protocol", "brp",
                              "--listen", "127.0.0.1:0", "--not-ready", "--ack-delay-ms", "600",
-                             "--completion-delay-ms", "600", "--duration", "30"),
+                             "--completion-delay-ms", "600", "--travel-s", "0.5", "--duration", "30"),
                             stdout=subprocess.PIPE, text=True)
     try:
         first = proc.stdout.readline()
@@ -422,5 +539,7 @@ def test_command_line_options_reach_the_robot():
             nav.close()
     finally:
         proc.terminate()
-        proc.wait(timeout=30)
+        out, _ = proc.communicate(timeout=30)
+    assert out.splitlines()[0].startswith("robot-sim START_UP 1, moves 0; events:"), out
     assert main(["robot-sim", "--protocol", "brp", "--npos-ack-loss", "1.5", "--duration", "0"]) == 2
+    assert main(["robot-sim", "--protocol", "brp", "--travel-s", "-1", "--duration", "0"]) == 2

@@ -277,7 +277,7 @@ def test_resume_keeps_start_up_and_redoes_calibration_target_and_move():
     nav = BRPNavigation(T)
     to_move(nav)
     nav.resume("MOVE_TO_TARGET")
-    assert nav.completed == {"START_UP", "PLANNING"} and not nav.transferred and nav.phase == "MOVE_TO_TARGET"
+    assert nav.completed == {"START_UP"} and not nav.transferred and nav.phase == "MOVE_TO_TARGET"
     assert nav.send_pose(POSE, 1.0, 100).messages == []          # no NPOS before MOVE_TO_TARGET anew
     nav.resume("START_UP")
     assert nav.completed == {"START_UP"}

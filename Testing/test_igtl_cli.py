@@ -23,7 +23,9 @@ def chic(*args):
 
 @pytest.mark.parametrize("protocol", ["plain", "brp"])
 def test_demo_converges(protocol, capsys):
-    assert main(["demo", "--protocol", protocol, "--duration", "3", "--rate", "5"]) == 0
+    # BRP: the robot travels to its targeting position first (1 s in the demo), then NPOS correct it
+    duration = {"plain": "3", "brp": "10"}[protocol]
+    assert main(["demo", "--protocol", protocol, "--duration", duration, "--rate", "5"]) == 0
     out = capsys.readouterr().out
     assert "summary:" in out
     start = re.search(r"start ([0-9.]+) mm / ([0-9.]+) deg", out)

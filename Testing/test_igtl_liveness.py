@@ -310,7 +310,8 @@ def test_brp_robot_that_vanished_faults_reconnects_and_resumes_the_workflow(netn
         assert wait_for(lambda: recorder.first(t1, "MOVE_TO_TARGET"), back_s + 30.0), recorder.after(t1)
         assert wait_for(lambda: link.stats.npos_acked >= acked + 3, 60.0), (recorder.after(t1)[-10:], link.faults)
         phases = [e[2] for e in recorder.after(t1)]
-        assert "START_UP" not in phases and phases.index("CALIBRATION") < phases.index("MOVE_TO_TARGET"), phases
+        # the robot reports its phase (MOVE_TO_TARGET), then CALIBRATION ... MOVE_TO_TARGET again
+        assert "START_UP" not in phases and "MOVE_TO_TARGET" in phases[phases.index("CALIBRATION"):], phases
         assert link.procedure.start_ups_sent == 1
     finally:
         stop.set()

@@ -35,12 +35,12 @@ TARGET, START = _POSES.target, _POSES.start
 class Loop:
     """robot-sim + serve (+ robot link) + operator client + scanner-sim following the robot."""
 
-    def __init__(self, protocol, robot_config=None, pipeline_config=None, link_kwargs=None):
+    def __init__(self, protocol, robot_config=None, pipeline_config=None, link_kwargs=None, roles=None, audit=None):
         self.robot = RobotSim(START, port=0, config=robot_config or RobotSimConfig(protocol=protocol))
         self.robot.start()
-        # a test is a simulation: the BRP phases are paced automatically
+        # a test is a simulation: the BRP phases are paced automatically unless the test says otherwise
         settings = BRPSettings(**{"pace": Pace.AUTO, **(link_kwargs or {})})
-        self.server = TrackingServer(TrackingPipeline(pipeline_config), port=0,
+        self.server = TrackingServer(TrackingPipeline(pipeline_config), port=0, roles=roles, audit=audit,
                                      robot=RobotLinkSpec(protocol, "127.0.0.1", self.robot.port, settings))
         self.link = self.server.robot
         self.server.start()

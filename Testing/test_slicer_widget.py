@@ -64,3 +64,28 @@ def test_show_plot_button_and_thesis_labels_with_standard_errors():
     assert result["chart"] and result["messages"] and "CHICTracking plot" in result["messages"][0]
     assert result["labels"] == ["1.50 ± 0.02", "(39.75 ± 0.01, 40.00 ± 0.03)", "12.00 ± 0.04", "30.00 ± 0.25",
                                 "20.00 ± 0.06"]
+
+
+def test_the_robot_panel_says_what_each_button_does_and_highlights_the_one_awaited():
+    result = _run(SLICER_LIKE_LOADING + GUI_STUBS + WIRED_WIDGET + textwrap.dedent("""
+        from CHICTracking.Logic.igtl.robot_reports import RobotProtocol, RobotView
+        from CHICTracking.Widget.panel_text import AWAITED_STYLE
+        pressed = []
+        logic.robotCommand = lambda command: pressed.append(command) or f'{command} done'
+        logic.robotLinkInfo = lambda: RobotView(RobotProtocol.BRP, 'PLANNING', pace='operator',
+                                                awaiting='TARGETING', target_ras=(10.0, 20.5, 30.0),
+                                                remaining_mm=12.25, last_reply='STATUS PLANNING 1')
+        ui.brpStopButton.styleSheet = 'red'
+        widget.refreshRobotPanel()
+        for name in ('brpTargetingButton', 'brpMoveButton', 'brpStopButton', 'brpEmergencyButton'):
+            ui.__dict__[name].emit('clicked()')
+        print(json.dumps({'awaiting': ui.brpAwaitingLabel.text, 'targeting': ui.brpTargetingButton.text,
+                          'lit': [n for n in ('brpStartUpButton', 'brpTargetingButton', 'brpMoveButton')
+                                  if ui.__dict__[n].styleSheet == AWAITED_STYLE],
+                          'stop': ui.brpStopButton.styleSheet, 'pressed': pressed, 'messages': status_messages}))
+        """))
+    assert result["awaiting"].startswith("AWAITING YOUR APPROVAL: TARGETING (travel: target R 10.0 A 20.5 S 30.0")
+    assert result["targeting"] == "TARGETING\ntravel: target R 10.0 A 20.5 S 30.0; robot 12.2 mm from it"
+    assert result["lit"] == ["brpTargetingButton"] and result["stop"] == "red"   # the halts keep their own style
+    assert result["pressed"] == ["TARGETING", "MOVE_TO_TARGET", "STOP", "EMERGENCY"]
+    assert result["messages"][0] == "BRP TARGETING: TARGETING done"

@@ -36,9 +36,9 @@ from CHICTracking.Logic.core.image_io import SliceImage, write_dicom_series
 from CHICTracking.Logic.core.simulate import (SimulationOptions, add_rician_noise, simulate_slice, spot_truth,
                                               standard_geometry)
 from CHICTracking.Logic.core.thesis_parameters import thesis_parameters
-from CHICTracking.Logic.igtl.messages import ImageMessage, TransformMessage, image_message_from_slice
 from CHICTracking.Logic.igtl.brp_procedure import Pace
 from CHICTracking.Logic.igtl.brp_session import BRPSettings
+from CHICTracking.Logic.igtl.messages import ImageMessage, TransformMessage, image_message_from_slice
 from CHICTracking.Logic.igtl.robot_link import RobotLinkSpec
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
 from CHICTracking.Logic.igtl.transport import IGTLClient
@@ -322,6 +322,34 @@ def test_a_non_local_bind_requires_the_token(browser):
                         and browser.execute_script("return window.chicSupervision.shown") == 1, 5)
     finally:
         web.stop()
+
+
+def test_the_page_shows_what_awaits_the_operator_and_never_approves(browser):
+    """A BRP robot in operator pace (the default): the page names the phase awaiting approval; it
+    has no route that changes anything (the page is read-only), and nothing reached the robot."""
+    robot = RobotSim(POSES.start, port=0, config=RobotSimConfig(protocol="brp", ack_delay_s=0.01,
+                                                                completion_delay_s=0.02, travel_s=0.2))
+    robot.start()
+    server = TrackingServer(TrackingPipeline(), port=0, robot=RobotLinkSpec("brp", "127.0.0.1", robot.port))
+    feed = SupervisionFeed(MODEL)
+    follow_tracking_server(feed, server)
+    web = SupervisionServer(feed, port=0, heartbeat_s=0.1)
+    web.start()
+    server.start()
+    try:
+        browser.get(web.url)
+        assert wait_for(lambda: text(browser, "awaiting") == "START_UP", 15), text(browser, "link")
+        assert "awaiting operator: START_UP" in text(browser, "link")
+        for path in ("/", "/state", "/events"):
+            request = urllib.request.Request(f"http://127.0.0.1:{web.port}{path}", data=b"START_UP", method="POST")
+            with pytest.raises(urllib.error.HTTPError) as refused:
+                urllib.request.urlopen(request, timeout=5)
+            assert refused.value.code == 405, path
+        assert robot.events_of("recv") == [] and robot.start_ups == 0
+    finally:
+        server.stop()
+        web.stop()
+        robot.stop()
 
 
 def test_a_stalled_page_never_slows_the_tracker():

@@ -24,6 +24,17 @@ from CHICTracking.Widget.ui_contract import UI_WIDGETS
 REFRESH_INTERVAL_MS = 50
 
 
+def default_audit_database():
+    """Where the panel's operator commands are audited: CHICTracking/audit.sqlite beside Slicer's user
+    settings (`chic-track history --db … --audit` lists it); None where Slicer has no such place."""
+    settings = getattr(slicer.app, "slicerUserSettingsFilePath", None)
+    if not isinstance(settings, str) or not settings:
+        return None
+    folder = os.path.join(os.path.dirname(settings), "CHICTracking")
+    os.makedirs(folder, exist_ok=True)
+    return os.path.join(folder, "audit.sqlite")
+
+
 class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
     """The CHIC Tracking module panel."""
 
@@ -59,6 +70,9 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
 
         self.ui.connectionKindLabel.text = ("OpenIGTLinkIF connector nodes" if openigtlinkif_available()
                                             else "CHICTracking built-in OpenIGTLink (OpenIGTLinkIF not installed)")
+        audit = default_audit_database()
+        if audit is not None:   # the operator's approvals are kept beside Slicer's settings
+            self.logic.setAuditDatabase(audit)
 
         self.ui.fiducialFileButton.connect("clicked()", self.onChooseFiducialFile)
         self.ui.registerButton.connect("clicked()", self.onRegister)

@@ -287,10 +287,16 @@ def bench_track(seconds, size) -> dict:
     return latency_row("track", float("nan"), len(times), times, time.perf_counter() - t0)
 
 
-def bench_brp(seconds: float, ack_delay_s: float = 0.2, completion_delay_s: float = 0.3) -> dict:
-    """A BRP session of `serve` (pace auto) with robot-sim (these delays, its default travel to the
-    targeting position), scanner-sim following it at 10 images/s: the handshake time of each phase and transfer (ms),
-    ACK latency p50/p99 (ms) over commands, transfers and NPOS, and the NPOS counts."""
+def bench_brp(seconds: float, ack_delay_s: float = 0.2, completion_delay_s: float = 0.3, travel_s: float = 3.0,
+              reconnect: bool = True) -> dict:
+    """A BRP session of `serve` (pace auto) with robot-sim (these delays, a travel of `travel_s` s
+    to the targeting position), scanner-sim following it at 10 images/s: the handshake time of each
+    phase and transfer (ms), ACK latency p50/p99 (ms) over commands, transfers and NPOS, the NPOS
+    counts; the time from the robot's TGT to its first NPOS (s), how many MOVE_TO_TARGET it was asked
+    and answered 13, the START_UPs it got. With `reconnect`, once NPOS flow the robot's link is cut
+    (robot-sim drops its connections) and the same figures are taken after it (the session resumes)."""
+    import threading
+
     from ..core.simulate import standard_geometry
     from ..igtl.brp_procedure import Pace
     from ..igtl.brp_session import BRPSettings
@@ -306,7 +312,8 @@ def bench_brp(seconds: float, ack_delay_s: float = 0.2, completion_delay_s: floa
     geometry = standard_geometry()
     poses = demo_poses(geometry)
     robot = RobotSim(poses.start, port=0, config=RobotSimConfig(protocol="brp", ack_delay_s=ack_delay_s,
-                                                                completion_delay_s=completion_delay_s))
+                                                                completion_delay_s=completion_delay_s,
+                                                                travel_s=travel_s))
     robot.start()
     # a benchmark: the phases are paced automatically (no operator)
     server = TrackingServer(TrackingPipeline(), port=0,
@@ -319,19 +326,61 @@ def bench_brp(seconds: float, ack_delay_s: float = 0.2, completion_delay_s: floa
     operator.close(flush_s=1.0)   # the target stays; nobody needs to read the broadcasts
     scanner = ScannerSim("127.0.0.1", server.port, rate_hz=10.0, follow=("127.0.0.1", robot.port), geometry=geometry)
     scanner.connect()
+    feeder = threading.Thread(target=scanner.run, kwargs={"duration_s": seconds}, daemon=True)
+    feeder.start()
+    before = after = None
     try:
-        scanner.run(duration_s=seconds)
+        if reconnect and _wait(lambda: link.stats.npos_acked >= 10, seconds / 2):
+            before = _brp_figures(robot, 0, link)
+            cut = len(robot.events)
+            robot.server.io.call(robot._drop_all)
+            _wait(lambda: link.stats.npos_acked >= before["npos_acked"] + 10, seconds / 2)
+            after = _brp_figures(robot, cut, link)
+        feeder.join()
         time.sleep(0.5)
     finally:
+        scanner.stop()
+        feeder.join(timeout=10)
         scanner.close()
         server.stop()
         robot.stop()
     st = link.stats
+    whole = _brp_figures(robot, 0, link)
     return {"mode": "brp", "ack_delay_ms": ack_delay_s * 1e3, "completion_delay_ms": completion_delay_s * 1e3,
-            "handshake_ms": {k: round(v * 1e3, 1) for k, v in st.handshake_s.items()},
+            "travel_s": travel_s, "handshake_ms": {k: round(v * 1e3, 1) for k, v in st.handshake_s.items()},
             "ack_p50_ms": st.ack_percentile_ms(50), "ack_p99_ms": st.ack_percentile_ms(99),
             "npos_sent": st.npos_sent, "npos_acked": st.npos_acked, "npos_skipped": st.npos_skipped,
-            "npos_unacknowledged": st.npos_unacknowledged, "faults": list(link.faults), "summary": st.describe()}
+            "npos_unacknowledged": st.npos_unacknowledged, "faults": list(link.faults), "summary": st.describe(),
+            "start_ups": robot.start_ups, "first": before or whole, "after_reconnect": after}
+
+
+def _wait(predicate, timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return predicate()
+
+
+def _brp_figures(robot, since: int, link) -> dict:
+    """From robot-sim's log from event `since` on: TGT to first NPOS (s), MOVE_TO_TARGET asked and
+    answered 13, START_UPs; the link's NPOS counts now."""
+    events = robot.events[since:]
+    tgt = next((e.time for e in events if e.kind == "recv" and e.detail.startswith("TRANSFORM TGT_")), None)
+    npos = next((e.time for e in events if e.kind == "recv" and e.detail.startswith("TRANSFORM NPOS_")), None)
+    return {"tgt_to_first_npos_s": None if tgt is None or npos is None else round(npos - tgt, 2),
+            "move_asked": len([e for e in events if e.kind == "phase" and e.detail == "MOVE_TO_TARGET"]),
+            "not_ready": len([e for e in events if e.kind == "not-ready"]),
+            "start_ups": len([e for e in events if e.kind == "phase" and e.detail == "START_UP"]),
+            "npos_sent": link.stats.npos_sent, "npos_acked": link.stats.npos_acked}
+
+
+def _describe_brp(figures: dict) -> str:
+    lag = figures["tgt_to_first_npos_s"]
+    return (f"TGT to first NPOS {'-' if lag is None else f'{lag:.2f} s'}, MOVE_TO_TARGET asked "
+            f"{figures['move_asked']}x ({figures['not_ready']} not ready), START_UP {figures['start_ups']}, "
+            f"NPOS sent {figures['npos_sent']}, acked {figures['npos_acked']}")
 
 
 def run_bench(rates=(10.0, 30.0, 100.0), seconds=5.0, size=256, json_path=None, out=None) -> list[dict]:
@@ -351,9 +400,13 @@ def run_bench(rates=(10.0, 30.0, 100.0), seconds=5.0, size=256, json_path=None, 
               f"{f(r['p50_ms'])} {f(r['p99_ms'])} {f(r['max_ms'])} "
               f"{'-' if r['answers_per_s'] is None else format(r['answers_per_s'], '.1f'):>9} "
               f"{r.get('server_cpu_percent', float('nan')):>6.0f}", file=out)
-    brp = bench_brp(max(seconds, 8.0))
-    print(f"brp (robot ACK after {brp['ack_delay_ms']:.0f} ms, completion {brp['completion_delay_ms']:.0f} ms later): "
-          f"{brp['summary']}; faults {len(brp['faults'])}", file=out)
+    brp = bench_brp(max(seconds * 4, 30.0))
+    print(f"brp (robot ACK after {brp['ack_delay_ms']:.0f} ms, completion {brp['completion_delay_ms']:.0f} ms later, "
+          f"travel {brp['travel_s']:g} s): {brp['summary']}; faults {len(brp['faults'])}; START_UP {brp['start_ups']}",
+          file=out)
+    print(f"  first: {_describe_brp(brp['first'])}", file=out)
+    if brp["after_reconnect"] is not None:
+        print(f"  after the robot's link was cut and made again: {_describe_brp(brp['after_reconnect'])}", file=out)
     rows.append(brp)
     if json_path:
         with open(json_path, "w") as fh:

@@ -1,4 +1,4 @@
-"""The networked `chic-track` subcommands: serve, scanner-sim, robot-sim, demo, bench-net, bench-plane.
+"""The networked `chic-track` subcommands: serve, operator, scanner-sim, robot-sim, demo, bench-net, bench-plane.
 
 Addresses are HOST:PORT; servers bind 127.0.0.1 unless told otherwise. Lengths mm, angles
 degrees, times as stated in each option. Exit codes: 0 done, 1 a run that failed its purpose
@@ -9,12 +9,14 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import time
 
 import numpy as np
 
 from ..core.errors import CHICTrackingError, ConfigurationError
 from ..core.kernel_cache import notify_first_compile
 from ..core.registration import Registrar
+from ..igtl.brp_procedure import OperatorCommand
 from ..igtl.transport import Limits
 from ..sim.robot_sim import RobotSimConfig
 from ..tracking.pipeline import PipelineConfig
@@ -60,6 +62,19 @@ def add_subcommand(subparsers) -> None:
                    help="stop after this many seconds (default: until Ctrl-C or SIGTERM)")
     p.set_defaults(func=run_serve)
 
+    p = subparsers.add_parser("operator", parents=[common], help="approve a robot phase, halt the robot, retract",
+                              description="Send one operator command (STRING CHIC_OPERATOR) to `serve` or "
+                                          "`dicom-serve --igtl-listen` from a peer with the operator role "
+                                          "(--operator-from there): print what the robot procedure awaits, then "
+                                          "the server's answer. Exit 0 when it was taken, 1 when refused, 2 when "
+                                          "the server cannot be reached or does not answer.")
+    p.add_argument("command", type=str.upper, choices=[c.value for c in OperatorCommand],
+                   help="START_UP, TARGETING, MOVE_TO_TARGET (approvals), CALIBRATION, PLANNING (again), "
+                        "STOP, EMERGENCY, MANUAL (halts, at any time), RETRACT_NEEDLE")
+    p.add_argument("--connect", type=parse_address, default=Address("127.0.0.1", 18944), metavar="HOST:PORT")
+    p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="seconds to wait for the answer (%(default)g)")
+    p.set_defaults(func=run_operator)
+
     p = subparsers.add_parser("scanner-sim", parents=[common], help="stream simulated slices as IMAGE messages")
     p.add_argument("--connect", type=parse_address, default=Address("127.0.0.1", 18944), metavar="HOST:PORT")
     p.add_argument("--rate", type=float, default=5.0, help="images per second")
@@ -100,6 +115,10 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--move-ms", type=float, default=brp.move_s * 1e3,
                    help=f"BRP: MOVE_TO_TARGET takes this long, a CURRENT_POSITION every "
                         f"{brp.report_period_s * 1e3:g} ms (ms, %(default)g)")
+    p.add_argument("--travel-s", type=float, default=brp.travel_s,
+                   help="BRP: after TGT the robot travels this long to its targeting position, in TARGETING only; "
+                        "a MOVE_TO_TARGET before it is there is answered 13 NOT_READY (s, %(default)g; 0: the "
+                        "reference robot, which moves in MOVE_TO_TARGET)")
     p.add_argument("--duration", type=float,
                    help="stop after this many seconds (default: until Ctrl-C or SIGTERM)")
     p.add_argument("--seed", type=int, default=0)
@@ -199,6 +218,45 @@ def _serve(args, pipeline, roles, audit) -> int:
     return 0
 
 
+def run_operator(args) -> int:
+    from ..igtl.messages import StringMessage
+    from ..igtl.transport import IGTLClient
+
+    setup_logging(args.log_level)
+    client = IGTLClient(queue_size=256)
+    try:
+        client.connect(args.connect.host, args.connect.port, timeout=args.timeout)
+    except ConnectionError as exc:
+        print(f"chic-track operator: {exc}", file=sys.stderr)
+        return 2
+    try:
+        # the server tells a new client the robot link's state: say what is being approved
+        link = _first(client, "CHICRobotLink", min(args.timeout, 1.0))
+        if link is not None:
+            print(f"robot link: {link.error_name} ({link.code}) {link.status_string}", flush=True)
+        client.send(StringMessage(args.command, device_name="CHIC_OPERATOR"))
+        deadline = time.monotonic() + args.timeout
+        answer = _first(client, "CHIC_OPERATOR", max(0.0, deadline - time.monotonic()))
+    finally:
+        client.close(flush_s=1.0)
+    if answer is None:
+        print(f"chic-track operator: no answer from {args.connect} within {args.timeout:g} s", file=sys.stderr)
+        return 2
+    print(f"{args.command}: {answer.status_string} (code {answer.code} {answer.error_name})", flush=True)
+    return 0 if answer.code == 1 else 1
+
+
+def _first(client, device_name, timeout_s):
+    """The first STATUS `device_name` to arrive within `timeout_s` s (others are skipped), or None."""
+    end = time.monotonic() + timeout_s
+    while (left := end - time.monotonic()) > 0:
+        received = client.receive(left)
+        if received is not None and received.message.message_type == "STATUS" \
+                and received.message.device_name == device_name:
+            return received.message
+    return None
+
+
 def run_scanner_sim(args) -> int:
     from ..core.simulate import SimulationOptions, standard_geometry
     from ..igtl.messages import TransformMessage
@@ -241,7 +299,7 @@ def run_robot_sim(args) -> int:
                                 ack_delay_s=args.ack_delay_ms / 1e3, completion_delay_s=args.completion_delay_ms / 1e3,
                                 start_up_not_ready=args.not_ready, npos_ack_loss=args.npos_ack_loss,
                                 reachable_name=args.reachable_name, workspace_mm=args.workspace_mm,
-                                move_s=args.move_ms / 1e3, seed=args.seed,
+                                move_s=args.move_ms / 1e3, travel_s=args.travel_s, seed=args.seed,
                                 motion=MotionModel(gain_error=args.gain_error, noise_mm=args.noise_mm,
                                                    noise_deg=args.noise_deg,
                                                    calibration_error_mm=args.calibration_error_mm))
@@ -257,7 +315,8 @@ def run_robot_sim(args) -> int:
     kinds = {}
     for e in robot.events:
         kinds[e.kind] = kinds.get(e.kind, 0) + 1
-    print("robot-sim events: " + ", ".join(f"{k} {v}" for k, v in sorted(kinds.items())), flush=True)
+    print(f"robot-sim START_UP {robot.start_ups}, moves {robot.moves}; events: "
+          + ", ".join(f"{k} {v}" for k, v in sorted(kinds.items())), flush=True)
     np.set_printoptions(precision=3, suppress=True)
     print(f"final pose:\n{robot.pose}", flush=True)
     return 0

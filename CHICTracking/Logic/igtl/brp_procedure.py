@@ -17,13 +17,14 @@ takes them (BRPRobotComm refuses PLANNING before CALIBRATION; the others take an
   operator's approval (`operator`); an approval of TARGETING or MOVE_TO_TARGET holds for the target
   it was given for -- a new target goes back to TARGETING and waits again. ``auto`` (simulations,
   the demo, benchmarks, tests) approves by itself.
-- **Not ready yet**: a robot that reports STRING IS_IN_TARGETING_POS (polled) gets MOVE_TO_TARGET
-  once it says "1". A completion 13 NOT_READY leaves the step to do: for MOVE_TO_TARGET the robot
-  is back to TARGETING first (a travelling robot stops while it is in MOVE_TO_TARGET, and resumes
-  in TARGETING), then MOVE_TO_TARGET is asked again (a new id) when the robot says it is in place
-  ("1", or its CURRENT_POSITION reports moved and then settled) -- without those signs after a
-  back-off of 0.5 s doubling to 4 s; any other step is asked again after the back-off. For at
-  most `ready_timeout_s` (60 s) from the first 13 or "0": then the step waits for the operator.
+- **Not ready yet**: a robot that has reported STRING IS_IN_TARGETING_POS (polled) gets
+  MOVE_TO_TARGET once it says "1" since the TGT. A completion 13 NOT_READY leaves the step to do:
+  for MOVE_TO_TARGET the robot is back to TARGETING and the TGT first (a travelling robot stops
+  while it is in MOVE_TO_TARGET; one measured travels on only after a new TGT), then MOVE_TO_TARGET
+  is asked again (a new id) when the robot says it is in place ("1"; for a robot without that
+  flag, when its CURRENT_POSITION reports moved and then settled, or after a back-off of 0.5 s
+  doubling to 4 s); any other step is asked again after the back-off. For at most `ready_timeout_s` (60 s) from the first 13 or "0": then
+  the step waits for the operator.
 - **Refusals** (any other code) wait for the operator, who may command the phase again.
 - **START_UP once**: after a reconnect or a fault, a robot that had started up is asked its state
   (STRING CURRENT_STATUS) and resumes from the phase it reports: CALIBRATION and the target are sent
@@ -172,6 +173,7 @@ class BRPProcedure:
         self._positions: collections.deque = collections.deque(maxlen=8)   # (time, matrix)
         self._moved = False
         self._in_position: bool | None = None   # IS_IN_TARGETING_POS since the TGT (None: not said)
+        self._flags_seen = False   # the robot says IS_IN_TARGETING_POS: MOVE_TO_TARGET waits for its "1"
 
     # -- inputs -------------------------------------------------------------------------------------
     def set_target(self, target) -> bool:
@@ -211,7 +213,9 @@ class BRPProcedure:
         for e in events:
             if isinstance(e, (Completed, PhaseEntered)):
                 name = e.name if isinstance(e, Completed) else e.phase
-                if self._not_ready is not None and self._not_ready.step == name:
+                # entering a phase is no sign of being ready: the robot enters, then says 13
+                done = name in self.protocol.completed or name in self.protocol.transferred
+                if self._not_ready is not None and self._not_ready.step == name and done:
                     self._not_ready = None
                 if isinstance(e, Completed) and name == "START_UP":
                     self.started = True
@@ -233,7 +237,7 @@ class BRPProcedure:
                                      f"the robot did not report its state ({e.text or f'code {e.code}'}); "
                                      "START_UP re-initialises it, on the operator's command")
             elif isinstance(e, PositionFlag) and e.name == "IS_IN_TARGETING_POS":
-                self._in_position = e.value
+                self._in_position, self._flags_seen = e.value, True
                 if e.value and self._not_ready is not None:
                     self._not_ready.ready = True
             elif isinstance(e, RobotPosition):
@@ -246,9 +250,11 @@ class BRPProcedure:
         wait.next_at = now + min(0.5 * 2 ** (wait.attempts - 1), 4.0)
         if e.name == "MOVE_TO_TARGET":
             # the robot is in MOVE_TO_TARGET all the same, where a travelling robot stands still:
-            # back to TARGETING (the same target), then MOVE_TO_TARGET once it is in place
+            # back to TARGETING and the same target again (a robot measured travels on only after a
+            # new TGT), then MOVE_TO_TARGET once it is in place
             self.protocol.completed.discard("TARGETING")
-            self._in_position = None
+            self.protocol.transferred.discard("TGT")
+            self._in_position = False if self._flags_seen else None
         self._check_ready_timeout(now)
 
     def _waiting(self, step: str, now: float, text: str) -> _NotReadyWait:
@@ -347,7 +353,7 @@ class BRPProcedure:
         """Why `step` waits for the robot to be ready ("" when it need not): MOVE_TO_TARGET for a
         robot that says where it is, until it says it is in place; a step it answered 13, until it
         says so or the back-off passed."""
-        if step == "MOVE_TO_TARGET" and self._in_position is not None:
+        if step == "MOVE_TO_TARGET" and self._flags_seen:
             return "" if self._in_position else "not in its targeting position yet"
         nr = self._not_ready
         if nr is None or nr.step != step or nr.ready or now >= nr.next_at:

@@ -264,15 +264,15 @@ class BRPNavigation:
 
     def resume(self, robot_phase: str) -> None:
         """After a reconnect or a fault, the robot reports `robot_phase`: a robot that has started up
-        (START_UP … MOVE_TO_TARGET) resumes without a new START_UP — PLANNING is done where it is past
-        it; CALIBRATION, the target and MOVE_TO_TARGET are to be done again, so no NPOS goes out
-        before MOVE_TO_TARGET is entered and completed anew. A halt phase leaves it halted."""
+        (START_UP … MOVE_TO_TARGET) resumes without a new START_UP -- CALIBRATION, PLANNING, the
+        target and MOVE_TO_TARGET are to be done again, so no NPOS goes out before MOVE_TO_TARGET is
+        entered and completed anew. A halt phase leaves it halted."""
         self.reset()
         self.phase = robot_phase
         if robot_phase in HALT_PHASES:
             self.halted = True
         elif robot_phase in PHASES:
-            self.completed = {"START_UP"} if robot_phase == "START_UP" else {"START_UP", "PLANNING"}
+            self.completed = {"START_UP"}
 
     @property
     def querying_state(self) -> bool:

@@ -102,7 +102,8 @@ class BRPSession:
         self._reported_state: ProcedureState | None = None
         self._reported_remaining: float | None = None
         self.reports = LinkReports(self.callbacks)
-        self.client = IGTLClient(on_message=self._received, on_state=self._state, reconnect=True, io=io)
+        # queue_size=0: every message is handled as it arrives (_received); a queue nobody reads would overflow
+        self.client = IGTLClient(on_message=self._received, on_state=self._state, reconnect=True, io=io, queue_size=0)
         self._thread = threading.Thread(target=self._run, name="brp-session", daemon=True)
 
     # -- state ---------------------------------------------------------------------------------

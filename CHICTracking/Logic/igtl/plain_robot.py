@@ -55,7 +55,8 @@ class PlainRobotLink:
         self.sent = 0
         self._stopping = False
         self.reports = LinkReports(self.callbacks)
-        self.client = IGTLClient(on_message=self._received, on_state=self._state, reconnect=True, io=io)
+        # queue_size=0: every message is handled as it arrives (_received); a queue nobody reads would overflow
+        self.client = IGTLClient(on_message=self._received, on_state=self._state, reconnect=True, io=io, queue_size=0)
 
     def start(self) -> None:
         try:

@@ -634,7 +634,9 @@ class IGTLClient:
 
     def close(self, flush_s: float = 0.0) -> None:
         """Close for good: nothing new is queued from now on, what is queued gets up to `flush_s` s
-        to go out, then the connection closes (no reconnecting)."""
+        to go out, then the connection closes (no reconnecting). Closing again does nothing."""
+        if self._closing:
+            return
         self._closing = True
 
         async def shut():

@@ -72,9 +72,9 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
     target, start = poses.target, poses.start
     summary = DemoSummary()
     # A brisk robot: the demo shows the closed loop, not how long a BRP handshake may take (it
-    # still travels to its targeting position, robot-sim's default 2 s).
+    # still travels to its targeting position, for 1 s).
     robot = RobotSim(start, port=0, config=RobotSimConfig(protocol=protocol, seed=seed, ack_delay_s=0.02,
-                                                          completion_delay_s=0.05, move_s=0.3))
+                                                          completion_delay_s=0.05, move_s=0.3, travel_s=1.0))
     robot.start()
     summary.start_distance = pose_difference(robot.pose, target)
     # a simulation: nobody approves the BRP phases, so they are paced automatically (and it says so)
