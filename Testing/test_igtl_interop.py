@@ -1,11 +1,13 @@
 """Interop with the OpenIGTLink C++ reference (Debian libopenigtlink-dev + openigtlink-examples).
 
-The session fixture builds Debian's example programs and Testing/cpp/igtl_checker.cxx with CMake
-into a temporary folder. A missing compiler or library fails these tests: CI installs them
+The session fixture builds Debian's example programs, Testing/cpp/igtl_checker.cxx and our BRP robot
+controller Testing/cpp/brp_robot.cxx with CMake into a temporary folder. A missing compiler or library fails these tests: CI installs them
 (Testing/install-test-deps.sh).
 """
 import json
 import os
+import re
+import signal
 import socket
 import subprocess
 import threading
@@ -14,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import wait_for
+from support import chic_track, wait_for
+from test_security_igtl import Peer
 
 from CHICTracking.Logic.igtl.messages import ImageMessage, StatusMessage, StringMessage, TransformMessage
 from CHICTracking.Logic.igtl.transport import IGTLClient, IGTLServer
@@ -323,14 +326,83 @@ def test_reference_string_echo_server(cpp_bin):
 
 # -- a BRP robot controller of our own on the C++ library (Testing/cpp/brp_robot.cxx) ------------
 
+class CppRobot:
+    """brp_robot as a process, on a port it chose: every line it prints (the messages it received
+    and sent, its own events), each with the time the test read it."""
+
+    def __init__(self, cpp_bin, *options):
+        self.proc = subprocess.Popen([str(cpp_bin / "brp_robot"), "0", *options],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        banner = self.proc.stdout.readline().split()
+        if banner[:1] != ["listening"]:
+            self.proc.kill()
+            raise AssertionError(f"brp_robot: {banner} {self.proc.communicate()[1]}")
+        self.port = int(banner[1])
+        self.timed = []
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            self.timed.append((time.monotonic(), line.rstrip("\n")))
+
+    @property
+    def lines(self) -> list:
+        return [line for _, line in list(self.timed)]
+
+    def matching(self, pattern) -> list:
+        return [m for m in (re.fullmatch(pattern, s) for s in self.lines) if m]
+
+    def first_read(self, pattern) -> float:
+        """When the test read the first line matching `pattern`."""
+        return next(t for t, line in list(self.timed) if re.fullmatch(pattern, line))
+
+    def commands(self) -> list:
+        return [m.group(1) for m in self.matching(r"recv STRING CMD_\d+ (\S+)")]
+
+    def start_ups(self) -> list:
+        """Its "start-up <n>" lines: one per START_UP it took."""
+        return [m.group(0) for m in self.matching(r"start-up \d+")]
+
+    def acked_npos(self) -> list:
+        acks = {m.group(1) for m in self.matching(r"send TRANSFORM ACK_(\d+) .*")}
+        return [m.group(1) for m in self.matching(r"recv TRANSFORM NPOS_(\d+) .*") if m.group(1) in acks]
+
+    def tail(self, n=40) -> str:
+        return "\n".join(self.lines[-n:])
+
+    def finish(self) -> int:
+        """Its exit code: it exits when the navigation closes the link (killed after 10 s)."""
+        try:
+            self.proc.wait(timeout=10)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+            self.reader.join(timeout=5)
+        assert self.proc.returncode == 0, self.proc.stderr.read()
+        return self.proc.returncode
+
+
+def first_index(log, pattern, start=0) -> int:
+    for i in range(start, len(log)):
+        if re.fullmatch(pattern, log[i]):
+            return i
+    raise AssertionError(f"no line matching {pattern!r} after line {start}:\n" + "\n".join(log[start:start + 40]))
+
+
+def assert_nothing_ignored(log):
+    """Nothing the navigation sent was out of place for the robot (see brp_robot.cxx)."""
+    assert not [s for s in log if s.startswith(("ignored", "send-failed")) or s.endswith("crc-error")], \
+        "\n".join(log)
+
+
 def test_serve_brp_session_with_cpp_brp_robot(cpp_bin):
     """serve's BRP session against brp_robot, a robot controller written on the C++ library that
-    acknowledges late (300 ms) and completes later still (500 ms): the whole workflow, each command
-    only after the previous phase's completion, then NPOS answered by ACKs. The slices show the
+    acknowledges late (300 ms) and completes later still (500 ms), in place at once (no travel):
+    the whole workflow in the robot's order, each command only after the previous phase's
+    completion, the position polls answered, then NPOS answered by ACKs. The slices show the
     fiducial standing still (the C++ robot has no motion model)."""
-    import re
-    import threading
-
     from CHICTracking.Logic.core.simulate import standard_geometry
     from CHICTracking.Logic.igtl.brp_procedure import Pace
     from CHICTracking.Logic.igtl.brp_session import BRPSettings
@@ -342,21 +414,11 @@ def test_serve_brp_session_with_cpp_brp_robot(cpp_bin):
 
     geometry = standard_geometry()
     poses = demo_poses(geometry)
-    robot = subprocess.Popen([str(cpp_bin / "brp_robot"), "0", "--ack-delay-ms", "300",
-                              "--completion-delay-ms", "500"],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    lines = []
-    server = operator = scanner = feeder = reader = None
+    robot = CppRobot(cpp_bin, "--ack-delay-ms", "300", "--completion-delay-ms", "500")
+    server = operator = scanner = feeder = None
     try:
-        banner = robot.stdout.readline().split()
-        assert banner[:1] == ["listening"], banner
-        port = int(banner[1])
-        reader = threading.Thread(target=lambda: lines.extend(line.rstrip("\n") for line in robot.stdout),
-                                  daemon=True)
-        reader.start()
-
         server = TrackingServer(TrackingPipeline(), port=0,
-                                robot=RobotLinkSpec("brp", "127.0.0.1", port, BRPSettings(pace=Pace.AUTO)))
+                                robot=RobotLinkSpec("brp", "127.0.0.1", robot.port, BRPSettings(pace=Pace.AUTO)))
         link = server.robot
         server.start()
         operator = IGTLClient(queue_size=4096)
@@ -367,15 +429,7 @@ def test_serve_brp_session_with_cpp_brp_robot(cpp_bin):
         scanner.connect()
         feeder = threading.Thread(target=scanner.run, kwargs={"duration_s": 60.0}, daemon=True)
         feeder.start()
-
-        def ids(pattern):
-            return [m.group(1) for m in (re.fullmatch(pattern, s) for s in list(lines)) if m]
-
-        def acked_npos():
-            acks = set(ids(r"send TRANSFORM ACK_(\d+) .*"))
-            return [i for i in ids(r"recv TRANSFORM NPOS_(\d+) .*") if i in acks]
-
-        assert wait_for(lambda: len(acked_npos()) >= 3, 30.0), "\n".join(lines[-30:]) + f"\nfaults: {link.faults}"
+        assert wait_for(lambda: len(robot.acked_npos()) >= 3, 30.0), robot.tail() + f"\nfaults: {link.faults}"
         assert link.phase == "MOVE_TO_TARGET"
         assert link.faults == []
         assert wait_for(lambda: link.stats.npos_acked >= 3)   # the robot prints an ACK as it sends it
@@ -390,47 +444,227 @@ def test_serve_brp_session_with_cpp_brp_robot(cpp_bin):
             operator.close()
         if server is not None:
             server.stop()
-        try:
-            robot.wait(timeout=10)   # it exits when serve closes the link
-        finally:
-            if robot.poll() is None:
-                robot.kill()
-                robot.wait()
-            if reader is not None:
-                reader.join(timeout=5)
-    log = list(lines)
-    assert robot.returncode == 0, robot.stderr.read()
+        robot.finish()
+    log = robot.lines
     assert log[0] == "connected" and log[-1] == "closed"
 
-    def first(pattern, start=0):
-        for i in range(start, len(log)):
-            if re.fullmatch(pattern, log[i]):
-                return i
-        raise AssertionError(f"no line matching {pattern!r} after line {start}:\n" + "\n".join(log[start:start + 40]))
-
-    commands = [m.group(1) for m in (re.fullmatch(r"recv STRING CMD_\d+ (\S+)", s) for s in log) if m]
-    assert commands == ["START_UP", "PLANNING", "CALIBRATION", "TARGETING", "MOVE_TO_TARGET"]
+    assert robot.commands() == ["START_UP", "CALIBRATION", "PLANNING", "TARGETING", "MOVE_TO_TARGET"]
     done = -1
     # (what serve sends, what completes it on the robot's side), in order; a command's first
     # appearance must come after the previous step's completion
     steps = [(r"recv STRING CMD_(\d+) START_UP", r"send STATUS START_UP 1"),
-             (r"recv STRING CMD_(\d+) PLANNING", r"send STATUS CURRENT_STATUS 1 PLANNING"),
              (r"recv STRING CMD_(\d+) CALIBRATION", r"send STATUS CURRENT_STATUS 1 CALIBRATION"),
              (r"recv TRANSFORM CLB_(\d+) rigid .*", r"send STATUS CALIBRATION 1"),
+             (r"recv STRING CMD_(\d+) PLANNING", r"send STATUS CURRENT_STATUS 1 PLANNING"),
              (r"recv STRING CMD_(\d+) TARGETING", r"send STATUS TARGETING 1"),
              (r"recv TRANSFORM TGT_(\d+) rigid .*", r"send STATUS TARGET 1"),
              (r"recv STRING CMD_(\d+) MOVE_TO_TARGET", r"send STATUS MOVE_TO_TARGET 1")]
     for sent, completion in steps:
-        at = first(sent)
+        at = first_index(log, sent)
         assert at > done, f"{log[at]!r} (line {at}) before the previous step completed (line {done})"
         ident = re.fullmatch(sent, log[at]).group(1)
-        acked = first(rf"send (STRING|TRANSFORM) ACK_{ident} .*", at)
-        done = first(completion, acked)
-    assert first(r"send TRANSFORM REACHABLE_TARGET rigid .*", first(r"send STATUS TARGET 1")) < first(
-        r"recv STRING CMD_\d+ MOVE_TO_TARGET")
+        acked = first_index(log, rf"send (STRING|TRANSFORM) ACK_{ident} .*", at)
+        done = first_index(log, completion, acked)
+    assert first_index(log, r"send TRANSFORM REACHABLE_TARGET rigid .*", first_index(log, r"send STATUS TARGET 1")) < \
+        first_index(log, r"recv STRING CMD_\d+ MOVE_TO_TARGET")
     npos = [i for i, s in enumerate(log) if s.startswith("recv TRANSFORM NPOS_")]
     assert len(npos) >= 3 and npos[0] > done
     for i in npos[:3]:
         ident = re.fullmatch(r"recv TRANSFORM NPOS_(\d+) .*", log[i]).group(1)
-        first(rf"send TRANSFORM ACK_{ident} rigid .*", i)
-    assert not [s for s in log if s.startswith(("ignored", "send-failed")) or s.endswith("crc-error")]
+        first_index(log, rf"send TRANSFORM ACK_{ident} rigid .*", i)
+    # polled while it could be travelling, answered with where it is and whether it is in place
+    polled = first_index(log, r"recv STRING CURRENT_POSITION CURRENT_POSITION")
+    assert first_index(log, r"send STRING IS_IN_TARGETING_POS 1", polled) > polled
+    assert robot.start_ups() == ["start-up 1"]
+    assert_nothing_ignored(log)
+
+
+def start_serve(tmp_path, *options):
+    """`chic-track serve` on a port it chose, logging at info to a file; (process, port, log path)."""
+    log = tmp_path / "serve.log"
+    with open(log, "w") as err:
+        proc = subprocess.Popen(chic_track("serve", "--listen", "127.0.0.1:0", "--log-level", "info", *options),
+                                stdout=subprocess.PIPE, stderr=err, text=True)
+    line = proc.stdout.readline()
+    found = re.match(r"serving on 127\.0\.0\.1:(\d+)", line)
+    if found is None:
+        proc.kill()
+        proc.wait()
+        raise AssertionError(f"serve: {line!r}\n{log.read_text()[-3000:]}")
+    return proc, int(found.group(1)), log
+
+
+def start_scanner(port, tmp_path):
+    """`chic-track scanner-sim` sending its base pose as the target, then slices of the fiducial
+    standing still there (5 a second, until it is ended)."""
+    with open(tmp_path / "scanner.log", "w") as err:
+        return subprocess.Popen(chic_track("scanner-sim", "--connect", f"127.0.0.1:{port}", "--target",
+                                           "--amplitude-mm", "0", "--amplitude-deg", "0", "--duration", "600"),
+                                stdout=subprocess.DEVNULL, stderr=err)
+
+
+def end(proc, timeout=30):
+    """SIGTERM, then what it printed (killed if it does not exit in `timeout` s)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out or ""
+
+
+def link_reports(peer, code=None) -> list:
+    return [m for m in peer.named("CHICRobotLink") if code is None or m.code == code]
+
+
+def awaiting(peer, phase, timeout=60.0):
+    """Wait for CHICRobotLink to say the procedure awaits the operator's `phase`."""
+    def said():
+        return any(m.error_name == "AWAITING_OPERATOR" and m.status_string.startswith(f"awaiting operator: {phase} ")
+                   for m in link_reports(peer))
+    assert wait_for(said, timeout), [(m.code, m.error_name, m.status_string) for m in link_reports(peer)]
+
+
+def test_cli_serve_auto_pace_waits_for_a_travelling_cpp_robot(cpp_bin, tmp_path):
+    """`chic-track serve --protocol brp --brp-pace auto` against brp_robot --travel-ms 3000: the
+    MOVE_TO_TARGET sent as soon as the target is taken finds the robot travelling (13 NOT_READY,
+    the robot stands still); serve goes back to TARGETING (the travel resumes), asks
+    MOVE_TO_TARGET again once the robot says it is in place, and NPOS flow and are acknowledged
+    -- one START_UP in all, no fault."""
+    from CHICTracking.Logic.core.simulate import standard_geometry
+    from CHICTracking.Logic.sim.demo import demo_poses
+
+    shape = (160, 160)   # scanner-sim's default slice, whose base pose it sends as the target
+    target = demo_poses(standard_geometry(shape=shape), shape).target
+    robot = CppRobot(cpp_bin, "--ack-delay-ms", "300", "--completion-delay-ms", "500", "--travel-ms", "3000")
+    serve = scanner = watcher = None
+    try:
+        serve, port, serve_log = start_serve(tmp_path, "--robot", f"127.0.0.1:{robot.port}", "--protocol", "brp",
+                                             "--brp-pace", "auto")
+        watcher = Peer(port)
+        scanner = start_scanner(port, tmp_path)
+        assert wait_for(lambda: len(robot.acked_npos()) >= 3, 120.0), robot.tail()
+        end(scanner)
+        out = end(serve)
+        robot.finish()
+    finally:
+        for proc in (scanner, serve):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        if watcher is not None:
+            watcher.close()
+        if robot.proc.poll() is None:
+            robot.proc.kill()
+    log = robot.lines
+    assert serve.returncode == 0, out
+
+    moves = [m.group(1) for m in robot.matching(r"recv STRING CMD_(\d+) MOVE_TO_TARGET")]
+    assert len(moves) >= 2, log
+    early = first_index(log, rf"send STRING ACK_{moves[0]} MOVE_TO_TARGET")
+    refused = first_index(log, r"send STATUS MOVE_TO_TARGET 13 NOT_IN_POSITION .*", early)
+    stopped = first_index(log, r"travel stopped in MOVE_TO_TARGET .*")
+    again = first_index(log, r"recv STRING CMD_\d+ TARGETING", refused)
+    resumed = first_index(log, r"travel resumed .*", again)
+    arrived = first_index(log, r"travel arrived .*", resumed)
+    taken = first_index(log, rf"send STRING ACK_{moves[-1]} MOVE_TO_TARGET", arrived)
+    inserted = first_index(log, r"send STATUS MOVE_TO_TARGET 1", taken)
+    assert stopped < refused
+    # no MOVE_TO_TARGET while the robot was standing still in it, none before TARGETING again
+    assert not [i for i in range(refused, again) if re.fullmatch(r"recv STRING CMD_\d+ MOVE_TO_TARGET", log[i])]
+    npos = [i for i, s in enumerate(log) if s.startswith("recv TRANSFORM NPOS_")]
+    assert npos and npos[0] > inserted
+    assert len(robot.acked_npos()) >= 3
+
+    assert robot.commands().count("START_UP") == 1 and robot.start_ups() == ["start-up 1"]
+    assert "START_UP sent 1" in out
+    acked = int(re.search(r"NPOS sent \d+, acked (\d+)", out).group(1))
+    assert acked >= 3, out
+    assert link_reports(watcher, 2) == [] and "BRP FAULT" not in serve_log.read_text()
+    reachable = watcher.named("REACHABLE_TARGET")
+    assert reachable, [m.device_name for m in watcher.messages]
+    np.testing.assert_allclose(reachable[-1].matrix, target, atol=1e-3)
+    assert_nothing_ignored(log)
+    assert log[0] == "connected" and log[-1] == "closed"
+
+
+def test_cli_serve_operator_pace_gates_every_motion_phase(cpp_bin, tmp_path):
+    """`chic-track serve --protocol brp` in the default operator pace, with `--db`: nothing at all
+    reaches the robot before an operator's START_UP, though poses and the target are there; a peer
+    without the operator role is refused (STATUS CHIC_OPERATOR 5) and the robot hears nothing of
+    it; START_UP, TARGETING and MOVE_TO_TARGET each reach the robot only after the operator
+    approved them, when CHICRobotLink said it awaited them; NPOS follow; `history --audit` lists
+    the three approvals and the refusal."""
+    db = tmp_path / "serve.sqlite"
+    robot = CppRobot(cpp_bin, "--ack-delay-ms", "300", "--completion-delay-ms", "500")
+    serve = scanner = operator = intruder = None
+    approved_at = {}
+
+    def approve(phase, robot_had):
+        """Approve `phase` once serve awaits it; by then the robot had the commands `robot_had`."""
+        awaiting(operator, phase)
+        assert wait_for(lambda: robot.commands() == robot_had, 30.0), robot.tail()
+        assert not robot.matching(r"recv TRANSFORM NPOS_.*"), robot.tail()
+        before = len(operator.named("CHIC_OPERATOR"))
+        approved_at[phase] = time.monotonic()
+        operator.send(StringMessage(phase, device_name="CHIC_OPERATOR"))
+        answer = operator.wait("CHIC_OPERATOR", count=before + 1)
+        assert (answer.code, answer.error_name) == (1, phase), answer.status_string
+
+    try:
+        serve, port, _ = start_serve(tmp_path, "--robot", f"127.0.0.1:{robot.port}", "--protocol", "brp",
+                                     "--db", str(db), "--operator-from", "127.0.0.1/32", "--client", "127.0.0.0/8")
+        operator, intruder = Peer(port, "127.0.0.1"), Peer(port, "127.0.0.2")
+        scanner = start_scanner(port, tmp_path)
+        awaiting(operator, "START_UP")
+        # everything CALIBRATION and TARGETING need is there: tracked poses and the target
+        operator.wait("FiducialToScanner", count=3, timeout=60.0)
+        assert wait_for(lambda: any(m.status_string.startswith("target owned by")
+                                    for m in operator.named("CHICTarget")), 30.0)
+        intruder.send(StringMessage("START_UP", device_name="CHIC_OPERATOR"))
+        refusal = intruder.wait("CHIC_OPERATOR")
+        assert (refusal.code, refusal.error_name) == (5, "NOT_PERMITTED"), refusal.status_string
+        assert wait_for(lambda: robot.lines[:1] == ["connected"], 30.0)
+        assert robot.lines == ["connected"]
+
+        approve("START_UP", [])
+        # PLANNING and CALIBRATION (no motion) follow on their own
+        approve("TARGETING", ["START_UP", "CALIBRATION", "PLANNING"])
+        approve("MOVE_TO_TARGET", ["START_UP", "CALIBRATION", "PLANNING", "TARGETING"])
+        assert wait_for(lambda: len(robot.acked_npos()) >= 3, 60.0), robot.tail()
+        end(scanner)
+        out = end(serve)
+        robot.finish()
+    finally:
+        for proc in (scanner, serve):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        for peer in (operator, intruder):
+            if peer is not None:
+                peer.close()
+        if robot.proc.poll() is None:
+            robot.proc.kill()
+    assert serve.returncode == 0, out
+    log = robot.lines
+    assert robot.commands() == ["START_UP", "CALIBRATION", "PLANNING", "TARGETING", "MOVE_TO_TARGET"]
+    for phase, at in approved_at.items():
+        assert robot.first_read(rf"recv STRING CMD_\d+ {phase}") > at, phase
+    assert robot.first_read(r"recv TRANSFORM TGT_\d+ .*") > approved_at["TARGETING"]
+    assert first_index(log, r"recv TRANSFORM NPOS_\d+ .*") > first_index(log, r"send STATUS MOVE_TO_TARGET 1")
+    assert robot.start_ups() == ["start-up 1"]
+    assert_nothing_ignored(log)
+
+    history = subprocess.run(chic_track("history", "--db", str(db), "--audit", "--json"),
+                             capture_output=True, text=True, timeout=60)
+    assert history.returncode == 0, history.stderr
+    rows = [row for row in map(json.loads, history.stdout.splitlines()) if row["action"] == "operator"]
+    approvals = [row for row in rows if row["outcome"] == "approved"]
+    assert [row["identity"] for row in approvals] == ["START_UP", "TARGETING", "MOVE_TO_TARGET"], rows
+    for row in approvals:
+        assert f"approved {row['identity']}" in row["reason"] and row["peer"].startswith("127.0.0.1:"), row
+    (refused,) = [row for row in rows if row["outcome"] == "refused"]
+    assert refused["identity"] == "START_UP" and refused["peer"] == intruder.address, refused
+    assert "NOT_PERMITTED" in refused["reason"] and "operator role" in refused["reason"], refused

@@ -1,20 +1,26 @@
 // A small BRP robot controller (the robot side of the ProstateBRP OpenIGTLink workflow, NA-MIC 2013,
-// with the later NPOS extension) written against the OpenIGTLink C++ library, for the interop tests.
+// with the later NPOS extension and queries) written against the OpenIGTLink C++ library, for the
+// interop tests.
 //
 //   brp_robot <port> [--ack-delay-ms N] [--completion-delay-ms N]
 //                    [--reachable-name REACHABLE_TARGET|TARGET] [--move-steps N]
-//                    [--workspace-mm R] [--not-ready]
+//                    [--workspace-mm R] [--not-ready] [--travel-ms N]
 //
-// It listens on <port> (0: any free port), prints "listening <port>", serves one connection and
+// It listens on 127.0.0.1:<port> (0: any free port), prints "listening <port>", serves one connection and
 // exits when the client closes it. Every message received and sent is printed as one line:
 //   recv STRING CMD_0001 START_UP              send STRING ACK_0001 START_UP
 //   send STATUS CURRENT_STATUS 1 START_UP      send STATUS START_UP 1
 //   recv TRANSFORM CLB_0004 rigid t=0,0,0      send TRANSFORM ACK_0004 rigid t=0,0,0
 // A STATUS line is "<name> <code> [<error name>] ["status string"]"; a message with a bad CRC is
 // printed with "crc-error" and otherwise ignored; one read as header version 2 carries " v2".
+// Its own events are lines too: "start-up <n>" (the n-th START_UP of the connection), and with
+// --travel-ms "travel start <N> ms", "travel stopped in <phase> after <t> of <N> ms", "travel
+// resumed at <t> of <N> ms", "travel arrived <t> ms after the TGT". Messages it does not take are
+// "ignored ..." lines.
 //
-// Behaviour. Nothing is sent on connect. STRING CMD_<id> = phase: STRING ACK_<id> = phase after the
-// ACK delay, then STATUS CURRENT_STATUS (code 1, error name = the phase), then
+// Behaviour. Nothing is sent on connect; the phase is UNDEFINED until a command. STRING CMD_<id> =
+// phase: STRING ACK_<id> = phase after the ACK delay, then STATUS CURRENT_STATUS (code 1, error
+// name = the phase), then
 //   START_UP        STATUS START_UP 1 after the completion delay (13 with --not-ready);
 //                   forgets calibration and target
 //   PLANNING        nothing more
@@ -23,18 +29,31 @@
 //   TARGETING       STATUS TARGETING 1 (13 before a calibration); TRANSFORM TGT_<id> is echoed as
 //                   ACK_<id>, then STATUS TARGET 1 and the reachable target as a TRANSFORM named
 //                   by --reachable-name (10 if not rigid or farther than --workspace-mm from the
-//                   origin, 13 outside a completed TARGETING)
-//   MOVE_TO_TARGET  13 without a target or after MANUAL/STOP/EMERGENCY; else it "moves":
+//                   origin, 13 outside a completed TARGETING). With --travel-ms N the robot then
+//                   travels to its targeting position (the target) in N ms, whatever the distance,
+//                   and only while in TARGETING: any other phase stops it where it is, TARGETING
+//                   again resumes it; a new TGT starts it again from where the robot is.
+//   MOVE_TO_TARGET  13 without a target or after MANUAL/STOP/EMERGENCY. Before the travel arrived
+//                   STATUS MOVE_TO_TARGET 13 NOT_READY then a TRANSFORM CURRENT_POSITION; the robot
+//                   is in MOVE_TO_TARGET all the same and stands still. Else it "inserts":
 //                   --move-steps TRANSFORM CURRENT_POSITION spread over the completion delay, then
 //                   STATUS MOVE_TO_TARGET 1 (with --reachable-name TARGET one more CURRENT_POSITION
-//                   after it, as the reference robot does). In MOVE_TO_TARGET each TRANSFORM
+//                   after it, as the reference robot does). While it inserts each TRANSFORM
 //                   NPOS_<id> is echoed as ACK_<id> followed by a TRANSFORM CURRENT_POSITION.
 //   STOP, EMERGENCY, MANUAL   end any move at once; STATUS <phase> 1
-// Unknown phases get no answer. GET_STATUS and GET_TRANSFORM are answered with CURRENT_STATUS and
-// CURRENT_POSITION. Replies go out in order: a reply never overtakes an earlier one still waiting
-// for its delay. Everything sent uses header version 1 (the library's only one); received messages
-// are read with the library's CRC check (Unpack(1)); a version-2 message has its CRC checked over
-// the whole body and its content (without extended header and metadata) decoded by the library.
+// Unknown phases get no answer. Queries, in any phase, a STRING whose device name or text is:
+//   CURRENT_POSITION  TRANSFORM CURRENT_POSITION, STRING IS_IN_TARGETING_POS "1"/"0" (a target
+//                     and the travel to it done), STRING HAS_REACHED_TARGET "1"/"0" (the insertion
+//                     completed)
+//   CURRENT_STATUS    STATUS <phase> 1
+//   RETRACT_NEEDLE    STATUS RETRACT_NEEDLE 1 while inserting or after it in MOVE_TO_TARGET, else 13
+// Any other STRING is answered STATUS ACK_<name> 0 (as BRPRobotComm does). GET_STATUS and
+// GET_TRANSFORM are answered with CURRENT_STATUS and CURRENT_POSITION. Replies go out in order: a
+// reply never overtakes an earlier one still waiting for its delay (a query's answer says what
+// held when the query came). Everything sent uses header version 1 (the library's only one);
+// received messages are read with the library's CRC check (Unpack(1)); a version-2 message has
+// its CRC checked over the whole body and its content (without extended header and metadata)
+// decoded by the library.
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -46,6 +65,11 @@
 #include <string>
 #include <thread>
 #include <vector>
+
+#include <arpa/inet.h>
+#include <netinet/in.h>
+#include <sys/socket.h>
+#include <unistd.h>
 
 #include "igtlMessageHeader.h"
 #include "igtlServerSocket.h"
@@ -67,6 +91,7 @@ struct Options
   int moveSteps = 10;
   double workspaceMm = 1000.0;
   bool notReady = false;
+  int travelMs = 0;
   std::string reachableName = "REACHABLE_TARGET";
 };
 
@@ -101,6 +126,25 @@ bool Rigid(const Matrix& a)
              - r[0][1] * ((double)r[1][0] * r[2][2] - (double)r[1][2] * r[2][0])
              + r[0][2] * ((double)r[1][0] * r[2][1] - (double)r[1][1] * r[2][0]);
   return det > 0.0 && r[3][0] == 0.0f && r[3][1] == 0.0f && r[3][2] == 0.0f && r[3][3] == 1.0f;
+}
+
+// The pose a fraction `f` of the way from `from` to `to`: the orientation of `to`, the position on
+// the straight line.
+Matrix Between(const Matrix& from, const Matrix& to, double f)
+{
+  Matrix m = to;
+  for (int i = 0; i < 3; ++i) m.m[i][3] = (float)(from.m[i][3] + f * (to.m[i][3] - from.m[i][3]));
+  return m;
+}
+
+double Ms(Clock::duration d)
+{
+  return std::chrono::duration<double, std::milli>(d).count();
+}
+
+std::string MsText(double ms)
+{
+  return std::to_string((long long)std::llround(ms));
 }
 
 std::string Describe(const Matrix& a)
@@ -259,7 +303,7 @@ class Robot
 public:
   Robot(const Options& options, igtl::Socket* socket) : opt(options), socket(socket)
   {
-    position = Identity();
+    position = travelFrom = Identity();
     target = Identity();
   }
 
@@ -294,8 +338,12 @@ public:
       std::deque<Incoming> batch;
       {
       std::unique_lock<std::mutex> lock(queueMutex);
-      if (outbox.empty()) wake.wait(lock, [this] { return !inbox.empty(); });
-      else wake.wait_until(lock, outbox.front().due, [this] { return !inbox.empty(); });
+      // woken by a message, the next reply due, or the travel's arrival
+      bool timed = !outbox.empty();
+      Clock::time_point until = timed ? outbox.front().due : Clock::time_point();
+      if (Moving() && (!timed || Arrival() < until)) { until = Arrival(); timed = true; }
+      if (!timed) wake.wait(lock, [this] { return !inbox.empty(); });
+      else wake.wait_until(lock, until, [this] { return !inbox.empty(); });
       batch.swap(inbox);
       }
       for (size_t i = 0; i < batch.size(); ++i)
@@ -303,6 +351,7 @@ public:
         if (batch[i].closed) { Say("closed"); return; }
         if (batch[i].crcOk) Handle(batch[i]);
         }
+      UpdateTravel(Clock::now());
       while (!outbox.empty() && outbox.front().due <= Clock::now())
         {
         Outgoing out = outbox.front();
@@ -320,12 +369,52 @@ private:
   std::deque<Incoming> inbox;
   std::deque<Outgoing> outbox;   // in due order
 
-  std::string phase = "NONE";
+  std::string phase = "UNDEFINED";
   bool calibrated = false;
   bool targetingDone = false;   // TARGETING completed with code 1: a TGT may come
   bool hasTarget = false;
   bool halted = false;          // MANUAL, STOP or EMERGENCY since the last target
+  bool inserting = false;       // MOVE_TO_TARGET taken in the targeting position: NPOS are answered
+  bool reached = false;         // the insertion completed (STATUS MOVE_TO_TARGET 1 went out)
+  int startUps = 0;
   Matrix position, target;
+
+  // The travel to the targeting position (--travel-ms), from travelFrom to the target.
+  bool travelling = false;      // a TGT set a targeting position not reached yet
+  double travelledMs = 0.0;     // of opt.travelMs
+  Matrix travelFrom;
+  Clock::time_point legStart;   // when it last started or resumed moving (in TARGETING)
+  Clock::time_point targetAt;   // the TGT that started it
+
+  bool Moving() const { return travelling && phase == "TARGETING"; }
+
+  Clock::time_point Arrival() const
+  {
+    return legStart + std::chrono::duration_cast<Clock::duration>(
+                          std::chrono::duration<double, std::milli>(opt.travelMs - travelledMs));
+  }
+
+  // Brings the travel up to `now`: the time moved, the position, the arrival.
+  void UpdateTravel(Clock::time_point now)
+  {
+    if (!Moving()) return;
+    travelledMs += Ms(now - legStart);
+    legStart = now;
+    if (travelledMs >= opt.travelMs)
+      {
+      travelledMs = opt.travelMs;
+      travelling = false;
+      }
+    position = Between(travelFrom, target, travelledMs / opt.travelMs);
+    if (!travelling) Say("travel arrived " + MsText(Ms(now - targetAt)) + " ms after the TGT");
+  }
+
+  bool InTargetingPosition() const { return hasTarget && !travelling; }
+
+  std::string TravelText() const
+  {
+    return MsText(travelledMs) + " of " + std::to_string(opt.travelMs) + " ms";
+  }
 
   // Queues a message `delayMs` after the last one queued (or now, if later).
   Outgoing& Queue(const std::string& type, const std::string& name, int delayMs)
@@ -402,8 +491,9 @@ private:
       t->SetMatrix(m.m);
       msg = t;
       line += " " + Describe(out.matrix);
-      if (out.name == "CURRENT_POSITION") position = out.matrix;
+      if (out.motion && out.name == "CURRENT_POSITION") position = out.matrix;
       }
+    if (out.motion && out.type == "STATUS" && out.name == "MOVE_TO_TARGET" && out.code == 1) reached = true;
     msg->SetDeviceName(out.name.c_str());
     msg->SetTimeStamp(ts);
     msg->Pack();
@@ -430,10 +520,15 @@ private:
 
   void Handle(const Incoming& in)
   {
+    UpdateTravel(Clock::now());
     if (in.type == "STRING" && !Suffix(in.name, "CMD_").empty())
       {
       if (IsPhase(in.text)) Command(Suffix(in.name, "CMD_"), in.text);
       else Say("ignored " + in.name + ": unknown phase '" + in.text + "'");
+      }
+    else if (in.type == "STRING")
+      {
+      Query(in);
       }
     else if (in.type == "TRANSFORM" && !Suffix(in.name, "CLB_").empty())
       {
@@ -445,14 +540,14 @@ private:
       }
     else if (in.type == "TRANSFORM" && !Suffix(in.name, "NPOS_").empty())
       {
-      if (phase == "MOVE_TO_TARGET" && !halted)
+      if (phase == "MOVE_TO_TARGET" && inserting && !halted)
         {
         QueueTransform("ACK_" + Suffix(in.name, "NPOS_"), in.matrix, 0);
         QueueTransform("CURRENT_POSITION", position, 0);
         }
       else
         {
-        Say("ignored " + in.name + ": robot in " + phase);
+        Say("ignored " + in.name + ": robot in " + phase + (phase == "MOVE_TO_TARGET" ? ", not inserting" : ""));
         }
       }
     else if (in.type == "GET_STATUS")
@@ -469,17 +564,52 @@ private:
       }
   }
 
+  // A STRING that is not a command: a query (by device name or text, as robots differ), or unknown.
+  void Query(const Incoming& in)
+  {
+    if (in.name == "CURRENT_POSITION" || in.text == "CURRENT_POSITION")
+      {
+      QueueTransform("CURRENT_POSITION", position, 0);
+      QueueString("IS_IN_TARGETING_POS", InTargetingPosition() ? "1" : "0", 0);
+      QueueString("HAS_REACHED_TARGET", reached ? "1" : "0", 0);
+      }
+    else if (in.name == "CURRENT_STATUS" || in.text == "CURRENT_STATUS")
+      {
+      QueueStatus(phase, 1, "", "", 0);
+      }
+    else if (in.name == "RETRACT_NEEDLE" || in.text == "RETRACT_NEEDLE")
+      {
+      if (phase == "MOVE_TO_TARGET" && inserting && !halted) QueueStatus("RETRACT_NEEDLE", 1, "", "", 0);
+      else QueueStatus("RETRACT_NEEDLE", igtl::StatusMessage::STATUS_NOT_READY, "NOT_INSERTING",
+                       "RETRACT_NEEDLE only in MOVE_TO_TARGET once inserting; robot in " + phase, 0);
+      }
+    else
+      {
+      Say("ignored STRING " + in.name + ": unknown");
+      QueueStatus("ACK_" + in.name, 0, "", "", 0);
+      }
+  }
+
   void Command(const std::string& id, const std::string& name)
   {
     const bool halt = name == "STOP" || name == "EMERGENCY" || name == "MANUAL";
     if (halt || name == "MOVE_TO_TARGET" || name == "START_UP") CancelMotion();
+    const bool wasMoving = Moving();
     phase = name;
+    if (wasMoving && !Moving()) Say("travel stopped in " + phase + " after " + TravelText());
+    else if (!wasMoving && Moving())
+      {
+      legStart = Clock::now();
+      Say("travel resumed at " + TravelText());
+      }
     targetingDone = false;
+    inserting = false;
     QueueString("ACK_" + id, name, opt.ackDelayMs);
     QueueStatus("CURRENT_STATUS", 1, name, "", 0);
     if (name == "START_UP")
       {
-      calibrated = targetingDone = hasTarget = halted = false;
+      Say("start-up " + std::to_string(++startUps));
+      calibrated = targetingDone = hasTarget = halted = travelling = reached = false;
       if (opt.notReady)
         QueueStatus("START_UP", igtl::StatusMessage::STATUS_NOT_READY, "DEVICE_NOT_READY",
                     "robot hardware not ready", opt.completionDelayMs);
@@ -501,6 +631,14 @@ private:
                     hasTarget ? "robot halted since the target was set" : "no target", 0);
         return;
         }
+      if (travelling)
+        {
+        // stopped where it is (Moving() is false now) until TARGETING again
+        QueueStatus("MOVE_TO_TARGET", igtl::StatusMessage::STATUS_NOT_READY, "NOT_IN_POSITION",
+                    "travelling to the targeting position: " + TravelText(), 0);
+        QueueTransform("CURRENT_POSITION", position, 0);
+        return;
+        }
       Move();
       }
     else if (halt)
@@ -516,13 +654,9 @@ private:
     const int steps = opt.moveSteps > 0 ? opt.moveSteps : 1;
     const int stepMs = opt.completionDelayMs / steps;
     const Matrix from = position;
+    inserting = true;
     for (int k = 1; k <= steps; ++k)
-      {
-      Matrix m = target;   // orientation of the target, position on the way there
-      const float f = (float)k / steps;
-      for (int i = 0; i < 3; ++i) m.m[i][3] = from.m[i][3] + f * (target.m[i][3] - from.m[i][3]);
-      QueueTransform("CURRENT_POSITION", m, stepMs, true);
-      }
+      QueueTransform("CURRENT_POSITION", Between(from, target, (double)k / steps), stepMs, true);
     Outgoing& done = Queue("STATUS", "MOVE_TO_TARGET", 0);
     done.code = 1;
     done.motion = true;
@@ -565,10 +699,47 @@ private:
       {
       target = m;
       hasTarget = true;
-      halted = false;
+      halted = reached = false;
+      if (opt.travelMs > 0)
+        {
+        travelFrom = position;   // up to date: Handle brought the travel to now
+        travelling = true;
+        travelledMs = 0.0;
+        legStart = targetAt = Clock::now();
+        Say("travel start " + std::to_string(opt.travelMs) + " ms");
+        }
       QueueStatus("TARGET", 1, "", "", opt.completionDelayMs);
       QueueTransform(opt.reachableName, target, 0);
       }
+  }
+};
+
+// The library's server binds every address; a test robot listens on loopback only.
+class LoopbackServerSocket : public igtl::ServerSocket
+{
+public:
+  typedef LoopbackServerSocket Self;
+  typedef igtl::SmartPointer<Self> Pointer;
+  igtlNewMacro(Self);
+
+  int CreateLoopbackServer(int port)
+  {
+    const int fd = socket(AF_INET, SOCK_STREAM, 0);
+    if (fd < 0) return -1;
+    const int on = 1;
+    setsockopt(fd, SOL_SOCKET, SO_REUSEADDR, &on, sizeof on);
+    sockaddr_in address;
+    memset(&address, 0, sizeof address);
+    address.sin_family = AF_INET;
+    address.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    address.sin_port = htons((unsigned short)port);
+    if (bind(fd, (sockaddr*)&address, sizeof address) != 0 || listen(fd, 1) != 0)
+      {
+      close(fd);
+      return -1;
+      }
+    m_SocketDescriptor = fd;
+    return 0;
   }
 };
 
@@ -576,7 +747,7 @@ int Usage(const char* argv0)
 {
   fprintf(stderr, "usage: %s <port> [--ack-delay-ms N] [--completion-delay-ms N] "
                   "[--reachable-name REACHABLE_TARGET|TARGET] [--move-steps N] [--workspace-mm R] "
-                  "[--not-ready]\n", argv0);
+                  "[--not-ready] [--travel-ms N]\n", argv0);
   return 2;
 }
 
@@ -595,15 +766,16 @@ int main(int argc, char* argv[])
     else if (a == "--workspace-mm" && hasValue) opt.workspaceMm = atof(argv[++i]);
     else if (a == "--reachable-name" && hasValue) opt.reachableName = argv[++i];
     else if (a == "--not-ready") opt.notReady = true;
+    else if (a == "--travel-ms" && hasValue) opt.travelMs = atoi(argv[++i]);
     else if (opt.port < 0 && !a.empty() && a[0] != '-') opt.port = atoi(a.c_str());
     else return Usage(argv[0]);
     }
-  if (opt.port < 0 || opt.ackDelayMs < 0 || opt.completionDelayMs < 0 ||
+  if (opt.port < 0 || opt.ackDelayMs < 0 || opt.completionDelayMs < 0 || opt.travelMs < 0 ||
       (opt.reachableName != "TARGET" && opt.reachableName != "REACHABLE_TARGET"))
     return Usage(argv[0]);
 
-  igtl::ServerSocket::Pointer server = igtl::ServerSocket::New();
-  if (server->CreateServer(opt.port) < 0) { fprintf(stderr, "cannot listen on %d\n", opt.port); return 2; }
+  LoopbackServerSocket::Pointer server = LoopbackServerSocket::New();
+  if (server->CreateLoopbackServer(opt.port) < 0) { fprintf(stderr, "cannot listen on %d\n", opt.port); return 2; }
   printf("listening %d\n", server->GetServerPort());
   fflush(stdout);
 
