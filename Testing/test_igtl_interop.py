@@ -371,17 +371,18 @@ class CppRobot:
     def tail(self, n=40) -> str:
         return "\n".join(self.lines[-n:])
 
-    def finish(self) -> int:
-        """Its exit code: it exits when the navigation closes the link (killed after 10 s)."""
+    def stop(self) -> None:
+        """Wait for it to exit -- it does when the navigation closes the link -- or kill it after 10 s."""
         try:
             self.proc.wait(timeout=10)
-        finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
-                self.proc.wait()
-            self.reader.join(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self.reader.join(timeout=5)
+
+    def assert_exited_cleanly(self) -> None:
         assert self.proc.returncode == 0, self.proc.stderr.read()
-        return self.proc.returncode
+        assert self.lines[0] == "connected" and self.lines[-1] == "closed", self.tail()
 
 
 def first_index(log, pattern, start=0) -> int:
@@ -444,9 +445,9 @@ def test_serve_brp_session_with_cpp_brp_robot(cpp_bin):
             operator.close()
         if server is not None:
             server.stop()
-        robot.finish()
+        robot.stop()
+    robot.assert_exited_cleanly()
     log = robot.lines
-    assert log[0] == "connected" and log[-1] == "closed"
 
     assert robot.commands() == ["START_UP", "CALIBRATION", "PLANNING", "TARGETING", "MOVE_TO_TARGET"]
     done = -1
@@ -548,7 +549,6 @@ def test_cli_serve_auto_pace_waits_for_a_travelling_cpp_robot(cpp_bin, tmp_path)
         assert wait_for(lambda: len(robot.acked_npos()) >= 3, 120.0), robot.tail()
         end(scanner)
         out = end(serve)
-        robot.finish()
     finally:
         for proc in (scanner, serve):
             if proc is not None and proc.poll() is None:
@@ -556,10 +556,10 @@ def test_cli_serve_auto_pace_waits_for_a_travelling_cpp_robot(cpp_bin, tmp_path)
                 proc.wait()
         if watcher is not None:
             watcher.close()
-        if robot.proc.poll() is None:
-            robot.proc.kill()
-    log = robot.lines
+        robot.stop()
     assert serve.returncode == 0, out
+    robot.assert_exited_cleanly()
+    log = robot.lines
 
     moves = [m.group(1) for m in robot.matching(r"recv STRING CMD_(\d+) MOVE_TO_TARGET")]
     assert len(moves) >= 2, log
@@ -576,7 +576,6 @@ def test_cli_serve_auto_pace_waits_for_a_travelling_cpp_robot(cpp_bin, tmp_path)
     assert not [i for i in range(refused, again) if re.fullmatch(r"recv STRING CMD_\d+ MOVE_TO_TARGET", log[i])]
     npos = [i for i, s in enumerate(log) if s.startswith("recv TRANSFORM NPOS_")]
     assert npos and npos[0] > inserted
-    assert len(robot.acked_npos()) >= 3
 
     assert robot.commands().count("START_UP") == 1 and robot.start_ups() == ["start-up 1"]
     assert "START_UP sent 1" in out
@@ -587,7 +586,6 @@ def test_cli_serve_auto_pace_waits_for_a_travelling_cpp_robot(cpp_bin, tmp_path)
     assert reachable, [m.device_name for m in watcher.messages]
     np.testing.assert_allclose(reachable[-1].matrix, target, atol=1e-3)
     assert_nothing_ignored(log)
-    assert log[0] == "connected" and log[-1] == "closed"
 
 
 def test_cli_serve_operator_pace_gates_every_motion_phase(cpp_bin, tmp_path):
@@ -636,7 +634,6 @@ def test_cli_serve_operator_pace_gates_every_motion_phase(cpp_bin, tmp_path):
         assert wait_for(lambda: len(robot.acked_npos()) >= 3, 60.0), robot.tail()
         end(scanner)
         out = end(serve)
-        robot.finish()
     finally:
         for proc in (scanner, serve):
             if proc is not None and proc.poll() is None:
@@ -645,9 +642,9 @@ def test_cli_serve_operator_pace_gates_every_motion_phase(cpp_bin, tmp_path):
         for peer in (operator, intruder):
             if peer is not None:
                 peer.close()
-        if robot.proc.poll() is None:
-            robot.proc.kill()
+        robot.stop()
     assert serve.returncode == 0, out
+    robot.assert_exited_cleanly()
     log = robot.lines
     assert robot.commands() == ["START_UP", "CALIBRATION", "PLANNING", "TARGETING", "MOVE_TO_TARGET"]
     for phase, at in approved_at.items():
