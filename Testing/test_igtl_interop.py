@@ -593,8 +593,9 @@ def test_cli_serve_operator_pace_gates_every_motion_phase(cpp_bin, tmp_path):
     reaches the robot before an operator's START_UP, though poses and the target are there; a peer
     without the operator role is refused (STATUS CHIC_OPERATOR 5) and the robot hears nothing of
     it; START_UP, TARGETING and MOVE_TO_TARGET each reach the robot only after the operator
-    approved them, when CHICRobotLink said it awaited them; NPOS follow; `history --audit` lists
-    the three approvals and the refusal."""
+    approved them, when CHICRobotLink said it awaited them; NPOS follow. The operator's
+    RETRACT_NEEDLE is passed on: refused by the robot before the insertion (reported, no fault),
+    taken during it. `history --audit` lists the three approvals and the refusal."""
     db = tmp_path / "serve.sqlite"
     robot = CppRobot(cpp_bin, "--ack-delay-ms", "300", "--completion-delay-ms", "500")
     serve = scanner = operator = intruder = None
@@ -610,6 +611,17 @@ def test_cli_serve_operator_pace_gates_every_motion_phase(cpp_bin, tmp_path):
         operator.send(StringMessage(phase, device_name="CHIC_OPERATOR"))
         answer = operator.wait("CHIC_OPERATOR", count=before + 1)
         assert (answer.code, answer.error_name) == (1, phase), answer.status_string
+
+    def retract(robot_code):
+        """RETRACT_NEEDLE from the operator: passed on; the robot answers `robot_code`, reported."""
+        before = len(operator.named("CHIC_OPERATOR"))
+        operator.send(StringMessage("RETRACT_NEEDLE", device_name="CHIC_OPERATOR"))
+        answer = operator.wait("CHIC_OPERATOR", count=before + 1)
+        assert (answer.code, answer.error_name) == (1, "RETRACT_NEEDLE"), answer.status_string
+        assert wait_for(lambda: any(m.error_name == "RETRACT_NEEDLE" and m.code == robot_code
+                                    for m in link_reports(operator)), 30.0), \
+            [(m.code, m.error_name, m.status_string) for m in link_reports(operator)]
+        assert wait_for(lambda: robot.matching(rf"send STATUS RETRACT_NEEDLE {robot_code}( .*)?"), 10.0), robot.tail()
 
     try:
         serve, port, _ = start_serve(tmp_path, "--robot", f"127.0.0.1:{robot.port}", "--protocol", "brp",
@@ -629,9 +641,12 @@ def test_cli_serve_operator_pace_gates_every_motion_phase(cpp_bin, tmp_path):
 
         approve("START_UP", [])
         # PLANNING and CALIBRATION (no motion) follow on their own
+        awaiting(operator, "TARGETING")
+        retract(13)   # nothing inserted yet
         approve("TARGETING", ["START_UP", "CALIBRATION", "PLANNING"])
         approve("MOVE_TO_TARGET", ["START_UP", "CALIBRATION", "PLANNING", "TARGETING"])
         assert wait_for(lambda: len(robot.acked_npos()) >= 3, 60.0), robot.tail()
+        retract(1)
         end(scanner)
         out = end(serve)
     finally:
@@ -653,12 +668,13 @@ def test_cli_serve_operator_pace_gates_every_motion_phase(cpp_bin, tmp_path):
     assert first_index(log, r"recv TRANSFORM NPOS_\d+ .*") > first_index(log, r"send STATUS MOVE_TO_TARGET 1")
     assert robot.start_ups() == ["start-up 1"]
     assert_nothing_ignored(log)
+    assert link_reports(operator, 2) == []
 
     history = subprocess.run(chic_track("history", "--db", str(db), "--audit", "--json"),
                              capture_output=True, text=True, timeout=60)
     assert history.returncode == 0, history.stderr
     rows = [row for row in map(json.loads, history.stdout.splitlines()) if row["action"] == "operator"]
-    approvals = [row for row in rows if row["outcome"] == "approved"]
+    approvals = [row for row in rows if row["outcome"] == "approved" and row["identity"] != "RETRACT_NEEDLE"]
     assert [row["identity"] for row in approvals] == ["START_UP", "TARGETING", "MOVE_TO_TARGET"], rows
     for row in approvals:
         assert f"approved {row['identity']}" in row["reason"] and row["peer"].startswith("127.0.0.1:"), row
