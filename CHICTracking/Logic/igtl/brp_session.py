@@ -101,6 +101,7 @@ class BRPSession:
         self.robot_position: np.ndarray | None = None
         self._reported_state: ProcedureState | None = None
         self._reported_remaining: float | None = None
+        self._announced = ""   # the phase "robot in ..." was last reported for
         self.reports = LinkReports(self.callbacks)
         # queue_size=0: every message is handled as it arrives (_received); a queue nobody reads would overflow
         self.client = IGTLClient(on_message=self._received, on_state=self._state, reconnect=True, io=io, queue_size=0)
@@ -187,6 +188,7 @@ class BRPSession:
                 self._link = "DISCONNECTED"
                 self.procedure.disconnected()
             self._reported_state = None
+            self._announced = ""
         if state != "connected":
             self._report(StatusCode.TIME_OUT if state != "connecting" else StatusCode.NOT_READY, state.upper(), detail)
         self._wake.set()
@@ -280,13 +282,15 @@ class BRPSession:
                     self.calibration = self.procedure.sent_calibration
                 if name in ("CLB", "TGT"):
                     self._report(StatusCode.OK, self.protocol_state.phase, f"{name} accepted by the robot")
-                elif isinstance(e, PhaseEntered) or name not in HALT_PHASES:
+                elif name != self._announced and (isinstance(e, PhaseEntered) or name not in HALT_PHASES):
+                    self._announced = name   # entered, then completed: one report
                     self._report(StatusCode.OK, name, f"robot in {name}")
             elif isinstance(e, Refused):
                 self._report(e.code, e.name, f"robot refused {e.name} (code {e.code}): {e.text}; "
                                              "awaiting operator")
             elif isinstance(e, NotReady):
-                log.info("BRP %s: robot not ready (%s)", e.name, e.text)
+                self._announced = ""
+                log.info("BRP %s: robot not ready (%s)", e.name, e.text or "no reason given")
             elif isinstance(e, Halted):
                 self._report(StatusCode.MANUAL_MODE, e.phase,
                              f"robot in {e.phase}: nothing is sent; {e.text}".rstrip("; "))
