@@ -64,6 +64,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/igtl/crc.py
   Logic/igtl/messages.py
   Logic/igtl/robot_link.py
+  Logic/igtl/throttle.py
   Logic/igtl/tracking_server.py
   Logic/igtl/transport.py
   Logic/mrml/__init__.py

@@ -11,6 +11,7 @@ from support import wait_for
 
 from CHICTracking.Logic.igtl.messages import (HEADER_SIZE, ImageMessage, RawMessage, StatusMessage, TransformMessage,
                                               encode)
+from CHICTracking.Logic.igtl.throttle import LogThrottle
 from CHICTracking.Logic.igtl.transport import IGTLClient, IGTLServer, Limits
 
 
@@ -26,9 +27,9 @@ def server():
     srv.stop()
 
 
-def raw_connection(port):
-    s = socket.create_connection(("127.0.0.1", port), timeout=5)
-    return s
+def raw_connection(port, source="127.0.0.1"):
+    """A plain TCP connection from loopback address `source` (the server sees that peer host)."""
+    return socket.create_connection(("127.0.0.1", port), timeout=5, source_address=(source, 0))
 
 
 def closed_by_peer(sock, timeout=5.0):
@@ -189,13 +190,59 @@ def test_many_clients_each_get_every_broadcast(server):
 
 
 def test_max_clients_refused(server):
-    socks = [raw_connection(server.port) for _ in range(16)]
+    # 8 a host: the default per-host cap
+    socks = [raw_connection(server.port, f"127.0.0.{1 + k // 8}") for k in range(16)]
     assert wait_for(lambda: server.client_count() == 16)
-    extra = raw_connection(server.port)
+    extra = raw_connection(server.port, "127.0.0.3")   # a host with no connection of its own to replace
     assert closed_by_peer(extra)
-    assert server.refused == 1
+    assert server.refused == 1 and server.evicted == 0
     for s in socks + [extra]:
         s.close()
+
+
+def test_slots_per_host_and_the_oldest_silent_connection_of_a_full_host_goes_first():
+    srv = IGTLServer("127.0.0.1", 0, limits=Limits(max_clients=6, max_per_host=3, reserved_slots=0))
+    srv.start()
+    socks = []
+
+    def connect(source="127.0.0.1"):
+        socks.append(raw_connection(srv.port, source))
+        return socks[-1]
+    try:
+        first, second, third = connect(), connect(), connect()
+        assert wait_for(lambda: srv.client_count() == 3)
+        first.sendall(encode(StatusMessage(1, 0, "OK", "here", device_name="S")))   # it is heard from
+        assert wait_for(lambda: min(srv.connections.values(), key=lambda c: c.id).heard)
+        fourth = connect()
+        assert closed_by_peer(second)              # the oldest that has sent nothing, not the first
+        fifth = connect()
+        assert closed_by_peer(third)
+        assert wait_for(lambda: srv.evicted == 2 and srv.client_count() == 3) and srv.refused == 0
+        others = [connect("127.0.0.2") for _ in range(3)]   # the server is full now
+        assert wait_for(lambda: srv.client_count() == 6)
+        stranger = connect("127.0.0.3")   # nothing of its own to replace: refused
+        assert closed_by_peer(stranger)
+        assert srv.refused == 1 and srv.evicted == 2
+        for s in (first, fourth, fifth, *others):
+            assert not closed_by_peer(s, timeout=0.05)
+    finally:
+        srv.stop()
+        for s in socks:
+            s.close()
+
+
+def test_log_throttle_one_line_per_key_a_window():
+    now = [100.0]
+    throttle = LogThrottle(window_s=60.0, max_keys=2, clock=lambda: now[0])
+    flood = [throttle.should_log(("refused", "127.0.0.5")) for _ in range(500)]
+    assert flood == [True] + [False] * 499 and throttle.count(("refused", "127.0.0.5")) == 500
+    assert throttle.should_log(("refused", "127.0.0.2"))          # another peer's first is not hidden
+    assert throttle.should_log(("dropped", "127.0.0.5"))          # nor another kind's (a third key:
+    assert throttle.count(("refused", "127.0.0.5")) == 0          # the least recent is forgotten)
+    now[0] += 59.9
+    assert not throttle.should_log(("refused", "127.0.0.2"))
+    now[0] += 0.1
+    assert throttle.should_log(("refused", "127.0.0.2")) and throttle.count(("refused", "127.0.0.2")) == 3
 
 
 def test_allow_list():

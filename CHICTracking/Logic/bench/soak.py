@@ -40,7 +40,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..igtl.messages import HEADER_SIZE, ImageMessage, StatusMessage, TransformMessage, encode, parse_header, restamp
-from ..igtl.transport import IGTLClient, IGTLServer
+from ..igtl.transport import IGTLClient, IGTLServer, Limits
 from ..sim.demo import demo_poses
 from ..tracking.status import StatusCode
 from .network import benchmark_child, free_port, latency_row, process_cpu_s, simulated_frames
@@ -112,8 +112,9 @@ def _serve_child(port: int, robot_port: int, max_step_mm: float) -> None:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     robot = PlainRobotLink("127.0.0.1", robot_port)
+    # every client of the soak comes from 127.0.0.1: the whole server is that host's
     server = TrackingServer(TrackingPipeline(PipelineConfig(max_translation_mm=max_step_mm)), "127.0.0.1", port,
-                            robot=robot)
+                            robot=robot, limits=Limits(max_per_host=Limits.max_clients))
     server.start()
     print("ready", flush=True)
 

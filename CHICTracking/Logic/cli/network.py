@@ -44,6 +44,12 @@ def add_subcommand(subparsers) -> None:
                         "connections) to this tracking database (SQLite, created if missing; `history --audit`)")
     p.add_argument("--max-clients", type=int, default=Limits.max_clients,
                    help="connections served at once; more are refused (%(default)s)")
+    p.add_argument("--max-per-host", type=int, default=Limits.max_per_host,
+                   help="... of them from one peer address; a newer one from a full host replaces that host's "
+                        "oldest connection that has sent nothing, else it is refused (%(default)s)")
+    p.add_argument("--reserved-slots", type=int, default=Limits.reserved_slots,
+                   help="... of them never given to a receive-only peer (--client only): kept for the "
+                        "image, target and operator roles (%(default)s)")
     add_gate_arguments(p, PipelineConfig())
     add_web_arguments(p)
     p.add_argument("--scan-plane", choices=SCAN_PLANE_MODES, default="off",
@@ -151,23 +157,25 @@ def run_serve(args) -> int:
         return 2
     try:
         roles = roles_from_arguments(args)
+        limits = Limits(max_clients=args.max_clients, max_per_host=args.max_per_host,
+                        reserved_slots=args.reserved_slots)
         audit = AuditSession(args.db, f"serve {args.listen}", config.fiducial, config.method) if args.db else None
     except CHICTrackingError as exc:
         print(f"chic-track serve: {exc}", file=sys.stderr)
         return 2
     try:
-        return _serve(args, pipeline, roles, audit)
+        return _serve(args, pipeline, roles, limits, audit)
     finally:
         if audit is not None:
             audit.close()
 
 
-def _serve(args, pipeline, roles, audit) -> int:
+def _serve(args, pipeline, roles, limits, audit) -> int:
     from ..igtl.tracking_server import TrackingServer
 
     robot = robot_from_arguments(args)
     server = TrackingServer(pipeline, args.listen.host, args.listen.port, robot=robot, roles=roles,
-                            limits=Limits(max_clients=args.max_clients), audit=audit and audit.trail)
+                            limits=limits, audit=audit and audit.trail)
     if args.scan_plane != "off":
         try:
             server.scan_plane = ScanPlaneFollower(args.scan_plane, pipeline.registrar.model, args.plane_depth,

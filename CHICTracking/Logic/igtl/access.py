@@ -10,7 +10,7 @@ address.
 - `PeerRoles`: the `serve` roles -- ``clients`` may connect and receive what is broadcast,
   ``images`` may also send IMAGE, ``targets`` may also send TargetToScanner and RELEASE_TARGET,
   ``operators`` may also send STRING CHIC_OPERATOR (approve a robot phase, halt, retract);
-  a peer in any role may connect;
+  a peer in any role may connect; one in ``clients`` only is *receive-only* (`receive_only`);
 - `TargetOwner`: the first peer whose target was taken owns the target until it disconnects or
   releases it; another peer's target is refused meanwhile.
 """
@@ -76,6 +76,11 @@ class PeerRoles:
 
     def may_connect(self, host) -> bool:
         return host in self.clients or host in self.images or host in self.targets or host in self.operators
+
+    def receive_only(self, host) -> bool:
+        """A peer that may connect but send nothing we act on (the transport keeps the last slots
+        from it)."""
+        return host in self.clients and not (host in self.images or host in self.targets or host in self.operators)
 
     def __contains__(self, host) -> bool:
         # the transport's allow-list test: who may connect at all

@@ -20,6 +20,7 @@ Server::
     server = IGTLServer("127.0.0.1", 18944, on_message=cb)   # cb(connection, received)
     port = server.start()              # port 0 picks a free one
     server.broadcast(message)          # encoded once, queued to every client
+    server.broadcast(message, to=lambda conn: ...)   # ... to the clients `to` accepts
     server.stop(flush_s=1.0)           # what is queued gets up to 1 s to go out, then all close
 
 Rules on every connection:
@@ -40,21 +41,29 @@ Overflow policy (never silent):
 - outgoing, per connection: at most `Limits.send_queue_messages` messages and
   `Limits.send_queue_bytes` bytes wait; a new message that does not fit pushes out the OLDEST
   queued ones (the newest pose matters, a stale one does not), each drop counted in
-  `stats.dropped_out` and logged (first one, then every 100th). A peer that has not taken a byte
-  for `Limits.stall_timeout_s` while bytes wait is disconnected (it is not reading, or it
-  vanished; on Linux a byte is taken when the peer acknowledged it, elsewhere when it left the
-  transport's buffer); what
+  `stats.dropped_out` and logged (once a minute per peer host, `throttle.LogThrottle`). A peer
+  that has not taken a byte for `Limits.stall_timeout_s` while bytes wait is disconnected (it is
+  not reading, or it vanished; on Linux a byte is taken when the peer acknowledged it, elsewhere
+  when it left the transport's buffer); what
   waits in a queue when its connection closes is counted in `stats.dropped_out` too.
   `IGTLServer.totals()` sums these over every connection the server has had.
 - incoming on the client: `receive()` reads a queue of `queue_size` messages; when full the oldest
   is dropped, counted in `dropped_in` and logged the same way (`queue_size=0`: no queue, messages
   go to `on_message` only). The server has no incoming queue:
   its `on_message` decides (the tracking server keeps only the latest image).
-- connections beyond `Limits.max_clients` are refused (closed at once, logged); peers not in
-  `allow` (when given: IP strings, or anything a peer IP can be tested `in`, such as
-  `access.PeerRoles`) likewise; `on_refused(peer, reason)` hears of each. A message begun must be complete within
-  `Limits.message_timeout_s` or the connection is closed (a stalled sender cannot hold a slot).
-  Worst-case memory: max_clients x (send queue bytes + one body) = 32 x 16 MiB.
+- admission (slots by host and role): peers not in `allow` (when given: IP strings, or anything a
+  peer IP can be tested `in`, such as `access.PeerRoles`) are refused (closed at once); so is a
+  connection beyond `Limits.max_per_host` from one host, or beyond `Limits.max_clients` in all, and
+  a *receive-only* peer (`PeerRoles.receive_only`: the client role only) may not take the last
+  `Limits.reserved_slots` slots, which stay for the peers that send images, targets and operator
+  commands. Where a connection would be refused, the oldest connection of the same host that has
+  sent nothing since it connected is closed instead, and the new one admitted (a host can crowd out
+  only itself; a watcher that reconnects is not locked out by its own dead links). Each refusal and
+  eviction is logged (once a minute per host, with the count) and told to `on_refused(peer, reason)` /
+  `on_evicted(peer, reason)`. A connection that never sends is not timed out: a receive-only client
+  legitimately only reads (keep-alive below finds one that vanished). A message begun must be
+  complete within `Limits.message_timeout_s` or the connection is closed (a stalled sender cannot
+  hold a slot). Worst-case memory: max_clients x (send queue bytes + one body) = 32 x 16 MiB.
 """
 from __future__ import annotations
 
@@ -70,8 +79,10 @@ import threading
 import time
 from dataclasses import dataclass
 
-from .access import PeerRoles, PeerSet
+from ..core.errors import ConfigurationError
+from .access import PeerRoles, PeerSet, peer_ip
 from .messages import HEADER_SIZE, ProtocolError, decode, encode, parse_header
+from .throttle import LogThrottle
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +108,8 @@ class Limits:
     stall_timeout_s: float = 5.0
     message_timeout_s: float = 10.0
     max_clients: int = 32
+    max_per_host: int = 8      # connections from one peer address at once
+    reserved_slots: int = 4    # of max_clients, never given to a receive-only peer
     header_version: int = 1
     # A peer that vanished (power off, cable) without closing: on an idle link TCP keep-alive
     # probes it after `keepalive_idle_s`; data we sent, or probes, left unacknowledged for
@@ -108,6 +121,14 @@ class Limits:
     keepalive_interval_s: int = 1
     keepalive_probes: int = 3
     unacknowledged_timeout_s: float = 10.0
+
+    def __post_init__(self):
+        if self.max_clients < 1 or self.max_per_host < 1:
+            raise ConfigurationError(f"max clients ({self.max_clients}) and max per host ({self.max_per_host}) "
+                                     "must be at least 1")
+        if not 0 <= self.reserved_slots < self.max_clients:
+            raise ConfigurationError(f"reserved slots ({self.reserved_slots}) must be 0 or more and fewer than "
+                                     f"max clients ({self.max_clients})")
 
 
 @dataclass
@@ -174,9 +195,21 @@ def _set_keepalive(sock, limits: Limits) -> None:
                 log.debug("%s not set: %s", name, exc)
 
 
+# drops happen per message: one line a minute per peer host and kind, for every connection of a process
+_DROPS = LogThrottle()
+
+
+def host_of(peer) -> str:
+    """The peer address of a socket peer ``(host, port, ...)`` (IPv4-mapped IPv6 as IPv4): the key
+    of the per-host limits, whatever port each connection comes from."""
+    host = str(peer[0]) if isinstance(peer, tuple) and peer else str(peer)
+    address = peer_ip(host)
+    return str(address) if address is not None else host
+
+
 def _warn_counted(count: int, what: str, peer) -> None:
-    if count == 1 or count % 100 == 0:
-        log.warning("%s: %d message(s) dropped so far (%s)", peer, count, what)
+    if _DROPS.should_log((what, host_of(peer))):
+        log.warning("%s: %d message(s) dropped so far on this connection (%s)", peer, count, what)
 
 
 class Connection:
@@ -189,6 +222,7 @@ class Connection:
         self.reader, self.writer = reader, writer
         self.limits = limits
         self.peer = writer.get_extra_info("peername")
+        self.host = host_of(self.peer)
         self.stats = ConnectionStats()
         self.close_reason = ""
         self._on_message, self._on_closed = on_message, on_closed
@@ -197,6 +231,7 @@ class Connection:
         self._wakeup = asyncio.Event()
         self._last_progress = time.monotonic()
         self._closed = False
+        self.heard = False        # a byte came from the peer (it is not receive-only)
         self._in_flight = False   # a message taken from the queue whose write has not drained
         self._written = 0         # bytes handed to the transport so far
         self._taken_seen = 0      # of those, the bytes the peer had taken at the last enqueue
@@ -291,6 +326,7 @@ class Connection:
             while not self._closed:
                 # a peer may stay idle between messages, but not in the middle of one
                 first = await self.reader.readexactly(1)
+                self.heard = True
                 head = first + await asyncio.wait_for(self.reader.readexactly(HEADER_SIZE - 1),
                                                       self.limits.message_timeout_s)
                 header = parse_header(head)
@@ -351,16 +387,19 @@ class Connection:
 class IGTLServer:
     """Many clients at once. Callbacks run on the I/O thread:
     `on_message(connection, received)`, `on_connect(connection)`, `on_disconnect(connection)`,
-    `on_refused(peer, reason)`. `allow`: the peers accepted, tested `peer_ip in allow` (IP strings,
-    `access.PeerSet`, `access.PeerRoles`; None: any). Binds 127.0.0.1 unless told otherwise."""
+    `on_refused(peer, reason)`, `on_evicted(peer, reason)`. `allow`: the peers accepted, tested
+    `peer_ip in allow` (IP strings, `access.PeerSet`, `access.PeerRoles`; None: any); only
+    `PeerRoles` makes a peer receive-only. Binds 127.0.0.1 unless told otherwise."""
 
     def __init__(self, host="127.0.0.1", port=18944, on_message=None, on_connect=None,
                  on_disconnect=None, allow=None, limits: Limits | None = None, io: IOLoop | None = None,
-                 on_refused=None):
+                 on_refused=None, on_evicted=None):
         self.host, self.port = host, port
         self.limits = limits or Limits()
         self.allow = None if allow is None else (allow if isinstance(allow, PeerRoles) else PeerSet.parse(allow))
         self._on_refused = on_refused or (lambda peer, reason: None)
+        self._on_evicted = on_evicted or (lambda peer, reason: None)
+        self._admission_log = LogThrottle()
         self._on_message = on_message or (lambda c, r: None)
         self._on_connect = on_connect or (lambda c: None)
         self._on_disconnect = on_disconnect or (lambda c: None)
@@ -372,6 +411,7 @@ class IGTLServer:
         self.connections: dict[int, Connection] = {}
         self.accepted = 0
         self.refused = 0
+        self.evicted = 0
         self.closed_totals = ConnectionStats()   # summed over every connection that has closed
         self._stopping = False
 
@@ -420,9 +460,14 @@ class IGTLServer:
         if self.allow is not None and peer[0] not in self.allow:
             self._refuse(sock, peer, "not in the allow-list")
             return
-        if len(self.connections) >= self.limits.max_clients:
-            self._refuse(sock, peer, f"{len(self.connections)} clients already")
-            return
+        host = host_of(peer)
+        full = self._no_room(host)
+        if full:
+            victim = self._oldest_silent(host)
+            if victim is None or self._no_room(host, freed=1):
+                self._refuse(sock, peer, full)
+                return
+            self._evict(victim, full)
         reader, writer = await asyncio.open_connection(sock=sock, limit=_READ_BUFFER)
         conn = Connection(reader, writer, self.limits, self._on_message, self._closed)
         self.accepted += 1
@@ -430,9 +475,46 @@ class IGTLServer:
         log.info("client %s connected (%d now)", peer, len(self.connections))
         self._on_connect(conn)
 
+    def _no_room(self, host: str, freed: int = 0) -> str:
+        """Why a new connection from `host` cannot be served ("" when it can), with `freed` of that
+        host's connections closed first."""
+        limits = self.limits
+        same = sum(conn.host == host for conn in self.connections.values()) - freed
+        if same >= limits.max_per_host:
+            return f"{same} connections from {host} already (at most {limits.max_per_host} per host)"
+        total = len(self.connections) - freed
+        receive_only = isinstance(self.allow, PeerRoles) and self.allow.receive_only(host)
+        if receive_only and total >= limits.max_clients - limits.reserved_slots:
+            return (f"{total} clients already; the last {limits.reserved_slots} of {limits.max_clients} slots are "
+                    "kept for peers that send images, targets or operator commands")
+        if total >= limits.max_clients:
+            return f"{total} clients already (at most {limits.max_clients})"
+        return ""
+
+    def _oldest_silent(self, host: str) -> Connection | None:
+        """The oldest connection from `host` that has sent nothing since it connected."""
+        silent = [conn for conn in self.connections.values() if conn.host == host and not conn.heard]
+        return min(silent, key=lambda conn: conn.id, default=None)
+
+    def _evict(self, conn: Connection, full: str) -> None:
+        self.evicted += 1
+        reason = f"replaced by a newer connection from the same host: {full}"
+        key = ("evicted", conn.host)
+        if self._admission_log.should_log(key):
+            log.warning("closed %s, silent since it connected: %s (%d evicted from this host so far)", conn.peer,
+                        reason, self._admission_log.count(key))
+        conn.close(reason)
+        try:
+            self._on_evicted(conn.peer, reason)
+        except Exception:
+            log.exception("%s: eviction handler failed", conn.peer)
+
     def _refuse(self, sock, peer, reason):
         self.refused += 1
-        log.warning("refused %s: %s", peer, reason)
+        key = ("refused", host_of(peer))
+        if self._admission_log.should_log(key):
+            log.warning("refused %s: %s (%d refused from this host so far)", peer, reason,
+                        self._admission_log.count(key))
         sock.close()
         try:
             self._on_refused(peer, reason)
@@ -454,15 +536,17 @@ class IGTLServer:
                 setattr(out, name, getattr(out, name) + getattr(conn.stats, name))
         return out
 
-    def broadcast(self, message) -> None:
-        """Queue `message` to every client (thread-safe)."""
+    def broadcast(self, message, to=None) -> None:
+        """Queue `message` to every client, or to each one `to(connection)` is true for (thread-safe;
+        `to` is called on the I/O thread)."""
         message.header_version = self.limits.header_version
         data = encode(message)
-        self.io.call(self._broadcast, data)
+        self.io.call(self._broadcast, data, to)
 
-    def _broadcast(self, data):
+    def _broadcast(self, data, to=None):
         for conn in list(self.connections.values()):
-            conn.enqueue(data)
+            if to is None or to(conn):
+                conn.enqueue(data)
 
     def send(self, conn: Connection, message) -> None:
         """Queue `message` to one client (thread-safe)."""
