@@ -165,8 +165,9 @@ def test_tls_with_a_ca_refuses_plaintext_and_unsigned_clients_and_serves_a_signe
     assert wait_for(lambda: server.refused_associations == 3)
     scp.stop(server)
     rows = audit_rows(tmp_path / "db.sqlite", capsys)
-    assert [(r["action"], r["outcome"]) for r in rows] == [("association", "refused")] * 3
-    assert all(r["reason"].startswith("TLS handshake failed") for r in rows)
+    # one host, one kind, within a minute: one row that counts the three
+    assert [(r["action"], r["outcome"], r["count"]) for r in rows] == [("association", "refused", 3)]
+    assert rows[0]["reason"].startswith("TLS handshake failed")
 
 
 def test_a_silent_peer_does_not_hold_off_tls_associations(scp, pki):

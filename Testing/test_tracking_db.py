@@ -9,6 +9,7 @@ import pytest
 from CHICTracking.Logic.dicom import database as tdb
 from CHICTracking.Logic.dicom.database import (DatabaseError, FrameRecord, TrackingDB, connect, history_rows,
                                                load_session_poses)
+from CHICTracking.Logic.igtl.audit import AuditEvent
 
 
 def _instance(db, session, uid, frames=1, digest="d" * 64, series="1.2.3"):
@@ -65,6 +66,26 @@ def test_failed_migration_leaves_previous_version(tmp_path):
     assert conn.execute("PRAGMA user_version").fetchone()[0] == 1
     assert not conn.execute("SELECT name FROM sqlite_master WHERE name='b'").fetchall()
     conn.close()
+
+
+def test_audit_counts_migrate_from_version_2_and_version_2_reads_as_one_each(tmp_path):
+    path = tmp_path / "v2.sqlite"
+    conn = connect(path, target_version=2)   # as an older CHICTracking left it
+    conn.execute("INSERT INTO sessions(started, source) VALUES ('2026-01-01T00:00:00+00:00', 'serve')")
+    conn.execute("INSERT INTO audit(session_id, time, time_unix, peer, identity, action, outcome, reason)"
+                 " VALUES (1, '2026-01-01T00:00:01+00:00', 1.0, '10.0.0.5:4000', '', 'connection', 'refused', 'x')")
+    conn.close()
+    read = tdb.connect_readonly(path)      # read as it is: no count column, each row one event
+    assert [r["count"] for r in tdb.audit_rows(read)] == [1]
+    read.close()
+    with TrackingDB(path) as db:            # migrated to the current version
+        assert db.query("PRAGMA user_version")[0][0] == tdb.SCHEMA_VERSION
+        later = AuditEvent("connection", "refused", "10.0.0.5:4001", "", "y", tdb.utc_now().unix)
+        (row_id,) = db.write_audit(1, [(later, 3)])
+        db.write_audit(1, [], [(row_id, 40)])
+    read = tdb.connect_readonly(path)
+    assert [(r["peer"], r["count"]) for r in tdb.audit_rows(read, 1)] == [("10.0.0.5:4000", 1), ("10.0.0.5:4001", 40)]
+    read.close()
 
 
 def test_not_a_database_is_a_clear_error(tmp_path):

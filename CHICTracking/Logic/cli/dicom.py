@@ -15,8 +15,8 @@
 ``history --refusals`` lists the data sets refused on receipt instead (``dicom.database.refusal_rows``):
 one line per refusal (time, sender, SOP Instance UID, C-STORE status, whole reason), or ``--json`` /
 ``--csv`` of its fields. ``history --audit`` lists the audit trail instead (``dicom.database.audit_rows``):
-one line per event (time, peer, AE title or device, action, outcome, reason), or ``--json`` /
-``--csv`` of its fields.
+one line per row (time, peer, AE title or device, action, outcome, reason, and "x N" when the row
+stands for N refusals or evictions from that host within a minute), or ``--json`` / ``--csv`` of its fields.
 Exit codes: 0 done; 1 `replay` could not read some images back, `bench-dicom` failed; 2 a usage
 error, a database or session that cannot be opened, an address that cannot be used.
 """
@@ -91,7 +91,8 @@ def add_subcommand(subparsers) -> None:
                         "status and the whole reason (text, one line each, unless --json or --csv)")
     p.add_argument("--audit", action="store_true",
                    help="the audit trail instead: targets, releases, corrections sent to a robot, refused "
-                        "associations and connections (text, one line each, unless --json or --csv)")
+                        "associations, connections and messages, evicted connections (text, one line each, "
+                        "refusals from one host counted a minute a line, unless --json or --csv)")
     p.set_defaults(func=run_history)
 
     p = subparsers.add_parser("replay", help="stream a stored session out as OpenIGTLink IMAGE messages",
@@ -279,8 +280,9 @@ def refusal_line(row) -> str:
 
 
 def audit_line(row) -> str:
+    times = f"  x {row['count']} within a minute from this host" if row["count"] > 1 else ""
     return (f"{row['time']}  {row['peer']}  {row['identity'] or '-'}  {row['action']} {row['outcome']}: "
-            f"{row['reason'] or '-'}")
+            f"{row['reason'] or '-'}{times}")
 
 
 # --- replay -----------------------------------------------------------------------------------

@@ -2,9 +2,17 @@
 
 Events come from the OpenIGTLink I/O thread, the tracker and the association threads; a commit
 waits for the disk (``synchronous=FULL``), which none of them may do. So `AuditStore` queues each
-event and one thread writes what is queued in one transaction (``TrackingDB.add_audit``). The queue
-holds at most ``max_queued`` events: beyond that (a peer flooding refused targets faster than the
-disk commits) the oldest is dropped, counted in ``dropped`` and logged, as the transport drops
+event and one thread writes what is queued in one transaction (``TrackingDB.write_audit``).
+
+A flood cannot grow the table without bound: a refusal or an eviction (``audit.FLOODABLE``) opens
+a row for its peer host, action and outcome, and every like one in the next `window_s` seconds
+(60) adds to that row's ``count`` instead of a row of its own -- one row per peer host and kind a
+minute, the first event's time, address, identity and reason, and how many there were. The first
+is written at once, the count follows with the next write. Everything else (targets taken,
+releases, corrections sent) is a row each.
+
+The queue holds at most ``max_queued`` rows to write: beyond that (a disk slower than the peers)
+the oldest is dropped, counted in ``dropped`` and logged (once a minute), as the transport drops
 messages. ``close`` writes what is left.
 """
 from __future__ import annotations
@@ -12,21 +20,35 @@ from __future__ import annotations
 import collections
 import logging
 import threading
+from dataclasses import dataclass
 
-from ..igtl.audit import AuditTrail
+from ..igtl.audit import FLOODABLE, AuditEvent, AuditTrail, host_text
+from ..igtl.throttle import LogThrottle
 from .database import TrackingDB
 
 log = logging.getLogger(__name__)
 
 
+@dataclass
+class _Row:
+    """One audit row: its first event, how many events it stands for, and once written its id."""
+    event: AuditEvent
+    count: int = 1
+    row_id: int | None = None
+    queued: bool = True   # waiting in the queue (a new row, or a count not yet written)
+
+
 class AuditStore:
     """Called with each audit event: queues it for session ``session_id`` of ``db``."""
 
-    def __init__(self, db: TrackingDB, session_id: int | None, max_queued: int = 10000):
+    def __init__(self, db: TrackingDB, session_id: int | None, max_queued: int = 10000, window_s: float = 60.0):
         self.db, self.session_id = db, session_id
         self.dropped = 0
-        self._queue: collections.deque = collections.deque()
+        self._queue: collections.deque[_Row] = collections.deque()
         self._max = max_queued
+        self._windows = LogThrottle(window_s)   # True: a new row for this peer host and kind
+        self._open: dict[tuple, _Row] = {}      # the row each (host, action, outcome) adds to now
+        self._drops = LogThrottle()
         self._cond = threading.Condition()
         self._closing = False
         self._thread = threading.Thread(target=self._run, name="audit-writer", daemon=True)
@@ -38,13 +60,31 @@ class AuditStore:
                 log.warning("audit event after close, not stored: %s %s from %s", event.action, event.outcome,
                             event.peer)
                 return
-            if len(self._queue) >= self._max:
-                self._queue.popleft()
-                self.dropped += 1
-                if self.dropped == 1 or self.dropped % 100 == 0:
-                    log.warning("audit queue full: %d event(s) dropped so far (the log has them)", self.dropped)
-            self._queue.append(event)
-            self._cond.notify()
+            if event.outcome in FLOODABLE:
+                key = (host_text(event.peer), event.action, event.outcome)
+                opened = self._windows.should_log(key)
+                row = self._open.get(key)
+                if not opened and row is not None:
+                    row.count += 1
+                    if not row.queued:
+                        row.queued = True
+                        self._enqueue(row)
+                    return
+                row = self._open[key] = _Row(event)
+                if len(self._open) > self._windows.max_keys:
+                    del self._open[next(iter(self._open))]
+            else:
+                row = _Row(event)
+            self._enqueue(row)
+
+    def _enqueue(self, row: _Row) -> None:
+        if len(self._queue) >= self._max:
+            self._queue.popleft().queued = False
+            self.dropped += 1
+            if self._drops.should_log("full"):
+                log.warning("audit queue full: %d row(s) dropped so far (the log has them)", self.dropped)
+        self._queue.append(row)
+        self._cond.notify()
 
     def _run(self) -> None:
         while True:
@@ -53,12 +93,19 @@ class AuditStore:
                     self._cond.wait()
                 if not self._queue:
                     return
-                batch = list(self._queue)
+                batch = [(row, row.count) for row in self._queue]
                 self._queue.clear()
+                for row, _ in batch:
+                    row.queued = False
+            new = [(row, count) for row, count in batch if row.row_id is None]
             try:
-                self.db.add_audit(self.session_id, batch)
+                ids = self.db.write_audit(self.session_id, [(row.event, count) for row, count in new],
+                                          [(row.row_id, count) for row, count in batch if row.row_id is not None])
             except Exception:   # the log has every event; the server keeps serving
-                log.exception("cannot store %d audit event(s)", len(batch))
+                log.exception("cannot store %d audit row(s)", len(batch))
+                continue
+            for (row, _), row_id in zip(new, ids):
+                row.row_id = row_id
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Write what is queued (up to `timeout_s` s) and stop; later events are logged only."""

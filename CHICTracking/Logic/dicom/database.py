@@ -19,7 +19,9 @@ What is stored (schema version ``SCHEMA_VERSION``, kept in ``PRAGMA user_version
 - ``audit``       (version 2) who steered: every target taken or refused, every release of the
                   target, every correction sent to a robot, every association or connection
                   refused -- time, peer address, AE title or device name, action, outcome, reason
-                  (``igtl.audit.AuditEvent``; README "Security").
+                  (``igtl.audit.AuditEvent``; README "Security"); (version 3) ``count``: how many
+                  like it the row stands for (refusals and evictions: one row per peer host, action
+                  and outcome a minute, ``dicom.audit_store``; 1 for everything else).
 
 Durability: WAL with ``synchronous=FULL`` so a transaction is on disk when ``commit`` returns; a
 C-STORE is acknowledged only after that, which is what makes ``kill -9`` (and power loss) lose
@@ -51,7 +53,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from ..core.errors import CHICTrackingError
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 _SCHEMA_V1 = """
 CREATE TABLE sessions (
@@ -162,7 +164,13 @@ def _migrate_1_to_2(conn: sqlite3.Connection) -> None:
     _run_script(conn, _AUDIT_V2)
 
 
-MIGRATIONS: dict[int, Callable[[sqlite3.Connection], None]] = {0: _migrate_0_to_1, 1: _migrate_1_to_2}
+def _migrate_2_to_3(conn: sqlite3.Connection) -> None:
+    # the rows already there each stand for one event
+    conn.execute("ALTER TABLE audit ADD COLUMN count INTEGER NOT NULL DEFAULT 1")
+
+
+MIGRATIONS: dict[int, Callable[[sqlite3.Connection], None]] = {0: _migrate_0_to_1, 1: _migrate_1_to_2,
+                                                               2: _migrate_2_to_3}
 
 
 class DatabaseError(CHICTrackingError, RuntimeError):
@@ -408,13 +416,19 @@ class TrackingDB:
             " VALUES (?,?,?,?,?,?,?)",
             (result_id, recipient, device_name, _json(matrix), sent, int(delivered), reason)).lastrowid)
 
-    def add_audit(self, session_id: int | None, events: Sequence) -> None:
-        """Store `igtl.audit.AuditEvent`s (any objects with its fields) in one transaction."""
-        rows = [(session_id, _iso(e.time_unix), e.time_unix, e.peer, e.identity, e.action, e.outcome, e.reason)
-                for e in events]
-        self._write(lambda c: c.executemany(
-            "INSERT INTO audit(session_id, time, time_unix, peer, identity, action, outcome, reason)"
-            " VALUES (?,?,?,?,?,?,?,?)", rows))
+    def write_audit(self, session_id: int | None, new: Sequence[tuple[Any, int]],
+                    counts: Sequence[tuple[int, int]] = ()) -> list[int]:
+        """In one transaction: store `new` rows, each an `igtl.audit.AuditEvent` (any object with
+        its fields) and the count of events it stands for, and set the count of rows already stored
+        (``counts``: (row id, count) pairs). Returns the new rows' ids, in order."""
+        def write(c):
+            ids = [c.execute("INSERT INTO audit(session_id, time, time_unix, peer, identity, action, outcome, reason,"
+                             " count) VALUES (?,?,?,?,?,?,?,?,?)",
+                             (session_id, _iso(e.time_unix), e.time_unix, e.peer, e.identity, e.action, e.outcome,
+                              e.reason, count)).lastrowid for e, count in new]
+            c.executemany("UPDATE audit SET count=? WHERE id=?", [(count, row_id) for row_id, count in counts])
+            return ids
+        return self._write(write)
 
 
 def _spot_count(spots) -> int | None:
@@ -513,18 +527,20 @@ def history_rows(conn: sqlite3.Connection, session_id: int | None = None,
     return out
 
 
-AUDIT_FIELDS = ("session_id", "time", "peer", "identity", "action", "outcome", "reason")
+AUDIT_FIELDS = ("session_id", "time", "peer", "identity", "action", "outcome", "reason", "count")
 
 
 def audit_rows(conn: sqlite3.Connection, session_id: int | None = None, all_sessions: bool = False) -> list[dict]:
     """The audit trail (``AUDIT_FIELDS``, oldest first) of one session (None: the latest) or every
-    session; a database of schema version 1 has none (empty list)."""
+    session; a database of schema version 1 has none (empty list), one of version 2 counts 1 a row."""
     if not conn.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name='audit'").fetchone():
         return []
     where = session_filter(conn, session_id, all_sessions)
     if where is None:
         return []
-    rows = conn.execute(f"SELECT {', '.join(AUDIT_FIELDS)} FROM audit {where.sql} ORDER BY id",
+    columns = {r[1] for r in conn.execute("PRAGMA table_info(audit)")}
+    selected = [f if f in columns else "1" for f in AUDIT_FIELDS]
+    rows = conn.execute(f"SELECT {', '.join(selected)} FROM audit {where.sql} ORDER BY id",
                         where.params).fetchall()
     return [dict(zip(AUDIT_FIELDS, tuple(r))) for r in rows]
 

@@ -2,11 +2,15 @@
 
 What is recorded (README "Security"): every TargetToScanner taken or refused and every
 RELEASE_TARGET, every correction (plain) or pose (BRP NPOS) sent to a robot with the peer whose
-target it was computed from, every OpenIGTLink connection and DICOM association refused. Each is an
-`AuditEvent`; `AuditTrail.record` logs it (INFO when accepted or sent, WARNING when refused),
-counts it by (action, outcome) and passes it to the sink -- `dicom-serve`, and `serve --db`, write
-it to the tracking database's ``audit`` table (``dicom.audit_store``). Without a sink the log is the
-whole record.
+target it was computed from, every OpenIGTLink connection and DICOM association refused, every
+connection closed to make room (evicted), and every message refused NOT_PERMITTED (an IMAGE, target
+or operator command outside its sender's role, a forged robot report). Each is an `AuditEvent`;
+`AuditTrail.record` counts it by (action, outcome), logs it (INFO when accepted or sent; a refusal
+or eviction at WARNING, the first of each peer host, action and outcome in a minute, with the count
+so far: a flood costs a line a minute) and passes it to the sink -- `dicom-serve`, and `serve
+--db`, write it to the tracking database's ``audit`` table (``dicom.audit_store``, which keeps one
+row per peer host, action and outcome a minute for refusals and evictions, with their count).
+Without a sink the log is the whole record.
 """
 from __future__ import annotations
 
@@ -16,16 +20,21 @@ import threading
 import time
 from dataclasses import dataclass
 
+from .throttle import LogThrottle
+
 log = logging.getLogger(__name__)
 
 # outcomes: what happened to the request
-ACCEPTED, REFUSED, SENT, RELEASED = "accepted", "refused", "sent", "released"
+ACCEPTED, REFUSED, SENT, RELEASED, EVICTED = "accepted", "refused", "sent", "released", "evicted"
+# what a peer can make happen at any rate: logged and stored once a minute per peer host, counted
+FLOODABLE = (REFUSED, EVICTED)
 
 
 @dataclass(frozen=True)
 class AuditEvent:
-    """One decision. ``action``: association, connection, target, release or correction;
-    ``outcome``: accepted, refused, sent or released; ``peer``: ``IP:port`` of the sender (the
+    """One decision. ``action``: association, connection, target, release, correction, or for a
+    message refused NOT_PERMITTED image, operator or robot_report; ``outcome``: accepted, refused,
+    sent, released or evicted; ``peer``: ``IP:port`` of the sender (the
     robot's address for a correction); ``identity``: the calling AE title or the OpenIGTLink
     device name; ``reason``: why (a refusal's reason, a correction's target source); ``time_unix``:
     seconds since the epoch."""
@@ -35,6 +44,14 @@ class AuditEvent:
     identity: str
     reason: str
     time_unix: float
+
+
+def host_text(peer: str) -> str:
+    """The host part of a `peer_text` (``10.0.0.5:4000`` -> ``10.0.0.5``, ``[::1]:4000`` -> ``::1``)."""
+    host, sep, port = peer.rpartition(":")
+    if not sep or not port.isdigit():
+        return peer
+    return host[1:-1] if host.startswith("[") and host.endswith("]") else host
 
 
 def peer_text(peer) -> str:
@@ -53,13 +70,19 @@ class AuditTrail:
         self.sink = sink
         self.counts: collections.Counter = collections.Counter()   # (action, outcome) -> events
         self._lock = threading.Lock()   # the I/O and the tracker thread both record
+        self._floods = LogThrottle()
 
     def record(self, action: str, outcome: str, peer, identity: str = "", reason: str = "") -> AuditEvent:
         event = AuditEvent(action, outcome, peer_text(peer), identity, reason, time.time())
         with self._lock:
             self.counts[(action, outcome)] += 1
-        level = logging.WARNING if outcome == REFUSED else logging.INFO
-        log.log(level, "audit: %s %s from %s (%s): %s", action, outcome, event.peer, identity or "-", reason or "-")
+        if outcome not in FLOODABLE:
+            log.info("audit: %s %s from %s (%s): %s", action, outcome, event.peer, identity or "-", reason or "-")
+        else:
+            key = (host_text(event.peer), action, outcome)
+            if self._floods.should_log(key):
+                log.warning("audit: %s %s from %s (%s): %s (%d from this host so far)", action, outcome, event.peer,
+                            identity or "-", reason or "-", self._floods.count(key))
         if self.sink is not None:
             try:
                 self.sink(event)

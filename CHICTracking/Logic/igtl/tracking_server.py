@@ -14,9 +14,13 @@ Wire names (docs/design.md §5; all frames scanner RAS, mm):
 - out STATUS CHICStatus         after every image: code 1 with the pose quality, else the code and
                                 reason of the refusal (see ``tracking.status`` for the codes); an
                                 image skipped because a newer one arrived gets code 6 BUSY, one
-                                that is not a single slice code 10 CONFIG_ERROR (BAD_IMAGE); a
-                                TargetToScanner that is not rigid gets code 10 (BAD_TARGET), to
-                                its sender, and the previous target stays;
+                                that is not a single slice code 10 CONFIG_ERROR (BAD_IMAGE). It
+                                carries the image's timestamp (the received time when the sender
+                                left it 0) and goes to the image's sender and to every client that
+                                has sent no IMAGE (the watchers), not to other scanners; a
+                                published output with no OpenIGTLink sender (dicom-serve) goes to
+                                every client. A TargetToScanner that is not rigid gets code 10
+                                (BAD_TARGET), to its sender, and the previous target stays;
 - out STATUS CHICRobotLink      every change of the robot link or BRP workphase (code 1 OK,
                                 13 connecting, 7 disconnected, 2 fault, 14 robot halted); a client
                                 that connects is told the current one;
@@ -30,12 +34,14 @@ Wire names (docs/design.md §5; all frames scanner RAS, mm):
                                 last plane stays (no accepted or no continuous pose).
 Roles (``access.PeerRoles``, loopback by default): a peer in any role may connect and receives what
 is broadcast; only `images` peers may send IMAGE and only `targets` peers TargetToScanner and
-RELEASE_TARGET. A message outside its sender's role, and a robot report (CURRENT_POSITION,
-CURRENT_STATUS, REACHABLE_TARGET, TARGET) from a client -- robot reports are taken only from the
-robot link this server opened -- is answered with CHICStatus code 5 NOT_PERMITTED, counted in
-`stats.not_permitted`, logged, and changes nothing. Targets taken and refused, releases, refused
-connections and every correction sent to the robot (with the peer whose target it came from) go
-to the audit trail (``audit.AuditTrail``).
+RELEASE_TARGET, only `operators` peers CHIC_OPERATOR. A message outside its sender's role, and a
+robot report (CURRENT_POSITION, CURRENT_STATUS, REACHABLE_TARGET, TARGET) from a client -- robot
+reports are taken only from the robot link this server opened -- is answered with CHICStatus code 5
+NOT_PERMITTED, counted in `stats.not_permitted`, audited, and changes nothing. Targets taken and
+refused, releases, every message refused NOT_PERMITTED, refused and evicted connections (the
+transport's slots by host and role) and every correction sent to the robot (with the peer whose
+target it came from) go to the audit trail (``audit.AuditTrail``, which logs and stores refusals
+once a minute per peer host and kind, with their count).
 Every outgoing TRANSFORM carries the acquisition timestamp of the image it was measured on (the
 IMAGE header timestamp; the received time when the sender left it 0), so a client can pair poses
 with images and measure latency.
@@ -60,7 +66,7 @@ from ..core.transforms import orthonormalize
 from ..tracking.pipeline import TrackingOutput, TrackingPipeline
 from ..tracking.status import VERDICT_CODES, StatusCode, robot_refusal_code
 from .access import PeerRoles, TargetOwner
-from .audit import ACCEPTED, REFUSED, RELEASED, SENT, AuditTrail, peer_text
+from .audit import ACCEPTED, EVICTED, REFUSED, RELEASED, SENT, AuditTrail, peer_text
 from .crc import crc64
 from .messages import ProtocolError, StatusMessage, TransformMessage, slice_from_image_message
 from .transport import IGTLServer, Limits
@@ -69,6 +75,10 @@ log = logging.getLogger(__name__)
 
 # What only the robot says; from a client such a message is an impostor's, never a robot report.
 ROBOT_REPORTS = ("CURRENT_POSITION", "CURRENT_STATUS", "REACHABLE_TARGET", "TARGET")
+# the audit action of a message refused NOT_PERMITTED, by device name (an IMAGE by its type)
+_REFUSED_ACTIONS = {"TargetToScanner": "target", "RELEASE_TARGET": "release", "CHIC_OPERATOR": "operator",
+                    **{name: "robot_report" for name in ROBOT_REPORTS}}
+_ROLE_OPTIONS = {"image": "--image-from", "target": "--target-from", "operator": "--operator-from"}
 
 
 @dataclass
@@ -93,7 +103,7 @@ class Published:
     clients: int                          # clients connected when the TRANSFORMs were broadcast
     correction: np.ndarray | None         # the Correction every client got, as sent; None: not sent
     robot_verdict: GateVerdict | None     # the robot link's answer to the offer; None: no robot link
-    status_code: int                      # the CHICStatus code every client got
+    status_code: int                      # the CHICStatus code sent (to the sender and the watchers)
     status_name: str = ""                 # ... its verdict name and text, the robot's answer included
     status_text: str = ""
 
@@ -127,6 +137,7 @@ class TrackingServer:
         self.on_slice = None
         self.on_untracked = None
         self.scan_plane = None   # a tracking.scan_plane.ScanPlaneFollower: PLANE_0 to the image's sender
+        self._image_senders: set[int] = set()   # connections that sent an IMAGE (I/O thread only)
         self._mailbox = None
         self._cond = threading.Condition()
         self._stop = False
@@ -134,7 +145,7 @@ class TrackingServer:
         self._robot_stopped = False
         self.server = IGTLServer(host, port, on_message=self._received, on_connect=self._connected,
                                  on_disconnect=self._disconnected, allow=self.roles, limits=limits,
-                                 on_refused=self._refused)
+                                 on_refused=self._refused, on_evicted=self._evicted)
         self._worker = threading.Thread(target=self._track_loop, name="tracker", daemon=True)
         if robot is not None:
             robot.on_link_state = self._link_state
@@ -204,21 +215,16 @@ class TrackingServer:
     def _permitted(self, conn, message, peers, role) -> bool:
         if conn.peer[0] in peers:
             return True
-        option = {"image": "--image-from", "target": "--target-from"}[role]
         self._not_permitted(conn, message, f"{message.message_type} {message.device_name}: {conn.peer[0]} "
-                                           f"has no {role} role ({option})")
+                                           f"has no {role} role ({_ROLE_OPTIONS[role]})")
         return False
 
     def _not_permitted(self, conn, message, reason) -> None:
+        # every refusal is audited: the trail logs and stores a flood once a minute per host and kind
         self.stats.not_permitted += 1
         self._status_to(conn, VERDICT_CODES["NOT_PERMITTED"], "NOT_PERMITTED", reason)
-        if message.device_name in ("TargetToScanner", "RELEASE_TARGET"):
-            action = "target" if message.device_name == "TargetToScanner" else "release"
-            self.audit.record(action, REFUSED, conn.peer, message.device_name, f"NOT_PERMITTED: {reason}")
-        elif self.stats.not_permitted == 1 or self.stats.not_permitted % 100 == 0:
-            # images can come 30 a second: the first refusal and every 100th, as drops are logged
-            log.warning("%s: refused (NOT_PERMITTED, %d so far): %s", peer_text(conn.peer),
-                        self.stats.not_permitted, reason)
+        action = "image" if message.message_type == "IMAGE" else _REFUSED_ACTIONS.get(message.device_name, "message")
+        self.audit.record(action, REFUSED, conn.peer, message.device_name, f"NOT_PERMITTED: {reason}")
 
     def _target(self, conn, message) -> None:
         owner = self._owner.other_than(conn)
@@ -268,16 +274,20 @@ class TrackingServer:
     def _refused(self, peer, reason) -> None:
         self.audit.record("connection", REFUSED, peer, "", reason)
 
+    def _evicted(self, peer, reason) -> None:
+        self.audit.record("connection", EVICTED, peer, "", reason)
+
     def _image(self, conn, message, received_time):
         self.stats.images += 1
+        self._image_senders.add(conn.id)
+        acquired = message.timestamp if message.timestamp > 0 else received_time
         try:
             image = slice_from_image_message(message)
         except ProtocolError as exc:
             self.stats.bad_images += 1
             log.warning("unusable IMAGE from %s: %s", conn.peer, exc)
-            self._untracked("BAD_IMAGE", str(exc), message.timestamp or None)
+            self._untracked("BAD_IMAGE", str(exc), message.timestamp or None, acquired, conn.id)
             return
-        acquired = message.timestamp if message.timestamp > 0 else received_time
         with self._cond:
             replaced = self._mailbox
             # A stream is one device's images on one connection: a pose measured on another
@@ -286,25 +296,32 @@ class TrackingServer:
             self._cond.notify()
         if replaced is not None:
             self.stats.skipped += 1
-            self._untracked("SKIPPED", "skipped: a newer image arrived before it was tracked", replaced[2])
+            self._untracked("SKIPPED", "skipped: a newer image arrived before it was tracked", replaced[2],
+                            replaced[2], replaced[3][0])
 
-    def _untracked(self, name, text, timestamp):
-        self._broadcast_status(VERDICT_CODES[name], name, text, timestamp)
+    def _untracked(self, name, text, timestamp, acquired, sender):
+        self._answer_image(sender, VERDICT_CODES[name], name, text, acquired)
         if self.on_untracked is not None:
             self.on_untracked(name, text, timestamp)
 
     def _status_to(self, conn, code, name, text):
         self.server.send(conn, StatusMessage(code, 0, name[:20], text, device_name="CHICStatus"))
 
-    def _broadcast_status(self, code, name, text, timestamp=None):
-        self.server.broadcast(StatusMessage(code, 0, name[:20], text, device_name="CHICStatus",
-                                            timestamp=timestamp))
+    def _answer_image(self, sender, code, name, text, acquired):
+        """CHICStatus for an image stamped `acquired` (s): to its sender, the connection with id
+        `sender`, and to the clients that send no images; to every client when `sender` is None."""
+        def addressed(conn):   # on the I/O thread, where _image_senders changes
+            return conn.id == sender or conn.id not in self._image_senders
+
+        self.server.broadcast(StatusMessage(code, 0, name[:20], text, device_name="CHICStatus", timestamp=acquired),
+                              to=None if sender is None else addressed)
 
     def _link_state(self, code, name, text):
         self._link = (code, name[:20], text)
         self.server.broadcast(StatusMessage(code, 0, name[:20], text, device_name="CHICRobotLink"))
 
     def _disconnected(self, conn):
+        self._image_senders.discard(conn.id)
         self.pipeline.forget_where(lambda stream: isinstance(stream, tuple) and stream[0] == conn.id)
         if self._owner.release(conn):
             self.audit.record("release", RELEASED, conn.peer, "", f"owner disconnected ({conn.close_reason})")
@@ -337,7 +354,7 @@ class TrackingServer:
         self.stats.processing_ms.append(output.processing_ms)
         if len(self.stats.processing_ms) > 10000:
             del self.stats.processing_ms[:5000]
-        published = self.publish(output)
+        published = self.publish(output, sender=stream[0])
         # counted here rather than in publish: stats describe this server's own tracker, and
         # outputs published for other callers (dicom-serve) are accounted for by those callers
         self.stats.poses_sent += output.pose is not None
@@ -367,16 +384,17 @@ class TrackingServer:
                                              device_name="CHICScanPlane", timestamp=output.acquired_time))
         return decision
 
-    def publish(self, output: TrackingOutput) -> Published:
+    def publish(self, output: TrackingOutput, sender: int | None = None) -> Published:
         """Send one `TrackingOutput` (tracked here or elsewhere) out as `serve` does.
 
         To every connected client: TRANSFORM FiducialToScanner when `output.pose` is set (the
         pipeline's pose gates passed), TRANSFORM Correction (orthonormalized) when
-        `output.correction` is set, and always STATUS CHICStatus, all stamped with
-        `output.acquired_time`.  To the robot link, if there is one: its `offer(output)`, which
-        sends only when `output.robot_ok` (every tracking gate passed) and the link's own gates
-        pass (plain: link up and robot status OK, sends Correction; BRP: MOVE_TO_TARGET, sends
-        NPOS).  The CHICStatus carries the pipeline's verdict with the robot's answer appended; a
+        `output.correction` is set; and STATUS CHICStatus to the image's sender (`sender`, the id of
+        its connection) and the clients that send no images, or to every client when `sender` is
+        None (an output tracked elsewhere); all stamped with `output.acquired_time`.  To the robot
+        link, if there is one: its `offer(output)`, which sends only when `output.robot_ok` (every
+        tracking gate passed) and the link's own gates pass (plain: link up and robot status OK,
+        sends Correction; BRP: MOVE_TO_TARGET, sends NPOS).  The CHICStatus carries the pipeline's verdict with the robot's answer appended; a
         robot refusal of an output the tracking gates passed becomes the verdict (13 NOT_READY,
         14 MANUAL_MODE).  Returns what was sent, so a caller can record each send.
         """
@@ -401,7 +419,7 @@ class TrackingServer:
                 code, name = robot_refusal_code(robot_verdict.reason), robot_verdict.name.upper()
                 text += f"; robot refused: {robot_verdict.reason}"
                 log.info("robot gate refused: %s", robot_verdict.reason)
-        self._broadcast_status(code, name, text, acquired)
+        self._answer_image(sender, code, name, text, acquired)
         return Published(clients=clients, correction=correction, robot_verdict=robot_verdict, status_code=code,
                          status_name=name, status_text=text)
 
