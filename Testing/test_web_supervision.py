@@ -12,6 +12,7 @@ refusals with its reason.
 Without a browser: the access token on a non-local bind (HTTP and the event stream), a stalled page
 that never slows the tracker, dicom-serve's feed, and both commands' --web option.
 """
+import http.client
 import json
 import os
 import re
@@ -321,6 +322,55 @@ def test_a_non_local_bind_requires_the_token(browser):
         web.stop()
 
 
+def request(port, path, host, method="GET", headers=None, address="127.0.0.1") -> int:
+    """The status of one HTTP request to the page on `address`:`port` with this ``Host`` header, as
+    a browser would send it for a page whose name resolves to that address (DNS rebinding)."""
+    connection = http.client.HTTPConnection(address, port, timeout=5)
+    try:
+        connection.putrequest(method, path, skip_host=True, skip_accept_encoding=True)
+        connection.putheader("Host", host)
+        for name, value in (headers or {}).items():
+            connection.putheader(name, value)
+        connection.endheaders()
+        return connection.getresponse().status
+    finally:
+        connection.close()
+
+
+def test_a_local_page_answers_only_its_own_host_names():
+    """DNS rebinding: a page elsewhere whose name now resolves to 127.0.0.1 asks with its own name
+    in ``Host``; the local page (no token) answered it with the pose state and the pixels."""
+    feed = SupervisionFeed(MODEL)
+    feed.observe(*tracked_output())
+    web = SupervisionServer(feed, port=0)
+    web.start()
+    try:
+        port = web.port
+        for host in (f"127.0.0.1:{port}", f"localhost:{port}", f"LocalHost:{port}", f"[::1]:{port}"):
+            assert request(port, "/state", host) == 200, host
+        assert request(port, "/slice/1", f"127.0.0.1:{port}") == 200
+        for path in ("/", "/state", "/events", "/slice/1", "/static/supervision.js"):
+            for host in (f"attacker.example:{port}", "attacker.example", f"127.0.0.1:{port + 1}", "127.0.0.1",
+                         f"127.0.0.2:{port}", ""):
+                assert request(port, path, host) == 421, (path, host)
+        # a request that could change something from another origin is refused before any route
+        assert request(port, "/state", f"127.0.0.1:{port}", "POST", {"Origin": "http://attacker.example"}) == 403
+        assert request(port, "/state", f"127.0.0.1:{port}", "POST", {"Origin": "null"}) == 403
+        assert request(port, "/state", f"127.0.0.1:{port}", "POST", {"Origin": f"http://127.0.0.1:{port}"}) == 405
+    finally:
+        web.stop()
+
+    token = SupervisionServer(feed, "127.0.0.2", 0)   # with a token, the token decides, as before
+    token.start()
+    try:
+        bearer = {"Authorization": f"Bearer {token.token}"}
+        host = f"chic.hospital.example:{token.port}"
+        assert request(token.port, "/state", host, headers=bearer, address="127.0.0.2") == 200
+        assert request(token.port, "/state", host, address="127.0.0.2") == 401
+    finally:
+        token.stop()
+
+
 def test_a_stalled_page_never_slows_the_tracker():
     feed = SupervisionFeed(MODEL)
     image, output = tracked_output()
@@ -330,7 +380,7 @@ def test_a_stalled_page_never_slows_the_tracker():
     page.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)   # a page that reads almost nothing
     page.connect(("127.0.0.1", web.port))
     try:
-        page.sendall(b"GET /events HTTP/1.1\r\nHost: page\r\n\r\n")
+        page.sendall(f"GET /events HTTP/1.1\r\nHost: 127.0.0.1:{web.port}\r\n\r\n".encode())
         data = b""
         while b"\n\n" not in data:   # the page's first message: the (empty) state as it opened
             data += page.recv(4096)

@@ -1,6 +1,6 @@
 """The supervision page's ASGI application (Starlette): read-only, pushed by server-sent events.
 
-Routes (every one behind the access token when there is one):
+Routes (every one behind the access token when there is one, else behind the Host check):
 - ``GET /``                 the page (``static/index.html``; its script and style are under /static);
 - ``GET /static/…``         the page's script and style, shipped in the package (no CDN);
 - ``GET /events``           ``text/event-stream``: one JSON message at once (the current state, the
@@ -15,6 +15,12 @@ Nothing changes the session: no route takes a command.
 The token (`token_gate`): given as ``?token=`` (the URL printed at start), then carried by an
 HttpOnly cookie set on that answer, or as ``Authorization: Bearer``. Missing: 401; wrong: 403;
 compared in constant time.
+
+Without a token (`host_gate`): the page answers only requests whose ``Host`` is one of its own
+names with its port (the bound address, ``localhost``, ``127.0.0.1``, ``[::1]``), else 421: a web
+page elsewhere whose name an attacker points at 127.0.0.1 (DNS rebinding) reads nothing. A request
+that could change something (any method but GET, HEAD, OPTIONS) with an ``Origin`` that is not one
+of those names is refused 403 before any route sees it.
 """
 from __future__ import annotations
 
@@ -53,9 +59,11 @@ class PageChannels:
             flag.set()
 
 
-def create_app(feed: SupervisionFeed, channels: PageChannels, token: str | None = None, heartbeat_s: float = 0.5):
-    """The ASGI app serving `feed`; with `token`, every request must carry it. `channels.close()`
-    (on the app's loop) ends its event streams."""
+def create_app(feed: SupervisionFeed, channels: PageChannels, token: str | None = None, heartbeat_s: float = 0.5,
+               hosts: frozenset[str] = frozenset()):
+    """The ASGI app serving `feed`; with `token`, every request must carry it, without one its
+    ``Host`` must be one of `hosts` (``name:port`` as a browser sends it; see `page_hosts`).
+    `channels.close()` (on the app's loop) ends its event streams."""
 
     async def index(request):
         return FileResponse(STATIC_DIR / "index.html", headers={"Cache-Control": "no-store"})
@@ -108,7 +116,41 @@ def create_app(feed: SupervisionFeed, channels: PageChannels, token: str | None 
         Route("/slice/{frame:int}", pixels),
         Mount("/static", app=StaticFiles(directory=STATIC_DIR), name="static"),
     ])
-    return token_gate(app, token) if token else app
+    return token_gate(app, token) if token else host_gate(app, hosts)
+
+
+SAFE_METHODS = ("GET", "HEAD", "OPTIONS")
+
+
+def page_hosts(bound: str, port: int) -> frozenset[str]:
+    """The ``Host`` values the page answers without a token: its bound address, ``localhost``,
+    ``127.0.0.1`` and ``[::1]``, each with `port` (and without it when the port is 80), lower case."""
+    names = {"localhost", "127.0.0.1", "[::1]", f"[{bound}]" if ":" in bound else bound}
+    hosts = {f"{name.lower()}:{port}" for name in names}
+    return frozenset(hosts | ({name.lower() for name in names} if port == 80 else set()))
+
+
+def host_gate(app, hosts: frozenset[str]):
+    """`app` answering only requests for one of `hosts` (see the module docstring); lifespan
+    messages pass through."""
+    async def gated(scope, receive, send):
+        if scope["type"] not in ("http", "websocket"):
+            return await app(scope, receive, send)
+        headers = HTTPConnection(scope).headers
+        host = headers.get("host", "").lower()
+        if host not in hosts:
+            return await PlainTextResponse(f"421 Misdirected Request: Host {host!r} is not a name of this page "
+                                           "(open it as http://127.0.0.1:PORT/ or http://localhost:PORT/)",
+                                           status_code=421)(scope, receive, send)
+        origin = headers.get("origin")
+        if scope.get("method", "GET") not in SAFE_METHODS and origin is not None:
+            scheme, _, origin_host = origin.lower().partition("://")
+            if scheme != "http" or origin_host not in hosts:
+                return await PlainTextResponse(f"403 Forbidden: a request from {origin!r} may not change anything "
+                                               "here", status_code=403)(scope, receive, send)
+        return await app(scope, receive, send)
+
+    return gated
 
 
 def token_gate(app, token: str):

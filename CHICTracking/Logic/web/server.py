@@ -7,7 +7,9 @@ returns the port (port 0: one the system picked); `stop()` ends the event stream
 Access: it binds 127.0.0.1 unless told otherwise. A bind to any other address (another interface,
 0.0.0.0, even another loopback address) requires the access token: `token` when given, else one
 generated here (`secrets.token_urlsafe`, 128 bits); `url` is the page's address with it. A token
-given for a local bind is required too.
+given for a local bind is required too. Without a token the page answers only requests addressed to
+it by name and port (``Host``: the bound address, localhost, 127.0.0.1, [::1]; else 421), so DNS
+rebinding cannot read it (``app.host_gate``).
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ import time
 
 import uvicorn
 
-from .app import PageChannels, create_app
+from .app import PageChannels, create_app, page_hosts
 from .feed import SupervisionFeed
 
 log = logging.getLogger(__name__)
@@ -63,7 +65,7 @@ class SupervisionServer:
             sock.close()
             raise
         self.port = sock.getsockname()[1]
-        app = create_app(self.feed, self._channels, self.token, self.heartbeat_s)
+        app = create_app(self.feed, self._channels, self.token, self.heartbeat_s, page_hosts(self.host, self.port))
         config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off", ws="none",
                                 timeout_graceful_shutdown=1)
         self._server = uvicorn.Server(config)
