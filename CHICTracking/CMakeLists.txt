@@ -67,6 +67,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/igtl/plain_robot.py
   Logic/igtl/robot_link.py
   Logic/igtl/robot_reports.py
+  Logic/igtl/throttle.py
   Logic/igtl/tracking_server.py
   Logic/igtl/transport.py
   Logic/mrml/__init__.py

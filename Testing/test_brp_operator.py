@@ -121,10 +121,11 @@ def test_nothing_that_moves_the_robot_goes_out_before_the_operators_approval(ses
                         ("RETRACT_NEEDLE", "127.0.0.1")]
     assert all(f"approved {r['identity']}" in r["reason"] and "target [[" in r["reason"] and "pose [[" in r["reason"]
                for r in rows if r["outcome"] == "approved")
-    refused = [(r["identity"], r["peer"].split(":")[0], r["reason"].split(":")[0]) for r in rows
+    # refusals: a row per peer host and kind a minute, with a count (a flood cannot grow the table)
+    refused = [(r["identity"], r["peer"].split(":")[0], r["reason"].split(":")[0], r["count"]) for r in rows
                if r["outcome"] == "refused"]
-    assert refused[0] == ("START_UP", "127.0.0.2", "NOT_PERMITTED")
-    assert [r[0] for r in refused[1:]] == ["TARGETING", "DANCE"]   # not awaited; unknown
+    assert refused == [("START_UP", "127.0.0.2", "NOT_PERMITTED", 1),
+                       ("TARGETING", "127.0.0.1", "not approved TARGETING", 2)]   # then DANCE, unknown
 
 
 def test_a_new_target_during_move_to_target_goes_back_to_targeting_and_waits_again(session):

@@ -84,7 +84,7 @@ def plain_loop():
 
 def test_invalid_current_positions_dropped_counted_reported_valid_one_forwarded(plain_loop, caplog):
     robot, link, server, operator = plain_loop
-    caplog.set_level(logging.WARNING, logger="CHICTracking.Logic.igtl.robot_link")
+    caplog.set_level(logging.WARNING, logger="CHICTracking.Logic.igtl.robot_reports")
     assert wait_for(lambda: link.robot_position is not None)   # the robot's report on connect
     for bad in (garbage_1e28(), scaled_rotation(MOVED), with_nan(MOVED)):
         robot.server.broadcast(TransformMessage(bad, device_name="CURRENT_POSITION"))
@@ -105,7 +105,7 @@ def test_invalid_current_positions_dropped_counted_reported_valid_one_forwarded(
     assert "1 invalid robot matrix dropped (last: robot CURRENT_POSITION rotation is not orthonormal" in (
         report.status_string)
     warnings = [r.getMessage() for r in caplog.records if "invalid robot matrices" in r.getMessage()]
-    assert len(warnings) == 1 and "not orthonormal" in warnings[0]   # the first, then every 100th
+    assert len(warnings) == 1 and "not orthonormal" in warnings[0]   # a line a minute per device name
 
     robot.stop()   # the next link state carries the count
     assert wait_for(lambda: any("3 invalid robot matrices dropped (last: robot CURRENT_POSITION has a "
@@ -171,9 +171,11 @@ def test_brp_invalid_robot_poses_dropped_valid_one_kept_and_forwarded(brp):
     assert [m.device_name for m in link.forwarded] == ["REACHABLE_TARGET"]
     np.testing.assert_allclose(link.forwarded[0].matrix, TARGET, atol=1e-5)
     assert link.reachable_target is None   # no TGT was sent: not the target's (BRPRobotComm sends one after CLB)
-    (report,) = [r for r in link.reports_seen if "invalid" in r[2]]
-    assert report[:2] == (1, "START_UP")   # the current state, told again with the drop
-    assert "1 invalid robot matrix dropped (last: robot REACHABLE_TARGET rotation is not orthonormal" in report[2]
+    # the current state, told again with each drop (once a minute per device name)
+    first, second = [r for r in link.reports_seen if "invalid" in r[2]]
+    assert first[:2] == second[:2] == (1, "START_UP")
+    assert "1 invalid robot matrix dropped (last: robot REACHABLE_TARGET rotation is not orthonormal" in first[2]
+    assert "2 invalid robot matrices dropped (last: robot CURRENT_POSITION" in second[2]
 
 
 def test_brp_ack_echo_that_is_not_rigid_is_no_echo(brp):

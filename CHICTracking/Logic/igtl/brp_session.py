@@ -233,7 +233,7 @@ class BRPSession:
         with self._lock:
             pose, target = self.procedure.pose, self.procedure.target
             remaining = self.remaining_mm()
-            if self.client.state != "connected":
+            if self._link == "DISCONNECTED":
                 decision = Decision(command, False, f"robot link {self.client.state}")
             else:
                 decision = self.procedure.operator(command, time.monotonic())
@@ -356,7 +356,9 @@ class BRPSession:
         while not self._stop.is_set():
             self._wake.wait(0.05)
             self._wake.clear()
-            if self._stop.is_set() or self.client.state != "connected":
+            # the link's own state, set with the procedure's: the client's turns "connected" just
+            # before the procedure hears of it, and a step taken in between would be taken again
+            if self._stop.is_set() or self._link == "DISCONNECTED":
                 continue
             now = time.monotonic()
             with self._lock:

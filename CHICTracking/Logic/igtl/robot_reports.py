@@ -9,8 +9,8 @@ Matrices from a robot (both protocols, `LinkReports.rigid`): each must be rigid
 det +1, translation within 10 m) before it is kept, answered or passed on. One that is not is
 dropped -- never repaired: a scaled or garbage matrix is no statement of where the robot is --
 counted in `dropped`, logged, and reported with the current link state, its text extended by the
-count and the last reason (the first drop and every 100th; every later state report carries the
-count too).
+count and the last reason (a line and a report a minute per device name; every later state report
+carries the count too).
 """
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ from ..core.errors import PoseError
 from ..core.transforms import require_rigid
 from ..tracking.status import StatusCode
 from .audit import AuditTrail
+from .throttle import LogThrottle
 
 log = logging.getLogger(__name__)
 
@@ -131,6 +132,7 @@ class LinkReports:
         self.current = LinkState(StatusCode.NOT_READY, "CONNECTING", "")
         self.dropped = 0
         self.last_reason = ""
+        self._throttle = LogThrottle()
 
     def state(self, code, name: str, text: str) -> None:
         """Report a link state (OpenIGTLink STATUS code, error name, text)."""
@@ -143,13 +145,13 @@ class LinkReports:
 
     def rigid(self, message) -> np.ndarray | None:
         """The 4x4 matrix of a TRANSFORM from the robot if it is rigid, else None: dropped, counted,
-        logged and reported (the first and every 100th, as the transport counts its drops)."""
+        logged and reported (a line and a report a minute per device name, with the count)."""
         try:
             return require_rigid(message.matrix, f"robot {message.device_name}")
         except PoseError as exc:
             self.dropped += 1
             self.last_reason = str(exc)
-            if self.dropped == 1 or self.dropped % 100 == 0:
+            if self._throttle.should_log(message.device_name):
                 log.warning("%s: dropped (%d invalid robot matrices so far)", exc, self.dropped)
                 self.state(self.current.code, self.current.name, self.current.text)
             return None
