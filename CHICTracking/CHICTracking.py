@@ -31,7 +31,7 @@ from slicer.ScriptedLoadableModule import (ScriptedLoadableModule, ScriptedLoada
 from CHICTracking.Widget.widget import CHICTrackingWidget  # noqa: E402,F401
 
 MODULE_DIR = os.path.dirname(os.path.abspath(__file__))
-README_URL = "https://github.com/CHICTracking/CHICTracking#readme"
+USER_GUIDE_URL = "https://github.com/CHICTracking/CHICTracking/blob/main/docs/user-guide.md"
 
 
 class CHICTracking(ScriptedLoadableModule):
@@ -46,10 +46,13 @@ class CHICTracking(ScriptedLoadableModule):
         self.parent.helpText = (
             "Single-slice 6-DOF tracking of the CHIC MRI fiducial frame: register a slice (or track "
             "every new OpenIGTLink image), see the detected spots and the frame model, drive slice views, "
-            "and send FiducialToScanner and the robot Correction over OpenIGTLink. "
-            f'See the <a href="{README_URL}">README</a> for installation, a tutorial and each panel.')
+            "and send FiducialToScanner and the robot Correction over OpenIGTLink, or run a BRP robot's "
+            "procedure, each motion phase on your approval. "
+            f'See the <a href="{USER_GUIDE_URL}">user guide</a> for installation, a tutorial and each panel.')
         self.parent.acknowledgementText = (
-            "Based on the CHIC fiducial design and its single-slice registration (thesis, see README). "
+            "Based on the CHIC fiducial design and its single-slice registration (Yunzhao Ma, Passive Resonant "
+            "Coil Based Fast Registration and Tracking System for Real-Time MRI-Guided Minimally Invasive "
+            "Surgery, M.S. thesis, WPI, 2013). "
             "Reslice modes follow SlicerIGT's Volume Reslice Driver; connections use OpenIGTLinkIF when installed.")
         slicer.app.connect("startupCompleted()", registerSampleData)
 

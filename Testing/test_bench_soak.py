@@ -1,5 +1,5 @@
 """`chic-track bench-soak` in CI: a short version of the serve soak (the full one is 10 minutes;
-README "Reliability"), with the robot dropped and hung within it. The dicom-serve half (SIGKILL
+docs/benchmarks.md "Reliability"), with the robot dropped and hung within it. The dicom-serve half (SIGKILL
 and restart under storescu load) is test_dicom_kill9's scenario and is not repeated here."""
 import json
 import subprocess

@@ -125,8 +125,8 @@ def test_serve_and_dicom_serve_share_one_set_of_gate_defaults():
     defaults = PipelineConfig()
     assert (serve.max_rms_mm, serve.max_step_mm, serve.max_step_deg) == (
         defaults.max_rms_residual_mm, defaults.max_translation_mm, defaults.max_rotation_deg)
-    # every gate value README shows is that default
-    readme = (ROOT / "README.md").read_text()
+    # every gate value README and the user docs show is that default
+    readme = "\n".join(path.read_text() for path in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))])
     shown = {"--max-rms-mm": defaults.max_rms_residual_mm, "--max-step-mm": defaults.max_translation_mm,
              "--max-step-deg": defaults.max_rotation_deg, "--min-spots": defaults.min_spots}
     for option, value in shown.items():

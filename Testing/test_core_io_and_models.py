@@ -224,11 +224,11 @@ def test_zframe_real_images():
     assert ZFRAME_VOLUME.exists()
     rep = zframe_report()
     rows = {r["slice"]: r for r in rep["slices"]}
-    # README: each of slices 5-11 registers on its own with 7 rods and 0.18-0.30 mm RMS.
+    # docs/benchmarks.md: each of slices 5-11 registers on its own with 7 rods and 0.18-0.30 mm RMS.
     assert sorted(rows) == list(range(5, 12))
     for k in range(5, 12):
         assert rows[k]["ok"], rows[k]["reason"]
         assert rows[k]["spots"] == 7 and 0.15 < rows[k]["rms_residual_mm"] < 0.31
-    # README: spread 0.71 mm / 0.72 deg; 0.56 mm / 0.30 deg from baseline.tfm
+    # docs/benchmarks.md: spread 0.71 mm / 0.72 deg; 0.56 mm / 0.30 deg from baseline.tfm
     assert rep["spread_deg"] < 1.0 and rep["spread_mm"] < 1.5
     assert rep["baseline_diff_mm"] < 1.0 and rep["baseline_diff_deg"] < 1.0

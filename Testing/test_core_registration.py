@@ -27,7 +27,7 @@ def registrars():
 
 
 # One draw of an error whose RMS is ratio x CRLB stays under SIGMAS x that in all but ~1e-4 of
-# draws (per parameter, Gaussian). The ratios are the bench's RMS/CRLB (README; `chic-track bench
+# draws (per parameter, Gaussian). The ratios are the bench's RMS/CRLB (docs/benchmarks.md; `chic-track bench
 # --sections protocol`, 1500 slices, with the bound of the spot centres, core.crlb).
 SIGMAS = 4.0
 MODEL_RATIO = {"depth_mm": 1.14, "centre": 1.08, "axis_deg": 1.06, "twist_deg": 1.29}
@@ -316,7 +316,7 @@ def test_detection_peak_is_sub_pixel(centre):
     np.testing.assert_allclose(found.ij[0], centre, atol=0.1)
 
 
-# Each refusal path, triggered by an input built for it (README: what a registration checks).
+# Each refusal path, triggered by an input built for it (docs/user-guide.md: what a registration checks).
 def _chic_with(change):
     d = FiducialModel.load("chic").as_dict()
     change(d)
@@ -361,7 +361,7 @@ def test_a_hint_perpendicular_to_the_axis_decides_nothing():
 
 
 def test_no_false_accept_under_the_harder_conditions():
-    """README: under sigma 100, uneven tube gain, bubbles, a missing spot, bright blobs, oblique
+    """docs/benchmarks.md: under sigma 100, uneven tube gain, bubbles, a missing spot, bright blobs, oblique
     planes, 256x256 and all at once, no pose off by more than 1 mm or 2 deg is returned ok. 12
     seeded random poses per condition (96 slices; the benchmark's sample is larger): zero false
     accepts, and enough accepted in each condition for the zero to mean something."""

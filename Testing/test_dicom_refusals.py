@@ -165,10 +165,10 @@ def test_a_start_that_fails_leaves_no_database_or_store_it_created(tmp_path):
 
 
 def test_readme_storescu_commands_as_written(server, files, tmp_path):
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "docs" / "user-guide.md").read_text()   # README's DICOM section lives there
     dcmtk = re.search(r"`(TCP_NODELAY=1 /usr/bin/storescu -aec CHICTRACK host 11112 series/\*\.dcm)`", readme)
     pynetdicom = re.search(r"`(python -m pynetdicom storescu -aec CHICTRACK host 11112 series/)`", readme)
-    assert dcmtk and pynetdicom, "README's storescu examples changed: update this test"
+    assert dcmtk and pynetdicom, "the user guide's storescu examples changed: update this test"
     # README's reason to name dcmtk's by its path: inside the venv `storescu` is pynetdicom's
     assert Path(sys.executable).with_name("storescu").exists() and dcmtk_tool("storescu") == "/usr/bin/storescu"
     before = len(server.db.query("SELECT id FROM images"))

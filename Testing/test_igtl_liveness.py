@@ -1,4 +1,4 @@
-"""Liveness (README, "Every link notices a peer that vanished"; docs/design.md §5 and §8): a peer
+"""Liveness (docs/user-guide.md, "Every link notices a peer that vanished"; docs/design.md §5 and §8): a peer
 that vanishes without closing is noticed within the stated time, its connection is freed, and the
 robot link reports it (CHICRobotLink) and reconnects with back-off (0.1 s doubling to 2 s); a robot
 that accepts but never reads is noticed from the send side.
@@ -323,7 +323,7 @@ def test_plain_robot_that_never_reads_is_dropped_from_the_send_side():
     link notices it when the robot's receive buffer is full and no byte has been taken for
     `Limits.stall_timeout_s` (5 s) while corrections wait -- not earlier, not only at the 10 s user
     timeout -- and reconnects. The robot's buffer is made small so it fills in seconds; with the
-    kernel's defaults it holds minutes of 106-byte corrections (README)."""
+    kernel's defaults it holds minutes of 106-byte corrections (docs/user-guide.md)."""
     listener = socket.socket()
     listener.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)   # inherited by the accepted socket
     listener.bind(("127.0.0.1", 0))

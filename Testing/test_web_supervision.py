@@ -280,7 +280,7 @@ def test_the_page_shows_the_scan_plane_and_every_refusal(browser, session, tmp_p
         assert wait_for(lambda: rows() and rows()[0][0] == "image" and rows()[0][2:] == ["BAD_IMAGE", bad.status_string], 5), rows()
         assert feed.frame == frame + 1 and text(browser, "counter-bad_images") == str(server.stats.bad_images)
 
-        # tracked again, for README's picture
+        # tracked again, for the picture README and the user guide show
         image = simulate_slice("chic", POSES.start, GEOMETRY, SimulationOptions(), np.random.default_rng(12))
         send(image_message_from_slice(image, device_name="ScannerSlice", timestamp=time.time()))
         assert wait_for(lambda: browser.execute_script("return window.chicSupervision.shown") == frame + 2, 5)

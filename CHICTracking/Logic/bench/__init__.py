@@ -1,2 +1,2 @@
-"""Benchmarks that print the figures README quotes: accuracy against the CRLB, the Z-frame real
+"""Benchmarks that print the figures docs/benchmarks.md quotes: accuracy against the CRLB, the Z-frame real
 images, network latency, DICOM intake. Imports everything below it but ``cli`` and ``mrml``."""

@@ -1,4 +1,4 @@
-"""`chic-track bench-soak`: `serve` under load and faults for a long run (README "Reliability").
+"""`chic-track bench-soak`: `serve` under load and faults for a long run (docs/benchmarks.md "Reliability").
 
 `serve`'s TrackingServer runs in a child process (its memory and CPU are its own), with a plain
 robot link. Around it, in this process:

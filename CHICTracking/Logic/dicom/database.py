@@ -19,7 +19,7 @@ What is stored (schema version ``SCHEMA_VERSION``, kept in ``PRAGMA user_version
 - ``audit``       (version 2) who steered: every target taken or refused, every release of the
                   target, every correction sent to a robot, every association or connection
                   refused -- time, peer address, AE title or device name, action, outcome, reason
-                  (``igtl.audit.AuditEvent``; README "Security"); (version 3) ``count``: how many
+                  (``igtl.audit.AuditEvent``; docs/security.md); (version 3) ``count``: how many
                   like it the row stands for (refusals and evictions: one row per peer host, action
                   and outcome a minute, ``dicom.audit_store``; 1 for everything else).
 

@@ -1,6 +1,6 @@
 """Who may do what over the network: peer address sets, OpenIGTLink roles, the one target owner.
 
-Peers are identified by their IP address only (docs/design.md §5, README "Security"): nothing on
+Peers are identified by their IP address only (docs/design.md §5, docs/security.md): nothing on
 an OpenIGTLink link authenticates a sender, so an address set is as strong as the network that
 carries it. An IPv4 peer seen through a dual-stack socket (``::ffff:10.0.0.5``) counts as its IPv4
 address.

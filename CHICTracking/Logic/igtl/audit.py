@@ -1,6 +1,6 @@
 """The audit trail: every decision about who steers the robot, logged, counted and handed to a sink.
 
-What is recorded (README "Security"): every TargetToScanner taken or refused and every
+What is recorded (docs/security.md): every TargetToScanner taken or refused and every
 RELEASE_TARGET, every correction (plain) or pose (BRP NPOS) sent to a robot with the peer whose
 target it was computed from, every operator command (approved or refused, with the phase, the
 target and the pose in use), every OpenIGTLink connection and DICOM association refused, every

@@ -2,7 +2,7 @@
 that is not ready yet is waited for -- pure, like ``brp_protocol`` (events and times in, messages
 and decisions out; the session in ``brp_session`` runs it over a link).
 
-The steps (docs/design.md §8, README "The robot procedure"), in the order every robot measured
+The steps (docs/design.md §8, docs/protocol.md "The robot procedure"), in the order every robot measured
 takes them (BRPRobotComm refuses PLANNING before CALIBRATION; the others take any order):
 
 | step | started by | what the robot does |

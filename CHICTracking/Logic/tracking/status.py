@@ -36,7 +36,7 @@ VERDICT_CODES = {
     "SKIPPED": StatusCode.BUSY,               # a newer image replaced this one before it was tracked
     "BAD_IMAGE": StatusCode.CONFIG_ERROR,     # an IMAGE message that is not a usable slice
     "BAD_TARGET": StatusCode.CONFIG_ERROR,    # a TargetToScanner that cannot be a pose
-    "NOT_PERMITTED": StatusCode.ACCESS_DENIED,  # a message outside its sender's role (README "Security")
+    "NOT_PERMITTED": StatusCode.ACCESS_DENIED,  # a message outside its sender's role (docs/security.md)
     "TARGET_OWNED": StatusCode.ACCESS_DENIED,   # a target (or release) from a peer that does not own it
 }
 
