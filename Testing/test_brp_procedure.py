@@ -322,3 +322,13 @@ def test_operator_commands_are_parsed_from_their_text():
     assert OperatorCommand.STOP.is_halt and not OperatorCommand.START_UP.is_halt
     with pytest.raises(ValueError, match="unknown operator command 'DANCE'"):
         OperatorCommand.parse("DANCE")
+
+
+def test_both_robot_links_have_one_interface():
+    """`robot_link.RobotLink`: what the server and the Slicer module use, whatever the protocol."""
+    from CHICTracking.Logic.igtl.robot_link import RobotLink, RobotLinkSpec
+    for spec in (RobotLinkSpec("plain", "127.0.0.1", 1), RobotLinkSpec("brp", "127.0.0.1", 1)):
+        link = spec.open()
+        assert isinstance(link, RobotLink), spec
+        assert link.protocol == spec.protocol and link.sends in ("Correction", "NPOS")
+        assert not link.ready and not link.halted    # not started: not connected

@@ -114,6 +114,19 @@ class BRPSession:
             return self._link or self.protocol_state.phase
 
     @property
+    def halted(self) -> bool:
+        with self._lock:
+            return self.protocol_state.halted
+
+    @property
+    def ready(self) -> bool:
+        """MOVE_TO_TARGET completed and nothing held: the next gated pose goes out as NPOS."""
+        with self._lock:
+            p = self.protocol_state
+            return (self._link == "" and not p.halted and p.refused is None and p.pending is None
+                    and "MOVE_TO_TARGET" in p.completed and not self.procedure.may_send_pose())
+
+    @property
     def pose(self) -> np.ndarray | None:
         return self.procedure.pose
 

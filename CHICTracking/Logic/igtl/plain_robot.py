@@ -78,6 +78,25 @@ class PlainRobotLink:
         """The plain protocol has no workphases."""
         return None
 
+    def _status_refusal(self) -> RobotVerdict | None:
+        """Why the robot's own CURRENT_STATUS forbids a correction now (None: it does not)."""
+        with self._lock:
+            status = self.robot_status
+        if status is None or status.code == StatusCode.OK:
+            return None
+        halted = status.code == StatusCode.MANUAL_MODE or status.error_name in HALT_PHASES
+        return RobotVerdict.refused(RobotRefusal.HALTED if halted else RobotRefusal.ROBOT_STATUS,
+                                    f"robot reports {status.code} {status.error_name}: {status.status_string}")
+
+    @property
+    def halted(self) -> bool:
+        refusal = self._status_refusal()
+        return refusal is not None and refusal.kind is RobotRefusal.HALTED
+
+    @property
+    def ready(self) -> bool:
+        return self.connected and not self._stopping and self._status_refusal() is None
+
     @property
     def invalid_matrices(self) -> int:
         """TRANSFORMs from the robot dropped because their matrix is not rigid."""
@@ -125,12 +144,9 @@ class PlainRobotLink:
             return RobotVerdict.refused(RobotRefusal.STOPPING, "robot link stopping")
         if not self.connected:
             return RobotVerdict.refused(RobotRefusal.LINK_DOWN, f"robot link {self.client.state}")
-        with self._lock:
-            status = self.robot_status
-        if status is not None and status.code != StatusCode.OK:
-            halted = status.code == StatusCode.MANUAL_MODE or status.error_name in HALT_PHASES
-            return RobotVerdict.refused(RobotRefusal.HALTED if halted else RobotRefusal.ROBOT_STATUS,
-                                        f"robot reports {status.code} {status.error_name}: {status.status_string}")
+        refusal = self._status_refusal()
+        if refusal is not None:
+            return refusal
         matrix = orthonormalize(np.asarray(output.correction.matrix, dtype=float))
         if not self.client.send(TransformMessage(matrix, device_name="Correction", timestamp=output.acquired_time)):
             return RobotVerdict.refused(RobotRefusal.LINK_DOWN, "robot link lost while sending")

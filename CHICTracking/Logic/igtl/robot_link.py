@@ -12,7 +12,7 @@ procedure, NPOS). `RobotLinkSpec` says which one and where; `open(callbacks)` ma
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 from .brp_procedure import Decision, OperatorCommand
 from .brp_session import BRPSession, BRPSettings
@@ -20,6 +20,7 @@ from .plain_robot import PlainRobotLink
 from .robot_reports import RobotCallbacks, RobotProtocol, RobotVerdict, RobotView
 
 
+@runtime_checkable
 class RobotLink(Protocol):
     """A robot link (see the module's docstring)."""
     address: tuple[str, int]
@@ -28,6 +29,15 @@ class RobotLink(Protocol):
 
     @property
     def phase(self) -> str | None: ...
+
+    @property
+    def halted(self) -> bool:
+        """The robot is in STOP, EMERGENCY or MANUAL (or reports it): nothing is sent until it is
+        started again."""
+
+    @property
+    def ready(self) -> bool:
+        """An offered gated pose would go out now (the link is up, the robot takes it)."""
 
     @property
     def invalid_matrices(self) -> int: ...

@@ -213,11 +213,12 @@ def follow_dicom_server(feed: SupervisionFeed, dicom_server) -> None:
 def robot_link_view(robot, link_state) -> dict | None:
     """The robot link as the page shows it (read-only): the last CHICRobotLink (code, name, text),
     the protocol, the BRP workphase, the phase awaiting the operator and why nothing goes out, the
-    distance from the robot to the target (mm); None without a robot link."""
+    distance from the robot to the target (mm), whether a gated pose would reach the robot now
+    (`ready`) and whether it is halted; None without a robot link."""
     if robot is None:
         return None
     link = link_state if link_state is not None else LinkState(13, "CONNECTING", "no link state yet")
     view = robot.view()
     return {"code": int(link.code), "name": link.name, "text": link.text, "protocol": str(view.protocol),
             "phase": view.phase, "pace": view.pace, "awaiting": view.awaiting, "waiting": view.waiting,
-            "remaining_mm": view.remaining_mm}
+            "remaining_mm": view.remaining_mm, "ready": robot.ready, "halted": robot.halted}
