@@ -77,5 +77,6 @@ def robot_panel_texts(view) -> RobotPanelTexts:
         awaiting = f"AWAITING YOUR APPROVAL: {view.awaiting} ({what.get(view.awaiting, view.awaiting)})"
     highlighted = next((name for name, command in BRP_PROCEDURE_BUTTONS.items() if command == view.awaiting), None)
     fault = f"; last fault: {view.faults[-1]}" if view.faults else ""
-    return RobotPanelTexts(phase=f"{view.phase} (pace {view.pace}){fault}", reply=f"{view.last_reply}\n{view.statistics}",
-                           awaiting=awaiting, buttons=buttons, highlighted=highlighted)
+    return RobotPanelTexts(phase=f"{view.phase} (pace {view.pace}){fault}",
+                           reply=f"{view.last_reply}\n{view.statistics}", awaiting=awaiting, buttons=buttons,
+                           highlighted=highlighted)

@@ -23,8 +23,8 @@ takes them (BRPRobotComm refuses PLANNING before CALIBRATION; the others take an
   while it is in MOVE_TO_TARGET; one measured travels on only after a new TGT), then MOVE_TO_TARGET
   is asked again (a new id) when the robot says it is in place ("1"; for a robot without that
   flag, when its CURRENT_POSITION reports moved and then settled, or after a back-off of 0.5 s
-  doubling to 4 s); any other step is asked again after the back-off. For at most `ready_timeout_s` (60 s) from the first 13 or "0": then
-  the step waits for the operator.
+  doubling to 4 s); any other step is asked again after the back-off. For at most
+  `ready_timeout_s` (60 s) from the first 13 or "0": then the step waits for the operator.
 - **Refusals** (any other code) wait for the operator, who may command the phase again.
 - **START_UP once**: after a reconnect or a fault, a robot that had started up is asked its state
   (STRING CURRENT_STATUS) and resumes from the phase it reports: CALIBRATION and the target are sent
@@ -48,8 +48,21 @@ import numpy as np
 from ..core.errors import ConfigurationError, StateError
 from ..core.transforms import orthonormalize, pose_difference
 from ..tracking.status import HALT_PHASES
-from .brp_protocol import (MOTION_PHASES, PHASES, BRPNavigation, Completed, Fault, Halted, NotReady, PhaseEntered,
-                           PositionFlag, QueryRefused, Refused, RobotPosition, StateReported)
+from .brp_protocol import (
+    MOTION_PHASES,
+    PHASES,
+    BRPNavigation,
+    Completed,
+    Fault,
+    Halted,
+    NotReady,
+    PhaseEntered,
+    PositionFlag,
+    QueryRefused,
+    Refused,
+    RobotPosition,
+    StateReported,
+)
 
 
 class Pace(StrEnum):

@@ -38,11 +38,34 @@ from ..core.transforms import orthonormalize
 from ..tracking.status import HALT_PHASES, StatusCode
 from .audit import APPROVED, REFUSED
 from .brp_procedure import BRPProcedure, Decision, OperatorCommand, Pace, ProcedureState, Wait
-from .brp_protocol import (REACHABLE_NAMES, Acknowledged, Arrived, BRPNavigation, BRPTimeouts, Completed, Fault, Halted,
-                           NotReady, PhaseEntered, PoseUnacknowledged, QueryRefused, ReachableTarget, Refused,
-                           RetractAnswered, RobotPosition, StateReported)
-from .robot_reports import (TRACKING_GATES_REFUSED, LinkReports, RobotCallbacks, RobotProtocol, RobotRefusal,
-                            RobotVerdict, RobotView)
+from .brp_protocol import (
+    REACHABLE_NAMES,
+    Acknowledged,
+    Arrived,
+    BRPNavigation,
+    BRPTimeouts,
+    Completed,
+    Fault,
+    Halted,
+    NotReady,
+    PhaseEntered,
+    PoseUnacknowledged,
+    QueryRefused,
+    ReachableTarget,
+    Refused,
+    RetractAnswered,
+    RobotPosition,
+    StateReported,
+)
+from .robot_reports import (
+    TRACKING_GATES_REFUSED,
+    LinkReports,
+    RobotCallbacks,
+    RobotProtocol,
+    RobotRefusal,
+    RobotVerdict,
+    RobotView,
+)
 from .transport import IGTLClient
 
 log = logging.getLogger(__name__)
@@ -270,7 +293,7 @@ class BRPSession:
         now = time.monotonic()
         with self._lock:
             events = self.protocol_state.receive(m, now)
-            if m.message_type == "STATUS" or (m.message_type in ("STRING", "TRANSFORM") and m.device_name.startswith("ACK_")):
+            if m.message_type == "STATUS" or m.device_name.startswith("ACK_"):
                 self.last_reply = _describe(m)
             self._handle(events, now)
         if m.message_type == "TRANSFORM" and m.device_name in ROBOT_POSES:

@@ -33,8 +33,15 @@ from ..core.transforms import orthonormalize
 from ..tracking.status import HALT_PHASES, StatusCode
 from .brp_procedure import Decision, OperatorCommand
 from .messages import StatusMessage, TransformMessage
-from .robot_reports import (TRACKING_GATES_REFUSED, LinkReports, RobotCallbacks, RobotProtocol, RobotRefusal,
-                            RobotVerdict, RobotView)
+from .robot_reports import (
+    TRACKING_GATES_REFUSED,
+    LinkReports,
+    RobotCallbacks,
+    RobotProtocol,
+    RobotRefusal,
+    RobotVerdict,
+    RobotView,
+)
 from .transport import IGTLClient
 
 log = logging.getLogger(__name__)

@@ -489,7 +489,8 @@ class RobotSim:
                 self.target = None
             if phase in ("START_UP",) + HALT_PHASES:
                 self.in_position = self.reached_target = False
-            calibrated, has_target, ready = self.calibration is not None, self.target is not None, self._ready_to_insert()
+            calibrated, has_target = self.calibration is not None, self.target is not None
+            ready = self._ready_to_insert()
         self.server.send(conn, StatusMessage(StatusCode.OK, 0, phase, "", device_name="CURRENT_STATUS"))
         self._log("phase", phase)
         if phase in ("PLANNING", "CALIBRATION"):
