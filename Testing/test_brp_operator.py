@@ -95,15 +95,19 @@ def test_nothing_that_moves_the_robot_goes_out_before_the_operators_approval(ses
         assert "START_UP sent" in operator_says(loop, operator, " start_up ", code=1).status_string
         # CALIBRATION and PLANNING follow on their own (a pose passed the gates); TARGETING waits
         assert until(loop, lambda: awaiting(loop, "TARGETING"))
-        assert robot_phases(loop) == ["START_UP", "CALIBRATION", "PLANNING"] and loop.robot.target is None
+        # the robot logs a phase just after it tells us: its log may trail what we heard
+        assert wait_for(lambda: robot_phases(loop) == ["START_UP", "CALIBRATION", "PLANNING"]), robot_phases(loop)
+        assert loop.robot.target is None
         assert operator_says(loop, operator, "TARGETING", code=1).status_string == "TARGETING approved"
         assert until(loop, lambda: awaiting(loop, "MOVE_TO_TARGET"))
         assert "MOVE_TO_TARGET" not in robot_phases(loop) and loop.link.stats.npos_sent == 0
         # the page and the panel read the same state
         view = loop.link.view()
         assert view.awaiting == "MOVE_TO_TARGET" and view.target_ras is not None and view.pace == "operator"
-        statuses = [s for s in loop.received("CHICStatus") if s.code == 13]
-        assert statuses and "awaiting operator: MOVE_TO_TARGET" in statuses[-1].status_string
+        heard = len(loop.received("CHICStatus"))
+        loop.frames(1)   # a slice tracked now: every tracking gate passes, the robot side holds it
+        assert [s.status_string for s in loop.received("CHICStatus")[heard:]
+                if "awaiting operator: MOVE_TO_TARGET" in s.status_string and s.code == 13]
 
         operator_says(loop, operator, "MOVE_TO_TARGET", code=1)
         assert until(loop, lambda: loop.link.stats.npos_acked >= 2)
@@ -164,12 +168,15 @@ def test_a_robot_that_travels_3_s_is_waited_for_and_a_reconnect_resumes_it_witho
                for s in loop.received("CHICRobotLink"))
 
     acked = loop.link.stats.npos_acked
+    cut = len(loop.robot.events)
     loop.robot.server.io.call(loop.robot._drop_all)      # the link is cut mid-MOVE_TO_TARGET
     assert wait_for(lambda: any(s.error_name == "DISCONNECTED" for s in loop.received("CHICRobotLink")), 20)
-    cut = len(loop.robot.events)
     assert until(loop, lambda: loop.link.stats.npos_acked >= acked + 3, timeout=60)
-    after = loop.robot.events[cut:]
-    assert [e.kind for e in after if e.kind in ("query", "phase")][0] == "query"   # its state, first
+    events = loop.robot.events[cut:]
+    # from the reconnect on (the robot's log: the link's new connection, then its state asked first)
+    reconnected = next(k for k, e in enumerate(events) if e.kind == "query")
+    assert not [e for e in events[:reconnected] if e.kind == "phase"]
+    after = events[reconnected:]
     resumed = [e.detail for e in after if e.kind == "phase" and e.detail in PHASES]
     assert resumed[:3] == ["CALIBRATION", "PLANNING", "TARGETING"] and "START_UP" not in resumed, resumed
     move = next(k for k, e in enumerate(after) if e.kind == "phase" and e.detail == "MOVE_TO_TARGET")

@@ -123,7 +123,8 @@ def test_in_operator_pace_the_panel_approves_each_motion_phase_and_each_press_is
     assert logic.robotCommand("START_UP") == "START_UP sent: the robot initialises"
     # CALIBRATION (a pose passed the gates) and PLANNING on their own, then TARGETING waits
     assert wait_for(lambda: register_fresh(logic, volume, next(seed)) and awaiting("TARGETING"), 20)
-    assert robot_phases() == ["START_UP", "CALIBRATION", "PLANNING"]
+    # the robot logs a phase just after it tells us: its log may trail what we heard
+    assert wait_for(lambda: robot_phases() == ["START_UP", "CALIBRATION", "PLANNING"]), robot_phases()
     assert robot.calibration is not None and robot.target is None
     texts = robot_panel_texts(logic.robotLinkInfo())
     button = dict(texts.buttons)["brpTargetingButton"]
