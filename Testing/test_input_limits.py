@@ -7,6 +7,7 @@ import gzip
 import io
 import json
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -78,6 +79,21 @@ def test_a_deflated_data_set_inflating_past_the_file_limit_is_refused_before_it_
     monkeypatch.setattr(image_io, "MAX_IMAGE_FILE_BYTES", 1 << 20)
     assert len(data) < 64 * 1024
     _refused_cheaply(intake, data, tmp_path, "inflates past the 1048576 bytes")
+
+
+def test_a_deflated_data_set_padded_past_its_stream_is_counted_to_its_end(intake, tmp_path):
+    """The pad byte after a deflate stream (pydicom writes one to make the data set's length even)
+    stays unconsumed: the inflation count went round it for ever, at full CPU, once the stream
+    took more than one 64 KiB step (fuzz regression `deflated_padded_past_its_stream`)."""
+    data = (FUZZ / "regressions" / "dicom" / "deflated_padded_past_its_stream").read_bytes()
+    outcome = []
+    worker = threading.Thread(target=lambda: outcome.append(intake.accept_part10(data, sender="test")), daemon=True)
+    worker.start()
+    worker.join(60)
+    assert outcome and outcome[0].ok, outcome and outcome[0].reason
+    path = tmp_path / "register.dcm"
+    path.write_bytes(data)
+    assert read_images(path)[0].num_slices == 1
 
 
 def test_a_dicom_file_over_the_file_limit_is_refused_on_its_size(intake, tmp_path, monkeypatch):

@@ -198,7 +198,8 @@ def inflated_size(data: bytes, decompressor, limit: int) -> int:
                     break
                 out = decompressor.decompress(b"", chunk)
         else:
-            while data and total <= limit:
+            # past the end of the stream (a data set's padding byte) the tail is not consumed: stop
+            while data and total <= limit and not decompressor.eof:
                 total += len(decompressor.decompress(data, chunk))
                 data = decompressor.unconsumed_tail
             total += len(decompressor.flush()) if total <= limit else 0
