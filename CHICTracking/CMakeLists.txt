@@ -11,6 +11,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/bench/__init__.py
   Logic/bench/accuracy.py
   Logic/bench/dicom_intake.py
+  Logic/bench/dicom_memory.py
   Logic/bench/network.py
   Logic/bench/scan_plane.py
   Logic/bench/soak.py
@@ -46,10 +47,12 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/core/thesis_parameters.py
   Logic/core/transforms.py
   Logic/dicom/__init__.py
+  Logic/dicom/admission.py
   Logic/dicom/audit_store.py
   Logic/dicom/database.py
   Logic/dicom/folder_watcher.py
   Logic/dicom/intake.py
+  Logic/dicom/memory_budget.py
   Logic/dicom/peer_policy.py
   Logic/dicom/publish.py
   Logic/dicom/replay.py

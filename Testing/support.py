@@ -32,7 +32,7 @@ def intake_and_track(db_path, store_dir, files, crop: bool = False, session_name
     db = TrackingDB(db_path)
     session = db.start_session(session_name)
     worker = TrackingWorker(db, TrackingPipeline(PipelineConfig(crop=crop)))
-    intake = Intake(db, store_dir, session, on_stored=lambda o: worker.submit(o.image_ids, o.slices, o.acquired_unix))
+    intake = Intake(db, store_dir, session, on_stored=worker.submit, budget=worker.budget)
     worker.start()
     for path in files:
         assert intake.accept_part10(path.read_bytes(), sender="test").ok

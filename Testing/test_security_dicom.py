@@ -1,12 +1,15 @@
-"""Who may send images to the Storage SCP, through the real `dicom-serve` server: calling AE titles
-and hosts (A-ASSOCIATE-RJ with the PS3.8 codes, nothing stored or tracked), TLS with a client CA
-(plaintext and unsigned clients refused, a signed one served, a silent peer holding nobody off),
-all of it in `history --audit`.
+"""Who may send images to the Storage SCP, through the real `dicom-serve` server: hosts (closed as
+they are accepted, audited once per host per minute), each allowed host's own share of connections,
+the ACSE timeout, calling and called AE titles (A-ASSOCIATE-RJ with the PS3.8 codes, nothing stored
+or tracked), TLS with a client CA (plaintext and unsigned clients refused, a signed one served, a
+silent peer holding nobody off), all of it in `history --audit`.
 
-Other hosts are loopback aliases (the client socket bound to 127.0.0.2). Certificates are made at
-test time with the `openssl` command (a CA, a server and a client certificate it signed, and a
-self-signed client certificate it did not)."""
+Other hosts are loopback aliases (the client socket bound to 127.0.0.2, .3 or .5). Certificates are
+made at test time with the `openssl` command (a CA, a server and a client certificate it signed,
+and a self-signed client certificate it did not)."""
 import json
+import logging
+import select
 import shutil
 import socket
 import ssl
@@ -71,13 +74,35 @@ def client_context(pki, cert=None):
     return context
 
 
-def associate(port, aet="SCANNER", source="127.0.0.1", tls=None):
+def associate(port, aet="SCANNER", source="127.0.0.1", tls=None, called="CHICTRACK"):
     ae = AE(ae_title=aet)
     ae.add_requested_context(MRImageStorage, pydicom.uid.ExplicitVRLittleEndian)
     ae.add_requested_context(Verification)
     ae.acse_timeout = ae.network_timeout = 10
-    return ae.associate("127.0.0.1", port, ae_title="CHICTRACK", bind_address=(source, 0),
+    return ae.associate("127.0.0.1", port, ae_title=called, bind_address=(source, 0),
                         tls_args=(tls, "127.0.0.1") if tls is not None else None)
+
+
+def silent_sockets(port, source, count):
+    """`count` TCP connections from `source` that never send a byte."""
+    sockets = []
+    for _ in range(count):
+        sock = socket.socket()
+        sock.bind((source, 0))
+        sock.connect(("127.0.0.1", port))
+        sockets.append(sock)
+    return sockets
+
+
+def closed_by_peer(sock) -> bool:
+    """True once the server has closed `sock` (end of stream or reset); False while it is open."""
+    ready, _, _ = select.select([sock], [], [], 0)
+    if not ready:
+        return False
+    try:
+        return sock.recv(1) == b""
+    except OSError:
+        return True
 
 
 def store(assoc, path):
@@ -129,13 +154,15 @@ def stored_uids(server):
     return [r[0] for r in server.db.query("SELECT sop_instance_uid FROM images ORDER BY id")]
 
 
-def test_an_ae_title_or_host_not_on_the_lists_is_rejected_and_nothing_is_stored(scp, images, tmp_path, capsys):
+def test_an_ae_title_not_on_the_list_or_a_host_not_allowed_is_refused_and_nothing_is_stored(scp, images, tmp_path,
+                                                                                           capsys):
     server = scp(policy=AssociationPolicy(aets=("SCANNER",), hosts=PeerSet.parse(["127.0.0.1"])))
     wrong_title = associate(server.port, aet="INTRUDER")
     wrong_host = associate(server.port, aet="SCANNER", source="127.0.0.2")
-    # PS3.8 Table 9-21: rejected-permanent, by the service user, calling AE title not recognised /
-    # no reason given (there is none for an address)
-    assert rejection(wrong_title) == (1, 1, 3) and rejection(wrong_host) == (1, 1, 1)
+    # PS3.8 Table 9-21: rejected-permanent, by the service user, calling AE title not recognised; the
+    # host is closed as it is accepted: no association request of it is read, so none is answered
+    assert rejection(wrong_title) == (1, 1, 3)
+    assert not wrong_host.is_established and rejection(wrong_host) is None
     good = associate(server.port)
     assert good.is_established and store(good, images[0]) == 0x0000
     assert server.worker.wait_idle(60)
@@ -143,12 +170,79 @@ def test_an_ae_title_or_host_not_on_the_lists_is_rejected_and_nothing_is_stored(
     assert stored_uids(server) == [uid]
     assert server.db.query("SELECT COUNT(*) FROM results")[0][0] == 1
     assert [p.name for p in (tmp_path / "store").rglob("*.dcm")] == [f"{uid}.dcm"]
-    assert server.refused_associations == 2
+    assert server.refused_associations == 1 and server.refused_connections == 1
     scp.stop(server)
     rows = audit_rows(tmp_path / "db.sqlite", capsys)
     assert [(r["action"], r["outcome"], r["identity"], r["peer"].rsplit(":", 1)[0]) for r in rows] == [
-        ("association", "refused", "INTRUDER", "127.0.0.1"), ("association", "refused", "SCANNER", "127.0.0.2")]
+        ("association", "refused", "INTRUDER", "127.0.0.1"), ("connection", "refused", "", "127.0.0.2")]
     assert "not in --allow-aet" in rows[0]["reason"] and "not in --allow-host" in rows[1]["reason"]
+
+
+@pytest.mark.skipif(not dcmtk_tool("storescu"), reason="dcmtk storescu not installed")
+def test_an_association_calling_another_ae_title_is_rejected_unless_any_is_accepted(scp, images, tmp_path, capsys):
+    """`storescu -aec WRONG` was stored: the called AE title was never looked at."""
+    server = scp()
+    assert rejection(associate(server.port, called="WRONG")) == (1, 1, 7)   # called AE title not recognised
+    wrong = storescu("127.0.0.1", server.port, images[:1], aet="SCANNER", called="WRONG")
+    assert wrong.returncode != 0 and "Called AE Title Not Recognized" in wrong.stderr + wrong.stdout
+    assert stored_uids(server) == []
+    assert server.refused_associations == 2
+    scp.stop(server)
+    rows = audit_rows(tmp_path / "db.sqlite", capsys)
+    assert [(r["action"], r["outcome"]) for r in rows] == [("association", "refused")] * 2
+    assert all("called AE title 'WRONG' is not ours (CHICTRACK" in r["reason"] for r in rows)
+    relaxed = scp(policy=AssociationPolicy(any_called_aet=True))
+    assert storescu("127.0.0.1", relaxed.port, images[:1], aet="SCANNER", called="WRONG").returncode == 0
+    assert stored_uids(relaxed) == [pydicom.dcmread(images[0]).SOPInstanceUID]
+
+
+def test_silent_sockets_from_a_foreign_host_cost_nothing_and_are_logged_once(scp, images, tmp_path, capsys, caplog):
+    """10 silent connections from a host outside --allow-host held pynetdicom's 10 association
+    slots until the ACSE timeout: the scanner was refused "local limit exceeded", and nothing was
+    logged. Now each is closed as it is accepted; one log line and audit row for the host while
+    it keeps trying, the rest counted into the next (here: at shutdown)."""
+    caplog.set_level(logging.INFO, logger="CHICTracking")
+    server = scp(policy=AssociationPolicy(hosts=PeerSet.parse(["127.0.0.1/32"])))
+    foreign = silent_sockets(server.port, "127.0.0.5", 10)
+    try:
+        scanner = associate(server.port)
+        assert scanner.is_established, rejection(scanner)
+        assert store(scanner, images[1]) == 0x0000
+        assert wait_for(lambda: all(closed_by_peer(s) for s in foreign), timeout=20)
+    finally:
+        for sock in foreign:
+            sock.close()
+    assert server.refused_connections == 10
+    assert len([r for r in caplog.records if "127.0.0.5" in r.getMessage()]) == 1
+    scp.stop(server)
+    rows = [r for r in audit_rows(tmp_path / "db.sqlite", capsys) if r["action"] == "connection"]
+    assert [(r["outcome"], r["peer"]) for r in rows] == [("refused", "127.0.0.5")] * 2
+    assert rows[0]["reason"] == "host 127.0.0.5 not in --allow-host (127.0.0.1/32)"
+    assert rows[1]["reason"].startswith("9 connections refused since the last report: host 127.0.0.5 not in")
+
+
+def test_an_allowed_host_holds_only_its_own_share_and_silent_sockets_end_at_the_acse_timeout(scp, images, tmp_path,
+                                                                                            capsys):
+    """Idle sockets from one allowed host (127.0.0.3) take its 8 connections, no more: the scanner
+    (127.0.0.1) has its own. None of them outlives the 5 s ACSE timeout (pynetdicom's default, 30 s)."""
+    server = scp()
+    idle = silent_sockets(server.port, "127.0.0.3", 10)
+    try:
+        # two closed as they are accepted (with pynetdicom's own limit: none, for 30 s)
+        assert wait_for(lambda: sum(closed_by_peer(s) for s in idle) >= 2, timeout=20)
+        scanner = associate(server.port)
+        assert scanner.is_established, rejection(scanner)
+        assert store(scanner, images[2]) == 0x0000
+        assert server.refused_connections == 2
+        assert wait_for(lambda: all(closed_by_peer(s) for s in idle), timeout=20)
+    finally:
+        for sock in idle:
+            sock.close()
+    assert server.refused_connections == 2
+    scp.stop(server)
+    rows = [r for r in audit_rows(tmp_path / "db.sqlite", capsys) if r["action"] == "connection"]
+    assert [r["peer"] for r in rows] == ["127.0.0.3"] * 2
+    assert rows[0]["reason"] == "host 127.0.0.3 already holds 8 connections (--max-associations-per-host 8)"
 
 
 def test_tls_with_a_ca_refuses_plaintext_and_unsigned_clients_and_serves_a_signed_one(scp, pki, images, tmp_path,
@@ -202,6 +296,8 @@ def test_dcmtk_storescu_over_tls_with_the_signed_certificate(scp, pki, images):
 def test_dicom_serve_listens_on_loopback_unless_told_and_takes_the_peer_options(pki, images, tmp_path, capsys):
     defaults = build_parser().parse_args(["dicom-serve", "--db", "x.sqlite"])
     assert (defaults.listen.host, defaults.listen.port) == ("127.0.0.1", 11112)
+    assert (defaults.aet, defaults.accept_any_called_aet, defaults.acse_timeout_s, defaults.max_associations_per_host,
+            defaults.memory_budget_mb, defaults.memory_wait_s) == ("CHICTRACK", False, 5.0, 8, 1024.0, 10.0)
     db = tmp_path / "cli.sqlite"
     serve = subprocess.Popen([str(CHIC_TRACK), "dicom-serve", "--listen", "127.0.0.1:0", "--db", str(db),
                               "--allow-aet", "SCANNER", "--allow-host", "127.0.0.1", "--tls-cert",
@@ -213,7 +309,7 @@ def test_dicom_serve_listens_on_loopback_unless_told_and_takes_the_peer_options(
         port = int(line.split()[3].rsplit(":", 1)[1])
         tls = client_context(pki, "client")
         assert rejection(associate(port, aet="OTHER", tls=tls)) == (1, 1, 3)
-        assert rejection(associate(port, source="127.0.0.2", tls=tls)) == (1, 1, 1)
+        assert not associate(port, source="127.0.0.2", tls=tls).is_established   # closed on accept
         assert store(associate(port, tls=tls), images[0]) == 0x0000
         serve.terminate()
         out, _ = serve.communicate(timeout=60)
@@ -224,3 +320,4 @@ def test_dicom_serve_listens_on_loopback_unless_told_and_takes_the_peer_options(
     assert main(["history", "--db", str(db), "--audit"]) == 0
     text = capsys.readouterr().out.splitlines()
     assert len(text) == 2 and "OTHER  association refused: calling AE title 'OTHER' not in --allow-aet" in text[0]
+    assert "127.0.0.2  -  connection refused: host 127.0.0.2 not in --allow-host (127.0.0.1/32)" in text[1]

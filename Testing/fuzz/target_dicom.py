@@ -9,11 +9,13 @@ with a real database and store in a temporary folder, on tmpfs when there is one
   exactly as it was; a stored one is exactly one new file holding the bytes received;
 - register: volumes or an `ImageError`; an image the intake stored must also read, to the same
   frames and geometry;
-- memory (`memory.py`): each of the two may allocate at most `MEMORY.bytes_factor` x the file's
-  bytes (its data set inflated, when deflated) + `MEMORY.pixel_factor` x 8 bytes per pixel the
-  header declares (Rows x Columns x frames x samples), the declared pixels counting for nothing
-  past `image_io.MAX_IMAGE_PIXELS`: such an image is refused before its pixel data are decoded
-  (0xA700 at the intake).
+- memory (`memory.py`): the intake may allocate at most what it reserves in its memory budget
+  for the input (`intake.intake_cost`, from the file's bytes, its data set's inflated size and the
+  header's declared pixels); `register` at most `MEMORY.bytes_factor` x the file's bytes (its data
+  set inflated, when deflated) + `MEMORY.pixel_factor` x 8 bytes per pixel the header declares
+  (Rows x Columns x frames x samples). For both the declared pixels count for nothing past
+  `image_io.MAX_IMAGE_PIXELS`: such an image is refused before its pixel data are decoded (0xA700
+  at the intake).
 
 `mutate` changes what the validation looks at, on a parsed data set: tags removed (at the top or
 inside a functional group), wrong VRs (the two VR letters on the wire), absurd Rows / Columns /
@@ -35,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import pydicom
-from memory import Bound, bounded
+from memory import MEMORY_SLACK_BYTES, Bound, bounded
 from pydicom.filereader import _read_file_meta_info, read_preamble
 from pydicom.uid import (CTImageStorage, DeflatedExplicitVRLittleEndian, ExplicitVRBigEndian, ExplicitVRLittleEndian,
                          ImplicitVRLittleEndian, JPEGBaseline8Bit, RLELossless)
@@ -43,11 +45,11 @@ from pydicom.uid import (CTImageStorage, DeflatedExplicitVRLittleEndian, Explici
 from CHICTracking.Logic.core.errors import ImageError
 from CHICTracking.Logic.core.image_io import MAX_IMAGE_PIXELS, read_images, write_dicom_series
 from CHICTracking.Logic.dicom.database import TrackingDB
-from CHICTracking.Logic.dicom.intake import Intake
+from CHICTracking.Logic.dicom.intake import Intake, intake_cost
 
 CATCH_ALL = "cannot process data set"
-# the decoded frames in float64 (8 bytes a pixel) and their stack; pydicom's pixel array and the
-# data set's copies of the file's bytes
+# register: the decoded frames (float32, float64 for wide samples or extreme rescales) and their
+# stack; pydicom's pixel array and the data set's copies of the file's bytes
 MEMORY = Bound(bytes_factor=6, pixel_factor=4)
 _ROOT = Path(tempfile.mkdtemp(prefix="chic-fuzz-dicom-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None))
 atexit.register(shutil.rmtree, _ROOT, True)
@@ -87,8 +89,8 @@ def _check(data: bytes) -> None:
     before = _session.files()
     size, pixels = _declared(data)
     limit, what = MEMORY.bytes(size, pixels), f"{size} bytes declaring {pixels} pixels"
-    outcome = bounded(lambda: _session.intake.accept_part10(data, sender="fuzz"), limit, f"intake of {what}",
-                      again=lambda: _accepted_afresh(data))
+    outcome = bounded(lambda: _session.intake.accept_part10(data, sender="fuzz"), _intake_bound(data),
+                      f"intake of {what}", again=lambda: _accepted_afresh(data))
     if outcome.reason.startswith(CATCH_ALL):
         raise AssertionError(f"intake did not foresee this data set: {outcome.reason}")
     added = _session.files() - before
@@ -124,6 +126,19 @@ def _read_for_register():
         return read_images(_register_file)
     except ImageError:
         return None
+
+
+def _intake_bound(data: bytes) -> int:
+    """What the intake reserves for `data` (`intake_cost`; it counts the bytes handed over too,
+    which were allocated before), with `MEMORY_SLACK_BYTES`; for a file whose header does not
+    parse, what it would reserve for its bytes alone."""
+    size, _ = _declared(data)
+    inflated = size - len(data)
+    try:
+        header = pydicom.dcmread(io.BytesIO(data), stop_before_pixels=True)
+    except Exception:  # the intake refuses it before it reserves: the bytes' copies bound it
+        return intake_cost(len(data), inflated, pydicom.Dataset()) + MEMORY_SLACK_BYTES
+    return intake_cost(len(data), inflated, header) + MEMORY_SLACK_BYTES
 
 
 def _declared(data: bytes) -> tuple:

@@ -131,10 +131,11 @@ def _serve_child(port: int, robot_port: int, max_step_mm: float) -> None:
                       "accepted": server.server.accepted, "totals": asdict(server.server.totals())}), flush=True)
 
 
-def _rss_mib(pid: int) -> float:
+def memory_mib(pid: int, name: str = "VmRSS") -> float:
+    """A memory figure of process `pid` from /proc (``VmRSS``: resident now; ``VmHWM``: its peak), MiB."""
     with open(f"/proc/{pid}/status") as f:
         for line in f:
-            if line.startswith("VmRSS:"):
+            if line.startswith(f"{name}:"):
                 return int(line.split()[1]) / 1024.0
     return float("nan")
 
@@ -362,7 +363,7 @@ def run_soak(options: SoakOptions, out=None) -> SoakReport:
             readers[0].send_encoded(data)
             k += 1
             if now >= next_sample:
-                rss.append((now - t0, _rss_mib(child.pid)))
+                rss.append((now - t0, memory_mib(child.pid)))
                 if len(rss) % 5 == 0:
                     child.stdin.write("snapshot\n")
                     child.stdin.flush()
@@ -386,7 +387,7 @@ def run_soak(options: SoakOptions, out=None) -> SoakReport:
         live = json.loads(child.stdout.readline())
         time.sleep(0.5)     # what was sent before the snapshot is read by now
         _account_clients(report, readers, slow, silent, live)
-        rss.append((time.monotonic() - t0, _rss_mib(child.pid)))
+        rss.append((time.monotonic() - t0, memory_mib(child.pid)))
         robot.stop()
         child.stdin.close()
         final = child.stdout.readline()
@@ -540,9 +541,11 @@ class DicomSoakReport:
         return d
 
 
-def _start_dicom_serve(db, store):
+def start_dicom_serve(db, store, *options):
+    """`dicom-serve` in a child process on a free loopback port, full images, with `options`;
+    returns (process, port) once it listens."""
     proc = subprocess.Popen([sys.executable, "-m", "CHICTracking.Logic.cli", "dicom-serve", "--listen", "127.0.0.1:0",
-                             "--db", str(db), "--store", str(store), "--no-crop", "--log-level", "ERROR"],
+                             "--db", str(db), "--store", str(store), "--no-crop", "--log-level", "ERROR", *options],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     line = proc.stdout.readline()
     if not line.startswith("dicom-serve listening on"):
@@ -597,7 +600,7 @@ def run_dicom_soak(options: DicomSoakOptions, folder, out=None) -> DicomSoakRepo
     print(f"bench-soak dicom: {options.images} images from {options.senders} storescu at once, SIGKILL every "
           f"{options.kill_every} Success", file=out, flush=True)
     while len(acknowledged) < options.images:
-        server, port = _start_dicom_serve(db, store)
+        server, port = start_dicom_serve(db, store)
         report.starts += 1
         pending = [p for p in files if str(p) not in acknowledged]
         start_count = len(acknowledged)
@@ -618,11 +621,11 @@ def run_dicom_soak(options: DicomSoakOptions, folder, out=None) -> DicomSoakRepo
             report.kills += 1
             server.wait(10)
             if len(acknowledged) == options.images:   # a last start, to track what the kill left untracked
-                server, port = _start_dicom_serve(db, store)
+                server, port = start_dicom_serve(db, store)
                 report.starts += 1
                 killed.clear()
         if not killed.is_set():   # this server tracks what is left, then stops in order
-            _wait_results(db, len(files), 300)
+            wait_results(db, len(files), 300)
             server.send_signal(signal.SIGTERM)
             server.wait(60)
         print(f"  start {report.starts}: {len(acknowledged)} of {options.images} acknowledged", file=out, flush=True)
@@ -649,7 +652,8 @@ def run_dicom_soak(options: DicomSoakOptions, folder, out=None) -> DicomSoakRepo
     return report
 
 
-def _wait_results(db, count, timeout_s):
+def wait_results(db, count, timeout_s):
+    """Wait (up to `timeout_s`) until `count` images of `db` have a result."""
     import sqlite3
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:

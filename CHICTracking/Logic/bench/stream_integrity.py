@@ -114,8 +114,7 @@ def _dicom_serve(name, slices, folder: Path) -> StreamFigures:
     db = TrackingDB(folder / "tracking.sqlite")
     session = db.start_session("bench-streams")
     worker = TrackingWorker(db, TrackingPipeline())
-    intake = Intake(db, folder / "store", session,
-                    on_stored=lambda o: worker.submit(o.image_ids, o.slices, o.acquired_unix))
+    intake = Intake(db, folder / "store", session, on_stored=worker.submit, budget=worker.budget)
     worker.start()
     try:
         for path in files:

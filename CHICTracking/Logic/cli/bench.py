@@ -1,18 +1,20 @@
 """`chic-track bench`: the accuracy, CRLB, speed and Z-frame benchmark (``bench.accuracy``);
 `chic-track bench-streams`: published poses against the truth on streams that test the previous
-pose's scope (``bench.stream_integrity``); `chic-track bench-soak`: `serve` under load and faults
-(``bench.soak``)."""
+pose's scope (``bench.stream_integrity``); `chic-track bench-soak`: `serve` and `dicom-serve` under
+load and faults (``bench.soak``), and `dicom-serve`'s memory under large images (``bench.dicom_memory``)."""
 from __future__ import annotations
 
 import sys
 
 from ..bench.accuracy import HARDER_CONDITIONS, SECTIONS, BenchOptions, run_bench
+from ..bench.dicom_memory import DicomMemoryOptions
 from ..bench.soak import DicomSoakOptions, SoakOptions
 from ..core.kernel_cache import notify_first_compile
 from ..core.registration import Registrar
 from .progress import Progress, say_compiling
 
 _DEFAULTS = BenchOptions()
+SOAK_PARTS = ["serve", "dicom", "dicom-memory"]
 _QUICK = BenchOptions.quick()
 
 
@@ -41,8 +43,11 @@ def add_subcommand(subparsers) -> None:
                                           "unanswered images, lost and dropped messages, gate violations, memory "
                                           "and latency. Then dicom-serve taking images from several storescu at "
                                           "once, killed (SIGKILL) and restarted again and again: every image "
-                                          "acknowledged must be stored and tracked once. Exit 1 if anything was "
-                                          "lost, skipped a gate, was tracked twice or crashed.")
+                                          "acknowledged must be stored and tracked once. Then dicom-serve taking "
+                                          "large images from several storescu at once: its peak memory within its "
+                                          "budget, every image acknowledged stored and tracked, every one refused "
+                                          "(0xA700) not stored. Exit 1 if anything was lost, skipped a gate, was "
+                                          "tracked twice, crashed or went past its memory bound.")
     p.add_argument("--duration", type=float, default=soak.duration_s, metavar="S", help="seconds (%(default)g)")
     p.add_argument("--rate", type=float, default=soak.rate_hz, metavar="HZ", help="images per second (%(default)g)")
     p.add_argument("--size", type=int, default=soak.size, metavar="PIXELS", help="slice rows = columns (%(default)s)")
@@ -60,8 +65,17 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--dicom-senders", type=int, default=dicom.senders, metavar="N", help="... storescu at once (%(default)s)")
     p.add_argument("--kill-every", type=int, default=dicom.kill_every, metavar="N",
                    help="... dicom-serve is killed (SIGKILL) after this many Success statuses, and restarted (%(default)s)")
-    p.add_argument("--parts", nargs="+", choices=["serve", "dicom"],
-                   help="which soaks to run (default: both)")
+    memory = DicomMemoryOptions()
+    p.add_argument("--memory-images", type=int, default=memory.images, metavar="N",
+                   help="dicom-memory: large images sent, by several storescu at once (%(default)s)")
+    p.add_argument("--memory-size", type=int, default=memory.size, metavar="PIXELS",
+                   help="... their rows = columns (%(default)s: 128 MiB each)")
+    p.add_argument("--memory-senders", type=int, default=memory.senders, metavar="N",
+                   help="... storescu at once (%(default)s)")
+    p.add_argument("--memory-budget-mb", type=float, default=memory.budget_mb, metavar="MIB",
+                   help="... dicom-serve's --memory-budget-mb (%(default)g)")
+    p.add_argument("--parts", nargs="+", choices=SOAK_PARTS,
+                   help="which soaks to run (default: all)")
     p.add_argument("--json", metavar="FILE", help="also write the reports as JSON")
     p.set_defaults(func=run_soak_command)
 
@@ -89,9 +103,10 @@ def run_soak_command(args) -> int:
     import json
     import tempfile
 
+    from ..bench.dicom_memory import run_dicom_memory
     from ..bench.soak import run_dicom_soak, run_soak
     reports = {}
-    parts = args.parts or ["serve", "dicom"]
+    parts = args.parts or SOAK_PARTS
     if "serve" in parts:
         options = SoakOptions(duration_s=args.duration, rate_hz=args.rate, size=args.size,
                               slow_readers=args.slow_readers, silent_clients=args.silent_clients,
@@ -103,6 +118,15 @@ def run_soak_command(args) -> int:
         with tempfile.TemporaryDirectory(prefix="chic-bench-soak-") as folder:
             try:
                 reports["dicom"] = run_dicom_soak(options, folder)
+            except FileNotFoundError as exc:
+                print(f"chic-track bench-soak: {exc}", file=sys.stderr)
+                return 2
+    if "dicom-memory" in parts:
+        options = DicomMemoryOptions(images=args.memory_images, size=args.memory_size, senders=args.memory_senders,
+                                     budget_mb=args.memory_budget_mb)
+        with tempfile.TemporaryDirectory(prefix="chic-bench-soak-") as folder:
+            try:
+                reports["dicom-memory"] = run_dicom_memory(options, folder)
             except FileNotFoundError as exc:
                 print(f"chic-track bench-soak: {exc}", file=sys.stderr)
                 return 2

@@ -1,7 +1,9 @@
 """The DICOM and database commands: `dicom-serve`, `history`, `replay`, `bench-dicom`.
 
-    chic-track dicom-serve --db PATH [--listen HOST:PORT] [--aet AET] [--store DIR] [--watch DIR]
-        [--allow-aet TITLE ...] [--allow-host IP/CIDR ...] [--tls-cert PEM [--tls-key PEM] [--tls-ca PEM]]
+    chic-track dicom-serve --db PATH [--listen HOST:PORT] [--ae-title AET] [--store DIR] [--watch DIR]
+        [--allow-aet TITLE ...] [--allow-host IP/CIDR ...] [--accept-any-called-aet]
+        [--tls-cert PEM [--tls-key PEM] [--tls-ca PEM]] [--acse-timeout-s S] [--max-associations-per-host N]
+        [--memory-budget-mb MIB] [--memory-wait-s S]
         [--igtl-listen HOST:PORT [--robot HOST:PORT --protocol plain|brp]
          [--client IP/CIDR ...] [--image-from IP/CIDR ...] [--target-from IP/CIDR ...]] [gate options]
         [--web HOST:PORT [--web-token TOKEN]]
@@ -35,6 +37,7 @@ from ..dicom import server as server_module
 from ..dicom.database import (AUDIT_FIELDS, HISTORY_FIELDS, REFUSAL_FIELDS, audit_rows, connect, connect_readonly,
                               history_rows, refusal_rows)
 from ..dicom.intake import STATUS_NAMES
+from ..dicom.memory_budget import DEFAULT_BUDGET_BYTES, MIB
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
 from ..tracking.status import StatusCode
 from .arguments import (Address, add_gate_arguments, add_log_level_argument, add_robot_arguments, add_role_arguments,
@@ -51,11 +54,23 @@ def add_subcommand(subparsers) -> None:
                               description=server_module.__doc__.split("\n\n")[0])
     p.add_argument("--listen", type=parse_address, default=Address("127.0.0.1", 11112), metavar="HOST:PORT",
                    help="DICOM address (port 0: any free port; default 127.0.0.1:11112, this machine only)")
-    p.add_argument("--aet", default="CHICTRACK", help="our AE title")
+    p.add_argument("--ae-title", "--aet", dest="aet", default="CHICTRACK",
+                   help="our AE title; an association calling another is rejected (default %(default)s)")
+    p.add_argument("--accept-any-called-aet", action="store_true",
+                   help="accept associations whatever AE title they call")
     p.add_argument("--allow-aet", nargs="+", metavar="TITLE",
                    help="calling AE titles that may associate (default: any); others are rejected")
     p.add_argument("--allow-host", nargs="+", metavar="IP/CIDR",
-                   help="hosts that may associate (default: loopback); others are rejected")
+                   help="hosts that may connect (default: loopback); others are closed as they are accepted")
+    p.add_argument("--acse-timeout-s", type=float, default=5.0, metavar="S",
+                   help="an association request must arrive this soon after the connection (%(default)g)")
+    p.add_argument("--max-associations-per-host", type=int, default=8, metavar="N",
+                   help="connections one allowed host may hold at once; each host has its own (%(default)s)")
+    p.add_argument("--memory-budget-mb", type=float, default=DEFAULT_BUDGET_BYTES / MIB, metavar="MIB",
+                   help="pixel data being taken and frames waiting to be tracked, at most (%(default)g)")
+    p.add_argument("--memory-wait-s", type=float, default=10.0, metavar="S",
+                   help="an image with no room in the budget waits this long, then is refused "
+                        "(0xA700) (%(default)g)")
     p.add_argument("--tls-cert", metavar="PEM", help="serve DICOM over TLS with this certificate")
     p.add_argument("--tls-key", metavar="PEM", help="its private key (default: in --tls-cert)")
     p.add_argument("--tls-ca", metavar="PEM",
@@ -131,7 +146,9 @@ def run_dicom_serve(args) -> int:
                                            aet=args.aet, watch_dir=args.watch, pipeline=pipeline,
                                            igtl_listen=args.igtl_listen, robot=robot,
                                            roles=roles_from_arguments(args), policy=_policy(args),
-                                           ssl_context=_tls_context(args))
+                                           ssl_context=_tls_context(args), acse_timeout_s=args.acse_timeout_s,
+                                           max_associations_per_host=args.max_associations_per_host,
+                                           memory_budget_mb=args.memory_budget_mb, memory_wait_s=args.memory_wait_s)
     except (ValueError, OSError, CHICTrackingError) as exc:
         print(f"chic-track dicom-serve: {exc}", file=sys.stderr)
         return 2
@@ -165,7 +182,8 @@ def _policy(args):
     from ..dicom.peer_policy import AssociationPolicy
     from ..igtl.access import LOOPBACK, PeerSet
     return AssociationPolicy(aets=tuple(t.strip() for t in args.allow_aet) if args.allow_aet else None,
-                             hosts=PeerSet.parse(args.allow_host) if args.allow_host else LOOPBACK)
+                             hosts=PeerSet.parse(args.allow_host) if args.allow_host else LOOPBACK,
+                             any_called_aet=args.accept_any_called_aet)
 
 
 def _tls_context(args):

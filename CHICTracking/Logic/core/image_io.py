@@ -158,11 +158,11 @@ def _check_geometry(m, what: str) -> np.ndarray:
     return m
 
 
-def _check_pixels(a, what: str) -> np.ndarray:
+def _check_pixels(a, what: str, dtype=float) -> np.ndarray:
     a = np.asarray(a)
     if a.dtype.kind not in "biuf":
         raise ImageError(f"{what}: pixel type {a.dtype} is not numeric")
-    a = a.astype(float)
+    a = a.astype(dtype, copy=False)
     if a.size == 0 or min(a.shape[-2:]) < 4:
         raise ImageError(f"{what}: image of shape {a.shape} is too small to hold a fiducial")
     # A slice with NaN or infinite pixels is refused by the registration, that slice only; an
@@ -337,23 +337,24 @@ def declared_dicom_pixels(ds, what: str) -> int:
 DEFLATED_TRANSFER_SYNTAX = "1.2.840.10008.1.2.1.99"
 
 
-def check_dicom_inflation(part10: bytes, what: str) -> None:
+def check_dicom_inflation(part10: bytes, what: str) -> int:
     """Refuse (ImageError) a Deflated Explicit VR Little Endian file whose data set inflates past
-    MAX_IMAGE_FILE_BYTES, before pydicom inflates it whole. Other files pass untouched; so does one
-    whose file meta does not parse (pydicom then refuses it)."""
+    MAX_IMAGE_FILE_BYTES, before pydicom inflates it whole; else the inflated data set's bytes (0
+    for a file that is not deflated, or whose file meta does not parse: pydicom then refuses it)."""
     from pydicom.filereader import _read_file_meta_info, read_preamble
     fh = io.BytesIO(part10)
     try:   # the meta's values are converted on first access, the transfer syntax's too
         read_preamble(fh, False)
         syntax = str(_read_file_meta_info(fh).get("TransferSyntaxUID", ""))
     except Exception:  # pydicom raises many types for a broken file meta; dcmread will say why
-        return
+        return 0
     if syntax != DEFLATED_TRANSFER_SYNTAX:
-        return
-    size = inflated_size(part10[fh.tell():], zlib.decompressobj(-zlib.MAX_WBITS), MAX_IMAGE_FILE_BYTES)
+        return 0
+    size = inflated_size(memoryview(part10)[fh.tell():], zlib.decompressobj(-zlib.MAX_WBITS), MAX_IMAGE_FILE_BYTES)
     if size > MAX_IMAGE_FILE_BYTES:
         raise ImageError(f"{what}: the deflated data set inflates past the {MAX_IMAGE_FILE_BYTES} bytes "
                          "an image file may have")
+    return size
 
 
 def _decoded_pixels(ds, what) -> np.ndarray:
@@ -411,6 +412,7 @@ def slices_from_dataset(ds, source: str | None = None) -> list:
     shared = _first(ds, "SharedFunctionalGroupsSequence")
     per_frame = _items(ds, "PerFrameFunctionalGroupsSequence")
     nframes = _number(ds, "NumberOfFrames", 1, what, int) or 1
+    dtype = frame_dtype(ds, what)
     if pixels.ndim == 2:
         pixels = pixels[None]
     if pixels.ndim != 3 or pixels.shape[0] != nframes:
@@ -443,7 +445,43 @@ def slices_from_dataset(ds, source: str | None = None) -> list:
             s, b = slope, intercept
             geom = _frame_geometry(ds.ImageOrientationPatient, ds.ImagePositionPatient, ds.PixelSpacing,
                                    _thickness(ds, what), what)
-        out.append(SliceImage(_check_pixels(pixels[f] * s + b, what), geom, what, None))
+        out.append(SliceImage(_check_pixels(_rescaled(pixels[f], s, b, dtype), what, dtype), geom, what, None))
+    return out
+
+
+# float32 carries 24 bits: every stored integer of up to 16 bits exactly, and its rescale to within
+# 2^-24 of the value (MR noise is thousands of times larger), as long as slope and intercept stay
+# far inside float32's range (1e-38 .. 3e38)
+_FLOAT32_RESCALE = (1e-30, 1e30)
+
+
+def frame_dtype(ds, what: str = "DICOM dataset") -> np.dtype:
+    """The type of the decoded frames of the pydicom data set ``ds``: float32 where that is exact
+    enough -- stored samples of up to 16 bits (BitsAllocated) and every RescaleSlope and
+    RescaleIntercept it carries (at the top, in the shared and in each frame's functional groups)
+    within ``_FLOAT32_RESCALE`` -- float64 otherwise (32-bit samples, extreme rescales). Read from
+    the header only: it is what decoding will allocate (4 or 8 bytes per pixel)."""
+    if _number(ds, "BitsAllocated", 16, what, int) > 16:
+        return np.dtype(np.float64)
+    groups = [ds]
+    for name in ("SharedFunctionalGroupsSequence", "PerFrameFunctionalGroupsSequence"):
+        for item in _items(ds, name) or ():
+            groups += _items(item, "PixelValueTransformationSequence") or []
+    low, high = _FLOAT32_RESCALE
+    for group in groups:
+        slope = _number(group, "RescaleSlope", 1.0, what) or 1.0
+        if not (low <= abs(slope) <= high and abs(_number(group, "RescaleIntercept", 0.0, what)) <= high):
+            return np.dtype(np.float64)
+    return np.dtype(np.float32)
+
+
+def _rescaled(stored: np.ndarray, slope: float, intercept: float, dtype) -> np.ndarray:
+    """``stored * slope + intercept`` as a new array of ``dtype``, in place (no temporary)."""
+    out = stored.astype(dtype)
+    if slope != 1:
+        out *= slope
+    if intercept != 0:
+        out += intercept
     return out
 
 

@@ -5,9 +5,10 @@ modification time have stayed the same for one whole poll (the scanner may still
 hidden files and ``*.part``/``*.tmp`` are skipped.  Each file goes through the same ``Intake`` as a
 C-STORE (same validation, same stored copy, same statuses); a refusal is logged once per file
 version, and a file that changes afterwards (an export that stalled longer than one poll and then
-completed) is taken again.  The watched folder is never modified: files already handled are remembered by (path,
-size, mtime), and after a restart a file seen again is an identical resend, which intake
-recognises by its content digest and does not store twice.
+completed) is taken again; so is a file refused only because the memory budget had no room for
+it.  The watched folder is never modified: files already handled are remembered by (path, size,
+mtime), and after a restart a file seen again is an identical resend, which intake recognises by
+its content digest and does not store twice.
 
 Polling rather than inotify because exports often land on network shares where change
 notifications do not arrive.
@@ -99,4 +100,6 @@ class FolderWatcher:
         except OSError as exc:
             log.warning("cannot read %s: %s", path, exc)
             return None
-        return self.intake.accept_part10(data, sender=f"watch:{path}")  # intake logs refusals
+        outcome = self.intake.accept_part10(data, sender=f"watch:{path}")  # intake logs refusals
+        # no room in the memory budget: taken again at the next poll, as a sender would resend it
+        return None if outcome.no_room else outcome

@@ -17,7 +17,8 @@ inputs apply the same rules and answer with the same DICOM status codes (PS3.4 B
 ``0xA700``  out of resources: the file or the database row could not be written, or the instance
             is over the input limits (docs/design.md §9): more than ``MAX_IMAGE_FILE_BYTES`` (inflated,
             if deflated) or a header declaring more than ``MAX_IMAGE_PIXELS``, refused before its
-            data set is inflated or its pixel data decoded.
+            data set is inflated or its pixel data decoded; or the memory budget had no room for
+            it (``memory_budget``) within ``memory_wait_s``, before its pixel data were read.
 ==========  =====================================================================================
 
 Every refusal is logged and recorded in the ``refusals`` table with its reason; the caller (the
@@ -50,9 +51,11 @@ from pydicom.dataset import Dataset
 from pydicom.uid import UID, EnhancedMRImageStorage, LegacyConvertedEnhancedMRImageStorage, MRImageStorage
 
 from ..core.errors import CHICTrackingError, ImageError
-from ..core.image_io import (SliceImage, check_declared_pixels, check_dicom_inflation, check_file_size,
-                             declared_dicom_pixels, parse_elements, pixel_decode_failure, slices_from_dataset)
+from ..core.image_io import (MAX_IMAGE_PIXELS, SliceImage, check_declared_pixels, check_dicom_inflation,
+                             check_file_size, declared_dicom_pixels, frame_dtype, parse_elements, pixel_decode_failure,
+                             slices_from_dataset)
 from .database import FrameRecord, Instant, TrackingDB, utc_now
+from .memory_budget import DEFAULT_BUDGET_BYTES, MIB, MemoryBudget, Reservation
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +102,8 @@ class IntakeOutcome:
     and its short form for the C-STORE ``comment`` (``error_comment``: 64 characters at most),
     the ``image_ids`` of the rows committed (empty for refusals and identical resends), the frames
     as ``SliceImage`` (so the tracker need not read the file back) and the acquisition time
-    (Unix seconds, None if the data set has none)."""
+    (Unix seconds, None if the data set has none); ``reservation`` holds the frames' bytes in the
+    memory budget until the tracker is done with them."""
     status: int
     reason: str = ""
     comment: str = ""
@@ -107,6 +111,8 @@ class IntakeOutcome:
     slices: list[SliceImage] = field(default_factory=list)
     acquired_unix: float | None = None
     duplicate: bool = False
+    reservation: Reservation | None = None   # the frames' bytes in the memory budget (stored images)
+    no_room: bool = False                    # refused for want of memory only: worth sending again
 
     @property
     def ok(self) -> bool:
@@ -117,11 +123,47 @@ class _Refused(CHICTrackingError):
     """An image the intake answers with a failure ``status`` (its C-STORE code) and ``reason``;
     ``comment``: the ErrorComment, when the reason's first clause is not the phrase to send."""
 
-    def __init__(self, status: int, reason: str, comment: str | None = None):
+    def __init__(self, status: int, reason: str, comment: str | None = None, no_room: bool = False):
         super().__init__(reason)
         self.status = status
         self.reason = reason
         self.comment = comment or error_comment(reason)
+        self.no_room = no_room
+
+
+# What accepting one instance holds at once, at most (docs/design.md §9; the DICOM fuzz target
+# asserts it on every input): its bytes twice (those handed over -- the SCP lets pynetdicom's go
+# once it has them -- and pydicom's copy of the pixel data), a deflated data set twice more once
+# inflated, and per declared pixel its decoded samples (the pixel array; a compressed syntax's
+# decoder output and its work besides), the frame (`frame_dtype`) and a byte of finiteness check;
+# and the data set's own objects.
+RAW_COPIES, INFLATED_COPIES = 2, 2
+SAMPLE_COPIES_NATIVE, SAMPLE_COPIES_COMPRESSED = 1, 3
+INSTANCE_OVERHEAD_BYTES = 256 << 10
+# elements longer than this (the pixel data) are read once the budget has room for them
+_DEFERRED_BYTES = 1 << 16
+
+
+def intake_cost(part10_bytes: int, inflated_bytes: int, ds: Dataset) -> int:
+    """Bytes reserved for an instance of ``part10_bytes`` (its data set ``inflated_bytes`` once
+    inflated, 0 if not deflated) whose header ``ds`` (pixel data not read yet) declares its
+    pixels. A header whose numbers do not convert, or declare more than MAX_IMAGE_PIXELS, declares no
+    pixel here: it is refused before a pixel is decoded. Never raises."""
+    raw = RAW_COPIES * part10_bytes + INFLATED_COPIES * inflated_bytes + INSTANCE_OVERHEAD_BYTES
+    try:
+        pixels = declared_dicom_pixels(ds, "data set")
+        sample = -(-int(ds.get("BitsAllocated") or 16) // 8)
+    except Exception:  # pydicom raises many types here; such a header is refused before a pixel is read
+        return raw
+    if pixels > MAX_IMAGE_PIXELS or not 0 < sample <= 8:
+        return raw
+    try:
+        frame = frame_dtype(ds, "data set").itemsize
+    except Exception:  # refused once decoded (slices_from_dataset reads the same values): the larger frame
+        frame = 8
+    syntax = getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", None)
+    native = isinstance(syntax, UID) and syntax.is_transfer_syntax and not syntax.is_compressed
+    return raw + pixels * ((SAMPLE_COPIES_NATIVE if native else SAMPLE_COPIES_COMPRESSED) * sample + frame + 1)
 
 
 def acquisition_datetime(ds: Dataset) -> _dt.datetime | None:
@@ -171,12 +213,20 @@ class Intake:
     """Validates, stores and records instances for one session.  Thread-safe (one per server).
 
     ``on_stored(outcome)`` is called after a successful commit (the tracking worker's wake-up); it
-    must not raise and must be quick, it runs before the C-STORE response goes out.
+    must not raise and must be quick, it runs before the C-STORE response goes out. It takes over
+    ``outcome.reservation`` and releases it once the frames are no longer kept (``TrackingWorker``).
+
+    ``budget`` (``memory_budget.MemoryBudget``; default: one of ``DEFAULT_BUDGET_BYTES`` of its own)
+    bounds what the instances being taken hold at once: an instance waits up to ``memory_wait_s``
+    seconds for room before its pixel data are read, then is refused (0xA700).
     """
 
     def __init__(self, db: TrackingDB, store_dir: str | Path, session_id: int,
-                 on_stored: Callable[[IntakeOutcome], None] | None = None):
+                 on_stored: Callable[[IntakeOutcome], None] | None = None,
+                 budget: MemoryBudget | None = None, memory_wait_s: float = 10.0):
         self.db = db
+        self.budget = budget or MemoryBudget(DEFAULT_BUDGET_BYTES)
+        self.memory_wait_s = memory_wait_s
         # Absolute, so the paths in the database still work from another working directory.
         self.store_dir = Path(store_dir).resolve()
         self.store_dir.mkdir(parents=True, exist_ok=True)
@@ -206,14 +256,19 @@ class Intake:
         """
         received = received or utc_now()
         sop_uid = sop_class = None
+        reservation = None
         try:
             try:
                 check_file_size(len(part10), "data set")
-                check_dicom_inflation(part10, "data set")
+                inflated = check_dicom_inflation(part10, "data set")
             except ImageError as exc:
                 raise _Refused(OUT_OF_RESOURCES, _one_line(exc).removeprefix("data set: "), "over the input limits")
             try:
-                dataset = pydicom.dcmread(io.BytesIO(part10))
+                dataset = pydicom.dcmread(io.BytesIO(part10), defer_size=_DEFERRED_BYTES)
+            except Exception as exc:
+                raise _Refused(CANNOT_UNDERSTAND, f"data set does not parse: {_one_line(exc)}")
+            reservation = self._reserve(intake_cost(len(part10), inflated, dataset))
+            try:
                 parse_elements(dataset, "data set")
             except Exception as exc:
                 raise _Refused(CANNOT_UNDERSTAND, f"data set does not parse: {_one_line(exc)}")
@@ -221,17 +276,22 @@ class Intake:
             sop_class = _text(dataset.get("SOPClassUID"))
             outcome = self._accept(part10, dataset, sop_uid, sop_class, sender, negotiated_sop_class,
                                    received)
+            del dataset   # its pixel data and pixel array: only the frames stay reserved
         except _Refused as refusal:
-            outcome = IntakeOutcome(refusal.status, refusal.reason, refusal.comment)
+            outcome = IntakeOutcome(refusal.status, refusal.reason, refusal.comment, no_room=refusal.no_room)
         except Exception as exc:  # anything unforeseen is a refusal, never a dead server
             log.exception("intake failed")
             outcome = IntakeOutcome(CANNOT_UNDERSTAND, f"cannot process data set: {_one_line(exc)}",
                                     "cannot process the data set")
+        if outcome.ok and not outcome.duplicate and self.on_stored is not None:
+            reservation.release(reservation.nbytes - sum(s.pixels.nbytes for s in outcome.slices))
+            outcome.reservation = reservation
+            self.on_stored(outcome)
+        elif reservation is not None:
+            reservation.release()
         if outcome.ok:
             if outcome.duplicate:
                 log.info("identical resend of %s from %s: already stored", sop_uid, sender)
-            elif self.on_stored is not None:
-                self.on_stored(outcome)
         else:
             log.warning("refused %s (%s) from %s: 0x%04X %s", sop_uid, sop_class, sender,
                         outcome.status, outcome.reason)
@@ -242,6 +302,18 @@ class Intake:
             except sqlite3.Error:
                 log.exception("could not record the refusal")
         return outcome
+
+    def _reserve(self, nbytes: int) -> Reservation:
+        reservation = self.budget.reserve(nbytes, self.memory_wait_s)
+        if reservation is not None:
+            return reservation
+        limit = self.budget.limit_bytes
+        if nbytes > limit:
+            raise _Refused(OUT_OF_RESOURCES, f"needs {nbytes / MIB:.4g} MiB to decode, over the whole "
+                                             f"--memory-budget-mb {limit / MIB:.4g}", "over the memory budget")
+        raise _Refused(OUT_OF_RESOURCES, f"no room in the --memory-budget-mb {limit / MIB:.4g} for its "
+                                         f"{nbytes / MIB:.4g} MiB after {self.memory_wait_s:g} s: send it again later",
+                       "no memory for it now: send it again later", no_room=True)
 
     # ------------------------------------------------------------------------------------------
     def _accept(self, part10, ds, sop_uid, sop_class, sender, negotiated_sop_class,
@@ -263,7 +335,7 @@ class Intake:
 
         slices = self._frames(ds)
         acquired = acquisition_datetime(ds)
-        digest = hashlib.sha256(part10[_dataset_offset(part10):]).hexdigest()
+        digest = hashlib.sha256(memoryview(part10)[_dataset_offset(part10):]).hexdigest()
         with self._uid_lock:
             stored = self.db.instance_digest(sop_uid)
             if stored is not None:

@@ -1,15 +1,25 @@
 """`chic-track dicom-serve`: the DICOM input server (thesis §3.2) — Storage SCP, C-ECHO, watcher.
 
-    chic-track dicom-serve --listen 127.0.0.1:11112 --aet CHICTRACK --db tracking.sqlite \
-        [--allow-aet TITLE ...] [--allow-host IP/CIDR ...] [--tls-cert PEM [--tls-key PEM] [--tls-ca PEM]] \
+    chic-track dicom-serve --listen 127.0.0.1:11112 --ae-title CHICTRACK --db tracking.sqlite \
+        [--allow-aet TITLE ...] [--allow-host IP/CIDR ...] [--accept-any-called-aet] \
+        [--tls-cert PEM [--tls-key PEM] [--tls-ca PEM]] [--acse-timeout-s 5] [--max-associations-per-host 8] \
+        [--memory-budget-mb 1024] [--memory-wait-s 10] \
         [--store DIR] [--watch DIR] [--fiducial chic] [--method model] [--no-crop] \
         [--igtl-listen HOST:PORT [--robot HOST:PORT --protocol plain|brp]] [gate options]
 
-Peers (``peer_policy``): an association from a calling AE title not on ``allow_aets`` or a host
-not in ``allow_hosts`` (loopback by default) is rejected with an A-ASSOCIATE-RJ before any data
-set, logged, counted (``refused_associations``) and audited; with TLS (``tls``) a failed handshake
-is refused the same way. The audit trail (``igtl.audit``) of this server and of its OpenIGTLink
-side goes into the session's ``audit`` table.
+Peers: a connection from a host not in ``policy.hosts`` (loopback by default), or from a host that
+already holds ``max_associations_per_host`` connections, is closed as it is accepted (``admission``),
+counted (``refused_connections``), logged and audited once per host per minute. An association
+request must arrive within ``acse_timeout_s`` of the connection (with TLS, the handshake first
+within as long). One calling an AE title not ours, or from a calling AE title not on the policy's
+list, is rejected with an A-ASSOCIATE-RJ before any data set (``peer_policy``), logged, counted
+(``refused_associations``) and audited; with TLS (``tls``) a failed handshake is refused the same
+way. The audit trail (``igtl.audit``) of this server and of its OpenIGTLink side goes into the
+session's ``audit`` table.
+
+Memory: the instances being taken and the frames waiting to be tracked share a budget of
+``memory_budget_mb`` (``memory_budget``); an instance with no room for it after ``memory_wait_s``
+is refused with 0xA700 before its pixel data are read.
 
 The SCP accepts every storage SOP class in every transfer syntax at negotiation, so that what it
 cannot use is answered with a C-STORE failure status and a reason (``ErrorComment``) rather than
@@ -40,10 +50,12 @@ from ..core.errors import ConfigurationError
 from ..igtl.audit import REFUSED, AuditTrail
 from ..igtl.tracking_server import TrackingServer
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
+from .admission import HostAdmission
 from .audit_store import AuditStore
 from .database import TrackingDB, connect, utc_now
 from .folder_watcher import FolderWatcher
-from .intake import Intake, IntakeOutcome
+from .intake import Intake
+from .memory_budget import DEFAULT_BUDGET_BYTES, MIB, MemoryBudget
 from .peer_policy import AssociationPolicy
 from .publish import IGTLPublisher
 from .tls import start_scp
@@ -59,8 +71,10 @@ class DicomServer:
     tracking area; a pipeline with ``PipelineConfig(crop=False)`` tracks full images);
     ``igtl_listen`` (host, port) adds the OpenIGTLink side (``publish``) with an optional
     ``robot`` link and its peer ``roles`` (``igtl.access.PeerRoles``); ``on_result`` is passed to
-    ``TrackingWorker``. ``policy`` (``peer_policy.AssociationPolicy``, default: any AE title from
-    loopback) says who may associate; ``ssl_context`` (``tls.server_context``) turns TLS on.
+    ``TrackingWorker``. ``policy`` (``peer_policy.AssociationPolicy``, default: any calling AE title
+    from loopback, calling ours) says who may associate; ``ssl_context`` (``tls.server_context``)
+    turns TLS on. Bounds (module docstring): ``acse_timeout_s`` (s), ``max_associations_per_host``,
+    ``memory_budget_mb`` (MiB) and ``memory_wait_s`` (s).
     """
 
     def __init__(self, db_path: str | Path, store_dir: str | Path | None = None, *,
@@ -68,10 +82,17 @@ class DicomServer:
                  watch_dir: str | Path | None = None, fiducial: str = "chic", method: str = "model",
                  pipeline: TrackingPipeline | None = None,
                  igtl_listen: tuple[str, int] | None = None, robot=None, roles=None,
-                 on_result=None, acse_timeout_s: float = 30.0, policy: AssociationPolicy | None = None,
-                 ssl_context=None):
+                 on_result=None, acse_timeout_s: float = 5.0, policy: AssociationPolicy | None = None,
+                 ssl_context=None, max_associations_per_host: int = 8,
+                 memory_budget_mb: float = DEFAULT_BUDGET_BYTES / MIB, memory_wait_s: float = 10.0):
         if robot is not None and igtl_listen is None:
             raise ConfigurationError("a robot link needs --igtl-listen: the target comes from its clients")
+        if not acse_timeout_s > 0 or not memory_budget_mb > 0 or not memory_wait_s >= 0:
+            raise ConfigurationError(f"--acse-timeout-s ({acse_timeout_s:g}) and --memory-budget-mb "
+                                     f"({memory_budget_mb:g}) must be positive, --memory-wait-s "
+                                     f"({memory_wait_s:g}) 0 or more")
+        if max_associations_per_host < 1:
+            raise ConfigurationError(f"--max-associations-per-host must be at least 1, not {max_associations_per_host}")
         self.pipeline = pipeline or TrackingPipeline(PipelineConfig(fiducial=fiducial, method=method))
         # a start that fails removes again what this server created (`discard`)
         self._new_db = not Path(db_path).exists()
@@ -87,6 +108,7 @@ class DicomServer:
         self._ssl_context = ssl_context
         self._audit_store = AuditStore(self.db, self.session_id)
         self.audit = AuditTrail(self._audit_store)
+        self.admission = HostAdmission(self.policy.hosts, max_associations_per_host, self._report_refused)
         # The OpenIGTLink side is `serve`'s server on the same pipeline: its clients set the target
         # and receive what DICOM images yield; a robot link sits behind the same gates.
         self.tracking_server = None
@@ -95,30 +117,39 @@ class DicomServer:
             self.tracking_server = TrackingServer(self.pipeline, *igtl_listen, robot=robot, roles=roles,
                                                   audit=self.audit)
             publish = IGTLPublisher(self.tracking_server, self.db)
-        self.worker = TrackingWorker(self.db, self.pipeline, publish=publish, on_result=on_result)
-        self.intake = Intake(self.db, self.store_dir, self.session_id, on_stored=self._stored)
+        self.budget = MemoryBudget(int(memory_budget_mb * MIB))
+        self.worker = TrackingWorker(self.db, self.pipeline, publish=publish, on_result=on_result, budget=self.budget)
+        self.intake = Intake(self.db, self.store_dir, self.session_id, on_stored=self.worker.submit,
+                             budget=self.budget, memory_wait_s=memory_wait_s)
         self.watcher = FolderWatcher(watch_dir, self.intake) if watch_dir else None
         self._acse_timeout_s = acse_timeout_s
         self._server = None
         self._igtl_started = False
 
-    def _stored(self, outcome: IntakeOutcome) -> None:
-        self.worker.submit(outcome.image_ids, outcome.slices, outcome.acquired_unix)
+    # --- peers refused (on the accept and the association threads) --------------------------------
+    @property
+    def refused_connections(self) -> int:
+        """Connections closed as they were accepted: host not allowed, or over its share."""
+        return self.admission.refused
 
-    # --- DICOM handlers (run on the association's thread) -------------------------------------
     @property
     def refused_associations(self) -> int:
-        """Associations refused so far: peer not allowed, or TLS handshake failed."""
+        """Associations refused so far: an AE title not allowed, or the TLS handshake failed."""
         return self.audit.count("association", REFUSED)
 
+    def _report_refused(self, host: str, count: int, reason: str) -> None:
+        self.audit.record("connection", REFUSED, host, "", reason if count == 1 else
+                          f"{count} connections refused since the last report: {reason}")
+
+    # --- DICOM handlers (run on the association's thread) -------------------------------------
     def _on_requested(self, event) -> None:
         assoc = event.assoc
-        calling = assoc.requestor.primitive.calling_ae_title
-        rejection = self.policy.check(calling, assoc.requestor.address)
+        request = assoc.requestor.primitive
+        rejection = self.policy.check(request.calling_ae_title, request.called_ae_title, self.aet)
         if rejection is None:
             return
-        self.audit.record("association", REFUSED, (assoc.requestor.address, assoc.requestor.port), calling.strip(),
-                          rejection.reason)
+        self.audit.record("association", REFUSED, (assoc.requestor.address, assoc.requestor.port),
+                          request.calling_ae_title.strip(), rejection.reason)
         # what pynetdicom does for its own rejections: the A-ASSOCIATE-RJ, then the association ends
         # once the peer has closed (or the ARTIM timer ran out)
         assoc.acse.send_reject(rejection.result, rejection.source, rejection.diagnostic)
@@ -136,6 +167,9 @@ class DicomServer:
         sender = f"{requestor.ae_title}@{requestor.address}:{requestor.port}"
         try:
             part10 = event.encoded_dataset(include_meta=True)
+            # ours is the copy kept (the intake's memory budget counts it): pynetdicom's buffer of
+            # the data set goes now, not once the answer has been sent
+            event.request.DataSet = None
         except Exception:
             log.exception("cannot take the data set from %s", sender)
             return _failure(0xC000, "cannot read the data set")
@@ -156,14 +190,17 @@ class DicomServer:
         if self.watcher is not None:
             self.watcher.start()
         ae = AE(ae_title=self.aet)
-        ae.acse_timeout = self._acse_timeout_s
+        ae.acse_timeout = self._acse_timeout_s   # from the connection to its A-ASSOCIATE-RQ, among others
+        # pynetdicom's limit is one pool for every peer; each host's share is admission's
+        ae.maximum_associations = _UNSHARED
         ae.maximum_pdu_size = 1 << 20  # large PDUs cut per-PDU overhead; bounded per association
         for context in AllStoragePresentationContexts:
             ae.add_supported_context(context.abstract_syntax, ALL_TRANSFER_SYNTAXES)
         ae.add_supported_context(Verification)
         handlers = [(evt.EVT_REQUESTED, self._on_requested), (evt.EVT_C_STORE, self._on_store),
                     (evt.EVT_C_ECHO, self._on_echo)]
-        self._server = start_scp(ae, (self.host, self.port), handlers, self._ssl_context, self._on_handshake_failed)
+        self._server = start_scp(ae, (self.host, self.port), handlers, self._ssl_context, self._on_handshake_failed,
+                                 self.admission, handshake_timeout_s=self._acse_timeout_s)
         self.port = self._server.server_address[1]
         log.info("listening on %s:%d as %s, session %d, store %s", self.host, self.port, self.aet,
                  self.session_id, self.store_dir)
@@ -178,6 +215,7 @@ class DicomServer:
         if self._server is not None:
             self._server.shutdown()
             self._server = None
+        self.admission.flush()
         if self.watcher is not None:
             self.watcher.stop()
         if drain_s > 0 and not self.worker.wait_idle(drain_s):
@@ -209,6 +247,10 @@ class DicomServer:
                 self.store_dir.rmdir()   # only while empty: a file in it was received
             except OSError:
                 pass
+
+
+# pynetdicom's shared limit, out of the way: every host's connections are bounded on accept
+_UNSHARED = 1 << 16
 
 
 def _failure(status: int, comment: str) -> Dataset:

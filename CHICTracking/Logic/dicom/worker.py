@@ -25,6 +25,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict
+from dataclasses import dataclass
 from typing import Callable
 
 import pydicom
@@ -33,6 +34,8 @@ from ..core.image_io import SliceImage, slices_from_dataset
 from ..tracking.pipeline import TrackingOutput, TrackingPipeline
 from ..tracking.status import VERDICT_CODES
 from .database import PendingImage, TrackingDB
+from .intake import IntakeOutcome
+from .memory_budget import DEFAULT_BUDGET_BYTES, MemoryBudget, Reservation
 
 log = logging.getLogger(__name__)
 
@@ -44,14 +47,20 @@ class TrackingWorker:
     tests); ``on_slice(image, output, published)`` (an attribute, None by default) after each
     tracked image, with what ``publish`` returned (None without it) -- the supervision page
     (``web``) follows the session through it; ``submitted`` and ``tracked`` count frames handed
-    over by intake and tracked during this run.  ``cache_size`` frames decoded at intake are kept in memory so the worker does not read
-    them back from disk; beyond that (a backlog) it reads the stored file.
+    over by intake and tracked during this run.  The frames decoded at intake are kept in memory
+    so the worker does not read them back from disk, each holding its bytes in ``budget`` (the
+    intake's ``MemoryBudget``; default: one of its own) until it is tracked: the backlog in memory
+    is bounded by bytes. When intake needs room, the frames to be tracked last are dropped
+    (``budget.reclaim``, which this worker sets) and read back from their files when their turn comes.
+    The frame being tracked stays reserved until it is done; not in the budget: a frame read back
+    from its file, and what the registration allocates (about 20 bytes a pixel), for the one frame
+    the worker tracks at a time.
     """
 
     def __init__(self, db: TrackingDB, pipeline: TrackingPipeline,
                  publish: Callable[[TrackingOutput, SliceImage, int], object] | None = None,
                  on_result: Callable[[PendingImage, int, float], None] | None = None,
-                 cache_size: int = 64):
+                 budget: MemoryBudget | None = None):
         self.db = db
         self.pipeline = pipeline
         self.publish = publish
@@ -59,8 +68,9 @@ class TrackingWorker:
         self.on_slice = None
         self.submitted = 0
         self.tracked = 0
-        self._cache: OrderedDict[int, tuple[SliceImage, float | None]] = OrderedDict()
-        self._cache_size = cache_size
+        self.budget = budget or MemoryBudget(DEFAULT_BUDGET_BYTES)
+        self.budget.reclaim = self._reclaim
+        self._cache: OrderedDict[int, _Cached] = OrderedDict()
         self._cache_lock = threading.Lock()
         self._wake = threading.Event()
         self._idle = threading.Event()
@@ -77,15 +87,27 @@ class TrackingWorker:
         if self._thread.ident is not None:  # started
             self._thread.join(timeout)
 
-    def submit(self, image_ids: list[int], slices: list[SliceImage], acquired_unix: float | None) -> None:
-        """Hand over freshly committed frames (called by intake after its commit)."""
-        self.submitted += len(image_ids)
+    def submit(self, outcome: IntakeOutcome) -> None:
+        """Hand over the freshly committed frames of a stored instance (``Intake``'s ``on_stored``),
+        with their ``reservation``, which is released once each frame is tracked or dropped."""
+        self.submitted += len(outcome.image_ids)
         with self._cache_lock:
-            for image_id, image in zip(image_ids, slices):
-                if len(self._cache) < self._cache_size:
-                    self._cache[image_id] = (image, acquired_unix)
+            for image_id, image in zip(outcome.image_ids, outcome.slices):
+                self._cache[image_id] = _Cached(image, outcome.acquired_unix, outcome.reservation, image.pixels.nbytes)
         self._idle.clear()
         self._wake.set()
+
+    def _reclaim(self, nbytes: int) -> None:
+        """Drop cached frames, the last to be tracked first, until ``nbytes`` are given back (or
+        the cache is empty)."""
+        freed = 0
+        with self._cache_lock:
+            while self._cache and freed < nbytes:
+                _, cached = self._cache.popitem(last=True)
+                cached.release()
+                freed += cached.nbytes
+        if freed:
+            log.debug("gave %d bytes of cached frames back to intake", freed)
 
     def wait_idle(self, timeout: float) -> bool:
         """Block until no image is waiting (True) or ``timeout`` seconds pass (False)."""
@@ -116,14 +138,16 @@ class TrackingWorker:
                 self._track(pending)
                 self._last_id = pending.image_id
 
-    def _load(self, pending: PendingImage) -> tuple[SliceImage, float | None]:
+    def _take_cached(self, image_id: int) -> "_Cached | None":
         with self._cache_lock:
-            cached = self._cache.pop(pending.image_id, None)
+            cached = self._cache.pop(image_id, None)
             # Frames handed over after the worker had already read them from disk are stale.
-            while self._cache and next(iter(self._cache)) < pending.image_id:
-                self._cache.popitem(last=False)
-        if cached is not None:
-            return cached
+            while self._cache and next(iter(self._cache)) < image_id:
+                self._cache.popitem(last=False)[1].release()
+        return cached
+
+    @staticmethod
+    def _load(pending: PendingImage) -> tuple[SliceImage, float | None]:
         ds = pydicom.dcmread(pending.file_path)
         image = slices_from_dataset(ds)[pending.frame]
         acquired = None
@@ -132,8 +156,16 @@ class TrackingWorker:
         return image, acquired
 
     def _track(self, pending: PendingImage) -> None:
+        cached = self._take_cached(pending.image_id)
         try:
-            image, acquired = self._load(pending)
+            self._track_frame(pending, cached)
+        finally:
+            if cached is not None:
+                cached.release()
+
+    def _track_frame(self, pending: PendingImage, cached: "_Cached | None") -> None:
+        try:
+            image, acquired = (cached.image, cached.acquired_unix) if cached is not None else self._load(pending)
         except Exception as exc:
             log.exception("cannot reload image %d", pending.image_id)
             self._store(pending, {"ok": False, "error": f"cannot reload stored image: {exc}"}, None,
@@ -179,6 +211,19 @@ class TrackingWorker:
                     log.exception("the observer of image %d failed", pending.image_id)
         if self.on_result is not None:
             self.on_result(pending, stored.result_id, stored.committed_unix)
+
+
+@dataclass
+class _Cached:
+    """A frame decoded at intake, waiting to be tracked: ``nbytes`` of its instance's
+    ``reservation`` are its own."""
+    image: SliceImage
+    acquired_unix: float | None
+    reservation: Reservation
+    nbytes: int
+
+    def release(self) -> None:
+        self.reservation.release(self.nbytes)
 
 
 def describe_result(line: dict, status: dict) -> str:
