@@ -189,8 +189,9 @@ def test_an_association_calling_another_ae_title_is_rejected_unless_any_is_accep
     assert server.refused_associations == 2
     scp.stop(server)
     rows = audit_rows(tmp_path / "db.sqlite", capsys)
-    assert [(r["action"], r["outcome"]) for r in rows] == [("association", "refused")] * 2
-    assert all("called AE title 'WRONG' is not ours (CHICTRACK" in r["reason"] for r in rows)
+    # both from one host within a minute: one row with their count (the audit trail's flood bound)
+    assert [(r["action"], r["outcome"], r["count"]) for r in rows] == [("association", "refused", 2)]
+    assert "called AE title 'WRONG' is not ours (CHICTRACK" in rows[0]["reason"]
     relaxed = scp(policy=AssociationPolicy(any_called_aet=True))
     assert storescu("127.0.0.1", relaxed.port, images[:1], aet="SCANNER", called="WRONG").returncode == 0
     assert stored_uids(relaxed) == [pydicom.dcmread(images[0]).SOPInstanceUID]
@@ -199,8 +200,8 @@ def test_an_association_calling_another_ae_title_is_rejected_unless_any_is_accep
 def test_silent_sockets_from_a_foreign_host_cost_nothing_and_are_logged_once(scp, images, tmp_path, capsys, caplog):
     """10 silent connections from a host outside --allow-host held pynetdicom's 10 association
     slots until the ACSE timeout: the scanner was refused "local limit exceeded", and nothing was
-    logged. Now each is closed as it is accepted; one log line and audit row for the host while
-    it keeps trying, the rest counted into the next (here: at shutdown)."""
+    logged. Now each is closed as it is accepted; one log line and one audit row for the host while
+    it keeps trying, which counts them all (the audit trail's row a minute per host and kind)."""
     caplog.set_level(logging.INFO, logger="CHICTracking")
     server = scp(policy=AssociationPolicy(hosts=PeerSet.parse(["127.0.0.1/32"])))
     foreign = silent_sockets(server.port, "127.0.0.5", 10)
@@ -216,9 +217,8 @@ def test_silent_sockets_from_a_foreign_host_cost_nothing_and_are_logged_once(scp
     assert len([r for r in caplog.records if "127.0.0.5" in r.getMessage()]) == 1
     scp.stop(server)
     rows = [r for r in audit_rows(tmp_path / "db.sqlite", capsys) if r["action"] == "connection"]
-    assert [(r["outcome"], r["peer"]) for r in rows] == [("refused", "127.0.0.5")] * 2
+    assert [(r["outcome"], r["peer"], r["count"]) for r in rows] == [("refused", "127.0.0.5", 10)]
     assert rows[0]["reason"] == "host 127.0.0.5 not in --allow-host (127.0.0.1/32)"
-    assert rows[1]["reason"].startswith("9 connections refused since the last report: host 127.0.0.5 not in")
 
 
 def test_an_allowed_host_holds_only_its_own_share_and_silent_sockets_end_at_the_acse_timeout(scp, images, tmp_path,
@@ -241,7 +241,7 @@ def test_an_allowed_host_holds_only_its_own_share_and_silent_sockets_end_at_the_
     assert server.refused_connections == 2
     scp.stop(server)
     rows = [r for r in audit_rows(tmp_path / "db.sqlite", capsys) if r["action"] == "connection"]
-    assert [r["peer"] for r in rows] == ["127.0.0.3"] * 2
+    assert [(r["peer"], r["count"]) for r in rows] == [("127.0.0.3", 2)]
     assert rows[0]["reason"] == "host 127.0.0.3 already holds 8 connections (--max-associations-per-host 8)"
 
 

@@ -137,9 +137,8 @@ class DicomServer:
         """Associations refused so far: an AE title not allowed, or the TLS handshake failed."""
         return self.audit.count("association", REFUSED)
 
-    def _report_refused(self, host: str, count: int, reason: str) -> None:
-        self.audit.record("connection", REFUSED, host, "", reason if count == 1 else
-                          f"{count} connections refused since the last report: {reason}")
+    def _report_refused(self, host: str, reason: str) -> None:
+        self.audit.record("connection", REFUSED, host, "", reason)
 
     # --- DICOM handlers (run on the association's thread) -------------------------------------
     def _on_requested(self, event) -> None:
@@ -215,7 +214,6 @@ class DicomServer:
         if self._server is not None:
             self._server.shutdown()
             self._server = None
-        self.admission.flush()
         if self.watcher is not None:
             self.watcher.stop()
         if drain_s > 0 and not self.worker.wait_idle(drain_s):
