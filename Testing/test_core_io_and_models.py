@@ -209,7 +209,7 @@ def test_console_script_simulate_and_register(tmp_path):
     exe = chic_track()
     subprocess.run(exe + ["simulate", "--out", str(tmp_path / "sim"), "--elevation", "20", "--direction", "30",
                           "--slices", "2", "--plane", "coronal"], check=True, capture_output=True)
-    truth = json.loads((tmp_path / "sim" / "truth.json").read_text())
+    truth = json.loads((tmp_path / "sim.truth.json").read_text())
     assert len(truth) == 2 and truth[0]["thesis"]["elevation_deg"] == pytest.approx(20)
     out = subprocess.run(exe + ["register", str(tmp_path / "sim"), "--json"], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr

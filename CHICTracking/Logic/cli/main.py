@@ -4,7 +4,9 @@ Exit codes: 0 success, 1 some slices refused or inputs unreadable, 2 usage error
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
+import importlib.metadata
 import os
 import sys
 
@@ -23,13 +25,27 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         return super()._get_help_string(action)
 
 
+@functools.cache
+def version_text() -> str:
+    """What ``--version`` prints: the installed package's version and the Python that runs it."""
+    try:
+        version = importlib.metadata.version("chictracking")
+    except importlib.metadata.PackageNotFoundError:   # run from a source tree that was never installed
+        version = "(not installed)"
+    return f"chic-track {version} (Python {sys.version.split()[0]})"
+
+
 class Parser(argparse.ArgumentParser):
     """The parser of `chic-track` and, through ``add_subparsers``, of every subcommand: defaults
-    in the help; a command group given without its action prints its help."""
+    in the help; ``--version`` on every command; a command group given without its action prints
+    its help."""
 
     def __init__(self, *args, **kwargs):
         kwargs.setdefault("formatter_class", HelpFormatter)
         super().__init__(*args, **kwargs)
+        if self.add_help:   # not on the option-only parents a command borrows from
+            self.add_argument("--version", action="version", version=version_text(),
+                              help="print the version and exit")
 
     def add_subparsers(self, **kwargs):
         # Not required for argparse: the group's own help is the answer to a bare group command.

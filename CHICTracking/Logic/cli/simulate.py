@@ -4,6 +4,10 @@ The fiducial pose is given by thesis parameters relative to the first slice; ``-
 --step MM`` stacks N parallel slices (a volume scan) along the slice normal; ``--plane`` and
 ``--plane-rotation`` set the scanner plane; ``--reslice VOLUME`` resamples an existing volume on
 that plane instead of rendering (the thesis's reconstructed-image test).
+A DICOM series is described after its options (``CHIC sim el 20 dir 30 tw 10``, see
+``core.simulate.series_description``). The truth JSON goes beside the output, not into it
+(``<folder>.truth.json`` for a DICOM folder, ``<name>.truth.json`` for NRRD), or to ``--truth PATH``:
+a DICOM folder then holds DICOM files only, and a DICOM sender can be given the whole folder.
 """
 from __future__ import annotations
 
@@ -17,7 +21,8 @@ from scipy.spatial.transform import Rotation
 from ..core.errors import ImageError, ModelError
 from ..core.fiducial_model import FiducialModel
 from ..core.image_io import image_from_array, read_image, write_dicom_series, write_nrrd
-from ..core.simulate import SimulationOptions, reslice, simulate_slice, standard_geometry, truth_record
+from ..core.simulate import (SERIES_DESCRIPTION_CHARS, SimulationOptions, reslice, series_description,
+                             simulate_slice, standard_geometry, truth_record)
 from ..core.thesis_parameters import pose_from_thesis_parameters
 
 PLANES = {"axial": np.eye(3),
@@ -28,6 +33,8 @@ PLANES = {"axial": np.eye(3),
 def add_subcommand(subparsers) -> None:
     p = subparsers.add_parser("simulate", help="render simulated slices with a truth JSON")
     p.add_argument("--out", required=True, help="output folder (DICOM) or .nrrd file")
+    p.add_argument("--truth", metavar="PATH",
+                   help="the truth JSON (default: beside --out, <folder>.truth.json or <name>.truth.json)")
     p.add_argument("--format", choices=("dicom", "nrrd"), default=None, help="default: from --out")
     p.add_argument("--fiducial", default="chic")
     p.add_argument("--depth", type=float, default=0.0, help="mm, first slice")
@@ -40,7 +47,7 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--shape", type=int, nargs=2, default=(160, 160), metavar=("ROWS", "COLS"))
     p.add_argument("--pixel", type=float, default=0.5, help="mm")
     p.add_argument("--slab", type=float, default=2.0, help="slice thickness, mm")
-    p.add_argument("--sigma", type=float, default=50.0, help="Rician noise σ (signal 1000)")
+    p.add_argument("--sigma", type=float, default=SimulationOptions.sigma, help="Rician noise σ (signal 1000)")
     p.add_argument("--harder", action="store_true", help="docs/design.md §4 harder conditions (σ 100, gains, bubbles, blobs)")
     p.add_argument("--bubbles", type=int, default=None)
     p.add_argument("--blobs", type=int, default=None)
@@ -100,9 +107,34 @@ def run(args) -> int:
         write_nrrd(vol, out)
         truth_path = out.with_suffix(".truth.json")
     else:
-        write_dicom_series(slices, out, multiframe=args.multiframe)
-        truth_path = out / "truth.json"
+        write_dicom_series(slices, out, multiframe=args.multiframe, description=_description(args, model))
+        truth_path = out.with_name(out.name + ".truth.json")
+    if args.truth:
+        truth_path = Path(args.truth)
     if truths:
+        truth_path.parent.mkdir(parents=True, exist_ok=True)
         truth_path.write_text(json.dumps(truths, indent=1))
     print(f"wrote {len(slices)} slice(s) to {out}" + (f" and truth to {truth_path}" if truths else ""))
     return 0
+
+
+def _description(args, model) -> str:
+    """The series' SeriesDescription: the pose it was simulated at, then the plane, noise, defects
+    and seed where they are not the standard slice's."""
+    plane = [] if args.plane == "axial" else [args.plane]
+    if any(args.plane_rotation):
+        plane.append("rot " + " ".join(f"{v:g}" for v in args.plane_rotation))
+    if args.reslice:
+        return " ".join([Path(args.reslice).name, "resliced", *plane])[:SERIES_DESCRIPTION_CHARS]
+    notes = list(plane)
+    if args.harder:
+        notes.append("harder")
+    elif args.sigma != SimulationOptions.sigma:
+        notes.append(f"sigma {args.sigma:g}")
+    notes += [f"{name} {value}" for name, value in (("bubbles", args.bubbles), ("blobs", args.blobs))
+              if value is not None]
+    if args.missing:
+        notes.append("no " + " ".join(args.missing))
+    if args.seed:
+        notes.append(f"seed {args.seed}")
+    return series_description(model.name, args.elevation, args.direction, args.twist, args.depth, notes)

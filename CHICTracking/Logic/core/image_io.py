@@ -738,7 +738,7 @@ def write_nrrd(volume: ImageVolume, path, compress: bool = True) -> Path:
     return Path(path)
 
 
-def _dicom_base(sop_class, study_uid, series_uid, for_uid, number):
+def _dicom_base(sop_class, study_uid, series_uid, for_uid, number, description):
     from pydicom.dataset import Dataset, FileMetaDataset
     from pydicom.uid import ExplicitVRLittleEndian, generate_uid
     meta = FileMetaDataset()
@@ -754,7 +754,7 @@ def _dicom_base(sop_class, study_uid, series_uid, for_uid, number):
     ds.StudyDate = ds.SeriesDate = ds.ContentDate = ds.AcquisitionDate = now.strftime("%Y%m%d")
     ds.StudyTime = ds.SeriesTime = ds.ContentTime = now.strftime("%H%M%S.%f")
     ds.SeriesNumber, ds.InstanceNumber = 1, number
-    ds.SeriesDescription = "CHICTracking simulated slices"
+    ds.SeriesDescription = description
     ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
     ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 0
     return ds
@@ -771,8 +771,10 @@ def _iop_ipp(geom):
     return [float(x) for x in np.r_[ei, ej]], [float(x) for x in to_lps @ geom[:3, 3]]
 
 
-def write_dicom_series(slices, folder, series_uid=None, multiframe: bool = False, study_uid=None) -> list:
-    """Write slices as MR Image Storage files (or one Enhanced MR multi-frame file).
+def write_dicom_series(slices, folder, series_uid=None, multiframe: bool = False, study_uid=None,
+                       description: str = "CHICTracking simulated slices") -> list:
+    """Write slices as MR Image Storage files (or one Enhanced MR multi-frame file), their series
+    described as `description` (SeriesDescription; `simulate` names it after its options).
 
     Intensities are stored as uint16 with a RescaleSlope chosen so the largest value keeps 16 bits.
     Returns the written paths.
@@ -788,7 +790,7 @@ def write_dicom_series(slices, folder, series_uid=None, multiframe: bool = False
     paths = []
     if not multiframe:
         for n, s in enumerate(slices, 1):
-            ds = _dicom_base(MR_IMAGE_STORAGE, study_uid, series_uid, for_uid, n)
+            ds = _dicom_base(MR_IMAGE_STORAGE, study_uid, series_uid, for_uid, n, description)
             iop, ipp = _iop_ipp(s.ijk_to_ras)
             ds.ImageOrientationPatient, ds.ImagePositionPatient = iop, ipp
             si, sj = s.spacing_mm
@@ -804,7 +806,7 @@ def write_dicom_series(slices, folder, series_uid=None, multiframe: bool = False
         return paths
     from pydicom.dataset import Dataset
     from pydicom.sequence import Sequence
-    ds = _dicom_base(ENHANCED_MR_IMAGE_STORAGE, study_uid, series_uid, for_uid, 1)
+    ds = _dicom_base(ENHANCED_MR_IMAGE_STORAGE, study_uid, series_uid, for_uid, 1, description)
     ds.ImageType = ["ORIGINAL", "PRIMARY", "M", "NONE"]
     ds.NumberOfFrames = len(slices)
     ds.Rows, ds.Columns = slices[0].pixels.shape

@@ -193,6 +193,21 @@ def simulate_slice(model, fiducial_to_scanner, ijk_to_ras, options: SimulationOp
     return SliceImage(add_rician_noise(clean, options.sigma, rng), np.asarray(ijk_to_ras, float), source)
 
 
+SERIES_DESCRIPTION_CHARS = 64   # DICOM LO
+
+
+def series_description(fiducial: str, elevation_deg: float, direction_deg: float, twist_deg: float,
+                       depth_mm: float = 0.0, notes=()) -> str:
+    """The DICOM SeriesDescription of a simulated series, from what it was simulated at: the
+    fiducial's name and the thesis parameters (degrees; the depth in mm when not 0), then `notes`
+    (words for other options that differ from the standard slice), e.g. ``CHIC sim el 20 dir 30 tw
+    10``. So two series simulated differently are told apart wherever their series are listed."""
+    words = [fiducial.upper(), "sim", f"el {elevation_deg:g}", f"dir {direction_deg:g}", f"tw {twist_deg:g}"]
+    if depth_mm:
+        words.append(f"depth {depth_mm:g}")
+    return " ".join(words + list(notes))[:SERIES_DESCRIPTION_CHARS]
+
+
 def truth_record(model, fiducial_to_scanner, ijk_to_ras, options: SimulationOptions) -> dict:
     """The truth JSON written beside a simulated image: pose, thesis parameters, spots, options."""
     model = FiducialModel.load(model)
