@@ -117,8 +117,10 @@ def test_each_tracked_image_gets_one_info_log_line(server, files, caplog):
         mine = [r for r in caplog.records
                 if r.name == "CHICTracking.Logic.dicom.worker" and ds.SOPInstanceUID in r.getMessage()]
         assert len(mine) == 1 and mine[0].levelno == logging.INFO
-        assert re.fullmatch(rf"tracked {ds.SOPInstanceUID} frame 0: OK .*; 9 spots, rms 0\.0\d\d mm, "
-                            r"[0-9.]+ ms, published", mine[0].getMessage()), mine[0].getMessage()
+        # the spots and the RMS residual once (the STATUS text's), then the time and the outcome
+        assert re.fullmatch(rf"tracked {ds.SOPInstanceUID} frame 0: OK tracked; spots 9, rms 0\.0\d\d mm[^;]*; "
+                            r"[^;]+, [0-9.]+ ms, published", mine[0].getMessage()), mine[0].getMessage()
+        assert mine[0].getMessage().count("rms") == 1
 
 
 def test_a_refused_image_gets_one_info_log_line_saying_what_and_why(server, files, caplog):
@@ -131,7 +133,9 @@ def test_a_refused_image_gets_one_info_log_line_saying_what_and_why(server, file
     caplog.clear()
     assert [a.Status for a in send(server, [noise])] == [0]
     assert server.worker.wait_idle(60)
-    lines = [r for r in caplog.records if r.name.startswith("CHICTracking") and r.levelno >= logging.INFO]
+    # besides the association's own two lines (accepted, released)
+    lines = [r for r in caplog.records if r.name.startswith("CHICTracking") and r.levelno >= logging.INFO
+             and not r.getMessage().startswith("association TESTSCU from ")]
     assert len(lines) == 1 and lines[0].levelno == logging.INFO, [r.getMessage() for r in lines]
     assert re.fullmatch(rf"refused {noise.SOPInstanceUID} frame 0: NOT_FOUND not tracked: 0 spots found; "
                         r"chic needs at least 8 of its 9, [0-9.]+ ms, not published", lines[0].getMessage()), \

@@ -178,6 +178,21 @@ def add_log_level_argument(parser, default: str = "warning") -> None:
     parser.add_argument("--log-level", type=str.lower, choices=LOG_LEVELS, default=default)
 
 
+# `serve` and `dicom-serve` log alike. At INFO a line for: the start-up (the banner, on stdout), each
+# connection and association, each refusal (serve: the first of each verdict or robot refusal kind
+# in a minute, with the count so far -- its images come tens a second; dicom-serve: each image,
+# tracked or refused, one line), and the statistics every --stats-s while they change.
+SERVER_LOG_LEVEL = "info"
+STATISTICS_EVERY_S = 60.0
+
+
+def add_server_log_arguments(parser) -> None:
+    """`--log-level` and `--stats-s` of the two servers, with one default for both."""
+    add_log_level_argument(parser, default=SERVER_LOG_LEVEL)
+    parser.add_argument("--stats-s", type=float, default=STATISTICS_EVERY_S,
+                        help="log the statistics line this often while it changes (s, %(default)g; 0: only at the end)")
+
+
 def setup_logging(level: str) -> None:
     """Log records to stderr, one line each, at ``level`` (one of LOG_LEVELS) and above."""
     logging.basicConfig(level=getattr(logging, level.upper()),
@@ -230,10 +245,13 @@ class StopSignals:
             log.info("%s: stopping", self.received)
 
 
-def serve_until_stopped(command: str, start, banner, address, duration_s: float | None = None) -> bool:
+def serve_until_stopped(command: str, start, banner, address, duration_s: float | None = None,
+                        statistics=None, every_s: float = 0.0) -> bool:
     """Start a server and keep it until SIGINT/SIGTERM or `duration_s`: `start()` binds `address`
-    and returns the port it got; `banner(port)` is the line printed once it listens. False, after a
-    one-line error on stderr, when it cannot listen (the command then exits 2)."""
+    and returns the port it got; `banner(port)` is the line printed once it listens. Meanwhile
+    `statistics()` (optional: the statistics line) is logged every `every_s` s (0: never) when it
+    has changed since the last time. False, after a one-line error on stderr, when it cannot listen
+    (the command then exits 2)."""
     with StopSignals() as stop:
         try:
             port = start()
@@ -241,5 +259,18 @@ def serve_until_stopped(command: str, start, banner, address, duration_s: float 
             print(f"chic-track {command}: cannot listen on {address}: {exc}", file=sys.stderr)
             return False
         print(banner(port), flush=True)
-        stop.wait(duration_s)
+        end = None if duration_s is None else time.monotonic() + duration_s
+        period = every_s if statistics is not None and every_s > 0 else None
+        logged = statistics() if period else ""   # the banner said it all so far
+        while True:
+            left = None if end is None else end - time.monotonic()
+            if stop.received or (left is not None and left <= 0):
+                break
+            waits = [w for w in (period, left) if w is not None]
+            stop.wait(min(waits) if waits else None)
+            if period is not None and not stop.received and (end is None or time.monotonic() < end):
+                line = statistics()
+                if line != logged:
+                    log.info("statistics: %s", line)
+                    logged = line
     return True

@@ -37,7 +37,7 @@ from ..dicom.database import (AUDIT_FIELDS, HISTORY_FIELDS, REFUSAL_FIELDS, audi
 from ..dicom.intake import STATUS_NAMES
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
 from ..tracking.status import StatusCode
-from .arguments import (Address, add_gate_arguments, add_log_level_argument, add_robot_arguments, add_role_arguments,
+from .arguments import (Address, add_gate_arguments, add_robot_arguments, add_role_arguments, add_server_log_arguments,
                         add_web_arguments, config_from_arguments, parse_address, robot_from_arguments,
                         roles_from_arguments, serve_until_stopped, setup_logging, start_supervision,
                         supervision_from_arguments)
@@ -73,7 +73,7 @@ def add_subcommand(subparsers) -> None:
     add_web_arguments(p)
     p.add_argument("--drain-s", type=float, default=10.0,
                    help="on shutdown, wait this long for queued images to be tracked")
-    add_log_level_argument(p, default="info")
+    add_server_log_arguments(p)
     p.set_defaults(func=run_dicom_serve)
 
     p = subparsers.add_parser("history", help="export poses and errors from a tracking database",
@@ -141,7 +141,7 @@ def run_dicom_serve(args) -> int:
         igtl = args.igtl_listen
         igtl_text = f" igtl {igtl._replace(port=server.tracking_server.port)}" if igtl else ""
         return (f"dicom-serve listening on {args.listen._replace(port=bound)} aet {args.aet} "
-                f"session {server.session_id}{igtl_text}")
+                f"session {server.session_id}{igtl_text} store {server.store_dir}")
 
     web = supervision_from_arguments(args, server.pipeline.registrar.model)
     if web is not None:
@@ -150,7 +150,9 @@ def run_dicom_serve(args) -> int:
         if not start_supervision("dicom-serve", web):
             server.discard()
             return 2
-    if not serve_until_stopped("dicom-serve", server.start, banner, args.listen):
+    if not serve_until_stopped("dicom-serve", server.start, banner, args.listen,
+                               statistics=lambda: session_statistics(args.db, server.session_id),
+                               every_s=args.stats_s):
         server.discard()   # a failed start leaves no database or store folder it created
         if web is not None:
             web.stop()
@@ -180,7 +182,8 @@ def _tls_context(args):
 
 
 def session_statistics(db_path, session_id: int) -> str:
-    """The statistics line of a `dicom-serve` session, read back from its closed database."""
+    """The statistics line of a `dicom-serve` session, read back from its database: logged while
+    it runs (--stats-s), printed once it is closed."""
     # not connect_readonly: a read-only connection cannot fold the WAL back in, and would leave
     # the -wal and -shm files the server's close has just removed
     conn = connect(db_path)

@@ -23,6 +23,7 @@ from ..tracking.pipeline import PipelineConfig
 from ..tracking.scan_plane import MODES as SCAN_PLANE_MODES
 from ..tracking.scan_plane import PlaneStep, ScanPlaneFollower
 from .arguments import (Address, add_gate_arguments, add_log_level_argument, add_robot_arguments, add_role_arguments,
+                        add_server_log_arguments,
                         add_web_arguments, config_from_arguments, parse_address, robot_from_arguments,
                         roles_from_arguments, serve_until_stopped, setup_logging, start_supervision,
                         supervision_from_arguments)
@@ -35,7 +36,7 @@ def add_subcommand(subparsers) -> None:
     common = argparse.ArgumentParser(add_help=False)
     add_log_level_argument(common)
 
-    p = subparsers.add_parser("serve", parents=[common], help="track IMAGEs received over OpenIGTLink",
+    p = subparsers.add_parser("serve", help="track IMAGEs received over OpenIGTLink",
                               description="Track every IMAGE received; send FiducialToScanner, Correction and "
                                           "CHICStatus to every client and corrections to a robot through the gates.")
     p.add_argument("--listen", type=parse_address, default=Address("127.0.0.1", 18944), metavar="HOST:PORT")
@@ -66,6 +67,7 @@ def add_subcommand(subparsers) -> None:
                    help="... and its orientation turns at most this much (degrees, %(default)s)")
     p.add_argument("--duration", type=float,
                    help="stop after this many seconds (default: until Ctrl-C or SIGTERM)")
+    add_server_log_arguments(p)
     p.set_defaults(func=run_serve)
 
     p = subparsers.add_parser("operator", parents=[common], help="approve a robot phase, halt the robot, retract",
@@ -210,7 +212,7 @@ def _serve(args, pipeline, roles, limits, audit) -> int:
             return 2
     robot_text = f", {robot}" if robot else ""
     if not serve_until_stopped("serve", server.start, lambda port: f"serving on {args.listen._replace(port=port)}{robot_text}",
-                               args.listen, args.duration):
+                               args.listen, args.duration, lambda: statistics_line(server), args.stats_s):
         if web is not None:
             web.stop()
         return 2
@@ -218,12 +220,17 @@ def _serve(args, pipeline, roles, limits, audit) -> int:
     server.stop(flush_s=1.0)
     if web is not None:
         web.stop()
-    s = server.stats
-    print(f"images {s.images}, tracked {s.tracked}, skipped {s.skipped}, refused {s.refused}, "
-          f"poses sent {s.poses_sent}, corrections {s.corrections_sent}, to robot {s.robot_sent}, "
-          f"not permitted {s.not_permitted}, targets refused {s.targets_refused}"
-          + (f"; {server.robot.describe()}" if server.robot is not None else ""), flush=True)
+    print(statistics_line(server), flush=True)
     return 0
+
+
+def statistics_line(server) -> str:
+    """`serve`'s statistics: logged while it runs (--stats-s), printed when it stops."""
+    s = server.stats
+    return (f"images {s.images}, tracked {s.tracked}, skipped {s.skipped}, refused {s.refused}, "
+            f"poses sent {s.poses_sent}, corrections {s.corrections_sent}, to robot {s.robot_sent}, "
+            f"not permitted {s.not_permitted}, targets refused {s.targets_refused}"
+            + (f"; {server.robot.describe()}" if server.robot is not None else ""))
 
 
 def run_operator(args) -> int:

@@ -22,8 +22,8 @@ acknowledgement in ``TrackingWorker`` (the database is its queue), through the s
 clients and the robot through `serve`'s server and gates (``publish``).
 
 ``DicomServer`` is the embeddable object (tests, benchmark); ``cli.dicom`` wires the CLI.
-On start it prints one line ``dicom-serve listening on HOST:PORT aet AET session N`` to stdout
-(with ``--listen HOST:0`` the port is the one the system picked).  SIGINT/SIGTERM stop it: no new
+On start it prints one line ``dicom-serve listening on HOST:PORT aet AET session N [igtl HOST:PORT]
+store DIR`` to stdout (with ``--listen HOST:0`` the port is the one the system picked).  SIGINT/SIGTERM stop it: no new
 associations, the worker finishes what is queued (up to ``--drain-s``), the session is closed.
 """
 
@@ -127,6 +127,13 @@ class DicomServer:
     def _on_handshake_failed(self, address, reason) -> None:
         self.audit.record("association", REFUSED, address, "", reason)
 
+    def _on_association(self, event) -> None:
+        # a line per association begun and ended, as `serve` logs its connections
+        requestor = event.assoc.requestor
+        what = {evt.EVT_ACCEPTED: "accepted", evt.EVT_RELEASED: "released", evt.EVT_ABORTED: "aborted"}[event.event]
+        log.info("association %s from %s:%d %s", requestor.ae_title.strip() or "-", requestor.address, requestor.port,
+                 what)
+
     def _on_echo(self, event) -> int:
         return 0x0000
 
@@ -163,10 +170,12 @@ class DicomServer:
         ae.add_supported_context(Verification)
         handlers = [(evt.EVT_REQUESTED, self._on_requested), (evt.EVT_C_STORE, self._on_store),
                     (evt.EVT_C_ECHO, self._on_echo)]
+        handlers += [(event, self._on_association) for event in (evt.EVT_ACCEPTED, evt.EVT_RELEASED, evt.EVT_ABORTED)]
         self._server = start_scp(ae, (self.host, self.port), handlers, self._ssl_context, self._on_handshake_failed)
         self.port = self._server.server_address[1]
-        log.info("listening on %s:%d as %s, session %d, store %s", self.host, self.port, self.aet,
-                 self.session_id, self.store_dir)
+        # the command prints its banner on stdout: one start-up line
+        log.debug("listening on %s:%d as %s, session %d, store %s", self.host, self.port, self.aet,
+                  self.session_id, self.store_dir)
         return self.port
 
     def stop(self, drain_s: float = 10.0) -> None:

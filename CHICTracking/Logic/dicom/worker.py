@@ -163,7 +163,7 @@ class TrackingWorker:
             log.exception("cannot commit the result of image %d", pending.image_id)
             return
         log.info("%s %s frame %d: %s", "tracked" if status["code"] == VERDICT_CODES["OK"] else "refused",
-                 pending.sop_instance_uid, pending.frame, describe_result(line, status))
+                 pending.sop_instance_uid, pending.frame, describe_result(status))
         published = None
         if self.publish is not None and output is not None:
             try:
@@ -181,11 +181,10 @@ class TrackingWorker:
             self.on_result(pending, stored.result_id, stored.committed_unix)
 
 
-def describe_result(line: dict, status: dict) -> str:
-    """The log line's account of one tracked image: its STATUS and, for a pose, its quality."""
+def describe_result(status: dict) -> str:
+    """The log line's account of one tracked image: its STATUS (with a pose, the STATUS text gives
+    its spots and RMS residual, once), the time it took, whether the pose was published."""
     text = f"{status['name']} {status['text']}"
-    if line.get("ok"):
-        text += f"; {line['spots']} spots, rms {line['rms_residual_mm']:.3f} mm"
     if status.get("processing_ms") is not None:
         text += f", {status['processing_ms']:.1f} ms"
     return text + (", published" if status.get("published") else ", not published")

@@ -8,10 +8,12 @@ connection closed to make room (evicted), and every message refused NOT_PERMITTE
 or operator command outside its sender's role, a forged robot report). Each is an `AuditEvent`;
 `AuditTrail.record` counts it by (action, outcome), logs it (INFO when accepted or sent; a refusal
 or eviction at WARNING, the first of each peer host, action and outcome in a minute, with the count
-so far: a flood costs a line a minute) and passes it to the sink -- `dicom-serve`, and `serve
---db`, write it to the tracking database's ``audit`` table (``dicom.audit_store``, which keeps one
-row per peer host, action and outcome a minute for refusals and evictions, with their count).
-Without a sink the log is the whole record.
+so far: a flood costs a line a minute; a correction sent, which comes with every image, at INFO
+the first to each robot in a minute with the count so far, every one at DEBUG) and passes it to
+the sink -- `dicom-serve`, and `serve --db`, write it to the tracking database's ``audit`` table
+(``dicom.audit_store``, which keeps one row per peer host, action and outcome a minute for refusals
+and evictions, with their count, and a row for every correction). Without a sink the log is the
+whole record (every correction in it at DEBUG).
 """
 from __future__ import annotations
 
@@ -30,6 +32,8 @@ ACCEPTED, REFUSED, SENT, RELEASED, EVICTED = "accepted", "refused", "sent", "rel
 APPROVED = "approved"   # an operator's command the robot procedure took (igtl.brp_session): every one a row
 # what a peer can make happen at any rate: logged and stored once a minute per peer host, counted
 FLOODABLE = (REFUSED, EVICTED)
+# what comes with every image: logged at INFO once a minute per peer, counted (every one stored)
+PER_IMAGE = (("correction", SENT),)
 
 
 @dataclass(frozen=True)
@@ -72,19 +76,24 @@ class AuditTrail:
         self.sink = sink
         self.counts: collections.Counter = collections.Counter()   # (action, outcome) -> events
         self._lock = threading.Lock()   # the I/O and the tracker thread both record
-        self._floods = LogThrottle()
+        self._throttle = LogThrottle()
 
     def record(self, action: str, outcome: str, peer, identity: str = "", reason: str = "") -> AuditEvent:
         event = AuditEvent(action, outcome, peer_text(peer), identity, reason, time.time())
         with self._lock:
             self.counts[(action, outcome)] += 1
-        if outcome not in FLOODABLE:
+        if (action, outcome) in PER_IMAGE:
+            key = (event.peer, action, outcome)
+            level = logging.INFO if self._throttle.should_log(key) else logging.DEBUG
+            log.log(level, "audit: %s %s to %s (%s): %s (%d so far)", action, outcome, event.peer, identity or "-",
+                    reason or "-", self._throttle.count(key))
+        elif outcome not in FLOODABLE:
             log.info("audit: %s %s from %s (%s): %s", action, outcome, event.peer, identity or "-", reason or "-")
         else:
             key = (host_text(event.peer), action, outcome)
-            if self._floods.should_log(key):
+            if self._throttle.should_log(key):
                 log.warning("audit: %s %s from %s (%s): %s (%d from this host so far)", action, outcome, event.peer,
-                            identity or "-", reason or "-", self._floods.count(key))
+                            identity or "-", reason or "-", self._throttle.count(key))
         if self.sink is not None:
             try:
                 self.sink(event)

@@ -57,7 +57,9 @@ is replaced before it was tracked is counted in `stats.skipped` and answered wit
 
 Gates before anything reaches a robot: see ``tracking.pipeline`` (registration ok, RMS residual,
 spot count, step limits, image age) and the robot link (plain: link up; BRP: MOVE_TO_TARGET).
-Every refusal goes out as CHICStatus and into the log.
+Every refusal goes out as CHICStatus and into `stats.refused`. Images come at tens a second, so
+the log has no line per image: a refused slice is logged at INFO the first of its verdict in a
+minute, with how many so far, and so is a robot refusal the first of its kind (every one at DEBUG).
 """
 from __future__ import annotations
 
@@ -78,6 +80,7 @@ from .crc import crc64
 from .messages import ProtocolError, StatusMessage, TransformMessage, slice_from_image_message
 from .robot_link import RobotLinkSpec
 from .robot_reports import LinkState, RobotCallbacks, RobotVerdict
+from .throttle import LogThrottle
 from .transport import IGTLServer, Limits
 
 log = logging.getLogger(__name__)
@@ -155,6 +158,7 @@ class TrackingServer:
         self._stop = False
         self._link = None   # the last robot link state, told to every client that connects later
         self._robot_stopped = False
+        self._refusal_log = LogThrottle()   # a line a minute per verdict and per robot refusal kind
         self.server = IGTLServer(host, port, on_message=self._received, on_connect=self._connected,
                                  on_disconnect=self._disconnected, allow=self.roles, limits=limits,
                                  on_refused=self._refused, on_evicted=self._evicted)
@@ -391,7 +395,12 @@ class TrackingServer:
                 log.exception("tracking a slice failed")
 
     def _track(self, image, received_time, acquired, stream):
-        output = self.pipeline.process(image, received_time=received_time, acquired_time=acquired, stream=stream)
+        # this server logs refusals itself, a line a minute per verdict: the images come too fast for one each
+        output = self.pipeline.process(image, received_time=received_time, acquired_time=acquired, stream=stream,
+                                       log_refusal=False)
+        if output.status_code != StatusCode.OK:
+            self._log_refusal(("slice", output.status_name), "slice refused (%s): %s", output.status_name,
+                              output.status_text)
         self.stats.tracked += 1
         self.stats.processing_ms.append(output.processing_ms)
         if len(self.stats.processing_ms) > 10000:
@@ -460,10 +469,15 @@ class TrackingServer:
                 # every tracking gate passed, the robot side refused: that is this slice's verdict
                 code, name = robot_verdict.code, robot_verdict.gate.upper()
                 text += f"; robot refused: {robot_verdict.reason}"
-                log.info("robot gate refused: %s", robot_verdict.reason)
+                self._log_refusal(("robot", robot_verdict.kind), "robot gate refused: %s", robot_verdict.reason)
         self._answer_image(sender, code, name, text, acquired)
         return Published(clients=clients, correction=correction, robot_verdict=robot_verdict, status_code=code,
                          status_name=name, status_text=text)
+
+    def _log_refusal(self, key, message: str, *args) -> None:
+        """A refusal's line: INFO the first of `key` in a minute, with the count so far, else DEBUG."""
+        first = self._refusal_log.should_log(key)
+        log.log(logging.INFO if first else logging.DEBUG, message + " (%d so far)", *args, self._refusal_log.count(key))
 
     def _audit_robot_send(self, output, verdict) -> None:
         # plain robots get the correction, BRP robots the measured pose (NPOS): both were computed

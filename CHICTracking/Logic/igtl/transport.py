@@ -422,7 +422,7 @@ class IGTLServer:
         self._listener = listener
         self.port = listener.getsockname()[1]
         self._accept_task = self.io.run(self._start_accepting(), timeout=10)
-        log.info("OpenIGTLink server listening on %s:%d", self.host, self.port)
+        log.debug("OpenIGTLink server listening on %s:%d", self.host, self.port)   # the command prints its banner
         return self.port
 
     async def _start_accepting(self):

@@ -76,7 +76,7 @@ class SupervisionServer:
             if not self._thread.is_alive() or time.monotonic() > deadline:
                 raise OSError(f"the supervision page did not start on {self.host}:{self.port}")
             time.sleep(0.01)
-        log.info("supervision page on %s", self.url)
+        log.debug("supervision page on %s", self.url)   # the command prints it once, on stdout
         return self.port
 
     def _run(self, sock) -> None:
