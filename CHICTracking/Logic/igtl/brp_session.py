@@ -42,7 +42,7 @@ from .brp_protocol import (REACHABLE_NAMES, Acknowledged, Arrived, BRPNavigation
                            NotReady, PhaseEntered, PoseUnacknowledged, QueryRefused, ReachableTarget, Refused,
                            RetractAnswered, RobotPosition, StateReported)
 from .robot_reports import (TRACKING_GATES_REFUSED, LinkReports, RobotCallbacks, RobotProtocol, RobotRefusal,
-                            RobotVerdict, RobotView)
+                            RobotVerdict, RobotView, describe_reply)
 from .transport import IGTLClient
 
 log = logging.getLogger(__name__)
@@ -258,7 +258,7 @@ class BRPSession:
         with self._lock:
             events = self.protocol_state.receive(m, now)
             if m.message_type == "STATUS" or (m.message_type in ("STRING", "TRANSFORM") and m.device_name.startswith("ACK_")):
-                self.last_reply = _describe(m)
+                self.last_reply = describe_reply(m)
             self._handle(events, now)
         if m.message_type == "TRANSFORM" and m.device_name in ROBOT_POSES:
             self.callbacks.on_robot_pose(m)
@@ -368,11 +368,3 @@ class BRPSession:
                     log.info("BRP link lost while sending %s", messages[-1].device_name)
                 self._report_state(now)
                 self._report_travel(now)
-
-
-def _describe(m) -> str:
-    if m.message_type == "STATUS":
-        return f"STATUS {m.device_name} {m.code} {m.error_name} {m.status_string}".rstrip()
-    if m.message_type == "STRING":
-        return f"{m.device_name} '{m.string}'"
-    return f"TRANSFORM {m.device_name}"

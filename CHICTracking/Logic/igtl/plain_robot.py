@@ -34,7 +34,7 @@ from ..tracking.status import HALT_PHASES, StatusCode
 from .brp_procedure import Decision, OperatorCommand
 from .messages import StatusMessage, TransformMessage
 from .robot_reports import (TRACKING_GATES_REFUSED, LinkReports, RobotCallbacks, RobotProtocol, RobotRefusal,
-                            RobotVerdict, RobotView)
+                            RobotVerdict, RobotView, describe_reply)
 from .transport import IGTLClient
 
 log = logging.getLogger(__name__)
@@ -87,7 +87,10 @@ class PlainRobotLink:
         return f"plain: {self.sent} Correction(s) sent"
 
     def view(self) -> RobotView:
-        return RobotView(RobotProtocol.PLAIN, None, statistics=self.describe())
+        with self._lock:
+            status = self.robot_status
+        reply = "" if status is None else describe_reply(status)
+        return RobotView(RobotProtocol.PLAIN, None, last_reply=reply, statistics=self.describe())
 
     def _state(self, state, detail):
         if state == "connected":

@@ -66,7 +66,7 @@ class RobotRefusal(StrEnum):
     ROBOT_STATUS = "robot status"           # plain: the robot's CURRENT_STATUS is not OK
     HALTED = "halted"                       # STOP, EMERGENCY, MANUAL
     AWAITING_OPERATOR = "awaiting operator"  # BRP: a phase waits for the operator's approval
-    NOT_IN_PHASE = "not in MOVE_TO_TARGET"  # BRP: poses go out only in MOVE_TO_TARGET, once completed
+    NOT_IN_PHASE = "MOVE_TO_TARGET not completed"  # BRP: poses go out only in MOVE_TO_TARGET, once completed
     WINDOW_FULL = "NPOS window full"        # BRP: too many NPOS await their ACK (the next is newer)
 
 
@@ -104,7 +104,8 @@ class RobotView:
     without workphases); for BRP, who paces it, the step that awaits the operator (None: none), why
     nothing goes out (`waiting`, "" when something does), the target's and the robot's positions
     (RAS mm, None when unknown) and the distance between them, the robot's last reply, the latest
-    faults, the statistics in words and how many START_UPs this procedure sent."""
+    faults, the statistics in words and how many START_UPs this procedure sent. For a plain
+    link only `last_reply` (the robot's last CURRENT_STATUS) and the statistics."""
     protocol: RobotProtocol
     phase: str | None
     pace: str = ""
@@ -120,6 +121,16 @@ class RobotView:
 
 
 TRACKING_GATES_REFUSED = RobotVerdict.refused(RobotRefusal.TRACKING_GATES, "not sent: tracking gates refused")
+
+
+def describe_reply(message) -> str:
+    """A robot's answer in words, as `RobotView.last_reply` shows it: a STATUS with its device,
+    code, error name and text; an acknowledging STRING with its text; a TRANSFORM by its name."""
+    if message.message_type == "STATUS":
+        return f"STATUS {message.device_name} {message.code} {message.error_name} {message.status_string}".rstrip()
+    if message.message_type == "STRING":
+        return f"{message.device_name} '{message.string}'"
+    return f"TRANSFORM {message.device_name}"
 
 
 class LinkReports:

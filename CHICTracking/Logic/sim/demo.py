@@ -11,10 +11,13 @@ the correction and the gate verdict; then a summary. It ends by itself after `du
 """
 from __future__ import annotations
 
+import collections
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 
@@ -25,6 +28,7 @@ from ..igtl.messages import TransformMessage
 from ..igtl.brp_procedure import Pace
 from ..igtl.brp_session import BRPSettings
 from ..igtl.robot_link import RobotLinkSpec
+from ..igtl.robot_reports import RobotVerdict
 from ..igtl.tracking_server import TrackingServer
 from ..igtl.transport import IGTLClient
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
@@ -51,18 +55,112 @@ def demo_poses(geometry, shape=(160, 160), offset_mm=3.0, offset_deg=2.0) -> Dem
     return DemoPoses(target, target @ offset)
 
 
+class Outcome(StrEnum):
+    """What became of a tracked frame's pose."""
+    SENT = "sent"          # to the robot (plain: Correction, BRP: NPOS)
+    HELD = "held"          # every tracking gate passed; the robot link did not send it (or no target yet)
+    REFUSED = "refused"    # a tracking gate refused it: never meant for the robot
+
+
+@dataclass(frozen=True)
+class FrameFate:
+    """A frame's `outcome` and `why`: what was sent, the robot link's `RobotRefusal`, or the
+    CHICStatus verdict of the tracking gate that refused it."""
+    outcome: Outcome
+    why: str
+
+    def __str__(self) -> str:
+        return f"{self.outcome} {self.why}" if self.outcome is Outcome.SENT else f"{self.outcome}: {self.why}"
+
+
+def frame_fate(output, verdict: RobotVerdict, sends: str) -> FrameFate:
+    """What happened to `output` (a `TrackingOutput`) given the robot link's `verdict` on it;
+    `sends` is what the link sends (Correction, NPOS)."""
+    if verdict.ok:
+        return FrameFate(Outcome.SENT, sends)
+    if output.status_name != "OK":
+        return FrameFate(Outcome.REFUSED, output.status_name)
+    if not output.robot_ok:   # tracked, but no correction: no TargetToScanner yet
+        return FrameFate(Outcome.HELD, "no target")
+    return FrameFate(Outcome.HELD, str(verdict.kind))
+
+
+@dataclass(frozen=True)
+class DemoRow:
+    """One tracked frame as the table shows it: the pose error against the simulator's truth, the
+    true distance to the target and the correction (mm / degrees; None: none), the robot's phase
+    when the frame was offered (None: plain, no phases), what became of the frame, and the robot's
+    last answer by then."""
+    frame: int
+    pose_error: PoseDifference | None
+    to_target: PoseDifference | None
+    correction: PoseDifference | None
+    phase: str | None
+    fate: FrameFate
+    robot_reply: str
+
+
+@dataclass(frozen=True)
+class Column:
+    """A column of the table: its `header`, its `width` in characters (0: the last column, as wide
+    as its text), how a row fills it, and the alignment (a format-spec character)."""
+    header: str
+    width: int
+    cell: Callable[[DemoRow], str]
+    align: str = ">"
+
+
+def _fmt(difference: PoseDifference | None) -> str:
+    return "-" if difference is None else f"{difference.distance_mm:8.3f}/{difference.angle_deg:7.3f}"
+
+
+# The table, left to right: every row and the header are formatted from this one list.
+COLUMNS = (
+    Column("frame", 5, lambda r: str(r.frame)),
+    Column("pose err mm/deg", 16, lambda r: _fmt(r.pose_error)),
+    Column("to target mm/deg", 16, lambda r: _fmt(r.to_target)),
+    Column("correction mm/deg", 17, lambda r: _fmt(r.correction)),
+    Column("phase", 14, lambda r: r.phase or "-", "<"),
+    Column("status", 34, lambda r: str(r.fate), "<"),   # "held: MOVE_TO_TARGET not completed"
+    Column("robot's last answer", 0, lambda r: r.robot_reply or "-", "<"),
+)
+
+
+def table_line(cells) -> str:
+    """One line of the table from its cells, in `COLUMNS` order."""
+    return " ".join(f"{cell:{column.align}{column.width}}" if column.width else cell
+                    for column, cell in zip(COLUMNS, cells)).rstrip()
+
+
+def header_line() -> str:
+    return table_line(column.header for column in COLUMNS)
+
+
+def row_line(row: DemoRow) -> str:
+    return table_line(column.cell(row) for column in COLUMNS)
+
+
+def link_history(names) -> list[str]:
+    """The robot link's states in order, each run of one state once (a phase reports its entry,
+    its transfer and its travel: one step of the procedure)."""
+    return [name for k, name in enumerate(names) if k == 0 or name != names[k - 1]]
+
+
 @dataclass
 class DemoSummary:
     frames_sent: int = 0
     tracked: int = 0
     skipped: int = 0
-    refused: int = 0
+    fates: collections.Counter = field(default_factory=collections.Counter)   # FrameFate -> frames
     robot_moves: int = 0
     pose_errors_mm: list = field(default_factory=list)
     pose_errors_deg: list = field(default_factory=list)
     start_distance: PoseDifference = PoseDifference(0.0, 0.0)
     final_distance: PoseDifference = PoseDifference(0.0, 0.0)
     link_states: list = field(default_factory=list)
+
+    def count(self, outcome: Outcome) -> int:
+        return sum(n for fate, n in self.fates.items() if fate.outcome is outcome)
 
 
 def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -> DemoSummary:
@@ -81,6 +179,7 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
     link = RobotLinkSpec(protocol, "127.0.0.1", robot.port, BRPSettings(pace=Pace.AUTO))
     lock = threading.Lock()
     scanner_holder = {}
+    server_holder = {}
     rows = [0]
 
     def row(output, verdict):
@@ -90,17 +189,20 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
         dist = pose_difference(truth, target) if truth is not None else None
         corr = output.correction
         step = None if corr is None else PoseDifference(corr.distance_mm, corr.angle_deg)
+        robot_link = server_holder["server"].robot
+        fate = frame_fate(output, verdict, robot_link.sends)
         with lock:
             if err is not None:
                 summary.pose_errors_mm.append(err.distance_mm)
                 summary.pose_errors_deg.append(err.angle_deg)
+            summary.fates[fate] += 1
             rows[0] += 1
-            print(f"{rows[0]:5d} {_fmt(err)} {_fmt(dist)} {_fmt(step)} "
-                  f"{output.status_name:<10} {('-' if verdict is None else ('sent' if verdict.ok else verdict.reason))[:40]}",
+            print(row_line(DemoRow(rows[0], err, dist, step, robot_link.phase, fate, robot_link.view().last_reply)),
                   file=out, flush=True)
 
     pipeline = TrackingPipeline(PipelineConfig())
     server = TrackingServer(pipeline, port=0, robot=link, on_output=row)
+    server_holder["server"] = server
     server.start()
     operator = IGTLClient(on_message=lambda r: _link_message(r, summary))
     operator.connect("127.0.0.1", server.port)
@@ -112,8 +214,7 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
     pace = "; BRP pace auto (a simulation: no operator approves the phases)" if protocol == "brp" else ""
     print(f"CHICTracking demo: {protocol} robot, {rate_hz:g} images/s for {duration_s:g} s{pace}; "
           f"start {summary.start_distance.distance_mm:.2f} mm / {summary.start_distance.angle_deg:.2f} deg off target", file=out)
-    print(f"{'frame':>5} {'pose err mm/deg':>16} {'to target mm/deg':>16} {'correction mm/deg':>17} "
-          f"{'status':<10} robot", file=out)
+    print(header_line(), file=out)
     try:
         scanner.run(duration_s=duration_s)
         time.sleep(0.3)   # let the last slice through
@@ -125,7 +226,6 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
     summary.frames_sent = scanner.sent
     summary.tracked = server.stats.tracked
     summary.skipped = server.stats.skipped
-    summary.refused = server.stats.refused
     summary.robot_moves = robot.moves
     summary.final_distance = pose_difference(robot.pose, target)
     _print_summary(summary, out)
@@ -138,20 +238,23 @@ def _link_message(received, summary):
         summary.link_states.append((m.code, m.error_name, m.status_string))
 
 
-def _fmt(difference: PoseDifference | None) -> str:
-    return f"{'-':>16}" if difference is None else f"{difference.distance_mm:8.3f}/{difference.angle_deg:7.3f}"
+def _reasons(s: DemoSummary, outcome: Outcome) -> str:
+    reasons = [f"{fate.why} {n}" for fate, n in s.fates.most_common() if fate.outcome is outcome]
+    return f" ({', '.join(reasons)})" if reasons else ""
 
 
 def _print_summary(s: DemoSummary, out):
     errs = np.array(s.pose_errors_mm) if s.pose_errors_mm else np.array([np.nan])
     errd = np.array(s.pose_errors_deg) if s.pose_errors_deg else np.array([np.nan])
     print("summary:", file=out)
-    print(f"  frames sent {s.frames_sent}, tracked {s.tracked}, skipped {s.skipped}, refused {s.refused}, "
-          f"robot moves {s.robot_moves}", file=out)
+    print(f"  frames sent {s.frames_sent}, tracked {s.tracked}, skipped {s.skipped}, robot moves {s.robot_moves}",
+          file=out)
+    print(f"  tracked frames: sent {s.count(Outcome.SENT)}, held {s.count(Outcome.HELD)}{_reasons(s, Outcome.HELD)}, "
+          f"refused {s.count(Outcome.REFUSED)}{_reasons(s, Outcome.REFUSED)}", file=out)
     print(f"  pose error vs truth: median {np.median(errs):.3f} mm / {np.median(errd):.3f} deg, "
           f"max {np.max(errs):.3f} mm / {np.max(errd):.3f} deg", file=out)
     print(f"  distance to target: start {s.start_distance.distance_mm:.3f} mm / {s.start_distance.angle_deg:.3f} deg, "
           f"end {s.final_distance.distance_mm:.3f} mm / {s.final_distance.angle_deg:.3f} deg", file=out)
-    phases = [name for code, name, _ in s.link_states]
+    phases = link_history([name for code, name, _ in s.link_states])
     if phases:
         print(f"  robot link: {' -> '.join(phases)}", file=out)
