@@ -1,11 +1,16 @@
 """The Tracking panel's thesis-parameter lines: each value with its 1-sigma standard error.
 
 Pure text, no Qt, so that it is tested without a GUI. `standard_errors` is the registration's dict
-(``core.thesis_parameters.SE_KEYS``: mm and degrees); without it the values stand alone.
+(``core.thesis_parameters.SE_KEYS``: mm and degrees); without it the values stand alone. Where the
+elevation is within 2σ of 0 the direction is undefined (``core.thesis_parameters.direction_defined``)
+and reads `UNDEFINED`, without an error.
 """
 from dataclasses import dataclass
 
+from CHICTracking.Logic.core.thesis_parameters import direction_defined
+
 NO_VALUE = "-"
+UNDEFINED = "—"
 
 
 @dataclass(frozen=True)
@@ -32,7 +37,8 @@ def thesis_texts(thesis, standard_errors=None) -> ThesisTexts:
         centre=(f"({_with_error(thesis.centre_mm[0], se, 'centre_x_mm')}, "
                 f"{_with_error(thesis.centre_mm[1], se, 'centre_y_mm')})"),
         elevation=_with_error(thesis.elevation_deg, se, "elevation_deg"),
-        direction=_with_error(thesis.direction_deg, se, "direction_deg"),
+        direction=(_with_error(thesis.direction_deg, se, "direction_deg")
+                   if direction_defined(thesis.elevation_deg, se) else UNDEFINED),
         twist=_with_error(thesis.twist_deg, se, "twist_deg"))
 
 

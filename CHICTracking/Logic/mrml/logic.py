@@ -375,7 +375,8 @@ class CHICTrackingLogic:
             processing_ms=result.processing_ms, thesis=result.thesis, pose=result.matrix, correction_sent=sent,
             correction=corr.matrix if corr is not None else None,
             correction_distance_mm=corr.distance_mm if corr is not None else float("nan"),
-            correction_angle_deg=corr.angle_deg if corr is not None else float("nan"))
+            correction_angle_deg=corr.angle_deg if corr is not None else float("nan"),
+            standard_errors=result.standard_errors)
         self.session.append(entry)
         self.sessionPlot.append(entry)
 

@@ -5,7 +5,9 @@ against time, to look at rather than read.
 passed the gates) -- only the last `max_rows`, so that a long live session does not grow the scene
 without bound --, one vtkMRMLPlotSeriesNode per quantity on the table's columns, and the
 vtkMRMLPlotChartNode `CHART_NAME` holding them. Time is seconds since the first row plotted
-(`Clear` starts again at 0); a correction not sent is NaN, a gap in its line. Units: mm and degrees
+(`Clear` starts again at 0); a correction not sent is NaN, a gap in its line, and so is the
+direction where it is undefined (the elevation within 2σ of 0, ``core.thesis_parameters.direction_defined``).
+Units: mm and degrees
 on one axis. `show()` puts the chart into the layout's plot view when Slicer's Plots module is
 there (the application); headless, the nodes alone are kept.
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 import slicer
 import vtk
 
+from ..core.thesis_parameters import direction_defined
 from .volume import node_named
 
 TABLE_NAME = "CHICTracking plot data"
@@ -90,8 +93,10 @@ class SessionPlot:
         if self._start_s is None:
             self._start_s = entry.time_s
         thesis = entry.thesis
+        direction = (thesis.direction_deg if direction_defined(thesis.elevation_deg, entry.standard_errors)
+                     else float("nan"))
         values = {TIME_COLUMN: entry.time_s - self._start_s, "depth_mm": thesis.depth_mm,
-                  "elevation_deg": thesis.elevation_deg, "direction_deg": thesis.direction_deg,
+                  "elevation_deg": thesis.elevation_deg, "direction_deg": direction,
                   "twist_deg": thesis.twist_deg, "correction_mm": entry.correction_distance_mm,
                   "correction_deg": entry.correction_angle_deg}
         table = node.GetTable()

@@ -45,7 +45,8 @@ COLUMN_NAMES = tuple(name for name, _ in _COLUMNS)
 
 @dataclass
 class SessionEntry:
-    """One row. Unknown numbers are NaN; matrices are 4x4 arrays or None."""
+    """One row. Unknown numbers are NaN; matrices are 4x4 arrays or None; `standard_errors` the
+    registration's (``core.thesis_parameters.SE_KEYS``), None when unknown (not a table column)."""
     time_s: float
     frame: int
     source: str
@@ -60,6 +61,7 @@ class SessionEntry:
     correction: np.ndarray | None = None
     correction_distance_mm: float = float("nan")
     correction_angle_deg: float = float("nan")
+    standard_errors: dict | None = None
 
 
 def _matrix_text(matrix) -> str:
@@ -114,7 +116,7 @@ def entry_from_history(row: dict) -> SessionEntry:
         time_s=time_s if time_s is not None else _time_s(row["received"]),
         frame=int(row["frame"]), source=row.get("source") or "", ok=accepted, reason=reason,
         spots=int(row.get("spots") or 0), rms_residual_mm=_nan_if_none(row.get("rms_residual_mm")),
-        thesis=thesis, pose=pose)
+        thesis=thesis, pose=pose, standard_errors=row.get("standard_errors"))
 
 
 def read_session_entries(db_path, session_id: int | None = None) -> list[SessionEntry]:

@@ -7,13 +7,17 @@ dicom-serve without OpenIGTLink) into the page's view of that frame:
   pose puts each tube's centreline in the slab's mid-plane (``FiducialModel.intersect_plane``), both
   as pixel coordinates (i along a row, j down the columns; pixel (0, 0)'s centre is (0, 0)) of the
   full image, also when a tracking-area crop was registered;
-- the thesis parameters and their standard errors (mm, degrees), the RMS residual (mm), the
-  CHICStatus verdict as sent and every gate's verdict with its reason, the correction (mm, degrees);
+- the thesis parameters and their standard errors (mm, degrees), with ``direction_defined`` False
+  when the elevation is within 2σ of 0 (``core.thesis_parameters.direction_defined``: the page then
+  shows the direction and its error as undefined), the RMS residual (mm), the CHICStatus verdict as
+  sent and every gate's verdict with its reason and its label (`GATE_LABELS`), the correction (mm,
+  degrees);
 - ``image``: rows, columns, pixel spacing (mm), the tube radius (mm) and the default display window
   (the 1st and 99.8th percentiles of the pixels, so that the bright tubes do not wash out the
   background).
 `history_point(output, published, frame)` is the small record of one frame that the page's time
-plots and refusal list keep. `scan_plane_view(mode, decision, plane)` is the scan plane after a
+plots and refusal list keep: ``t`` is the image's acquisition time (the plots' time axis), and the
+direction is None where it is undefined. `scan_plane_view(mode, decision, plane)` is the scan plane after a
 frame (``serve --scan-plane``): FOLLOWED or HELD and why, and the last plane sent (its centre, unit
 normal, and tilt from the frame's axis).
 Times are seconds since the epoch.
@@ -26,10 +30,16 @@ import numpy as np
 
 from ..core.fiducial_model import FiducialModel
 from ..core.image_io import SliceImage
+from ..core.thesis_parameters import direction_defined
 from ..core.transforms import angle_between_deg, orthonormalize
 from ..tracking.tracking_area import ras_to_pixels, slice_crossings
 
 THESIS_KEYS = ("depth_mm", "centre_x_mm", "centre_y_mm", "elevation_deg", "direction_deg", "twist_deg")
+# What the page calls each gate (`GateVerdict.name`, and `RobotVerdict.gate` of the robot links):
+# the one table of the gates' labels.
+GATE_LABELS = {"registration": "registration", "quality": "pose quality", "target": "target",
+               "step": "step limit", "image_age": "image age", "robot": "robot link",
+               "workphase": "robot workphase"}
 
 
 def _number(value, digits: int = 4):
@@ -77,6 +87,15 @@ def _correction(correction) -> dict | None:
             "rotation_vector_deg": [_number(v) for v in correction.rotation_vector_deg]}
 
 
+def _gate(name: str, ok: bool, reason: str) -> dict:
+    return {"name": name, "label": GATE_LABELS.get(name, name), "ok": bool(ok), "reason": reason}
+
+
+def _direction_defined(result) -> bool:
+    thesis = getattr(result, "thesis", None)
+    return thesis is None or direction_defined(thesis.elevation_deg, getattr(result, "standard_errors", None))
+
+
 def status_of(output, published) -> dict:
     """The CHICStatus as sent: the robot's answer is part of it when there is a robot link."""
     if published is not None and published.status_name:
@@ -104,8 +123,8 @@ def frame_view(image: SliceImage, output, published, model: FiducialModel, frame
         "observed_time": _number(observed_time, 4),
         "processing_ms": _number(output.processing_ms, 2),
         "status": status_of(output, published),
-        "verdicts": [{"name": v.name, "ok": bool(v.ok), "reason": v.reason} for v in output.verdicts]
-                    + ([{"name": "robot " + robot.name, "ok": bool(robot.ok), "reason": robot.reason}] if robot else []),
+        "verdicts": [_gate(v.name, v.ok, v.reason) for v in output.verdicts]
+                    + ([_gate(robot.gate, robot.ok, robot.reason)] if robot else []),
         "published": output.pose is not None,
         "registered": bool(result is not None and result.ok),
         "reason": "" if result is None else result.reason,
@@ -115,6 +134,7 @@ def frame_view(image: SliceImage, output, published, model: FiducialModel, frame
         "reacquired": "" if result is None else getattr(result, "reacquired", ""),
         "thesis": _thesis(result),
         "standard_errors": None if errors is None else {k: _number(v) for k, v in errors.items()},
+        "direction_defined": _direction_defined(result),
         "correction": _correction(output.correction),
         "pose": None if output.pose is None else [[_number(v, 6) for v in row] for row in output.pose],
         "image": {"rows": int(rows), "cols": int(cols), "spacing_mm": [_number(s) for s in image.spacing_mm],
@@ -132,11 +152,12 @@ def history_point(output, published, frame: int) -> dict:
     status = status_of(output, published)
     thesis = _thesis(output.result) if output.pose is not None else None
     thesis = thesis or {}
+    direction = thesis.get("direction_deg") if _direction_defined(output.result) else None
     correction = output.correction
     return {"frame": frame, "t": _number(output.acquired_time, 4), "ok": status["code"] == 1,
             "published": output.pose is not None, "status": status["name"], "text": status["text"],
             "depth_mm": thesis.get("depth_mm"), "elevation_deg": thesis.get("elevation_deg"),
-            "direction_deg": thesis.get("direction_deg"), "twist_deg": thesis.get("twist_deg"),
+            "direction_deg": direction, "twist_deg": thesis.get("twist_deg"),
             "correction_mm": None if correction is None else _number(correction.distance_mm),
             "correction_deg": None if correction is None else _number(correction.angle_deg)}
 

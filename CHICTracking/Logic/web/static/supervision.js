@@ -7,7 +7,9 @@
 
 const THESIS = ["depth_mm", "centre_x_mm", "centre_y_mm", "elevation_deg", "direction_deg", "twist_deg"];
 const PLOTS = ["depth_mm", "elevation_deg", "direction_deg", "twist_deg"];
-const PLOT_SPAN_S = 120;          // the time plots show the last two minutes
+const PLOT_SPAN_S = 120;          // the time plots show the last two minutes of acquisition time
+const JOIN_PX = 3;                // a line joins points at least this far apart on the time axis; closer
+                                  // ones (a burst: a volume's slices, a folder sent at once) stay points
 const KEEP_POINTS = 2000;
 const TUBE_COLOURS = { R: "#ff5a5a", B: "#5a9bff", G: "#52d273" };
 const SVG_NS = "http://www.w3.org/2000/svg";
@@ -24,11 +26,13 @@ const page = {
   base: 1,
   latencies: [],       // push latency per frame pushed live (ms): observe() on the server to here
   messages: 0,
+  plotted: {},         // canvas id -> series -> {points: [[x, y], ...], lines}: what the plots drew
 };
 window.chicSupervision = page;   // for tests and the console
 
 const $ = (id) => document.getElementById(id);
 const fmt = (v, digits) => (v === null || v === undefined ? "–" : Number(v).toFixed(digits));
+const UNDEFINED = "—";   // a value that exists but means nothing here (the direction at zero elevation)
 
 function setText(id, text) {
   const el = $(id);
@@ -87,6 +91,10 @@ function showNumbers(view) {
     setText(`thesis-${key}`, thesis ? fmt(thesis[key], key.endsWith("deg") ? 2 : 3) : "–");
     setText(`se-${key}`, errors ? fmt(errors[key], 3) : "–");
   }
+  // within 2σ of zero elevation the axis barely tilts: its direction is noise, not a reading
+  const undefinedDirection = Boolean(thesis) && view.direction_defined === false;
+  if (undefinedDirection) { setText("thesis-direction_deg", UNDEFINED); setText("se-direction_deg", UNDEFINED); }
+  $("thesis-direction_deg").title = undefinedDirection ? "undefined: the elevation is within 2σ of 0" : "";
   setText("se-axis_deg", errors ? fmt(errors.axis_deg, 3) : "–");
   setText("rms", fmt(view.rms_mm, 3));
   setText("spots", view.registered || view.spots_found ? String(view.spots_found) : "–");
@@ -101,7 +109,7 @@ function showNumbers(view) {
     const row = document.createElement("tr");
     row.dataset.gate = v.name;
     row.innerHTML = `<td class="${v.ok ? "ok" : "no"}">${v.ok ? "✔" : "✘"}</td><td></td><td class="muted"></td>`;
-    row.cells[1].textContent = v.name;
+    row.cells[1].textContent = v.label;
     row.cells[2].textContent = v.reason;
     return row;
   }));
@@ -302,14 +310,19 @@ function redraw() {
 }
 
 // ---- time plots --------------------------------------------------------------------------------
+// On the images' acquisition time (the record's t), in time order: the last two minutes of it, or
+// all of it while shorter (at least 1 s, the newest at the right edge). Each frame is a point, and
+// a line joins points JOIN_PX or more apart, so a burst stays a column of points.
 function drawPlots() {
   const points = page.history;
   if (!points.length) return;
-  // the last two minutes, or the whole session while it is shorter
-  const t1 = points[points.length - 1].t, t0 = Math.max(points[0].t, t1 - PLOT_SPAN_S);
-  const recent = points.filter((p) => p.t >= t0);
-  for (const key of PLOTS) drawPlot($(`plot-${key}`), recent, [[key, "#9fc4ff", []]], t0, t1);
-  drawPlot($("plot-correction"), recent, [["correction_mm", "#ffd24a", []], ["correction_deg", "#ffa060", [4, 3]]], t0, t1);
+  let newest = -Infinity, oldest = Infinity;
+  for (const p of points) { newest = Math.max(newest, p.t); oldest = Math.min(oldest, p.t); }
+  const span = Math.max(newest - Math.max(oldest, newest - PLOT_SPAN_S), 1);
+  const t0 = newest - span;
+  const recent = points.filter((p) => p.t >= t0).sort((a, b) => a.t - b.t || a.frame - b.frame);
+  for (const key of PLOTS) drawPlot($(`plot-${key}`), recent, [[key, "#9fc4ff", []]], t0, newest);
+  drawPlot($("plot-correction"), recent, [["correction_mm", "#ffd24a", []], ["correction_deg", "#ffa060", [4, 3]]], t0, newest);
 }
 
 function drawPlot(canvas, points, series, t0, t1) {
@@ -319,10 +332,11 @@ function drawPlot(canvas, points, series, t0, t1) {
   const ctx = canvas.getContext("2d");
   ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
   ctx.clearRect(0, 0, w, h);
+  const drawn = page.plotted[canvas.id] = {};
   const values = [];
   for (const [key] of series) for (const p of points) if (p[key] !== null && p.published) values.push(p[key]);
   const left = 48, right = 6, top = 6, bottom = 14;
-  const x = (t) => left + (w - left - right) * (t - t0) / Math.max(t1 - t0, 1e-9);
+  const x = (t) => left + (w - left - right) * (t - t0) / (t1 - t0);
   // refused frames: red ticks along the bottom
   ctx.fillStyle = "#ff5a5a";
   for (const p of points) if (!p.ok) ctx.fillRect(x(p.t) - 1, h - bottom + 2, 2, bottom - 4);
@@ -335,14 +349,22 @@ function drawPlot(canvas, points, series, t0, t1) {
   ctx.fillText(lo.toFixed(2), 2, h - bottom);
   ctx.strokeStyle = "#2c3238"; ctx.beginPath(); ctx.moveTo(left, top); ctx.lineTo(left, h - bottom); ctx.lineTo(w - right, h - bottom); ctx.stroke();
   for (const [key, colour, dash] of series) {
-    ctx.strokeStyle = colour; ctx.setLineDash(dash); ctx.lineWidth = 1.5; ctx.beginPath();
-    let pen = false;
+    const xy = [];
+    // the line runs from point to point JOIN_PX apart at least (the ones between are points only);
+    // a frame without this value (refused, direction undefined) breaks it
+    let lines = 0, anchor = null;
+    ctx.strokeStyle = colour; ctx.fillStyle = colour; ctx.setLineDash(dash); ctx.lineWidth = 1.5;
+    ctx.beginPath();
     for (const p of points) {
-      if (p[key] === null || !p.published) { pen = false; continue; }
-      if (pen) ctx.lineTo(x(p.t), y(p[key])); else ctx.moveTo(x(p.t), y(p[key]));
-      pen = true;
+      if (p[key] === null || !p.published) { anchor = null; continue; }
+      const here = [x(p.t), y(p[key])];
+      xy.push(here);
+      if (!anchor) { anchor = here; continue; }
+      if (here[0] - anchor[0] >= JOIN_PX) { ctx.moveTo(...anchor); ctx.lineTo(...here); lines += 1; anchor = here; }
     }
     ctx.stroke();
+    for (const [px, py] of xy) { ctx.beginPath(); ctx.arc(px, py, 2, 0, 2 * Math.PI); ctx.fill(); }
+    drawn[key] = { points: xy, lines };
   }
   ctx.setLineDash([]);
 }
