@@ -139,3 +139,14 @@ def test_dicom_serve_logs_each_image_once_with_one_rms(tmp_path):
         assert m.count("rms") == 1 and re.search(r": OK tracked; spots 9, rms 0\.0\d\d mm", m), m
     associations = [m for _, name, m in info if m.startswith("association BENCH from 127.0.0.1:")]
     assert [m.rsplit(" ", 1)[1] for m in associations] == ["accepted", "released"], associations
+
+
+def test_a_quality_refusal_gives_its_rms_residual_once_over():
+    """The line of a slice the RMS gate refused: every RMS residual in it is the same number (the
+    gate's reason had the unrounded float beside the quality text's three digits)."""
+    from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipeline
+    image = simulate_slice("chic", POSES.start, GEOMETRY, SimulationOptions(), np.random.default_rng(6))
+    output = TrackingPipeline(PipelineConfig(max_rms_residual_mm=0.001, crop=False)).process(image)
+    assert output.status_name == "QUALITY", output.status_text
+    values = re.findall(r"(?:residual|rms) (\S+) mm", output.status_text)
+    assert len(values) == 2 and len(set(values)) == 1 and re.fullmatch(r"0\.\d{3}", values[0]), output.status_text

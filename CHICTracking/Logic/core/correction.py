@@ -96,9 +96,12 @@ class PoseGates:
         """The ``quality`` verdict on a registration result."""
         if not result.ok:
             return GateVerdict("quality", False, f"pose refused: {result.reason}")
-        if result.rms_residual_mm is None or result.rms_residual_mm > self.max_rms_residual_mm:
-            return GateVerdict("quality", False, f"residual {result.rms_residual_mm} mm above the "
-                                                 f"{self.max_rms_residual_mm:g} mm gate")
+        rms = result.rms_residual_mm
+        if rms is None:
+            return GateVerdict("quality", False, "no RMS residual to judge the pose by")
+        if rms > self.max_rms_residual_mm:
+            # to the digits every other RMS of this image is written with: one value, not two
+            return GateVerdict("quality", False, f"residual {rms:.3f} mm above the {self.max_rms_residual_mm:g} mm gate")
         if result.spots < self.min_spots:
             return GateVerdict("quality", False, f"{result.spots} spots, fewer than the {self.min_spots} the gate needs")
         return GateVerdict("quality", True)
