@@ -4,8 +4,11 @@ The robot simulator holds the fiducial, starting off the target by `start_offset
 `start_offset_deg`; the scanner simulator images it where the robot put it; the tracking server
 tracks each slice and sends the correction (plain) or the measured pose (BRP, NPOS) to the robot
 through the gates; an operator client sends the TargetToScanner. A live table shows, per tracked
-frame: the pose error against the simulator's truth, the true remaining distance to the target,
-the correction and the gate verdict; then a summary. It ends by itself after `duration_s`.
+frame (`COLUMNS`, the one list every row is formatted from): the pose error against the
+simulator's truth, the true remaining distance to the target, the correction, the robot's phase,
+what became of the frame (`FrameFate`: sent, held by the robot link and why, refused by a tracking
+gate and why) and the robot's last answer; then a summary counting the same, and the robot link's
+states without repeats. It ends by itself after `duration_s`.
 (``chic-track demo --travel``, the scan plane following a travelling frame, is
 ``sim.plane_following.run_travel_demo``.)
 """
