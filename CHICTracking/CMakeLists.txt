@@ -24,6 +24,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/cli/fiducial.py
   Logic/cli/main.py
   Logic/cli/network.py
+  Logic/cli/port_file.py
   Logic/cli/progress.py
   Logic/cli/register.py
   Logic/cli/simulate.py

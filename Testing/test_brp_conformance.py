@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 import pytest
-from support import chic_track, rigid_about, wait_for
+from support import chic_listening, rigid_about, stop, wait_for
 
 from CHICTracking.Logic.cli.main import main
 from CHICTracking.Logic.core.simulate import standard_geometry
@@ -248,7 +248,7 @@ def test_halt_during_move(brp, phase):
     ident = nav.next_id()
     nav.client.send(StringMessage(phase, device_name=f"CMD_{ident}"))
     while True:
-        m = nav.read(SHORT)
+        m = nav.read(MEDIUM)
         if m.message_type != "TRANSFORM":
             break
         assert m.device_name == "CURRENT_POSITION"   # reports already on their way
@@ -330,12 +330,11 @@ def test_npos_ack_loss_drops_about_its_share(brp):
     for k in range(n):
         # measured before the last move ended: acknowledged, not moved on (no CURRENT_POSITION)
         nav.client.send(TransformMessage(MOVE_TARGET, device_name=f"NPOS_{1000 + k}", timestamp=robot.last_move_time))
-    assert wait_for(lambda: len(robot.events_of("npos-ack")) + len(robot.events_of("npos-ack-lost")) == n, 10)
-    acks = []
-    while (r := nav.client.receive(QUIET_S)) is not None:
-        acks.append(r.message.device_name)
+    assert wait_for(lambda: len(robot.events_of("npos-ack")) + len(robot.events_of("npos-ack-lost")) == n)
     lost = len(robot.events_of("npos-ack-lost"))
-    assert len(acks) == n - lost and all(name.startswith("ACK_") for name in acks)
+    acks = [nav.read(MEDIUM).device_name for _ in range(n - lost)]   # each on its way, however slowly
+    nav.quiet()                                                         # and no more
+    assert all(name.startswith("ACK_") for name in acks)
     assert 0.15 * n <= lost <= 0.35 * n, lost     # the seeded draws: 25 % give or take
 
 
@@ -347,7 +346,7 @@ def test_robot_halts_on_its_own_during_a_move(brp):
     nav.command("MOVE_TO_TARGET")
     nav.transform("CURRENT_POSITION", LONG)
     robot.halt("EMERGENCY")
-    while (m := nav.read(SHORT)).message_type == "TRANSFORM":
+    while (m := nav.read(MEDIUM)).message_type == "TRANSFORM":
         assert m.device_name == "CURRENT_POSITION"
     assert (m.message_type, m.device_name, m.code, m.error_name) == ("STATUS", "CURRENT_STATUS", OK, "EMERGENCY")
     nav.client.send(TransformMessage(MOVE_TARGET, device_name="NPOS_0100", timestamp=time.time()))
@@ -379,10 +378,12 @@ def test_current_position_poll_and_reports_to_every_connection(brp):
         nav.quiet()                                  # the poll's answer went to the poller alone
         _at_target(nav)
         reports = []
-        while (r := watcher.receive(QUIET_S)) is not None:
-            reports.append(r.message)
+        # the last is where the move ended (the navigation has it): read until it, however late
+        while not (reports and np.allclose(reports[-1].matrix, robot.pose, atol=1e-4)):
+            received = watcher.receive(MEDIUM)
+            assert received is not None, f"{len(reports)} reports, none where the robot ended"
+            reports.append(received.message)
         assert len(reports) >= 3 and all(m.device_name == "CURRENT_POSITION" for m in reports)
-        assert np.allclose(reports[-1].matrix, robot.pose, atol=1e-4)
     finally:
         watcher.close()
 
@@ -391,15 +392,18 @@ def test_current_position_poll_and_reports_to_every_connection(brp):
 
 def poll(nav):
     """STRING CURRENT_POSITION (name and text, as the later robots read either): the position and
-    the two flags, in that order."""
+    the two flags, in that order. Reports of a travel still on their way come first (the same
+    TRANSFORM CURRENT_POSITION): the last position before the flags is the poll's answer."""
     nav.client.send(StringMessage("CURRENT_POSITION", device_name="CURRENT_POSITION"))
-    position = nav.transform("CURRENT_POSITION", MEDIUM)
+    positions = [nav.transform("CURRENT_POSITION", MEDIUM)]
+    while (m := nav.read(MEDIUM)).message_type == "TRANSFORM" and m.device_name == "CURRENT_POSITION":
+        positions.append(m)
     flags = {}
     for name in ("IS_IN_TARGETING_POS", "HAS_REACHED_TARGET"):
-        m = nav.read(MEDIUM)
+        m = m if not flags else nav.read(MEDIUM)
         assert (m.message_type, m.device_name) == ("STRING", name) and m.string in ("0", "1")
         flags[name] = m.string == "1"
-    return np.array(position.matrix), flags
+    return np.array(positions[-1].matrix), flags
 
 
 def target_with_travel(nav, target=MOVE_TARGET):
@@ -442,10 +446,8 @@ def test_a_travelling_robot_is_not_ready_to_move_until_it_is_in_its_targeting_po
     nav.command("TARGETING")
     m = drain_positions(nav)                           # the travel goes on at once
     assert (m.message_type, m.device_name, m.code) == ("STATUS", "TARGETING", OK)
-    assert wait_for(lambda: robot.in_position, 30)
-    while nav.client.receive(QUIET_S) is not None:
-        pass
-    arrived, flags = poll(nav)
+    assert wait_for(lambda: robot.in_position)
+    arrived, flags = poll(nav)                         # after the travel's last report
     assert flags["IS_IN_TARGETING_POS"] and not np.allclose(arrived, still, atol=1e-3)
     assert pose_difference(arrived, MOVE_TARGET).distance_mm > 1.0   # the simulated calibration error
     nav.command("MOVE_TO_TARGET")
@@ -473,9 +475,8 @@ def test_status_and_retract_queries(brp):
     assert (m.device_name, m.code) == ("RETRACT_NEEDLE", NOT_READY)
     nav.calibrate()
     target_with_travel(nav)
-    assert wait_for(lambda: robot.in_position, 30)
-    while nav.client.receive(QUIET_S) is not None:   # the travel's reports
-        pass
+    assert wait_for(lambda: robot.in_position)
+    assert poll(nav)[1]["IS_IN_TARGETING_POS"]         # the travel's reports read, up to the arrival
     nav.command("MOVE_TO_TARGET")
     assert drain_positions(nav).code == OK
     nav.transform("CURRENT_POSITION", MEDIUM)
@@ -489,7 +490,7 @@ def test_the_robot_keeps_its_phase_across_a_reconnect_of_the_navigation(brp):
     nav.start_up()
     nav.calibrate()
     target_with_travel(nav)
-    assert wait_for(lambda: robot.in_position, 30)
+    assert wait_for(lambda: robot.in_position)         # its last report went out before: none to `again`
     nav.close()
     again = Navigation(robot.port)
     try:
@@ -521,14 +522,11 @@ def test_scanner_sim_follows_a_brp_robot():
 def test_command_line_options_reach_the_robot():
     """`chic-track robot-sim --protocol brp --not-ready` with 600 ms delays (the defaults are shorter);
     its statistics line counts the START_UPs it was sent."""
-    proc = subprocess.Popen(chic_track("robot-sim", "--protocol", "brp",
-                             "--listen", "127.0.0.1:0", "--not-ready", "--ack-delay-ms", "600",
-                             "--completion-delay-ms", "600", "--travel-s", "0.5", "--duration", "30"),
-                            stdout=subprocess.PIPE, text=True)
+    proc, ports = chic_listening("robot-sim", "--protocol", "brp", "--listen", "127.0.0.1:0", "--not-ready",
+                                 "--ack-delay-ms", "600", "--completion-delay-ms", "600", "--travel-s", "0.5",
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        first = proc.stdout.readline()
-        assert first.startswith("robot-sim (brp) on 127.0.0.1:"), first
-        nav = Navigation(int(first.rsplit(":", 1)[1]))
+        nav = Navigation(ports["igtl"])
         try:
             sent = time.monotonic()
             nav.command("START_UP")
@@ -538,8 +536,9 @@ def test_command_line_options_reach_the_robot():
         finally:
             nav.close()
     finally:
-        proc.terminate()
-        out, _ = proc.communicate(timeout=30)
-    assert out.splitlines()[0].startswith("robot-sim START_UP 1, moves 0; events:"), out
+        out, err = stop(proc)
+    lines = out.splitlines()
+    assert lines[0] == f"robot-sim (brp) on 127.0.0.1:{ports['igtl']}", out     # the banner users read
+    assert lines[1].startswith("robot-sim START_UP 1, moves 0; events:"), out
     assert main(["robot-sim", "--protocol", "brp", "--npos-ack-loss", "1.5", "--duration", "0"]) == 2
     assert main(["robot-sim", "--protocol", "brp", "--travel-s", "-1", "--duration", "0"]) == 2

@@ -7,8 +7,8 @@ import subprocess
 
 import pytest
 from support import chic_track, wait_for
-from test_igtl_sessions import PHASES, TARGET, Loop, moving
-from test_security_igtl import Peer
+from support.loops import PHASES, TARGET, Loop, moving
+from support.peers import Peer
 
 from CHICTracking.Logic.core.transforms import pose_difference
 from CHICTracking.Logic.dicom.audit_store import AuditSession
@@ -73,17 +73,12 @@ def robot_phases(loop):
     return [e.detail for e in loop.robot.events_of("phase") if e.detail in PHASES]
 
 
-def until(loop, condition, frames=4, timeout=30.0):
-    """Images keep coming (the scanner follows the robot) until `condition()` holds."""
-    return wait_for(lambda: loop.frames(frames) or condition(), timeout, interval=0.0)
-
-
 def test_nothing_that_moves_the_robot_goes_out_before_the_operators_approval(session):
     loop = session()
     operator, intruder = Peer(loop.server.port, "127.0.0.1"), Peer(loop.server.port, "127.0.0.2")
     try:
         loop.target()
-        assert until(loop, lambda: awaiting(loop, "START_UP"))
+        assert loop.frames_until(lambda: awaiting(loop, "START_UP"))
         assert loop.robot.events_of("recv") == []          # no command at all, no CLB, no NPOS
 
         refused = operator_says(loop, intruder, "START_UP", code=5)
@@ -94,10 +89,10 @@ def test_nothing_that_moves_the_robot_goes_out_before_the_operators_approval(ses
 
         assert "START_UP sent" in operator_says(loop, operator, " start_up ", code=1).status_string
         # CALIBRATION and PLANNING follow on their own (a pose passed the gates); TARGETING waits
-        assert until(loop, lambda: awaiting(loop, "TARGETING"))
+        assert loop.frames_until(lambda: awaiting(loop, "TARGETING"))
         assert robot_phases(loop) == ["START_UP", "CALIBRATION", "PLANNING"] and loop.robot.target is None
         assert operator_says(loop, operator, "TARGETING", code=1).status_string == "TARGETING approved"
-        assert until(loop, lambda: awaiting(loop, "MOVE_TO_TARGET"))
+        assert loop.frames_until(lambda: awaiting(loop, "MOVE_TO_TARGET"))
         assert "MOVE_TO_TARGET" not in robot_phases(loop) and loop.link.stats.npos_sent == 0
         # the page and the panel read the same state
         view = loop.link.view()
@@ -106,10 +101,10 @@ def test_nothing_that_moves_the_robot_goes_out_before_the_operators_approval(ses
         assert statuses and "awaiting operator: MOVE_TO_TARGET" in statuses[-1].status_string
 
         operator_says(loop, operator, "MOVE_TO_TARGET", code=1)
-        assert until(loop, lambda: loop.link.stats.npos_acked >= 2)
+        assert loop.frames_until(lambda: loop.link.stats.npos_acked >= 2)
         assert operator_says(loop, operator, "RETRACT_NEEDLE", code=1).status_string == "RETRACT_NEEDLE sent"
         assert wait_for(lambda: any(s.error_name == "RETRACT_NEEDLE" and s.code == 1
-                                    for s in loop.received("CHICRobotLink")), 10)
+                                    for s in loop.received("CHICRobotLink")))
         assert operator_says(loop, operator, "DANCE", code=10).error_name == "UNKNOWN_COMMAND"
         assert loop.robot.start_ups == 1 and not loop.link.faults
     finally:
@@ -134,13 +129,13 @@ def test_a_new_target_during_move_to_target_goes_back_to_targeting_and_waits_aga
     try:
         loop.target()
         for phase in ("START_UP", "TARGETING", "MOVE_TO_TARGET"):
-            assert until(loop, lambda phase=phase: awaiting(loop, phase)), phase
+            assert loop.frames_until(lambda phase=phase: awaiting(loop, phase)), phase
             operator_says(loop, operator, phase, code=1)
-        assert until(loop, lambda: loop.link.stats.npos_acked >= 1)
+        assert loop.frames_until(lambda: loop.link.stats.npos_acked >= 1)
         moved = TARGET.copy()
         moved[0, 3] += 2.0
         loop.operator.send(TransformMessage(moved, device_name="TargetToScanner"))   # from the target's owner
-        assert until(loop, lambda: awaiting(loop, "TARGETING") and loop.link.target is not None
+        assert loop.frames_until(lambda: awaiting(loop, "TARGETING") and loop.link.target is not None
                      and abs(loop.link.target[0, 3] - moved[0, 3]) < 1e-9)
         sent = loop.link.stats.npos_sent
         targeting = robot_phases(loop).count("TARGETING")
@@ -157,7 +152,7 @@ def test_a_robot_that_travels_3_s_is_waited_for_and_a_reconnect_resumes_it_witho
     again, no NPOS before MOVE_TO_TARGET completed anew, and still one START_UP."""
     loop = session(travel_s=3.0, pace=Pace.AUTO, fault_retry_s=0.2)
     loop.target()
-    assert until(loop, lambda: loop.link.stats.npos_acked >= 3, timeout=60)
+    assert loop.frames_until(lambda: loop.link.stats.npos_acked >= 3)
     assert loop.robot.events_of("not-ready") and robot_phases(loop).count("MOVE_TO_TARGET") >= 2
     assert loop.robot.start_ups == 1 and not loop.link.faults
     assert any("not in its targeting position" in s.status_string or "not ready" in s.status_string
@@ -165,9 +160,9 @@ def test_a_robot_that_travels_3_s_is_waited_for_and_a_reconnect_resumes_it_witho
 
     acked = loop.link.stats.npos_acked
     loop.robot.server.io.call(loop.robot._drop_all)      # the link is cut mid-MOVE_TO_TARGET
-    assert wait_for(lambda: any(s.error_name == "DISCONNECTED" for s in loop.received("CHICRobotLink")), 20)
+    assert wait_for(lambda: any(s.error_name == "DISCONNECTED" for s in loop.received("CHICRobotLink")))
     cut = len(loop.robot.events)
-    assert until(loop, lambda: loop.link.stats.npos_acked >= acked + 3, timeout=60)
+    assert loop.frames_until(lambda: loop.link.stats.npos_acked >= acked + 3)
     after = loop.robot.events[cut:]
     assert [e.kind for e in after if e.kind in ("query", "phase")][0] == "query"   # its state, first
     resumed = [e.detail for e in after if e.kind == "phase" and e.detail in PHASES]
@@ -183,7 +178,7 @@ def test_the_operator_command_line_shows_what_awaits_then_sends_the_approval(ses
     command, prints the answer; exit 0 taken, 1 refused, 2 no server."""
     loop = session()
     loop.target()
-    assert until(loop, lambda: awaiting(loop, "START_UP"))
+    assert loop.frames_until(lambda: awaiting(loop, "START_UP"))
     where = f"127.0.0.1:{loop.server.port}"
     early = subprocess.run(chic_track("operator", "move_to_target", "--connect", where), capture_output=True,
                            text=True, timeout=60)
@@ -194,7 +189,7 @@ def test_the_operator_command_line_shows_what_awaits_then_sends_the_approval(ses
     lines = done.stdout.splitlines()
     assert lines[0].startswith("robot link: AWAITING_OPERATOR (13) awaiting operator: START_UP"), lines
     assert lines[1] == "START_UP: START_UP sent: the robot initialises (code 1 START_UP)", lines
-    assert wait_for(lambda: loop.robot.start_ups == 1, 10)
+    assert wait_for(lambda: loop.robot.start_ups == 1)
     loop.server.stop()
     gone = subprocess.run(chic_track("operator", "STOP", "--connect", where, "--timeout", "2"), capture_output=True,
                           text=True, timeout=60)

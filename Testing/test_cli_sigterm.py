@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from support import chic_track, wait_for
+from support import WAIT_S, chic_listening, stop, wait_for
 
 from CHICTracking.Logic.bench.dicom_intake import dcmtk_tool, simulated_slices, storescu, write_series
 from CHICTracking.Logic.core.registration import Registrar
@@ -29,36 +29,22 @@ STOP_SIGNALS = [signal.SIGTERM, signal.SIGINT]
 
 
 def chic(*args):
-    return subprocess.Popen(chic_track(*args),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    """A command that listens, started: (process, its ports from --port-file)."""
+    return chic_listening(*args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def port_of(line: str) -> int:
-    """The port of the first HOST:PORT word after 'on' in a start-up line."""
-    words = line.split()
-    return int(words[words.index("on") + 1].rsplit(":", 1)[1])
-
-
-def stopped(proc, sig, timeout=5.0):
-    """Send ``sig``; the exit code (within ``timeout`` s), stdout and stderr after it."""
-    proc.send_signal(sig)
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-        pytest.fail(f"no exit within {timeout} s of {sig.name}; stderr:\n{err}")
+def stopped(proc, sig):
+    """Send ``sig``; the exit code, stdout and stderr after it."""
+    out, err = stop(proc, sig)
     return proc.returncode, out, err
 
 
 @pytest.mark.parametrize("sig", STOP_SIGNALS, ids=lambda s: s.name)
 def test_serve_stops_in_order(sig):
-    proc = chic("serve", "--listen", "127.0.0.1:0", "--log-level", "info")
+    proc, ports = chic("serve", "--listen", "127.0.0.1:0", "--log-level", "info")
     client = IGTLClient(queue_size=64)
     try:
-        line = proc.stdout.readline()
-        assert line.startswith("serving on 127.0.0.1:"), line + proc.stderr.read()
-        client.connect("127.0.0.1", port_of(line))
+        client.connect("127.0.0.1", ports["igtl"])
         image = simulate_slice("chic", START, GEOMETRY, SimulationOptions(), np.random.default_rng(0))
         client.send(image_message_from_slice(image, device_name="Slice"))
         end = time.monotonic() + 30.0
@@ -70,6 +56,8 @@ def test_serve_stops_in_order(sig):
             pytest.fail("no CHICStatus from serve")
         code, out, err = stopped(proc, sig)
         assert code == 0, err
+        # the banner users read says where it listened (the port file for scripts, the same port)
+        assert out.splitlines()[0] == f"serving on 127.0.0.1:{ports['igtl']}", out
         assert "images 1, tracked 1, skipped 0, refused 0, poses sent 1" in out
         assert f"{sig.name}: stopping" in err
         assert wait_for(lambda: client.state != "connected")   # closed by the server's stop
@@ -85,12 +73,10 @@ def test_serve_stops_in_order(sig):
 def test_dicom_serve_stops_in_order_and_closes_its_database(tmp_path, sig):
     files = write_series(simulated_slices(2, seed=1), tmp_path / "in")
     db = tmp_path / "db.sqlite"
-    proc = chic("dicom-serve", "--listen", "127.0.0.1:0", "--db", str(db), "--store", str(tmp_path / "store"),
-                "--no-crop", "--log-level", "info")
+    proc, ports = chic("dicom-serve", "--listen", "127.0.0.1:0", "--db", str(db), "--store", str(tmp_path / "store"),
+                       "--no-crop", "--log-level", "info")
     try:
-        line = proc.stdout.readline()
-        assert line.startswith("dicom-serve listening on 127.0.0.1:"), line + proc.stderr.read()
-        sent = storescu("127.0.0.1", port_of(line), files)
+        sent = storescu("127.0.0.1", ports["dicom"], files)
         assert sent.returncode == 0, sent.stderr
 
         def results():
@@ -107,6 +93,7 @@ def test_dicom_serve_stops_in_order_and_closes_its_database(tmp_path, sig):
             proc.kill()
             proc.communicate()
     assert code == 0, err
+    assert out.splitlines()[0] == f"dicom-serve listening on 127.0.0.1:{ports['dicom']} aet CHICTRACK session 1", out
     assert "session 1: images 2, tracked 2, refused 0, poses published 2, untracked 0" in out
     assert f"{sig.name}: stopping" in err
     # closed: the last connection checkpointed the WAL into the file and removed it
@@ -131,7 +118,7 @@ class HeldRegistrar:
 
     def register(self, *args, **kwargs):
         self.started.set()
-        assert self.release.wait(30)
+        assert self.release.wait(2 * WAIT_S)
         return self._registrar.register(*args, **kwargs)
 
 
@@ -150,13 +137,13 @@ def test_stop_sends_the_robot_nothing_new_while_the_slice_in_hand_finishes():
         assert wait_for(lambda: server.pipeline.target is not None)
         image = simulate_slice("chic", START, GEOMETRY, SimulationOptions(), np.random.default_rng(0))
         client.send(image_message_from_slice(image, device_name="Slice"))
-        assert registrar.started.wait(10)
+        assert registrar.started.wait(WAIT_S)
         stopping = threading.Thread(target=server.stop)
         stopping.start()
         # the robot link goes first, while the tracker still holds its slice
         assert wait_for(lambda: link.client.state == "closed")
         registrar.release.set()
-        stopping.join(15)
+        stopping.join(WAIT_S)
         assert not stopping.is_alive()
         statuses = []
 
@@ -165,7 +152,7 @@ def test_stop_sends_the_robot_nothing_new_while_the_slice_in_hand_finishes():
                 if received.message.device_name == "CHICStatus":
                     statuses.append(received.message)
             return bool(statuses)
-        assert wait_for(status_arrived, 10)
+        assert wait_for(status_arrived)
         # the slice in hand was published to the clients (the queue was flushed), not to the robot
         assert statuses and "robot refused: robot link stopping" in statuses[-1].status_string
         assert robot.moves == 0 and not robot.events_of("recv")

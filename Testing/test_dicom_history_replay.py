@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pydicom
 import pytest
-from support import intake_and_track
+from support import intake_and_track, wait_for
 
 from CHICTracking.Logic.bench.dicom_intake import simulated_slices, write_series
 from CHICTracking.Logic.cli import dicom as dicom_commands
@@ -93,9 +93,7 @@ def test_replay_streams_every_image_and_the_poses(session_db):
         t0 = time.monotonic()
         summary = replay.replay(db, "127.0.0.1", port, speed=2.0, poses=True)
         elapsed = time.monotonic() - t0
-        deadline = time.time() + 10
-        while time.time() < deadline and len(got) < len(files) + 3:
-            time.sleep(0.02)
+        assert wait_for(lambda: len(got) >= len(files) + 3)
     finally:
         server.stop()
     assert summary == replay.ReplaySummary(session=1, images=4, sent=4, skipped=0, poses=3)

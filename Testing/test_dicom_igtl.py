@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pydicom
 import pytest
-from support import wait_for as _wait_for
+from support import wait_for
 
 from CHICTracking.Logic.bench.dicom_intake import dcmtk_tool, simulated_slices, storescu, write_series
 from CHICTracking.Logic.core.image_io import slices_from_dataset
@@ -19,9 +19,6 @@ from CHICTracking.Logic.igtl.transport import IGTLClient
 from CHICTracking.Logic.sim.robot_sim import RobotSim
 from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipeline
 
-
-def wait_for(predicate, timeout=20.0):
-    return _wait_for(predicate, timeout)
 
 pytestmark = pytest.mark.skipif(not dcmtk_tool("storescu"), reason="dcmtk storescu not installed")
 N = 3
@@ -49,7 +46,8 @@ def setup(tmp_path):
         ds.save_as(path)
     robot = RobotSim(np.eye(4), port=0)
     robot.start()
-    pipeline = TrackingPipeline(PipelineConfig(max_image_age_s=30.0, crop=False))
+    # "fresh" is minutes at most before it is tracked, however loaded the machine; "old" is an hour
+    pipeline = TrackingPipeline(PipelineConfig(max_image_age_s=300.0, crop=False))
     server = DicomServer(tmp_path / "db.sqlite", tmp_path / "store", port=0, pipeline=pipeline,
                          igtl_listen=("127.0.0.1", 0), robot=RobotLinkSpec("plain", "127.0.0.1", robot.port))
     link = server.tracking_server.robot

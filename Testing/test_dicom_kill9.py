@@ -6,6 +6,7 @@ storescu's own log says which C-STOREs were acknowledged; after the kill the dat
 one of them has a result, and a resend of the whole series completes it without duplicates.
 """
 
+import itertools
 import os
 import signal
 import sqlite3
@@ -15,7 +16,7 @@ import time
 import numpy as np
 import pydicom
 import pytest
-from support import chic_track
+from support import chic_listening, stop
 
 from CHICTracking.Logic.bench.dicom_intake import dcmtk_tool, simulated_slices, storescu, write_series
 
@@ -23,17 +24,16 @@ STORESCU = dcmtk_tool("storescu")
 pytestmark = pytest.mark.skipif(not STORESCU, reason="dcmtk storescu not installed")
 N_IMAGES = 200
 KILL_AFTER = 60
+_runs = itertools.count()
 
 
 def _start_server(db, store):
-    proc = subprocess.Popen(chic_track("dicom-serve",
-                             "--listen", "127.0.0.1:0", "--db", str(db), "--store", str(store),
-                             "--no-crop", "--log-level", "WARNING"),
-                            stdout=subprocess.PIPE, text=True)
-    line = proc.stdout.readline()
-    assert line.startswith("dicom-serve listening on"), line
-    port = int(line.split()[3].rsplit(":", 1)[1])
-    return proc, port
+    log = db.with_name(f"{db.stem}-{next(_runs)}.log")
+    with open(log, "w") as err:
+        proc, ports = chic_listening("dicom-serve", "--listen", "127.0.0.1:0", "--db", str(db), "--store", str(store),
+                                     "--no-crop", "--log-level", "WARNING", log=log, stdout=subprocess.PIPE,
+                                     stderr=err, text=True)
+    return proc, ports["dicom"]
 
 
 def _wait_tracked(db, count, timeout):
@@ -93,8 +93,8 @@ def test_kill9_during_intake_loses_nothing_acknowledged(tmp_path):
         assert resend.returncode == 0, resend.stderr
         assert _wait_tracked(db, N_IMAGES, 60) == N_IMAGES
     finally:
-        server.send_signal(signal.SIGTERM)
-        assert server.wait(30) == 0
+        stop(server)
+    assert server.returncode == 0
     conn = sqlite3.connect(db)
     try:
         assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"

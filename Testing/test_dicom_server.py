@@ -9,7 +9,6 @@ import errno
 import shutil
 import sqlite3
 import subprocess
-import time
 
 import numpy as np
 import pydicom
@@ -17,6 +16,7 @@ import pytest
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.encaps import encapsulate, generate_frames
 from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+from support import WAIT_S, wait_for
 
 from CHICTracking.Logic.bench.dicom_intake import dcmtk_tool, simulated_poses, simulated_slices, storescu, write_series
 from CHICTracking.Logic.core.crlb import pose_crlb
@@ -230,12 +230,7 @@ def test_folder_watcher(tmp_path, data):
         sub.mkdir()
         for path in data["series"][:2]:
             shutil.copy(path, sub / path.name)
-        deadline = time.time() + 20
-        while time.time() < deadline:
-            srv.worker.wait_idle(1)
-            if srv.db.query("SELECT COUNT(*) FROM results")[0][0] == 2:
-                break
-            time.sleep(0.05)
+        assert wait_for(lambda: srv.db.query("SELECT COUNT(*) FROM results")[0][0] == 2, 2 * WAIT_S)
         assert tuple(srv.db.query("SELECT COUNT(*), SUM(ok) FROM results")[0]) == (2, 2)
         refused = srv.db.query("SELECT status FROM refusals")
         assert [r[0] for r in refused] == [0xC000]  # notes.txt, once; the .part file is skipped

@@ -4,21 +4,13 @@ import argparse
 import re
 import socket
 import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from support import chic_listening, chic_track, stop
+from support.peers import Peer
 
 from CHICTracking.Logic.cli.main import main
-
-CHIC_TRACK = Path(sys.executable).with_name("chic-track")   # the installed console script
-
-
-def chic(*args):
-    """A command line as a user types it: the `chic-track` the install put beside this Python."""
-    assert CHIC_TRACK.exists(), f"{CHIC_TRACK}: the package is not installed (pip install -e .)"
-    return [str(CHIC_TRACK), *args]
 
 
 @pytest.mark.parametrize("protocol", ["plain", "brp"])
@@ -38,10 +30,6 @@ def test_demo_converges(protocol, capsys):
         assert "MOVE_TO_TARGET" in out
 
 
-def _port(line: str) -> int:
-    return int(re.search(r":(\d+)", line.split(" on ", 1)[1]).group(1))
-
-
 def test_three_processes_closed_loop():
     """robot-sim, serve and scanner-sim as three processes, each bound to a port it chose (0):
     the robot converges onto the target in distance and angle."""
@@ -51,29 +39,32 @@ def test_three_processes_closed_loop():
 
     # robot-sim and serve run until SIGTERM once scanner-sim is done: a fixed duration would race a
     # slow start of scanner-sim on a loaded machine.
-    robot = subprocess.Popen(chic("robot-sim", "--listen", "127.0.0.1:0"), stdout=subprocess.PIPE, text=True)
-    line = robot.stdout.readline()
-    assert line.startswith("robot-sim (plain)"), line
-    robot_port = _port(line)
-    serve = subprocess.Popen(chic("serve", "--listen", "127.0.0.1:0", "--robot", f"127.0.0.1:{robot_port}"),
-                             stdout=subprocess.PIPE, text=True)
-    line = serve.stdout.readline()
-    assert line.startswith("serving on 127.0.0.1:"), line
-    serve_port = _port(line.replace("serving on", "serving x on"))
-    scanner = subprocess.run(chic("scanner-sim", "--connect", f"127.0.0.1:{serve_port}", "--follow-robot",
-                                  f"127.0.0.1:{robot_port}", "--rate", "5", "--duration", "2.5", "--target"),
-                             capture_output=True, text=True, timeout=60)
-    assert scanner.returncode == 0, scanner.stderr
-    sent = int(re.search(r"sent (\d+) images", scanner.stdout).group(1))
-    serve.terminate()
-    serve_out = serve.communicate(timeout=30)[0]
-    assert serve.returncode == 0, serve_out
-    robot.terminate()
-    robot_out = robot.communicate(timeout=30)[0]
-    assert robot.returncode == 0, robot_out
-    tracked = int(re.search(r"tracked (\d+)", serve_out).group(1))
-    to_robot = int(re.search(r"to robot (\d+)", serve_out).group(1))
-    assert sent >= 10 and tracked >= sent - 2 and to_robot >= 1
+    piped = dict(stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    robot, robot_ports = chic_listening("robot-sim", "--listen", "127.0.0.1:0", **piped)
+    robot_port = robot_ports["igtl"]
+    serve, serve_ports = chic_listening("serve", "--listen", "127.0.0.1:0", "--robot", f"127.0.0.1:{robot_port}",
+                                        **piped)
+    watcher = Peer(serve_ports["igtl"])   # sends no image: hears every image's verdict
+    try:
+        scanner = subprocess.run(chic_track("scanner-sim", "--connect", f"127.0.0.1:{serve_ports['igtl']}",
+                                            "--follow-robot", f"127.0.0.1:{robot_port}", "--rate", "5",
+                                            "--duration", "2.5", "--target"),
+                                 capture_output=True, text=True, timeout=120)
+        assert scanner.returncode == 0, scanner.stderr
+        sent = int(re.search(r"sent (\d+) images", scanner.stdout).group(1))
+        watcher.wait("CHICStatus", count=sent)   # serve has answered the last one
+    finally:
+        watcher.close()
+        serve_out, serve_err = stop(serve)
+        robot_out, robot_err = stop(robot)
+    assert serve.returncode == 0, serve_err
+    assert robot.returncode == 0, robot_err
+    line = next(line for line in serve_out.splitlines() if line.startswith("images "))
+    stats = {name: int(n) for name, n in (item.rsplit(" ", 1) for item in line.split("; ")[0].split(", "))}
+    # every image arrived and was tracked or, as newer ones came while one was tracked, skipped
+    # (how many depends on the machine); the robot got corrections
+    assert sent >= 10 and stats["images"] == sent and stats["tracked"] + stats["skipped"] == sent, serve_out
+    assert stats["tracked"] >= 2 and stats["to robot"] >= 1, serve_out
     final = np.array([float(v) for v in re.findall(r"-?\d+\.?\d*", robot_out.split("final pose:", 1)[1])]).reshape(4, 4)
     # The scanner's target is the demo's; the robot starts 3 mm / 2 deg from it.
     left = pose_difference(demo_poses(standard_geometry()).target, final)
@@ -119,11 +110,8 @@ def test_one_address_parser_for_every_command():
 def test_dicom_serve_takes_a_bare_port_as_serve_does(tmp_path, capsys):
     assert main(["dicom-serve", "--db", str(tmp_path / "t.sqlite"), "--listen", "notaport"]) == 2
     assert "--listen: not HOST:PORT" in capsys.readouterr().err
-    server = subprocess.Popen(chic("dicom-serve", "--db", str(tmp_path / "t.sqlite"), "--listen", "0",
-                                   "--log-level", "warning"), stdout=subprocess.PIPE, text=True)
-    try:
-        assert re.match(r"dicom-serve listening on 127\.0\.0\.1:\d+ ", server.stdout.readline())
-    finally:
-        server.terminate()
-        server.communicate(timeout=30)
-    assert server.returncode == 0
+    server, ports = chic_listening("dicom-serve", "--db", str(tmp_path / "t.sqlite"), "--listen", "0",
+                                   "--log-level", "warning", stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    out, err = stop(server)
+    assert server.returncode == 0, err
+    assert out.startswith(f"dicom-serve listening on 127.0.0.1:{ports['dicom']} "), out

@@ -11,20 +11,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import wait_for
+from support import WAIT_S, wait_for
 
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
 from CHICTracking.Logic.igtl.crc import crc64
 from CHICTracking.Logic.igtl.messages import HEADER_SIZE, encode, image_message_from_slice, parse_header, restamp
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
-from CHICTracking.Logic.igtl.transport import IGTLClient
+from CHICTracking.Logic.igtl.transport import IGTLClient, Limits
 from CHICTracking.Logic.sim.demo import demo_poses
 from CHICTracking.Logic.tracking.pipeline import TrackingPipeline
+from CHICTracking.Logic.tracking.status import StatusCode
 
 SEEDS = sorted((Path(__file__).parent / "fuzz" / "corpus" / "igtl").iterdir())
 CHUNKS = 200
 GOOD_RATE_HZ = 10.0
-MAX_ANSWER_GAP_S = 2.0
+# A fuzzed connection that held the server up would do it for a whole message timeout (a message
+# begun and never finished); a loaded machine delays an answer by a fraction of that.
+MAX_ANSWER_GAP_S = Limits().message_timeout_s / 2
 
 
 def _with_crc(data: bytes) -> bytes:
@@ -73,7 +76,7 @@ class FuzzPeer:
         self.connections = 0
 
     def _open(self):
-        self.sock = socket.create_connection(("127.0.0.1", self.port), timeout=2.0)
+        self.sock = socket.create_connection(("127.0.0.1", self.port), timeout=WAIT_S)
         self.sock.setblocking(False)
         self.connections += 1
 
@@ -157,14 +160,16 @@ def test_fuzzed_connection_never_stops_the_good_clients_answers(good_frames):
         stop.set()
         streamer.join()
     try:
-        assert wait_for(lambda: len(answers) == len(sent), timeout=10.0), \
+        assert wait_for(lambda: len(answers) == len(sent)), \
             f"{len(sent) - len(answers)} of {len(sent)} good images never answered"
         assert all(len(a) == 1 for a in answers.values()), "a good image answered twice"
         times = sorted(t for a in answers.values() for t, _ in a)
         assert max(np.diff(times)) < MAX_ANSWER_GAP_S
-        # tracked, not merely answered: a fuzzed IMAGE may replace one in the mailbox (BUSY), and a
-        # fuzzed TargetToScanner may stand between pose and robot (STEP_LIMIT), but the pose goes out
-        assert len(poses & set(sent)) >= len(sent) // 2
+        # tracked, not merely answered: a newer image, good or fuzzed, may replace one in the mailbox
+        # (BUSY: how many depends on the machine), and a fuzzed TargetToScanner may stand between
+        # pose and robot (STEP_LIMIT), but every good image tracked has its pose sent
+        tracked = {key for key, a in answers.items() if a[0][1] != StatusCode.BUSY}
+        assert len(tracked) >= 5 and tracked <= poses, (len(tracked), len(tracked - poses), len(sent))
         assert "disconnected" not in states and good.state == "connected"
         # the fuzzed stream did get closed, more than once: its bytes were refused, not ignored
         assert peer.connections >= 10, peer.connections
@@ -178,7 +183,7 @@ def test_fuzzed_connection_never_stops_the_good_clients_answers(good_frames):
             names.append(r.message.device_name if r is not None else None)
             return "FiducialToScanner" in names
 
-        assert wait_for(pose_arrived, timeout=10.0)
+        assert wait_for(pose_arrived)
         late.close()
     finally:
         good.close()

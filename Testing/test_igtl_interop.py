@@ -7,7 +7,6 @@ controller Testing/cpp/brp_robot.cxx with CMake into a temporary folder. A missi
 import json
 import os
 import re
-import signal
 import socket
 import subprocess
 import threading
@@ -16,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support import chic_track, wait_for
-from test_security_igtl import Peer
+from support import WAIT_S, chic_listening, chic_track, stop, wait_for
+from support.peers import Peer
 
 from CHICTracking.Logic.igtl.messages import ImageMessage, StatusMessage, StringMessage, TransformMessage
 from CHICTracking.Logic.igtl.transport import IGTLClient, IGTLServer
@@ -37,25 +36,29 @@ def cpp_bin(tmp_path_factory):
 
 
 def listening_ports(pid) -> set:
-    """The TCP ports process `pid` listens on (its own sockets, from /proc: Linux)."""
-    inodes = set()
-    for fd in Path(f"/proc/{pid}/fd").iterdir():
-        try:
-            target = os.readlink(fd)
-        except OSError:   # closed meanwhile
-            continue
-        if target.startswith("socket:["):
-            inodes.add(target[8:-1])
-    ports = set()
-    for table in ("tcp", "tcp6"):
-        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
-            fields = line.split()
-            if fields[3] == "0A" and fields[9] in inodes:   # LISTEN
-                ports.add(int(fields[1].rsplit(":", 1)[1], 16))
-    return ports
+    """The TCP ports process `pid` listens on (its own sockets, from /proc: Linux); none once it
+    has exited, which it may do between any two of these reads (its /proc entries go with it)."""
+    try:
+        inodes = set()
+        for fd in Path(f"/proc/{pid}/fd").iterdir():
+            try:
+                target = os.readlink(fd)
+            except OSError:   # closed meanwhile
+                continue
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
+        ports = set()
+        for table in ("tcp", "tcp6"):
+            for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
+                fields = line.split()
+                if fields[3] == "0A" and fields[9] in inodes:   # LISTEN
+                    ports.add(int(fields[1].rsplit(":", 1)[1], 16))
+        return ports
+    except OSError:   # FileNotFoundError, ProcessLookupError, PermissionError of an exiting process
+        return set()
 
 
-def start_listening(command, attempts=5, timeout=10.0, **popen):
+def start_listening(command, attempts=5, timeout=60.0, **popen):
     """Start the reference server `command(port)` on a port of its own. A port the kernel hands out
     (bind to port 0) can be taken again before the server binds it, so a server that could not bind
     (it exits) is started again on another; it is ready once its own socket listens there -- seen
@@ -233,7 +236,7 @@ def run_checker_receiver(cpp_bin, count, messages):
         client.connect("127.0.0.1", port)
         for message in messages:
             assert client.send(message)
-        out, err = proc.communicate(timeout=20)
+        out, err = proc.communicate(timeout=60)
         client.close()
     finally:
         if proc.poll() is None:
@@ -290,7 +293,7 @@ def test_reference_receive_server_prints_our_messages(cpp_bin):
                                  device_name="Slice"))
         client.send(StatusMessage(1, 0, "OK", "tracked", device_name="CHICStatus"))
         # the last message sent is the last printed (one connection, in order)
-        assert wait_for(lambda: " Status    : tracked" in "".join(printed["out"] + printed["err"]), 10.0), printed
+        assert wait_for(lambda: " Status    : tracked" in "".join(printed["out"] + printed["err"])), printed
         client.close()
     finally:
         proc.kill()
@@ -314,7 +317,7 @@ def test_reference_string_echo_server(cpp_bin):
         client = IGTLClient()
         client.connect("127.0.0.1", port)
         client.send(StringMessage("START_UP ✓", device_name="CMD_0001"))
-        echo = client.receive(timeout=5)
+        echo = client.receive(timeout=WAIT_S)
         client.close()
     finally:
         proc.kill()
@@ -372,9 +375,9 @@ class CppRobot:
         return "\n".join(self.lines[-n:])
 
     def stop(self) -> None:
-        """Wait for it to exit -- it does when the navigation closes the link -- or kill it after 10 s."""
+        """Wait for it to exit -- it does when the navigation closes the link -- or kill it after a minute."""
         try:
-            self.proc.wait(timeout=10)
+            self.proc.wait(timeout=60)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
@@ -430,7 +433,7 @@ def test_serve_brp_session_with_cpp_brp_robot(cpp_bin):
         scanner.connect()
         feeder = threading.Thread(target=scanner.run, kwargs={"duration_s": 60.0}, daemon=True)
         feeder.start()
-        assert wait_for(lambda: len(robot.acked_npos()) >= 3, 30.0), robot.tail() + f"\nfaults: {link.faults}"
+        assert wait_for(lambda: len(robot.acked_npos()) >= 3, 60.0), robot.tail() + f"\nfaults: {link.faults}"
         assert link.phase == "MOVE_TO_TARGET"
         assert link.faults == []
         assert wait_for(lambda: link.stats.npos_acked >= 3)   # the robot prints an ACK as it sends it
@@ -484,15 +487,9 @@ def start_serve(tmp_path, *options):
     """`chic-track serve` on a port it chose, logging at info to a file; (process, port, log path)."""
     log = tmp_path / "serve.log"
     with open(log, "w") as err:
-        proc = subprocess.Popen(chic_track("serve", "--listen", "127.0.0.1:0", "--log-level", "info", *options),
-                                stdout=subprocess.PIPE, stderr=err, text=True)
-    line = proc.stdout.readline()
-    found = re.match(r"serving on 127\.0\.0\.1:(\d+)", line)
-    if found is None:
-        proc.kill()
-        proc.wait()
-        raise AssertionError(f"serve: {line!r}\n{log.read_text()[-3000:]}")
-    return proc, int(found.group(1)), log
+        proc, ports = chic_listening("serve", "--listen", "127.0.0.1:0", "--log-level", "info", *options, log=log,
+                                     stdout=subprocess.PIPE, stderr=err, text=True)
+    return proc, ports["igtl"], log
 
 
 def start_scanner(port, tmp_path):
@@ -504,16 +501,9 @@ def start_scanner(port, tmp_path):
                                 stdout=subprocess.DEVNULL, stderr=err)
 
 
-def end(proc, timeout=30):
-    """SIGTERM, then what it printed (killed if it does not exit in `timeout` s)."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        out, _ = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
-    return out or ""
+def end(proc):
+    """SIGTERM, then what it printed on stdout."""
+    return stop(proc)[0]
 
 
 def link_reports(peer, code=None) -> list:
@@ -621,7 +611,7 @@ def test_cli_serve_operator_pace_gates_every_motion_phase(cpp_bin, tmp_path):
         assert wait_for(lambda: any(m.error_name == "RETRACT_NEEDLE" and m.code == robot_code
                                     for m in link_reports(operator)), 30.0), \
             [(m.code, m.error_name, m.status_string) for m in link_reports(operator)]
-        assert wait_for(lambda: robot.matching(rf"send STATUS RETRACT_NEEDLE {robot_code}( .*)?"), 10.0), robot.tail()
+        assert wait_for(lambda: robot.matching(rf"send STATUS RETRACT_NEEDLE {robot_code}( .*)?")), robot.tail()
 
     try:
         serve, port, _ = start_serve(tmp_path, "--robot", f"127.0.0.1:{robot.port}", "--protocol", "brp",

@@ -23,7 +23,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from support import chic_track, wait_for
+from support import WAIT_S, chic_track, wait_for
 
 from CHICTracking.Logic.core.simulate import standard_geometry
 from CHICTracking.Logic.igtl.access import PeerRoles, PeerSet
@@ -240,7 +240,7 @@ def test_plain_robot_that_vanished_is_reported_and_reconnected_with_backoff(netn
     link = server.robot
     assert wait_for(lambda: link.connected, 30.0), recorder.events
     assert link.offer(_correction()).ok
-    assert wait_for(lambda: link.robot_status is not None and link.robot_status.error_name == "MOVED", 10.0)
+    assert wait_for(lambda: link.robot_status is not None and link.robot_status.error_name == "MOVED")
 
     ns.vanish()
     t0 = time.monotonic()
@@ -248,7 +248,7 @@ def test_plain_robot_that_vanished_is_reported_and_reconnected_with_backoff(netn
     lost = recorder.first(t0, "DISCONNECTED")
     assert lost[0] - t0 <= VANISHED_S and lost[1] == StatusCode.TIME_OUT, lost
     assert "timed out" in lost[3], lost
-    assert wait_for(lambda: _told(seen, t0, "CHICRobotLink", "DISCONNECTED"), 5.0)
+    assert wait_for(lambda: _told(seen, t0, "CHICRobotLink", "DISCONNECTED"))
     assert not link.offer(_correction()).ok   # nothing goes to a robot that is not there
 
     attempts = 6   # the last at the 2 s cap
@@ -262,9 +262,9 @@ def test_plain_robot_that_vanished_is_reported_and_reconnected_with_backoff(netn
     # the attempt under way, or the next one after at most the cap, gets through
     back_s = CONNECT_TIMEOUT_S + MAX_BACKOFF_S + CONNECT_TIMEOUT_S + MARGIN_S
     assert wait_for(lambda: recorder.first(t1, "CONNECTED"), back_s), recorder.after(t1)
-    assert wait_for(lambda: _told(seen, t1, "CURRENT_POSITION"), 5.0)   # the robot, heard again
+    assert wait_for(lambda: _told(seen, t1, "CURRENT_POSITION"))   # the robot, heard again
     assert link.offer(_correction()).ok
-    assert wait_for(lambda: link.robot_status is not None and link.robot_status.error_name == "MOVED", 10.0)
+    assert wait_for(lambda: link.robot_status is not None and link.robot_status.error_name == "MOVED")
 
 
 def test_brp_robot_that_vanished_faults_reconnects_and_resumes_the_workflow(netns, served):
@@ -301,7 +301,7 @@ def test_brp_robot_that_vanished_faults_reconnects_and_resumes_the_workflow(netn
         timeouts = BRPTimeouts()
         assert fault is not None, recorder.after(t0)
         assert fault[0] - t0 <= timeouts.npos_ack_s * -(-timeouts.missing_acks_fault // timeouts.npos_window) + MARGIN_S, fault
-        assert wait_for(lambda: _told(seen, t0, "CHICRobotLink", "DISCONNECTED"), 5.0)
+        assert wait_for(lambda: _told(seen, t0, "CHICRobotLink", "DISCONNECTED"))
 
         acked = link.stats.npos_acked
         ns.come_back()
@@ -315,7 +315,7 @@ def test_brp_robot_that_vanished_faults_reconnects_and_resumes_the_workflow(netn
         assert link.procedure.start_ups_sent == 1
     finally:
         stop.set()
-        feeder.join(timeout=5)
+        feeder.join(timeout=WAIT_S)
 
 
 def test_plain_robot_that_never_reads_is_dropped_from_the_send_side():
@@ -335,7 +335,7 @@ def test_plain_robot_that_never_reads_is_dropped_from_the_send_side():
     link = PlainRobotLink("127.0.0.1", listener.getsockname()[1], RobotCallbacks(recorder))
     link.start()
     try:
-        assert wait_for(lambda: link.connected and accepted, 10.0)
+        assert wait_for(lambda: link.connected and accepted)
         robot = accepted[0]
         t0 = time.monotonic()
         buffered, filled_at = 0, t0

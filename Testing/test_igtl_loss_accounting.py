@@ -6,7 +6,7 @@ import socket
 import time
 
 import numpy as np
-from support import wait_for
+from support import WAIT_S, wait_for
 
 from CHICTracking.Logic.igtl.messages import ImageMessage, encode
 from CHICTracking.Logic.igtl.transport import IGTLClient, IGTLServer, Limits
@@ -37,9 +37,9 @@ def test_every_message_offered_is_sent_or_counted_dropped():
 
         offered = 0
         for _ in range(OFFERED):
-            offered += server.io.run(offer(), timeout=5)
+            offered += server.io.run(offer(), timeout=WAIT_S)
             time.sleep(0.01)
-        assert wait_for(lambda: lazy_conn.closed, timeout=5.0), "a peer that never reads stays connected"
+        assert wait_for(lambda: lazy_conn.closed), "a peer that never reads stays connected"
         assert lazy_conn.stats.sent + lazy_conn.stats.dropped_out == offered, (
             f"offered {offered}: sent {lazy_conn.stats.sent}, dropped {lazy_conn.stats.dropped_out}")
         assert lazy_conn.stats.dropped_out > 0 and offered < OFFERED

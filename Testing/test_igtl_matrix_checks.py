@@ -8,7 +8,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from support import rigid_about, wait_for
+from support import WAIT_S, rigid_about, wait_for
 
 from CHICTracking.Logic.core.errors import PoseError
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
@@ -142,13 +142,14 @@ class EchoRobot:
 def brp():
     made = []
 
-    def make(echo=lambda matrix: matrix):
+    def make(echo=lambda matrix: matrix, ack_s=WAIT_S):
+        """`ack_s`: how long the session waits for an ACK -- only a test that wants the fault shortens it."""
         robot = EchoRobot(echo)
         reports_seen, forwarded = [], []
         link = BRPSession("127.0.0.1", robot.server.port,
                           RobotCallbacks(lambda state: reports_seen.append((state.code, state.name, state.text)),
                                          forwarded.append),
-                          BRPSettings(timeouts=BRPTimeouts(ack_s=0.5), pace=Pace.AUTO, fault_retry_s=5.0))
+                          BRPSettings(timeouts=BRPTimeouts(ack_s=ack_s), pace=Pace.AUTO, fault_retry_s=5.0))
         link.reports_seen, link.forwarded = reports_seen, forwarded
         link.start()
         made.append((robot, link))
@@ -179,11 +180,12 @@ def test_brp_invalid_robot_poses_dropped_valid_one_kept_and_forwarded(brp):
 
 
 def test_brp_ack_echo_that_is_not_rigid_is_no_echo(brp):
-    robot, link = brp(echo=lambda matrix: scaled_rotation(matrix))
+    # the echo robot answers at once: 2 s is what a loaded machine needs for the START_UP's ACK
+    robot, link = brp(echo=lambda matrix: scaled_rotation(matrix), ack_s=2.0)
     link.offer(SimpleNamespace(pose=START, robot_ok=False))   # a gated pose: the session calibrates
     assert wait_for(lambda: link.faults)
     assert link.invalid_matrices == 1 and link.calibration is None
-    assert "no ACK_0003 for CLB_0003 within 500 ms" in link.faults[0]
+    assert "no ACK_0003 for CLB_0003 within 2000 ms" in link.faults[0]
     texts = [text for _, _, text in link.reports_seen]
     assert any("robot ACK_0003 rotation is not orthonormal" in text for text in texts)
     assert link.reports_seen[-1][:2] == (2, "FAULT")

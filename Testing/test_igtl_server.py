@@ -4,7 +4,7 @@ import time
 
 import numpy as np
 import pytest
-from support import wait_for
+from support import WAIT_S, wait_for
 
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
 from CHICTracking.Logic.core.transforms import exp_so3, pose_difference
@@ -116,7 +116,7 @@ def served():
     server.stop()
 
 
-def collect(client, until, timeout=10.0):
+def collect(client, until, timeout=WAIT_S):
     got, end = [], time.monotonic() + timeout
     while time.monotonic() < end and not until(got):
         r = client.receive(timeout=0.1)
@@ -146,7 +146,7 @@ def test_target_then_correction_to_every_client(served, start_slice):
     server, client = served
     other = IGTLClient()
     other.connect("127.0.0.1", server.port)
-    assert other.wait_connected(5)
+    assert other.wait_connected(WAIT_S)
     other.send(TransformMessage(TARGET, device_name="TargetToScanner"))
     assert wait_for(lambda: server.pipeline.target is not None)   # the target before the image
     client.send(image_message_from_slice(start_slice, device_name="Slice"))

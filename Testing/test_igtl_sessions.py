@@ -5,76 +5,16 @@ import time
 
 import numpy as np
 import pytest
-from support import wait_for as _wait_for
+from support import wait_for
+from support.loops import GEOMETRY, PHASES, START, TARGET, Loop, moving
 
-from CHICTracking.Logic.core.simulate import standard_geometry
 from CHICTracking.Logic.core.transforms import pose_difference
-from CHICTracking.Logic.igtl.brp_procedure import Pace
 from CHICTracking.Logic.igtl.brp_protocol import BRPTimeouts
-from CHICTracking.Logic.igtl.brp_session import BRPSettings
 from CHICTracking.Logic.igtl.messages import StatusMessage, TransformMessage
-from CHICTracking.Logic.igtl.robot_link import RobotLinkSpec
-from CHICTracking.Logic.igtl.tracking_server import TrackingServer
 from CHICTracking.Logic.igtl.transport import IGTLClient
-from CHICTracking.Logic.sim.demo import demo_poses
 from CHICTracking.Logic.sim.robot_sim import RobotSim, RobotSimConfig
 from CHICTracking.Logic.sim.scanner_sim import ScannerSim, Trajectory
-from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipeline
-
-
-def wait_for(predicate, timeout=10.0):
-    return _wait_for(predicate, timeout)
-
-GEOMETRY = standard_geometry()
-_POSES = demo_poses(GEOMETRY)
-TARGET, START = _POSES.target, _POSES.start
-
-
-
-
-class Loop:
-    """robot-sim + serve (+ robot link) + operator client + scanner-sim following the robot."""
-
-    def __init__(self, protocol, robot_config=None, pipeline_config=None, link_kwargs=None, roles=None, audit=None):
-        self.robot = RobotSim(START, port=0, config=robot_config or RobotSimConfig(protocol=protocol))
-        self.robot.start()
-        # a test is a simulation: the BRP phases are paced automatically unless the test says otherwise
-        settings = BRPSettings(**{"pace": Pace.AUTO, **(link_kwargs or {})})
-        self.server = TrackingServer(TrackingPipeline(pipeline_config), port=0, roles=roles, audit=audit,
-                                     robot=RobotLinkSpec(protocol, "127.0.0.1", self.robot.port, settings))
-        self.link = self.server.robot
-        self.server.start()
-        self.operator = IGTLClient(queue_size=4096)
-        self.operator.connect("127.0.0.1", self.server.port)
-        self.scanner = ScannerSim("127.0.0.1", self.server.port, rate_hz=20.0,
-                                  follow=("127.0.0.1", self.robot.port), geometry=GEOMETRY)
-        self.scanner.connect()
-        self.messages = []
-
-    def target(self, target=TARGET):
-        self.operator.send(TransformMessage(target, device_name="TargetToScanner"))
-        assert wait_for(lambda: self.server.pipeline.target is not None, 5)
-
-    def frames(self, n):
-        """Send `n` more slices and wait until the operator has heard each one's verdict (the server
-        answers every IMAGE with one CHICStatus: tracked, refused or skipped)."""
-        answered = len(self.received("CHICStatus")) + n
-        self.scanner.run(frames=self.scanner.sent + n)
-        assert wait_for(lambda: len(self.received("CHICStatus")) >= answered, 30), self.server.stats
-
-    def received(self, name=None):
-        while True:
-            r = self.operator.receive(timeout=0)
-            if r is None:
-                break
-            self.messages.append(r.message)
-        return [m for m in self.messages if name is None or m.device_name == name]
-
-    def close(self):
-        self.scanner.close()
-        self.operator.close()
-        self.server.stop()
-        self.robot.stop()
+from CHICTracking.Logic.tracking.pipeline import PipelineConfig
 
 
 @pytest.fixture
@@ -95,8 +35,9 @@ def test_plain_closed_loop_reaches_target(loops):
     loop = loops("plain")
     loop.target()
     start_mm = pose_difference(loop.robot.pose, TARGET).distance_mm
-    loop.frames(10)
-    assert loop.robot.moves >= 1 and loop.link.sent >= 1
+    # the robot takes a correction on its own connection, after the operator heard its slice's verdict
+    assert loop.frames_until(lambda: loop.robot.moves >= 1), loop.server.stats
+    assert loop.link.sent >= 1
     difference = pose_difference(loop.robot.pose, TARGET)
     end_mm, end_deg = difference.distance_mm, difference.angle_deg
     assert end_mm < 0.5 and end_deg < 0.5 and start_mm > 2.5
@@ -104,8 +45,9 @@ def test_plain_closed_loop_reaches_target(loops):
     assert any("robot: Correction sent" in s.status_string for s in statuses)
     links = loop.received("CHICRobotLink")
     assert links and links[0].error_name == "CONNECTED"
-    positions = loop.received("CURRENT_POSITION")
-    assert positions and np.allclose(positions[-1].matrix, loop.robot.pose, atol=1e-4)
+    # where the robot last said it is (robot -> link -> server -> operator), once it has arrived
+    assert wait_for(lambda: (positions := loop.received("CURRENT_POSITION"))
+                    and np.allclose(positions[-1].matrix, loop.robot.pose, atol=1e-4))
 
 
 def test_robot_sim_ignores_corrections_measured_before_its_last_move():
@@ -175,13 +117,6 @@ def brp_loop(loops, robot=None, link=None, **kwargs):
     return loops("brp", robot_config=config, link_kwargs=link, **kwargs)
 
 
-PHASES = ("START_UP", "CALIBRATION", "PLANNING", "TARGETING", "MOVE_TO_TARGET", "STOP", "EMERGENCY", "MANUAL")
-
-
-def moving(loop):
-    return "MOVE_TO_TARGET" in loop.link.protocol_state.completed
-
-
 def commands(loop):
     """The robot's log of what it received, in order: CMD phases and transfer kinds."""
     return [e.detail for e in loop.robot.events_of("recv")]
@@ -203,12 +138,15 @@ def test_brp_full_session(loops):
     assert loop.robot.start_ups == 1
     np.testing.assert_allclose(loop.link.reachable_target, TARGET, atol=1e-5)
     assert pose_difference(loop.robot.pose, TARGET).distance_mm > 1.0   # the simulated calibration error
-    loop.frames(12)
+
+    def fed_back():   # an NPOS acknowledged and executed, and the robot at the target
+        difference = pose_difference(loop.robot.pose, TARGET)
+        npos_moved = any(e.detail.startswith("NPOS_") for e in loop.robot.events_of("move"))
+        return (loop.link.stats.npos_acked >= 1 and npos_moved
+                and difference.distance_mm < 0.5 and difference.angle_deg < 0.5)
+    assert loop.frames_until(fed_back), (loop.link.stats, pose_difference(loop.robot.pose, TARGET))
     stats = loop.link.stats
-    assert stats.npos_sent >= 1 and stats.npos_acked >= 1
-    assert any(e.detail.startswith("NPOS_") for e in loop.robot.events_of("move"))
-    difference = pose_difference(loop.robot.pose, TARGET)
-    assert difference.distance_mm < 0.5 and difference.angle_deg < 0.5
+    assert stats.npos_sent >= 1
     assert [s.error_name for s in loop.received("CHICRobotLink")][-1] == "MOVE_TO_TARGET"
     reachable = loop.received("TARGET")
     assert reachable and np.allclose(reachable[-1].matrix, TARGET, atol=1e-4)
@@ -266,10 +204,11 @@ def test_brp_lost_npos_acks_are_counted_not_fatal(loops):
     loop.frames(2)
     loop.target()
     assert wait_for(lambda: moving(loop))
-    loop.frames(30)
-    assert wait_for(lambda: loop.link.stats.npos_unacknowledged >= 1, 10)
-    stats = loop.link.stats
-    assert stats.npos_acked > stats.npos_unacknowledged
+
+    def lost_and_counted():   # slices until then: a loaded machine tracks (and sends NPOS for) fewer of them
+        stats = loop.link.stats
+        return stats.npos_unacknowledged >= 1 and stats.npos_acked > stats.npos_unacknowledged
+    assert loop.frames_until(lost_and_counted), loop.link.stats
     assert not loop.link.faults and loop.link.phase == "MOVE_TO_TARGET"
 
 
@@ -305,10 +244,10 @@ def test_brp_robot_disconnects_mid_move_and_the_session_resumes_without_start_up
     loop.frames(2)
     loop.target()
     assert wait_for(lambda: moving(loop))
-    loop.frames(8)   # the travel is move 1, the first NPOS move is 2: then the robot hangs up
-    assert loop.robot.events_of("disconnect")
+    # the travel is move 1, the first NPOS move is 2: then the robot hangs up
+    assert loop.frames_until(lambda: loop.robot.events_of("disconnect")), loop.link.stats
     cut = loop.robot.events_of("disconnect")[0].time
-    assert "DISCONNECTED" in [s.error_name for s in loop.received("CHICRobotLink")]
+    assert wait_for(lambda: "DISCONNECTED" in [s.error_name for s in loop.received("CHICRobotLink")])
     # asked its state, the robot says MOVE_TO_TARGET: CALIBRATION, the target and MOVE_TO_TARGET again
     assert wait_for(lambda: loop.robot.events_of("query") and moving(loop), 20)
     assert loop.robot.start_ups == 1 and loop.link.procedure.start_ups_sent == 1

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from support import wait_for
+from support import WAIT_S, wait_for
 
 from CHICTracking.Logic.igtl.messages import (HEADER_SIZE, ImageMessage, RawMessage, StatusMessage, TransformMessage,
                                               encode)
@@ -29,10 +29,10 @@ def server():
 
 def raw_connection(port, source="127.0.0.1"):
     """A plain TCP connection from loopback address `source` (the server sees that peer host)."""
-    return socket.create_connection(("127.0.0.1", port), timeout=5, source_address=(source, 0))
+    return socket.create_connection(("127.0.0.1", port), timeout=WAIT_S, source_address=(source, 0))
 
 
-def closed_by_peer(sock, timeout=5.0):
+def closed_by_peer(sock, timeout=WAIT_S):
     sock.settimeout(timeout)
     try:
         while True:
@@ -93,8 +93,8 @@ def test_stalled_message_times_out_idle_peer_stays():
         idle, stalled = raw_connection(srv.port), raw_connection(srv.port)
         assert wait_for(lambda: srv.client_count() == 2)
         stalled.sendall(encode(TransformMessage(np.eye(4), device_name="T"))[:70])
-        assert closed_by_peer(stalled, timeout=3)
-        assert reasons == ["message incomplete: timed out"]
+        assert closed_by_peer(stalled)
+        assert wait_for(lambda: reasons) and reasons == ["message incomplete: timed out"]   # told after the close
         time.sleep(0.4)
         assert srv.client_count() == 1   # idle between messages is allowed
         idle.close()
@@ -134,7 +134,7 @@ def test_thousand_connect_disconnect_cycles(server):
     assert len([r for r in server.got if r.message.device_name == "S"]) <= 500
     assert wait_for(lambda: server.client_count() == 0)
     # nothing left behind per connection: only the server's own tasks remain on the loop
-    tasks = server.io.run(_task_count(), timeout=5)
+    tasks = server.io.run(_task_count(), timeout=WAIT_S)
     assert tasks <= 3
     assert rss_mb() - before < 20
 
@@ -147,24 +147,30 @@ async def _task_count():
 def test_client_that_never_reads_is_bounded_then_dropped(server):
     lazy = raw_connection(server.port)
     lazy.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    reader = IGTLClient()
+    reader = IGTLClient(queue_size=4096)
     reader.connect("127.0.0.1", server.port)
     assert wait_for(lambda: server.client_count() == 2)
-    lazy_conn = min(server.connections.values(), key=lambda c: c.id)
+    lazy_conn, reading_conn = sorted(server.connections.values(), key=lambda c: c.id)
     image = ImageMessage(np.zeros((256, 256), np.float32), np.eye(4), device_name="Slice")
-    for _ in range(200):
+    for k in range(1, 201):
         server.broadcast(image)
-        time.sleep(0.002)
+        # as fast as the reading client takes them, whatever a loaded machine does to its reader
+        # thread: a few messages behind at most, far from its queue's limit (16 of these)
+        assert wait_for(lambda: reading_conn.stats.sent >= k - 4)
         assert lazy_conn._queued_bytes <= 4 << 20
     assert lazy_conn.stats.dropped_out > 0
-    time.sleep(1.1)   # past the stall timeout: the next message finds the peer not reading
-    server.broadcast(image)
-    assert wait_for(lambda: lazy_conn.closed)
-    assert "not reading" in lazy_conn.close_reason
-    received = 0
-    while reader.receive(timeout=0.5) is not None:
-        received += 1
-    assert received == 201   # the reading client lost nothing
+    # past the stall timeout (counted from the last byte the peer's kernel took, whenever that
+    # was), a message finds the peer not reading
+    broadcasts, stalled_since = 200, time.monotonic()
+    while not lazy_conn.closed and time.monotonic() - stalled_since < WAIT_S:
+        time.sleep(0.1)
+        server.broadcast(image)
+        broadcasts += 1
+    assert lazy_conn.closed and "not reading" in lazy_conn.close_reason
+    received = [reader.receive(timeout=WAIT_S) for _ in range(broadcasts)]
+    # the reading client lost nothing
+    assert None not in received and reader.receive(timeout=0.2) is None and reading_conn.stats.dropped_out == 0, \
+        (broadcasts, received.count(None), reading_conn.stats)
     reader.close()
     lazy.close()
 
@@ -184,7 +190,7 @@ def test_many_clients_each_get_every_broadcast(server):
     assert wait_for(lambda: server.client_count() == 8)
     broadcast_numbered(server, 20, "FiducialToScanner")
     for c in clients:
-        xs = [c.receive(timeout=2).message.matrix[0, 3] for _ in range(20)]
+        xs = [c.receive(timeout=WAIT_S).message.matrix[0, 3] for _ in range(20)]
         assert xs == list(range(20))
         c.close()
 
@@ -262,7 +268,7 @@ def test_client_receive_queue_drops_oldest_counted(server):
     assert wait_for(lambda: server.client_count() == 1)
     broadcast_numbered(server, 12, "F")
     assert wait_for(lambda: client.dropped_in == 7)
-    xs = [client.receive(timeout=1).message.matrix[0, 3] for _ in range(5)]
+    xs = [client.receive(timeout=WAIT_S).message.matrix[0, 3] for _ in range(5)]
     assert xs == [7, 8, 9, 10, 11]
     client.close()
 
@@ -278,7 +284,7 @@ def test_client_reconnects_with_backoff_and_reports_state():
     srv2 = IGTLServer("127.0.0.1", port)
     srv2.start()
     try:
-        assert client.wait_connected(5.0)
+        assert client.wait_connected(WAIT_S)
         assert states[:3] == ["connecting", "connected", "disconnected"]
         assert client.send(TransformMessage(np.eye(4), device_name="Again"))
     finally:

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from support import rigid_about, wait_for
+from support import WAIT_S, rigid_about, wait_for
 
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
 from CHICTracking.Logic.igtl.crc import crc64
@@ -167,8 +167,8 @@ def server():
 
 
 def raw_connection(port):
-    sock = socket.create_connection(("127.0.0.1", port), timeout=5.0)
-    sock.settimeout(5.0)
+    sock = socket.create_connection(("127.0.0.1", port), timeout=WAIT_S)
+    sock.settimeout(WAIT_S)
     return sock
 
 

@@ -17,11 +17,11 @@
 4. Loaded that way, the module's own CHICTrackingTest passes with slicer.mrmlScene a real scene.
 """
 import ast
-import json
-import subprocess
 import sys
 import textwrap
 from pathlib import Path
+
+from support.slicer_subprocess import SLICER_LIKE_LOADING, run_script
 
 ROOT = Path(__file__).resolve().parents[1]
 MODULE_DIR = ROOT / "CHICTracking"
@@ -146,15 +146,8 @@ def test_the_layer_checker_catches_each_kind_of_violation():
         assert message.startswith(prefix), (prefix, message)
 
 
-def _run(code: str) -> dict:
-    out = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], cwd=ROOT, capture_output=True,
-                         text=True, timeout=120)
-    assert out.returncode == 0, out.stderr[-3000:]
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
 def test_every_logic_module_imports_without_gui_toolkits():
-    result = _run(f"""
+    result = run_script(f"""
         import importlib, json, pkgutil, sys
         GUI = {GUI_MODULES!r}
         class Block:
@@ -191,37 +184,10 @@ def test_logic_sources_name_no_slicer_gui_helper():
     assert not offenders, offenders
 
 
-# Slicer's Python path (the module folder, not its parent), stand-ins for the GUI modules the
-# slicer-core wheel lacks, then CHICTracking.py executed as the module "CHICTracking", as Slicer's
-# scripted-module factory does.
-SLICER_LIKE_LOADING = f"""
-import importlib.util, json, sys, types, unittest
-module_dir = {str(MODULE_DIR)!r}
-sys.path = [p for p in sys.path if p not in ('', {str(ROOT)!r})] + [module_dir]
-for name in ('qt', 'ctk'):
-    sys.modules[name] = types.ModuleType(name)
-import slicer
-slm = types.ModuleType('slicer.ScriptedLoadableModule')
-for cls in ('ScriptedLoadableModule', 'ScriptedLoadableModuleWidget', 'ScriptedLoadableModuleLogic'):
-    setattr(slm, cls, type(cls, (), {{}}))
-slm.ScriptedLoadableModuleTest = type('ScriptedLoadableModuleTest', (unittest.TestCase,),
-                                      {{'delayDisplay': lambda self, message: None}})
-pnw = types.ModuleType('slicer.parameterNodeWrapper')
-pnw.parameterNodeWrapper = lambda cls: cls
-pnw.Choice = pnw.Minimum = lambda *a, **k: None
-sys.modules.update({{'slicer.ScriptedLoadableModule': slm, 'slicer.parameterNodeWrapper': pnw}})
-before = set(sys.modules)
-spec = importlib.util.spec_from_file_location('CHICTracking', module_dir + '/CHICTracking.py')
-module = importlib.util.module_from_spec(spec)
-sys.modules['CHICTracking'] = module
-spec.loader.exec_module(module)
-"""
-
-
 def test_slicer_style_loading_exposes_only_the_package_name():
     folder_names = sorted({p.stem for p in MODULE_DIR.rglob("*") if (p.suffix == ".py" or p.is_dir())
                            and "__pycache__" not in p.parts})
-    result = _run(SLICER_LIKE_LOADING + """
+    result = run_script(SLICER_LIKE_LOADING + """
 import CHICTracking.Logic.mrml.logic as ml
 new = sorted(set(sys.modules) - before)
 print(json.dumps({'new_top_level': sorted({n.split('.')[0] for n in new}),
@@ -239,7 +205,7 @@ print(json.dumps({'new_top_level': sorted({n.split('.')[0] for n in new}),
 
 def test_the_module_self_test_passes_on_a_real_scene():
     # CHICTrackingTest as Slicer runs it, with slicer.mrmlScene a real vtkMRMLScene.
-    result = _run(SLICER_LIKE_LOADING + """
+    result = run_script(SLICER_LIKE_LOADING + """
 slicer.mrmlScene = slicer.vtkMRMLScene()
 outcome = unittest.TextTestRunner(stream=sys.stderr).run(module.CHICTrackingTest('runTest'))
 print(json.dumps({'run': outcome.testsRun, 'ok': outcome.wasSuccessful(),

@@ -3,14 +3,13 @@ hold rules, the best plane's predicted error, the scanner simulator taking PLANE
 commands, and the trajectory that a fixed plane loses and a following one keeps (through the real
 server)."""
 import re
-import signal
 import subprocess
 import time
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from support import chic_track, rigid_about, wait_for
+from support import chic_listening, chic_track, rigid_about, stop, wait_for
 
 from CHICTracking.Logic.core.crlb import pose_covariance
 from CHICTracking.Logic.core.errors import ConfigurationError
@@ -158,15 +157,14 @@ def test_a_plane_that_follows_keeps_a_travelling_frame_tracked():
 
 
 def test_serve_sends_the_plane_to_the_image_sender():
-    serve = subprocess.Popen(chic_track("serve", "--listen", "127.0.0.1:0", "--scan-plane", "transverse",
-                                        "--plane-depth", "4", "--duration", "60"), stdout=subprocess.PIPE, text=True)
+    serve, ports = chic_listening("serve", "--listen", "127.0.0.1:0", "--scan-plane", "transverse",
+                                  "--plane-depth", "4", stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        port = int(re.search(r"serving on 127\.0\.0\.1:(\d+)", serve.stdout.readline()).group(1))
-        sim = ScannerSim("127.0.0.1", port, trajectory=Trajectory(POSES.start, 0.0, 0.0))
+        sim = ScannerSim("127.0.0.1", ports["igtl"], trajectory=Trajectory(POSES.start, 0.0, 0.0))
         sim.connect()
         try:
             sim.send_frame(0.0)
-            assert wait_for(lambda: sim.planes_received == 1, 10)
+            assert wait_for(lambda: sim.planes_received == 1)
             # the plane is the geometry of the simulator's next slice
             centre = sim.geometry[:3, :3] @ [79.5, 79.5, 0] + sim.geometry[:3, 3]
             expected = transverse_plane(POSES.start, 4.0)
@@ -175,8 +173,8 @@ def test_serve_sends_the_plane_to_the_image_sender():
         finally:
             sim.close()
     finally:
-        serve.send_signal(signal.SIGTERM)
-        assert serve.wait(30) == 0
+        err = stop(serve)[1]
+    assert serve.returncode == 0, err
 
 
 def test_tracking_lost_holds_the_plane_and_the_status_says_so():
@@ -193,7 +191,7 @@ def test_tracking_lost_holds_the_plane_and_the_status_says_so():
         """One slice; the newest message of each device name the server sent back, once CHICScanPlane came."""
         start = len(received)
         sender.send(image_message_from_slice(image, device_name="ScannerSlice", timestamp=time.time()))
-        assert wait_for(lambda: any(m.device_name == "CHICScanPlane" for m in received[start:]), 10)
+        assert wait_for(lambda: any(m.device_name == "CHICScanPlane" for m in received[start:]))
         return {m.device_name: m for m in received[start:]}
 
     try:

@@ -11,15 +11,13 @@ import shutil
 import socket
 import ssl
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pydicom
 import pytest
 from pynetdicom import AE
 from pynetdicom.sop_class import MRImageStorage, Verification
-from support import wait_for
+from support import WAIT_S, chic_listening, stop, wait_for
 
 from CHICTracking.Logic.bench.dicom_intake import dcmtk_tool, simulated_slices, storescu, write_series
 from CHICTracking.Logic.cli.main import build_parser, main
@@ -30,7 +28,6 @@ from CHICTracking.Logic.igtl.access import PeerSet
 from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipeline
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl command not installed")
-CHIC_TRACK = Path(sys.executable).with_name("chic-track")
 
 
 def _openssl(folder, *args):
@@ -143,7 +140,7 @@ def test_an_ae_title_or_host_not_on_the_lists_is_rejected_and_nothing_is_stored(
     assert stored_uids(server) == [uid]
     assert server.db.query("SELECT COUNT(*) FROM results")[0][0] == 1
     assert [p.name for p in (tmp_path / "store").rglob("*.dcm")] == [f"{uid}.dcm"]
-    assert server.refused_associations == 2
+    assert wait_for(lambda: server.refused_associations == 2)
     scp.stop(server)
     rows = audit_rows(tmp_path / "db.sqlite", capsys)
     assert [(r["action"], r["outcome"], r["identity"], r["peer"].rsplit(":", 1)[0]) for r in rows] == [
@@ -177,7 +174,7 @@ def test_a_silent_peer_does_not_hold_off_tls_associations(scp, pki):
     silent = socket.create_connection(("127.0.0.1", server.port))
     try:
         # accepted after the silent one: a listen backlog is first in, first out
-        raw = socket.create_connection(("127.0.0.1", server.port), timeout=5)
+        raw = socket.create_connection(("127.0.0.1", server.port), timeout=WAIT_S)
         with client_context(pki, "client").wrap_socket(raw, server_hostname="127.0.0.1") as tls:
             assert tls.version() in ("TLSv1.2", "TLSv1.3")
     finally:
@@ -204,23 +201,22 @@ def test_dicom_serve_listens_on_loopback_unless_told_and_takes_the_peer_options(
     defaults = build_parser().parse_args(["dicom-serve", "--db", "x.sqlite"])
     assert (defaults.listen.host, defaults.listen.port) == ("127.0.0.1", 11112)
     db = tmp_path / "cli.sqlite"
-    serve = subprocess.Popen([str(CHIC_TRACK), "dicom-serve", "--listen", "127.0.0.1:0", "--db", str(db),
-                              "--allow-aet", "SCANNER", "--allow-host", "127.0.0.1", "--tls-cert",
-                              str(pki / "server.pem"), "--tls-key", str(pki / "server.key"), "--tls-ca",
-                              str(pki / "ca.pem"), "--log-level", "warning"], stdout=subprocess.PIPE, text=True)
+    serve, ports = chic_listening("dicom-serve", "--listen", "127.0.0.1:0", "--db", str(db), "--allow-aet", "SCANNER",
+                                  "--allow-host", "127.0.0.1", "--tls-cert", str(pki / "server.pem"), "--tls-key",
+                                  str(pki / "server.key"), "--tls-ca", str(pki / "ca.pem"), "--log-level", "warning",
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        line = serve.stdout.readline()
-        assert line.startswith("dicom-serve listening on 127.0.0.1:"), line
-        port = int(line.split()[3].rsplit(":", 1)[1])
+        port = ports["dicom"]
         tls = client_context(pki, "client")
         assert rejection(associate(port, aet="OTHER", tls=tls)) == (1, 1, 3)
         assert rejection(associate(port, source="127.0.0.2", tls=tls)) == (1, 1, 1)
         assert store(associate(port, tls=tls), images[0]) == 0x0000
-        serve.terminate()
-        out, _ = serve.communicate(timeout=60)
+        out, err = stop(serve)
     finally:
-        serve.kill()
-    assert serve.returncode == 0 and "images 1" in out
+        if serve.poll() is None:
+            serve.kill()
+            serve.communicate()
+    assert serve.returncode == 0 and "images 1" in out, err
     capsys.readouterr()
     assert main(["history", "--db", str(db), "--audit"]) == 0
     text = capsys.readouterr().out.splitlines()

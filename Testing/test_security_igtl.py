@@ -8,21 +8,18 @@ import json
 import logging
 import socket
 import subprocess
-import sys
-import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
-from support import wait_for
+from support import WAIT_S, chic_listening, stop, wait_for
+from support.peers import Peer
 
 from CHICTracking.Logic.cli.main import main
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
 from CHICTracking.Logic.dicom.audit_store import AuditSession
 from CHICTracking.Logic.igtl.access import PeerRoles, PeerSet
-from CHICTracking.Logic.igtl.messages import (HEADER_SIZE, ImageMessage, StatusMessage, StringMessage,
-                                              TransformMessage, decode, encode, image_message_from_slice,
-                                              parse_header)
+from CHICTracking.Logic.igtl.messages import (ImageMessage, StatusMessage, StringMessage, TransformMessage,
+                                              image_message_from_slice)
 from CHICTracking.Logic.igtl.robot_link import RobotLinkSpec
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
 from CHICTracking.Logic.igtl.transport import Limits
@@ -32,62 +29,12 @@ from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipelin
 
 GEOMETRY = standard_geometry()
 POSES = demo_poses(GEOMETRY)
-CHIC_TRACK = Path(sys.executable).with_name("chic-track")
 
 
 def shifted(pose, mm):
     step = np.eye(4)
     step[0, 3] = mm
     return pose @ step
-
-
-class Peer:
-    """An OpenIGTLink client whose socket is bound to `source` before it connects, so the server
-    sees a peer at that address; a thread collects what the server sends."""
-
-    def __init__(self, port, source="127.0.0.1"):
-        self.sock = socket.create_connection(("127.0.0.1", port), timeout=5, source_address=(source, 0))
-        self.sock.settimeout(None)
-        self.address = "%s:%d" % self.sock.getsockname()
-        self.messages, self.closed = [], threading.Event()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read_exactly(self, n):
-        data = b""
-        while len(data) < n:
-            chunk = self.sock.recv(n - len(data))
-            if not chunk:
-                raise ConnectionError("closed")
-            data += chunk
-        return data
-
-    def _read(self):
-        try:
-            while True:
-                header = parse_header(self._read_exactly(HEADER_SIZE))
-                self.messages.append(decode(header, self._read_exactly(header.body_size)))
-        except OSError:
-            self.closed.set()
-
-    def send(self, message):
-        self.sock.sendall(encode(message))
-
-    def named(self, name, error_name=None):
-        return [m for m in list(self.messages) if m.device_name == name
-                and (error_name is None or getattr(m, "error_name", None) == error_name)]
-
-    def wait(self, name, error_name=None, count=1, timeout=10.0):
-        assert wait_for(lambda: len(self.named(name, error_name)) >= count, timeout), \
-            (name, error_name, [(m.device_name, getattr(m, "error_name", "")) for m in self.messages])
-        return self.named(name, error_name)[count - 1]
-
-    def close(self):
-        # shutdown first: a plain close leaves the reader thread's recv holding the socket open
-        try:
-            self.sock.shutdown(socket.SHUT_RDWR)
-        except OSError:
-            pass
-        self.sock.close()
 
 
 @pytest.fixture(scope="module")
@@ -169,7 +116,8 @@ def test_a_target_from_a_peer_without_the_target_role_is_refused_and_changes_not
 def test_a_second_target_owner_is_refused_until_the_first_disconnects(audited, capsys):
     server = audited.server()   # default roles: loopback, which 127.0.0.2 and 127.0.0.3 are
     first, second = Peer(server.port, "127.0.0.2"), Peer(server.port, "127.0.0.3")
-    assert first.wait("CHICTarget").status_string == "no target owner"   # told on connect
+    # told on connect; the server may take the second connection after the first's target
+    assert first.wait("CHICTarget").status_string == second.wait("CHICTarget").status_string == "no target owner"
     first.send(TransformMessage(POSES.target, device_name="TargetToScanner"))
     assert second.wait("CHICTarget", count=2).status_string == f"target owned by {first.address}"
 
@@ -202,6 +150,8 @@ def test_a_second_target_owner_is_refused_until_the_first_disconnects(audited, c
 def test_release_target_frees_the_target_for_another_peer_and_only_the_owner_may_release(audited, capsys):
     server = audited.server()
     first, second = Peer(server.port, "127.0.0.2"), Peer(server.port, "127.0.0.3")
+    first.wait("CHICTarget")
+    second.wait("CHICTarget")   # both connected (told "no target owner"): the next is the first's target
     first.send(TransformMessage(POSES.target, device_name="TargetToScanner"))
     second.wait("CHICTarget", count=2)
     second.send(StringMessage("", device_name="RELEASE_TARGET"))
@@ -222,7 +172,7 @@ def test_a_host_in_no_role_cannot_connect_and_the_refusal_is_audited(audited, ca
     only_here = PeerSet.parse(["127.0.0.1"])
     server = audited.server(PeerRoles(clients=only_here, images=only_here, targets=only_here, operators=only_here))
     outsider = Peer(server.port, "127.0.0.2")
-    assert outsider.closed.wait(5) and server.server.client_count() == 0
+    assert outsider.closed.wait(WAIT_S) and server.server.client_count() == 0
     allowed = Peer(server.port, "127.0.0.1")
     allowed.wait("CHICTarget")
     allowed.close()
@@ -273,23 +223,22 @@ def test_serve_command_roles_and_audit_database(tmp_path, capsys):
     """`chic-track serve --target-from … --db …` as a user runs it, then `history --audit` in text
     and CSV: the refused target is there with its peer and reason."""
     db = tmp_path / "serve.sqlite"
-    serve = subprocess.Popen([str(CHIC_TRACK), "serve", "--listen", "127.0.0.1:0", "--client", "127.0.0.0/8",
-                              "--target-from", "127.0.0.2", "--db", str(db), "--duration", "60"],
-                             stdout=subprocess.PIPE, text=True)
+    serve, ports = chic_listening("serve", "--listen", "127.0.0.1:0", "--client", "127.0.0.0/8",
+                                  "--target-from", "127.0.0.2", "--db", str(db),
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        line = serve.stdout.readline()
-        assert line.startswith("serving on 127.0.0.1:"), line
-        port = int(line.split()[2].rsplit(":", 1)[1])
-        owner, other = Peer(port, "127.0.0.2"), Peer(port, "127.0.0.3")
+        owner, other = Peer(ports["igtl"], "127.0.0.2"), Peer(ports["igtl"], "127.0.0.3")
+        other.wait("CHICTarget")   # connected before the owner's target
         owner.send(TransformMessage(POSES.target, device_name="TargetToScanner"))
         other.wait("CHICTarget", count=2)
         other.send(TransformMessage(POSES.target, device_name="TargetToScanner"))
         other.wait("CHICStatus", "NOT_PERMITTED")
-        serve.terminate()
-        out, _ = serve.communicate(timeout=30)
+        out, err = stop(serve)
     finally:
-        serve.kill()
-    assert serve.returncode == 0 and "not permitted 1" in out
+        if serve.poll() is None:
+            serve.kill()
+            serve.communicate()
+    assert serve.returncode == 0 and "not permitted 1" in out, err
     capsys.readouterr()
     assert main(["history", "--db", str(db), "--audit"]) == 0
     text = capsys.readouterr().out.splitlines()
@@ -322,7 +271,7 @@ def test_idle_receive_only_clients_cannot_lock_the_scanner_or_the_operator_out(a
     scanner.send(image_message_from_slice(start_slice, device_name="Scanner"))
     assert scanner.wait("CHICStatus").code == 1 and scanner.wait("Correction")
     late = Peer(server.port, "127.0.0.6")         # another receive-only host: the last 2 slots are not its
-    assert late.closed.wait(5) and not scanner.closed.is_set() and not operator.closed.is_set()
+    assert late.closed.wait(WAIT_S) and not scanner.closed.is_set() and not operator.closed.is_set()
     for peer in (*idle, scanner, operator, late):
         peer.close()
     rows = audited.rows(capsys)

@@ -1,13 +1,14 @@
 """The Slicer logic's BRP robot connection: the same session as `serve`, driven by registrations in
 the scene, against robot-sim; the panel as the operator (operator pace: nothing that moves the robot
 before its button, every press in the audit trail); the CHICRobotLink node."""
+import itertools
 import json
 import subprocess
 
 import numpy as np
 import pytest
 import slicer
-from support import chic_track, rigid_about, wait_for
+from support import WAIT_S, chic_track, rigid_about, wait_for
 
 from CHICTracking.Logic.core.transforms import pose_difference
 from CHICTracking.Logic.igtl.brp_procedure import Pace
@@ -54,31 +55,32 @@ def test_brp_session_runs_from_the_scene(brp):
     volume, target = scene_with_target(scene, logic, truth)
     logic.brpPace = Pace.AUTO   # a test: nobody presses the buttons
     logic.connect("robot", "127.0.0.1", robot.port, protocol="brp")
-    seed = iter(range(100, 400))
+    seed = itertools.count(100)
     # Each registration is offered to the session: the first gated pose goes out as CLB.
-    assert wait_for(lambda: register_fresh(logic, volume, next(seed)) and robot.calibration is not None, 15)
+    assert wait_for(lambda: register_fresh(logic, volume, next(seed)) and robot.calibration is not None, 2 * WAIT_S)
     clb = pose_difference(truth, robot.calibration)
     assert clb.distance_mm < 0.3 and clb.angle_deg < 1.0     # a tracked pose (noise: hundredths)
     # Then the target node's matrix as TGT, MOVE_TO_TARGET, and NPOS for fresh images.
-    assert wait_for(lambda: register_fresh(logic, volume, next(seed)) and robot.events_of("npos-ack"), 20)
+    assert wait_for(lambda: register_fresh(logic, volume, next(seed)) and robot.events_of("npos-ack"), 2 * WAIT_S)
     np.testing.assert_allclose(robot.target, target, atol=1e-4)
-    logic.processEvents()
+    # the robot's ACK reaches the link after the robot logged it
+    assert wait_for(lambda: (logic.processEvents() or True) and "acked 0" not in logic.robotLinkInfo().statistics)
     info = logic.robotLinkInfo()
     assert info.phase == "MOVE_TO_TARGET" and not info.faults and info.pace == "auto"
-    assert "NPOS sent" in info.statistics and "acked 0" not in info.statistics
+    assert "NPOS sent" in info.statistics
     link_node = scene.GetFirstNodeByName("CHICRobotLink")
     assert link_node is not None and link_node.GetAttribute("CHICTracking.StatusName") == "MOVE_TO_TARGET"
     assert scene.GetFirstNodeByName("CURRENT_POSITION") is not None
 
     # The operator's STOP: the robot halts and no NPOS follows.
     assert logic.robotCommand("STOP") == "STOP sent"
-    assert wait_for(lambda: robot.phase == "STOP", 5)
+    assert wait_for(lambda: robot.phase == "STOP")
     sent = robot.events_of("recv")
     npos_before = len([e for e in sent if "NPOS_" in e.detail])
     for _ in range(3):
         register_fresh(logic, volume, next(seed))
     assert len([e for e in robot.events_of("recv") if "NPOS_" in e.detail]) == npos_before
-    assert wait_for(lambda: (logic.processEvents() or True) and logic.robotLinkInfo().phase == "STOP", 5)
+    assert wait_for(lambda: (logic.processEvents() or True) and logic.robotLinkInfo().phase == "STOP")
 
 
 def test_brp_is_for_the_robot_and_a_plain_robot_has_no_brp_panel(brp):
@@ -100,7 +102,7 @@ def test_in_operator_pace_the_panel_approves_each_motion_phase_and_each_press_is
     db = tmp_path / "audit.sqlite"
     logic.setAuditDatabase(db)
     logic.connect("robot", "127.0.0.1", robot.port, protocol="brp")
-    seed = iter(range(500, 900))
+    seed = itertools.count(500)
 
     def awaiting(phase):
         logic.processEvents()
@@ -110,7 +112,7 @@ def test_in_operator_pace_the_panel_approves_each_motion_phase_and_each_press_is
     def robot_phases():
         return [e.detail for e in robot.events_of("phase")]
 
-    assert wait_for(lambda: awaiting("START_UP"), 10)
+    assert wait_for(lambda: awaiting("START_UP"))
     register_fresh(logic, volume, next(seed))
     assert robot_phases() == []                     # nothing reached the robot before the approval
     node = scene.GetFirstNodeByName("CHICRobotLink")
@@ -122,7 +124,7 @@ def test_in_operator_pace_the_panel_approves_each_motion_phase_and_each_press_is
 
     assert logic.robotCommand("START_UP") == "START_UP sent: the robot initialises"
     # CALIBRATION (a pose passed the gates) and PLANNING on their own, then TARGETING waits
-    assert wait_for(lambda: register_fresh(logic, volume, next(seed)) and awaiting("TARGETING"), 20)
+    assert wait_for(lambda: register_fresh(logic, volume, next(seed)) and awaiting("TARGETING"), 2 * WAIT_S)
     assert robot_phases() == ["START_UP", "CALIBRATION", "PLANNING"]
     assert robot.calibration is not None and robot.target is None
     texts = robot_panel_texts(logic.robotLinkInfo())
@@ -130,7 +132,7 @@ def test_in_operator_pace_the_panel_approves_each_motion_phase_and_each_press_is
     assert texts.highlighted == "brpTargetingButton" and f"R {target[0, 3]:.1f} A {target[1, 3]:.1f}" in button
 
     assert logic.robotCommand("TARGETING") == "TARGETING approved"
-    assert wait_for(lambda: register_fresh(logic, volume, next(seed)) and awaiting("MOVE_TO_TARGET"), 20)
+    assert wait_for(lambda: register_fresh(logic, volume, next(seed)) and awaiting("MOVE_TO_TARGET"), 2 * WAIT_S)
     np.testing.assert_allclose(robot.target, target, atol=1e-4)
     assert "MOVE_TO_TARGET" not in robot_phases()   # the robot travelled; the insertion waits
     for _ in range(3):
@@ -138,7 +140,7 @@ def test_in_operator_pace_the_panel_approves_each_motion_phase_and_each_press_is
     assert "MOVE_TO_TARGET" not in robot_phases() and not robot.events_of("npos-ack")
 
     assert logic.robotCommand("MOVE_TO_TARGET") == "MOVE_TO_TARGET approved"
-    assert wait_for(lambda: register_fresh(logic, volume, next(seed)) and robot.events_of("npos-ack"), 20)
+    assert wait_for(lambda: register_fresh(logic, volume, next(seed)) and robot.events_of("npos-ack"), 2 * WAIT_S)
     assert robot.start_ups == 1
 
     logic.setAuditDatabase(None)   # writes what is queued

@@ -10,8 +10,11 @@ and the tracking noise leave: robot-sim executes a step with a 5 % gain error pl
 one it corrects and the one before, which moved the robot), so its rotation is bounded by
 4 * sqrt(2) * the per-image axis standard error the core reports (plus the robot noise), its
 translation by 0.5 mm (the core's depth/centre errors are hundredths; 5 % of a 3 mm step is 0.15).
+
+The robot's first move comes when it does: slices keep coming until enough corrections were
+measured after it (seen in the tracked poses: the fiducial jumps by the first correction), however
+many came before it on a loaded machine.
 """
-import re
 import subprocess
 import time
 from pathlib import Path
@@ -19,53 +22,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import slicer
-from support import chic_track
+from support import chic_listening, chic_track
 
+from CHICTracking.Logic.core.transforms import pose_difference
 from CHICTracking.Logic.mrml.logic import CHICTrackingLogic
 
 ROOT = Path(__file__).resolve().parents[1]
-SCANNER_SECONDS = 3.0
-
-
-def _cli(*args):
-    return subprocess.Popen(chic_track(*args), cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-@pytest.fixture(scope="module")
-def loop():
-    scene = slicer.vtkMRMLScene()
-    logic = CHICTrackingLogic(scene)
-    # The robot runs until the fixture ends it: a duration would race a slow start of scanner-sim.
-    robot = _cli("robot-sim", "--listen", "127.0.0.1:0")
-    banner = robot.stdout.readline()
-    match = re.search(r":(\d+)\s*$", banner)
-    assert match, f"robot-sim did not say where it listens: {banner!r}"
-    scanner_link = logic.connect("scanner", "127.0.0.1", 0, server=True)
-    logic.connect("robot", "127.0.0.1", int(match.group(1)))
-    scanner = _cli("scanner-sim", "--connect", f"127.0.0.1:{scanner_link.port}",
-                   "--follow-robot", f"127.0.0.1:{match.group(1)}", "--target", "--rate", "4",
-                   "--duration", str(SCANNER_SECONDS))
-    # The loop ends when scanner-sim does; the deadline only guards against a hung simulator, so it
-    # allows for a loaded machine where starting a Python process with numba takes tens of seconds.
-    deadline = time.monotonic() + SCANNER_SECONDS + 120
-    while scanner.poll() is None and time.monotonic() < deadline:
-        logic.processEvents()
-        if not logic.isTracking and scene.GetFirstNodeByName("ScannerSlice") is not None:
-            logic.startTracking(scene.GetFirstNodeByName("ScannerSlice"))
-        target = scene.GetFirstNodeByName("TargetToScanner")
-        if target is not None and logic.correctionStatus.reason == "no correction nodes set":
-            logic.setCorrectionNodes(logic.outputTransformNode(), target, logic.outputTransformNode("Correction"))
-        time.sleep(0.02)
-    logic.waitForTracking()
-    logic.processEvents()
-    yield logic
-    logic.cleanup()
-    scanner.kill()
-    robot.kill()
-    scanner.wait()
-    robot.wait()
-    scene.Clear(1)
+RATE_HZ = 4
+MIN_ROWS = 9           # slices tracked, as in 3 s of scanner-sim at 4 a second less the first
+MIN_SETTLED = 3        # corrections measured after the robot's first move
+GUARD_S = 180.0        # only against a hung simulator: starting Python with numba under load takes long
 
 
 def _column(table, name):
@@ -73,22 +39,79 @@ def _column(table, name):
     return [table.GetCellText(row, index) for row in range(table.GetNumberOfRows())]
 
 
+def after_first_move(table) -> np.ndarray:
+    """Per row: was its slice imaged after the robot's first move? The fiducial stands still until
+    the robot moves it by the first correction (several mm): the tracked pose leaves the first
+    row's by more than half that (the tracking noise is hundredths of a mm)."""
+    poses = [np.array(text.split(), float).reshape(4, 4) if text else None for text in _column(table, "pose")]
+    sent = [i for i, v in enumerate(_column(table, "correction_sent")) if v == "1"]
+    if not poses or poses[0] is None or not sent:
+        return np.zeros(len(poses), bool)
+    first_step = float(_column(table, "correction_distance_mm")[sent[0]])
+    return np.array([pose is not None and pose_difference(pose, poses[0]).distance_mm > first_step / 2
+                     for pose in poses])
+
+
+def _enough(table) -> bool:
+    sent = np.array([v == "1" for v in _column(table, "correction_sent")], bool)
+    return table.GetNumberOfRows() >= MIN_ROWS and int((sent & after_first_move(table)).sum()) >= MIN_SETTLED
+
+
+@pytest.fixture(scope="module")
+def loop(tmp_path_factory):
+    scene = slicer.vtkMRMLScene()
+    logic = CHICTrackingLogic(scene)
+    logs = tmp_path_factory.mktemp("closed_loop")
+    # The robot runs until the fixture ends it: a duration would race a slow start of scanner-sim.
+    with open(logs / "robot.log", "w") as err:
+        robot, ports = chic_listening("robot-sim", "--listen", "127.0.0.1:0", log=logs / "robot.log", cwd=ROOT,
+                                      stdout=subprocess.DEVNULL, stderr=err)
+    robot_port = ports["igtl"]
+    scanner_link = logic.connect("scanner", "127.0.0.1", 0, server=True)
+    logic.connect("robot", "127.0.0.1", robot_port)
+    # scanner-sim runs until the table has what the tests need (or the guard ends it)
+    with open(logs / "scanner.log", "w") as out:
+        scanner = subprocess.Popen(chic_track("scanner-sim", "--connect", f"127.0.0.1:{scanner_link.port}",
+                                              "--follow-robot", f"127.0.0.1:{robot_port}", "--target",
+                                              "--rate", str(RATE_HZ), "--duration", str(GUARD_S)),
+                                   cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + GUARD_S
+    while scanner.poll() is None and time.monotonic() < deadline and not _enough(logic.session.tableNode):
+        logic.processEvents()
+        if not logic.isTracking and scene.GetFirstNodeByName("ScannerSlice") is not None:
+            logic.startTracking(scene.GetFirstNodeByName("ScannerSlice"))
+        target = scene.GetFirstNodeByName("TargetToScanner")
+        if target is not None and logic.correctionStatus.reason == "no correction nodes set":
+            logic.setCorrectionNodes(logic.outputTransformNode(), target, logic.outputTransformNode("Correction"))
+        time.sleep(0.02)
+    scanner.terminate()
+    scanner.wait()
+    logic.waitForTracking()
+    logic.processEvents()
+    yield logic
+    logic.cleanup()
+    robot.kill()
+    robot.wait()
+    scene.Clear(1)
+
+
 def test_every_image_was_tracked(loop):
     table = loop.session.tableNode
-    assert table.GetNumberOfRows() >= SCANNER_SECONDS * 4 - 3
+    assert table.GetNumberOfRows() >= MIN_ROWS
     assert set(_column(table, "ok")) == {"1"}, _column(table, "reason")
 
 
 def test_the_loop_converges_after_the_first_move(loop):
     table = loop.session.tableNode
-    sent = [i for i, v in enumerate(_column(table, "correction_sent")) if v == "1"]
-    assert len(sent) >= 6
-    distance = np.array(_column(table, "correction_distance_mm"), float)[sent]
-    angle = np.array(_column(table, "correction_angle_deg"), float)[sent]
+    sent = np.array([v == "1" for v in _column(table, "correction_sent")], bool)
+    distance = np.array(_column(table, "correction_distance_mm"), float)
+    angle = np.array(_column(table, "correction_angle_deg"), float)
     axis_se = loop.lastResult.standard_errors["axis_deg"]
     angle_bound = 4 * np.sqrt(2) * axis_se + 3 * 0.05 * np.sqrt(3)
-    # Skip the first correction and the ones measured before the robot's first move arrived.
-    settled = slice(3, None)
-    assert distance[0] > 4 * 0.5, "the simulators start at the target: nothing to correct, the test proves nothing"
+    # the corrections measured before the robot's first move arrived all ask for the first one again
+    settled = sent & after_first_move(table)
+    assert sent.sum() >= 1 and distance[sent][0] > 4 * 0.5, \
+        "the simulators start at the target: nothing to correct, the test proves nothing"
+    assert settled.sum() >= MIN_SETTLED, (distance, settled)
     assert distance[settled].max() < 0.5, distance
     assert angle[settled].max() < angle_bound, (angle, angle_bound)

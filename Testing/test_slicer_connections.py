@@ -12,6 +12,8 @@ import time
 import numpy as np
 import pytest
 import slicer
+from support import WAIT_S
+from support.slicer_scene import pump
 
 from CHICTracking.Logic.igtl.messages import StatusMessage, TransformMessage, image_message_from_slice
 from CHICTracking.Logic.igtl.transport import IGTLClient, IGTLServer
@@ -19,9 +21,7 @@ from CHICTracking.Logic.mrml.connections import openigtlinkif_available
 from CHICTracking.Logic.mrml.logic import CHICTrackingLogic
 from CHICTracking.Logic.mrml.volume import slice_from_volume_node, world_matrix
 from CHICTracking.Logic.sim.sample_data import simulated_slice
-
-TIMEOUT_S = 10.0
-
+from CHICTracking.Logic.tracking.pipeline import PipelineConfig
 
 class Robot:
     """A server playing the robot controller; records what it receives."""
@@ -35,24 +35,14 @@ class Robot:
         return [m for m in list(self.received) if isinstance(m, kind) and m.device_name == name]
 
 
-def pump(logic, condition, timeout_s=TIMEOUT_S):
-    """Run the module's periodic work (what its Qt timer does) until `condition()` holds."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        logic.processEvents()
-        logic.waitForTracking(timeout_s)
-        if condition():
-            return True
-        time.sleep(0.01)
-    return False
-
-
 @pytest.fixture(scope="module")
 def setup():
     assert not openigtlinkif_available()
     scene = slicer.vtkMRMLScene()
     robot = Robot()
-    logic = CHICTrackingLogic(scene)
+    # the image-age gate allows the seconds a loaded machine takes between one test's slice and the
+    # next test's target (the gate has its own tests)
+    logic = CHICTrackingLogic(scene, PipelineConfig(max_image_age_s=WAIT_S))
     listening = logic.connect("scanner", "127.0.0.1", 0, server=True)
     scanner = IGTLClient()
     scanner.connect("127.0.0.1", listening.port)

@@ -3,9 +3,9 @@ packages the logic needs (issue 10, "A module that loads in a fresh Slicer").
 
 In a subprocess, an import hook makes numba, scipy, skimage, nrrd, pyigtl and pynetdicom (and
 their submodules) unimportable, as in a Slicer where they were never installed; then
-CHICTracking.py is loaded the way Slicer loads a scripted module (test_logic_layers'
-SLICER_LIKE_LOADING, whose GUI stand-ins are given here the little behaviour the module class and
-the widget's setup() use). Checked:
+CHICTracking.py is loaded the way Slicer loads a scripted module (support.slicer_subprocess:
+SLICER_LIKE_LOADING, then GUI_STUBS, stand-ins with the little behaviour the module class and the
+widget's setup() use). Checked:
 - loading the module file (and with it the widget module) imports none of them, and no package
   beyond the standard library and what Slicer bundles; the module class and the widget class are
   defined; the module class is instantiated;
@@ -15,15 +15,11 @@ the widget's setup() use). Checked:
 - missingPythonRequirements() reports exactly them; without the hook it reports nothing, asks
   nothing, and logicClass() then imports the scene logic.
 """
-import json
-import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
-from test_logic_layers import SLICER_LIKE_LOADING
+from support.slicer_subprocess import GUI_STUBS, SLICER_LIKE_LOADING, run_script
 
-ROOT = Path(__file__).resolve().parents[1]
 # Not bundled with Slicer (issue 10): top-level import names.
 BLOCKED = ("numba", "scipy", "skimage", "nrrd", "pyigtl", "pynetdicom")
 # What Slicer bundles that module discovery may import, besides the standard library.
@@ -55,83 +51,12 @@ class BlockNotBundled:
 sys.meta_path.insert(0, BlockNotBundled())
 """
 
-# After SLICER_LIKE_LOADING: what the module file's loading brought in, then the GUI behaviour the
-# module class, setup() and the dependency check use.
-GUI_STUBS = """
-import contextlib, os, types
-imports = globals().get('imports', [])
-discovery = {'imports': list(imports), 'new_top_level': sorted({n.split('.')[0] for n in set(sys.modules) - before}),
-             'logic_modules': sorted(n for n in sys.modules if n.startswith('CHICTracking.Logic'))}
-
-class Anything:
-    # A Qt widget or Slicer object: every missing attribute and every call gives another one.
-    def __getattr__(self, name):
-        if name.startswith('__'):
-            raise AttributeError(name)
-        value = Anything()
-        setattr(self, name, value)
-        return value
-
-    def __call__(self, *args, **kwargs):
-        return Anything()
-
-calls = {'confirm': [], 'error': [], 'pip': []}
-answer = {'ok': False, 'pip_fails': False}
-loaded_ui = []
-
-def load_ui(path):
-    assert os.path.isfile(path), path
-    loaded_ui.append(Anything())
-    return loaded_ui[-1]
-
-def confirm(text, *args, **kwargs):
-    calls['confirm'].append(text)
-    return answer['ok']
-
-from CHICTracking.Widget.ui_contract import UI_WIDGETS
-import slicer.util
-slicer.app = Anything()
-slicer.app.testingEnabled = lambda: False
-slicer.mrmlScene = slicer.vtkMRMLScene()
-slicer.util.loadUI = load_ui
-slicer.util.childWidgetVariables = lambda widget: types.SimpleNamespace(**{n: Anything() for n in UI_WIDGETS})
-slicer.util.confirmOkCancelDisplay = confirm
-slicer.util.errorDisplay = lambda text, *args, **kwargs: calls['error'].append(text)
-slicer.util.WaitCursor = contextlib.nullcontext
-
-def pip_install(requirements):
-    calls['pip'].append(list(requirements))
-    if answer['pip_fails']:
-        import subprocess
-        raise subprocess.CalledProcessError(1, ['pip', 'install'])
-
-slicer.util.pip_install = pip_install
-
-def _set_parent(self, parent=None):
-    self.parent = parent
-
-def _widget_setup(self):
-    self.layout = Anything()
-
-slm.ScriptedLoadableModule.__init__ = _set_parent
-slm.ScriptedLoadableModuleWidget.__init__ = _set_parent
-slm.ScriptedLoadableModuleWidget.setup = _widget_setup
-slm.ScriptedLoadableModuleWidget.resourcePath = lambda self, relative: os.path.join(module_dir, 'Resources', relative)
-"""
-
-
-def _run(script: str) -> dict:
-    out = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=180)
-    assert out.returncode == 0, out.stderr[-3000:]
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
 def _expected_missing(requirements) -> list:
     return [requirement for name, requirement in requirements if name in BLOCKED]
 
 
 def test_module_and_widget_set_up_without_the_packages_slicer_lacks():
-    result = _run(BLOCK_HOOK + SLICER_LIKE_LOADING + GUI_STUBS + textwrap.dedent("""
+    result = run_script(BLOCK_HOOK + SLICER_LIKE_LOADING + GUI_STUBS + textwrap.dedent("""
         parent = Anything()
         module.CHICTracking(parent)
         outcomes = []
@@ -175,7 +100,7 @@ def test_module_and_widget_set_up_without_the_packages_slicer_lacks():
 
 
 def test_nothing_is_missing_when_the_packages_are_installed():
-    result = _run(SLICER_LIKE_LOADING + GUI_STUBS + textwrap.dedent("""
+    result = run_script(SLICER_LIKE_LOADING + GUI_STUBS + textwrap.dedent("""
         missing = module.missingPythonRequirements()
         module.ensurePythonDependencies()
         logic_class = module.logicClass()

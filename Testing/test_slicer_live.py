@@ -9,6 +9,7 @@ import threading
 import numpy as np
 import pytest
 import slicer
+from support import WAIT_S
 
 from CHICTracking.Logic.core.fiducial_model import FiducialModel
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
@@ -76,17 +77,23 @@ def test_images_faster_than_registration_latest_wins(scene, frames):
     logic = CHICTrackingLogic(scene)
     volume = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "LiveImage")
     output = logic.outputTransformNode()
-    # Hold the worker on its first frame so that the other 19 arrive while it is busy.
-    release = threading.Event()
+    # Hold the worker on its first frame so that the other 19 arrive while it is busy: once it
+    # has started it (the worker takes a frame when it gets to it, which may be after the next one
+    # arrived on a loaded machine).
+    started, release = threading.Event(), threading.Event()
     register = logic._track_image
 
     def slow_register(*args, **kwargs):
-        release.wait(30)
+        started.set()
+        release.wait(2 * WAIT_S)
         return register(*args, **kwargs)
 
     logic._track_image = slow_register
     logic.startTracking(volume, output)
-    for image, _ in frames:
+    (first, _), *others = frames
+    update_volume_from_slice(volume, first)
+    assert started.wait(WAIT_S)
+    for image, _ in others:
         update_volume_from_slice(volume, image)
     release.set()
     assert logic.waitForTracking(60)
@@ -129,12 +136,12 @@ def test_worker_keeps_only_the_newest_waiting_frame():
     def process(frame):
         seen.append(frame)
         started.set()
-        release.wait(10)
+        release.wait(WAIT_S)
         return frame * 10
 
     worker = LatestWinsWorker(process)
     worker.submit(1)
-    assert started.wait(10)
+    assert started.wait(WAIT_S)
     for frame in (2, 3, 4):
         worker.submit(frame)
     release.set()

@@ -1,27 +1,17 @@
 """The module's own target against a remote one (built-in connection, real TCP): the Correction
 panel's target node shows who set it last, and a TargetToScanner from a connection is refused while
 the operator's own target is set, unless the operator allows remote targets."""
-import time
 
 import numpy as np
 import pytest
 import slicer
+from support.slicer_scene import pump
 
 from CHICTracking.Logic.igtl.messages import TransformMessage
 from CHICTracking.Logic.igtl.transport import IGTLServer
 from CHICTracking.Logic.mrml.connections import openigtlinkif_available
 from CHICTracking.Logic.mrml.logic import OPERATOR, CHICTrackingLogic
 from CHICTracking.Logic.mrml.volume import set_world_matrix, world_matrix
-
-
-def pump(logic, condition, timeout_s=10.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        logic.processEvents()
-        if condition():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 def moved(mm):

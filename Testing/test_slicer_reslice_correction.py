@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 import slicer
 import vtk
-from support import rigid_about
+from support import WAIT_S, rigid_about
 
 from CHICTracking.Logic.mrml.logic import CHICTrackingLogic
 from CHICTracking.Logic.mrml.reslice import MODES
 from CHICTracking.Logic.mrml.volume import array_from_vtk_matrix, update_volume_from_slice, vtk_matrix_from_array
 from CHICTracking.Logic.sim.sample_data import simulated_slice
+from CHICTracking.Logic.tracking.pipeline import PipelineConfig
 
 
 def world(node):
@@ -114,8 +115,10 @@ def test_off_releases_the_view(scene, red):
 # ------------------------------------------------------------------------------- correction
 @pytest.fixture
 def tracked(scene):
-    """A logic with a gated FiducialToScanner from a simulated slice, and its correction nodes."""
-    logic = CHICTrackingLogic(scene)
+    """A logic with a gated FiducialToScanner from a simulated slice, and its correction nodes. Its
+    image-age gate allows what a loaded machine takes between the registration and a test's last
+    target (seconds); an image older than that is test_an_old_image_gives_no_correction's."""
+    logic = CHICTrackingLogic(scene, PipelineConfig(max_image_age_s=WAIT_S))
     image = simulated_slice(seed=7).image
     volume = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "Slice")
     update_volume_from_slice(volume, image)
@@ -201,13 +204,13 @@ def test_no_gated_pose_yet(scene):
 
 
 def test_an_old_image_gives_no_correction(tracked):
-    """The image-age gate of the pipeline: an image stamped 5 s ago (as OpenIGTLinkIF records an
-    IMAGE timestamp) is tracked, but its correction is held back."""
+    """The image-age gate of the pipeline: an image stamped twice the gate's age ago (as
+    OpenIGTLinkIF records an IMAGE timestamp) is tracked, but its correction is held back."""
     from CHICTracking.Logic.mrml.connections import IMAGE_TIME_ATTRIBUTE
     logic, volume, image, track, target, correction = tracked
     set_target(target, track, rigid_about([0, 0, 1], 1.0, [1.0, 0, 0]))
     kept = array_from_vtk_matrix(correction.GetMatrixTransformToParent())
-    volume.SetAttribute(IMAGE_TIME_ATTRIBUTE, repr(time.time() - 5.0))
+    volume.SetAttribute(IMAGE_TIME_ATTRIBUTE, repr(time.time() - 2 * logic.config.max_image_age_s))
     assert logic.register(volume, track).ok
     assert not logic.correctionStatus.ok and "old" in logic.correctionStatus.reason
     np.testing.assert_array_equal(array_from_vtk_matrix(correction.GetMatrixTransformToParent()), kept)

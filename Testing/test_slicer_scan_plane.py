@@ -11,7 +11,7 @@ TRANSFORM carries float32.
 import numpy as np
 import pytest
 import slicer
-from test_slicer_connections import pump
+from support.slicer_scene import pump
 
 from CHICTracking.Logic.core.fiducial_model import FiducialModel
 from CHICTracking.Logic.igtl.messages import StatusMessage, TransformMessage, image_message_from_slice

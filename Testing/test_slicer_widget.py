@@ -1,14 +1,13 @@
 """The module widget's scan-plane and plot controls are wired to the logic (issue 13 B, C).
 
-In a subprocess, the module is loaded as Slicer loads it (test_logic_layers' SLICER_LIKE_LOADING,
-test_slicer_fresh_load's GUI stand-ins) with the real scene logic; every widget of the .ui is a
-stand-in that records the slots connected to it, so the test fires a signal as Qt would and reads
-what the logic and the labels show.
+In a subprocess, the module is loaded as Slicer loads it (support.slicer_subprocess:
+SLICER_LIKE_LOADING and GUI_STUBS) with the real scene logic; every widget of the .ui is a stand-in
+that records the slots connected to it, so the test fires a signal as Qt would and reads what the
+logic and the labels show.
 """
 import textwrap
 
-from test_logic_layers import SLICER_LIKE_LOADING
-from test_slicer_fresh_load import GUI_STUBS, _run
+from support.slicer_subprocess import GUI_STUBS, SLICER_LIKE_LOADING, run_script
 
 WIRED_WIDGET = textwrap.dedent("""
     class Control(Anything):
@@ -32,7 +31,7 @@ WIRED_WIDGET = textwrap.dedent("""
 
 
 def test_scan_plane_controls_set_the_mode_and_show_its_state():
-    result = _run(SLICER_LIKE_LOADING + GUI_STUBS + WIRED_WIDGET + textwrap.dedent("""
+    result = run_script(SLICER_LIKE_LOADING + GUI_STUBS + WIRED_WIDGET + textwrap.dedent("""
         ui.fiducialComboBox.currentText = 'chic'
         ui.scanPlaneModeComboBox.currentText = 'transverse'
         ui.scanPlaneCheckBox.checked = True
@@ -48,7 +47,7 @@ def test_scan_plane_controls_set_the_mode_and_show_its_state():
 
 
 def test_show_plot_button_and_thesis_labels_with_standard_errors():
-    result = _run(SLICER_LIKE_LOADING + GUI_STUBS + WIRED_WIDGET + textwrap.dedent("""
+    result = run_script(SLICER_LIKE_LOADING + GUI_STUBS + WIRED_WIDGET + textwrap.dedent("""
         from CHICTracking.Logic.core.thesis_parameters import ThesisParameters
         ui.showPlotButton.emit('clicked()')
         se = {'depth_mm': 0.02, 'centre_x_mm': 0.01, 'centre_y_mm': 0.03, 'elevation_deg': 0.04,
@@ -67,7 +66,7 @@ def test_show_plot_button_and_thesis_labels_with_standard_errors():
 
 
 def test_the_robot_panel_says_what_each_button_does_and_highlights_the_one_awaited():
-    result = _run(SLICER_LIKE_LOADING + GUI_STUBS + WIRED_WIDGET + textwrap.dedent("""
+    result = run_script(SLICER_LIKE_LOADING + GUI_STUBS + WIRED_WIDGET + textwrap.dedent("""
         from CHICTracking.Logic.igtl.robot_reports import RobotProtocol, RobotView
         from CHICTracking.Widget.panel_text import AWAITED_STYLE
         pressed = []

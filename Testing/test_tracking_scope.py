@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 import slicer
-from support import intake_and_track
+from support import WAIT_S, intake_and_track
 
 from CHICTracking.Logic.core.image_io import write_dicom_series
 from CHICTracking.Logic.core.registration import Registrar
@@ -58,13 +58,13 @@ def test_serve_one_connection_of_unrelated_poses(unrelated):
     client = IGTLClient(queue_size=1024)
     try:
         client.connect("127.0.0.1", server.port)
-        assert client.wait_connected(5)
+        assert client.wait_connected(WAIT_S)
         published, statuses = [], []
         for s in slices:
             client.send(image_message_from_slice(s.image, device_name="ScannerSlice"))
             pose = None
             while True:   # one image at a time: each is answered before the next is sent
-                received = client.receive(timeout=10)
+                received = client.receive(timeout=WAIT_S)
                 assert received is not None, "no answer from serve"
                 m = received.message
                 if m.device_name == "FiducialToScanner":

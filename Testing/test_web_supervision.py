@@ -17,7 +17,6 @@ import json
 import os
 import re
 import shutil
-import signal
 import socket
 import subprocess
 import threading
@@ -29,7 +28,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import support
-from support import chic_track, headless_chromium, wait_for
+from support import WAIT_S, chic_track, headless_chromium, ports_of, stop, wait_for
+from support.processes import new_port_file
 
 from CHICTracking.Logic.core.correction import compute_correction
 from CHICTracking.Logic.core.fiducial_model import FiducialModel
@@ -86,7 +86,7 @@ def text(driver, element_id) -> str:
 
 def status(url, headers=None) -> int:
     try:
-        with urllib.request.urlopen(urllib.request.Request(url, headers=headers or {}), timeout=5) as response:
+        with urllib.request.urlopen(urllib.request.Request(url, headers=headers or {}), timeout=WAIT_S) as response:
             return response.status
     except urllib.error.HTTPError as exc:
         return exc.code
@@ -131,7 +131,7 @@ def send_and_wait(feed, scanner, t) -> np.ndarray:
     """One simulated frame at trajectory time `t`, tracked and in the feed; returns its true pose."""
     frame = feed.frame
     scanner.send_frame(t)
-    assert wait_for(lambda: feed.frame > frame, 10)
+    assert wait_for(lambda: feed.frame > frame)
     return scanner._truth_poses[-1]
 
 
@@ -145,12 +145,12 @@ def test_the_page_shows_the_live_session(browser, session):
     browser.get(web.url)
     assert wait_for(lambda: text(browser, "counter-tracked") == "3"
                     and browser.execute_script("return window.chicSupervision.history.length") == 3
-                    and browser.execute_script("return window.chicSupervision.shown") == 3, 10)
+                    and browser.execute_script("return window.chicSupervision.shown") == 3)
 
     # live: frames until the BRP robot is in MOVE_TO_TARGET (its phase on the page) and takes NPOS
     # (MOVE_TO_TARGET completed), then one more
     t = 0.3
-    deadline = time.monotonic() + 20
+    deadline = time.monotonic() + 2 * WAIT_S
     while text(browser, "phase") != "MOVE_TO_TARGET" or "MOVE_TO_TARGET" not in server.robot.protocol_state.completed:
         assert time.monotonic() < deadline, text(browser, "link")
         send_and_wait(feed, scanner, t)
@@ -159,8 +159,8 @@ def test_the_page_shows_the_live_session(browser, session):
     assert "brp" in text(browser, "link")
     truth = send_and_wait(feed, scanner, t)
     newest = feed.frame
-    assert wait_for(lambda: browser.execute_script(READ_OVERLAY)["frame"] == newest, 5)
-    assert wait_for(lambda: text(browser, "status-name") == "OK", 5), text(browser, "status-text")
+    assert wait_for(lambda: browser.execute_script(READ_OVERLAY)["frame"] == newest)
+    assert wait_for(lambda: text(browser, "status-name") == "OK"), text(browser, "status-text")
 
     # the overlay lies on the true spot centres, before and after zooming in: within a quarter pixel
     # (the issue asks one; the spot centres' own errors are about 0.01 pixel at this noise, and a
@@ -199,12 +199,12 @@ def test_the_page_shows_the_live_session(browser, session):
     # a refusal and its reason appear, as CHICStatus said them
     frame = feed.frame
     scanner.client.send(image_message_from_slice(blank_slice(), device_name="ScannerSlice", timestamp=time.time()))
-    assert wait_for(lambda: feed.frame > frame, 10)
+    assert wait_for(lambda: feed.frame > frame)
     refusal = [r for r in feed.message(PageCursor())["refusals"] if r["status"] == "NOT_FOUND"][-1]
     assert refusal["text"].startswith("not tracked: ")
     rows = lambda: browser.execute_script(  # noqa: E731
         "return [...document.querySelectorAll('#refusals tr')].map(r => [...r.cells].map(c => c.textContent))")
-    assert wait_for(lambda: any(row[2] == "NOT_FOUND" and row[3] == refusal["text"] for row in rows()), 5), rows()
+    assert wait_for(lambda: any(row[2] == "NOT_FOUND" and row[3] == refusal["text"] for row in rows())), rows()
     assert text(browser, "status-name") == "NOT_FOUND"
     registration = browser.execute_script("const r = document.querySelector('#gates tr'); return [...r.cells].map(c => c.textContent)")
     assert registration[0] == "✘" and registration[1] == "registration" and registration[2] in refusal["text"]
@@ -214,7 +214,7 @@ def test_the_page_shows_the_live_session(browser, session):
         send_and_wait(feed, scanner, t + 0.1 * (k + 1))
     s = server.stats
     assert wait_for(lambda: [text(browser, f"counter-{k}") for k in ("received", "tracked", "skipped")]
-                    == [str(s.images), str(s.tracked), str(s.skipped)], 5)
+                    == [str(s.images), str(s.tracked), str(s.skipped)])
     latencies = browser.execute_script("return window.chicSupervision.latencies")
     print(f"push latency, observe() to the page: median {np.median(latencies):.1f} ms, max {max(latencies):.1f} ms "
           f"over {len(latencies)} frames")
@@ -239,7 +239,7 @@ def test_the_page_shows_the_scan_plane_and_every_refusal(browser, session, tmp_p
         """`message` to the server; the newest of each device name it sent back, once `answer` came."""
         start = len(received)
         sender.send(message)
-        assert wait_for(lambda: any(m.device_name == answer for m in received[start:]), 10)
+        assert wait_for(lambda: any(m.device_name == answer for m in received[start:]))
         return {m.device_name: m for m in received[start:]}
 
     def plane_shown() -> dict:
@@ -251,7 +251,7 @@ def test_the_page_shows_the_scan_plane_and_every_refusal(browser, session, tmp_p
         followed, frame = sent["CHICScanPlane"], feed.frame
         assert followed.error_name == "FOLLOWED", followed.status_string
         plane, pose = sent["PLANE_0"].matrix, sent["FiducialToScanner"].matrix
-        assert wait_for(lambda: plane_shown()["frame"] == f"#{frame}", 5), plane_shown()
+        assert wait_for(lambda: plane_shown()["frame"] == f"#{frame}"), plane_shown()
         shown = plane_shown()
         assert shown["mode"] == "transverse" and shown["state"] == "FOLLOWED" and shown["reason"] == followed.status_string
         # the plane as PLANE_0 carried it, to the digits shown (rounded twice: the view's JSON, the
@@ -265,7 +265,7 @@ def test_the_page_shows_the_scan_plane_and_every_refusal(browser, session, tmp_p
         held = send(image_message_from_slice(blank_slice(1), device_name="ScannerSlice", timestamp=time.time()))
         assert "PLANE_0" not in held and held["CHICScanPlane"].error_name == "HELD", \
             {name: getattr(m, "status_string", "") for name, m in held.items()}
-        assert wait_for(lambda: plane_shown()["state"] == "HELD", 5), plane_shown()
+        assert wait_for(lambda: plane_shown()["state"] == "HELD"), plane_shown()
         assert plane_shown() == {**shown, "state": "HELD", "reason": held["CHICScanPlane"].status_string,
                                  "frame": f"#{frame} (held)"}
         assert held["CHICScanPlane"].status_string.startswith("scan plane held: ")
@@ -277,13 +277,13 @@ def test_the_page_shows_the_scan_plane_and_every_refusal(browser, session, tmp_p
         assert bad.error_name == "BAD_IMAGE" and "3 slices" in bad.status_string
         rows = lambda: browser.execute_script(  # noqa: E731
             "return [...document.querySelectorAll('#refusals tr')].map(r => [...r.cells].map(c => c.textContent))")
-        assert wait_for(lambda: rows() and rows()[0][0] == "image" and rows()[0][2:] == ["BAD_IMAGE", bad.status_string], 5), rows()
+        assert wait_for(lambda: rows() and rows()[0][0] == "image" and rows()[0][2:] == ["BAD_IMAGE", bad.status_string]), rows()
         assert feed.frame == frame + 1 and text(browser, "counter-bad_images") == str(server.stats.bad_images)
 
         # tracked again, for README's picture
         image = simulate_slice("chic", POSES.start, GEOMETRY, SimulationOptions(), np.random.default_rng(12))
         send(image_message_from_slice(image, device_name="ScannerSlice", timestamp=time.time()))
-        assert wait_for(lambda: browser.execute_script("return window.chicSupervision.shown") == frame + 2, 5)
+        assert wait_for(lambda: browser.execute_script("return window.chicSupervision.shown") == frame + 2)
         browser.save_screenshot(str(tmp_path / "supervision.png"))
         if os.environ.get("CHIC_SUPERVISION_SCREENSHOT"):   # README's picture: docs/supervision.png
             shutil.copy(tmp_path / "supervision.png", os.environ["CHIC_SUPERVISION_SCREENSHOT"])
@@ -311,7 +311,7 @@ def test_a_non_local_bind_requires_the_token(browser):
             assert status(base + path, {"Authorization": "Bearer wrong"}) == 403, path
         assert status(f"{base}/slice/1", {"Cookie": f"chic_supervision_token={token}"}) == 200
         with urllib.request.urlopen(urllib.request.Request(f"{base}/events", headers={"Authorization": f"Bearer {token}"}),
-                                    timeout=5) as events:
+                                    timeout=WAIT_S) as events:
             first = json.loads(events.readline().decode().removeprefix("data: "))
         assert first["frame"]["status"]["name"] == "OK"
 
@@ -321,7 +321,7 @@ def test_a_non_local_bind_requires_the_token(browser):
         assert "401" in browser.find_element("tag name", "body").text
         browser.get(web.url)
         assert wait_for(lambda: text(browser, "status-name") == "OK"
-                        and browser.execute_script("return window.chicSupervision.shown") == 1, 5)
+                        and browser.execute_script("return window.chicSupervision.shown") == 1)
     finally:
         web.stop()
 
@@ -340,12 +340,12 @@ def test_the_page_shows_what_awaits_the_operator_and_never_approves(browser):
     server.start()
     try:
         browser.get(web.url)
-        assert wait_for(lambda: text(browser, "awaiting") == "START_UP", 15), text(browser, "link")
+        assert wait_for(lambda: text(browser, "awaiting") == "START_UP"), text(browser, "link")
         assert "awaiting operator: START_UP" in text(browser, "link")
         for path in ("/", "/state", "/events"):
             request = urllib.request.Request(f"http://127.0.0.1:{web.port}{path}", data=b"START_UP", method="POST")
             with pytest.raises(urllib.error.HTTPError) as refused:
-                urllib.request.urlopen(request, timeout=5)
+                urllib.request.urlopen(request, timeout=WAIT_S)
             assert refused.value.code == 405, path
         assert robot.events_of("recv") == [] and robot.start_ups == 0
     finally:
@@ -357,7 +357,7 @@ def test_the_page_shows_what_awaits_the_operator_and_never_approves(browser):
 def request(port, path, host, method="GET", headers=None, address="127.0.0.1") -> int:
     """The status of one HTTP request to the page on `address`:`port` with this ``Host`` header, as
     a browser would send it for a page whose name resolves to that address (DNS rebinding)."""
-    connection = http.client.HTTPConnection(address, port, timeout=5)
+    connection = http.client.HTTPConnection(address, port, timeout=WAIT_S)
     try:
         connection.putrequest(method, path, skip_host=True, skip_accept_encoding=True)
         connection.putheader("Host", host)
@@ -427,14 +427,14 @@ def test_a_stalled_page_never_slows_the_tracker():
 
         thread = threading.Thread(target=tracker, daemon=True)
         thread.start()
-        thread.join(10)
+        thread.join(WAIT_S)
         # what the tracker thread pays per frame, with the page stalled: a few attribute reads. A
         # frame that waited on the page would wait for the whole stall (seconds); one preemption of
         # this thread on a loaded 2-core machine is tens of ms, hence the bounds
         assert not thread.is_alive() and len(took) == 300
         assert max(took) < 0.25 and sum(took) < 0.5, (max(took), sum(took))
         data, messages = data[data.index(b"\n\n") + 2:], []   # from the second message on
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + WAIT_S
         while not (messages and messages[-1]["frame"] and messages[-1]["frame"]["frame"] == 300):
             assert time.monotonic() < deadline
             data += page.recv(1 << 16)
@@ -473,23 +473,35 @@ def test_dicom_serve_feeds_the_page(tmp_path):
 
 
 def test_serve_and_dicom_serve_print_the_page_with_its_token(tmp_path):
-    serve = subprocess.Popen(chic_track("serve", "--listen", "127.0.0.1:0", "--web", "127.0.0.2:0", "--duration", "60"),
-                             stdout=subprocess.PIPE, text=True)
+    """The lines users read -- the page's address with its token, then the command's banner -- and
+    the ports a script reads from --port-file: the same."""
+    files = [new_port_file(), new_port_file()]
+    serve = subprocess.Popen(chic_track("serve", "--listen", "127.0.0.1:0", "--web", "127.0.0.2:0",
+                                        "--port-file", str(files[0])),
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     dicom = subprocess.Popen(chic_track("dicom-serve", "--db", str(tmp_path / "t.sqlite"), "--listen", "127.0.0.1:0",
-                                        "--web", "127.0.0.1:0", "--web-token", "given-token", "--log-level", "warning"),
-                             stdout=subprocess.PIPE, text=True)
+                                        "--igtl-listen", "127.0.0.1:0", "--web", "127.0.0.1:0", "--web-token",
+                                        "given-token", "--log-level", "warning", "--port-file", str(files[1])),
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        for process, token, banner in ((serve, None, "serving on "), (dicom, "given-token", "dicom-serve listening on ")):
+        for process, port_file, token, banner in (
+                (serve, files[0], None, "serving on 127.0.0.1:{igtl}"),
+                (dicom, files[1], "given-token", "dicom-serve listening on 127.0.0.1:{dicom} aet CHICTRACK session 1 "
+                                                 "igtl 127.0.0.1:{igtl}")):
+            ports = ports_of(process, port_file)
             line = process.stdout.readline()
-            found = re.fullmatch(r"supervision page on (http://[0-9.]+:\d+/)\?token=(\S+)\n", line)
+            found = re.fullmatch(r"supervision page on (http://[0-9.]+:(\d+)/)\?token=(\S+)\n", line)
             assert found, line
+            assert int(found.group(2)) == ports["web"]
             if token is not None:
-                assert found.group(2) == token
+                assert found.group(3) == token
             assert status(found.group(1) + "state") == 401
-            assert status(f"{found.group(1)}state?token={found.group(2)}") == 200
+            assert status(f"{found.group(1)}state?token={found.group(3)}") == 200
             # then the command's own banner: it stops on SIGTERM from now on
-            assert process.stdout.readline().startswith(banner)
+            assert process.stdout.readline() == banner.format(**ports) + "\n"
+            assert set(ports) == ({"igtl", "web"} if process is serve else {"dicom", "igtl", "web"})
     finally:
         for process in (serve, dicom):
-            process.send_signal(signal.SIGTERM)
-        assert serve.wait(30) == 0 and dicom.wait(30) == 0
+            stop(process)
+    assert serve.returncode == 0 and dicom.returncode == 0
+    assert not files[0].exists() and not files[1].exists()   # removed as they stopped

@@ -6,12 +6,14 @@ import logging
 import signal
 import sys
 import time
+from enum import Enum
 from typing import NamedTuple
 
 from ..igtl.brp_procedure import Pace
 from ..igtl.brp_protocol import BRPTimeouts
 from ..igtl.brp_session import BRPSettings
 from ..tracking.pipeline import PipelineConfig
+from .port_file import remove_port_file, write_port_file
 
 log = logging.getLogger(__name__)
 
@@ -230,16 +232,36 @@ class StopSignals:
             log.info("%s: stopping", self.received)
 
 
-def serve_until_stopped(command: str, start, banner, address, duration_s: float | None = None) -> bool:
+class Served(Enum):
+    """How `serve_until_stopped` ended."""
+    NOT_LISTENING = "not listening"        # start() failed: nothing to stop; the command exits 2
+    STOPPED = "stopped"                    # a stop signal or the duration: stop in order, exit 0
+    NO_PORT_FILE = "no port file"          # listening, but --port-file could not be written: stop, exit 2
+
+
+def serve_until_stopped(command: str, start, banner, address, duration_s: float | None = None,
+                        port_file=None, ports=None) -> Served:
     """Start a server and keep it until SIGINT/SIGTERM or `duration_s`: `start()` binds `address`
-    and returns the port it got; `banner(port)` is the line printed once it listens. False, after a
-    one-line error on stderr, when it cannot listen (the command then exits 2)."""
+    and returns the port it got; `banner(port)` is the line printed once it listens, and
+    `ports(port)` the ports written to `port_file` (--port-file, `port_file.py`; None: none) then,
+    and removed from it at the stop. A one-line error on stderr when it cannot listen or write
+    the port file."""
     with StopSignals() as stop:
         try:
             port = start()
         except OSError as exc:
             print(f"chic-track {command}: cannot listen on {address}: {exc}", file=sys.stderr)
-            return False
+            return Served.NOT_LISTENING
+        if port_file is not None:
+            try:
+                write_port_file(port_file, ports(port))
+            except OSError as exc:
+                print(f"chic-track {command}: cannot write --port-file {port_file}: {exc.strerror or exc}", file=sys.stderr)
+                return Served.NO_PORT_FILE
         print(banner(port), flush=True)
-        stop.wait(duration_s)
-    return True
+        try:
+            stop.wait(duration_s)
+        finally:
+            if port_file is not None:
+                remove_port_file(port_file)
+    return Served.STOPPED

@@ -4,7 +4,7 @@
         [--allow-aet TITLE ...] [--allow-host IP/CIDR ...] [--tls-cert PEM [--tls-key PEM] [--tls-ca PEM]]
         [--igtl-listen HOST:PORT [--robot HOST:PORT --protocol plain|brp]
          [--client IP/CIDR ...] [--image-from IP/CIDR ...] [--target-from IP/CIDR ...]] [gate options]
-        [--web HOST:PORT [--web-token TOKEN]]
+        [--web HOST:PORT [--web-token TOKEN]] [--port-file PATH]
     chic-track history --db PATH [--session ID | --all] [--csv | --json] [--refusals | --audit]
     chic-track replay --db PATH [--session ID] [--to HOST:PORT] [--speed X] [--device NAME] [--poses]
     chic-track bench-dicom [--images 60] [--size 160] [--rate HZ] [--no-crop] [--storescu-nagle] [--json]
@@ -37,10 +37,11 @@ from ..dicom.database import (AUDIT_FIELDS, HISTORY_FIELDS, REFUSAL_FIELDS, audi
 from ..dicom.intake import STATUS_NAMES
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
 from ..tracking.status import StatusCode
-from .arguments import (Address, add_gate_arguments, add_log_level_argument, add_robot_arguments, add_role_arguments,
-                        add_web_arguments, config_from_arguments, parse_address, robot_from_arguments,
-                        roles_from_arguments, serve_until_stopped, setup_logging, start_supervision,
-                        supervision_from_arguments)
+from .arguments import (Address, Served, add_gate_arguments, add_log_level_argument, add_robot_arguments,
+                        add_role_arguments, add_web_arguments, config_from_arguments, parse_address,
+                        robot_from_arguments, roles_from_arguments, serve_until_stopped, setup_logging,
+                        start_supervision, supervision_from_arguments)
+from .port_file import add_port_file_argument
 from .progress import say_compiling
 
 _CSV_MATRIX = [f"m{r}{c}" for r in range(4) for c in range(4)]
@@ -74,6 +75,7 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--drain-s", type=float, default=10.0,
                    help="on shutdown, wait this long for queued images to be tracked")
     add_log_level_argument(p, default="info")
+    add_port_file_argument(p, ("dicom", "igtl", "web"))
     p.set_defaults(func=run_dicom_serve)
 
     p = subparsers.add_parser("history", help="export poses and errors from a tracking database",
@@ -150,7 +152,17 @@ def run_dicom_serve(args) -> int:
         if not start_supervision("dicom-serve", web):
             server.discard()
             return 2
-    if not serve_until_stopped("dicom-serve", server.start, banner, args.listen):
+    def ports(bound):
+        listening = {"dicom": bound}
+        if args.igtl_listen:
+            listening["igtl"] = server.tracking_server.port
+        if web is not None:
+            listening["web"] = web.port
+        return listening
+
+    served = serve_until_stopped("dicom-serve", server.start, banner, args.listen, port_file=args.port_file,
+                                 ports=ports)
+    if served is Served.NOT_LISTENING:
         server.discard()   # a failed start leaves no database or store folder it created
         if web is not None:
             web.stop()
@@ -159,7 +171,7 @@ def run_dicom_serve(args) -> int:
     if web is not None:
         web.stop()
     print(session_statistics(args.db, server.session_id), flush=True)
-    return 0
+    return 2 if served is Served.NO_PORT_FILE else 0
 
 
 def _policy(args):

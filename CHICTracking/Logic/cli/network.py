@@ -22,10 +22,11 @@ from ..sim.robot_sim import RobotSimConfig
 from ..tracking.pipeline import PipelineConfig
 from ..tracking.scan_plane import MODES as SCAN_PLANE_MODES
 from ..tracking.scan_plane import PlaneStep, ScanPlaneFollower
-from .arguments import (Address, add_gate_arguments, add_log_level_argument, add_robot_arguments, add_role_arguments,
-                        add_web_arguments, config_from_arguments, parse_address, robot_from_arguments,
-                        roles_from_arguments, serve_until_stopped, setup_logging, start_supervision,
-                        supervision_from_arguments)
+from .arguments import (Address, Served, add_gate_arguments, add_log_level_argument, add_robot_arguments,
+                        add_role_arguments, add_web_arguments, config_from_arguments, parse_address,
+                        robot_from_arguments, roles_from_arguments, serve_until_stopped, setup_logging,
+                        start_supervision, supervision_from_arguments)
+from .port_file import add_port_file_argument
 from .progress import say_compiling
 
 log = logging.getLogger(__name__)
@@ -66,6 +67,7 @@ def add_subcommand(subparsers) -> None:
                    help="... and its orientation turns at most this much (degrees, %(default)s)")
     p.add_argument("--duration", type=float,
                    help="stop after this many seconds (default: until Ctrl-C or SIGTERM)")
+    add_port_file_argument(p, ("igtl", "web"))
     p.set_defaults(func=run_serve)
 
     p = subparsers.add_parser("operator", parents=[common], help="approve a robot phase, halt the robot, retract",
@@ -78,7 +80,8 @@ def add_subcommand(subparsers) -> None:
                    help="START_UP, TARGETING, MOVE_TO_TARGET (approvals), CALIBRATION, PLANNING (again), "
                         "STOP, EMERGENCY, MANUAL (halts, at any time), RETRACT_NEEDLE")
     p.add_argument("--connect", type=parse_address, default=Address("127.0.0.1", 18944), metavar="HOST:PORT")
-    p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="seconds to wait for the answer (%(default)g)")
+    p.add_argument("--timeout", type=float, default=5.0, metavar="S",
+                   help="seconds to wait for the server's greeting, then for the answer (%(default)g each)")
     p.set_defaults(func=run_operator)
 
     p = subparsers.add_parser("scanner-sim", parents=[common], help="stream simulated slices as IMAGE messages")
@@ -127,6 +130,7 @@ def add_subcommand(subparsers) -> None:
                         "reference robot, which moves in MOVE_TO_TARGET)")
     p.add_argument("--duration", type=float,
                    help="stop after this many seconds (default: until Ctrl-C or SIGTERM)")
+    add_port_file_argument(p, ("igtl",))
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=run_robot_sim)
 
@@ -209,8 +213,11 @@ def _serve(args, pipeline, roles, limits, audit) -> int:
         if not start_supervision("serve", web):
             return 2
     robot_text = f", {robot}" if robot else ""
-    if not serve_until_stopped("serve", server.start, lambda port: f"serving on {args.listen._replace(port=port)}{robot_text}",
-                               args.listen, args.duration):
+    served = serve_until_stopped("serve", server.start,
+                                 lambda port: f"serving on {args.listen._replace(port=port)}{robot_text}",
+                                 args.listen, args.duration, args.port_file,
+                                 lambda port: {"igtl": port, **({"web": web.port} if web is not None else {})})
+    if served is Served.NOT_LISTENING:
         if web is not None:
             web.stop()
         return 2
@@ -223,7 +230,7 @@ def _serve(args, pipeline, roles, limits, audit) -> int:
           f"poses sent {s.poses_sent}, corrections {s.corrections_sent}, to robot {s.robot_sent}, "
           f"not permitted {s.not_permitted}, targets refused {s.targets_refused}"
           + (f"; {server.robot.describe()}" if server.robot is not None else ""), flush=True)
-    return 0
+    return 2 if served is Served.NO_PORT_FILE else 0
 
 
 def run_operator(args) -> int:
@@ -239,7 +246,7 @@ def run_operator(args) -> int:
         return 2
     try:
         # the server tells a new client the robot link's state: say what is being approved
-        link = _first(client, "CHICRobotLink", min(args.timeout, 1.0))
+        link = _greeting(client, args.timeout)
         if link is not None:
             print(f"robot link: {link.error_name} ({link.code}) {link.status_string}", flush=True)
         client.send(StringMessage(args.command, device_name="CHIC_OPERATOR"))
@@ -252,6 +259,22 @@ def run_operator(args) -> int:
         return 2
     print(f"{args.command}: {answer.status_string} (code {answer.code} {answer.error_name})", flush=True)
     return 0 if answer.code == 1 else 1
+
+
+def _greeting(client, timeout_s):
+    """The robot link's state (STATUS CHICRobotLink) the server greets a new client with, None when
+    it has no robot link: it comes before the target's owner (STATUS CHICTarget), which every new
+    client is told -- waited for up to `timeout_s` s, however slow the server is to answer."""
+    end, link = time.monotonic() + timeout_s, None
+    while (left := end - time.monotonic()) > 0:
+        received = client.receive(left)
+        if received is None or received.message.message_type != "STATUS":
+            continue
+        if received.message.device_name == "CHICRobotLink":
+            link = received.message
+        elif received.message.device_name == "CHICTarget":
+            break
+    return link
 
 
 def _first(client, device_name, timeout_s):
@@ -315,9 +338,10 @@ def run_robot_sim(args) -> int:
         print(f"chic-track robot-sim: {exc}", file=sys.stderr)
         return 2
     robot = RobotSim(start, args.listen.host, args.listen.port, config=config)
-    if not serve_until_stopped("robot-sim", robot.start,
-                               lambda port: f"robot-sim ({args.protocol}) on {args.listen._replace(port=port)}",
-                               args.listen, args.duration):
+    served = serve_until_stopped("robot-sim", robot.start,
+                                 lambda port: f"robot-sim ({args.protocol}) on {args.listen._replace(port=port)}",
+                                 args.listen, args.duration, args.port_file, lambda port: {"igtl": port})
+    if served is Served.NOT_LISTENING:
         return 2
     robot.stop()
     kinds = {}
@@ -327,7 +351,7 @@ def run_robot_sim(args) -> int:
           + ", ".join(f"{k} {v}" for k, v in sorted(kinds.items())), flush=True)
     np.set_printoptions(precision=3, suppress=True)
     print(f"final pose:\n{robot.pose}", flush=True)
-    return 0
+    return 2 if served is Served.NO_PORT_FILE else 0
 
 
 def run_demo_command(args) -> int:

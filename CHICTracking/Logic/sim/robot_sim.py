@@ -360,10 +360,12 @@ class RobotSim:
                 k += 1
                 self.pose = orthonormalize(start @ rigid(exp_so3(rotation * k / steps), translation * k / steps))
             self._report_position()
+        # the arrival is reported before `in_position` says so: whoever learns it (a poll, a test)
+        # has every report of the travel queued ahead of what it asks next
+        self._report_position()
         with self._lock:
             self.in_position = True
         self._moved("travel to the targeting position")
-        self._report_position()
         self._disconnect_check()
 
     def _insert(self, conn):
