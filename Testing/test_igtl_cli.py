@@ -83,6 +83,17 @@ def test_serve_bad_address_and_fiducial_are_usage_errors(capsys):
         busy.close()
 
 
+def test_a_port_file_that_cannot_be_written_is_a_one_line_error(tmp_path, capsys):
+    """--port-file in a folder that is not there: the command listened, says why it cannot tell
+    where, stops and exits 2 (a script waiting for the file would wait for ever)."""
+    missing = tmp_path / "no-such-folder" / "ports.json"
+    capsys.readouterr()
+    assert main(["robot-sim", "--listen", "127.0.0.1:0", "--port-file", str(missing), "--duration", "0"]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        f"chic-track robot-sim: cannot write --port-file {missing}: No such file or directory"]
+    assert list(tmp_path.iterdir()) == []
+
+
 def _address_options():
     """{(command, option): the type= of every option whose metavar is HOST:PORT}."""
     from CHICTracking.Logic.cli.main import build_parser

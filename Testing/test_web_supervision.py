@@ -505,3 +505,4 @@ def test_serve_and_dicom_serve_print_the_page_with_its_token(tmp_path):
             stop(process)
     assert serve.returncode == 0 and dicom.returncode == 0
     assert not files[0].exists() and not files[1].exists()   # removed as they stopped
+    assert not list(files[0].parent.glob("*.tmp"))             # and no half-written file left behind
