@@ -45,6 +45,11 @@ from ..sim.demo import demo_poses
 from ..tracking.status import StatusCode
 from .network import benchmark_child, free_port, latency_row, process_cpu_s, simulated_frames
 
+# After the stream: the last answers, and what serve sent before its snapshot, reach this process
+# within this (seconds; a loaded machine takes longer than an idle one, and what is still missing
+# then is counted unanswered or lost)
+LAST_ANSWERS_S = 30.0
+
 
 @dataclass(frozen=True)
 class SoakOptions:
@@ -380,14 +385,17 @@ def run_soak(options: SoakOptions, out=None) -> SoakReport:
         elapsed = time.monotonic() - t0
         report.server_cpu_percent = (process_cpu_s(child.pid) - cpu0) / elapsed * 100.0
         report.images_sent = k
-        time.sleep(1.0)                              # the last answers
+        _wait_until(lambda: _all_answered(sent_at, answers, lock), LAST_ANSWERS_S)
         for reader in slow:
             reader.catch_up()
         time.sleep(0.5)
         child.stdin.write("snapshot\n")
         child.stdin.flush()
         live = json.loads(child.stdout.readline())
-        time.sleep(0.5)     # what was sent before the snapshot is read by now
+        # what serve had sent before the snapshot, each reader has read (a loaded machine takes longer)
+        _wait_until(lambda: all(received >= live[str(port)].get("sent", 0)
+                                for _, port, received in _reader_counts(readers, slow) if str(port) in live),
+                    LAST_ANSWERS_S)
         _account_clients(report, readers, slow, silent, live)
         rss.append((time.monotonic() - t0, memory_mib(child.pid)))
         robot.stop()
@@ -424,12 +432,28 @@ def run_soak(options: SoakOptions, out=None) -> SoakReport:
     return report
 
 
+def _wait_until(condition, timeout_s: float) -> None:
+    """Until `condition()` holds or `timeout_s` s pass; what still fails is counted by the caller."""
+    end = time.monotonic() + timeout_s
+    while not condition() and time.monotonic() < end:
+        time.sleep(0.05)
+
+
+def _all_answered(sent_at, answers, lock) -> bool:
+    with lock:
+        return all(key in answers for key in sent_at)
+
+
+def _reader_counts(readers, slow) -> list:
+    """(kind, local port, messages received) of every reading client."""
+    rows = [("reader", c.connection.writer.get_extra_info("sockname")[1], c.connection.stats.received) for c in readers]
+    return rows + [("slow reader", r.local_port, r.received) for r in slow]
+
+
 def _account_clients(report, readers, slow, silent, live):
     """Per reading client: what serve counted as sent to it and what it received (after the
     catch-up, with serve still up: the two must be equal), and what serve counted as dropped."""
-    rows = [("reader", c.connection.writer.get_extra_info("sockname")[1], c.connection.stats.received) for c in readers]
-    rows += [("slow reader", r.local_port, r.received) for r in slow]
-    for kind, local_port, received in rows:
+    for kind, local_port, received in _reader_counts(readers, slow):
         if str(local_port) not in live:   # serve dropped a client that reads: what it lost is unknown
             report.readers_disconnected += 1
             report.clients.append({"kind": kind, "received": received, "sent": None, "dropped": None})
