@@ -11,7 +11,8 @@ import time
 
 import numpy as np
 import pytest
-from support import chic_track, wait_for
+from support import chic_track, ports_of, wait_for
+from support.processes import new_port_file
 
 from CHICTracking.Logic.bench.dicom_intake import dcmtk_tool, simulated_slices, storescu, write_series
 from CHICTracking.Logic.cli.main import build_parser
@@ -27,21 +28,19 @@ LINE = re.compile(r"\S+ \S+ (DEBUG|INFO|WARNING|ERROR|CRITICAL) (\S+): (.*)")
 
 
 class Running:
-    """A `chic-track` server process: its banner (the first stdout line) and its stderr lines as
-    they come (a thread reads them, so the test can wait for one)."""
+    """A `chic-track` server process: its banner (the first stdout line), its port (--port-file)
+    and its stderr lines as they come (a thread reads them, so the test can wait for one)."""
 
     def __init__(self, *args):
-        self.proc = subprocess.Popen(chic_track(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        port_file = new_port_file()
+        self.proc = subprocess.Popen(chic_track(*args, "--port-file", str(port_file)), stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, text=True)
         self.err: list[str] = []
         self._reader = threading.Thread(target=lambda: self.err.extend(self.proc.stderr), daemon=True)
         self._reader.start()
         self.banner = self.proc.stdout.readline()
-
-    @property
-    def port(self) -> int:
-        words = self.banner.split()
-        assert "on" in words, self.banner + "".join(self.err)
-        return int(words[words.index("on") + 1].rstrip(",").rsplit(":", 1)[1])
+        listening = ports_of(self.proc, port_file)
+        self.port = listening["dicom"] if "dicom" in listening else listening["igtl"]
 
     def records(self, level=None) -> list[tuple[str, str, str]]:
         """(level, logger, message) of each log line so far."""
