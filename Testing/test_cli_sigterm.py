@@ -93,7 +93,8 @@ def test_dicom_serve_stops_in_order_and_closes_its_database(tmp_path, sig):
             proc.kill()
             proc.communicate()
     assert code == 0, err
-    assert out.splitlines()[0] == f"dicom-serve listening on 127.0.0.1:{ports['dicom']} aet CHICTRACK session 1", out
+    assert out.splitlines()[0] == (f"dicom-serve listening on 127.0.0.1:{ports['dicom']} aet CHICTRACK session 1 "
+                                   f"store {tmp_path / 'store'}"), out
     assert "session 1: images 2, tracked 2, refused 0, poses published 2, untracked 0" in out
     assert f"{sig.name}: stopping" in err
     # closed: the last connection checkpointed the WAL into the file and removed it

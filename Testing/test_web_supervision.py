@@ -487,7 +487,7 @@ def test_serve_and_dicom_serve_print_the_page_with_its_token(tmp_path):
         for process, port_file, token, banner in (
                 (serve, files[0], None, "serving on 127.0.0.1:{igtl}"),
                 (dicom, files[1], "given-token", "dicom-serve listening on 127.0.0.1:{dicom} aet CHICTRACK session 1 "
-                                                 "igtl 127.0.0.1:{igtl}")):
+                                                 "igtl 127.0.0.1:{igtl} store " + str(tmp_path / "t-images"))):
             ports = ports_of(process, port_file)
             line = process.stdout.readline()
             found = re.fullmatch(r"supervision page on (http://[0-9.]+:(\d+)/)\?token=(\S+)\n", line)

@@ -2,12 +2,12 @@
 
 Pure text, no Qt, so that it is tested without a GUI. `standard_errors` is the registration's dict
 (``core.thesis_parameters.SE_KEYS``: mm and degrees); without it the values stand alone. Where the
-elevation is within 2σ of 0 the direction is undefined (``core.thesis_parameters.direction_defined``)
+elevation is within 2σ of 0 the direction is undefined (``core.direction_rule.direction_defined``)
 and reads `UNDEFINED`, without an error.
 """
 from dataclasses import dataclass
 
-from CHICTracking.Logic.core.thesis_parameters import direction_defined
+from CHICTracking.Logic.core.direction_rule import direction_defined
 
 NO_VALUE = "-"
 UNDEFINED = "—"

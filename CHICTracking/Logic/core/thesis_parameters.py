@@ -5,7 +5,7 @@ crossing in the image plane, along the image's i and j directions from the centr
 ``elevation_deg``: angle between F's +z and the image normal. ``direction_deg``, ``twist_deg``:
 ``R_image = Rz(direction) · Rx(elevation) · Rz(twist − direction)``, R_image being F's rotation in
 the plane frame (i, j, normal) — the thesis's eqs 6–9. At zero elevation only the twist is
-defined and the direction is reported as 0; near it (`direction_defined`: the elevation within 2σ
+defined and the direction is reported as 0; near it (`core.direction_rule`: the elevation within 2σ
 of 0) the estimated direction is noise, anywhere in ±180°, and front ends show it as undefined.
 """
 from __future__ import annotations
@@ -100,18 +100,6 @@ def pose_from_thesis_parameters(depth_mm, elevation_deg, direction_deg, twist_de
 
 
 SE_KEYS = ("depth_mm", "centre_x_mm", "centre_y_mm", "elevation_deg", "direction_deg", "twist_deg")
-UNDEFINED_WITHIN_SE = 2.0   # the direction is undefined while the elevation is within this many σ of 0 (or 180)
-
-
-def direction_defined(elevation_deg: float, standard_errors: dict | None) -> bool:
-    """False when the direction is no measurement: the axis is so near the image normal that the
-    elevation is within `UNDEFINED_WITHIN_SE` (2) of its own standard errors from 0° (or 180°). There
-    the direction, the azimuth of an axis that barely tilts, swings through ±180° with a standard
-    error of tens of degrees. True without a standard error of the elevation (nothing says otherwise)."""
-    se = None if standard_errors is None else standard_errors.get("elevation_deg")
-    if se is None or not np.isfinite(se):
-        return True
-    return min(elevation_deg, 180.0 - elevation_deg) >= UNDEFINED_WITHIN_SE * se
 
 
 # Forward differences: the identity, then left perturbations by 1e-6 rad about x, y, z and 1e-6 mm

@@ -6,7 +6,7 @@ passed the gates) -- only the last `max_rows`, so that a long live session does 
 without bound --, one vtkMRMLPlotSeriesNode per quantity on the table's columns, and the
 vtkMRMLPlotChartNode `CHART_NAME` holding them. Time is seconds since the first row plotted
 (`Clear` starts again at 0); a correction not sent is NaN, a gap in its line, and so is the
-direction where it is undefined (the elevation within 2σ of 0, ``core.thesis_parameters.direction_defined``).
+direction where it is undefined (the elevation within 2σ of 0, ``core.direction_rule.direction_defined``).
 Units: mm and degrees
 on one axis. `show()` puts the chart into the layout's plot view when Slicer's Plots module is
 there (the application); headless, the nodes alone are kept.
@@ -16,7 +16,7 @@ from __future__ import annotations
 import slicer
 import vtk
 
-from ..core.thesis_parameters import direction_defined
+from ..core.direction_rule import direction_defined
 from .volume import node_named
 
 TABLE_NAME = "CHICTracking plot data"

@@ -8,7 +8,7 @@ dicom-serve without OpenIGTLink) into the page's view of that frame:
   as pixel coordinates (i along a row, j down the columns; pixel (0, 0)'s centre is (0, 0)) of the
   full image, also when a tracking-area crop was registered;
 - the thesis parameters and their standard errors (mm, degrees), with ``direction_defined`` False
-  when the elevation is within 2σ of 0 (``core.thesis_parameters.direction_defined``: the page then
+  when the elevation is within 2σ of 0 (``core.direction_rule.direction_defined``: the page then
   shows the direction and its error as undefined), the RMS residual (mm), the CHICStatus verdict as
   sent and every gate's verdict with its reason and its label (`GATE_LABELS`), the correction (mm,
   degrees);
@@ -30,7 +30,7 @@ import numpy as np
 
 from ..core.fiducial_model import FiducialModel
 from ..core.image_io import SliceImage
-from ..core.thesis_parameters import direction_defined
+from ..core.direction_rule import direction_defined
 from ..core.transforms import angle_between_deg, orthonormalize
 from ..tracking.tracking_area import ras_to_pixels, slice_crossings
 
