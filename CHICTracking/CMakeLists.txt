@@ -37,12 +37,14 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/core/fiducial_model.py
   Logic/core/image_io.py
   Logic/core/kernel_cache.py
+  Logic/core/pose_covariance.py
   Logic/core/pose_model.py
   Logic/core/pose_thesis.py
   Logic/core/registration.py
   Logic/core/simulate.py
   Logic/core/spot_detection.py
   Logic/core/spot_model.py
+  Logic/core/target_error.py
   Logic/core/thesis_parameters.py
   Logic/core/transforms.py
   Logic/dicom/__init__.py

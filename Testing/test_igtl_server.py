@@ -86,7 +86,7 @@ def test_no_fiducial_and_registrar_error():
     assert out.status_code == 4 and out.pose is None and out.status_text.startswith("not tracked")
 
     class Broken:
-        def register(self, image, previous=None):
+        def register(self, image, previous=None, target=None):
             raise RuntimeError("detector exploded")
 
     out = TrackingPipeline(registrar=Broken()).process(blank)

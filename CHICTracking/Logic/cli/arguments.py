@@ -10,6 +10,8 @@ from typing import NamedTuple
 
 from ..igtl.brp_procedure import Pace
 from ..igtl.brp_protocol import BRPTimeouts
+from ..core.registration import TARGET_TOLERANCE_MM
+from ..core.target_error import PointFrame, TargetPoint
 from ..igtl.brp_session import BRPSettings
 from ..tracking.pipeline import PipelineConfig
 
@@ -43,6 +45,30 @@ def parse_address(text: str, default_host: str = "127.0.0.1") -> Address:
     return Address(host.strip("[]") or default_host, number)
 
 
+def add_target_point_arguments(parser, without: str, default_mm: float = PipelineConfig.max_target_error_mm) -> None:
+    """--target-fiducial or --target-ras, and --max-target-error-mm: the point whose predicted error
+    is reported and decides the precision (`target_point_from_arguments`); ``without`` says what
+    decides when neither is given."""
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--target-fiducial", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                       help="a point fixed to the fiducial (mm, fiducial frame; a tool's tip): its predicted error is "
+                            f"reported and decides the precision instead of the axis and spin standard errors ({without})")
+    where.add_argument("--target-ras", type=float, nargs=3, metavar=("R", "A", "S"),
+                       help="... or a point in scanner RAS (mm): the point of the fiducial the pose puts there")
+    parser.add_argument("--max-target-error-mm", type=float, default=default_mm,
+                        help=f"precision at the target point: its predicted 1σ error at most this (mm, %(default)s: "
+                             f"then {TARGET_TOLERANCE_MM:g} mm at the target is a 3σ event)")
+
+
+def target_point_from_arguments(args) -> TargetPoint | None:
+    """The `TargetPoint` of `add_target_point_arguments` options, or None without one."""
+    if args.target_fiducial is not None:
+        return TargetPoint(tuple(args.target_fiducial), PointFrame.FIDUCIAL)
+    if args.target_ras is not None:
+        return TargetPoint(tuple(args.target_ras), PointFrame.SCANNER)
+    return None
+
+
 def add_gate_arguments(parser, defaults: PipelineConfig) -> None:
     """The fiducial, method, gate and crop options of `serve` and `dicom-serve`, with `defaults`."""
     parser.add_argument("--fiducial", default=defaults.fiducial, help="chic, zframe or a model JSON file")
@@ -69,6 +95,8 @@ def add_gate_arguments(parser, defaults: PipelineConfig) -> None:
     parser.add_argument("--continuity-deg", type=float, default=defaults.continuity_deg,
                         help="... and this rotation (degrees, %(default)s); otherwise the image normal "
                              "decides the symmetry, as for a lone slice")
+    add_target_point_arguments(parser, "none: the TargetToScanner's origin while a target is set, else the axis "
+                                       "and spin standard errors", defaults.max_target_error_mm)
 
 
 def config_from_arguments(args) -> PipelineConfig:
@@ -78,7 +106,8 @@ def config_from_arguments(args) -> PipelineConfig:
                           max_rotation_deg=args.max_step_deg, max_image_age_s=args.max_image_age_ms / 1e3,
                           crop=not args.no_crop, continuity_age_s=args.continuity_s,
                           continuity_mm=args.continuity_mm, continuity_deg=args.continuity_deg,
-                          hint_ras=tuple(args.hint_ras) if args.hint_ras else None)
+                          hint_ras=tuple(args.hint_ras) if args.hint_ras else None,
+                          target_point=target_point_from_arguments(args), max_target_error_mm=args.max_target_error_mm)
 
 
 def add_robot_arguments(parser, robot_help: str = "robot controller (it is the server)") -> None:

@@ -11,7 +11,8 @@
 
 `history` writes one record per received image (``dicom.database.history_rows``): with ``--json``
 (default) one JSON object per line; with ``--csv`` a header row, the matrix flattened to
-``m00..m33``, ``centre_mm`` to ``centre_x_mm``/``centre_y_mm`` and ``crop`` to ``crop_i0..crop_j1``.
+``m00..m33``, ``centre_mm`` to ``centre_x_mm``/``centre_y_mm``, ``crop`` to ``crop_i0..crop_j1`` and
+``target_error_axes_mm`` to ``target_error_axis1_mm..target_error_axis3_mm``.
 ``history --refusals`` lists the data sets refused on receipt instead (``dicom.database.refusal_rows``):
 one line per refusal (time, sender, SOP Instance UID, C-STORE status, whole reason), or ``--json`` /
 ``--csv`` of its fields. ``history --audit`` lists the audit trail instead (``dicom.database.audit_rows``):
@@ -44,6 +45,7 @@ from .arguments import (Address, add_gate_arguments, add_log_level_argument, add
 from .progress import say_compiling
 
 _CSV_MATRIX = [f"m{r}{c}" for r in range(4) for c in range(4)]
+_CSV_TARGET_AXES = [f"target_error_axis{k}_mm" for k in (1, 2, 3)]
 
 
 def add_subcommand(subparsers) -> None:
@@ -205,13 +207,15 @@ def csv_columns() -> list[str]:
             cols += ["centre_x_mm", "centre_y_mm"]
         elif name == "crop":
             cols += ["crop_i0", "crop_i1", "crop_j0", "crop_j1"]
+        elif name == "target_error_axes_mm":
+            cols += _CSV_TARGET_AXES
         else:
             cols.append(name)
     return cols
 
 
 def csv_record(row: dict) -> dict:
-    out = {k: v for k, v in row.items() if k not in ("matrix", "centre_mm", "crop")}
+    out = {k: v for k, v in row.items() if k not in ("matrix", "centre_mm", "crop", "target_error_axes_mm")}
     matrix = row.get("matrix")
     for n, name in enumerate(_CSV_MATRIX):
         out[name] = matrix[n // 4][n % 4] if matrix else None
@@ -219,6 +223,7 @@ def csv_record(row: dict) -> dict:
     out["centre_x_mm"], out["centre_y_mm"] = centre
     crop = row.get("crop") or (None, None, None, None)
     out["crop_i0"], out["crop_i1"], out["crop_j0"], out["crop_j1"] = crop
+    out.update(zip(_CSV_TARGET_AXES, row.get("target_error_axes_mm") or (None, None, None)))
     return out
 
 

@@ -1,4 +1,5 @@
-"""`chic-track register PATH… [--fiducial chic|zframe|FILE] [--method model|thesis] [--json]`
+"""`chic-track register PATH… [--fiducial chic|zframe|FILE] [--method model|thesis]
+[--target-fiducial X Y Z | --target-ras R A S] [--max-target-error-mm MM] [--json]`
 (docs/design.md §6): every slice of every input registered on its own; a file that cannot be read
 is reported on its own line and the rest is registered."""
 from __future__ import annotations
@@ -12,6 +13,7 @@ from ..core.fiducial_model import FiducialModel
 from ..core.image_io import PixelBox, scan_images
 from ..core.kernel_cache import notify_first_compile
 from ..core.registration import Registrar, RegistrationResult
+from .arguments import add_target_point_arguments, target_point_from_arguments
 from .progress import Progress, say_compiling
 
 DESCRIPTION = ("Register every slice of every input on its own. Exit 0 when every slice registered; 1 when "
@@ -29,6 +31,7 @@ def add_subcommand(subparsers) -> None:
                    help="pixel box to search: columns I0..I1-1, rows J0..J1-1 (default: the whole slice)")
     p.add_argument("--hint-ras", type=float, nargs=3, metavar=("R", "A", "S"),
                    help="the symmetry hint of a lone slice: a RAS direction the frame's axis hint points along (default: the image normal)")
+    add_target_point_arguments(p, "none: the axis and spin standard errors decide")
     p.add_argument("--json", action="store_true", help="one JSON line per slice and per unreadable file")
     p.set_defaults(func=run)
 
@@ -46,6 +49,10 @@ def run(args) -> int:
             say(f"--roi {i0} {j0} {i1} {j1} holds no pixel: give I0 J0 I1 J1 with 0 <= I0 < I1 and 0 <= J0 < J1")
             return 2
         roi = PixelBox(i0=i0, j0=j0, i1=i1, j1=j1)
+    if not args.max_target_error_mm > 0:
+        say(f"--max-target-error-mm {args.max_target_error_mm:g}: give a positive length (mm)")
+        return 2
+    target = target_point_from_arguments(args)
     try:
         FiducialModel.load(args.fiducial)
     except ModelError as exc:
@@ -71,7 +78,8 @@ def run(args) -> int:
     with notify_first_compile(lambda: say_compiling("register")):
         # warmed up without --roi: a box that misses the spots would leave the pose kernels cold
         Registrar(args.fiducial, args.method).warm_up()
-        registrar = Registrar(args.fiducial, args.method, roi=roi, hint_ras=args.hint_ras)
+        registrar = Registrar(args.fiducial, args.method, roi=roi, hint_ras=args.hint_ras,
+                              max_target_error_mm=args.max_target_error_mm)
     bar = Progress("register", total)
     refused = 0
     for volumes, labels in inputs:
@@ -80,7 +88,7 @@ def run(args) -> int:
                 with warnings.catch_warnings(record=True) as caught:
                     warnings.simplefilter("always")
                     try:
-                        result = registrar.register(image)
+                        result = registrar.register(image, target=target)
                     except Exception as exc:   # a slice it cannot handle ends no run (as in `serve`)
                         result = RegistrationResult(False, f"registration error: {exc}", method=args.method,
                                                     fiducial=registrar.model.name)
@@ -127,5 +135,8 @@ def describe(result) -> str:
     if not result.ok:
         return f"refused: {result.reason}"
     t = result.thesis
-    return (f"ok, {result.spots} spots, rms {result.rms_residual_mm:.3f} mm, depth {t.depth_mm:.2f} mm, "
+    text = (f"ok, {result.spots} spots, rms {result.rms_residual_mm:.3f} mm, depth {t.depth_mm:.2f} mm, "
             f"elevation {t.elevation_deg:.2f}°, direction {t.direction_deg:.2f}°, twist {t.twist_deg:.2f}°")
+    if result.target_error is not None:
+        text += f", predicted error at the target {result.target_error.rms_mm:.2f} mm"
+    return text

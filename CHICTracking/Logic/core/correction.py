@@ -24,8 +24,8 @@ from .transforms import invert_rigid, log_so3, orthonormalize, rotation_angle_de
 
 @dataclass(frozen=True)
 class GateVerdict:
-    """One gate's decision on a pose or a correction: the gate's ``name`` (registration, quality,
-    target, step, image_age, robot, workphase), ``ok``, and the ``reason`` when not ok."""
+    """One gate's decision on a pose or a correction: the gate's ``name`` (registration, precision,
+    quality, target, step, image_age, robot, workphase), ``ok``, and the ``reason`` when not ok."""
     name: str
     ok: bool
     reason: str = ""

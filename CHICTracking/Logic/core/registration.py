@@ -16,9 +16,11 @@ given. Checks (both methods unless said):
   the previous pose of the same stream when exactly one candidate is continuous with it (``hint``
   "continuity"), else F's axis hint must point along the image normal (or the given direction)
   with a margin; a previous pose that could not decide is named in ``reacquired``;
-* the pose is precise enough: its standard errors (from the fit's Jacobian and the spots'
-  covariances) are within ``MAX_SE`` (axis direction and spin about it 0.6°, depth and centre 0.3 mm), so that an
-  error of 2° or 1 mm would be a 3σ event.
+* the pose is precise enough (:func:`precision_verdict`): its standard errors (from the fit's
+  Jacobian and the spots' covariances) are within ``MAX_SE`` (axis direction and spin about it 0.6°,
+  depth and centre 0.3 mm), so that an error of 2° or 1 mm would be a 3σ event; where a target point
+  is known (``register``'s ``target``), the predicted 1σ error at that point (``core.target_error``)
+  must be at most ``max_target_error_mm`` instead of the axis and spin standard errors.
 """
 from __future__ import annotations
 
@@ -31,14 +33,17 @@ from scipy.stats import chi2 as chi2_dist
 
 from .classification import classify_general, classify_thesis
 from .continuity import ContinuityLimits, choose_continuous
+from .correction import GateVerdict
 from .errors import ConfigurationError, ImageError, Refusal
 from .fiducial_check import find_symmetries
 from .fiducial_model import FiducialModel
 from .image_io import SliceImage
+from .pose_covariance import fiducial_frame_covariance
 from .pose_model import PoseFit, predict_spots, refine_pose, spot_jacobian, start_pose, tilt_sign_partner
 from .pose_thesis import thesis_pose
 from .spot_detection import centroids_gaussian, centroids_otsu, detect_spots
 from .spot_model import fit_spots
+from .target_error import PointError, TargetPoint, point_error
 from .thesis_parameters import ThesisParameters, thesis_parameters_in_plane, thesis_standard_errors
 from .transforms import invert_rigid, orthonormalize, plane_to_scanner
 
@@ -48,12 +53,22 @@ AMBIGUITY_DCHI2 = 9.0
 HINT_MARGIN = 0.05
 # A pose is only as good as its standard errors: 2° and 1 mm are at least 3.3 σ away.
 MAX_SE = {"axis_deg": 0.6, "spin_deg": 0.6, "depth_mm": 0.3, "centre_x_mm": 0.3, "centre_y_mm": 0.3}
+# Where the target point is known, its predicted error replaces the angles' standard errors: an
+# angle matters only through its lever arm to the point.
+ANGLE_SE = ("axis_deg", "spin_deg")
+# The tolerance at the target (mm) that is to be a 3σ event: the default precision at the point.
+TARGET_TOLERANCE_MM = 2.0
+MAX_TARGET_ERROR_MM = round(TARGET_TOLERANCE_MM / 3, 2)
 
 
 @dataclass
 class RegistrationResult:
     """Outcome of one slice. Poses map F → scanner RAS (mm); ``standard_errors`` are 1-σ of the
-    thesis parameters (mm, degrees) and ``axis_deg`` of the axis direction."""
+    thesis parameters (mm, degrees) and ``axis_deg`` of the axis direction; ``covariance`` is the
+    fit's 6x6 pose covariance they come from, over a right perturbation in the fiducial frame
+    (rad, mm; ``core.pose_covariance``), and ``target_error`` the predicted error at the target
+    point the precision was judged at (None without one); both are set once the pose is known,
+    also when it is refused as too imprecise."""
     ok: bool
     reason: str = ""
     fiducial_to_scanner: np.ndarray | None = None
@@ -63,6 +78,8 @@ class RegistrationResult:
     rms_residual_mm: float | None = None
     thesis: ThesisParameters | None = None
     standard_errors: dict | None = None
+    covariance: np.ndarray | None = None
+    target_error: PointError | None = None
     chi2: float | None = None
     dof: int | None = None
     hint: str = ""
@@ -84,7 +101,8 @@ class RegistrationResult:
                 "centre_mm": list(t.centre_mm), "elevation_deg": t.elevation_deg,
                 "direction_deg": t.direction_deg, "twist_deg": t.twist_deg, "method": self.method,
                 "fiducial": self.fiducial, "standard_errors": self.standard_errors, "hint": self.hint,
-                "reacquired": self.reacquired or None}
+                "reacquired": self.reacquired or None,
+                **(self.target_error.as_dict() if self.target_error is not None else {})}
 
 
 @dataclass(frozen=True)
@@ -110,11 +128,13 @@ class Registrar:
     ``roi`` = the ``PixelBox`` to search (None: the whole image); ``centroid`` for the
     thesis method: ``gaussian`` (thesis §5.1.1) or ``otsu``; ``hint_ras``: a fixed RAS direction
     for the symmetry hint instead of the image normal; ``continuity``: the motion bound within
-    which a previous pose decides the symmetry (`ContinuityLimits`; its age bound is the caller's).
+    which a previous pose decides the symmetry (`ContinuityLimits`; its age bound is the caller's);
+    ``max_target_error_mm``: the precision required at a target point (1σ, mm), when one is given.
     """
 
     def __init__(self, fiducial="chic", method: str = "model", roi=None, centroid: str = "gaussian",
-                 max_rms_mm: float = 0.5, hint_ras=None, continuity: ContinuityLimits | None = None):
+                 max_rms_mm: float = 0.5, hint_ras=None, continuity: ContinuityLimits | None = None,
+                 max_target_error_mm: float = MAX_TARGET_ERROR_MM):
         if method not in METHODS:
             raise ConfigurationError(f"method {method!r} is not one of {METHODS}")
         self.model = FiducialModel.load(fiducial)
@@ -124,6 +144,9 @@ class Registrar:
         self.max_rms_mm = max_rms_mm
         self.hint_ras = None if hint_ras is None else np.asarray(hint_ras, float)
         self.continuity = continuity or ContinuityLimits()
+        if not max_target_error_mm > 0:
+            raise ConfigurationError(f"max_target_error_mm {max_target_error_mm!r} is not a positive length (mm)")
+        self.max_target_error_mm = float(max_target_error_mm)
         self.symmetries = find_symmetries(self.model)
 
     # ------------------------------------------------------------------ public
@@ -138,11 +161,13 @@ class Registrar:
         first = self.register(image)
         self.register(image, previous=first.fiducial_to_scanner)   # the tracking path
 
-    def register(self, image: SliceImage, previous=None) -> RegistrationResult:
+    def register(self, image: SliceImage, previous=None, target: TargetPoint | None = None) -> RegistrationResult:
         """Register one slice. ``previous``: the last accepted FiducialToScanner (4x4, RAS mm) of
         the same stream, recent enough to count as evidence, or None for a lone slice. It is the
         fit's start and, when continuous with the result, decides the symmetry; otherwise the
-        result is exactly what the slice alone gives."""
+        result is exactly what the slice alone gives. ``target``: the point whose predicted error
+        decides the precision (a tool's tip in F, a target in RAS), or None for the standard
+        errors alone."""
         t0 = time.perf_counter()
         timings = {}
         result = RegistrationResult(False, method=self.method, fiducial=self.model.name, timings_ms=timings)
@@ -170,10 +195,13 @@ class Registrar:
             result.fiducial_to_scanner = f2s
             result.thesis = thesis_parameters_in_plane(invert_rigid(p2s) @ f2s)
             result.standard_errors = thesis_standard_errors(f2p, fit.covariance)
-            loose = [f"{k} {result.standard_errors[k]:.2f}" for k, v in MAX_SE.items() if result.standard_errors[k] > v]
-            if loose:
+            result.covariance = fiducial_frame_covariance(f2p, fit.covariance)
+            if target is not None:
+                result.target_error = point_error(f2s, result.covariance, target)
+            precision = precision_verdict(result.standard_errors, result.target_error, self.max_target_error_mm)
+            if not precision.ok:
                 result.fiducial_to_scanner = None
-                raise Refusal("pose too imprecise to use: standard error " + ", ".join(loose))
+                raise Refusal(precision.reason)
             result.ok = True
         except (Refusal, ImageError) as exc:
             result.reason = str(exc)
@@ -407,6 +435,22 @@ class Registrar:
         if out.any():
             names = ", ".join(model.names[k] for k in np.asarray(tubes)[out])
             raise Refusal(f"plane outside the measurement range: tube(s) {names} cut at or beyond their ends")
+
+def precision_verdict(standard_errors: dict, target_error: PointError | None,
+                      max_target_error_mm: float = MAX_TARGET_ERROR_MM) -> GateVerdict:
+    """Check 6, the ``precision`` verdict on a pose: every standard error (mm, degrees) within
+    ``MAX_SE``, except that with a ``target_error`` the predicted 1σ error at its point must be at
+    most ``max_target_error_mm`` (mm) in place of the axis and spin standard errors."""
+    checked = MAX_SE if target_error is None else {k: v for k, v in MAX_SE.items() if k not in ANGLE_SE}
+    loose = [f"{k} {standard_errors[k]:.2f}" for k, v in checked.items() if standard_errors[k] > v]
+    if loose:
+        return GateVerdict("precision", False, "pose too imprecise to use: standard error " + ", ".join(loose))
+    # not "<=": an infinite or NaN prediction must fail
+    if target_error is not None and not target_error.rms_mm <= max_target_error_mm:
+        return GateVerdict("precision", False, f"pose too imprecise to use: predicted error at the target "
+                                               f"{target_error.rms_mm:.2f} mm > {max_target_error_mm:g} mm")
+    return GateVerdict("precision", True)
+
 
 def _tube_like(sf, loose: bool) -> np.ndarray:
     """Which fitted spots look like tubes: as bright as the others. Once the template matches each

@@ -23,6 +23,10 @@ What is stored (schema version ``SCHEMA_VERSION``, kept in ``PRAGMA user_version
                   like it the row stands for (refusals and evictions: one row per peer host, action
                   and outcome a minute, ``dicom.audit_store``; 1 for everything else).
 
+Since version 4, ``results`` also holds ``target_error_mm`` and ``target_error_axes_mm``: the
+predicted 1σ error at the target point the precision was judged at (mm; the 1σ ellipsoid's
+semi-axes, largest first, JSON), NULL when there was no point.
+
 Durability: WAL with ``synchronous=FULL`` so a transaction is on disk when ``commit`` returns; a
 C-STORE is acknowledged only after that, which is what makes ``kill -9`` (and power loss) lose
 nothing that was acknowledged.  One ``TrackingDB`` object is shared by the association threads and
@@ -53,7 +57,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from ..core.errors import CHICTrackingError
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 _SCHEMA_V1 = """
 CREATE TABLE sessions (
@@ -169,8 +173,14 @@ def _migrate_2_to_3(conn: sqlite3.Connection) -> None:
     conn.execute("ALTER TABLE audit ADD COLUMN count INTEGER NOT NULL DEFAULT 1")
 
 
+def _migrate_3_to_4_target_error(conn: sqlite3.Connection) -> None:
+    # the predicted error at the target point (issue 24); results stored before have none: NULL
+    conn.execute("ALTER TABLE results ADD COLUMN target_error_mm REAL")
+    conn.execute("ALTER TABLE results ADD COLUMN target_error_axes_mm TEXT")
+
+
 MIGRATIONS: dict[int, Callable[[sqlite3.Connection], None]] = {0: _migrate_0_to_1, 1: _migrate_1_to_2,
-                                                               2: _migrate_2_to_3}
+                                                               2: _migrate_2_to_3, 3: _migrate_3_to_4_target_error}
 
 
 class DatabaseError(CHICTrackingError, RuntimeError):
@@ -392,8 +402,9 @@ class TrackingDB:
             return c.execute(
                 "INSERT INTO results(image_id, ok, reason, matrix, rms_residual_mm, spots,"
                 " spot_positions_ras, depth_mm, centre_mm, elevation_deg, direction_deg, twist_deg,"
-                " method, fiducial, timings_ms, crop, status, committed, committed_unix)"
-                " VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                " method, fiducial, timings_ms, crop, status, committed, committed_unix,"
+                " target_error_mm, target_error_axes_mm)"
+                " VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
                 (image_id, int(ok), result.get("error") or result.get("reason"),
                  _json(result.get("matrix")), result.get("rms_residual_mm"),
                  _spot_count(result.get("spots")), _json(result.get("spot_positions_ras")),
@@ -401,7 +412,8 @@ class TrackingDB:
                  result.get("direction_deg"), result.get("twist_deg"), result.get("method"),
                  result.get("fiducial"), _json(result.get("timings_ms")),
                  _json(list(crop) if crop is not None else None), _json(status),
-                 committed.iso, committed.unix)).lastrowid
+                 committed.iso, committed.unix, result.get("target_error_mm"),
+                 _json(result.get("target_error_axes_mm")))).lastrowid
         # Commit time is taken after the commit returns: that is when the result is durable.
         rid = self._write(insert)
         return StoredResult(rid, time.time())
@@ -442,8 +454,8 @@ def _spot_count(spots) -> int | None:
 HISTORY_FIELDS = ("session_id", "sop_instance_uid", "series_instance_uid", "frame", "source",
                   "slice", "received", "acquisition_time", "ok", "error", "matrix", "spots",
                   "rms_residual_mm", "depth_mm", "centre_mm", "elevation_deg", "direction_deg",
-                  "twist_deg", "method", "fiducial", "crop", "status_code", "status", "published",
-                  "committed", "latency_ms")
+                  "twist_deg", "method", "fiducial", "target_error_mm", "target_error_axes_mm", "crop",
+                  "status_code", "status", "published", "committed", "latency_ms")
 
 
 @dataclass(frozen=True)
@@ -483,11 +495,14 @@ def history_rows(conn: sqlite3.Connection, session_id: int | None = None,
     where = session_filter(conn, session_id, all_sessions, "i.session_id")
     if where is None:
         return []
+    # a database before version 4 (read as it is) has no target error: NULL
+    columns = {r[1] for r in conn.execute("PRAGMA table_info(results)")}
+    target = ", ".join(f"r.{c}" if c in columns else f"NULL AS {c}" for c in ("target_error_mm", "target_error_axes_mm"))
     rows = conn.execute(
         "SELECT i.session_id, i.sop_instance_uid, i.series_instance_uid, i.frame, i.n_frames,"
         " i.file_path, i.received, i.received_unix, i.acquisition_time, r.ok, r.reason, r.matrix,"
         " r.spots, r.rms_residual_mm, r.depth_mm, r.centre_mm, r.elevation_deg, r.direction_deg,"
-        " r.twist_deg, r.method, r.fiducial, r.crop, r.status, r.committed, r.committed_unix,"
+        f" r.twist_deg, r.method, r.fiducial, {target}, r.crop, r.status, r.committed, r.committed_unix,"
         " r.id AS rid"
         f" FROM images i LEFT JOIN results r ON r.image_id = i.id {where.sql} ORDER BY i.id",
         where.params).fetchall()
@@ -517,6 +532,8 @@ def history_rows(conn: sqlite3.Connection, session_id: int | None = None,
             "twist_deg": r["twist_deg"],
             "method": r["method"],
             "fiducial": r["fiducial"],
+            "target_error_mm": r["target_error_mm"],
+            "target_error_axes_mm": json.loads(r["target_error_axes_mm"]) if r["target_error_axes_mm"] else None,
             "crop": json.loads(r["crop"]) if r["crop"] else None,
             "status_code": status.get("code"),
             "status": status.get("text"),

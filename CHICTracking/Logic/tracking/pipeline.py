@@ -30,7 +30,12 @@ this module re-orthonormalized (docs/design.md §1).
 Gates, in order (each yields a `GateVerdict`; the first failure sets the STATUS code):
 
 pose gates -- a pose is published (`FiducialToScanner`) only if all pass:
-  1. ``registration``  the registrar returned ok (else STATUS 4 NOT_FOUND with its reason);
+  1. ``registration``  the registrar returned ok (else STATUS 4 NOT_FOUND with its reason). Its
+                       precision check is judged at the target point when there is one
+                       (`TrackingPipeline.target_point`: `PipelineConfig.target_point`, else the
+                       TargetToScanner's origin while a target is set): the predicted 1σ error
+                       there at most `max_target_error_mm` instead of the axis and spin standard
+                       errors (``core.registration.precision_verdict``);
   2. ``quality``       `PoseGates`: RMS spot residual <= `max_rms_residual_mm` and at least
                        `min_spots` spots, capped at the model's tube count (else STATUS 5
                        ACCESS_DENIED).
@@ -50,14 +55,15 @@ import logging
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from ..core.continuity import ContinuityLimits
 from ..core.correction import GateVerdict, PoseGates, StepLimits, compute_correction
 from ..core.image_io import PixelBox
-from ..core.registration import Registrar
+from ..core.registration import MAX_TARGET_ERROR_MM, Registrar, precision_verdict
+from ..core.target_error import PointError, PointFrame, TargetPoint, point_error
 from ..core.thesis_parameters import thesis_parameters
 from ..core.transforms import orthonormalize, require_rigid
 from .status import VERDICT_CODES, StatusCode
@@ -68,7 +74,11 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class PipelineConfig:
     """Gate thresholds. Lengths mm, angles degrees, times seconds. The pose and step defaults are
-    the core's (`PoseGates`, `StepLimits`): 0.3 mm RMS, 8 spots, 5 mm and 5 degrees per step."""
+    the core's (`PoseGates`, `StepLimits`): 0.3 mm RMS, 8 spots, 5 mm and 5 degrees per step.
+    ``target_point``: the point the precision is judged at (a tool's tip fixed to the fiducial, or
+    a RAS point); None: the TargetToScanner's origin while a target is set, else no point (the
+    axis and spin standard errors). ``max_target_error_mm``: the predicted 1σ error allowed there
+    (``core.registration.MAX_TARGET_ERROR_MM``)."""
     fiducial: str = "chic"
     method: str = "model"
     max_rms_residual_mm: float = PoseGates.max_rms_residual_mm
@@ -81,6 +91,8 @@ class PipelineConfig:
     continuity_mm: float = ContinuityLimits.max_translation_mm
     continuity_deg: float = ContinuityLimits.max_rotation_deg
     hint_ras: tuple | None = None   # the lone-slice symmetry hint (RAS direction); None: the image normal
+    target_point: TargetPoint | None = None
+    max_target_error_mm: float = MAX_TARGET_ERROR_MM
 
     def continuity(self) -> ContinuityLimits:
         return ContinuityLimits(max_translation_mm=self.continuity_mm, max_rotation_deg=self.continuity_deg,
@@ -120,6 +132,12 @@ class TrackingOutput:
     def status_code(self) -> int:
         return VERDICT_CODES[self.status_name]
 
+    @property
+    def target_error(self) -> PointError | None:
+        """The predicted error at the target point the precision was judged at
+        (``core.target_error``), None without a point or a pose."""
+        return getattr(self.result, "target_error", None)
+
     def verdict(self, name: str) -> GateVerdict | None:
         return next((v for v in self.verdicts if v.name == name), None)
 
@@ -151,7 +169,8 @@ class TrackingPipeline:
         self.config = config or PipelineConfig()
         self.continuity = self.config.continuity()
         self.registrar = registrar or Registrar(fiducial=self.config.fiducial, method=self.config.method,
-                                                hint_ras=self.config.hint_ras, continuity=self.continuity)
+                                                hint_ras=self.config.hint_ras, continuity=self.continuity,
+                                                max_target_error_mm=self.config.max_target_error_mm)
         tubes = len(getattr(getattr(self.registrar, "model", None), "tubes", ())) or self.config.min_spots
         self.pose_gates = PoseGates(max_rms_residual_mm=self.config.max_rms_residual_mm,
                                     min_spots=self.config.min_spots).for_tubes(tubes)
@@ -186,6 +205,14 @@ class TrackingPipeline:
     def target(self) -> np.ndarray | None:
         with self._lock:
             return None if self._target is None else self._target.copy()
+
+    def target_point(self, target=None) -> TargetPoint | None:
+        """The point the precision is judged at: the configured one, else the origin (RAS) of
+        ``target`` (a TargetToScanner; by default the current one), else None."""
+        if self.config.target_point is not None:
+            return self.config.target_point
+        target = self.target if target is None else target
+        return None if target is None else TargetPoint(tuple(float(v) for v in target[:3, 3]), PointFrame.SCANNER)
 
     def previous_pose(self, stream) -> np.ndarray | None:
         """The last accepted FiducialToScanner of `stream` (however old), or None."""
@@ -288,12 +315,30 @@ class TrackingPipeline:
     def recheck(self, output: TrackingOutput) -> TrackingOutput:
         """`output` judged again against the current target and clock: the correction and robot
         gates for its pose, the registration and pose gates as they were (they depend on neither).
-        For a front end whose target changes between images (the Slicer module)."""
+        For a front end whose target changes between images (the Slicer module). The precision
+        is judged again at the new target point: a pose too imprecise there is refused as
+        `process` would have refused it."""
         if output.pose is None:
             return output
         kept = [v for v in output.verdicts if v.name in ("registration", "quality")]
         t0 = time.perf_counter()
-        judged = self._judge(output.result, output.pose, kept, output.received_time, output.acquired_time, t0)
+        target = self.target
+        result = output.result
+        precision = GateVerdict("precision", True)
+        covariance = getattr(result, "covariance", None)
+        if covariance is not None:  # another registrar's result keeps the verdict it had
+            point = self.target_point(target)
+            error = None if point is None else point_error(output.pose, covariance, point)
+            precision = precision_verdict(result.standard_errors, error, self.config.max_target_error_mm)
+            # refused here, a copy without its matrix: what the registrar would have given
+            result = (replace(result, target_error=error) if precision.ok else
+                      replace(result, ok=False, reason=precision.reason, fiducial_to_scanner=None, target_error=error))
+        if precision.ok:
+            judged = self._judge(result, output.pose, kept, output.received_time, output.acquired_time, t0, target)
+        else:
+            judged = self._finish("NOT_FOUND", f"not tracked: {precision.reason}",
+                                  [GateVerdict("registration", False, precision.reason)],
+                                  output.received_time, output.acquired_time, t0, result)
         judged.stream, judged.previous_age_s, judged.crop_bounds = output.stream, output.previous_age_s, output.crop_bounds
         _log_refusal(judged)
         return judged
@@ -309,8 +354,9 @@ class TrackingPipeline:
         t0 = time.perf_counter()
         verdicts: list[GateVerdict] = []
         times = (verdicts, received_time, acquired_time, t0)
+        target = self.target
         try:
-            result = self.registrar.register(image, previous=previous)
+            result = self.registrar.register(image, previous=previous, target=self.target_point(target))
         except Exception as exc:  # a bad slice must not stop the stream
             log.exception("registration raised")
             verdicts.append(GateVerdict("registration", False, f"error: {exc}"))
@@ -328,13 +374,13 @@ class TrackingPipeline:
             return self._finish("QUALITY", f"pose refused: {quality_verdict.reason}; {_quality_text(result)}",
                                 *times, result)
         pose = orthonormalize(np.asarray(result.fiducial_to_scanner, dtype=float))
-        return self._judge(result, pose, verdicts, received_time, acquired_time, t0)
+        return self._judge(result, pose, verdicts, received_time, acquired_time, t0, target)
 
-    def _judge(self, result, pose, verdicts, received_time, acquired_time, t0) -> TrackingOutput:
-        """The correction and robot gates for a pose the pose gates passed."""
+    def _judge(self, result, pose, verdicts, received_time, acquired_time, t0, target) -> TrackingOutput:
+        """The correction and robot gates for a pose the pose gates passed, against ``target``
+        (the TargetToScanner read once for the slice, or None)."""
         times = (verdicts, received_time, acquired_time, t0)
         quality = _quality_text(result)
-        target = self.target
         if target is None:
             verdicts.append(GateVerdict("target", False, "no TargetToScanner received"))
             return self._finish("OK", f"tracked; {quality}; no target", *times, result, pose)
@@ -376,6 +422,9 @@ def _quality_text(result) -> str:
     rms = result.rms_residual_mm
     rms_text = "n/a" if rms is None else f"{rms:.3f} mm"
     text = f"spots {result.spots}, rms {rms_text}"
+    error = getattr(result, "target_error", None)
+    if error is not None:
+        text += f", predicted error at the target {error.rms_mm:.2f} mm"
     if getattr(result, "hint", ""):
         text += f", hint {result.hint}"
     if getattr(result, "reacquired", ""):

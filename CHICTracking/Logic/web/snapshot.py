@@ -8,6 +8,7 @@ dicom-serve without OpenIGTLink) into the page's view of that frame:
   as pixel coordinates (i along a row, j down the columns; pixel (0, 0)'s centre is (0, 0)) of the
   full image, also when a tracking-area crop was registered;
 - the thesis parameters and their standard errors (mm, degrees), the RMS residual (mm), the
+  predicted 1σ error at the target point (``target_error_mm``, mm; None without a point), the
   CHICStatus verdict as sent and every gate's verdict with its reason, the correction (mm, degrees);
 - ``image``: rows, columns, pixel spacing (mm), the tube radius (mm) and the default display window
   (the 1st and 99.8th percentiles of the pixels, so that the bright tubes do not wash out the
@@ -115,6 +116,7 @@ def frame_view(image: SliceImage, output, published, model: FiducialModel, frame
         "reacquired": "" if result is None else getattr(result, "reacquired", ""),
         "thesis": _thesis(result),
         "standard_errors": None if errors is None else {k: _number(v) for k, v in errors.items()},
+        "target_error_mm": None if output.target_error is None else _number(output.target_error.rms_mm),
         "correction": _correction(output.correction),
         "pose": None if output.pose is None else [[_number(v, 6) for v in row] for row in output.pose],
         "image": {"rows": int(rows), "cols": int(cols), "spacing_mm": [_number(s) for s in image.spacing_mm],

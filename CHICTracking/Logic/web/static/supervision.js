@@ -88,6 +88,7 @@ function showNumbers(view) {
     setText(`se-${key}`, errors ? fmt(errors[key], 3) : "–");
   }
   setText("se-axis_deg", errors ? fmt(errors.axis_deg, 3) : "–");
+  setText("target-error", fmt(view.target_error_mm, 3));
   setText("rms", fmt(view.rms_mm, 3));
   setText("spots", view.registered || view.spots_found ? String(view.spots_found) : "–");
   setText("hint", view.hint ? `symmetry: ${view.hint}` : "");
