@@ -22,16 +22,17 @@ def rigid_about(axis, angle_deg, translation) -> np.ndarray:
     return rigid(exp_so3(axis * np.radians(angle_deg)), translation)
 
 
-def intake_and_track(db_path, store_dir, files, crop: bool = False, session_name: str = "test"):
+def intake_and_track(db_path, store_dir, files, crop: bool = False, session_name: str = "test", config=None):
     """Take DICOM ``files`` in through the intake and track them all with the worker (``crop``:
-    in the valid tracking area). Returns (open TrackingDB, session id)."""
+    in the valid tracking area; ``config``: a whole PipelineConfig instead). Returns (open
+    TrackingDB, session id)."""
     from CHICTracking.Logic.dicom.database import TrackingDB
     from CHICTracking.Logic.dicom.intake import Intake
     from CHICTracking.Logic.dicom.worker import TrackingWorker
     from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipeline
     db = TrackingDB(db_path)
     session = db.start_session(session_name)
-    worker = TrackingWorker(db, TrackingPipeline(PipelineConfig(crop=crop)))
+    worker = TrackingWorker(db, TrackingPipeline(config or PipelineConfig(crop=crop)))
     intake = Intake(db, store_dir, session, on_stored=lambda o: worker.submit(o.image_ids, o.slices, o.acquired_unix))
     worker.start()
     for path in files:

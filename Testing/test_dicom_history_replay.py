@@ -21,7 +21,8 @@ from CHICTracking.Logic.dicom.database import load_session_poses
 from CHICTracking.Logic.igtl.messages import slice_from_image_message
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
 from CHICTracking.Logic.igtl.transport import IGTLClient, IGTLServer
-from CHICTracking.Logic.tracking.pipeline import TrackingPipeline
+from CHICTracking.Logic.core.target_error import PointFrame, TargetPoint
+from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipeline
 
 REGISTER_FIELDS = {"source", "slice", "ok", "matrix", "spots", "rms_residual_mm", "depth_mm",
                    "centre_mm", "elevation_deg", "direction_deg", "twist_deg", "method", "fiducial"}
@@ -78,6 +79,30 @@ def test_history_csv_and_errors(session_db, tmp_path, capsys):
     assert _history(db, "--session", "99")[0] == 2
     assert "no session 99" in capsys.readouterr().err
     assert _history(tmp_path / "missing.sqlite")[0] == 2
+
+
+def test_history_carries_the_predicted_error_at_the_tool_tip(tmp_path):
+    """dicom-serve with a tool tip: each tracked image's predicted error there is stored and comes
+    back from `history` (JSON as `register --json` gives it, CSV with the axes in columns); an
+    image with no pose has none."""
+    files = write_series(simulated_slices(2, seed=6), tmp_path / "in")
+    files += write_series(simulated_slices(1, shape=(64, 64), fiducial=None), tmp_path / "noise")
+    tip = TargetPoint((0.0, 0.0, 80.0), PointFrame.FIDUCIAL)
+    db, _ = intake_and_track(tmp_path / "t.sqlite", tmp_path / "store", files,
+                             config=PipelineConfig(crop=False, target_point=tip))
+    db.close()
+    code, text = _history(tmp_path / "t.sqlite", "--json")
+    assert code == 0
+    rows = [json.loads(line) for line in text.splitlines()]
+    assert [r["ok"] for r in rows] == [True, True, False]
+    for r in rows[:2]:
+        assert 0 < r["target_error_mm"] < 1.0 and len(r["target_error_axes_mm"]) == 3
+        assert np.hypot.reduce(r["target_error_axes_mm"]) == pytest.approx(r["target_error_mm"], abs=2e-4)
+    assert rows[2]["target_error_mm"] is None and rows[2]["target_error_axes_mm"] is None
+    records = list(csv.DictReader(io.StringIO(_history(tmp_path / "t.sqlite", "--csv")[1])))
+    assert float(records[0]["target_error_axis1_mm"]) == rows[0]["target_error_axes_mm"][0]
+    assert float(records[0]["target_error_mm"]) == rows[0]["target_error_mm"]
+    assert records[2]["target_error_axis3_mm"] == ""
 
 
 def test_replay_streams_every_image_and_the_poses(session_db):

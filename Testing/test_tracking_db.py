@@ -88,6 +88,35 @@ def test_audit_counts_migrate_from_version_2_and_version_2_reads_as_one_each(tmp
     read.close()
 
 
+def test_target_error_columns_migrate_from_version_3(tmp_path):
+    """Version 4 adds the predicted error at the target to ``results``: a version-3 file reads as it
+    is (no error at the target), migrates on open keeping its rows (NULL there), then stores it."""
+    path = tmp_path / "v3.sqlite"
+    conn = connect(path, target_version=3)   # as an older CHICTracking left it
+    conn.execute("INSERT INTO sessions(started, source) VALUES ('2026-01-01T00:00:00+00:00', 'dicom-serve')")
+    conn.execute("INSERT INTO images(session_id, sop_instance_uid, frame, n_frames, sop_class_uid, received,"
+                 " received_unix, rows, columns, ijk_to_ras, file_path, content_sha256)"
+                 " VALUES (1, '1.2.3.1', 0, 1, '1.2.840.10008.5.1.4.1.1.4', '2026-01-01T00:00:01+00:00', 1.0,"
+                 " 4, 5, '[]', '/x/1.dcm', 'd')")
+    conn.execute("INSERT INTO results(image_id, ok, matrix, committed, committed_unix)"
+                 " VALUES (1, 1, '[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]', '2026-01-01T00:00:02+00:00', 2.0)")
+    conn.close()
+    read = tdb.connect_readonly(path)        # read as it is
+    (row,) = history_rows(read, 1)
+    assert row["ok"] is True and row["target_error_mm"] is None and row["target_error_axes_mm"] is None
+    read.close()
+    with TrackingDB(path) as db:             # migrated to the current version
+        assert db.query("PRAGMA user_version")[0][0] == tdb.SCHEMA_VERSION
+        columns = [r[1] for r in db.query("PRAGMA table_info(results)")]
+        assert columns[-2:] == ["target_error_mm", "target_error_axes_mm"]
+        (image,) = _instance(db, 1, "1.2.3.2")
+        db.add_result(image, {"ok": True, "matrix": np.eye(4).tolist(), "target_error_mm": 0.4321,
+                              "target_error_axes_mm": [0.4, 0.15, 0.05]})
+    rows = load_session_poses(path, 1)
+    assert [(r["target_error_mm"], r["target_error_axes_mm"]) for r in rows] == [(None, None),
+                                                                               (0.4321, [0.4, 0.15, 0.05])]
+
+
 def test_not_a_database_is_a_clear_error(tmp_path):
     path = tmp_path / "junk.sqlite"
     path.write_bytes(b"this is not sqlite" * 100)

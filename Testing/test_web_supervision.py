@@ -34,6 +34,7 @@ from support import chic_track, headless_chromium, wait_for
 from CHICTracking.Logic.core.correction import compute_correction
 from CHICTracking.Logic.core.fiducial_model import FiducialModel
 from CHICTracking.Logic.core.image_io import SliceImage, write_dicom_series
+from CHICTracking.Logic.core.registration import MAX_TARGET_ERROR_MM
 from CHICTracking.Logic.core.simulate import (SimulationOptions, add_rician_noise, simulate_slice, spot_truth,
                                               standard_geometry)
 from CHICTracking.Logic.core.thesis_parameters import thesis_parameters
@@ -190,6 +191,9 @@ def test_the_page_shows_the_live_session(browser, session):
         assert shown == pytest.approx(view["thesis"][key], abs=0.006) and sigma == pytest.approx(view["standard_errors"][key], abs=6e-4)
         assert abs(shown - true[key]) < 5 * sigma + 0.006, (key, shown, true[key], sigma)
     assert float(text(browser, "rms")) == pytest.approx(view["rms_mm"], abs=6e-4) and view["rms_mm"] < 0.05
+    # a target is set: the precision is judged at its origin, and the page shows the error there
+    assert float(text(browser, "target-error")) == pytest.approx(view["target_error_mm"], abs=6e-4)
+    assert 0 < view["target_error_mm"] < MAX_TARGET_ERROR_MM
     correction, se = compute_correction(truth, POSES.target), view["standard_errors"]
     assert abs(float(text(browser, "correction-mm")) - correction.distance_mm) < 5 * np.hypot(se["depth_mm"], se["centre_x_mm"]) + 0.006
     assert abs(float(text(browser, "correction-deg")) - correction.angle_deg) < 5 * np.hypot(se["axis_deg"], se["spin_deg"]) + 0.006
