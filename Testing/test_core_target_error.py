@@ -136,3 +136,15 @@ def test_a_fiducial_point_does_not_depend_on_the_pose():
     ras = TargetPoint((5.0, 6.0, 7.0), PointFrame.SCANNER)
     assert np.allclose(ras.in_fiducial(rigid(exp_so3([0.3, 0.1, 0.2]), [5.0, 6.0, 7.0])), 0.0)
     assert ras.as_dict() == {"frame": "scanner", "position_mm": [5.0, 6.0, 7.0]}
+
+
+def test_the_bench_compares_the_gates_on_the_harder_conditions():
+    """`chic-track bench --sections target`: every slice judged by each gate once; the farther the
+    point, the fewer accepted (the lever arm grows the error), and the counts add up."""
+    from CHICTracking.Logic.bench.accuracy import HARDER_CONDITIONS, target_gates
+    out = target_gates(2 * len(HARDER_CONDITIONS), np.random.default_rng(3))
+    every = out["all"]
+    assert {h["n"] for h in every.values()} == {2 * len(HARDER_CONDITIONS)}
+    assert {h["n"] for h in out["all combined"].values()} == {2}
+    near, middle, far = (every[f"point {arm} mm"]["ok"] for arm in (20, 80, 120))
+    assert far <= middle <= near <= every["axis/spin"]["n"] and far > 0

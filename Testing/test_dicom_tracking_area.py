@@ -69,7 +69,7 @@ def test_a_crop_that_loses_the_fiducial_is_retried_at_full_size(slices, first_po
         pipeline._streams["s"].pose = shifted
     seen = []
     register = pipeline.registrar.register
-    pipeline.registrar.register = lambda image, previous=None: seen.append(image.pixels.shape) or register(image, previous)
+    pipeline.registrar.register = lambda image, previous=None, target=None: seen.append(image.pixels.shape) or register(image, previous, target)
     out = pipeline.process(slices[1], stream="s")
     assert len(seen) == 2 and seen[0] != slices[1].pixels.shape and seen[1] == slices[1].pixels.shape
     assert out.pose is not None and out.crop_bounds is None

@@ -1,6 +1,7 @@
 """`chic-track bench --out DIR`: accuracy, robustness and speed of both methods on simulated
 slices (thesis §5.3.2 groups, the 25-group protocol of Table 6-2, docs/design.md §4 harder conditions),
-the Cramér–Rao bound of the same images, per-stage timings, plots, and the Z-frame real images.
+the Cramér–Rao bound of the same images, the precision gate at a target point against the
+axis/spin gate on the harder conditions, per-stage timings, plots, and the Z-frame real images.
 
 Every noise draw is registered by both methods from the same image. Errors are estimate − truth
 in the thesis parameters (mm, degrees; angles wrapped), plus the angle between the estimated and
@@ -9,6 +10,7 @@ true axes ("axis"). Direction is undefined at zero tilt and left out of its stat
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,8 +20,9 @@ from scipy.spatial.transform import Rotation
 from ..core.crlb import pose_crlb
 from ..core.fiducial_model import FiducialModel
 from ..core.image_io import SliceImage
-from ..core.registration import Registrar
+from ..core.registration import MAX_TARGET_ERROR_MM, TARGET_TOLERANCE_MM, Registrar, precision_verdict
 from ..core.simulate import SimulationOptions, add_rician_noise, render_slice, standard_geometry
+from ..core.target_error import PointFrame, TargetPoint, point_error
 from ..core.thesis_parameters import pose_from_thesis_parameters, thesis_parameters, wrap_deg
 from ..core.transforms import angle_between_deg, invert_rigid, rotation_angle_deg
 from .zframe_reference import zframe_report
@@ -130,16 +133,22 @@ HARDER_CONDITIONS = ("sigma 100", "gain 55-100%", "bubbles", "missing spot", "bl
                      "all combined")
 
 
-def harder_conditions(registrars, n_total, rng, step=lambda: None) -> dict:
-    """Registration rate and worst accepted error per harder condition (and all combined), over
-    `n_total` random poses split evenly: {condition: {method: {n, ok, bad_ok (accepted yet off by more
-    than 1 mm or 2 deg), max_t (mm), max_r (deg), reasons}}}."""
+@dataclass(frozen=True)
+class HarderImage:
+    """One slice of the harder conditions: its ``condition``, the ``image``, the true
+    FiducialToScanner ``truth`` (RAS, mm) and the slice's ``geometry`` (IJKToRAS)."""
+    condition: str
+    image: SliceImage
+    truth: np.ndarray
+    geometry: np.ndarray
+
+
+def harder_images(n_total, rng):
+    """`n_total` random poses split evenly over the harder conditions (docs/design.md §4), in the
+    order of HARDER_CONDITIONS: a generator of :class:`HarderImage`."""
     model = FiducialModel.load("chic")
-    conditions = HARDER_CONDITIONS
-    per = max(n_total // len(conditions), 1)
-    out = {}
-    for cond in conditions:
-        out[cond] = {m: {"n": 0, "ok": 0, "bad_ok": 0, "max_t": 0.0, "max_r": 0.0, "reasons": {}} for m in registrars}
+    per = max(n_total // len(HARDER_CONDITIONS), 1)
+    for cond in HARDER_CONDITIONS:
         for _ in range(per):
             allc = cond == "all combined"
             shape = (256, 256) if cond == "256x256" or allc else (160, 160)
@@ -160,20 +169,74 @@ def harder_conditions(registrars, n_total, rng, step=lambda: None) -> dict:
             truth = pose_from_thesis_parameters(rng.uniform(-15, 15), rng.uniform(0, 30), rng.uniform(0, 360),
                                                 rng.uniform(-180, 180), centre, geom)
             image = SliceImage(add_rician_noise(render_slice(model, truth, geom, opts, rng), opts.sigma, rng), geom)
-            for m, reg in registrars.items():
-                r = reg.register(image)
-                h = out[cond][m]
-                h["n"] += 1
-                if r.ok:
+            yield HarderImage(cond, image, truth, geom)
+
+
+def harder_conditions(registrars, n_total, rng, step=lambda: None) -> dict:
+    """Registration rate and worst accepted error per harder condition (and all combined), over
+    `n_total` random poses split evenly: {condition: {method: {n, ok, bad_ok (accepted yet off by more
+    than 1 mm or 2 deg), max_t (mm), max_r (deg), reasons}}}."""
+    out = {cond: {m: {"n": 0, "ok": 0, "bad_ok": 0, "max_t": 0.0, "max_r": 0.0, "reasons": {}} for m in registrars}
+           for cond in HARDER_CONDITIONS}
+    for shot in harder_images(n_total, rng):
+        for m, reg in registrars.items():
+            r = reg.register(shot.image)
+            h = out[shot.condition][m]
+            h["n"] += 1
+            if r.ok:
+                h["ok"] += 1
+                e = _errors(r.fiducial_to_scanner, shot.truth, shot.geometry)
+                h["max_t"] = max(h["max_t"], e["translation"])
+                h["max_r"] = max(h["max_r"], e["rotation"])
+                h["bad_ok"] += e["translation"] > 1.0 or e["rotation"] > 2.0
+            else:
+                key = r.reason.split(":")[0].split("(")[0].strip()
+                h["reasons"][key] = h["reasons"].get(key, 0) + 1
+        step()
+    return out
+
+
+TARGET_LEVER_ARMS_MM = (20.0, 80.0, 120.0)
+
+
+def target_gates(n_total, rng, step=lambda: None, lever_arms_mm=TARGET_LEVER_ARMS_MM) -> dict:
+    """The precision gate at a target point against the axis/spin gate, on the harder conditions
+    (model method): each slice is registered once without a precision limit at the point, then
+    judged by ``precision_verdict`` with no point (the axis and spin standard errors) and with a
+    point on F's axis ``lever_arms_mm`` from its origin (the default ``MAX_TARGET_ERROR_MM``).
+    Returns {"all" | "all combined": {gate: {n, ok, wrong (accepted yet off by more than 1 mm or
+    2 deg), off_mm ({lever arm: accepted yet more than TARGET_TOLERANCE_MM off at that point})}}},
+    the gates named "axis/spin" and "point L mm"."""
+    points = {arm: TargetPoint((0.0, 0.0, float(arm)), PointFrame.FIDUCIAL) for arm in lever_arms_mm}
+    gates = ["axis/spin"] + [f"point {arm:g} mm" for arm in lever_arms_mm]
+    out = {part: {g: {"n": 0, "ok": 0, "wrong": 0, "off_mm": {arm: 0 for arm in lever_arms_mm}} for g in gates}
+           for part in ("all", "all combined")}
+    registrar = Registrar("chic", max_target_error_mm=math.inf)
+    for shot in harder_images(n_total, rng):
+        r = registrar.register(shot.image, target=points[lever_arms_mm[0]])
+        parts = ("all", "all combined") if shot.condition == "all combined" else ("all",)
+        for part in parts:
+            for g in gates:
+                out[part][g]["n"] += 1
+        step()
+        if not r.ok:
+            continue
+        e = _errors(r.fiducial_to_scanner, shot.truth, shot.geometry)
+        wrong = e["translation"] > 1.0 or e["rotation"] > 2.0
+        off = {arm: float(np.linalg.norm((r.fiducial_to_scanner - shot.truth)[:3] @ np.r_[p.position_mm, 1.0]))
+               for arm, p in points.items()}
+        verdicts = {"axis/spin": precision_verdict(r.standard_errors, None)}
+        for arm, p in points.items():
+            verdicts[f"point {arm:g} mm"] = precision_verdict(r.standard_errors,
+                                                              point_error(r.fiducial_to_scanner, r.covariance, p))
+        for part in parts:
+            for g, verdict in verdicts.items():
+                if verdict.ok:
+                    h = out[part][g]
                     h["ok"] += 1
-                    e = _errors(r.fiducial_to_scanner, truth, geom)
-                    h["max_t"] = max(h["max_t"], e["translation"])
-                    h["max_r"] = max(h["max_r"], e["rotation"])
-                    h["bad_ok"] += e["translation"] > 1.0 or e["rotation"] > 2.0
-                else:
-                    key = r.reason.split(":")[0].split("(")[0].strip()
-                    h["reasons"][key] = h["reasons"].get(key, 0) + 1
-            step()
+                    h["wrong"] += wrong
+                    for arm in lever_arms_mm:
+                        h["off_mm"][arm] += off[arm] > TARGET_TOLERANCE_MM
     return out
 
 
@@ -200,7 +263,7 @@ def _plots(rows, out: Path):
     plt.close(fig)
 
 
-SECTIONS = ("thesis-groups", "protocol", "harder", "timing", "zframe")
+SECTIONS = ("thesis-groups", "protocol", "harder", "target", "timing", "zframe")
 
 
 @dataclass(frozen=True)
@@ -247,7 +310,7 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
     depths = np.arange(options.depths) * 2.0 - (options.depths - 1)
     protocol = [(f"twist {tw} tilt {ti} depth {d:g}", (float(d), ti, ti, tw)) for tw in TWISTS_25 for ti in TILTS_25 for d in depths]
     n_total = (("thesis-groups" in sections) * len(thesis_groups) + ("protocol" in sections) * len(protocol)) * options.draws \
-        + ("harder" in sections) * len(HARDER_CONDITIONS) * max(options.harder // len(HARDER_CONDITIONS), 1)
+        + (("harder" in sections) + ("target" in sections)) * len(HARDER_CONDITIONS) * max(options.harder // len(HARDER_CONDITIONS), 1)
     done = 0
 
     def step():
@@ -294,6 +357,19 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
                 lines.append("      model refusals: " + "; ".join(f"{n}x {r}" for r, n in top))
         text.append("\n".join(lines))
         report["harder"] = hard
+
+    if "target" in sections:
+        gates = target_gates(options.harder, rng, step)
+        arms = "/".join(f"{a:g}" for a in TARGET_LEVER_ARMS_MM)
+        lines = [f"Precision gate at a target point on F's axis (<= {MAX_TARGET_ERROR_MM:g} mm 1σ) against the axis/spin "
+                 f"gate (<= 0.6°), harder conditions (model method)",
+                 f"  {'':14}{'gate':14}{'accepted':>10}{'ok but >1 mm/2°':>17}   >{TARGET_TOLERANCE_MM:g} mm off at {arms} mm"]
+        for part, per in gates.items():
+            for g, h in per.items():
+                lines.append(f"  {part:14}{g:14}{h['ok']:5d}/{h['n']:<4d}{h['wrong']:13d}   "
+                             + "/".join(str(h["off_mm"][a]) for a in TARGET_LEVER_ARMS_MM))
+        text.append("\n".join(lines))
+        report["target"] = gates
 
     if "timing" in sections:
         timing = {f"{s[0]}x{s[1]}": _timing(registrars, s, options.timing_images, rng) for s in ((160, 160), (256, 256))}

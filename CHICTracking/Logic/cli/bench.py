@@ -22,7 +22,8 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--draws", type=int, default=_DEFAULTS.draws, help="noise draws per pose")
     p.add_argument("--depths", type=int, default=_DEFAULTS.depths, help="slices per 25-protocol group (2 mm steps)")
     p.add_argument("--harder", type=int, default=_DEFAULTS.harder,
-                   help=f"random poses, split evenly over the {len(HARDER_CONDITIONS)} harder conditions "
+                   help=f"random poses, split evenly over the {len(HARDER_CONDITIONS)} harder conditions (also for "
+                        f"the target-point gate) "
                         f"(rounded down to a multiple of {len(HARDER_CONDITIONS)}, at least {len(HARDER_CONDITIONS)})")
     p.add_argument("--quick", action="store_true",
                    help=f"a small run ({_QUICK.draws} draws, {_QUICK.depths} depths, {_QUICK.harder} harder poses, "
