@@ -120,7 +120,8 @@ def test_serve_and_dicom_serve_share_one_set_of_gate_defaults():
     serve = parser.parse_args(["serve"])
     dicom = parser.parse_args(["dicom-serve", "--db", "x.sqlite"])
     gates = ("max_rms_mm", "min_spots", "max_step_mm", "max_step_deg", "max_image_age_ms", "continuity_s",
-             "continuity_mm", "continuity_deg", "fiducial", "method", "no_crop")
+             "continuity_mm", "continuity_deg", "fiducial", "method", "no_crop", "max_target_error_mm",
+             "target_fiducial", "target_ras")
     assert {g: getattr(dicom, g) for g in gates} == {g: getattr(serve, g) for g in gates}
     defaults = PipelineConfig()
     assert (serve.max_rms_mm, serve.max_step_mm, serve.max_step_deg) == (
@@ -128,7 +129,27 @@ def test_serve_and_dicom_serve_share_one_set_of_gate_defaults():
     # every gate value README and the user docs show is that default
     readme = "\n".join(path.read_text() for path in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))])
     shown = {"--max-rms-mm": defaults.max_rms_residual_mm, "--max-step-mm": defaults.max_translation_mm,
-             "--max-step-deg": defaults.max_rotation_deg, "--min-spots": defaults.min_spots}
+             "--max-step-deg": defaults.max_rotation_deg, "--min-spots": defaults.min_spots,
+             "--max-target-error-mm": defaults.max_target_error_mm}
     for option, value in shown.items():
         for found in re.findall(rf"{option} ([0-9.]+)", readme):
             assert float(found) == value, f"README shows {option} {found}, the default is {value}"
+
+
+def test_the_target_point_options_reach_every_front_ends_pipeline():
+    """`register`, `serve` and `dicom-serve` take the same target point options; the servers' reach
+    their PipelineConfig (the point the precision is judged at, and its limit)."""
+    from CHICTracking.Logic.cli.arguments import config_from_arguments
+    from CHICTracking.Logic.core.target_error import PointFrame, TargetPoint
+    parser = build_parser()
+    for words in (["serve"], ["dicom-serve", "--db", "x.sqlite"]):
+        tip = config_from_arguments(parser.parse_args([*words, "--target-fiducial", "0", "0", "80",
+                                                       "--max-target-error-mm", "0.5"]))
+        assert tip.target_point == TargetPoint((0.0, 0.0, 80.0), PointFrame.FIDUCIAL) and tip.max_target_error_mm == 0.5
+        ras = config_from_arguments(parser.parse_args([*words, "--target-ras", "1", "2", "3"]))
+        assert ras.target_point == TargetPoint((1.0, 2.0, 3.0), PointFrame.SCANNER)
+        assert config_from_arguments(parser.parse_args(words)).target_point is None
+    register = parser.parse_args(["register", "x.nrrd"])
+    assert register.max_target_error_mm == PipelineConfig().max_target_error_mm and register.target_fiducial is None
+    out = run("serve", "--max-target-error-mm", "-1", "--duration", "0.1")
+    assert out.returncode == 2 and "max_target_error_mm -1.0 is not a positive length (mm)" in out.stderr
