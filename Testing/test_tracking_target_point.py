@@ -37,7 +37,9 @@ def noisy():
 
 
 def test_without_a_point_the_axis_and_spin_standard_errors_decide(noisy, standard):
-    out = TrackingPipeline().process(noisy)
+    pipeline = TrackingPipeline()
+    out = pipeline.process(noisy)
+    assert pipeline.target_point() is None
     assert out.status_name == "NOT_FOUND" and out.pose is None and out.target_error is None
     assert out.verdict("registration").reason.startswith("pose too imprecise to use: standard error axis_deg")
     ok = TrackingPipeline().process(standard)
@@ -54,7 +56,7 @@ def test_a_target_is_judged_at_its_origin(noisy):
     assert out.status_name == "OK" and out.robot_ok, out.status_text
     assert out.result.standard_errors["axis_deg"] > MAX_SE["axis_deg"]
     error = out.target_error
-    assert error.point == TargetPoint(tuple(target[:3, 3]), PointFrame.SCANNER)
+    assert error.point == TargetPoint(tuple(target[:3, 3]), PointFrame.SCANNER) == pipeline.target_point()
     assert error.rms_mm < MAX_TARGET_ERROR_MM / 3
     assert f"predicted error at the target {error.rms_mm:.2f} mm" in out.status_text
 
@@ -74,7 +76,7 @@ def test_a_configured_tool_tip_is_the_point_whatever_the_target(standard):
     pipeline = TrackingPipeline(PipelineConfig(target_point=tip))
     pipeline.set_target(along_axis(POSE, 0.5))
     out = pipeline.process(standard)
-    assert out.status_name == "NOT_FOUND" and out.target_error.point == tip
+    assert out.status_name == "NOT_FOUND" and out.target_error.point == tip == pipeline.target_point()
     assert "predicted error at the target" in out.status_text
     lenient = TrackingPipeline(PipelineConfig(target_point=tip, max_target_error_mm=5.0)).process(standard)
     assert lenient.status_name == "OK" and lenient.target_error.point == tip

@@ -436,6 +436,7 @@ class Registrar:
             names = ", ".join(model.names[k] for k in np.asarray(tubes)[out])
             raise Refusal(f"plane outside the measurement range: tube(s) {names} cut at or beyond their ends")
 
+
 def precision_verdict(standard_errors: dict, target_error: PointError | None,
                       max_target_error_mm: float = MAX_TARGET_ERROR_MM) -> GateVerdict:
     """Check 6, the ``precision`` verdict on a pose: every standard error (mm, degrees) within

@@ -206,12 +206,15 @@ class TrackingPipeline:
         with self._lock:
             return None if self._target is None else self._target.copy()
 
-    def target_point(self, target=None) -> TargetPoint | None:
-        """The point the precision is judged at: the configured one, else the origin (RAS) of
-        ``target`` (a TargetToScanner; by default the current one), else None."""
+    def target_point(self) -> TargetPoint | None:
+        """The point the precision is judged at now: the configured one, else the current
+        TargetToScanner's origin (RAS), else None."""
+        return self._point_for(self.target)
+
+    def _point_for(self, target) -> TargetPoint | None:
+        """`target_point` for the TargetToScanner ``target`` (4x4 RAS, or None) read once."""
         if self.config.target_point is not None:
             return self.config.target_point
-        target = self.target if target is None else target
         return None if target is None else TargetPoint(tuple(float(v) for v in target[:3, 3]), PointFrame.SCANNER)
 
     def previous_pose(self, stream) -> np.ndarray | None:
@@ -327,7 +330,7 @@ class TrackingPipeline:
         precision = GateVerdict("precision", True)
         covariance = getattr(result, "covariance", None)
         if covariance is not None:  # another registrar's result keeps the verdict it had
-            point = self.target_point(target)
+            point = self._point_for(target)
             error = None if point is None else point_error(output.pose, covariance, point)
             precision = precision_verdict(result.standard_errors, error, self.config.max_target_error_mm)
             # refused here, a copy without its matrix: what the registrar would have given
@@ -356,7 +359,7 @@ class TrackingPipeline:
         times = (verdicts, received_time, acquired_time, t0)
         target = self.target
         try:
-            result = self.registrar.register(image, previous=previous, target=self.target_point(target))
+            result = self.registrar.register(image, previous=previous, target=self._point_for(target))
         except Exception as exc:  # a bad slice must not stop the stream
             log.exception("registration raised")
             verdicts.append(GateVerdict("registration", False, f"error: {exc}"))
