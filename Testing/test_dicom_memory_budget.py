@@ -8,7 +8,6 @@ Decoded frames are float32 where that is exact (16-bit samples), float64 where i
 
 The tracker is held busy by a result hook that waits (`on_result` runs on the worker's thread with
 the tracked frame still reserved), so the backlog is there whatever the machine's speed."""
-import shutil
 import threading
 import tracemalloc
 

@@ -14,15 +14,13 @@ import shutil
 import socket
 import ssl
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pydicom
 import pytest
 from pynetdicom import AE
 from pynetdicom.sop_class import MRImageStorage, Verification
-from support import wait_for
+from support import WAIT_S, chic_listening, stop, wait_for
 
 from CHICTracking.Logic.bench.dicom_intake import dcmtk_tool, simulated_slices, storescu, write_series
 from CHICTracking.Logic.cli.main import build_parser, main
@@ -33,7 +31,6 @@ from CHICTracking.Logic.igtl.access import PeerSet
 from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipeline
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl command not installed")
-CHIC_TRACK = Path(sys.executable).with_name("chic-track")
 
 
 def _openssl(folder, *args):
@@ -170,7 +167,7 @@ def test_an_ae_title_not_on_the_list_or_a_host_not_allowed_is_refused_and_nothin
     assert stored_uids(server) == [uid]
     assert server.db.query("SELECT COUNT(*) FROM results")[0][0] == 1
     assert [p.name for p in (tmp_path / "store").rglob("*.dcm")] == [f"{uid}.dcm"]
-    assert server.refused_associations == 1 and server.refused_connections == 1
+    assert wait_for(lambda: server.refused_associations == 1 and server.refused_connections == 1)
     scp.stop(server)
     rows = audit_rows(tmp_path / "db.sqlite", capsys)
     assert [(r["action"], r["outcome"], r["identity"], r["peer"].rsplit(":", 1)[0]) for r in rows] == [
@@ -189,8 +186,9 @@ def test_an_association_calling_another_ae_title_is_rejected_unless_any_is_accep
     assert server.refused_associations == 2
     scp.stop(server)
     rows = audit_rows(tmp_path / "db.sqlite", capsys)
-    assert [(r["action"], r["outcome"]) for r in rows] == [("association", "refused")] * 2
-    assert all("called AE title 'WRONG' is not ours (CHICTRACK" in r["reason"] for r in rows)
+    # both from one host within a minute: one row with their count (the audit trail's flood bound)
+    assert [(r["action"], r["outcome"], r["count"]) for r in rows] == [("association", "refused", 2)]
+    assert "called AE title 'WRONG' is not ours (CHICTRACK" in rows[0]["reason"]
     relaxed = scp(policy=AssociationPolicy(any_called_aet=True))
     assert storescu("127.0.0.1", relaxed.port, images[:1], aet="SCANNER", called="WRONG").returncode == 0
     assert stored_uids(relaxed) == [pydicom.dcmread(images[0]).SOPInstanceUID]
@@ -199,8 +197,8 @@ def test_an_association_calling_another_ae_title_is_rejected_unless_any_is_accep
 def test_silent_sockets_from_a_foreign_host_cost_nothing_and_are_logged_once(scp, images, tmp_path, capsys, caplog):
     """10 silent connections from a host outside --allow-host held pynetdicom's 10 association
     slots until the ACSE timeout: the scanner was refused "local limit exceeded", and nothing was
-    logged. Now each is closed as it is accepted; one log line and audit row for the host while
-    it keeps trying, the rest counted into the next (here: at shutdown)."""
+    logged. Now each is closed as it is accepted; one log line and one audit row for the host while
+    it keeps trying, which counts them all (the audit trail's row a minute per host and kind)."""
     caplog.set_level(logging.INFO, logger="CHICTracking")
     server = scp(policy=AssociationPolicy(hosts=PeerSet.parse(["127.0.0.1/32"])))
     foreign = silent_sockets(server.port, "127.0.0.5", 10)
@@ -216,9 +214,8 @@ def test_silent_sockets_from_a_foreign_host_cost_nothing_and_are_logged_once(scp
     assert len([r for r in caplog.records if "127.0.0.5" in r.getMessage()]) == 1
     scp.stop(server)
     rows = [r for r in audit_rows(tmp_path / "db.sqlite", capsys) if r["action"] == "connection"]
-    assert [(r["outcome"], r["peer"]) for r in rows] == [("refused", "127.0.0.5")] * 2
+    assert [(r["outcome"], r["peer"], r["count"]) for r in rows] == [("refused", "127.0.0.5", 10)]
     assert rows[0]["reason"] == "host 127.0.0.5 not in --allow-host (127.0.0.1/32)"
-    assert rows[1]["reason"].startswith("9 connections refused since the last report: host 127.0.0.5 not in")
 
 
 def test_an_allowed_host_holds_only_its_own_share_and_silent_sockets_end_at_the_acse_timeout(scp, images, tmp_path,
@@ -241,7 +238,7 @@ def test_an_allowed_host_holds_only_its_own_share_and_silent_sockets_end_at_the_
     assert server.refused_connections == 2
     scp.stop(server)
     rows = [r for r in audit_rows(tmp_path / "db.sqlite", capsys) if r["action"] == "connection"]
-    assert [r["peer"] for r in rows] == ["127.0.0.3"] * 2
+    assert [(r["peer"], r["count"]) for r in rows] == [("127.0.0.3", 2)]
     assert rows[0]["reason"] == "host 127.0.0.3 already holds 8 connections (--max-associations-per-host 8)"
 
 
@@ -271,7 +268,7 @@ def test_a_silent_peer_does_not_hold_off_tls_associations(scp, pki):
     silent = socket.create_connection(("127.0.0.1", server.port))
     try:
         # accepted after the silent one: a listen backlog is first in, first out
-        raw = socket.create_connection(("127.0.0.1", server.port), timeout=5)
+        raw = socket.create_connection(("127.0.0.1", server.port), timeout=WAIT_S)
         with client_context(pki, "client").wrap_socket(raw, server_hostname="127.0.0.1") as tls:
             assert tls.version() in ("TLSv1.2", "TLSv1.3")
     finally:
@@ -300,23 +297,22 @@ def test_dicom_serve_listens_on_loopback_unless_told_and_takes_the_peer_options(
     assert (defaults.aet, defaults.accept_any_called_aet, defaults.acse_timeout_s, defaults.max_associations_per_host,
             defaults.memory_budget_mb, defaults.memory_wait_s) == ("CHICTRACK", False, 5.0, 8, 1024.0, 10.0)
     db = tmp_path / "cli.sqlite"
-    serve = subprocess.Popen([str(CHIC_TRACK), "dicom-serve", "--listen", "127.0.0.1:0", "--db", str(db),
-                              "--allow-aet", "SCANNER", "--allow-host", "127.0.0.1", "--tls-cert",
-                              str(pki / "server.pem"), "--tls-key", str(pki / "server.key"), "--tls-ca",
-                              str(pki / "ca.pem"), "--log-level", "warning"], stdout=subprocess.PIPE, text=True)
+    serve, ports = chic_listening("dicom-serve", "--listen", "127.0.0.1:0", "--db", str(db), "--allow-aet", "SCANNER",
+                                  "--allow-host", "127.0.0.1", "--tls-cert", str(pki / "server.pem"), "--tls-key",
+                                  str(pki / "server.key"), "--tls-ca", str(pki / "ca.pem"), "--log-level", "warning",
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        line = serve.stdout.readline()
-        assert line.startswith("dicom-serve listening on 127.0.0.1:"), line
-        port = int(line.split()[3].rsplit(":", 1)[1])
+        port = ports["dicom"]
         tls = client_context(pki, "client")
         assert rejection(associate(port, aet="OTHER", tls=tls)) == (1, 1, 3)
         assert not associate(port, source="127.0.0.2", tls=tls).is_established   # closed on accept
         assert store(associate(port, tls=tls), images[0]) == 0x0000
-        serve.terminate()
-        out, _ = serve.communicate(timeout=60)
+        out, err = stop(serve)
     finally:
-        serve.kill()
-    assert serve.returncode == 0 and "images 1" in out
+        if serve.poll() is None:
+            serve.kill()
+            serve.communicate()
+    assert serve.returncode == 0 and "images 1" in out, err
     capsys.readouterr()
     assert main(["history", "--db", str(db), "--audit"]) == 0
     text = capsys.readouterr().out.splitlines()
