@@ -9,8 +9,9 @@ dicom-serve without OpenIGTLink) into the page's view of that frame:
   full image, also when a tracking-area crop was registered;
 - the thesis parameters and their standard errors (mm, degrees), with ``direction_defined`` False
   when the elevation is within 2σ of 0 (``core.direction_rule.direction_defined``: the page then
-  shows the direction and its error as undefined), the RMS residual (mm), the CHICStatus verdict as
-  sent and every gate's verdict with its reason and its label (`GATE_LABELS`), the correction (mm,
+  shows the direction and its error as undefined), the RMS residual (mm), the predicted 1σ error at
+  the target point (``target_error_mm``, mm; None without a point), the CHICStatus verdict as sent
+  and every gate's verdict with its reason and its label (`GATE_LABELS`), the correction (mm,
   degrees);
 - ``image``: rows, columns, pixel spacing (mm), the tube radius (mm) and the default display window
   (the 1st and 99.8th percentiles of the pixels, so that the bright tubes do not wash out the
@@ -134,6 +135,7 @@ def frame_view(image: SliceImage, output, published, model: FiducialModel, frame
         "reacquired": "" if result is None else getattr(result, "reacquired", ""),
         "thesis": _thesis(result),
         "standard_errors": None if errors is None else {k: _number(v) for k, v in errors.items()},
+        "target_error_mm": None if output.target_error is None else _number(output.target_error.rms_mm),
         "direction_defined": _direction_defined(result),
         "correction": _correction(output.correction),
         "pose": None if output.pose is None else [[_number(v, 6) for v in row] for row in output.pose],

@@ -96,6 +96,7 @@ function showNumbers(view) {
   if (undefinedDirection) { setText("thesis-direction_deg", UNDEFINED); setText("se-direction_deg", UNDEFINED); }
   $("thesis-direction_deg").title = undefinedDirection ? "undefined: the elevation is within 2σ of 0" : "";
   setText("se-axis_deg", errors ? fmt(errors.axis_deg, 3) : "–");
+  setText("target-error", fmt(view.target_error_mm, 3));
   setText("rms", fmt(view.rms_mm, 3));
   setText("spots", view.registered || view.spots_found ? String(view.spots_found) : "–");
   setText("hint", view.hint ? `symmetry: ${view.hint}` : "");
