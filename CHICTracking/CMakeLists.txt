@@ -59,6 +59,8 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/dicom/peer_policy.py
   Logic/dicom/publish.py
   Logic/dicom/replay.py
+  Logic/dicom/result_record.py
+  Logic/dicom/serve_record.py
   Logic/dicom/server.py
   Logic/dicom/tls.py
   Logic/dicom/worker.py

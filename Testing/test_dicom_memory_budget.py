@@ -22,7 +22,7 @@ from CHICTracking.Logic.bench.dicom_intake import dcmtk_tool, simulated_slices, 
 from CHICTracking.Logic.core.image_io import frame_dtype, slices_from_dataset
 from CHICTracking.Logic.dicom.database import TrackingDB
 from CHICTracking.Logic.dicom.folder_watcher import FolderWatcher
-from CHICTracking.Logic.dicom.intake import OUT_OF_RESOURCES, Intake, intake_cost
+from CHICTracking.Logic.dicom.intake import Intake, StoreStatus, intake_cost
 from CHICTracking.Logic.dicom.memory_budget import MIB, MemoryBudget
 from CHICTracking.Logic.dicom.server import DicomServer
 from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipeline
@@ -84,7 +84,7 @@ def test_an_image_with_no_room_waits_then_is_refused_with_0xA700_and_is_not_stor
         assert c_store(server.port, files[0]).Status == 0x0000
         assert wait_for(lambda: busy.tracked == 1)
         refused = c_store(server.port, files[1])
-        assert refused.Status == OUT_OF_RESOURCES
+        assert refused.Status == StoreStatus.OUT_OF_RESOURCES
         assert refused.ErrorComment == "no memory for it now: send it again later"
         assert stored(server) == [pydicom.dcmread(files[0]).SOPInstanceUID]
         (reason,), = server.db.query("SELECT reason FROM refusals")
@@ -112,7 +112,7 @@ def test_an_image_larger_than_the_whole_budget_is_refused_at_once(tmp_path):
         intake = Intake(db, tmp_path / "store", db.start_session("t"), budget=MemoryBudget(cost_of(path) - 1),
                         memory_wait_s=3600)   # it never fits: no wait
         outcome = intake.accept_part10(path.read_bytes(), sender="test")
-        assert outcome.status == OUT_OF_RESOURCES and outcome.comment == "over the memory budget"
+        assert outcome.status == StoreStatus.OUT_OF_RESOURCES and outcome.comment == "over the memory budget"
         assert "MiB to decode, over the whole --memory-budget-mb" in outcome.reason and not outcome.no_room
         assert intake.budget.in_use == 0
     finally:

@@ -1,6 +1,7 @@
 """`dicom-serve` as a new user meets it: what a refused image's sender is told (a short, complete
 ErrorComment) and what `chic-track history --refusals` shows afterwards (the whole reason); one log
 line per tracked image; a start that fails leaves nothing behind; README's two storescu commands."""
+import copy
 import csv
 import io
 import json
@@ -9,6 +10,7 @@ import re
 import socket
 import subprocess
 import sys
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +19,7 @@ import pytest
 from pydicom.encaps import encapsulate
 from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, JPEGLSLossless, MRImageStorage, generate_uid
 from pynetdicom import AE
-from support import chic_track
+from support import WAIT_S, chic_listening, chic_track, stop
 
 from CHICTracking.Logic.bench.dicom_intake import dcmtk_tool, simulated_slices, write_series
 from CHICTracking.Logic.dicom.database import REFUSAL_FIELDS, TrackingDB, connect
@@ -56,13 +58,14 @@ def server(tmp_path_factory):
     srv.stop(drain_s=30)
 
 
-def send(server, datasets) -> list:
-    """C-STORE each data set in one association; the response data sets."""
+def send(server, datasets, port=None) -> list:
+    """C-STORE each data set in one association (to `server`, or to a dicom-serve on `port`); the
+    response data sets."""
     ae = AE(ae_title="TESTSCU")
     ae.add_requested_context(MRImageStorage, ExplicitVRLittleEndian)
     ae.add_requested_context(MRImageStorage, JPEGLSLossless)   # its own context: one syntax is accepted per context
     ae.add_requested_context(CTImageStorage, ExplicitVRLittleEndian)
-    assoc = ae.associate("127.0.0.1", server.port, ae_title=server.aet)
+    assoc = ae.associate("127.0.0.1", port or server.port, ae_title="CHICTRACK")
     assert assoc.is_established
     try:
         return [assoc.send_c_store(ds) for ds in datasets]
@@ -106,6 +109,44 @@ def test_refused_images_get_a_short_phrase_and_history_keeps_the_whole_reason(se
     # the refused images are in no image record
     assert not {r["sop_instance_uid"] for r in rows} & {
         json.loads(line)["sop_instance_uid"] for line in run("history", "--db", db).stdout.splitlines()}
+
+
+def test_dicom_serve_counts_and_shows_the_data_sets_it_refused(files, tmp_path):
+    """What a new user met (issue 26): two data sets refused -- the same SOP Instance UID with other
+    pixels (0x0111), one without pixel data (0xA900) -- are on the supervision page's refusal list
+    with their status and reason, in its counters, and in the statistics line dicom-serve prints as
+    it stops."""
+    proc, ports = chic_listening("dicom-serve", "--listen", "127.0.0.1:0", "--db", str(tmp_path / "db.sqlite"),
+                                 "--web", "127.0.0.1:0", "--no-crop", "--drain-s", str(WAIT_S), stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE,
+                                 text=True)
+    try:
+        good = variant(files[0])
+        other = copy.deepcopy(good)
+        other.PixelData = bytes(len(good.PixelData))
+        empty = variant(files[1])
+        del empty.PixelData
+        answers = send(None, [good, other, empty], port=ports["dicom"])
+        assert [a.Status for a in answers] == [0x0000, 0x0111, 0xA900]
+        # each refusal reaches the page before its C-STORE is answered
+        with urllib.request.urlopen(f"http://127.0.0.1:{ports['web']}/state", timeout=WAIT_S) as response:
+            state = json.loads(response.read())
+        out, err = stop(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err
+    listed = {r["status"]: r for r in state["refusals"] if r["kind"] == "data set"}
+    assert set(listed) == {"0x0111", "0xA900"} and state["counters"]["data_sets_refused"] == 2
+    assert listed["0x0111"]["text"] == (f"duplicate SOP instance: SOP Instance UID {good.SOPInstanceUID} already "
+                                        "stored with different content")
+    assert listed["0x0111"]["sop_instance_uid"] == good.SOPInstanceUID and listed["0x0111"]["frame"] is None
+    assert listed["0xA900"]["text"] == "data set does not match SOP class: no pixel data"
+    assert listed["0xA900"]["sender"].startswith("TESTSCU@127.0.0.1:")
+    line = re.search(r"session 1: images 1, tracked 1, refused 0, poses published 1, untracked 0, "
+                     r"refused on receipt 2 \((0x\w{4} 1), (0x\w{4} 1)\)\n", out)
+    assert line and {line[1], line[2]} == {"0x0111 1", "0xA900 1"}, out
 
 
 def test_each_tracked_image_gets_one_info_log_line(server, files, caplog):

@@ -20,7 +20,7 @@ from CHICTracking.Logic.core.errors import ImageError, ModelError
 from CHICTracking.Logic.core.fiducial_model import MAX_MODEL_FILE_BYTES, FiducialModel
 from CHICTracking.Logic.core.image_io import MAX_IMAGE_PIXELS, read_images
 from CHICTracking.Logic.dicom.database import TrackingDB
-from CHICTracking.Logic.dicom.intake import OUT_OF_RESOURCES, Intake
+from CHICTracking.Logic.dicom.intake import Intake, StoreStatus
 
 FUZZ = Path(__file__).with_name("fuzz")
 sys.path.insert(0, str(FUZZ))
@@ -51,7 +51,7 @@ def _part10(ds, transfer_syntax=None) -> bytes:
 def _refused_cheaply(intake, data, tmp_path, reason):
     with Peak() as peak:
         outcome = intake.accept_part10(data, sender="test")
-    assert outcome.status == OUT_OF_RESOURCES and reason in outcome.reason, outcome.reason
+    assert outcome.status == StoreStatus.OUT_OF_RESOURCES and reason in outcome.reason, outcome.reason
     assert peak.bytes < REFUSAL_PEAK_BYTES, peak.bytes
     assert not [p for p in (tmp_path / "store").rglob("*") if p.is_file()]
     path = tmp_path / "register.dcm"

@@ -16,7 +16,7 @@ from support.peers import Peer
 
 from CHICTracking.Logic.cli.main import main
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
-from CHICTracking.Logic.dicom.audit_store import AuditSession
+from CHICTracking.Logic.dicom.serve_record import ServeRecord
 from CHICTracking.Logic.igtl.access import PeerRoles, PeerSet
 from CHICTracking.Logic.igtl.messages import (ImageMessage, StatusMessage, StringMessage, TransformMessage,
                                               image_message_from_slice)
@@ -51,7 +51,7 @@ class Audited:
         self.db, self._made = db, []
 
     def server(self, roles=PeerRoles(), robot=None, limits=None) -> TrackingServer:
-        session = AuditSession(self.db, "serve test")
+        session = ServeRecord(self.db, "serve test")
         server = TrackingServer(TrackingPipeline(PipelineConfig(crop=False)), port=0, roles=roles, robot=robot,
                                 audit=session.trail, limits=limits)
         server.start()

@@ -108,13 +108,67 @@ def test_target_error_columns_migrate_from_version_3(tmp_path):
     with TrackingDB(path) as db:             # migrated to the current version
         assert db.query("PRAGMA user_version")[0][0] == tdb.SCHEMA_VERSION
         columns = [r[1] for r in db.query("PRAGMA table_info(results)")]
-        assert columns[-2:] == ["target_error_mm", "target_error_axes_mm"]
+        assert {"target_error_mm", "target_error_axes_mm"} <= set(columns)
         (image,) = _instance(db, 1, "1.2.3.2")
         db.add_result(image, {"ok": True, "matrix": np.eye(4).tolist(), "target_error_mm": 0.4321,
                               "target_error_axes_mm": [0.4, 0.15, 0.05]})
     rows = load_session_poses(path, 1)
     assert [(r["target_error_mm"], r["target_error_axes_mm"]) for r in rows] == [(None, None),
                                                                                (0.4321, [0.4, 0.15, 0.05])]
+
+
+def test_records_migrate_from_version_4(tmp_path):
+    """Version 5 keeps what `register --json` says of a slice and what `serve --db` receives: a
+    version-4 file written as the code of version 4 wrote it reads as it is, migrates on open
+    keeping every row and id (its results still point at their images, NULL in the new columns),
+    then takes an image with no DICOM identity (an OpenIGTLink IMAGE) -- but not one with neither."""
+    path = tmp_path / "v4.sqlite"
+    conn = connect(path, target_version=4)   # as CHICTracking of schema 4 left it
+    conn.execute("INSERT INTO sessions(started, source) VALUES ('2026-01-01T00:00:00+00:00', 'dicom-serve')")
+    for k in (1, 2):
+        conn.execute("INSERT INTO images(session_id, sop_instance_uid, frame, n_frames, sop_class_uid, series_instance_uid,"
+                     " received, received_unix, rows, columns, ijk_to_ras, file_path, content_sha256)"
+                     f" VALUES (1, '1.2.3.{k}', 0, 1, '1.2.840.10008.5.1.4.1.1.4', '1.2.3', '2026-01-01T00:00:0{k}+00:00',"
+                     f" {k}.0, 4, 5, '[]', '/x/{k}.dcm', 'd{k}')")
+    conn.execute("INSERT INTO results(image_id, ok, matrix, status, committed, committed_unix, target_error_mm)"
+                 " VALUES (2, 1, '[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]',"
+                 " '{\"code\": 1, \"text\": \"spots 9, hint image normal\"}', '2026-01-01T00:00:03+00:00', 3.0, 0.25)")
+    conn.execute("INSERT INTO corrections(result_id, recipient, device_name, matrix, sent, delivered)"
+                 " VALUES (1, 'igtl-clients', 'Correction', '[]', '2026-01-01T00:00:03+00:00', 1)")
+    conn.execute("INSERT INTO refusals(session_id, received, status, reason) VALUES (1, '2026-01-01T00:00:04+00:00',"
+                 " 43264, 'no pixel data')")
+    conn.close()
+    read = tdb.connect_readonly(path)        # read as it is
+    before = history_rows(read, 1)
+    assert [(r["ok"], r["target_error_mm"], r["hint"], r["standard_errors"]) for r in before] == [
+        (None, None, None, None), (True, 0.25, None, None)]
+    read.close()
+
+    with TrackingDB(path) as db:             # migrated to the current version
+        assert db.query("PRAGMA user_version")[0][0] == tdb.SCHEMA_VERSION == 5
+        assert db.query("PRAGMA foreign_keys")[0][0] == 1 and db.query("PRAGMA integrity_check")[0][0] == "ok"
+        images = [r[1] for r in db.query("PRAGMA table_info(images)")]
+        assert {"series_number", "series_description", "device_name"} <= set(images)
+        assert {"standard_errors", "hint", "reacquired"} <= {r[1] for r in db.query("PRAGMA table_info(results)")}
+        assert [tuple(r) for r in db.query("SELECT id, sop_instance_uid, file_path FROM images ORDER BY id")] == [
+            (1, "1.2.3.1", "/x/1.dcm"), (2, "1.2.3.2", "/x/2.dcm")]
+        assert [tuple(r) for r in db.query("SELECT image_id, hint, reacquired, standard_errors FROM results")] == [
+            (2, None, None, None)]
+        assert [p.image_id for p in db.pending_images()] == [1]   # still to be tracked
+        assert db.query("SELECT COUNT(*) FROM corrections")[0][0] == 1
+        assert db.query("SELECT COUNT(*) FROM refusals")[0][0] == 1
+        served = tdb.ServedSlice("ScannerSlice", "127.0.0.1:5000", tdb.utc_now(), None,
+                                 FrameRecord(0, 4, 5, np.eye(4)),
+                                 {"ok": True, "matrix": np.eye(4).tolist(), "hint": "continuity",
+                                  "standard_errors": {"depth_mm": 0.01}}, None, {"code": 1, "text": "ok"})
+        db.add_served_slices(1, [served])
+        with pytest.raises(sqlite3.IntegrityError, match="CHECK"):   # neither a DICOM image nor a device's
+            db.query("INSERT INTO images(session_id, frame, n_frames, received, received_unix, rows, columns,"
+                     " ijk_to_ras) VALUES (1, 0, 1, 'x', 0, 4, 5, '[]')")
+    after = load_session_poses(path, 1)
+    assert after[:2] == before
+    assert [(r["device_name"], r["hint"], r["standard_errors"]) for r in after[2:]] == [
+        ("ScannerSlice", "continuity", {"depth_mm": 0.01})]
 
 
 def test_not_a_database_is_a_clear_error(tmp_path):
@@ -145,8 +199,7 @@ def test_instances_results_history_and_session_loading(tmp_path):
                       status={"code": 1, "text": "tracked", "published": True})
         db.add_result(ids[1], {"ok": False, "error": "too few spots"})
         assert [p.image_id for p in db.pending_images()] == [1, ids[2]]
-        db.add_correction(result_id=1, recipient="robot x", device_name="Correction",
-                          matrix=np.eye(4), delivered=False, reason="robot link connecting")
+        db.add_correction(1, tdb.CorrectionRecord("robot x", "Correction", np.eye(4), False, "robot link connecting"))
         db.end_session(s2)
 
     rows = load_session_poses(path)

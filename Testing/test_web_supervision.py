@@ -13,6 +13,7 @@ Without a browser: the access token on a non-local bind (HTTP and the event stre
 that never slows the tracker, dicom-serve's feed, and both commands' --web option.
 """
 import http.client
+import io
 import json
 import os
 import re
@@ -26,6 +27,7 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
+import pydicom
 import pytest
 import support
 from support import WAIT_S, chic_track, headless_chromium, ports_of, stop, wait_for
@@ -474,6 +476,36 @@ def test_dicom_serve_feeds_the_page(tmp_path):
     assert len(view["spots"]) == 9
     for spot in view["spots"]:
         assert np.hypot(spot["i"] - truth[spot["tube"]][0], spot["j"] - truth[spot["tube"]][1]) < 0.25
+
+
+def test_the_page_lists_the_data_sets_dicom_serve_refused(browser, tmp_path):
+    """A data set refused on receipt never becomes a frame: the page lists it by its kind with its
+    C-STORE status and reason, and counts it (issue 26)."""
+    from CHICTracking.Logic.dicom.server import DicomServer
+    image = simulate_slice("chic", POSES.start, GEOMETRY, SimulationOptions(), np.random.default_rng(8))
+    path, = write_dicom_series([image], tmp_path / "in")
+    empty = pydicom.dcmread(path)
+    del empty.PixelData
+    part10 = io.BytesIO()
+    empty.save_as(part10, enforce_file_format=True)
+    server = DicomServer(tmp_path / "t.sqlite", host="127.0.0.1", port=0)
+    feed = SupervisionFeed(server.pipeline.registrar.model)
+    follow_dicom_server(feed, server)
+    web = SupervisionServer(feed, port=0)
+    web.start()
+    server.start()
+    try:
+        browser.get(web.url)
+        assert server.intake.accept_part10(part10.getvalue(), sender="TESTSCU@127.0.0.1:4000").status == 0xA900
+        rows = lambda: browser.execute_script(  # noqa: E731
+            "return [...document.querySelectorAll('#refusals tr')].map(r => [...r.cells].map(c => c.textContent))")
+        assert wait_for(lambda: rows() and rows()[0][0] == "data set"), rows()
+        assert rows()[0][2:] == ["0xA900", "data set does not match SOP class: no pixel data"]
+        assert wait_for(lambda: text(browser, "counter-data_sets_refused") == "1")
+        assert text(browser, "counter-refusals") == "0" and feed.frame == 0   # no frame was tracked
+    finally:
+        server.stop(drain_s=0)
+        web.stop()
 
 
 def test_serve_and_dicom_serve_print_the_page_with_its_token(tmp_path):

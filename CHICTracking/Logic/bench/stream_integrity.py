@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.image_io import write_dicom_series
-from ..core.registration import Registrar
+from ..core.registration import Registrar, SymmetryHint
 from ..core.transforms import pose_difference
 from ..dicom.database import TrackingDB
 from ..dicom.intake import Intake
@@ -61,7 +61,7 @@ def _figures(stream, front_end, slices, poses, results=()) -> StreamFigures:
     published = [(s, p) for s, p in zip(slices, poses) if p is not None]
     return StreamFigures(stream, front_end, len(slices), len(published),
                          sum(_wrong(s.fiducial_to_scanner, p) for s, p in published),
-                         sum(getattr(r, "hint", "") == "continuity" for r in results),
+                         sum(getattr(r, "hint", None) == SymmetryHint.CONTINUITY for r in results),
                          sum(bool(getattr(r, "reacquired", "")) for r in results))
 
 

@@ -11,9 +11,11 @@
     chic-track replay --db PATH [--session ID] [--to HOST:PORT] [--speed X] [--device NAME] [--poses]
     chic-track bench-dicom [--images 60] [--size 160] [--rate HZ] [--no-crop] [--storescu-nagle] [--json]
 
-`history` writes one record per received image (``dicom.database.history_rows``): with ``--json``
-(default) one JSON object per line; with ``--csv`` a header row, the matrix flattened to
-``m00..m33``, ``centre_mm`` to ``centre_x_mm``/``centre_y_mm``, ``crop`` to ``crop_i0..crop_j1`` and
+`history` writes one record per received image (``dicom.database.history_rows``) of a database
+`dicom-serve` or `serve --db` wrote: with ``--json`` (default) one JSON object per line; with
+``--csv`` a header row, the matrix flattened to ``m00..m33``, ``centre_mm`` to
+``centre_x_mm``/``centre_y_mm``, ``standard_errors`` to ``standard_error_depth_mm`` … (one column
+each, ``core.thesis_parameters.STANDARD_ERROR_KEYS``), ``crop`` to ``crop_i0..crop_j1`` and
 ``target_error_axes_mm`` to ``target_error_axis1_mm..target_error_axis3_mm``.
 ``history --refusals`` lists the data sets refused on receipt instead (``dicom.database.refusal_rows``):
 one line per refusal (time, sender, SOP Instance UID, C-STORE status, whole reason), or ``--json`` /
@@ -33,11 +35,12 @@ import sys
 from ..bench import dicom_intake as bench_dicom
 from ..core.errors import CHICTrackingError
 from ..core.kernel_cache import notify_first_compile
+from ..core.thesis_parameters import STANDARD_ERROR_KEYS
 from ..dicom import replay as replay_module
 from ..dicom import server as server_module
 from ..dicom.database import (AUDIT_FIELDS, HISTORY_FIELDS, REFUSAL_FIELDS, audit_rows, connect, connect_readonly,
-                              history_rows, refusal_rows)
-from ..dicom.intake import STATUS_NAMES
+                              history_rows, refusal_counts, refusal_rows)
+from ..dicom.intake import status_phrase
 from ..dicom.memory_budget import DEFAULT_BUDGET_BYTES, MIB
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
 from ..tracking.status import StatusCode
@@ -50,6 +53,7 @@ from .progress import say_compiling
 
 _CSV_MATRIX = [f"m{r}{c}" for r in range(4) for c in range(4)]
 _CSV_TARGET_AXES = [f"target_error_axis{k}_mm" for k in (1, 2, 3)]
+_CSV_STANDARD_ERRORS = {key: f"standard_error_{key}" for key in STANDARD_ERROR_KEYS}
 
 
 def add_subcommand(subparsers) -> None:
@@ -97,7 +101,7 @@ def add_subcommand(subparsers) -> None:
 
     p = subparsers.add_parser("history", help="export poses and errors from a tracking database",
                               description="Export the poses and errors of a tracking database, one record per image.")
-    p.add_argument("--db", required=True, help="tracking database written by dicom-serve")
+    p.add_argument("--db", required=True, help="tracking database written by dicom-serve or serve --db")
     which = p.add_mutually_exclusive_group()
     which.add_argument("--session", type=int, help="session id (default: the latest)")
     which.add_argument("--all", action="store_true", help="every session")
@@ -214,19 +218,24 @@ def _tls_context(args):
 
 def session_statistics(db_path, session_id: int) -> str:
     """The statistics line of a `dicom-serve` session, read back from its database: logged while
-    it runs (--stats-s), printed once it is closed."""
+    it runs (--stats-s), printed once it is closed. ``refused`` counts the tracked images whose
+    CHICStatus was not OK (as `serve`'s line does); ``refused on receipt`` the data sets answered
+    with a C-STORE failure, by status (``history --refusals`` lists them)."""
     # not connect_readonly: a read-only connection cannot fold the WAL back in, and would leave
     # the -wal and -shm files the server's close has just removed
     conn = connect(db_path)
     try:
         rows = history_rows(conn, session_id)
+        on_receipt = refusal_counts(conn, session_id)
     finally:
         conn.close()
     tracked = [r for r in rows if r["ok"] is not None]
     refused = sum(r["status_code"] != StatusCode.OK for r in tracked)
     published = sum(bool(r["published"]) for r in tracked)
+    by_status = ", ".join(f"{c.hex} {c.count}" for c in on_receipt)
     return (f"session {session_id}: images {len(rows)}, tracked {len(tracked)}, refused {refused}, "
-            f"poses published {published}, untracked {len(rows) - len(tracked)}")
+            f"poses published {published}, untracked {len(rows) - len(tracked)}, refused on receipt "
+            f"{sum(c.count for c in on_receipt)}" + (f" ({by_status})" if by_status else ""))
 
 
 # --- history ----------------------------------------------------------------------------------
@@ -237,6 +246,8 @@ def csv_columns() -> list[str]:
             cols += _CSV_MATRIX
         elif name == "centre_mm":
             cols += ["centre_x_mm", "centre_y_mm"]
+        elif name == "standard_errors":
+            cols += list(_CSV_STANDARD_ERRORS.values())
         elif name == "crop":
             cols += ["crop_i0", "crop_i1", "crop_j0", "crop_j1"]
         elif name == "target_error_axes_mm":
@@ -247,12 +258,15 @@ def csv_columns() -> list[str]:
 
 
 def csv_record(row: dict) -> dict:
-    out = {k: v for k, v in row.items() if k not in ("matrix", "centre_mm", "crop", "target_error_axes_mm")}
+    out = {k: v for k, v in row.items()
+           if k not in ("matrix", "centre_mm", "standard_errors", "crop", "target_error_axes_mm")}
     matrix = row.get("matrix")
     for n, name in enumerate(_CSV_MATRIX):
         out[name] = matrix[n // 4][n % 4] if matrix else None
     centre = row.get("centre_mm") or (None, None)
     out["centre_x_mm"], out["centre_y_mm"] = centre
+    errors = row.get("standard_errors") or {}
+    out.update({column: errors.get(key) for key, column in _CSV_STANDARD_ERRORS.items()})
     crop = row.get("crop") or (None, None, None, None)
     out["crop_i0"], out["crop_i1"], out["crop_j0"], out["crop_j1"] = crop
     out.update(zip(_CSV_TARGET_AXES, row.get("target_error_axes_mm") or (None, None, None)))
@@ -311,7 +325,7 @@ def write_records(rows, fields, text_line, args, out) -> int:
 
 
 def refusal_line(row) -> str:
-    name = STATUS_NAMES.get(row["status_code"], "failure")
+    name = status_phrase(row["status_code"])
     return (f"{row['received']}  {row['sender'] or '-'}  {row['sop_instance_uid'] or '-'}  "
             f"{row['status']} {name}: {row['reason']}")
 

@@ -43,8 +43,9 @@ def add_subcommand(subparsers) -> None:
     add_robot_arguments(p)
     add_role_arguments(p)
     p.add_argument("--db", metavar="PATH",
-                   help="also write the audit trail (targets, releases, corrections to the robot, refused "
-                        "connections) to this tracking database (SQLite, created if missing; `history --audit`)")
+                   help="also record every tracked slice (its pose, verdict and corrections: `history`) and the "
+                        "audit trail (targets, releases, corrections to the robot, refused connections: "
+                        "`history --audit`) in this tracking database (SQLite, created if missing)")
     p.add_argument("--max-clients", type=int, default=Limits.max_clients,
                    help="connections served at once; more are refused (%(default)s)")
     p.add_argument("--max-per-host", type=int, default=Limits.max_per_host,
@@ -167,7 +168,7 @@ def add_subcommand(subparsers) -> None:
 
 
 def run_serve(args) -> int:
-    from ..dicom.audit_store import AuditSession
+    from ..dicom.serve_record import ServeRecord
     from ..tracking.pipeline import TrackingPipeline
 
     setup_logging(args.log_level)
@@ -183,23 +184,25 @@ def run_serve(args) -> int:
         roles = roles_from_arguments(args)
         limits = Limits(max_clients=args.max_clients, max_per_host=args.max_per_host,
                         reserved_slots=args.reserved_slots)
-        audit = AuditSession(args.db, f"serve {args.listen}", config.fiducial, config.method) if args.db else None
+        record = ServeRecord(args.db, f"serve {args.listen}", config.fiducial, config.method) if args.db else None
     except CHICTrackingError as exc:
         print(f"chic-track serve: {exc}", file=sys.stderr)
         return 2
     try:
-        return _serve(args, pipeline, roles, limits, audit)
+        return _serve(args, pipeline, roles, limits, record)
     finally:
-        if audit is not None:
-            audit.close()
+        if record is not None:
+            record.close()
 
 
-def _serve(args, pipeline, roles, limits, audit) -> int:
+def _serve(args, pipeline, roles, limits, record) -> int:
     from ..igtl.tracking_server import TrackingServer
 
     robot = robot_from_arguments(args)
     server = TrackingServer(pipeline, args.listen.host, args.listen.port, robot=robot, roles=roles,
-                            limits=limits, audit=audit and audit.trail)
+                            limits=limits, audit=record and record.trail)
+    if record is not None:
+        record.follow(server)
     if args.scan_plane != "off":
         try:
             server.scan_plane = ScanPlaneFollower(args.scan_plane, pipeline.registrar.model, args.plane_depth,

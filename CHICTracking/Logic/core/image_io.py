@@ -550,9 +550,14 @@ def _dicom_file(p: Path, named: bool) -> tuple:
     except Exception as exc:   # pydicom raises many types for a file cut short inside its header
         raise ImageError(f"{p}: truncated or corrupt DICOM ({_one_line(exc)})") from None
     parse_elements(ds, str(p))
-    series = SeriesInfo(_text_or_none(ds.get("SeriesInstanceUID")), _int_or_none(ds.get("SeriesNumber")),
-                        _text_or_none(ds.get("SeriesDescription")))
-    return slices_from_dataset(ds, str(p)), series
+    return slices_from_dataset(ds, str(p)), series_info(ds)
+
+
+def series_info(ds) -> SeriesInfo:
+    """The series a DICOM data set belongs to (each field None where it has none, or one that is
+    not a number)."""
+    return SeriesInfo(_text_or_none(ds.get("SeriesInstanceUID")), _int_or_none(ds.get("SeriesNumber")),
+                      _text_or_none(ds.get("SeriesDescription")))
 
 
 def _read_file(p: Path, read, unreadable: list, notes: list):

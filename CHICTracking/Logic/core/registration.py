@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from enum import StrEnum
 from functools import lru_cache
 
 import numpy as np
@@ -61,6 +62,15 @@ TARGET_TOLERANCE_MM = 2.0
 MAX_TARGET_ERROR_MM = round(TARGET_TOLERANCE_MM / 3, 2)
 
 
+class SymmetryHint(StrEnum):
+    """What chose among the model's symmetric poses (``RegistrationResult.hint``; its value is what
+    ``register --json``, the database and the STATUS text say)."""
+    NONE_NEEDED = "none needed"           # the model has no self-symmetry
+    CONTINUITY = "continuity"             # the stream's previous pose (core.continuity)
+    IMAGE_NORMAL = "image normal"         # F's axis hint along the image normal
+    GIVEN_DIRECTION = "given direction"   # ... along the given RAS direction (--hint-ras)
+
+
 @dataclass
 class RegistrationResult:
     """Outcome of one slice. Poses map F → scanner RAS (mm); ``standard_errors`` are 1-σ of the
@@ -82,7 +92,7 @@ class RegistrationResult:
     target_error: PointError | None = None
     chi2: float | None = None
     dof: int | None = None
-    hint: str = ""
+    hint: SymmetryHint | None = None   # None: refused before a pose was chosen
     reacquired: str = ""
     method: str = "model"
     fiducial: str = "chic"
@@ -381,7 +391,7 @@ class Registrar:
         """Choose among the model's symmetric poses: by continuity with ``previous`` (scanner) when
         it decides, else by the default hint. Returns (pose, tubes, hint, reacquired)."""
         if not self.symmetries:
-            return f2p, tubes, "none needed", ""
+            return f2p, tubes, SymmetryHint.NONE_NEEDED, ""
         options = [(f2p, tubes)]
         for s in self.symmetries:
             # Pose·S⁻¹ predicts the same spots with tube k relabelled as perm[k].
@@ -392,12 +402,12 @@ class Registrar:
             choice = choose_continuous([p2s @ o[0] for o in options], np.asarray(previous, float), self.continuity)
             if choice.index is not None:
                 f2p, tubes = options[choice.index]
-                return f2p, np.asarray(tubes), "continuity", ""
+                return f2p, np.asarray(tubes), SymmetryHint.CONTINUITY, ""
             reacquired = choice.reason
         if self.hint_ras is not None:
-            direction, hint = invert_rigid(p2s)[:3, :3] @ self.hint_ras, "given direction"
+            direction, hint = invert_rigid(p2s)[:3, :3] @ self.hint_ras, SymmetryHint.GIVEN_DIRECTION
         else:
-            direction, hint = np.array([0, 0, 1.0]), "image normal"
+            direction, hint = np.array([0, 0, 1.0]), SymmetryHint.IMAGE_NORMAL
         scores = [float((o[0][:3, :3] @ self.model.axis_hint) @ direction) for o in options]
         order = np.argsort(scores)[::-1]
         if len(order) > 1 and scores[order[0]] - scores[order[1]] < HINT_MARGIN:

@@ -100,6 +100,8 @@ def pose_from_thesis_parameters(depth_mm, elevation_deg, direction_deg, twist_de
 
 
 SE_KEYS = ("depth_mm", "centre_x_mm", "centre_y_mm", "elevation_deg", "direction_deg", "twist_deg")
+# every standard error a result carries: the thesis parameters', then the axis direction's and the spin's
+STANDARD_ERROR_KEYS = SE_KEYS + ("axis_deg", "spin_deg")
 UNDEFINED_WITHIN_SE = 2.0   # the direction is undefined while the elevation is within this many σ of 0 (or 180)
 
 

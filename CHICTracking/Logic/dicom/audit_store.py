@@ -118,8 +118,9 @@ class AuditStore:
 
 
 class AuditSession:
-    """A tracking database session that holds an audit trail only (`serve --db`): ``trail`` is the
-    ``AuditTrail`` to give the server; ``close()`` writes what is queued and ends the session."""
+    """A tracking database session that holds an audit trail (the Slicer module's; `serve --db`'s
+    holds its slices too, ``serve_record``): ``trail`` is the ``AuditTrail`` to give the server;
+    ``close()`` writes what is queued and ends the session."""
 
     def __init__(self, db_path, source: str, fiducial: str | None = None, method: str | None = None):
         self.db = TrackingDB(db_path)

@@ -27,6 +27,16 @@ Since version 4, ``results`` also holds ``target_error_mm`` and ``target_error_a
 predicted 1σ error at the target point the precision was judged at (mm; the 1σ ellipsoid's
 semi-axes, largest first, JSON), NULL when there was no point.
 
+Version 5 keeps what ``register --json`` says of a slice and what ``serve --db`` receives:
+``results`` gains ``standard_errors`` (JSON object, 1σ, mm and degrees,
+``core.thesis_parameters.STANDARD_ERROR_KEYS``), ``hint`` (what chose between the symmetric poses,
+``core.registration.SymmetryHint``) and ``reacquired`` (why a previous pose did not count); ``images``
+gains ``series_number`` and ``series_description`` (DICOM SeriesNumber, SeriesDescription) and
+``device_name`` (the OpenIGTLink IMAGE's device name), and an image received over OpenIGTLink (``serve
+--db``: a device name, no DICOM identity, no file) has NULL ``sop_instance_uid``, ``sop_class_uid``,
+``file_path`` and ``content_sha256`` -- a DICOM image has all four (a CHECK says so). Rows stored
+before version 5 have NULL in the new columns.
+
 Durability: WAL with ``synchronous=FULL`` so a transaction is on disk when ``commit`` returns; a
 C-STORE is acknowledged only after that, which is what makes ``kill -9`` (and power loss) lose
 nothing that was acknowledged.  One ``TrackingDB`` object is shared by the association threads and
@@ -57,7 +67,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from ..core.errors import CHICTrackingError
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 
 _SCHEMA_V1 = """
 CREATE TABLE sessions (
@@ -179,8 +189,61 @@ def _migrate_3_to_4_target_error(conn: sqlite3.Connection) -> None:
     conn.execute("ALTER TABLE results ADD COLUMN target_error_axes_mm TEXT")
 
 
+# the images of version 5: the DICOM identity and the file only for a DICOM image; series number and
+# description; the OpenIGTLink device name of an image `serve --db` received
+_IMAGES_V5 = """
+CREATE TABLE images_v5 (
+    id                  INTEGER PRIMARY KEY,
+    session_id          INTEGER NOT NULL REFERENCES sessions(id),
+    sop_instance_uid    TEXT,
+    frame               INTEGER NOT NULL,
+    n_frames            INTEGER NOT NULL,
+    sop_class_uid       TEXT,
+    series_instance_uid TEXT,
+    study_instance_uid  TEXT,
+    transfer_syntax_uid TEXT,
+    sender              TEXT,
+    received            TEXT NOT NULL,
+    received_unix       REAL NOT NULL,
+    acquisition_time    TEXT,
+    rows                INTEGER NOT NULL,
+    columns             INTEGER NOT NULL,
+    ijk_to_ras          TEXT NOT NULL,
+    file_path           TEXT,
+    content_sha256      TEXT,
+    series_number       INTEGER,
+    series_description  TEXT,
+    device_name         TEXT,
+    UNIQUE (sop_instance_uid, frame),
+    CHECK ((sop_instance_uid IS NOT NULL AND sop_class_uid IS NOT NULL AND file_path IS NOT NULL
+            AND content_sha256 IS NOT NULL) OR device_name IS NOT NULL)
+)
+"""
+_IMAGES_V4_COLUMNS = ("id, session_id, sop_instance_uid, frame, n_frames, sop_class_uid, series_instance_uid,"
+                      " study_instance_uid, transfer_syntax_uid, sender, received, received_unix, acquisition_time,"
+                      " rows, columns, ijk_to_ras, file_path, content_sha256")
+
+
+def _migrate_4_to_5_records(conn: sqlite3.Connection) -> None:
+    # SQLite cannot drop a NOT NULL: the images table is rebuilt (its ids kept, so results still
+    # point at their images), with foreign keys off while it is (`connect` turns them on after
+    # the migrations), then checked
+    conn.execute(_IMAGES_V5)
+    conn.execute(f"INSERT INTO images_v5({_IMAGES_V4_COLUMNS}) SELECT {_IMAGES_V4_COLUMNS} FROM images")
+    conn.execute("DROP TABLE images")
+    conn.execute("ALTER TABLE images_v5 RENAME TO images")
+    conn.execute("CREATE INDEX images_session ON images(session_id, id)")
+    for column in ("standard_errors TEXT", "hint TEXT", "reacquired TEXT"):
+        conn.execute(f"ALTER TABLE results ADD COLUMN {column}")
+    broken = conn.execute("PRAGMA foreign_key_check").fetchall()
+    if broken:
+        raise DatabaseError(f"{len(broken)} row(s) point at rows that are not there (first: table "
+                            f"{broken[0][0]}, row {broken[0][1]})")
+
+
 MIGRATIONS: dict[int, Callable[[sqlite3.Connection], None]] = {0: _migrate_0_to_1, 1: _migrate_1_to_2,
-                                                               2: _migrate_2_to_3, 3: _migrate_3_to_4_target_error}
+                                                               2: _migrate_2_to_3, 3: _migrate_3_to_4_target_error,
+                                                               4: _migrate_4_to_5_records}
 
 
 class DatabaseError(CHICTrackingError, RuntimeError):
@@ -192,6 +255,11 @@ class Instant:
     """One instant as stored: ``iso`` (ISO-8601 UTC with microseconds) and ``unix`` (seconds)."""
     iso: str
     unix: float
+
+    @classmethod
+    def at(cls, unix: float) -> "Instant":
+        """The instant `unix` seconds after the epoch."""
+        return cls(_iso(unix), unix)
 
 
 @dataclass(frozen=True)
@@ -229,8 +297,9 @@ def connect(path: str | Path, migrations: dict[int, Callable] | None = None,
         if mode.lower() != "wal":
             raise DatabaseError(f"{path}: cannot switch to WAL journal (got {mode!r})")
         conn.execute("PRAGMA synchronous=FULL")
-        conn.execute("PRAGMA foreign_keys=ON")
+        # foreign keys on only once the schema is current: a migration may rebuild a table others point at
         _migrate(conn, migrations, target_version, path)
+        conn.execute("PRAGMA foreign_keys=ON")
     except sqlite3.DatabaseError as exc:
         conn.close()
         raise DatabaseError(f"{path}: {exc}") from exc
@@ -277,6 +346,36 @@ class FrameRecord:
     rows: int
     columns: int
     ijk_to_ras: Sequence[Sequence[float]]   # 4x4, mm, scanner RAS
+
+
+@dataclass(frozen=True)
+class CorrectionRecord:
+    """What went, or was held back, for one result: to ``recipient`` (``publish.CLIENTS``, or the
+    robot), under ``device_name``, the 4x4 ``matrix`` (mm, RAS), ``delivered`` or held back by a
+    gate (``reason``)."""
+    recipient: str
+    device_name: str
+    matrix: Sequence[Sequence[float]]
+    delivered: bool
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class ServedSlice:
+    """One OpenIGTLink IMAGE that `serve --db` tracked, as it is stored: the IMAGE's
+    ``device_name`` and its ``sender`` (``IP:port``), when it was received and acquired (ISO-8601,
+    None when the sender left its timestamp 0), its ``frame`` geometry, the ``register --json``
+    ``result`` line, the ``crop`` used (pixel bounds, None for the full image), the CHICStatus sent
+    (``status``, as ``TrackingDB.add_result`` takes it) and the ``corrections`` offered."""
+    device_name: str
+    sender: str
+    received: Instant
+    acquisition_time: str | None
+    frame: FrameRecord
+    result: dict
+    crop: Sequence[int] | None
+    status: dict
+    corrections: Sequence[CorrectionRecord] = ()
 
 
 @dataclass(frozen=True)
@@ -350,7 +449,8 @@ class TrackingDB:
                      transfer_syntax_uid: str | None, sender: str | None,
                      received: Instant, acquisition_time: str | None,
                      file_path: str, content_sha256: str,
-                     frames: Iterable[FrameRecord]) -> list[int]:
+                     frames: Iterable[FrameRecord], series_number: int | None = None,
+                     series_description: str | None = None) -> list[int]:
         """Insert all frames of one instance in one committed transaction; returns the image ids.
 
         Raises ``sqlite3.IntegrityError`` if the instance is already there (a concurrent resend).
@@ -364,69 +464,70 @@ class TrackingDB:
                     "INSERT INTO images(session_id, sop_instance_uid, frame, n_frames, sop_class_uid,"
                     " series_instance_uid, study_instance_uid, transfer_syntax_uid, sender, received,"
                     " received_unix, acquisition_time, rows, columns, ijk_to_ras, file_path,"
-                    " content_sha256) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                    " content_sha256, series_number, series_description)"
+                    " VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
                     (session_id, sop_instance_uid, fr.frame, len(frames), sop_class_uid,
                      series_instance_uid, study_instance_uid, transfer_syntax_uid, sender,
                      received.iso, received.unix, acquisition_time, fr.rows, fr.columns,
-                     _json([list(map(float, r)) for r in fr.ijk_to_ras]), file_path,
-                     content_sha256)).lastrowid)
+                     _geometry(fr), file_path, content_sha256, series_number, series_description)).lastrowid)
             return ids
         return self._write(insert)
 
-    def add_refusal(self, *, session_id: int | None, sender: str | None, sop_instance_uid: str | None,
-                    sop_class_uid: str | None, status: int, reason: str) -> None:
-        received = utc_now().iso
+    def add_served_slices(self, session_id: int, slices: Sequence[ServedSlice]) -> list[StoredResult]:
+        """Store slices `serve --db` tracked -- each its image, result and corrections -- in one
+        committed transaction; returns their results, in order."""
+        def insert(c):
+            stored = []
+            for sl in slices:
+                fr = sl.frame
+                image_id = c.execute(
+                    "INSERT INTO images(session_id, frame, n_frames, sender, received, received_unix,"
+                    " acquisition_time, rows, columns, ijk_to_ras, device_name) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+                    (session_id, fr.frame, 1, sl.sender, sl.received.iso, sl.received.unix, sl.acquisition_time,
+                     fr.rows, fr.columns, _geometry(fr), sl.device_name)).lastrowid
+                result_id = _insert_result(c, image_id, sl.result, sl.crop, sl.status)
+                for correction in sl.corrections:
+                    _insert_correction(c, result_id, correction)
+                stored.append(result_id)
+            return stored
+        ids = self._write(insert)
+        committed = time.time()
+        return [StoredResult(rid, committed) for rid in ids]
+
+    def add_refusal(self, session_id: int | None, refusal) -> None:
+        """Store a data set refused on receipt: ``refusal`` is an ``intake.IntakeRefusal`` (any
+        object with its fields: ``received`` Unix seconds, ``sender``, ``sop_instance_uid``,
+        ``sop_class_uid``, ``status`` the C-STORE status, ``reason``)."""
         self._write(lambda c: c.execute(
             "INSERT INTO refusals(session_id, received, sender, sop_instance_uid, sop_class_uid,"
             " status, reason) VALUES (?,?,?,?,?,?,?)",
-            (session_id, received, sender, sop_instance_uid, sop_class_uid, status, reason)))
+            (session_id, _iso(refusal.received), refusal.sender, refusal.sop_instance_uid, refusal.sop_class_uid,
+             int(refusal.status), refusal.reason)))
 
     # --- tracking ---------------------------------------------------------------------------
     def pending_images(self, after_id: int = 0, limit: int = 1000) -> list[PendingImage]:
-        """Images without a result, oldest first (received order is the tracking order)."""
+        """Images without a result, oldest first (received order is the tracking order); only a
+        stored file can be tracked later (`serve --db` stores each image with its result)."""
         rows = self.query(
             "SELECT i.id, i.session_id, i.sop_instance_uid, i.frame, i.n_frames, i.file_path,"
             " i.received_unix, i.acquisition_time, i.series_instance_uid, i.sender"
             " FROM images i LEFT JOIN results r ON r.image_id = i.id"
-            " WHERE r.id IS NULL AND i.id > ? ORDER BY i.id LIMIT ?", (after_id, limit))
+            " WHERE r.id IS NULL AND i.file_path IS NOT NULL AND i.id > ? ORDER BY i.id LIMIT ?", (after_id, limit))
         return [PendingImage(*tuple(r)) for r in rows]
 
     def add_result(self, image_id: int, result: dict, crop: Sequence[int] | None = None,
                    status: dict | None = None) -> StoredResult:
         """Store one result; ``result`` is a ``RegistrationResult.as_dict`` object (the
-        `register --json` record of docs/design.md)."""
-        committed = utc_now()
-        ok = bool(result.get("ok"))
-
-        def insert(c):
-            return c.execute(
-                "INSERT INTO results(image_id, ok, reason, matrix, rms_residual_mm, spots,"
-                " spot_positions_ras, depth_mm, centre_mm, elevation_deg, direction_deg, twist_deg,"
-                " method, fiducial, timings_ms, crop, status, committed, committed_unix,"
-                " target_error_mm, target_error_axes_mm)"
-                " VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
-                (image_id, int(ok), result.get("error") or result.get("reason"),
-                 _json(result.get("matrix")), result.get("rms_residual_mm"),
-                 _spot_count(result.get("spots")), _json(result.get("spot_positions_ras")),
-                 result.get("depth_mm"), _json(result.get("centre_mm")), result.get("elevation_deg"),
-                 result.get("direction_deg"), result.get("twist_deg"), result.get("method"),
-                 result.get("fiducial"), _json(result.get("timings_ms")),
-                 _json(list(crop) if crop is not None else None), _json(status),
-                 committed.iso, committed.unix, result.get("target_error_mm"),
-                 _json(result.get("target_error_axes_mm")))).lastrowid
+        `register --json` record of docs/design.md), ``status`` the CHICStatus and the gates'
+        verdicts (``result_record.ResultRecord.status``)."""
+        rid = self._write(lambda c: _insert_result(c, image_id, result, crop, status))
         # Commit time is taken after the commit returns: that is when the result is durable.
-        rid = self._write(insert)
         return StoredResult(rid, time.time())
 
-    def add_correction(self, *, result_id: int | None, recipient: str, device_name: str,
-                       matrix, delivered: bool, reason: str = "") -> int:
-        """Record a correction (or pose) offered to ``recipient``: ``delivered`` says whether it
+    def add_correction(self, result_id: int | None, correction: CorrectionRecord) -> int:
+        """Record a correction (or pose) offered to its recipient: ``delivered`` says whether it
         went out or a gate held it back (``reason``)."""
-        sent = utc_now().iso
-        return self._write(lambda c: c.execute(
-            "INSERT INTO corrections(result_id, recipient, device_name, matrix, sent, delivered, reason)"
-            " VALUES (?,?,?,?,?,?,?)",
-            (result_id, recipient, device_name, _json(matrix), sent, int(delivered), reason)).lastrowid)
+        return self._write(lambda c: _insert_correction(c, result_id, correction))
 
     def write_audit(self, session_id: int | None, new: Sequence[tuple[Any, int]],
                     counts: Sequence[tuple[int, int]] = ()) -> list[int]:
@@ -443,6 +544,43 @@ class TrackingDB:
         return self._write(write)
 
 
+def _geometry(frame: FrameRecord) -> str:
+    return _json([list(map(float, r)) for r in frame.ijk_to_ras])
+
+
+def _insert_result(c: sqlite3.Connection, image_id: int, result: dict, crop, status) -> int:
+    committed = utc_now()
+    return c.execute(
+        "INSERT INTO results(image_id, ok, reason, matrix, rms_residual_mm, spots,"
+        " spot_positions_ras, depth_mm, centre_mm, elevation_deg, direction_deg, twist_deg,"
+        " method, fiducial, timings_ms, crop, status, committed, committed_unix,"
+        " target_error_mm, target_error_axes_mm, standard_errors, hint, reacquired)"
+        " VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+        (image_id, int(bool(result.get("ok"))), result.get("error") or result.get("reason"),
+         _json(result.get("matrix")), result.get("rms_residual_mm"),
+         _spot_count(result.get("spots")), _json(result.get("spot_positions_ras")),
+         result.get("depth_mm"), _json(result.get("centre_mm")), result.get("elevation_deg"),
+         result.get("direction_deg"), result.get("twist_deg"), result.get("method"),
+         result.get("fiducial"), _json(result.get("timings_ms")),
+         _json(list(crop) if crop is not None else None), _json(status),
+         committed.iso, committed.unix, result.get("target_error_mm"),
+         _json(result.get("target_error_axes_mm")), _json(result.get("standard_errors")),
+         _text(result.get("hint")), _text(result.get("reacquired")))).lastrowid
+
+
+def _insert_correction(c: sqlite3.Connection, result_id: int | None, correction: CorrectionRecord) -> int:
+    return c.execute(
+        "INSERT INTO corrections(result_id, recipient, device_name, matrix, sent, delivered, reason)"
+        " VALUES (?,?,?,?,?,?,?)",
+        (result_id, correction.recipient, correction.device_name, _json(correction.matrix), utc_now().iso,
+         int(correction.delivered), correction.reason)).lastrowid
+
+
+def _text(value) -> str | None:
+    # an enum's value (a StrEnum is a str), or None for "" (nothing to say)
+    return str(value) if value else None
+
+
 def _spot_count(spots) -> int | None:
     if spots is None:
         return None
@@ -451,11 +589,11 @@ def _spot_count(spots) -> int | None:
     return len(spots)
 
 
-HISTORY_FIELDS = ("session_id", "sop_instance_uid", "series_instance_uid", "frame", "source",
-                  "slice", "received", "acquisition_time", "ok", "error", "matrix", "spots",
-                  "rms_residual_mm", "depth_mm", "centre_mm", "elevation_deg", "direction_deg",
-                  "twist_deg", "method", "fiducial", "target_error_mm", "target_error_axes_mm", "crop",
-                  "status_code", "status", "published", "committed", "latency_ms")
+HISTORY_FIELDS = ("session_id", "sop_instance_uid", "series_instance_uid", "series_number", "series_description",
+                  "frame", "source", "device_name", "sender", "slice", "received", "acquisition_time", "ok", "error",
+                  "matrix", "spots", "rms_residual_mm", "depth_mm", "centre_mm", "elevation_deg", "direction_deg",
+                  "twist_deg", "method", "fiducial", "standard_errors", "hint", "reacquired", "target_error_mm",
+                  "target_error_axes_mm", "crop", "status_code", "status", "published", "committed", "latency_ms")
 
 
 @dataclass(frozen=True)
@@ -480,61 +618,82 @@ def latest_session_id(conn: sqlite3.Connection) -> int | None:
     return row[0]
 
 
+# columns added after version 1, by table, read as NULL from a database opened as it is
+_LATER_COLUMNS = {"images": ("series_number", "series_description", "device_name"),
+                  "results": ("target_error_mm", "target_error_axes_mm", "standard_errors", "hint", "reacquired")}
+
+
+def _selected(conn: sqlite3.Connection, table: str, alias: str) -> str:
+    there = {r[1] for r in conn.execute(f"PRAGMA table_info({table})")}
+    return ", ".join(f"{alias}.{c}" if c in there else f"NULL AS {c}" for c in _LATER_COLUMNS[table])
+
+
+def _loads(text: str | None):
+    return json.loads(text) if text else None
+
+
 def history_rows(conn: sqlite3.Connection, session_id: int | None = None,
                  all_sessions: bool = False) -> list[dict]:
     """One dict per received image (in received order), with its result if it has one.
 
-    Keys are ``HISTORY_FIELDS``: the ``register --json`` quality fields plus the DICOM identity of
-    the image.  ``ok`` is the registration's verdict (as ``register`` gives it), None for an image
-    not yet tracked; ``status_code``/``status`` are the pipeline's OpenIGTLink STATUS and
-    ``published`` whether the pose passed the gates and went out; ``latency_ms`` is receipt → result
-    commit.  ``session_id=None`` means the latest session, ``all_sessions=True`` every session.
-    Results are tied to images, so an image received in one run and tracked after a restart is
-    reported under the session that received it.
+    Keys are ``HISTORY_FIELDS``: the ``register --json`` fields (``standard_errors``, ``hint``,
+    ``reacquired`` and the series' number and description included) plus where the image came from:
+    a DICOM image's UIDs and ``source`` (its stored file), an OpenIGTLink IMAGE's ``device_name``
+    (`serve --db`; no UIDs, no file), and the ``sender`` of either.  ``ok`` is the registration's
+    verdict (as ``register`` gives it), None for an image not yet tracked; ``status_code``/``status``
+    are the pipeline's OpenIGTLink STATUS and ``published`` whether the pose passed the gates and
+    went out; ``latency_ms`` is receipt → result commit.  ``session_id=None`` means the latest
+    session, ``all_sessions=True`` every session.  Results are tied to images, so an image received
+    in one run and tracked after a restart is reported under the session that received it.  A
+    database of an older schema (read as it is) gives None for what it does not hold.
     """
     where = session_filter(conn, session_id, all_sessions, "i.session_id")
     if where is None:
         return []
-    # a database before version 4 (read as it is) has no target error: NULL
-    columns = {r[1] for r in conn.execute("PRAGMA table_info(results)")}
-    target = ", ".join(f"r.{c}" if c in columns else f"NULL AS {c}" for c in ("target_error_mm", "target_error_axes_mm"))
     rows = conn.execute(
         "SELECT i.session_id, i.sop_instance_uid, i.series_instance_uid, i.frame, i.n_frames,"
-        " i.file_path, i.received, i.received_unix, i.acquisition_time, r.ok, r.reason, r.matrix,"
-        " r.spots, r.rms_residual_mm, r.depth_mm, r.centre_mm, r.elevation_deg, r.direction_deg,"
-        f" r.twist_deg, r.method, r.fiducial, {target}, r.crop, r.status, r.committed, r.committed_unix,"
-        " r.id AS rid"
+        f" i.file_path, i.sender, i.received, i.received_unix, i.acquisition_time, {_selected(conn, 'images', 'i')},"
+        " r.ok, r.reason, r.matrix, r.spots, r.rms_residual_mm, r.depth_mm, r.centre_mm, r.elevation_deg,"
+        f" r.direction_deg, r.twist_deg, r.method, r.fiducial, {_selected(conn, 'results', 'r')}, r.crop, r.status,"
+        " r.committed, r.committed_unix, r.id AS rid"
         f" FROM images i LEFT JOIN results r ON r.image_id = i.id {where.sql} ORDER BY i.id",
         where.params).fetchall()
     out = []
     for r in rows:
         tracked = r["rid"] is not None
-        status = json.loads(r["status"]) if r["status"] else {}
+        status = _loads(r["status"]) or {}
         out.append({
             "session_id": r["session_id"],
             "sop_instance_uid": r["sop_instance_uid"],
             "series_instance_uid": r["series_instance_uid"],
+            "series_number": r["series_number"],
+            "series_description": r["series_description"],
             "frame": r["frame"],
             "source": r["file_path"],
+            "device_name": r["device_name"],
+            "sender": r["sender"],
             "slice": r["frame"] if r["n_frames"] > 1 else None,
             "received": r["received"],
             "acquisition_time": r["acquisition_time"],
             "ok": bool(r["ok"]) if tracked else None,
             "error": (r["reason"] if tracked and not r["ok"] else
                       (None if tracked else "not tracked yet")),
-            "matrix": json.loads(r["matrix"]) if r["matrix"] else None,
+            "matrix": _loads(r["matrix"]),
             "spots": r["spots"],
             "rms_residual_mm": r["rms_residual_mm"],
             "depth_mm": r["depth_mm"],
-            "centre_mm": json.loads(r["centre_mm"]) if r["centre_mm"] else None,
+            "centre_mm": _loads(r["centre_mm"]),
             "elevation_deg": r["elevation_deg"],
             "direction_deg": r["direction_deg"],
             "twist_deg": r["twist_deg"],
             "method": r["method"],
             "fiducial": r["fiducial"],
+            "standard_errors": _loads(r["standard_errors"]),
+            "hint": r["hint"],
+            "reacquired": r["reacquired"],
             "target_error_mm": r["target_error_mm"],
-            "target_error_axes_mm": json.loads(r["target_error_axes_mm"]) if r["target_error_axes_mm"] else None,
-            "crop": json.loads(r["crop"]) if r["crop"] else None,
+            "target_error_axes_mm": _loads(r["target_error_axes_mm"]),
+            "crop": _loads(r["crop"]),
             "status_code": status.get("code"),
             "status": status.get("text"),
             "published": status.get("published"),
@@ -578,6 +737,24 @@ def refusal_rows(conn: sqlite3.Connection, session_id: int | None = None, all_se
     return [{"session_id": r["session_id"], "received": r["received"], "sender": r["sender"],
              "sop_instance_uid": r["sop_instance_uid"], "sop_class_uid": r["sop_class_uid"],
              "status_code": r["status"], "status": f"0x{r['status']:04X}", "reason": r["reason"]} for r in rows]
+
+
+@dataclass(frozen=True)
+class RefusalCount:
+    """How many data sets of a session were refused on receipt with one C-STORE ``status``."""
+    status: int
+    count: int
+
+    @property
+    def hex(self) -> str:
+        return f"0x{self.status:04X}"
+
+
+def refusal_counts(conn: sqlite3.Connection, session_id: int) -> list[RefusalCount]:
+    """The refusals of session `session_id` counted by status, the status first refused first."""
+    rows = conn.execute("SELECT status, COUNT(*) FROM refusals WHERE session_id = ? GROUP BY status"
+                        " ORDER BY MIN(id)", (session_id,)).fetchall()
+    return [RefusalCount(status, count) for status, count in rows]
 
 
 def connect_readonly(path: str | Path) -> sqlite3.Connection:

@@ -43,6 +43,7 @@ import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
+from enum import IntEnum
 from pathlib import Path
 from typing import Callable
 
@@ -53,7 +54,7 @@ from pydicom.uid import UID, EnhancedMRImageStorage, LegacyConvertedEnhancedMRIm
 from ..core.errors import CHICTrackingError, ImageError
 from ..core.image_io import (MAX_IMAGE_PIXELS, SliceImage, check_declared_pixels, check_dicom_inflation,
                              check_file_size, declared_dicom_pixels, frame_dtype, parse_elements, pixel_decode_failure,
-                             slices_from_dataset)
+                             series_info, slices_from_dataset)
 from .database import FrameRecord, Instant, TrackingDB, utc_now
 from .memory_budget import DEFAULT_BUDGET_BYTES, MIB, MemoryBudget, Reservation
 
@@ -61,16 +62,40 @@ log = logging.getLogger(__name__)
 
 ACCEPTED_SOP_CLASSES = (MRImageStorage, EnhancedMRImageStorage, LegacyConvertedEnhancedMRImageStorage)
 
-SUCCESS = 0x0000
-DUPLICATE_SOP_INSTANCE = 0x0111
-SOP_CLASS_NOT_SUPPORTED = 0x0122
-OUT_OF_RESOURCES = 0xA700
-DATASET_DOES_NOT_MATCH = 0xA900
-CANNOT_UNDERSTAND = 0xC000
-# the failure statuses by their names in DICOM PS3.4 B.2.3 / PS3.7 C (`history --refusals`)
-STATUS_NAMES = {SOP_CLASS_NOT_SUPPORTED: "SOP class not supported",
-                DATASET_DOES_NOT_MATCH: "data set does not match SOP class", CANNOT_UNDERSTAND: "cannot understand",
-                DUPLICATE_SOP_INSTANCE: "duplicate SOP instance", OUT_OF_RESOURCES: "out of resources"}
+class StoreStatus(IntEnum):
+    """The C-STORE statuses the intake answers with (the table above)."""
+    SUCCESS = 0x0000
+    DUPLICATE_SOP_INSTANCE = 0x0111
+    SOP_CLASS_NOT_SUPPORTED = 0x0122
+    OUT_OF_RESOURCES = 0xA700
+    DATASET_DOES_NOT_MATCH = 0xA900
+    CANNOT_UNDERSTAND = 0xC000
+
+    @property
+    def hex(self) -> str:
+        """As DICOM writes it: ``0xA900``."""
+        return f"0x{self.value:04X}"
+
+    @property
+    def phrase(self) -> str:
+        """Its name in DICOM PS3.4 B.2.3 / PS3.7 C (``history --refusals``, the supervision page)."""
+        return _PHRASES[self]
+
+
+_PHRASES = {StoreStatus.SUCCESS: "success", StoreStatus.SOP_CLASS_NOT_SUPPORTED: "SOP class not supported",
+            StoreStatus.DATASET_DOES_NOT_MATCH: "data set does not match SOP class",
+            StoreStatus.CANNOT_UNDERSTAND: "cannot understand",
+            StoreStatus.DUPLICATE_SOP_INSTANCE: "duplicate SOP instance",
+            StoreStatus.OUT_OF_RESOURCES: "out of resources"}
+
+
+def status_phrase(code: int) -> str:
+    """The name of a stored C-STORE status (``refusals.status``), "failure" for one this program
+    does not send."""
+    try:
+        return StoreStatus(code).phrase
+    except ValueError:
+        return "failure"
 
 _UID_RE = re.compile(r"^(0|[1-9][0-9]*)(\.(0|[1-9][0-9]*))*$")
 
@@ -104,7 +129,7 @@ class IntakeOutcome:
     as ``SliceImage`` (so the tracker need not read the file back) and the acquisition time
     (Unix seconds, None if the data set has none); ``reservation`` holds the frames' bytes in the
     memory budget until the tracker is done with them."""
-    status: int
+    status: StoreStatus
     reason: str = ""
     comment: str = ""
     image_ids: list[int] = field(default_factory=list)
@@ -116,14 +141,28 @@ class IntakeOutcome:
 
     @property
     def ok(self) -> bool:
-        return self.status == SUCCESS
+        return self.status == StoreStatus.SUCCESS
+
+
+@dataclass(frozen=True)
+class IntakeRefusal:
+    """A data set refused on receipt, as the ``refusals`` table keeps it: when (``received``, Unix
+    seconds), from whom (``sender``: ``AET@host:port``, or the watched file), which instance
+    (``sop_instance_uid``/``sop_class_uid``, None when the data set did not say), the C-STORE
+    ``status`` answered and the whole ``reason``."""
+    received: float
+    sender: str
+    sop_instance_uid: str | None
+    sop_class_uid: str | None
+    status: StoreStatus
+    reason: str
 
 
 class _Refused(CHICTrackingError):
     """An image the intake answers with a failure ``status`` (its C-STORE code) and ``reason``;
     ``comment``: the ErrorComment, when the reason's first clause is not the phrase to send."""
 
-    def __init__(self, status: int, reason: str, comment: str | None = None, no_room: bool = False):
+    def __init__(self, status: StoreStatus, reason: str, comment: str | None = None, no_room: bool = False):
         super().__init__(reason)
         self.status = status
         self.reason = reason
@@ -215,6 +254,8 @@ class Intake:
     ``on_stored(outcome)`` is called after a successful commit (the tracking worker's wake-up); it
     must not raise and must be quick, it runs before the C-STORE response goes out. It takes over
     ``outcome.reservation`` and releases it once the frames are no longer kept (``TrackingWorker``).
+    ``on_refused(IntakeRefusal)`` (an attribute, None by default; as quick, on the same thread) is
+    called after each refusal is recorded -- the supervision page lists them through it.
 
     ``budget`` (``memory_budget.MemoryBudget``; default: one of ``DEFAULT_BUDGET_BYTES`` of its own)
     bounds what the instances being taken hold at once: an instance waits up to ``memory_wait_s``
@@ -232,6 +273,7 @@ class Intake:
         self.store_dir.mkdir(parents=True, exist_ok=True)
         self.session_id = session_id
         self.on_stored = on_stored
+        self.on_refused = None
         self._remove_stale_partials()
         # Duplicate check, file write and commit of one UID must not interleave between
         # associations; decoding and validation run outside it.
@@ -262,16 +304,17 @@ class Intake:
                 check_file_size(len(part10), "data set")
                 inflated = check_dicom_inflation(part10, "data set")
             except ImageError as exc:
-                raise _Refused(OUT_OF_RESOURCES, _one_line(exc).removeprefix("data set: "), "over the input limits")
+                raise _Refused(StoreStatus.OUT_OF_RESOURCES, _one_line(exc).removeprefix("data set: "),
+                               "over the input limits")
             try:
                 dataset = pydicom.dcmread(io.BytesIO(part10), defer_size=_DEFERRED_BYTES)
             except Exception as exc:
-                raise _Refused(CANNOT_UNDERSTAND, f"data set does not parse: {_one_line(exc)}")
+                raise _Refused(StoreStatus.CANNOT_UNDERSTAND, f"data set does not parse: {_one_line(exc)}")
             reservation = self._reserve(intake_cost(len(part10), inflated, dataset))
             try:
                 parse_elements(dataset, "data set")
             except Exception as exc:
-                raise _Refused(CANNOT_UNDERSTAND, f"data set does not parse: {_one_line(exc)}")
+                raise _Refused(StoreStatus.CANNOT_UNDERSTAND, f"data set does not parse: {_one_line(exc)}")
             sop_uid = _text(dataset.get("SOPInstanceUID"))
             sop_class = _text(dataset.get("SOPClassUID"))
             outcome = self._accept(part10, dataset, sop_uid, sop_class, sender, negotiated_sop_class,
@@ -281,7 +324,7 @@ class Intake:
             outcome = IntakeOutcome(refusal.status, refusal.reason, refusal.comment, no_room=refusal.no_room)
         except Exception as exc:  # anything unforeseen is a refusal, never a dead server
             log.exception("intake failed")
-            outcome = IntakeOutcome(CANNOT_UNDERSTAND, f"cannot process data set: {_one_line(exc)}",
+            outcome = IntakeOutcome(StoreStatus.CANNOT_UNDERSTAND, f"cannot process data set: {_one_line(exc)}",
                                     "cannot process the data set")
         if outcome.ok and not outcome.duplicate and self.on_stored is not None:
             reservation.release(reservation.nbytes - sum(s.pixels.nbytes for s in outcome.slices))
@@ -293,14 +336,15 @@ class Intake:
             if outcome.duplicate:
                 log.info("identical resend of %s from %s: already stored", sop_uid, sender)
         else:
-            log.warning("refused %s (%s) from %s: 0x%04X %s", sop_uid, sop_class, sender,
-                        outcome.status, outcome.reason)
+            log.warning("refused %s (%s) from %s: %s %s", sop_uid, sop_class, sender,
+                        outcome.status.hex, outcome.reason)
+            refusal = IntakeRefusal(received.unix, sender, sop_uid, sop_class, outcome.status, outcome.reason)
             try:
-                self.db.add_refusal(session_id=self.session_id, sender=sender,
-                                    sop_instance_uid=sop_uid, sop_class_uid=sop_class,
-                                    status=outcome.status, reason=outcome.reason)
+                self.db.add_refusal(self.session_id, refusal)
             except sqlite3.Error:
                 log.exception("could not record the refusal")
+            if self.on_refused is not None:
+                self.on_refused(refusal)
         return outcome
 
     def _reserve(self, nbytes: int) -> Reservation:
@@ -309,10 +353,11 @@ class Intake:
             return reservation
         limit = self.budget.limit_bytes
         if nbytes > limit:
-            raise _Refused(OUT_OF_RESOURCES, f"needs {nbytes / MIB:.4g} MiB to decode, over the whole "
-                                             f"--memory-budget-mb {limit / MIB:.4g}", "over the memory budget")
-        raise _Refused(OUT_OF_RESOURCES, f"no room in the --memory-budget-mb {limit / MIB:.4g} for its "
-                                         f"{nbytes / MIB:.4g} MiB after {self.memory_wait_s:g} s: send it again later",
+            raise _Refused(StoreStatus.OUT_OF_RESOURCES, f"needs {nbytes / MIB:.4g} MiB to decode, over the whole "
+                                                         f"--memory-budget-mb {limit / MIB:.4g}", "over the memory budget")
+        raise _Refused(StoreStatus.OUT_OF_RESOURCES,
+                       f"no room in the --memory-budget-mb {limit / MIB:.4g} for its {nbytes / MIB:.4g} MiB after "
+                       f"{self.memory_wait_s:g} s: send it again later",
                        "no memory for it now: send it again later", no_room=True)
 
     # ------------------------------------------------------------------------------------------
@@ -320,28 +365,29 @@ class Intake:
                 received) -> IntakeOutcome:
         if sop_class not in ACCEPTED_SOP_CLASSES:
             name = UID(sop_class).name if sop_class else "no SOP Class UID"
-            raise _Refused(SOP_CLASS_NOT_SUPPORTED, f"not an MR image: {name}")
+            raise _Refused(StoreStatus.SOP_CLASS_NOT_SUPPORTED, f"not an MR image: {name}")
         if negotiated_sop_class and negotiated_sop_class != sop_class:
-            raise _Refused(DATASET_DOES_NOT_MATCH,
+            raise _Refused(StoreStatus.DATASET_DOES_NOT_MATCH,
                            f"SOP class {sop_class} differs from the negotiated {negotiated_sop_class}",
                            "SOP class differs from the negotiated one")
         if not is_valid_uid(sop_uid):
-            raise _Refused(DATASET_DOES_NOT_MATCH, f"invalid or missing SOP Instance UID {sop_uid!r}",
+            raise _Refused(StoreStatus.DATASET_DOES_NOT_MATCH, f"invalid or missing SOP Instance UID {sop_uid!r}",
                            "invalid or missing SOP Instance UID")
         series_uid = _text(ds.get("SeriesInstanceUID"))
         if series_uid is not None and not is_valid_uid(series_uid):
-            raise _Refused(DATASET_DOES_NOT_MATCH, f"invalid Series Instance UID {series_uid!r}",
+            raise _Refused(StoreStatus.DATASET_DOES_NOT_MATCH, f"invalid Series Instance UID {series_uid!r}",
                            "invalid Series Instance UID")
 
         slices = self._frames(ds)
+        series = series_info(ds)
         acquired = acquisition_datetime(ds)
         digest = hashlib.sha256(memoryview(part10)[_dataset_offset(part10):]).hexdigest()
         with self._uid_lock:
             stored = self.db.instance_digest(sop_uid)
             if stored is not None:
                 if stored == digest:
-                    return IntakeOutcome(SUCCESS, image_ids=[], duplicate=True)
-                raise _Refused(DUPLICATE_SOP_INSTANCE,
+                    return IntakeOutcome(StoreStatus.SUCCESS, image_ids=[], duplicate=True)
+                raise _Refused(StoreStatus.DUPLICATE_SOP_INSTANCE,
                                f"SOP Instance UID {sop_uid} already stored with different content",
                                "SOP Instance UID already stored with different content")
             path = self._write_file(part10, series_uid or "no-series", sop_uid)
@@ -355,39 +401,41 @@ class Intake:
                     acquisition_time=acquired.isoformat() if acquired else None,
                     file_path=str(path), content_sha256=digest,
                     frames=[FrameRecord(k, s.pixels.shape[0], s.pixels.shape[1], s.ijk_to_ras)
-                            for k, s in enumerate(slices)])
+                            for k, s in enumerate(slices)],
+                    series_number=series.number, series_description=series.description)
             except sqlite3.Error as exc:
                 # Not acknowledged, so the file must not look stored either.
                 path.unlink(missing_ok=True)
-                raise _Refused(OUT_OF_RESOURCES, f"database write failed: {_one_line(exc)}")
-        return IntakeOutcome(SUCCESS, image_ids=ids, slices=slices,
+                raise _Refused(StoreStatus.OUT_OF_RESOURCES, f"database write failed: {_one_line(exc)}")
+        return IntakeOutcome(StoreStatus.SUCCESS, image_ids=ids, slices=slices,
                              acquired_unix=acquired.timestamp() if acquired else None)
 
     @staticmethod
     def _frames(ds: Dataset) -> list[SliceImage]:
         if "PixelData" not in ds and "FloatPixelData" not in ds and "DoubleFloatPixelData" not in ds:
-            raise _Refused(DATASET_DOES_NOT_MATCH, "no pixel data")
+            raise _Refused(StoreStatus.DATASET_DOES_NOT_MATCH, "no pixel data")
         try:
             pixels = declared_dicom_pixels(ds, "data set")
         except ImageError as exc:
-            raise _Refused(DATASET_DOES_NOT_MATCH, _one_line(exc).removeprefix("data set: "))
+            raise _Refused(StoreStatus.DATASET_DOES_NOT_MATCH, _one_line(exc).removeprefix("data set: "))
         try:   # before a byte is decoded: a small data set may declare a huge image
             check_declared_pixels(pixels, "data set")
         except ImageError as exc:
-            raise _Refused(OUT_OF_RESOURCES, _one_line(exc).removeprefix("data set: "), "over the input limits")
+            raise _Refused(StoreStatus.OUT_OF_RESOURCES, _one_line(exc).removeprefix("data set: "),
+                           "over the input limits")
         ts = getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", None)
         try:
             ds.pixel_array  # decoded once here, cached by pydicom for slices_from_dataset
         except Exception as exc:
             short = f"cannot decode {UID(ts).name if ts else 'the pixel data'}"
-            raise _Refused(CANNOT_UNDERSTAND, pixel_decode_failure(ds, exc),
+            raise _Refused(StoreStatus.CANNOT_UNDERSTAND, pixel_decode_failure(ds, exc),
                            short if len(short) <= ERROR_COMMENT_MAX else "cannot decode the pixel data")
         try:
             slices = slices_from_dataset(ds, "data set")
         except ImageError as exc:
-            raise _Refused(DATASET_DOES_NOT_MATCH, _one_line(exc).removeprefix("data set: "))
+            raise _Refused(StoreStatus.DATASET_DOES_NOT_MATCH, _one_line(exc).removeprefix("data set: "))
         if not slices:
-            raise _Refused(DATASET_DOES_NOT_MATCH, "no frames")
+            raise _Refused(StoreStatus.DATASET_DOES_NOT_MATCH, "no frames")
         return slices
 
     def _write_file(self, part10: bytes, series_uid: str, sop_uid: str) -> Path:
@@ -409,7 +457,7 @@ class Intake:
             _fsync_dir(folder)
             return final
         except OSError as exc:
-            raise _Refused(OUT_OF_RESOURCES, f"cannot store file: {_one_line(exc)}")
+            raise _Refused(StoreStatus.OUT_OF_RESOURCES, f"cannot store file: {_one_line(exc)}")
 
 
 def _dataset_offset(part10: bytes) -> int:

@@ -22,9 +22,28 @@ import numpy as np
 
 from ..core.transforms import orthonormalize
 from ..tracking.pipeline import TrackingOutput
-from .database import TrackingDB
+from .database import CorrectionRecord, TrackingDB
 
 CLIENTS = "igtl-clients"
+
+
+def corrections_of(output: TrackingOutput, published, robot) -> list[CorrectionRecord]:
+    """What ``TrackingServer.publish`` offered for `output` (``published``, its ``Published``),
+    as ``corrections`` rows: the broadcast Correction, and what the robot link (``robot``, None
+    without one) was sent or refused -- `dicom-serve`'s and `serve --db`'s the same."""
+    records = []
+    if published.correction is not None:
+        records.append(CorrectionRecord(CLIENTS, "Correction", published.correction, True,
+                                        f"broadcast to {published.clients} client(s)"))
+    verdict = published.robot_verdict
+    # an output the tracking gates refused was never meant for the robot: nothing to record
+    if verdict is not None and (verdict.ok or output.robot_ok):
+        # plain robots get the correction, BRP robots the measured pose (NPOS)
+        sent = output.correction.matrix if robot.sends == "Correction" else output.pose
+        host, port = robot.address
+        records.append(CorrectionRecord(f"robot {host}:{port} ({robot.protocol})", robot.sends,
+                                        orthonormalize(np.asarray(sent, dtype=float)), verdict.ok, verdict.reason))
+    return records
 
 
 class IGTLPublisher:
@@ -36,25 +55,9 @@ class IGTLPublisher:
         self.tracking_server = tracking_server
         self.db = db
 
-    def _robot_name(self) -> str:
-        robot = self.tracking_server.robot
-        host, port = robot.address
-        return f"robot {host}:{port} ({robot.protocol})"
-
     def __call__(self, output: TrackingOutput, image, result_id: int):
         """Publish `output` and record what went where; returns the server's `Published`."""
         published = self.tracking_server.publish(output)
-        if published.correction is not None:
-            self.db.add_correction(result_id=result_id, recipient=CLIENTS, device_name="Correction",
-                                   matrix=published.correction, delivered=True,
-                                   reason=f"broadcast to {published.clients} client(s)")
-        verdict = published.robot_verdict
-        # an output the tracking gates refused was never meant for the robot: nothing to record
-        if verdict is not None and (verdict.ok or output.robot_ok):
-            sends = self.tracking_server.robot.sends
-            # plain robots get the correction, BRP robots the measured pose (NPOS)
-            sent = output.correction.matrix if sends == "Correction" else output.pose
-            self.db.add_correction(result_id=result_id, recipient=self._robot_name(), device_name=sends,
-                                   matrix=orthonormalize(np.asarray(sent, dtype=float)),
-                                   delivered=verdict.ok, reason=verdict.reason)
+        for record in corrections_of(output, published, self.tracking_server.robot):
+            self.db.add_correction(result_id, record)
         return published

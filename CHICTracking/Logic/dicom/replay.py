@@ -13,8 +13,9 @@ server's image-age gate keeps replayed images away from a robot.
 as the connection takes them).  ``--poses`` also sends the stored ``FiducialToScanner`` TRANSFORM
 after each image that had an accepted pose, so Slicer shows what was tracked at the time.
 Sending waits while more than ``MAX_IN_FLIGHT`` messages are queued, so nothing is dropped by the
-client's send queue.  Exit 0 when every image was sent, 1 when some could not be read back, 2 for
-a usage error, a missing database or session, or no connection.
+client's send queue.  Exit 0 when every image was sent, 1 when some could not be read back (an
+image `serve --db` recorded has no file: `serve` keeps no pixels), 2 for a usage error, a missing
+database or session, or no connection.
 """
 
 from __future__ import annotations
@@ -91,6 +92,11 @@ def replay(db_path, host: str, port: int, session_id: int | None = None, speed: 
     try:
         for row in rows:
             path = row["source"]
+            if path is None:   # an IMAGE `serve --db` recorded: its pixels were never kept
+                log.warning("skipping %s frame %s: received over OpenIGTLink, no file was stored",
+                            row["device_name"], row["frame"])
+                skipped += 1
+                continue
             try:
                 if path not in files:
                     files.clear()  # frames of one instance are consecutive: keep one file decoded

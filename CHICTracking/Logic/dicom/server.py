@@ -54,7 +54,7 @@ from .admission import HostAdmission
 from .audit_store import AuditStore
 from .database import TrackingDB, connect, utc_now
 from .folder_watcher import FolderWatcher
-from .intake import Intake
+from .intake import Intake, StoreStatus
 from .memory_budget import DEFAULT_BUDGET_BYTES, MIB, MemoryBudget
 from .peer_policy import AssociationPolicy
 from .publish import IGTLPublisher
@@ -187,13 +187,13 @@ class DicomServer:
             event.request.DataSet = None
         except Exception:
             log.exception("cannot take the data set from %s", sender)
-            return _failure(0xC000, "cannot read the data set")
+            return _failure(StoreStatus.CANNOT_UNDERSTAND, "cannot read the data set")
         # Parsed from the Part 10 bytes (not event.dataset) so the file meta, transfer syntax
         # included, is exactly what is stored.
         outcome = self.intake.accept_part10(part10, sender=sender,
                                             negotiated_sop_class=event.context.abstract_syntax,
                                             received=received)
-        return 0x0000 if outcome.ok else _failure(outcome.status, outcome.comment)
+        return int(StoreStatus.SUCCESS) if outcome.ok else _failure(outcome.status, outcome.comment)
 
     # --- life cycle ------------------------------------------------------------------------------
     def start(self) -> int:
@@ -269,11 +269,11 @@ class DicomServer:
 _UNSHARED = 1 << 16
 
 
-def _failure(status: int, comment: str) -> Dataset:
+def _failure(status: StoreStatus, comment: str) -> Dataset:
     """A C-STORE failure response; ``comment`` (``intake.error_comment``, 64 characters at most)
     is the short form of the reason, which is in the log and the ``refusals`` table whole."""
     rsp = Dataset()
-    rsp.Status = status
+    rsp.Status = int(status)
     rsp.ErrorComment = comment
     return rsp
 

@@ -10,9 +10,8 @@ Each image goes through ``TrackingPipeline.process`` (registration, pose gates, 
 gates, STATUS, and the valid tracking area with its full-image retry — the same code the
 OpenIGTLink server runs).
 
-Stored per image (``results``): the ``RegistrationResult.as_dict`` line of ``register --json``
-(for the full-size image: ``centre_mm`` is measured from the full image's origin even when a crop
-was tracked), the crop used, and the pipeline's STATUS and gate verdicts.  ``publish(output,
+Stored per image (``results``): ``result_record.result_record`` -- the ``register --json`` line,
+the crop used, and the pipeline's STATUS and gate verdicts.  ``publish(output,
 image, result_id)`` — when given — then sends the verdict out (OpenIGTLink clients, robot); the
 result is committed first, so whatever reached a client or the robot is in the database.
 Times: ``received``/``acquired`` are Unix seconds; the latency hook gets the commit time.
@@ -36,6 +35,7 @@ from ..tracking.status import VERDICT_CODES
 from .database import PendingImage, TrackingDB
 from .intake import IntakeOutcome
 from .memory_budget import DEFAULT_BUDGET_BYTES, MemoryBudget, Reservation
+from .result_record import result_record
 
 log = logging.getLogger(__name__)
 
@@ -174,18 +174,8 @@ class TrackingWorker:
         # this worker's own line names the image and says why it was refused: the pipeline's is not needed
         output = self.pipeline.process(image, received_time=pending.received_unix, acquired_time=acquired,
                                        stream=series_stream(pending), log_refusal=False)
-        source = pending.file_path
-        slice_index = pending.frame if pending.n_frames > 1 else None
-        if output.result is not None:
-            line = output.result.as_dict(source, slice_index)
-        else:
-            line = {"source": source, "slice": slice_index, "ok": False, "error": output.status_text}
-        status = {"code": output.status_code, "name": output.status_name, "text": output.status_text,
-                  "published": output.pose is not None, "robot_ok": output.robot_ok,
-                  "verdicts": [{"name": v.name, "ok": v.ok, "reason": v.reason} for v in output.verdicts],
-                  "processing_ms": output.processing_ms}
-        bounds = output.crop_bounds.as_bounds() if output.crop_bounds is not None else None
-        self._store(pending, line, bounds, status, output, image)
+        record = result_record(output, pending.file_path, pending.frame if pending.n_frames > 1 else None)
+        self._store(pending, record.line, record.crop, record.status, output, image)
 
     def _store(self, pending, line, bounds, status, output, image) -> None:
         try:

@@ -110,6 +110,15 @@ class ServerStats:
     processing_ms: list = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class ImageStream:
+    """The stream a slice of this server belongs to (its ``TrackingOutput.stream``): one device's
+    IMAGEs on one connection -- ``connection`` its id, ``peer`` its address (``IP:port``)."""
+    connection: int
+    device_name: str
+    peer: str
+
+
 @dataclass
 class Published:
     """What `TrackingServer.publish` sent for one output."""
@@ -125,10 +134,12 @@ class TrackingServer:
     """Owns the OpenIGTLink server, the tracker thread and the optional robot link.
 
     `on_output(output, robot_verdict)` (optional) is called on the tracker thread after each
-    tracked slice -- the demo prints its table from it.  `on_slice(image, output, published, plane)`
-    (an attribute, None by default) is called there too, with the full `SliceImage` that was tracked,
-    what `publish` sent and the scan plane's `PlaneDecision` (None without `scan_plane`) -- the
-    supervision page (``web``) follows the session through it, and through `on_untracked(name, text,
+    tracked slice -- the demo prints its table from it.  Each of `slice_observers` (a list, empty by
+    default), `observe(image, output, published, plane)`, is called there too, with the full
+    `SliceImage` that was tracked, its `TrackingOutput` (its ``stream`` an `ImageStream`), what
+    `publish` sent and the scan plane's `PlaneDecision` (None without `scan_plane`) -- the
+    supervision page (``web``) and `serve --db`'s record (``dicom.serve_record``) follow the
+    session through it; the page also through `on_untracked(name, text,
     timestamp)` (an attribute, None by default; on the I/O thread, it must not block): an IMAGE
     answered BAD_IMAGE or SKIPPED without being tracked, its CHICStatus name and text, and its
     acquisition timestamp (None when the sender left it 0).
@@ -148,7 +159,7 @@ class TrackingServer:
         self._owner = TargetOwner()
         self._target_source = ""   # the peer whose target the pipeline holds
         self._on_output = on_output
-        self.on_slice = None
+        self.slice_observers: list = []
         self.on_untracked = None
         self.on_link_state = None
         self.scan_plane = None   # a tracking.scan_plane.ScanPlaneFollower: PLANE_0 to the image's sender
@@ -336,12 +347,13 @@ class TrackingServer:
             replaced = self._mailbox
             # A stream is one device's images on one connection: a pose measured on another
             # connection or device is no evidence for this one (tracking.pipeline).
-            self._mailbox = (image, received_time, acquired, (conn.id, message.device_name))
+            self._mailbox = (image, received_time, acquired, ImageStream(conn.id, message.device_name,
+                                                                         peer_text(conn.peer)))
             self._cond.notify()
         if replaced is not None:
             self.stats.skipped += 1
             self._untracked("SKIPPED", "skipped: a newer image arrived before it was tracked", replaced[2],
-                            replaced[2], replaced[3][0])
+                            replaced[2], replaced[3].connection)
 
     def _untracked(self, name, text, timestamp, acquired, sender):
         self._answer_image(sender, VERDICT_CODES[name], name, text, acquired)
@@ -368,7 +380,7 @@ class TrackingServer:
 
     def _disconnected(self, conn):
         self._image_senders.discard(conn.id)
-        self.pipeline.forget_where(lambda stream: isinstance(stream, tuple) and stream[0] == conn.id)
+        self.pipeline.forget_where(lambda stream: isinstance(stream, ImageStream) and stream.connection == conn.id)
         if self._owner.release(conn):
             self.audit.record("release", RELEASED, conn.peer, "", f"owner disconnected ({conn.close_reason})")
             self._announce_owner()
@@ -405,7 +417,7 @@ class TrackingServer:
         self.stats.processing_ms.append(output.processing_ms)
         if len(self.stats.processing_ms) > 10000:
             del self.stats.processing_ms[:5000]
-        published = self.publish(output, sender=stream[0])
+        published = self.publish(output, sender=stream.connection)
         # counted here rather than in publish: stats describe this server's own tracker, and
         # outputs published for other callers (dicom-serve) are accounted for by those callers
         self.stats.poses_sent += output.pose is not None
@@ -415,15 +427,18 @@ class TrackingServer:
         plane = self._send_plane(output, stream) if self.scan_plane is not None else None
         if self._on_output is not None:
             self._on_output(output, published.robot_verdict)
-        if self.on_slice is not None:
-            self.on_slice(image, output, published, plane)
+        for observe in self.slice_observers:
+            try:
+                observe(image, output, published, plane)
+            except Exception:   # one observer's failure is no reason to keep a slice from the others
+                log.exception("an observer of the tracked slice failed")
 
     def _send_plane(self, output, stream):
         """The scan plane after this slice, to the connection that sent its image: TRANSFORM PLANE_0
         when the plane moves, and STATUS CHICScanPlane (1 followed, 13 held) with the reason.
         Returns the `PlaneDecision`."""
         decision = self.scan_plane.update(output, self.pipeline.target)
-        conn = self.server.connections.get(stream[0])
+        conn = self.server.connections.get(stream.connection)
         if conn is None:
             return decision
         if decision.plane is not None:

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.crlb import pose_covariance
+from ..core.registration import SymmetryHint
 from ..core.errors import ConfigurationError
 from ..core.fiducial_model import FiducialModel
 from ..core.simulate import SimulationOptions
@@ -214,7 +215,7 @@ class ScanPlaneFollower:
         result = output.result
         if output.pose is None:
             return self._hold("no accepted pose" if result is None or not result.ok else "pose refused by the gates")
-        continuous = getattr(result, "hint", "") == "continuity"
+        continuous = getattr(result, "hint", None) == SymmetryHint.CONTINUITY
         if not continuous and output.stream in self._streams:
             return self._hold("pose not continuous with the stream's previous one")
         self._streams.add(output.stream)

@@ -1,16 +1,19 @@
 """The supervision page's view of a session: fed by the tracker, read by the pages, never blocking.
 
 `SupervisionFeed.observe(image, output, published, plane)` is the observer a front end calls on its
-tracker thread after each slice (`TrackingServer.on_slice`, `TrackingWorker.on_slice`). It only
+tracker thread after each slice (one of `TrackingServer.slice_observers`, `TrackingWorker.on_slice`). It only
 keeps references to the newest few frames (and to the scan plane's decision and the last plane
 sent) and appends the frame's small history record (time plots, refusals), then wakes the
 listeners: no image work, no JSON, no I/O, no waiting on a page. `untracked(name, text, timestamp)`
 (`TrackingServer.on_untracked`, on its I/O thread) adds an image that never reached the tracker
 (BAD_IMAGE, SKIPPED) to the refusals, as cheaply, without waking the pages: the next frame or
 heartbeat brings it (a SKIPPED image's newer one is about to be observed; at 30 images/s, half of
-them skipped, a wake-up each would double the messages a loaded browser must keep up with). The
-refusals are every frame that gave no published pose or a CHICStatus other than OK, and every image
-that was not tracked.
+them skipped, a wake-up each would double the messages a loaded browser must keep up with).
+`refused_on_receipt(refusal)` (`dicom.intake.Intake.on_refused`, on an association's thread) adds a
+DICOM data set `dicom-serve` refused with a C-STORE failure, counted apart (``data_sets_refused``),
+and wakes the pages: no frame need follow it. The refusals, each with its `RefusalKind`, are every
+frame that gave no published pose or a CHICStatus other than OK, every image that was not tracked,
+and every data set refused on receipt.
 The page's view of a frame (`snapshot.frame_view`: pixel coordinates, window, …) is built when a
 page asks for it, on the web server's thread, once per frame, and only for the newest.
 
@@ -29,12 +32,20 @@ import threading
 import time
 from collections import OrderedDict, deque
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
 from ..core.fiducial_model import FiducialModel
 from ..igtl.robot_reports import LinkState
 from .snapshot import frame_view, history_point, scan_plane_view
+
+
+class RefusalKind(StrEnum):
+    """What an entry of the page's refusal list is (its ``kind``)."""
+    SLICE = "slice"         # a tracked frame: no published pose, or a CHICStatus other than OK
+    IMAGE = "image"         # an IMAGE answered without being tracked (BAD_IMAGE, SKIPPED)
+    DATA_SET = "data set"   # a DICOM data set refused on receipt, with its C-STORE status
 
 
 @dataclass
@@ -76,6 +87,7 @@ class SupervisionFeed:
         self._refusals: deque = deque(maxlen=refusal_size)   # (seq, record)
         self._refusal_seq = 0
         self._refusal_count = 0
+        self._data_sets_refused = 0
         self._coalesced = 0
         self._listeners: list = []
 
@@ -98,7 +110,7 @@ class SupervisionFeed:
             self._history.append((frame, record))
             if not (record["ok"] and record["published"]):
                 self._refusal_count += 1
-                self._add_refusal(record)
+                self._add_refusal({**record, "kind": RefusalKind.SLICE})
             listeners = list(self._listeners)
         for wake in listeners:
             wake()
@@ -107,9 +119,24 @@ class SupervisionFeed:
         """An image that was answered without being tracked: its CHICStatus `name` and `text`, and
         its acquisition `timestamp` (s since the epoch; None: now)."""
         record = {"frame": None, "t": timestamp or self._clock(), "ok": False, "published": False,
-                  "status": name, "text": text}
+                  "kind": RefusalKind.IMAGE, "status": name, "text": text}
         with self._lock:
             self._add_refusal(record)
+
+    def refused_on_receipt(self, refusal) -> None:
+        """A DICOM data set refused on receipt (a `dicom.intake.IntakeRefusal`): listed with its
+        C-STORE status (``0xA900``) and its status's name and reason, its sender and SOP Instance
+        UID; counted; the pages woken."""
+        record = {"frame": None, "t": refusal.received, "ok": False, "published": False,
+                  "kind": RefusalKind.DATA_SET, "status": refusal.status.hex,
+                  "text": f"{refusal.status.phrase}: {refusal.reason}", "sender": refusal.sender,
+                  "sop_instance_uid": refusal.sop_instance_uid}
+        with self._lock:
+            self._data_sets_refused += 1
+            self._add_refusal(record)
+            listeners = list(self._listeners)
+        for wake in listeners:
+            wake()
 
     def _add_refusal(self, record) -> None:   # with the lock held
         self._refusal_seq += 1
@@ -180,7 +207,7 @@ class SupervisionFeed:
                 cursor.refusal_seq = self._refusals[-1][0]
             cursor.messages += 1
             counters = {"frames": self._frame, "refusals": self._refusal_count,
-                        "page_frames_coalesced": self._coalesced}
+                        "data_sets_refused": self._data_sets_refused, "page_frames_coalesced": self._coalesced}
         counters.update(self.counters())
         return {"server_time": self._clock(), "frame": view, "history": history, "refusals": refusals,
                 "counters": counters, "link": self.link(), "page_coalesced": cursor.coalesced}
@@ -189,7 +216,7 @@ class SupervisionFeed:
 def follow_tracking_server(feed: SupervisionFeed, server) -> None:
     """Feed `feed` from `serve`'s `TrackingServer`: its observer hooks, stats, robot link and scan
     plane mode."""
-    server.on_slice = feed.observe
+    server.slice_observers.append(feed.observe)
     server.on_untracked = feed.untracked
     feed.plane_mode = lambda: getattr(server.scan_plane, "mode", None)
     stats = server.stats
@@ -199,11 +226,12 @@ def follow_tracking_server(feed: SupervisionFeed, server) -> None:
 
 
 def follow_dicom_server(feed: SupervisionFeed, dicom_server) -> None:
-    """Feed `feed` from `dicom-serve`'s `DicomServer`: its worker's observer hook, and the robot link
-    of its OpenIGTLink side when it has one. dicom-serve tracks every image it stores (nothing is
-    skipped); received counts the frames stored during this run."""
+    """Feed `feed` from `dicom-serve`'s `DicomServer`: its worker's observer hook, its intake's
+    refusals, and the robot link of its OpenIGTLink side when it has one. dicom-serve tracks every
+    image it stores (nothing is skipped); received counts the frames stored during this run."""
     worker = dicom_server.worker
     worker.on_slice = feed.observe
+    dicom_server.intake.on_refused = feed.refused_on_receipt
     feed.counters = lambda: {"received": worker.submitted, "tracked": worker.tracked, "skipped": 0}
     tracking_server = dicom_server.tracking_server
     if tracking_server is not None:

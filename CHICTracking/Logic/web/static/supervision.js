@@ -135,7 +135,9 @@ function showScanPlane(sp) {
 }
 
 function showCounters(c) {
-  for (const key of ["received", "tracked", "skipped", "refusals", "bad_images"]) setText(`counter-${key}`, String(c[key] ?? 0));
+  for (const key of ["received", "tracked", "skipped", "refusals", "bad_images", "data_sets_refused"]) {
+    setText(`counter-${key}`, String(c[key] ?? 0));
+  }
   setText("counter-coalesced", String(c.page_frames_coalesced ?? 0));
 }
 
@@ -161,7 +163,8 @@ function showRefusals(added) {
     const row = document.createElement("tr");
     row.dataset.frame = r.frame;
     row.innerHTML = "<td></td><td></td><td class='name'></td><td></td>";
-    row.cells[0].textContent = r.frame === null ? "image" : `#${r.frame}`;   // null: never tracked
+    // a tracked frame by its number; an image never tracked, a data set refused on receipt by their kind
+    row.cells[0].textContent = r.kind === "slice" ? `#${r.frame}` : r.kind;
     row.cells[1].textContent = new Date(r.t * 1000).toLocaleTimeString();
     row.cells[2].textContent = r.status;
     row.cells[3].textContent = r.text;

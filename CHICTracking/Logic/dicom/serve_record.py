@@ -1,0 +1,118 @@
+"""What `serve --db` records: its audit trail and every slice it tracks, in one session of a tracking database.
+
+`serve` tracks tens of slices a second, and a commit waits for the disk (``synchronous=FULL``),
+which its tracker must not do. So `SliceStore`, one of ``TrackingServer.slice_observers``, turns
+each tracked slice into a ``database.ServedSlice`` on the tracker thread -- a few small dicts, no
+pixels -- and queues it; one thread writes what is queued in one transaction
+(``TrackingDB.add_served_slices``). Stored of each slice: the IMAGE's device name and sender
+(``IP:port``), when it was received and acquired (the IMAGE's timestamp; its received time when
+the sender left it 0), its geometry (rows, columns, ``ijk_to_ras``; not its pixels -- `serve` keeps
+no image files, so `replay` has nothing to send of such a session), the ``results`` row as
+`dicom-serve` stores one (``result_record``, the CHICStatus as sent) and the corrections offered
+(``publish.corrections_of``). IMAGEs answered without being tracked (SKIPPED for a newer one,
+BAD_IMAGE) are counted in `serve`'s statistics line, not stored.
+
+The queue holds at most ``max_queued`` slices: beyond that (a disk slower than the scanner) the
+oldest is dropped, counted in ``dropped`` and logged once a minute. ``close`` writes what is left.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+
+from ..igtl.throttle import LogThrottle
+from .audit_store import AuditSession
+from .database import FrameRecord, Instant, ServedSlice, TrackingDB
+from .publish import corrections_of
+from .result_record import result_record
+
+log = logging.getLogger(__name__)
+
+
+class SliceStore:
+    """Called with each slice `serve` tracked (``TrackingServer.slice_observers``): queues it for
+    session ``session_id`` of ``db``. ``robot`` is the server's robot link (None without one): what
+    it was offered is recorded in ``corrections``."""
+
+    def __init__(self, db: TrackingDB, session_id: int, robot=None, max_queued: int = 10000):
+        self.db, self.session_id, self.robot = db, session_id, robot
+        self.stored = 0
+        self.dropped = 0
+        self._max = max_queued
+        self._queue: collections.deque[ServedSlice] = collections.deque()
+        self._drops = LogThrottle()
+        self._cond = threading.Condition()
+        self._closing = False
+        self._thread = threading.Thread(target=self._run, name="slice-writer", daemon=True)
+        self._thread.start()
+
+    def __call__(self, image, output, published, plane=None) -> None:
+        stream = output.stream   # an igtl.tracking_server.ImageStream
+        record = result_record(output, None, None, published)
+        rows, columns = image.pixels.shape
+        served = ServedSlice(stream.device_name, stream.peer, Instant.at(output.received_time),
+                             Instant.at(output.acquired_time).iso, FrameRecord(0, rows, columns, image.ijk_to_ras),
+                             record.line, record.crop, record.status, corrections_of(output, published, self.robot))
+        with self._cond:
+            if self._closing:
+                log.warning("tracked slice after close, not stored")
+                return
+            if len(self._queue) >= self._max:
+                self._queue.popleft()
+                self._dropped(1)
+            self._queue.append(served)
+            self._cond.notify()
+
+    def _dropped(self, count: int) -> None:
+        self.dropped += count
+        if self._drops.should_log("dropped"):
+            log.warning("tracked slices not stored: %d so far (the database is slower than the scanner)",
+                        self.dropped)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._queue and not self._closing:
+                    self._cond.wait()
+                if not self._queue:
+                    return
+                batch = list(self._queue)
+                self._queue.clear()
+            try:
+                self.db.add_served_slices(self.session_id, batch)
+            except Exception:   # the server keeps serving; the clients had every answer
+                log.exception("cannot store %d tracked slice(s)", len(batch))
+                with self._cond:
+                    self._dropped(len(batch))
+                continue
+            self.stored += len(batch)
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Write what is queued (up to `timeout_s` s) and stop; later slices are not stored."""
+        with self._cond:
+            self._closing = True
+            self._cond.notify()
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            log.warning("tracked slices still being written after %.0f s", timeout_s)
+
+
+class ServeRecord:
+    """The tracking database session of `serve --db`: ``trail`` is the ``AuditTrail`` to give the
+    server, `follow(server)` records each slice it tracks, ``close()`` writes what is queued and
+    ends the session."""
+
+    def __init__(self, db_path, source: str, fiducial: str | None = None, method: str | None = None):
+        self._audit = AuditSession(db_path, source, fiducial, method)
+        self.db, self.session_id, self.trail = self._audit.db, self._audit.session_id, self._audit.trail
+        self.slices = SliceStore(self.db, self.session_id)
+
+    def follow(self, server) -> None:
+        """Record every slice the ``TrackingServer`` `server` tracks, and what its robot link was offered."""
+        self.slices.robot = server.robot
+        server.slice_observers.append(self.slices)
+
+    def close(self) -> None:
+        self.slices.close()
+        self._audit.close()
