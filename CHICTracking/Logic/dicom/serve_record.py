@@ -1,10 +1,10 @@
 """What `serve --db` records: its audit trail and every slice it tracks, in one session of a tracking database.
 
 `serve` tracks tens of slices a second, and a commit waits for the disk (``synchronous=FULL``),
-which its tracker must not do. So `SliceStore`, one of ``TrackingServer.slice_observers``, turns
-each tracked slice into a ``database.ServedSlice`` on the tracker thread -- a few small dicts, no
-pixels -- and queues it; one thread writes what is queued in one transaction
-(``TrackingDB.add_served_slices``). Stored of each slice: the IMAGE's device name and sender
+which its tracker must not do. So `SliceStore`, one of ``TrackingServer.slice_observers``, only
+queues what the tracker hands it (the output, what was published, the slice's geometry: no pixels),
+a few microseconds; one thread turns what is queued into ``database.ServedSlice`` rows and writes
+them in one transaction (``TrackingDB.add_served_slices``). Stored of each slice: the IMAGE's device name and sender
 (``IP:port``), when it was received and acquired (the IMAGE's timestamp; its received time when
 the sender left it 0), its geometry (rows, columns, ``ijk_to_ras``; not its pixels -- `serve` keeps
 no image files, so `replay` has nothing to send of such a session), the ``results`` row as
@@ -20,6 +20,9 @@ from __future__ import annotations
 import collections
 import logging
 import threading
+from dataclasses import dataclass
+
+import numpy as np
 
 from ..igtl.throttle import LogThrottle
 from .audit_store import AuditSession
@@ -28,6 +31,14 @@ from .publish import corrections_of
 from .result_record import result_record
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class _Tracked:
+    """One slice as the tracker handed it over: its `TrackingOutput`, the `Published`, its geometry."""
+    output: object
+    published: object
+    frame: FrameRecord
 
 
 class SliceStore:
@@ -40,7 +51,7 @@ class SliceStore:
         self.stored = 0
         self.dropped = 0
         self._max = max_queued
-        self._queue: collections.deque[ServedSlice] = collections.deque()
+        self._queue: collections.deque[_Tracked] = collections.deque()
         self._drops = LogThrottle()
         self._cond = threading.Condition()
         self._closing = False
@@ -48,12 +59,8 @@ class SliceStore:
         self._thread.start()
 
     def __call__(self, image, output, published, plane=None) -> None:
-        stream = output.stream   # an igtl.tracking_server.ImageStream
-        record = result_record(output, None, None, published)
         rows, columns = image.pixels.shape
-        served = ServedSlice(stream.device_name, stream.peer, Instant.at(output.received_time),
-                             Instant.at(output.acquired_time).iso, FrameRecord(0, rows, columns, image.ijk_to_ras),
-                             record.line, record.crop, record.status, corrections_of(output, published, self.robot))
+        tracked = _Tracked(output, published, FrameRecord(0, rows, columns, np.array(image.ijk_to_ras, float)))
         with self._cond:
             if self._closing:
                 log.warning("tracked slice after close, not stored")
@@ -61,8 +68,16 @@ class SliceStore:
             if len(self._queue) >= self._max:
                 self._queue.popleft()
                 self._dropped(1)
-            self._queue.append(served)
+            self._queue.append(tracked)
             self._cond.notify()
+
+    def _served(self, tracked: _Tracked) -> ServedSlice:
+        output, published = tracked.output, tracked.published
+        stream = output.stream   # an igtl.tracking_server.ImageStream
+        record = result_record(output, None, None, published)
+        return ServedSlice(stream.device_name, stream.peer, Instant.at(output.received_time),
+                           Instant.at(output.acquired_time).iso, tracked.frame, record.line, record.crop,
+                           record.status, corrections_of(output, published, self.robot))
 
     def _dropped(self, count: int) -> None:
         self.dropped += count
@@ -80,7 +95,7 @@ class SliceStore:
                 batch = list(self._queue)
                 self._queue.clear()
             try:
-                self.db.add_served_slices(self.session_id, batch)
+                self.db.add_served_slices(self.session_id, [self._served(t) for t in batch])
             except Exception:   # the server keeps serving; the clients had every answer
                 log.exception("cannot store %d tracked slice(s)", len(batch))
                 with self._cond:
