@@ -20,7 +20,7 @@ from CHICTracking.Logic.dicom import replay
 from CHICTracking.Logic.dicom.database import load_session_poses
 from CHICTracking.Logic.igtl.messages import slice_from_image_message
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
-from CHICTracking.Logic.igtl.transport import IGTLClient, IGTLServer
+from CHICTracking.Logic.igtl.transport import IGTLServer
 from CHICTracking.Logic.tracking.pipeline import TrackingPipeline
 
 REGISTER_FIELDS = {"source", "slice", "ok", "matrix", "spots", "rms_residual_mm", "depth_mm",
@@ -91,12 +91,15 @@ def test_replay_streams_every_image_and_the_poses(session_db):
     port = server.start()
     try:
         t0 = time.monotonic()
-        summary = replay.replay(db, "127.0.0.1", port, speed=2.0, poses=True)
+        # a server that answers nothing (as Slicer): answers not waited for
+        report = replay.replay(db, "127.0.0.1", port,
+                               options=replay.ReplayOptions(speed=2.0, poses=True, answer_timeout_s=0))
         elapsed = time.monotonic() - t0
         assert wait_for(lambda: len(got) >= len(files) + 3)
     finally:
         server.stop()
-    assert summary == replay.ReplaySummary(session=1, images=4, sent=4, skipped=0, poses=3)
+    assert [image.outcome for image in report.images] == [replay.Outcome.SENT] * 4
+    assert report.sent == 4 and not report.lost and not report.silent
     images = [m for m in got if m.message_type == "IMAGE"]
     transforms = [m for m in got if m.message_type == "TRANSFORM"]
     assert len(images) == 4 and len(transforms) == 3
@@ -127,29 +130,39 @@ def test_replay_without_a_peer_is_a_clear_error(session_db, capsys):
     assert "cannot connect" in capsys.readouterr().err
 
 
+def test_replay_to_a_server_that_never_answers_stops_waiting_after_the_first_image(session_db):
+    """Nothing at all from the server (serve greets every client) when the first answer times out:
+    the rest are sent without waiting, not an answer timeout each."""
+    got = []
+    server = IGTLServer("127.0.0.1", 0, on_message=lambda conn, received: got.append(received.message))
+    port = server.start()
+    try:
+        report = replay.replay(session_db[0], "127.0.0.1", port,
+                               options=replay.ReplayOptions(speed=0, answer_timeout_s=3.0))
+        assert wait_for(lambda: len(got) == 4)
+    finally:
+        server.stop()
+    Outcome = replay.Outcome
+    assert report.silent and not report.lost
+    assert [image.outcome for image in report.images] == [Outcome.UNANSWERED] + [Outcome.SENT] * 3
+
+
 def test_replay_into_serve_reproduces_the_stored_poses(session_db):
-    """Replayed into `serve`'s TrackingServer, the images are tracked again to the stored poses."""
+    """Replayed into `serve`'s TrackingServer, the images are tracked again to the stored poses, and
+    the report has serve's answers: the poses it sent back, the noise image refused."""
     db, files = session_db
     server = TrackingServer(TrackingPipeline(), port=0)
     port = server.start()
-    observer = IGTLClient(queue_size=1024)
-    observer.connect("127.0.0.1", port)
     try:
-        replay.replay(db, "127.0.0.1", port, speed=2.0)  # 100 ms apart: no image is skipped
-        deadline = time.time() + 20
-        got = []
-        while time.time() < deadline and sum(m.device_name == "CHICStatus" for m in got) < len(files):
-            item = observer.receive(timeout=0.1)
-            if item is not None:
-                got.append(item.message)
+        report = replay.replay(db, "127.0.0.1", port, options=replay.ReplayOptions(speed=0))
     finally:
-        observer.close()
         server.stop()
-    assert server.stats.skipped == 0
-    assert [m.code for m in got if m.device_name == "CHICStatus"] == [1, 1, 1, 4]
-    poses = [m for m in got if m.device_name == "FiducialToScanner"]
+    assert server.stats.skipped == 0 and not report.lost
+    assert [image.answer.code for image in report.images] == [1, 1, 1, 4]
+    assert report.refusals() == {("NOT_FOUND", 4): 1}
     rows = load_session_poses(db)
-    assert len(poses) == 3
-    for pose, row in zip(poses, rows):
-        assert pose.timestamp == pytest.approx(_t(row), abs=1e-3)
-        np.testing.assert_allclose(pose.matrix, row["matrix"], atol=1e-3)
+    for image, row in zip(report.images[:3], rows):
+        assert image.timestamp == pytest.approx(_t(row), abs=1e-3)
+        np.testing.assert_allclose(image.answer.pose, row["matrix"], atol=1e-3)
+        np.testing.assert_allclose(image.stored_pose, row["matrix"])
+    assert report.images[3].answer.pose is None

@@ -8,7 +8,8 @@
          [--client IP/CIDR ...] [--image-from IP/CIDR ...] [--target-from IP/CIDR ...]] [gate options]
         [--web HOST:PORT [--web-token TOKEN]] [--port-file PATH]
     chic-track history --db PATH [--session ID | --all] [--csv | --json] [--refusals | --audit]
-    chic-track replay --db PATH [--session ID] [--to HOST:PORT] [--speed X] [--device NAME] [--poses]
+    chic-track replay --db PATH [--session ID] [--to HOST:PORT] [--speed X] [--max-gap-s S] [--answer-timeout-s S]
+        [--device NAME] [--poses]
     chic-track bench-dicom [--images 60] [--size 160] [--rate HZ] [--no-crop] [--storescu-nagle] [--json]
 
 `history` writes one record per received image (``dicom.database.history_rows``): with ``--json``
@@ -19,8 +20,11 @@ one line per refusal (time, sender, SOP Instance UID, C-STORE status, whole reas
 ``--csv`` of its fields. ``history --audit`` lists the audit trail instead (``dicom.database.audit_rows``):
 one line per row (time, peer, AE title or device, action, outcome, reason, and "x N" when the row
 stands for N refusals or evictions from that host within a minute), or ``--json`` / ``--csv`` of its fields.
-Exit codes: 0 done; 1 `replay` could not read some images back, `bench-dicom` failed; 2 a usage
-error, a database or session that cannot be opened, an address that cannot be used.
+`replay` prints what the server answered (``dicom.replay.ReplayReport``), progress on stderr meanwhile;
+with ``--poses`` first a line per pose the server sent back. Exit codes: 0 done; 1 `replay` could
+not read some images back, had an image unanswered or lost its connection (a line on stderr),
+`bench-dicom` failed; 2 a usage error, a database or session that cannot be opened, an address that
+cannot be used or reached.
 """
 from __future__ import annotations
 
@@ -29,14 +33,18 @@ import json
 import logging
 import sys
 
+import numpy as np
+
 from ..bench import dicom_intake as bench_dicom
 from ..core.errors import CHICTrackingError
 from ..core.kernel_cache import notify_first_compile
+from ..core.transforms import pose_difference
 from ..dicom import replay as replay_module
 from ..dicom import server as server_module
 from ..dicom.database import (AUDIT_FIELDS, HISTORY_FIELDS, REFUSAL_FIELDS, audit_rows, connect, connect_readonly,
                               history_rows, refusal_rows)
 from ..dicom.intake import STATUS_NAMES
+from ..dicom.replay import Outcome, ReplayOptions
 from ..dicom.memory_budget import DEFAULT_BUDGET_BYTES, MIB
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
 from ..tracking.status import StatusCode
@@ -45,7 +53,7 @@ from .arguments import (Address, Served, add_gate_arguments, add_robot_arguments
                         robot_from_arguments, roles_from_arguments, serve_until_stopped, setup_logging,
                         start_supervision, supervision_from_arguments)
 from .port_file import add_port_file_argument
-from .progress import say_compiling
+from .progress import Progress, say_compiling
 
 _CSV_MATRIX = [f"m{r}{c}" for r in range(4) for c in range(4)]
 
@@ -118,9 +126,17 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--session", type=int, help="session id (default: the latest)")
     p.add_argument("--to", type=parse_address, default=Address("127.0.0.1", 18944), metavar="HOST:PORT",
                    help="OpenIGTLink server")
-    p.add_argument("--speed", type=float, default=1.0, help="1 real time, 2 twice as fast, 0 no pauses")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="1 the acquisition spacing, 2 twice as fast; 0 each image as soon as the one before "
+                        "is answered, so none is skipped (default %(default)g)")
+    p.add_argument("--max-gap-s", type=float, default=2.0, metavar="S",
+                   help="at --speed above 0, never wait longer than this between two images (%(default)g)")
+    p.add_argument("--answer-timeout-s", type=float, default=30.0, metavar="S",
+                   help="wait this long for the server's answer (CHICStatus) to an image before counting it "
+                        "unanswered; 0 waits for none, for a server that sends none, such as Slicer (%(default)g)")
     p.add_argument("--device", default="Image", help="IMAGE device name")
-    p.add_argument("--poses", action="store_true", help="also send the stored FiducialToScanner poses")
+    p.add_argument("--poses", action="store_true",
+                   help="also send the stored FiducialToScanner poses, and print the poses the server sent back")
     p.set_defaults(func=run_replay)
 
     p = subparsers.add_parser("bench-dicom", help="DICOM intake benchmark (storescu over loopback)",
@@ -319,19 +335,62 @@ def audit_line(row) -> str:
 
 # --- replay -----------------------------------------------------------------------------------
 def run_replay(args) -> int:
-    if args.speed < 0:
-        print("chic-track replay: --speed must be >= 0", file=sys.stderr)
-        return 2
     try:
-        summary = replay_module.replay(args.db, args.to.host, args.to.port, args.session, args.speed,
-                                       args.device, args.poses)
+        options = ReplayOptions(speed=args.speed, max_gap_s=args.max_gap_s, answer_timeout_s=args.answer_timeout_s,
+                                device=args.device, poses=args.poses)
+    except CHICTrackingError as exc:
+        print(f"chic-track replay: {exc}", file=sys.stderr)
+        return 2
+    bar = Progress("replay")
+    try:
+        report = replay_module.replay(args.db, args.to.host, args.to.port, args.session, options, progress=bar)
     except (CHICTrackingError, ConnectionError) as exc:
         print(f"chic-track replay: {exc}", file=sys.stderr)
         return 2
-    print(f"replayed session {summary.session}: {summary.sent} of {summary.images} images"
-          f" sent to {args.to}" + (f", {summary.poses} poses" if args.poses else "")
-          + (f", {summary.skipped} could not be read back" if summary.skipped else ""))
-    return 1 if summary.skipped else 0
+    finally:
+        bar.close()
+    if report.lost:
+        print(f"chic-track replay: connection to {args.to} lost after {report.sent} of {len(report.images)} "
+              f"images were sent ({report.lost}); answers so far: {answer_counts(report)}", file=sys.stderr)
+        return 1
+    if args.poses:
+        for image in report.images:
+            if image.answer is not None and image.answer.pose is not None:
+                print(pose_line(image))
+    print(summary_line(report, args.to), flush=True)
+    return 1 if report.count(Outcome.UNREADABLE) or report.count(Outcome.UNANSWERED) else 0
+
+
+def summary_line(report, to) -> str:
+    """replay's last line: the images sent to `to`, what the server answered, what could not be read."""
+    answers = answer_counts(report) if report.count(Outcome.SENT) < report.sent else "no answer waited for"
+    unreadable = report.count(Outcome.UNREADABLE)
+    return (f"replayed session {report.session} to {to}: {report.sent} of {len(report.images)} images sent; {answers}"
+            + (f"; {unreadable} could not be read back" if unreadable else "")
+            + ("; the server sent nothing back (not chic-track serve? --answer-timeout-s 0 waits for no answer)"
+               if report.silent else ""))
+
+
+def answer_counts(report) -> str:
+    """What the server answered, in `serve`'s words: tracked (code 1), refused (by verdict and
+    code), skipped, unanswered; and the images sent without waiting for an answer, if any."""
+    refusals = "; ".join(f"{verdict or '?'} code {code}: {n}" for (verdict, code), n in report.refusals().items())
+    text = (f"tracked {report.count(Outcome.TRACKED)}, refused {report.count(Outcome.REFUSED)}"
+            + (f" ({refusals})" if refusals else "")
+            + f", skipped {report.count(Outcome.SKIPPED)}, unanswered {report.count(Outcome.UNANSWERED)}")
+    sent = report.count(Outcome.SENT)
+    return text + (f", {sent} not waited for" if sent else "")
+
+
+def pose_line(image) -> str:
+    """The pose the server sent back for one replayed image (FiducialToScanner, RAS mm), and how far
+    it is from the stored one."""
+    matrix = np.round(image.answer.pose, 5).tolist()
+    stored = ""
+    if image.stored_pose is not None:
+        d = pose_difference(image.stored_pose, image.answer.pose)
+        stored = f"; {d.distance_mm:.3f} mm {d.angle_deg:.3f} deg from the stored pose"
+    return f"image {image.index} {image.sop_instance_uid} frame {image.frame}: FiducialToScanner {json.dumps(matrix)}{stored}"
 
 
 # --- bench-dicom ------------------------------------------------------------------------------

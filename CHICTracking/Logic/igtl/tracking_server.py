@@ -43,7 +43,8 @@ is broadcast; only `images` peers may send IMAGE, only `targets` peers TargetToS
 RELEASE_TARGET, only `operators` peers CHIC_OPERATOR (answered on CHIC_OPERATOR, see above). A
 message outside its sender's role, and a robot report (CURRENT_POSITION, CURRENT_STATUS,
 REACHABLE_TARGET, TARGET) from a client -- robot reports are taken only from the robot link this
-server opened -- is answered with CHICStatus code 5 NOT_PERMITTED, counted in `stats.not_permitted`, audited, and changes nothing. Targets taken and
+server opened -- is answered with CHICStatus code 5 NOT_PERMITTED (an IMAGE's stamped with the image's
+timestamp, as every image's answer is), counted in `stats.not_permitted`, audited, and changes nothing. Targets taken and
 refused, releases, every message refused NOT_PERMITTED, refused and evicted connections (the
 transport's slots by host and role) and every correction sent to the robot (with the peer whose
 target it came from) go to the audit trail (``audit.AuditTrail``, which logs and stores refusals
@@ -239,8 +240,11 @@ class TrackingServer:
     def _not_permitted(self, conn, message, reason) -> None:
         # every refusal is audited: the trail logs and stores a flood once a minute per host and kind
         self.stats.not_permitted += 1
-        self._status_to(conn, VERDICT_CODES["NOT_PERMITTED"], "NOT_PERMITTED", reason)
-        action = "image" if message.message_type == "IMAGE" else _REFUSED_ACTIONS.get(message.device_name, "message")
+        image = message.message_type == "IMAGE"
+        # an IMAGE's answer carries its stamp, as every image's CHICStatus does: its sender pairs them
+        self._status_to(conn, VERDICT_CODES["NOT_PERMITTED"], "NOT_PERMITTED", reason,
+                        timestamp=(message.timestamp or None) if image else None)
+        action = "image" if image else _REFUSED_ACTIONS.get(message.device_name, "message")
         self.audit.record(action, REFUSED, conn.peer, message.device_name, f"NOT_PERMITTED: {reason}")
 
     def _operator(self, conn, message) -> None:
@@ -348,8 +352,8 @@ class TrackingServer:
         if self.on_untracked is not None:
             self.on_untracked(name, text, timestamp)
 
-    def _status_to(self, conn, code, name, text):
-        self.server.send(conn, StatusMessage(code, 0, name[:20], text, device_name="CHICStatus"))
+    def _status_to(self, conn, code, name, text, timestamp=None):
+        self.server.send(conn, StatusMessage(code, 0, name[:20], text, device_name="CHICStatus", timestamp=timestamp))
 
     def _answer_image(self, sender, code, name, text, acquired):
         """CHICStatus for an image stamped `acquired` (s): to its sender, the connection with id
