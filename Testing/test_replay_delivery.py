@@ -87,7 +87,7 @@ def test_series_acquired_15_minutes_apart_replay_in_seconds(session_db):
     sent = [image.sent_s for image in report.images]
     # on the schedule (the loop waits for each offset), and never 15 minutes: 8 gaps of 0.5 s, with
     # room for a loaded machine's late sends
-    assert all(s >= 0.5 * k for k, s in enumerate(sent)), sent
+    assert all(s >= 0.5 * k - 1e-6 for k, s in enumerate(sent)), sent
     assert sent[-1] < 8 * 0.5 + 30, sent
 
 
