@@ -232,8 +232,10 @@ def test_brp_robot_that_does_not_ack(loops):
     loop = brp_loop(loops, robot=dict(ack=False), link=dict(timeouts=BRPTimeouts(ack_s=0.5)))
     assert wait_for(lambda: loop.link.faults)
     assert loop.link.faults[0] == "no ACK_0001 for CMD_0001 START_UP within 500 ms"
+    # the link knows first; its report reaches the client after
+    assert wait_for(lambda: [s for s in loop.received("CHICRobotLink") if s.error_name == "FAULT"])
     faults = [s for s in loop.received("CHICRobotLink") if s.error_name == "FAULT"]
-    assert faults and faults[0].code == 2
+    assert faults[0].code == 2
     loop.target()
     loop.frames(2)
     assert loop.robot.moves == 0 and loop.link.sent_npos == 0
