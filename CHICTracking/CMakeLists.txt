@@ -34,6 +34,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/core/continuity.py
   Logic/core/correction.py
   Logic/core/crlb.py
+  Logic/core/direction_rule.py
   Logic/core/errors.py
   Logic/core/fiducial_check.py
   Logic/core/fiducial_model.py
