@@ -31,6 +31,7 @@ from slicer.ScriptedLoadableModule import (ScriptedLoadableModule, ScriptedLoada
 from CHICTracking.Widget.widget import CHICTrackingWidget  # noqa: E402,F401
 
 MODULE_DIR = os.path.dirname(os.path.abspath(__file__))
+DESIGN_URL = "https://github.com/CHICTracking/CHICTracking/blob/main/docs/design.md"
 USER_GUIDE_URL = "https://github.com/CHICTracking/CHICTracking/blob/main/docs/user-guide.md"
 
 
@@ -44,16 +45,31 @@ class CHICTracking(ScriptedLoadableModule):
         self.parent.dependencies = []
         self.parent.contributors = ["CHICTracking developers"]
         self.parent.helpText = (
-            "Single-slice 6-DOF tracking of the CHIC MRI fiducial frame: register a slice (or track "
-            "every new OpenIGTLink image), see the detected spots and the frame model, drive slice views, "
-            "and send FiducialToScanner and the robot Correction over OpenIGTLink, or run a BRP robot's "
-            "procedure, each motion phase on your approval. "
-            f'See the <a href="{USER_GUIDE_URL}">user guide</a> for installation, a tutorial and each panel.')
+            "Single-slice 6-DOF tracking of the CHIC MRI fiducial frame (or the 7-rod Z-frame) for MRI-guided "
+            "robots:<ul>"
+            "<li><b>Registration</b> of a slice, or of every slice of a stack, into the FiducialToScanner "
+            "transform: the detected spots, the frame model on them, and the thesis parameters (depth, centre, "
+            "elevation, direction, twist) with their standard errors; a slice that fails a check is refused "
+            "and the last good pose kept;</li>"
+            "<li><b>Live tracking</b> of every new OpenIGTLink image (the newest wins), the scan plane "
+            "optionally following the frame;</li>"
+            "<li><b>Reslice</b>: a slice view across or along the frame's axis;</li>"
+            "<li><b>Gated corrections</b>: the robot's Correction (inv(FiducialToScanner)·TargetToScanner) "
+            "follows only poses that passed the gates, within step limits, and is sent over OpenIGTLink;</li>"
+            "<li>a <b>BRP robot's procedure paced by the operator</b>: each motion phase waits for its "
+            "button, and each press is audited;</li>"
+            "<li>the <b>session</b> as a table, a plot and CSV.</li></ul>"
+            "Outside Slicer, <code>chic-track serve --web</code> shows the tracking on a live "
+            f'<a href="{USER_GUIDE_URL}#live-supervision-page">supervision page</a> in a browser. '
+            f'See the <a href="{USER_GUIDE_URL}">user guide</a> for installation, a tutorial with the sample '
+            f'data and each panel, and <a href="{DESIGN_URL}">the design</a> for the frames, names and messages.')
         self.parent.acknowledgementText = (
-            "Based on the CHIC fiducial design and its single-slice registration (Yunzhao Ma, Passive Resonant "
-            "Coil Based Fast Registration and Tracking System for Real-Time MRI-Guided Minimally Invasive "
-            "Surgery, M.S. thesis, WPI, 2013). "
-            "Reslice modes follow SlicerIGT's Volume Reslice Driver; connections use OpenIGTLinkIF when installed.")
+            "The CHIC fiducial design and its single-slice registration are from Yunzhao Ma, "
+            "“Passive Resonant Coil Based Fast Registration and Tracking System for Real-Time MRI-Guided "
+            "Minimally Invasive Surgery”, M.S. thesis, Worcester Polytechnic Institute, 2013. "
+            "The Z-frame sample images and their baseline pose come from the test data of the ZFrameRegistration "
+            "module for 3D Slicer (3D Slicer License). Reslice modes follow SlicerIGT's Volume Reslice Driver; "
+            "connections use OpenIGTLinkIF when installed. CHICTracking is BSD-3-Clause licensed.")
         slicer.app.connect("startupCompleted()", registerSampleData)
 
 

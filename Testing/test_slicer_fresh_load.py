@@ -8,7 +8,8 @@ SLICER_LIKE_LOADING, then GUI_STUBS, stand-ins with the little behaviour the mod
 widget's setup() use). Checked:
 - loading the module file (and with it the widget module) imports none of them, and no package
   beyond the standard library and what Slicer bundles; the module class and the widget class are
-  defined; the module class is instantiated;
+  defined; the module class is instantiated, and what it connects to Slicer's startupCompleted() (the
+  sample data's registration, with Slicer's SampleData module as a stand-in) runs without one either;
 - the widget's setup() reaches the dependency check without importing one of them, and the check
   names exactly them, by their pip requirement, when the user declines, when pip fails and when
   they are still missing after the install; the panel is then disabled, without a logic;
@@ -58,7 +59,13 @@ def _expected_missing(requirements) -> list:
 def test_module_and_widget_set_up_without_the_packages_slicer_lacks():
     result = run_script(BLOCK_HOOK + SLICER_LIKE_LOADING + GUI_STUBS + textwrap.dedent("""
         parent = Anything()
+        connected = []
+        slicer.app.connect = lambda signal, slot: connected.append((signal, slot))
+        sys.modules['SampleData'] = types.SimpleNamespace(SampleDataLogic=types.SimpleNamespace(
+            registerCustomSampleDataSource=lambda **source: None))
         module.CHICTracking(parent)
+        for signal, slot in connected:
+            slot()
         outcomes = []
         # The user declines the install; accepts and pip fails; accepts and the packages stay unimportable.
         for ok, pip_fails in ((False, False), (True, True), (True, False)):
@@ -69,6 +76,7 @@ def test_module_and_widget_set_up_without_the_packages_slicer_lacks():
         print(json.dumps({
             'discovery': discovery, 'title': parent.title, 'widget_class': module.CHICTrackingWidget.__name__,
             'module_class': module.CHICTracking.__name__, 'requirements': [list(r) for r in module.PYTHON_REQUIREMENTS],
+            'connected': [signal for signal, _ in connected],
             'missing': module.missingPythonRequirements(), 'calls': calls, 'outcomes': outcomes,
             'imports': imports, 'logic_loaded': 'CHICTracking.Logic.mrml.logic' in sys.modules,
             'blocked_loaded': sorted(m for m in sys.modules if m.split('.')[0] in BLOCKED)}))
@@ -80,6 +88,7 @@ def test_module_and_widget_set_up_without_the_packages_slicer_lacks():
     assert LOGIC not in discovery["logic_modules"]
     assert (result["module_class"], result["widget_class"]) == ("CHICTracking", "CHICTrackingWidget")
     assert result["title"] == "CHIC Tracking"
+    assert result["connected"] == ["startupCompleted()"]
 
     # The one list of non-bundled packages is exactly what a fresh Slicer lacks.
     assert sorted(name for name, _ in result["requirements"]) == sorted(BLOCKED)
