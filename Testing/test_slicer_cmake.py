@@ -1,4 +1,5 @@
-"""The extension's CMake files: every module file is listed, and the extension fields are set.
+"""The extension's CMake files: every module file is listed, the extension fields are set, and the
+icon and screenshot URLs name committed files of this repository.
 
 Slicer installs only the files listed in slicerMacroBuildScriptedModule, so a Logic module (in any
 of its packages) or a resource missing from CHICTracking/CMakeLists.txt works from the source tree
@@ -54,5 +55,31 @@ def test_extension_fields():
         assert re.search(rf'set\({field} "[^"]+"\)', text), field
     assert 'set(EXTENSION_CATEGORY "IGT")' in text
     assert "find_package(Slicer REQUIRED)" in text and "add_subdirectory(CHICTracking)" in text
-    icon = re.search(r'EXTENSION_ICONURL "[^"]*/main/(.*?)"', text).group(1)
-    assert (ROOT / icon).is_file(), icon
+
+
+def _repository_files():
+    """Every committed file of the repository (what raw.githubusercontent.com serves from main once
+    pushed); outside a checkout, the files on disk."""
+    try:
+        out = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return {p.relative_to(ROOT).as_posix() for p in ROOT.rglob("*") if p.is_file()}
+    return {name for name in out.stdout.decode().split("\0") if name}
+
+
+def test_every_url_into_this_repository_names_a_committed_file():
+    """The Extensions Index's checks download the icon and each screenshot: a URL to a file that was
+    never committed (Documentation/Screenshot.png, once) is a broken picture in the catalogue."""
+    text = (ROOT / "CMakeLists.txt").read_text()
+    owner_repo = re.search(r'EXTENSION_HOMEPAGE "https://github\.com/([\w.-]+/[\w.-]+)', text).group(1)
+    urls = re.findall(r"https://raw\.githubusercontent\.com/[^\s\"]+", text)
+    icon = re.search(r'set\(EXTENSION_ICONURL "([^"]+)"\)', text).group(1).split()
+    # one line, URLs separated by spaces: how Slicer and the Index's check read the list
+    screenshots = re.search(r'set\(EXTENSION_SCREENSHOTURLS "([^"]+)"\)', text).group(1).split()
+    assert len(icon) == 1 and screenshots and set(icon + screenshots) <= set(urls)
+    files = _repository_files()
+    for url in urls:
+        match = re.fullmatch(rf"https://raw\.githubusercontent\.com/{re.escape(owner_repo)}/main/(.+)", url)
+        assert match, f"{url}: not a file of {owner_repo} on main"
+        assert match.group(1) in files, f"{url}: {match.group(1)} is not committed"
+    assert all(url.endswith(".png") for url in icon + screenshots), "the Index accepts PNG, JPEG or GIF pictures"

@@ -1,0 +1,204 @@
+"""The module panel as an operator sees it mid-procedure, rendered to a picture: docs/slicer-panel.png,
+the first of the extension's screenshots (CMakeLists.txt's EXTENSION_SCREENSHOTURLS).
+
+Two steps. In a subprocess, the module is loaded as Slicer loads it (support.slicer_subprocess) with
+the real scene logic, every widget of the .ui a stand-in that keeps what is written to it; the
+widget's own slots then run a session: a BRP robot-sim connected from the robot fields, a target,
+fresh simulated images of the still frame registered with the Register button's slot, START_UP
+approved, until the procedure awaits the operator's TARGETING. What the widget code wrote (labels,
+button texts and styles) and the parameter node's values come back as JSON. Then the .ui is loaded
+with PySide6's QUiLoader (offscreen, as test_slicer_ui does), that state applied to its widgets, and
+the panel grabbed to a PNG; the picture is checked to show it.
+
+CHIC_PANEL_SCREENSHOT=docs/slicer-panel.png python -m pytest Testing/test_slicer_panel_picture.py
+regenerates the committed picture.
+"""
+import os
+import shutil
+import textwrap
+from pathlib import Path
+
+import pytest
+from support.slicer_subprocess import GUI_STUBS, SLICER_LIKE_LOADING, run_script
+
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+QtWidgets = pytest.importorskip("PySide6.QtWidgets")
+QtUiTools = pytest.importorskip("PySide6.QtUiTools")
+QtCore = pytest.importorskip("PySide6.QtCore")
+QtGui = pytest.importorskip("PySide6.QtGui")
+
+from CHICTracking.Widget.panel_text import AWAITED_STYLE  # noqa: E402
+from CHICTracking.Widget.ui_contract import PARAMETER_BINDINGS, UI_WIDGETS  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+UI_FILE = ROOT / "CHICTracking" / "Resources" / "UI" / "CHICTracking.ui"
+# The operator opened Connections to reach the robot's buttons; the other sections keep the .ui's state.
+EXPANDED = {"connectionsCollapsibleButton"}
+
+SESSION = textwrap.dedent(f"""
+    sys.path.append({str(ROOT / "Testing")!r})
+    from support import WAIT_S, rigid_about, wait_for
+    import qt
+    qt.Qt, qt.QTimer = Anything(), Anything
+    slicer.app.layoutManager = lambda: None          # no slice views to drive here
+    status_messages = []
+    slicer.util.showStatusMessage = lambda text, *args: status_messages.append(text)
+    module.CHICTrackingWidget.initializeParameterNode = lambda self: None   # no parameter node without Slicer
+    widget = module.CHICTrackingWidget()
+    widget.setup()
+    ui, logic = widget.ui, widget.logic
+
+    from CHICTracking.Logic.mrml.volume import update_volume_from_slice, vtk_matrix_from_array
+    from CHICTracking.Logic.sim.robot_sim import RobotSim, RobotSimConfig
+    from CHICTracking.Logic.sim.sample_data import simulated_slice
+
+    truth = simulated_slice(seed=1).fiducial_to_scanner
+    robot = RobotSim(truth, port=0, config=RobotSimConfig(protocol='brp', ack_delay_s=0.02, completion_delay_s=0.05,
+                                                          move_s=0.2, travel_s=0.3))
+    robot.start()
+    scene = slicer.mrmlScene
+    volume = scene.AddNewNodeByClass('vtkMRMLScalarVolumeNode', 'ScannerSlice')
+    target = scene.AddNewNodeByClass('vtkMRMLLinearTransformNode', 'TargetToScanner')
+    target.SetMatrixTransformToParent(vtk_matrix_from_array(truth @ rigid_about([0, 0, 1], 1.0, [1.0, 0.5, 0.0])))
+    # the parameter node: its defaults, and what the operator chose in the panel
+    fields = [name for name in module.CHICTrackingParameterNode.__annotations__]
+    parameters = {{name: getattr(module.CHICTrackingParameterNode, name, None) for name in fields}}
+    parameters.update(inputVolume=volume, targetTransform=target, robotHost='127.0.0.1', robotPort=robot.port,
+                      robotProtocol='brp')
+    widget._parameterNode = types.SimpleNamespace(**parameters)
+    ui.fiducialComboBox.currentText = 'chic'
+
+    seeds = iter(range(100, 10_000))
+    def register_fresh():
+        # a new image of the still frame (new noise), registered as the Register button does
+        update_volume_from_slice(volume, simulated_slice(seed=next(seeds)).image)
+        widget.onRegister()
+        widget.onTimer()
+        return logic.lastResult.ok
+
+    def awaiting(phase):
+        widget.onTimer()
+        view = logic.robotLinkInfo()
+        return view is not None and view.awaiting == phase
+
+    widget.updateCorrectionNodes()
+    widget.onConnect('robot', True)
+    assert wait_for(lambda: awaiting('START_UP')), logic.robotLinkInfo()
+    assert register_fresh(), logic.lastResult.reason
+    widget.onRobotCommand('START_UP')
+    assert wait_for(lambda: register_fresh() and awaiting('TARGETING'), 2 * WAIT_S), logic.robotLinkInfo()
+    widget.refreshStatus()
+    robot.stop()
+    logic.cleanup()
+
+    def shown(control):
+        return {{key: value for key, value in vars(control).items() if isinstance(value, (str, bool, int, float))}}
+
+    def as_shown(value):
+        return value.GetName() if hasattr(value, 'GetName') else value
+
+    print(json.dumps({{'widgets': {{name: shown(getattr(ui, name)) for name in UI_WIDGETS}},
+                      'parameters': {{name: as_shown(value) for name, value in vars(widget._parameterNode).items()}},
+                      'errors': calls['error'], 'messages': status_messages}}))
+""")
+
+
+class qMRMLWidget(QtWidgets.QWidget):
+    pass
+
+
+class qMRMLNodeComboBox(QtWidgets.QComboBox):
+    """Shows the selected node's name, as Slicer's node selector does."""
+
+
+class ctkCollapsibleButton(QtWidgets.QGroupBox):
+    """A titled section; collapsed, only its title line (the .ui's `text` and `collapsed` properties)."""
+
+
+def _apply_parameter(widget, value):
+    """What the parameter node's GUI binding shows for `value` in `widget`."""
+    if isinstance(widget, qMRMLNodeComboBox):
+        widget.addItem(value or "None")
+    elif isinstance(widget, QtWidgets.QComboBox):
+        widget.setCurrentText(value)
+    elif isinstance(widget, QtWidgets.QCheckBox):
+        widget.setChecked(bool(value))
+    elif isinstance(widget, QtWidgets.QSpinBox):
+        widget.setValue(int(value))
+    elif isinstance(widget, QtWidgets.QLineEdit):
+        widget.setText(value)
+
+
+def _apply_shown(widget, shown):
+    """What the widget code wrote to `widget` (its `text`, `styleSheet`, `checked`, `enabled`)."""
+    if "text" in shown and hasattr(widget, "setText"):
+        widget.setText(shown["text"])
+    if "styleSheet" in shown:
+        widget.setStyleSheet(shown["styleSheet"])
+    if "checked" in shown and hasattr(widget, "setChecked"):
+        widget.setChecked(shown["checked"])
+    if "enabled" in shown:
+        widget.setEnabled(shown["enabled"])
+
+
+def render_panel(state) -> "QtGui.QImage":
+    """The .ui with `state` (the session's JSON) applied, as an image: laid out at its minimum width
+    (the narrowest that shows every widget unclipped; Slicer's module panel widens to it), and the
+    height its word-wrapped labels need at that width."""
+    app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])  # noqa: F841 (kept while drawing)
+    loader = QtUiTools.QUiLoader()
+    for cls in (qMRMLWidget, qMRMLNodeComboBox, ctkCollapsibleButton):
+        loader.registerCustomWidget(cls)
+    ui_file = QtCore.QFile(str(UI_FILE))
+    assert ui_file.open(QtCore.QFile.ReadOnly)
+    panel = loader.load(ui_file)
+    ui_file.close()
+    assert panel is not None, loader.errorString()
+    for section in panel.findChildren(ctkCollapsibleButton):
+        section.setTitle(section.property("text"))
+        collapsed = bool(section.property("collapsed")) and section.objectName() not in EXPANDED
+        for child in section.findChildren(QtWidgets.QWidget, options=QtCore.Qt.FindDirectChildrenOnly):
+            child.setVisible(not collapsed)
+        if collapsed:   # the title line alone, as ctk draws a collapsed section
+            section.setFlat(True)
+            section.setMaximumHeight(section.fontMetrics().height() + 4)
+    for name, parameter in PARAMETER_BINDINGS.items():
+        _apply_parameter(panel.findChild(QtWidgets.QWidget, name), state["parameters"][parameter])
+    # the robot's Connect button is a toggle: the connection is open
+    panel.findChild(QtWidgets.QPushButton, "robotConnectButton").setChecked(True)
+    for name, shown in state["widgets"].items():
+        _apply_shown(panel.findChild(QtWidgets.QWidget, name), shown)
+    panel.layout().activate()
+    width = panel.minimumSizeHint().width()
+    panel.resize(width, panel.heightForWidth(width))
+    image = panel.grab().toImage()
+    panel.deleteLater()
+    return image
+
+
+def test_the_panel_mid_procedure_renders_what_the_widget_shows(tmp_path):
+    state = run_script(SLICER_LIKE_LOADING + GUI_STUBS + SESSION)
+    assert state["errors"] == [], state["errors"]
+    widgets = state["widgets"]
+    # the widget code showed a tracked pose and the procedure awaiting the operator's TARGETING
+    assert widgets["statusLabel"]["text"].startswith("Tracked: ")
+    assert all(" ± " in widgets[name]["text"] for name in ("depthLabel", "elevationLabel", "twistLabel"))
+    assert widgets["brpAwaitingLabel"]["text"].startswith("AWAITING YOUR APPROVAL: TARGETING")
+    assert widgets["brpTargetingButton"]["styleSheet"] == AWAITED_STYLE
+    assert widgets["robotConnectButton"]["text"] == "Disconnect"
+    assert widgets["correctionStatusLabel"]["text"] == "Correction up to date"
+    assert state["messages"] == ["BRP START_UP: START_UP sent: the robot initialises"]
+    assert set(widgets) == set(UI_WIDGETS)
+
+    image = render_panel(state)
+    assert min(image.width(), image.height()) > 300
+    # drawn, not blank: the highlighted button's amber (AWAITED_STYLE's #f9a825, hue 40 degrees; the style
+    # shades it) is among the pixels, which the panel's greys and the halt buttons' red are not
+    hues = {QtGui.QColor(image.pixel(x, y)).hsvHue() for x in range(0, image.width(), 2)
+            for y in range(0, image.height(), 2) if QtGui.QColor(image.pixel(x, y)).hsvSaturation() > 100}
+    assert any(30 <= hue <= 50 for hue in hues), sorted(hues)
+    picture = tmp_path / "slicer-panel.png"
+    assert image.save(str(picture))
+    assert QtGui.QImage(str(picture)).size() == image.size()
+    if os.environ.get("CHIC_PANEL_SCREENSHOT"):   # the extension's screenshot: docs/slicer-panel.png
+        shutil.copy(picture, os.environ["CHIC_PANEL_SCREENSHOT"])
