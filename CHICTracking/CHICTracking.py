@@ -61,7 +61,8 @@ class CHICTracking(ScriptedLoadableModule):
 class CHICTrackingParameterNode:
     """The module's GUI state, saved with the scene. Ports are TCP ports; `*Listen` makes that
     connection a server on the port (else a client of host:port); sliceIndex is 0-based;
-    scanPlaneFollow sends the scan plane in scanPlaneMode to the scanner during live tracking."""
+    scanPlaneFollow sends the scan plane in scanPlaneMode to the scanner during live tracking;
+    planTarget and planEntry are the Plan panel's point lists (their first points)."""
     inputVolume: slicer.vtkMRMLScalarVolumeNode
     sliceIndex: Annotated[int, Minimum(0)] = 0
     method: Annotated[str, Choice(["model", "thesis"])] = "model"
@@ -73,6 +74,8 @@ class CHICTrackingParameterNode:
     resliceMode: Annotated[str, Choice(["off", "transverse", "inplane", "inplane90"])] = "off"
     targetTransform: slicer.vtkMRMLLinearTransformNode
     correctionTransform: slicer.vtkMRMLLinearTransformNode
+    planTarget: slicer.vtkMRMLMarkupsFiducialNode
+    planEntry: slicer.vtkMRMLMarkupsFiducialNode
     scannerHost: str = "localhost"
     scannerPort: Annotated[int, Minimum(1)] = 18944
     scannerListen: bool = True

@@ -34,6 +34,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/core/continuity.py
   Logic/core/correction.py
   Logic/core/crlb.py
+  Logic/core/direction_rule.py
   Logic/core/errors.py
   Logic/core/fiducial_check.py
   Logic/core/fiducial_model.py
@@ -48,6 +49,8 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/core/spot_model.py
   Logic/core/target_error.py
   Logic/core/thesis_parameters.py
+  Logic/core/tool_model.py
+  Logic/core/trajectory.py
   Logic/core/transforms.py
   Logic/dicom/__init__.py
   Logic/dicom/admission.py
@@ -81,6 +84,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/mrml/connections.py
   Logic/mrml/display.py
   Logic/mrml/logic.py
+  Logic/mrml/plan.py
   Logic/mrml/plot.py
   Logic/mrml/reslice.py
   Logic/mrml/scan_plane_link.py
@@ -112,6 +116,7 @@ set(MODULE_PYTHON_SCRIPTS
 set(MODULE_PYTHON_RESOURCES
   Logic/core/models/chic.json
   Logic/core/models/zframe.json
+  Logic/core/tools/chic_bore.json
   Logic/web/static/index.html
   Logic/web/static/supervision.css
   Logic/web/static/supervision.js

@@ -1,6 +1,7 @@
 """CHICTracking.ui against what the widget code reaches (PySide6 QUiLoader, offscreen).
 
-Slicer's custom widgets (qMRMLWidget, qMRMLNodeComboBox, ctkCollapsibleButton) are registered
+Slicer's custom widgets (qMRMLWidget, qMRMLNodeComboBox, ctkCollapsibleButton,
+qSlicerMarkupsPlaceWidget) are registered
 as stand-in classes of the same names, so the loader builds every widget the file declares and
 a widget renamed or retyped in the .ui (or used under a new name in widget.py) fails here.
 """
@@ -35,11 +36,15 @@ class ctkCollapsibleButton(QtWidgets.QWidget):
     pass
 
 
+class qSlicerMarkupsPlaceWidget(QtWidgets.QWidget):
+    pass
+
+
 @pytest.fixture(scope="module")
 def loaded_ui():
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
     loader = QtUiTools.QUiLoader()
-    for cls in (qMRMLWidget, qMRMLNodeComboBox, ctkCollapsibleButton):
+    for cls in (qMRMLWidget, qMRMLNodeComboBox, ctkCollapsibleButton, qSlicerMarkupsPlaceWidget):
         loader.registerCustomWidget(cls)
     ui_file = QtCore.QFile(str(UI_FILE))
     assert ui_file.open(QtCore.QFile.ReadOnly)

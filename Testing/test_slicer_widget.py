@@ -1,4 +1,4 @@
-"""The module widget's scan-plane and plot controls are wired to the logic (issue 13 B, C).
+"""The module widget's scan-plane, plot, robot and plan controls are wired to the logic (issue 13 B, C; 24).
 
 In a subprocess, the module is loaded as Slicer loads it (support.slicer_subprocess:
 SLICER_LIKE_LOADING and GUI_STUBS) with the real scene logic; every widget of the .ui is a stand-in
@@ -88,3 +88,33 @@ def test_the_robot_panel_says_what_each_button_does_and_highlights_the_one_await
     assert result["lit"] == ["brpTargetingButton"] and result["stop"] == "red"   # the halts keep their own style
     assert result["pressed"] == ["TARGETING", "MOVE_TO_TARGET", "STOP", "EMERGENCY"]
     assert result["messages"][0] == "BRP TARGETING: TARGETING done"
+
+
+def test_the_plan_section_plans_into_the_target_node_and_shows_the_plan():
+    result = run_script(SLICER_LIKE_LOADING + GUI_STUBS + WIRED_WIDGET + textwrap.dedent("""
+        import vtk
+        scene = slicer.mrmlScene
+        points = {}
+        for name, position in (('Target', (0.0, 0.0, 0.0)), ('Entry', (0.0, 0.0, -60.0))):
+            points[name] = scene.AddNewNodeByClass('vtkMRMLMarkupsFiducialNode', name)
+            points[name].AddControlPoint(vtk.vtkVector3d(*position))
+        widget._parameterNode = types.SimpleNamespace(planTarget=points['Target'], planEntry=None, targetTransform=None,
+                                                      correctionTransform=None, outputTransform=None)
+        ui.planTargetSelector.emit('currentNodeChanged(vtkMRMLNode*)', points['Target'])
+        before = logic.plan.state.status
+        widget._parameterNode.planEntry = points['Entry']
+        ui.planEntrySelector.emit('currentNodeChanged(vtkMRMLNode*)', points['Entry'])
+        widget.onTimer()
+        target = widget._parameterNode.targetTransform
+        print(json.dumps({'before': before, 'target': target.GetName(), 'tool': ui.planToolLabel.text,
+                          'correction': logic.correctionStatus.reason, 'length': ui.planLengthLabel.text,
+                          'error': ui.planErrorLabel.text, 'status': ui.planStatusLabel.text,
+                          'translation': [target.GetMatrixTransformToParent().GetElement(i, 3) for i in range(3)]}))
+        """))
+    assert result["before"] == "no plan: choose a target and an entry point list"
+    assert result["target"] == "TargetToScanner" and result["tool"] == "chic_bore"
+    # the Correction path took the planned target: it waits for a tracked pose
+    assert "holds no pose" in result["correction"]
+    assert result["length"] == "60.0 mm" and "no tracked pose" in result["error"]
+    assert result["status"].startswith("TargetToScanner set for tool chic_bore")
+    assert result["translation"] == [0.0, 0.0, 0.0]   # the tip (F's origin) on the target

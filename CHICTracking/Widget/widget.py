@@ -83,6 +83,11 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.targetTransformSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.updateCorrectionNodes)
         self.ui.correctionTransformSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.updateCorrectionNodes)
         self.ui.allowRemoteTargetCheckBox.connect("toggled(bool)", self.onAllowRemoteTarget)
+        self.ui.targetTransformSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.updatePlanNodes)
+        self.ui.planTargetSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.updatePlanNodes)
+        self.ui.planEntrySelector.connect("currentNodeChanged(vtkMRMLNode*)", self.updatePlanNodes)
+        self.ui.planToolButton.connect("clicked()", self.onChoosePlanTool)
+        self.ui.planToolLabel.text = self.logic.plan.tool.name
         self.ui.outputTransformSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.onOutputChanged)
         self.ui.inputVolumeSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.onInputChanged)
         self.ui.scannerConnectButton.connect("toggled(bool)", lambda on: self.onConnect("scanner", on))
@@ -244,6 +249,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
     def onOutputChanged(self, node):
         self.updateReslice()
         self.updateCorrectionNodes()
+        self.updatePlanNodes()
 
     # ------------------------------------------------------------------ reslice and correction
     def updateReslice(self, *unused):
@@ -272,6 +278,36 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         if not self._parameterNode.correctionTransform:
             self._parameterNode.correctionTransform = self.logic.outputTransformNode("Correction")
         self.logic.setCorrectionNodes(self._outputNode(), target, self._parameterNode.correctionTransform)
+
+    # ------------------------------------------------------------------ plan
+    def updatePlanNodes(self, *unused):
+        """Plan from the chosen point lists into the Correction panel's target (TargetToScanner,
+        created when none is chosen), with the roll of the output transform's pose."""
+        if self._parameterNode is None:
+            return
+        target, entry = self._parameterNode.planTarget, self._parameterNode.planEntry
+        self.ui.planTargetPlaceWidget.setCurrentNode(target)
+        self.ui.planEntryPlaceWidget.setCurrentNode(entry)
+        if target is None or entry is None:
+            self.logic.plan.clear()
+            return
+        if not self._parameterNode.targetTransform:
+            self._parameterNode.targetTransform = self.logic.outputTransformNode("TargetToScanner")
+            self.updateCorrectionNodes()
+        self.logic.plan.setNodes(target, entry, self._outputNode(), self._parameterNode.targetTransform)
+
+    def onChoosePlanTool(self):
+        path = qt.QFileDialog.getOpenFileName(self.parent, "Tool", "", "Tool (*.json)")
+        if not path:
+            return
+        with slicer.util.tryWithErrorDisplay("Could not use the tool.", waitCursor=True):
+            self.ui.planToolLabel.text = f"{self.logic.plan.setTool(path).name} ({os.path.basename(path)})"
+
+    def refreshPlan(self):
+        state = self.logic.plan.state
+        self.ui.planLengthLabel.text = state.length_text
+        self.ui.planErrorLabel.text = state.error_text
+        self.ui.planStatusLabel.text = state.status
 
     # ------------------------------------------------------------------ connections
     def onConnect(self, role, on):
@@ -354,6 +390,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.robotStateLabel.text = self.logic.connectionState("robot")
         self.ui.scanPlaneStateLabel.text = self.logic.scanPlaneState.text
         self.refreshRobotPanel()
+        self.refreshPlan()
         if self.logic.isTracking:
             stats = self.logic.trackingStatistics()
             self.ui.liveStatsLabel.text = (f"{stats['frames']} images, {stats['processed']} registered, "

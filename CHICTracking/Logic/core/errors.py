@@ -39,3 +39,11 @@ class ConfigurationError(CHICTrackingError, ValueError):
 
 class StateError(CHICTrackingError, RuntimeError):
     """An operation the current state does not allow (e.g. loading a session while tracking live)."""
+
+
+class ToolError(CHICTrackingError, ValueError):
+    """A tool description (the needle guide's tip and axis; name or JSON file) that cannot be used."""
+
+
+class PlanError(CHICTrackingError, ValueError):
+    """A trajectory that cannot be planned: target or entry not finite, or too close to each other."""

@@ -37,6 +37,9 @@ What the logic does with the scene:
 - `setScanPlaneMode()` (``off`` by default, ``transverse``, ``best``): after each live result the
   next scan plane goes to the scanner connection as PLANE_0, with CHICScanPlane saying FOLLOWED or
   HELD and why (``scan_plane_link``); `scanPlaneState` is the last of these.
+- `plan` (``plan.TrajectoryPlanner``): target and entry point lists and a tool give the requested
+  TargetToScanner, written to the target node; the trajectory and the 3σ ellipsoid of the predicted
+  error at the target (from the tracked pose's covariance) are shown as models.
 
 Gate thresholds come from `tracking.pipeline.PipelineConfig`, so the module, the server and the
 CLI refuse the same poses. Image age: the IMAGE timestamp when the image came over OpenIGTLink,
@@ -65,6 +68,7 @@ from .brp_link import BRPConnection
 from .connections import (IMAGE_TIME_ATTRIBUTE, SENDER_ATTRIBUTE, STATUS_CODE_ATTRIBUTE, STATUS_NAME_ATTRIBUTE,
                           make_connection)
 from .display import set_display_visibility, update_spot_markups, update_tube_model
+from .plan import TrajectoryPlanner
 from .plot import SessionPlot
 from .reslice import MODES as RESLICE_MODES
 from .reslice import apply_reslice, show_volume_in_slice_view
@@ -157,6 +161,7 @@ class TrackingResult:
     spot_positions_ras = property(lambda self: self._field("spot_positions_ras"))
     spot_tubes = property(lambda self: list(self._field("spot_tubes", None) or []))
     standard_errors = property(lambda self: self._field("standard_errors"))
+    covariance = property(lambda self: self._field("covariance"))
     hint = property(lambda self: self._field("hint", ""))
 
     @property
@@ -221,6 +226,7 @@ class CHICTrackingLogic:
         self.audit = AuditTrail()       # the operator's commands (the log; a database with setAuditDatabase)
         self._audit_session = None
         self.brpPace = Pace.OPERATOR    # who paces a BRP robot's motion phases (auto: simulations only)
+        self.plan = TrajectoryPlanner(scene, self._tracked_covariance)
 
     # ------------------------------------------------------------------ nodes
     def outputTransformNode(self, name: str = OUTPUT_TRANSFORM_NAME):
@@ -516,6 +522,14 @@ class CHICTrackingLogic:
         self._correction_tags.append((targetNode, targetNode.AddObserver(event, self._target_modified)))
         self._update_correction()
 
+    def _tracked_covariance(self, trackNode):
+        """The pose covariance (6x6, right perturbation in F) of the pose `trackNode` holds, when
+        this logic wrote it; None otherwise (nothing tracked, or changed outside tracking)."""
+        written = self._written_poses.get(trackNode.GetID())
+        if written is None or not np.allclose(world_matrix(trackNode), written[0].matrix, atol=_SAME_POSE_TOLERANCE):
+            return None
+        return written[0].covariance
+
     def clearCorrectionNodes(self) -> None:
         for node, tag in self._correction_tags:
             node.RemoveObserver(tag)
@@ -728,6 +742,7 @@ class CHICTrackingLogic:
             transform_node, tag, _ = self._reslice.pop(slice_id)
             transform_node.RemoveObserver(tag)
         self.clearCorrectionNodes()
+        self.plan.clear()
         for role in list(self._connections):
             self._connections.pop(role).disconnect()
         self.setAuditDatabase(None)
