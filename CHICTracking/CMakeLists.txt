@@ -34,12 +34,18 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/core/continuity.py
   Logic/core/correction.py
   Logic/core/crlb.py
+  Logic/core/dicom_io.py
   Logic/core/direction_rule.py
   Logic/core/errors.py
   Logic/core/fiducial_check.py
   Logic/core/fiducial_model.py
   Logic/core/image_io.py
+  Logic/core/image_scan.py
+  Logic/core/image_writers.py
+  Logic/core/images.py
   Logic/core/kernel_cache.py
+  Logic/core/limits.py
+  Logic/core/nrrd_io.py
   Logic/core/pose_covariance.py
   Logic/core/pose_model.py
   Logic/core/pose_thesis.py

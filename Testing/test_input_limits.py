@@ -15,7 +15,7 @@ import pydicom
 import pytest
 from pydicom.uid import DeflatedExplicitVRLittleEndian, RLELossless
 
-from CHICTracking.Logic.core import image_io
+from CHICTracking.Logic.core import limits
 from CHICTracking.Logic.core.errors import ImageError, ModelError
 from CHICTracking.Logic.core.fiducial_model import MAX_MODEL_FILE_BYTES, FiducialModel
 from CHICTracking.Logic.core.image_io import MAX_IMAGE_PIXELS, read_images
@@ -76,7 +76,7 @@ def test_a_deflated_data_set_inflating_past_the_file_limit_is_refused_before_it_
     ds.Rows = ds.Columns = 1024
     ds.PixelData = bytes(2 * 1024 * 1024)                  # 2 MiB of zeros: deflated, a few KiB
     data = _part10(ds, DeflatedExplicitVRLittleEndian)
-    monkeypatch.setattr(image_io, "MAX_IMAGE_FILE_BYTES", 1 << 20)
+    monkeypatch.setattr(limits, "MAX_IMAGE_FILE_BYTES", 1 << 20)
     assert len(data) < 64 * 1024
     _refused_cheaply(intake, data, tmp_path, "inflates past the 1048576 bytes")
 
@@ -98,9 +98,9 @@ def test_a_deflated_data_set_padded_past_its_stream_is_counted_to_its_end(intake
 
 def test_a_dicom_file_over_the_file_limit_is_refused_on_its_size(intake, tmp_path, monkeypatch):
     data = _part10(_seed("mr_explicit_le"))
-    monkeypatch.setattr(image_io, "MAX_IMAGE_FILE_BYTES", len(data) - 1)
+    monkeypatch.setattr(limits, "MAX_IMAGE_FILE_BYTES", len(data) - 1)
     _refused_cheaply(intake, data, tmp_path, f"{len(data)} bytes, over the {len(data) - 1} bytes")
-    monkeypatch.setattr(image_io, "MAX_IMAGE_FILE_BYTES", len(data))
+    monkeypatch.setattr(limits, "MAX_IMAGE_FILE_BYTES", len(data))
     assert intake.accept_part10(data, sender="test").ok
 
 
@@ -128,7 +128,7 @@ def test_an_nrrd_over_the_limits_is_refused_before_its_data_are_read(tmp_path, m
         data = NRRD_HEADER.replace(b"encoding: gzip", b"encoding: raw\ndata file: /dev/zero")
     else:
         data = NRRD_HEADER.replace(b"encoding: gzip", b"encoding: raw") + bytes(8192)
-        monkeypatch.setattr(image_io, "MAX_IMAGE_FILE_BYTES", 4096)
+        monkeypatch.setattr(limits, "MAX_IMAGE_FILE_BYTES", 4096)
     path = tmp_path / "input.nrrd"
     path.write_bytes(data)
     with Peak() as peak, pytest.raises(ImageError, match=reason):

@@ -44,8 +44,11 @@ class Target:
 
 TARGETS = {
     "igtl": Target(("pyigtl",), ("CHICTracking.Logic.igtl.messages",), 65536),
-    "dicom": Target(("pydicom",), ("CHICTracking.Logic.dicom.intake", "CHICTracking.Logic.core.image_io"), 16384),
-    "nrrd": Target(("nrrd",), ("CHICTracking.Logic.core.image_io",), 8192),
+    "dicom": Target(("pydicom",), ("CHICTracking.Logic.dicom.intake", "CHICTracking.Logic.core.dicom_io",
+                                   "CHICTracking.Logic.core.image_scan", "CHICTracking.Logic.core.images",
+                                   "CHICTracking.Logic.core.limits"), 16384),
+    "nrrd": Target(("nrrd",), ("CHICTracking.Logic.core.nrrd_io", "CHICTracking.Logic.core.image_scan",
+                               "CHICTracking.Logic.core.images", "CHICTracking.Logic.core.limits"), 8192),
     "model": Target((), ("CHICTracking.Logic.core.fiducial_model",), 8192),
 }
 

@@ -8,6 +8,8 @@ those working. The subclasses of the other packages derive from the same base:
 """
 from __future__ import annotations
 
+import re
+
 
 class CHICTrackingError(Exception):
     """Base of every error CHICTracking raises for input or a state it cannot use."""
@@ -47,3 +49,12 @@ class ToolError(CHICTrackingError, ValueError):
 
 class PlanError(CHICTrackingError, ValueError):
     """A trajectory that cannot be planned: target or entry not finite, or too close to each other."""
+
+
+def one_line(exc: BaseException) -> str:
+    """The message of an exception a library raised (pydicom, pynrrd, sqlite3, the OS), as one line
+    to put in a reason: blanks and line breaks collapsed, object reprs with their addresses
+    ("<_io.BytesIO object at 0x...>", which pydicom quotes) left out; its type's name if it has no
+    message."""
+    text = re.sub(r"\s*<[^<>]* at 0x[0-9a-f]+>", "", " ".join(str(exc).split()))
+    return text or type(exc).__name__

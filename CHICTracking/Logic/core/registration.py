@@ -38,7 +38,7 @@ from .correction import GateVerdict
 from .errors import ConfigurationError, ImageError, Refusal
 from .fiducial_check import find_symmetries
 from .fiducial_model import FiducialModel
-from .image_io import SliceImage
+from .images import SliceImage
 from .pose_covariance import fiducial_frame_covariance
 from .pose_model import PoseFit, predict_spots, refine_pose, spot_jacobian, start_pose, tilt_sign_partner
 from .pose_thesis import thesis_pose

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .fiducial_model import FiducialModel
-from .image_io import ImageVolume, SliceImage
+from .images import ImageVolume, SliceImage
 from .thesis_parameters import thesis_parameters
 from .transforms import invert_rigid, plane_to_scanner
 

@@ -9,7 +9,7 @@ inputs apply the same rules and answer with the same DICOM status codes (PS3.4 B
             (a scanner retrying after a lost association must not see a failure); nothing is added.
 ``0x0122``  SOP class not supported: not an MR image (MR, Enhanced MR, Legacy Converted Enhanced MR).
 ``0xA900``  data set does not match the SOP class: no SOP Instance UID, no pixel data, no usable
-            geometry (``core.image_io.slices_from_dataset`` refused it), SOP class differing from the
+            geometry (``core.dicom_io.slices_from_dataset`` refused it), SOP class differing from the
             one negotiated.
 ``0xC000``  cannot understand: the data set does not parse, or its pixel data cannot be decoded
             (e.g. a compressed transfer syntax with no decoder installed, corrupt fragments).
@@ -24,7 +24,7 @@ inputs apply the same rules and answer with the same DICOM status codes (PS3.4 B
 Every refusal is logged and recorded in the ``refusals`` table with its reason; the caller (the
 SCP handler) never raises, so the server keeps serving.
 
-Geometry of each frame comes from ``core.image_io.slices_from_dataset`` (docs/design.md §1: ``ijk_to_ras`` in mm,
+Geometry of each frame comes from ``core.dicom_io.slices_from_dataset`` (docs/design.md §1: ``ijk_to_ras`` in mm,
 scanner RAS).  Files are stored as ``<store>/<SeriesInstanceUID>/<SOPInstanceUID>.dcm`` exactly as
 received (DICOM Part 10: preamble, file meta, data set in the negotiated transfer syntax); UIDs are
 checked against the DICOM UID grammar before they become path components.
@@ -52,9 +52,10 @@ from pydicom.dataset import Dataset
 from pydicom.uid import UID, EnhancedMRImageStorage, LegacyConvertedEnhancedMRImageStorage, MRImageStorage
 
 from ..core.errors import CHICTrackingError, ImageError
-from ..core.image_io import (MAX_IMAGE_PIXELS, SliceImage, check_declared_pixels, check_dicom_inflation,
-                             check_file_size, declared_dicom_pixels, frame_dtype, parse_elements, pixel_decode_failure,
-                             series_info, slices_from_dataset)
+from ..core.dicom_io import (check_dicom_inflation, declared_dicom_pixels, frame_dtype, parse_elements,
+                             pixel_decode_failure, series_info, slices_from_dataset)
+from ..core.images import SliceImage
+from ..core.limits import MAX_IMAGE_PIXELS, check_declared_pixels, check_file_size
 from .database import FrameRecord, Instant, TrackingDB, utc_now
 from .memory_budget import DEFAULT_BUDGET_BYTES, MIB, MemoryBudget, Reservation
 

@@ -61,7 +61,7 @@ import numpy as np
 
 from ..core.continuity import ContinuityLimits
 from ..core.correction import GateVerdict, PoseGates, StepLimits, compute_correction
-from ..core.image_io import PixelBox
+from ..core.images import PixelBox
 from ..core.registration import MAX_TARGET_ERROR_MM, Registrar, precision_verdict
 from ..core.target_error import PointError, PointFrame, TargetPoint, point_error
 from ..core.thesis_parameters import thesis_parameters

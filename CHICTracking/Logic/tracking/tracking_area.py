@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.fiducial_model import FiducialModel
-from ..core.image_io import PixelBox, SliceImage
+from ..core.images import PixelBox, SliceImage
 
 
 @dataclass(frozen=True)
