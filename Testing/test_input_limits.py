@@ -8,6 +8,7 @@ import io
 import json
 import sys
 import threading
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ from pydicom.uid import DeflatedExplicitVRLittleEndian, RLELossless
 from CHICTracking.Logic.core import limits
 from CHICTracking.Logic.core.errors import ImageError, ModelError
 from CHICTracking.Logic.core.fiducial_model import MAX_MODEL_FILE_BYTES, FiducialModel
+from CHICTracking.Logic.core.dicom_io import check_dicom_inflation
 from CHICTracking.Logic.core.image_io import MAX_IMAGE_PIXELS, read_images
 from CHICTracking.Logic.dicom.database import TrackingDB
 from CHICTracking.Logic.dicom.intake import Intake, StoreStatus
@@ -79,6 +81,17 @@ def test_a_deflated_data_set_inflating_past_the_file_limit_is_refused_before_it_
     monkeypatch.setattr(limits, "MAX_IMAGE_FILE_BYTES", 1 << 20)
     assert len(data) < 64 * 1024
     _refused_cheaply(intake, data, tmp_path, "inflates past the 1048576 bytes")
+
+
+def test_the_inflation_check_finds_the_data_set_where_pydicom_does():
+    """The file meta is read with pydicom's public API only: the deflated data set's inflated size
+    is that of the data set after the meta group (its length as (0002,0000) says), and a file in
+    another syntax is not counted."""
+    ds = _seed("mr_explicit_le")
+    data = _part10(ds, DeflatedExplicitVRLittleEndian)
+    meta_end = 144 + int.from_bytes(data[140:144], "little")   # after (0002,0000), the meta's length
+    assert check_dicom_inflation(data, "data set") == len(zlib.decompress(data[meta_end:], -zlib.MAX_WBITS)) > 0
+    assert check_dicom_inflation(_part10(_seed("mr_explicit_le")), "data set") == 0
 
 
 def test_a_deflated_data_set_padded_past_its_stream_is_counted_to_its_end(intake, tmp_path):

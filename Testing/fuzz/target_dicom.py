@@ -38,10 +38,11 @@ from pathlib import Path
 import numpy as np
 import pydicom
 from memory import MEMORY_SLACK_BYTES, Bound, bounded
-from pydicom.filereader import _read_file_meta_info, read_preamble
+from pydicom.filereader import read_preamble
 from pydicom.uid import (CTImageStorage, DeflatedExplicitVRLittleEndian, ExplicitVRBigEndian, ExplicitVRLittleEndian,
                          ImplicitVRLittleEndian, JPEGBaseline8Bit, RLELossless)
 
+from CHICTracking.Logic.core.dicom_io import read_transfer_syntax
 from CHICTracking.Logic.core.errors import ImageError
 from CHICTracking.Logic.core.image_io import MAX_IMAGE_PIXELS, read_images, write_dicom_series
 from CHICTracking.Logic.dicom.database import TrackingDB
@@ -149,7 +150,7 @@ def _declared(data: bytes) -> tuple:
     fh = io.BytesIO(data)
     try:
         read_preamble(fh, False)
-        if _read_file_meta_info(fh).get("TransferSyntaxUID") == DeflatedExplicitVRLittleEndian:
+        if read_transfer_syntax(fh) == DeflatedExplicitVRLittleEndian:
             size += len(zlib.decompressobj(-zlib.MAX_WBITS).decompress(data[fh.tell():]))
     except Exception:  # no file meta, or data that do not inflate: nothing more is allowed
         pass

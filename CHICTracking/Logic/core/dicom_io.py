@@ -116,20 +116,43 @@ def check_dicom_inflation(part10: bytes, what: str) -> int:
     """Refuse (ImageError) a Deflated Explicit VR Little Endian file whose data set inflates past
     MAX_IMAGE_FILE_BYTES, before pydicom inflates it whole; else the inflated data set's bytes (0
     for a file that is not deflated, or whose file meta does not parse: pydicom then refuses it)."""
-    from pydicom.filereader import _read_file_meta_info, read_preamble
+    from pydicom.filereader import read_preamble
     fh = io.BytesIO(part10)
-    try:   # the meta's values are converted on first access, the transfer syntax's too
+    try:
         read_preamble(fh, False)
-        syntax = str(_read_file_meta_info(fh).get("TransferSyntaxUID", ""))
+        syntax = read_transfer_syntax(fh)
     except Exception:  # pydicom raises many types for a broken file meta; dcmread will say why
         return 0
     if syntax != DEFLATED_TRANSFER_SYNTAX:
         return 0
-    size = limits.inflated_size(memoryview(part10)[fh.tell():], zlib.decompressobj(-zlib.MAX_WBITS), limits.MAX_IMAGE_FILE_BYTES)
+    size = limits.inflated_size(memoryview(part10)[fh.tell():], zlib.decompressobj(-zlib.MAX_WBITS),
+                                limits.MAX_IMAGE_FILE_BYTES)
     if size > limits.MAX_IMAGE_FILE_BYTES:
         raise ImageError(f"{what}: the deflated data set inflates past the {limits.MAX_IMAGE_FILE_BYTES} bytes "
                          "an image file may have")
     return size
+
+
+def read_transfer_syntax(fh) -> str:
+    """The TransferSyntaxUID of the file meta group that starts at ``fh`` (just past the DICM
+    marker), leaving ``fh`` where the data set starts. Read as ``dcmread`` reads it, with pydicom's
+    public ``read_dataset``: in explicit VR little endian as the standard says, and again in
+    implicit VR when the first element's VR is unknown (a meta pydicom accepts too)."""
+    from pydicom.filereader import read_dataset
+    start = fh.tell()
+    meta = read_dataset(fh, is_implicit_VR=False, is_little_endian=True, stop_when=_past_file_meta)
+    if len(meta):
+        try:   # a value is converted on its first access: an unknown VR raises only then
+            meta[next(iter(meta.keys()))]
+        except NotImplementedError:
+            fh.seek(start)
+            meta = read_dataset(fh, is_implicit_VR=True, is_little_endian=True, stop_when=_past_file_meta)
+    return str(meta.get("TransferSyntaxUID", ""))
+
+
+def _past_file_meta(tag, vr, length) -> bool:
+    """``read_dataset``'s stop condition: the first element outside group 0002 (the file meta)."""
+    return tag >> 16 != 2
 
 
 def _decoded_pixels(ds, what) -> np.ndarray:
