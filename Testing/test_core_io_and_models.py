@@ -102,8 +102,11 @@ def test_unusable_inputs_get_one_line_reasons(tmp_path):
     good = _dicom(tmp_path, [1, 0, 0, 0, 1, 0], [0, 0, 0], [0.5, 0.5], shape=(40, 40))
     truncated = tmp_path / "trunc.dcm"
     truncated.write_bytes(good.read_bytes()[:-900])
-    with pytest.raises(ImageError, match="pixel data|unreadable"):
+    with pytest.raises(ImageError, match="pixel data|unreadable") as exc:
         read_images(truncated)
+    # the error carries its parts: the file it names, the reason alone, no limit passed
+    assert (exc.value.source, exc.value.limit) == (str(truncated), None)
+    assert str(exc.value) == f"{truncated}: {exc.value.reason}" and str(truncated) not in exc.value.reason
     ds = pydicom.dcmread(good)
     del ds.ImageOrientationPatient
     with pytest.raises(ImageError, match="no ImageOrientationPatient"):

@@ -58,9 +58,10 @@ def _refused_cheaply(intake, data, tmp_path, reason):
     assert not [p for p in (tmp_path / "store").rglob("*") if p.is_file()]
     path = tmp_path / "register.dcm"
     path.write_bytes(data)
-    with Peak() as peak, pytest.raises(ImageError, match=reason):
+    with Peak() as peak, pytest.raises(ImageError, match=reason) as refused:
         read_images(path)
     assert peak.bytes < REFUSAL_PEAK_BYTES, peak.bytes
+    assert refused.value.limit is not None and refused.value.source == str(path)
 
 
 def test_a_dicom_declaring_more_pixels_than_the_limit_is_refused_before_decoding(intake, tmp_path):

@@ -32,9 +32,9 @@ def _frame_geometry(iop, ipp, spacing, thickness, what) -> np.ndarray:
         ipp = [float(x) for x in ipp]
         spacing = [float(x) for x in spacing]
     except (TypeError, ValueError):
-        raise ImageError(f"{what}: malformed ImageOrientation/Position or PixelSpacing") from None
+        raise ImageError("malformed ImageOrientation/Position or PixelSpacing", what) from None
     if len(iop) != 6 or len(ipp) != 3 or len(spacing) != 2:
-        raise ImageError(f"{what}: malformed ImageOrientation/Position or PixelSpacing")
+        raise ImageError("malformed ImageOrientation/Position or PixelSpacing", what)
     # PixelSpacing is (row spacing, column spacing): the step along i is PixelSpacing[1].
     m = slice_geometry(_lps_vec(iop[:3]), _lps_vec(iop[3:]), spacing[1], spacing[0], thickness, _lps_vec(ipp))
     return checked_geometry(m, what)
@@ -61,7 +61,7 @@ def _number(holder, keyword, default, what, kind=float):
     try:
         return kind(value)
     except (TypeError, ValueError, OverflowError):
-        raise ImageError(f"{what}: {keyword} {str(value)[:40]!r} is not a number") from None
+        raise ImageError(f"{keyword} {str(value)[:40]!r} is not a number", what) from None
 
 
 def _requirements(missing: str) -> list:
@@ -128,8 +128,8 @@ def check_dicom_inflation(part10: bytes, what: str) -> int:
     size = limits.inflated_size(memoryview(part10)[fh.tell():], zlib.decompressobj(-zlib.MAX_WBITS),
                                 limits.MAX_IMAGE_FILE_BYTES)
     if size > limits.MAX_IMAGE_FILE_BYTES:
-        raise ImageError(f"{what}: the deflated data set inflates past the {limits.MAX_IMAGE_FILE_BYTES} bytes "
-                         "an image file may have")
+        raise ImageError(f"the deflated data set inflates past the {limits.MAX_IMAGE_FILE_BYTES} bytes "
+                         "an image file may have", what, limits.MAX_IMAGE_FILE_BYTES)
     return size
 
 
@@ -159,18 +159,18 @@ def _decoded_pixels(ds, what) -> np.ndarray:
     if "PixelData" not in ds and "FloatPixelData" not in ds:
         sop = ds.get("SOPClassUID")
         if not sop:
-            raise ImageError(f"{what}: no pixel data and no SOP class: not an image, or truncated")
+            raise ImageError("no pixel data and no SOP class: not an image, or truncated", what)
         name = getattr(sop, "name", str(sop))
         if "Image" in name:
-            raise ImageError(f"{what}: no pixel data in this {name} object: the file is probably truncated")
-        raise ImageError(f"{what}: no pixel data: {name} is not an image")
+            raise ImageError(f"no pixel data in this {name} object: the file is probably truncated", what)
+        raise ImageError(f"no pixel data: {name} is not an image", what)
     if _number(ds, "SamplesPerPixel", 1, what, int) != 1:
-        raise ImageError(f"{what}: colour image (SamplesPerPixel {ds.SamplesPerPixel}); a grey MR image is needed")
+        raise ImageError(f"colour image (SamplesPerPixel {ds.SamplesPerPixel}); a grey MR image is needed", what)
     limits.check_declared_pixels(declared_dicom_pixels(ds, what), what)
     try:
         return np.asarray(ds.pixel_array)
     except Exception as exc:  # pydicom raises many types for truncated or undecodable data
-        raise ImageError(f"{what}: {pixel_decode_failure(ds, exc)}") from None
+        raise ImageError(pixel_decode_failure(ds, exc), what) from None
 
 
 def _thickness(ds_or_item, what) -> float:
@@ -178,7 +178,7 @@ def _thickness(ds_or_item, what) -> float:
         v = _number(ds_or_item, name, None, what)
         if v is not None and v > 0:
             return v
-    raise ImageError(f"{what}: no SliceThickness, so the slab is unknown")
+    raise ImageError("no SliceThickness, so the slab is unknown", what)
 
 
 def parse_elements(ds, what: str) -> None:
@@ -195,10 +195,10 @@ def parse_elements(ds, what: str) -> None:
                 pass
     except Exception as exc:  # pydicom raises NotImplementedError, ValueError, struct.error ... here
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ImageError(f"{what}: unreadable DICOM element ({msg})") from None
+        raise ImageError(f"unreadable DICOM element ({msg})", what) from None
     syntax = meta.get("TransferSyntaxUID") if meta is not None else None
     if syntax is not None and not isinstance(syntax, str):
-        raise ImageError(f"{what}: the transfer syntax {str(syntax)[:40]!r} is not a UID")
+        raise ImageError(f"the transfer syntax {str(syntax)[:40]!r} is not a UID", what)
 
 
 def slices_from_dataset(ds, source: str | None = None) -> list:
@@ -214,7 +214,7 @@ def slices_from_dataset(ds, source: str | None = None) -> list:
     if pixels.ndim == 2:
         pixels = pixels[None]
     if pixels.ndim != 3 or pixels.shape[0] != nframes:
-        raise ImageError(f"{what}: pixel data of shape {pixels.shape} does not match {nframes} frame(s)")
+        raise ImageError(f"pixel data of shape {pixels.shape} does not match {nframes} frame(s)", what)
     out = []
     for f in range(nframes):
         if per_frame is not None or shared is not None:
@@ -230,7 +230,7 @@ def slices_from_dataset(ds, source: str | None = None) -> list:
                               find("PlanePositionSequence", "ImagePositionPatient"),
                               find("PixelMeasuresSequence", "PixelSpacing"))
             if ori is None or pos is None or meas is None:
-                raise ImageError(f"{what}: frame {f} has no plane orientation, position or pixel spacing")
+                raise ImageError(f"frame {f} has no plane orientation, position or pixel spacing", what)
             rescale = find("PixelValueTransformationSequence", "RescaleSlope")
             s = _number(rescale, "RescaleSlope", slope, what) if rescale is not None else slope
             b = _number(rescale, "RescaleIntercept", 0.0, what) if rescale is not None else intercept
@@ -239,7 +239,7 @@ def slices_from_dataset(ds, source: str | None = None) -> list:
         else:
             for name in ("ImageOrientationPatient", "ImagePositionPatient", "PixelSpacing"):
                 if name not in ds:
-                    raise ImageError(f"{what}: no {name}, so the image has no geometry")
+                    raise ImageError(f"no {name}, so the image has no geometry", what)
             s, b = slope, intercept
             geom = _frame_geometry(ds.ImageOrientationPatient, ds.ImagePositionPatient, ds.PixelSpacing,
                                    _thickness(ds, what), what)
@@ -307,7 +307,7 @@ def read_dicom_file(p: Path, named: bool) -> tuple:
     from pydicom.errors import InvalidDicomError
     size = p.stat().st_size
     if size == 0:
-        raise ImageError(f"{p}: empty file (0 bytes)")
+        raise ImageError("empty file (0 bytes)", str(p))
     if size > limits.MAX_IMAGE_FILE_BYTES and not named:
         with open(p, "rb") as fh:
             if fh.read(132)[128:132] != b"DICM":
@@ -321,10 +321,10 @@ def read_dicom_file(p: Path, named: bool) -> tuple:
         if not named:
             raise NotDicom from None
         if size < 132:
-            raise ImageError(f"{p}: truncated or not DICOM: {size} bytes, less than a DICOM file header") from None
-        raise ImageError(f"{p}: not a DICOM file (no DICM marker at byte 128)") from None
+            raise ImageError(f"truncated or not DICOM: {size} bytes, less than a DICOM file header", str(p)) from None
+        raise ImageError("not a DICOM file (no DICM marker at byte 128)", str(p)) from None
     except Exception as exc:   # pydicom raises many types for a file cut short inside its header
-        raise ImageError(f"{p}: truncated or corrupt DICOM ({one_line(exc)})") from None
+        raise ImageError(f"truncated or corrupt DICOM ({one_line(exc)})", str(p)) from None
     parse_elements(ds, str(p))
     return slices_from_dataset(ds, str(p)), series_info(ds)
 

@@ -16,7 +16,16 @@ class CHICTrackingError(Exception):
 
 
 class ImageError(CHICTrackingError, ValueError):
-    """An input that cannot be used as a tracking image."""
+    """An input that cannot be used as a tracking image: the one-line ``reason``, the ``source`` it
+    names (a path, "data set"; None when the caller knows which image it is) and, for an input over
+    one of the input limits (docs/design.md §9), the ``limit`` it is over (bytes or pixels; None for
+    any other reason). Its text is "source: reason"."""
+
+    def __init__(self, reason: str, source: str | None = None, limit: int | None = None):
+        super().__init__(f"{source}: {reason}" if source else reason)
+        self.reason = reason
+        self.source = source
+        self.limit = limit
 
 
 class ModelError(CHICTrackingError, ValueError):
@@ -51,10 +60,11 @@ class PlanError(CHICTrackingError, ValueError):
     """A trajectory that cannot be planned: target or entry not finite, or too close to each other."""
 
 
-def one_line(exc: BaseException) -> str:
+def one_line(exc: BaseException, max_chars: int | None = None) -> str:
     """The message of an exception a library raised (pydicom, pynrrd, sqlite3, the OS), as one line
     to put in a reason: blanks and line breaks collapsed, object reprs with their addresses
-    ("<_io.BytesIO object at 0x...>", which pydicom quotes) left out; its type's name if it has no
-    message."""
-    text = re.sub(r"\s*<[^<>]* at 0x[0-9a-f]+>", "", " ".join(str(exc).split()))
-    return text or type(exc).__name__
+    ("<_io.BytesIO object at 0x...>", which pydicom quotes) left out, its type's name if it has no
+    message; cut to ``max_chars`` where a reason is stored (None: whole, for a caller that reads
+    the message)."""
+    text = re.sub(r"\s*<[^<>]* at 0x[0-9a-f]+>", "", " ".join(str(exc).split())) or type(exc).__name__
+    return text if max_chars is None else text[:max_chars]

@@ -26,10 +26,12 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class UnreadableInput:
-    """A file or folder :func:`scan_images` could not read: its ``source`` path and a one-line
-    ``reason`` (without the path)."""
+    """A file or folder :func:`scan_images` could not read: its ``source`` path, a one-line
+    ``reason`` (without the path) and the input ``limit`` it is over (``ImageError.limit``; None
+    for any other reason)."""
     source: str
     reason: str
+    limit: int | None = None
 
 
 @dataclass(frozen=True)
@@ -53,8 +55,7 @@ def _read_file(p: Path, read, unreadable: list, notes: list):
         try:
             value = read()
         except ImageError as exc:
-            text, prefix = str(exc), f"{p}: "
-            unreadable.append(UnreadableInput(str(p), text[len(prefix):] if text.startswith(prefix) else text))
+            unreadable.append(UnreadableInput(str(p), exc.reason if exc.source == str(p) else str(exc), exc.limit))
             return None
         except OSError as exc:
             unreadable.append(UnreadableInput(str(p), f"cannot read: {exc.strerror or exc}"))
@@ -135,7 +136,8 @@ def read_images(path) -> list:
     scan = scan_images(path)
     if scan.unreadable:
         first, more = scan.unreadable[0], len(scan.unreadable) - 1
-        raise ImageError(f"{first.source}: {first.reason}" + (f" (and {more} more unreadable files)" if more else ""))
+        raise ImageError(first.reason + (f" (and {more} more unreadable files)" if more else ""), first.source,
+                         first.limit)
     for line in scan.warnings:
         log.warning("%s", line)
     return scan.volumes
@@ -145,6 +147,6 @@ def read_image(path) -> ImageVolume:
     """The single volume in ``path`` (see :func:`read_images`); several series are an error."""
     vols = read_images(path)
     if len(vols) != 1:
-        raise ImageError(f"{path}: holds {len(vols)} series/orientations; name one")
+        raise ImageError(f"holds {len(vols)} series/orientations; name one", str(path))
     return vols[0]
 

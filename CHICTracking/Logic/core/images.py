@@ -123,29 +123,29 @@ class ImageVolume:
 def checked_geometry(m, what: str) -> np.ndarray:
     m = np.asarray(m, float)
     if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-        raise ImageError(f"{what}: geometry is not a finite 4x4 IJKToRAS matrix")
+        raise ImageError("geometry is not a finite 4x4 IJKToRAS matrix", what)
     si, sj = np.linalg.norm(m[:3, 0]), np.linalg.norm(m[:3, 1])
     if si <= 0 or sj <= 0 or np.linalg.norm(m[:3, 2]) <= 0:
-        raise ImageError(f"{what}: geometry has a zero pixel spacing or slice thickness")
+        raise ImageError("geometry has a zero pixel spacing or slice thickness", what)
     if max(si, sj, np.linalg.norm(m[:3, 2])) > MAX_SPACING_MM or np.max(np.abs(m[:3, 3])) > MAX_COORDINATE_MM:
-        raise ImageError(f"{what}: geometry out of any scanner's range (spacing over {MAX_SPACING_MM:g} mm "
-                         f"or origin over {MAX_COORDINATE_MM:g} mm)")
+        raise ImageError(f"geometry out of any scanner's range (spacing over {MAX_SPACING_MM:g} mm "
+                         f"or origin over {MAX_COORDINATE_MM:g} mm)", what)
     if abs(m[:3, 0] @ m[:3, 1]) > 1e-4 * si * sj:
-        raise ImageError(f"{what}: image rows and columns are not perpendicular")
+        raise ImageError("image rows and columns are not perpendicular", what)
     return m
 
 
 def checked_pixels(a, what: str, dtype=float) -> np.ndarray:
     a = np.asarray(a)
     if a.dtype.kind not in "biuf":
-        raise ImageError(f"{what}: pixel type {a.dtype} is not numeric")
+        raise ImageError(f"pixel type {a.dtype} is not numeric", what)
     a = a.astype(dtype, copy=False)
     if a.size == 0 or min(a.shape[-2:]) < 4:
-        raise ImageError(f"{what}: image of shape {a.shape} is too small to hold a fiducial")
+        raise ImageError(f"image of shape {a.shape} is too small to hold a fiducial", what)
     # A slice with NaN or infinite pixels is refused by the registration, that slice only; an
     # image with no finite pixel at all is no image.
     if not np.isfinite(a).any():
-        raise ImageError(f"{what}: every pixel is NaN or infinite")
+        raise ImageError("every pixel is NaN or infinite", what)
     return a
 
 
@@ -160,7 +160,7 @@ def slice_geometry(ei, ej, spacing_i, spacing_j, thickness, origin) -> np.ndarra
 def volume_from_stack(voxels, ijk_to_ras, thickness, source, is_2d) -> ImageVolume:
     m = checked_geometry(ijk_to_ras, source)
     if not 0 < thickness <= MAX_SPACING_MM:
-        raise ImageError(f"{source}: slice thickness {thickness} mm is not a thickness")
+        raise ImageError(f"slice thickness {thickness} mm is not a thickness", source)
     ei, ej = m[:3, 0], m[:3, 1]
     geoms = [slice_geometry(ei, ej, np.linalg.norm(ei), np.linalg.norm(ej), thickness,
                              m[:3, :3] @ [0, 0, k] + m[:3, 3]) for k in range(voxels.shape[0])]
@@ -174,7 +174,7 @@ def image_from_array(array, ijk_to_ras, source: str = "array", thickness_mm: flo
     """
     a = np.asarray(array)
     if a.ndim not in (2, 3):
-        raise ImageError(f"{source}: {a.ndim}-D array of shape {a.shape}; give one 2-D slice or a 3-D stack (k, j, i)")
+        raise ImageError(f"{a.ndim}-D array of shape {a.shape}; give one 2-D slice or a 3-D stack (k, j, i)", source)
     a = checked_pixels(a, source)
     m = checked_geometry(ijk_to_ras, source)
     thickness = float(thickness_mm) if thickness_mm else float(np.linalg.norm(m[:3, 2]))

@@ -18,16 +18,19 @@ MAX_IMAGE_FILE_BYTES = 256 << 20   # a DICOM or NRRD file, an NRRD's data file, 
 MAX_IMAGE_PIXELS = 1 << 26
 
 
-def check_file_size(size: int, what: str) -> None:
-    """Refuse an image input of ``size`` bytes over MAX_IMAGE_FILE_BYTES (ImageError)."""
+def check_file_size(size: int, source: str, part: str = "") -> None:
+    """Refuse an image input of ``size`` bytes over MAX_IMAGE_FILE_BYTES (ImageError); ``part``
+    names the part of ``source`` that is that large (an NRRD's data file), "" for all of it."""
     if size > MAX_IMAGE_FILE_BYTES:
-        raise ImageError(f"{what}: {size} bytes, over the {MAX_IMAGE_FILE_BYTES} bytes an image file may have")
+        raise ImageError(f"{part + ': ' if part else ''}{size} bytes, over the {MAX_IMAGE_FILE_BYTES} bytes an image "
+                         "file may have", source, MAX_IMAGE_FILE_BYTES)
 
 
-def check_declared_pixels(count: int, what: str) -> None:
+def check_declared_pixels(count: int, source: str) -> None:
     """Refuse an image whose header declares ``count`` pixels, over MAX_IMAGE_PIXELS (ImageError)."""
     if count > MAX_IMAGE_PIXELS:
-        raise ImageError(f"{what}: {count} pixels declared, over the {MAX_IMAGE_PIXELS} an image may have")
+        raise ImageError(f"{count} pixels declared, over the {MAX_IMAGE_PIXELS} an image may have", source,
+                         MAX_IMAGE_PIXELS)
 
 
 def inflated_size(data: bytes, decompressor, limit: int) -> int:

@@ -38,12 +38,12 @@ def _nrrd_limits(hdr, fh, path) -> None:
     if data_file is not None:
         data_path = Path(path).parent / str(data_file)
         if not data_path.is_file():
-            raise ImageError(f"{path}: the data file {str(data_file)[:80]!r} is not a regular file")
-        limits.check_file_size(data_path.stat().st_size, f"{path}: data file {data_path.name}")
+            raise ImageError(f"the data file {str(data_file)[:80]!r} is not a regular file", str(path))
+        limits.check_file_size(data_path.stat().st_size, str(path), f"data file {data_path.name}")
     available = data_path.stat().st_size if data_file is not None else Path(path).stat().st_size - fh.tell()
     line_skip = int(hdr.get("lineskip", hdr.get("line skip", 0)))
     if line_skip > available:   # pynrrd would read that many lines, one call each, past the end
-        raise ImageError(f"{path}: line skip {line_skip} passes more lines than the {available} bytes of data hold")
+        raise ImageError(f"line skip {line_skip} passes more lines than the {available} bytes of data hold", str(path))
     encoding = str(hdr.get("encoding", "")).lower()
     if encoding not in ("gzip", "gz", "bzip2", "bz2"):
         return
@@ -53,7 +53,7 @@ def _nrrd_limits(hdr, fh, path) -> None:
     compressed = data_path.read_bytes() if data_file is not None else fh.read()
     decompressor = zlib.decompressobj(zlib.MAX_WBITS | 16) if encoding.startswith("g") else bz2.BZ2Decompressor()
     if limits.inflated_size(compressed, decompressor, limit) > limit:
-        raise ImageError(f"{path}: the {encoding} data inflate past the {limit} bytes the header declares")
+        raise ImageError(f"the {encoding} data inflate past the {limit} bytes the header declares", str(path), limit)
 
 
 def read_nrrd(path) -> ImageVolume:
@@ -69,28 +69,28 @@ def read_nrrd(path) -> ImageVolume:
     except ImageError:
         raise
     except Exception as exc:
-        raise ImageError(f"{path}: unreadable NRRD ({one_line(exc)})") from None
+        raise ImageError(f"unreadable NRRD ({one_line(exc)})", str(path)) from None
     if data.ndim not in (2, 3):
-        raise ImageError(f"{path}: {data.ndim}-D NRRD of shape {data.shape}; give one 2-D slice or a 3-D stack")
+        raise ImageError(f"{data.ndim}-D NRRD of shape {data.shape}; give one 2-D slice or a 3-D stack", str(path))
     space = str(hdr.get("space", "right-anterior-superior")).lower()
     if space not in _NRRD_SPACES:
-        raise ImageError(f"{path}: NRRD space {space!r} is not a patient space (RAS/LPS/LAS)")
+        raise ImageError(f"NRRD space {space!r} is not a patient space (RAS/LPS/LAS)", str(path))
     to_ras = _NRRD_SPACES[space]
     dirs = hdr.get("space directions")
     if dirs is None:
         spacings = hdr.get("spacings")
         if spacings is None:
-            raise ImageError(f"{path}: NRRD has neither 'space directions' nor 'spacings', so no geometry")
+            raise ImageError("NRRD has neither 'space directions' nor 'spacings', so no geometry", str(path))
         spacings = np.atleast_1d(np.asarray(spacings, float))
         if len(spacings) != data.ndim:
-            raise ImageError(f"{path}: NRRD has {len(spacings)} spacings for {data.ndim} axes")
+            raise ImageError(f"NRRD has {len(spacings)} spacings for {data.ndim} axes", str(path))
         dirs = np.diag(np.r_[spacings, np.ones(3 - len(spacings))])[:data.ndim]
     dirs = np.array([d for d in dirs if d is not None and not np.all(np.isnan(np.asarray(d, float)))], float)
     if dirs.ndim != 2 or dirs.shape[0] != data.ndim or dirs.shape[1] not in (2, 3):
-        raise ImageError(f"{path}: NRRD has space directions of shape {dirs.shape} for {data.ndim} axes in 2-D or 3-D space")
+        raise ImageError(f"NRRD has space directions of shape {dirs.shape} for {data.ndim} axes in 2-D or 3-D space", str(path))
     origin = np.atleast_1d(np.asarray(hdr.get("space origin", np.zeros(dirs.shape[1])), float))
     if origin.shape != (dirs.shape[1],):
-        raise ImageError(f"{path}: NRRD space origin has {origin.size} coordinates in {dirs.shape[1]}-D space")
+        raise ImageError(f"NRRD space origin has {origin.size} coordinates in {dirs.shape[1]}-D space", str(path))
     if dirs.shape[1] == 2:
         dirs = np.c_[dirs, np.zeros(len(dirs))]
     origin = np.r_[origin, np.zeros(3 - len(origin))]

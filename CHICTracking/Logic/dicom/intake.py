@@ -51,7 +51,7 @@ import pydicom
 from pydicom.dataset import Dataset
 from pydicom.uid import UID, EnhancedMRImageStorage, LegacyConvertedEnhancedMRImageStorage, MRImageStorage
 
-from ..core.errors import CHICTrackingError, ImageError
+from ..core.errors import CHICTrackingError, ImageError, one_line
 from ..core.dicom_io import (check_dicom_inflation, declared_dicom_pixels, frame_dtype, parse_elements,
                              pixel_decode_failure, series_info, slices_from_dataset)
 from ..core.images import SliceImage
@@ -159,6 +159,9 @@ class IntakeRefusal:
     reason: str
 
 
+REASON_MAX_CHARS = 300   # of a library's message in a refusal's reason (the log, the refusals table)
+
+
 class _Refused(CHICTrackingError):
     """An image the intake answers with a failure ``status`` (its C-STORE code) and ``reason``;
     ``comment``: the ErrorComment, when the reason's first clause is not the phrase to send."""
@@ -169,6 +172,14 @@ class _Refused(CHICTrackingError):
         self.reason = reason
         self.comment = comment or error_comment(reason)
         self.no_room = no_room
+
+
+def _image_refusal(exc: ImageError, status: StoreStatus) -> _Refused:
+    """The answer to a data set the image checks refused: 0xA700 for one over an input limit
+    (``exc.limit``), else ``status``; the reason without the source (always "data set" here)."""
+    if exc.limit is not None:
+        return _Refused(StoreStatus.OUT_OF_RESOURCES, exc.reason, "over the input limits")
+    return _Refused(status, exc.reason)
 
 
 # What accepting one instance holds at once, at most (docs/design.md §9; the DICOM fuzz target
@@ -305,17 +316,16 @@ class Intake:
                 check_file_size(len(part10), "data set")
                 inflated = check_dicom_inflation(part10, "data set")
             except ImageError as exc:
-                raise _Refused(StoreStatus.OUT_OF_RESOURCES, _one_line(exc).removeprefix("data set: "),
-                               "over the input limits")
+                raise _image_refusal(exc, StoreStatus.CANNOT_UNDERSTAND)
             try:
                 dataset = pydicom.dcmread(io.BytesIO(part10), defer_size=_DEFERRED_BYTES)
             except Exception as exc:
-                raise _Refused(StoreStatus.CANNOT_UNDERSTAND, f"data set does not parse: {_one_line(exc)}")
+                raise _Refused(StoreStatus.CANNOT_UNDERSTAND, f"data set does not parse: {one_line(exc, REASON_MAX_CHARS)}")
             reservation = self._reserve(intake_cost(len(part10), inflated, dataset))
             try:
                 parse_elements(dataset, "data set")
             except Exception as exc:
-                raise _Refused(StoreStatus.CANNOT_UNDERSTAND, f"data set does not parse: {_one_line(exc)}")
+                raise _Refused(StoreStatus.CANNOT_UNDERSTAND, f"data set does not parse: {one_line(exc, REASON_MAX_CHARS)}")
             sop_uid = _text(dataset.get("SOPInstanceUID"))
             sop_class = _text(dataset.get("SOPClassUID"))
             outcome = self._accept(part10, dataset, sop_uid, sop_class, sender, negotiated_sop_class,
@@ -325,7 +335,7 @@ class Intake:
             outcome = IntakeOutcome(refusal.status, refusal.reason, refusal.comment, no_room=refusal.no_room)
         except Exception as exc:  # anything unforeseen is a refusal, never a dead server
             log.exception("intake failed")
-            outcome = IntakeOutcome(StoreStatus.CANNOT_UNDERSTAND, f"cannot process data set: {_one_line(exc)}",
+            outcome = IntakeOutcome(StoreStatus.CANNOT_UNDERSTAND, f"cannot process data set: {one_line(exc, REASON_MAX_CHARS)}",
                                     "cannot process the data set")
         if outcome.ok and not outcome.duplicate and self.on_stored is not None:
             reservation.release(reservation.nbytes - sum(s.pixels.nbytes for s in outcome.slices))
@@ -407,7 +417,7 @@ class Intake:
             except sqlite3.Error as exc:
                 # Not acknowledged, so the file must not look stored either.
                 path.unlink(missing_ok=True)
-                raise _Refused(StoreStatus.OUT_OF_RESOURCES, f"database write failed: {_one_line(exc)}")
+                raise _Refused(StoreStatus.OUT_OF_RESOURCES, f"database write failed: {one_line(exc, REASON_MAX_CHARS)}")
         return IntakeOutcome(StoreStatus.SUCCESS, image_ids=ids, slices=slices,
                              acquired_unix=acquired.timestamp() if acquired else None)
 
@@ -415,15 +425,10 @@ class Intake:
     def _frames(ds: Dataset) -> list[SliceImage]:
         if "PixelData" not in ds and "FloatPixelData" not in ds and "DoubleFloatPixelData" not in ds:
             raise _Refused(StoreStatus.DATASET_DOES_NOT_MATCH, "no pixel data")
-        try:
-            pixels = declared_dicom_pixels(ds, "data set")
-        except ImageError as exc:
-            raise _Refused(StoreStatus.DATASET_DOES_NOT_MATCH, _one_line(exc).removeprefix("data set: "))
         try:   # before a byte is decoded: a small data set may declare a huge image
-            check_declared_pixels(pixels, "data set")
+            check_declared_pixels(declared_dicom_pixels(ds, "data set"), "data set")
         except ImageError as exc:
-            raise _Refused(StoreStatus.OUT_OF_RESOURCES, _one_line(exc).removeprefix("data set: "),
-                           "over the input limits")
+            raise _image_refusal(exc, StoreStatus.DATASET_DOES_NOT_MATCH)
         ts = getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", None)
         try:
             ds.pixel_array  # decoded once here, cached by pydicom for slices_from_dataset
@@ -434,7 +439,7 @@ class Intake:
         try:
             slices = slices_from_dataset(ds, "data set")
         except ImageError as exc:
-            raise _Refused(StoreStatus.DATASET_DOES_NOT_MATCH, _one_line(exc).removeprefix("data set: "))
+            raise _image_refusal(exc, StoreStatus.DATASET_DOES_NOT_MATCH)
         if not slices:
             raise _Refused(StoreStatus.DATASET_DOES_NOT_MATCH, "no frames")
         return slices
@@ -458,7 +463,7 @@ class Intake:
             _fsync_dir(folder)
             return final
         except OSError as exc:
-            raise _Refused(StoreStatus.OUT_OF_RESOURCES, f"cannot store file: {_one_line(exc)}")
+            raise _Refused(StoreStatus.OUT_OF_RESOURCES, f"cannot store file: {one_line(exc, REASON_MAX_CHARS)}")
 
 
 def _dataset_offset(part10: bytes) -> int:
@@ -477,7 +482,4 @@ def _text(value) -> str | None:
     return text or None
 
 
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    return text[:300]
 
