@@ -53,6 +53,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/core/simulate.py
   Logic/core/spot_detection.py
   Logic/core/spot_model.py
+  Logic/core/stage_timer.py
   Logic/core/target_error.py
   Logic/core/thesis_parameters.py
   Logic/core/tool_model.py

@@ -13,6 +13,7 @@ from CHICTracking.Logic.core.image_io import SliceImage, image_from_array
 from CHICTracking.Logic.core.pose_model import predict_spots, tilt_sign_partner
 from CHICTracking.Logic.core.registration import Registrar
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, spot_truth, standard_geometry
+from CHICTracking.Logic.core.stage_timer import StageTimer
 from CHICTracking.Logic.core.thesis_parameters import pose_from_thesis_parameters, thesis_parameters, wrap_deg
 from CHICTracking.Logic.core.transforms import (angle_between_deg, exp_so3, invert_rigid, plane_to_scanner,
                                                 pose_difference)
@@ -146,6 +147,23 @@ def test_no_fiducial_is_refused(registrars):
         r = reg.register(_noise())
         assert not r.ok and r.fiducial_to_scanner is None
         assert "spots" in r.reason
+
+
+def test_stage_times_go_to_the_innermost_stage_and_list_the_finished_ones():
+    ticks = iter(range(100))
+    timer = StageTimer(clock=lambda: next(ticks) / 1e3)     # a millisecond per reading
+    with timer.stage("classification"):       # opened at 1
+        with timer.stage("pose"):             # 2 .. 3: pose, not classification
+            pass
+    # classification: 1 .. 2 and 3 .. 4; pose listed only once it finishes at the top level
+    assert timer.ms == {"classification": 2.0}
+    with pytest.raises(RuntimeError), timer.stage("detection"):   # 5 .. 6, cut short: not listed
+        raise RuntimeError
+    with timer.stage("pose"):                 # 7 .. 8, with the nested 2 .. 3
+        pass
+    assert timer.total() == {"classification": 2.0, "pose": 2.0, "total": 9.0}
+    r = Registrar("chic").register(_noise())
+    assert not r.ok and set(r.timings_ms) == {"detection", "total"}     # refused before labelling
 
 
 def test_four_spot_ring_is_refused(registrars):

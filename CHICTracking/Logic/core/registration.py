@@ -24,7 +24,6 @@ given. Checks (both methods unless said):
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from enum import StrEnum
 from functools import lru_cache
@@ -44,6 +43,7 @@ from .pose_model import PoseFit, predict_spots, refine_pose, spot_jacobian, star
 from .pose_thesis import thesis_pose
 from .spot_detection import centroids_gaussian, centroids_otsu, detect_spots
 from .spot_model import fit_spots
+from .stage_timer import StageTimer
 from .target_error import PointError, TargetPoint, point_error
 from .thesis_parameters import ThesisParameters, thesis_parameters_in_plane, thesis_standard_errors
 from .transforms import invert_rigid, orthonormalize, plane_to_scanner
@@ -178,21 +178,19 @@ class Registrar:
         result is exactly what the slice alone gives. ``target``: the point whose predicted error
         decides the precision (a tool's tip in F, a target in RAS), or None for the standard
         errors alone."""
-        t0 = time.perf_counter()
-        timings = {}
-        result = RegistrationResult(False, method=self.method, fiducial=self.model.name, timings_ms=timings)
+        timer = StageTimer()
+        result = RegistrationResult(False, method=self.method, fiducial=self.model.name, timings_ms=timer.ms)
         try:
-            pixels = self._validate(image)
-            spacing = image.spacing_mm
-            cands = detect_spots(pixels, spacing, self.model.tube_diameter_mm, self.roi)
+            with timer.stage("detection"):
+                pixels = self._validate(image)
+                cands = detect_spots(pixels, image.spacing_mm, self.model.tube_diameter_mm, self.roi)
             result.candidates = len(cands)
-            timings["detection"] = (time.perf_counter() - t0) * 1e3
             p2s = plane_to_scanner(image.ijk_to_ras)
             f2p_prev = None if previous is None else invert_rigid(p2s) @ np.asarray(previous, float)
             if self.method == "model":
-                candidate = self._model_pose(image, pixels, cands, f2p_prev, timings, t0)
+                candidate = self._model_pose(image, pixels, cands, f2p_prev, timer)
             else:
-                candidate = self._thesis_pose(image, pixels, cands, timings, t0)
+                candidate = self._thesis_pose(image, pixels, cands, timer)
             fit, tubes, uv = candidate.fit, candidate.tubes, candidate.uv_mm
             result.spots = len(tubes)
             result.rms_residual_mm = fit.rms_mm
@@ -215,7 +213,7 @@ class Registrar:
             result.ok = True
         except (Refusal, ImageError) as exc:
             result.reason = str(exc)
-        timings["total"] = (time.perf_counter() - t0) * 1e3
+        timer.total()
         return result
 
     # ------------------------------------------------------------------ steps
@@ -233,57 +231,53 @@ class Registrar:
     def _min_spots(self) -> int:
         return max(len(self.model.tubes) - 1, 6)
 
-    def _model_pose(self, image, pixels, cands, f2p_prev, timings, t0):
+    def _model_pose(self, image, pixels, cands, f2p_prev, timer: StageTimer):
         model = self.model
         spacing = np.array(image.spacing_mm)
         uv_all = cands.ij * spacing
-        if len(uv_all) < self._min_spots():
-            raise Refusal(f"{len(uv_all)} spots found; {model.name} needs at least {self._min_spots()} of its {len(model.tubes)}")
+
         def acceptable(found):
             return (found is not None and found.fit.chi2 <= chi2_limit(found.fit.dof)
                     and found.fit.rms_mm <= self.max_rms_mm)
         best = None
-        fit_ms = 0.0
-
-        def fit_from(*a, **k):
-            nonlocal fit_ms
-            t = time.perf_counter()
-            out = self._fit_from(image, pixels, uv_all, *a, **k)
-            fit_ms += (time.perf_counter() - t) * 1e3
-            return out
-        if f2p_prev is not None:
-            assoc = self._associate(f2p_prev, uv_all, gate_mm=3.0)
-            if assoc is not None:
-                best = fit_from(assoc[0], assoc[1], f2p_prev, known_start=True)
-        if not acceptable(best):
-            # Hypotheses level by level, best linear fit first; the first whose full fit the
-            # noise explains wins.
-            tried = []
-            for level in classify_general(model, uv_all, keep=6):
-                for hyp in level:
-                    if any(self._symmetric_labels(hyp, s) for s in tried):
-                        continue
-                    tried.append((hyp.spots, hyp.tubes))
-                    start = start_pose(model, hyp.tubes, uv_all[hyp.spots], hyp.plane_map)
-                    found = fit_from(hyp.spots, hyp.tubes, start)
-                    if found is not None and (best is None or acceptable(found) or
-                                              (not acceptable(best) and found.fit.chi2 < best.fit.chi2)):
-                        best = found
+        # Hypotheses are judged by their full fits: that time is pose time, the rest labelling.
+        with timer.stage("classification"):
+            if len(uv_all) < self._min_spots():
+                raise Refusal(f"{len(uv_all)} spots found; {model.name} needs at least {self._min_spots()} "
+                              f"of its {len(model.tubes)}")
+            if f2p_prev is not None:
+                assoc = self._associate(f2p_prev, uv_all, gate_mm=3.0)
+                if assoc is not None:
+                    with timer.stage("pose"):
+                        best = self._fit_from(image, pixels, uv_all, assoc[0], assoc[1], f2p_prev, known_start=True)
+            if not acceptable(best):
+                # Hypotheses level by level, best linear fit first; the first whose full fit the
+                # noise explains wins.
+                tried = []
+                for level in classify_general(model, uv_all, keep=6):
+                    for hyp in level:
+                        if any(self._symmetric_labels(hyp, s) for s in tried):
+                            continue
+                        tried.append((hyp.spots, hyp.tubes))
+                        start = start_pose(model, hyp.tubes, uv_all[hyp.spots], hyp.plane_map)
+                        with timer.stage("pose"):
+                            found = self._fit_from(image, pixels, uv_all, hyp.spots, hyp.tubes, start)
+                        if found is not None and (best is None or acceptable(found) or
+                                                  (not acceptable(best) and found.fit.chi2 < best.fit.chi2)):
+                            best = found
+                        if acceptable(best):
+                            break
                     if acceptable(best):
                         break
-                if acceptable(best):
-                    break
-        # Hypotheses are judged by their full fits: that time is pose time, the rest labelling.
-        timings["classification"] = (time.perf_counter() - t0) * 1e3 - timings["detection"] - fit_ms
         if best is None:
             raise Refusal(f"fewer than {self._min_spots()} spots are confirmed by the spot-profile fit")
-        # A tube left out by the classification (a weak spot, an extra dropped in its place) is
-        # taken back when a candidate sits where the fitted pose puts it.
-        assoc = (self._associate(best.fit.fiducial_to_plane, uv_all, gate_mm=1.0)
-                 if len(best.tubes) < len(model.tubes) else None)
-        if assoc is not None and len(assoc[1]) > len(best.tubes):
-            best = fit_from(assoc[0], assoc[1], best.fit.fiducial_to_plane) or best
-        timings["pose"] = (time.perf_counter() - t0) * 1e3 - timings["detection"] - timings["classification"]
+        with timer.stage("pose"):
+            # A tube left out by the classification (a weak spot, an extra dropped in its place) is
+            # taken back when a candidate sits where the fitted pose puts it.
+            assoc = (self._associate(best.fit.fiducial_to_plane, uv_all, gate_mm=1.0)
+                     if len(best.tubes) < len(model.tubes) else None)
+            if assoc is not None and len(assoc[1]) > len(best.tubes):
+                best = self._fit_from(image, pixels, uv_all, assoc[0], assoc[1], best.fit.fiducial_to_plane) or best
         return best
 
     def _symmetric_labels(self, hyp, tried) -> bool:
@@ -343,29 +337,29 @@ class Registrar:
             final, rival = rival, final
         return PoseCandidate(final, rival, tubes, uv)
 
-    def _thesis_pose(self, image, pixels, cands, timings, t0):
+    def _thesis_pose(self, image, pixels, cands, timer: StageTimer):
         model = self.model
         spacing = np.array(image.spacing_mm)
         half = int(np.ceil(2.5 * model.tube_radius_mm / min(spacing)))
-        ij = (centroids_gaussian if self.centroid == "gaussian" else centroids_otsu)(pixels, cands, half)
-        timings["detection"] = (time.perf_counter() - t0) * 1e3     # centroids belong to detection
+        with timer.stage("detection"):     # centroids belong to detection
+            ij = (centroids_gaussian if self.centroid == "gaussian" else centroids_otsu)(pixels, cands, half)
         uv_all = ij * spacing
-        labels = classify_thesis(model, uv_all)
-        timings["classification"] = (time.perf_counter() - t0) * 1e3 - timings["detection"]
-        tp = thesis_pose(model, labels, uv_all)
-        tubes = np.array([model.names.index(n) for n in labels])
-        spots = np.array(list(labels.values()))
-        uv = uv_all[spots]
-        predicted = predict_spots(model, tp.fiducial_to_plane, tubes)
-        r = predicted.uv_mm - uv
-        # The closed form carries no spot covariances: its precision is judged from the scatter
-        # of its own residuals (floored at the model's sigma).
-        dof = 2 * len(tubes) - 6
-        s2 = max(float(np.sum(r ** 2)) / max(dof, 1), model.model_sigma_mm ** 2)
-        j = spot_jacobian(predicted.points_mm, predicted.tangents)
-        fit = PoseFit(tp.fiducial_to_plane, r, float(np.sum(r ** 2) / s2), dof,
-                      np.linalg.pinv(np.einsum("kai,kaj->ij", j, j)) * s2, bool(np.all(predicted.valid)))
-        timings["pose"] = (time.perf_counter() - t0) * 1e3 - timings["detection"] - timings["classification"]
+        with timer.stage("classification"):
+            labels = classify_thesis(model, uv_all)
+        with timer.stage("pose"):
+            tp = thesis_pose(model, labels, uv_all)
+            tubes = np.array([model.names.index(n) for n in labels])
+            spots = np.array(list(labels.values()))
+            uv = uv_all[spots]
+            predicted = predict_spots(model, tp.fiducial_to_plane, tubes)
+            r = predicted.uv_mm - uv
+            # The closed form carries no spot covariances: its precision is judged from the scatter
+            # of its own residuals (floored at the model's sigma).
+            dof = 2 * len(tubes) - 6
+            s2 = max(float(np.sum(r ** 2)) / max(dof, 1), model.model_sigma_mm ** 2)
+            j = spot_jacobian(predicted.points_mm, predicted.tangents)
+            fit = PoseFit(tp.fiducial_to_plane, r, float(np.sum(r ** 2) / s2), dof,
+                          np.linalg.pinv(np.einsum("kai,kaj->ij", j, j)) * s2, bool(np.all(predicted.valid)))
         if np.ptp(tp.helix_depths_mm) > 3.0:
             raise Refusal(f"the helix depths disagree by {np.ptp(tp.helix_depths_mm):.2f} mm")
         return PoseCandidate(fit, None, tubes, uv)
