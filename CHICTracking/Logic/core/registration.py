@@ -126,6 +126,22 @@ class PoseCandidate:
     uv_mm: np.ndarray
 
 
+@dataclass(frozen=True)
+class ConfirmedSpots:
+    """The spots a profile fit confirmed as tubes: ``tubes`` (K,) the tube indices, ``uv_mm``
+    (K,2) the fitted centres in the image plane and ``cov_mm2`` (K,2,2) their covariances."""
+    tubes: np.ndarray
+    uv_mm: np.ndarray
+    cov_mm2: np.ndarray
+
+
+def _better_first(fit: PoseFit, rival: PoseFit, spots: ConfirmedSpots) -> PoseCandidate:
+    """The candidate of two fits to the same ``spots``: the lower χ² is the pose, the other its rival."""
+    if rival.chi2 < fit.chi2:
+        fit, rival = rival, fit
+    return PoseCandidate(fit, rival, spots.tubes, spots.uv_mm)
+
+
 @lru_cache(maxsize=None)
 def chi2_limit(dof: int) -> float:
     """The χ² a fit with ``dof`` degrees of freedom may reach before it is refused."""
@@ -249,7 +265,7 @@ class Registrar:
                 assoc = self._associate(f2p_prev, uv_all, gate_mm=3.0)
                 if assoc is not None:
                     with timer.stage("pose"):
-                        best = self._fit_from(image, pixels, uv_all, assoc[0], assoc[1], f2p_prev, known_start=True)
+                        best = self._fit_tracked(image, pixels, uv_all, assoc[0], assoc[1], f2p_prev)
             if not acceptable(best):
                 # Hypotheses level by level, best linear fit first; the first whose full fit the
                 # noise explains wins.
@@ -261,7 +277,7 @@ class Registrar:
                         tried.append((hyp.spots, hyp.tubes))
                         start = start_pose(model, hyp.tubes, uv_all[hyp.spots], hyp.plane_map)
                         with timer.stage("pose"):
-                            found = self._fit_from(image, pixels, uv_all, hyp.spots, hyp.tubes, start)
+                            found = self._fit_hypothesis(image, pixels, uv_all, hyp.spots, hyp.tubes, start)
                         if found is not None and (best is None or acceptable(found) or
                                                   (not acceptable(best) and found.fit.chi2 < best.fit.chi2)):
                             best = found
@@ -277,7 +293,8 @@ class Registrar:
             assoc = (self._associate(best.fit.fiducial_to_plane, uv_all, gate_mm=1.0)
                      if len(best.tubes) < len(model.tubes) else None)
             if assoc is not None and len(assoc[1]) > len(best.tubes):
-                best = self._fit_from(image, pixels, uv_all, assoc[0], assoc[1], best.fit.fiducial_to_plane) or best
+                best = (self._fit_hypothesis(image, pixels, uv_all, assoc[0], assoc[1], best.fit.fiducial_to_plane)
+                        or best)
         return best
 
     def _symmetric_labels(self, hyp, tried) -> bool:
@@ -288,54 +305,70 @@ class Registrar:
         theirs = dict(zip(spots.tolist(), tubes.tolist()))
         return mine == theirs or any(all(s.permutation[theirs[k]] == v for k, v in mine.items()) for s in self.symmetries)
 
-    def _fit_from(self, image, pixels, uv_all, spots, tubes, start, known_start: bool = False):
-        """Spot-profile fit at the candidates with the start pose's tube directions, the pose fit
-        from the start and from its tilt-sign partner; then the profile fitted again where the
-        better pose puts each spot and with its tube directions (the template must match the spot:
-        a few degrees off in a helix's direction bias its centre), and both poses refined.
-        A ``known_start`` (the previous pose while tracking) already gives the directions: the
-        first round is skipped. Returns the :class:`PoseCandidate`, or None when too few spots are
-        confirmed."""
-        model = self.model
-        sig = model.model_sigma_mm
-        args = (pixels, image.spacing_mm, image.thickness_mm, model.tube_radius_mm)
+    def _fit_tracked(self, image, pixels, uv_all, spots, tubes, previous):
+        """The fit while tracking: the previous pose (``previous``, FiducialToPlane) already gives
+        each tube's direction, so the spot profile is fitted once, at the candidates (which may sit
+        a pixel off), and the pose refined from the previous one and, as its rival, from the
+        result's tilt-sign partner. Returns the :class:`PoseCandidate`, or None when too few spots
+        are confirmed."""
+        model, sigma = self.model, self.model.model_sigma_mm
         tubes = np.asarray(tubes)
-        if known_start:
-            best, p_uv = None, uv_all[spots]
-            p_tan = predict_spots(model, start, tubes).tangents
-        else:
-            predicted = predict_spots(model, start, tubes)
-            if not predicted.valid.all():
-                return None
-            sf = fit_spots(*args, uv_all[spots], predicted.tangents, iterations=3, mask_neighbours=False)
-            good = _tube_like(sf, loose=True) & (np.linalg.norm(sf.uv_mm - uv_all[spots], axis=1) < 1.5)
-            if good.sum() < self._min_spots():
-                return None
-            tubes, uv, cov = tubes[good], sf.uv_mm[good], sf.cov_mm2[good]
-            fits = [refine_pose(model, tubes, uv, cov, s, sigma_model=sig, iterations=8) for s in (start, tilt_sign_partner(start))]
-            best = min(fits, key=lambda f: f.chi2)
-            predicted = predict_spots(model, best.fiducial_to_plane, tubes)
-            if not predicted.valid.all():
-                return None
-            p_uv, p_tan = predicted.uv_mm, predicted.tangents
-        # Tracking starts from the candidates, which may sit a pixel off; otherwise the pose does.
-        sf = fit_spots(*args, p_uv, p_tan, iterations=4 if known_start else 2, drift_px=1 if known_start else 0)
+        tangents = predict_spots(model, previous, tubes).tangents
+        confirmed = self._confirmed_spots(image, pixels, tubes, uv_all[spots], tangents, iterations=4, drift_px=1)
+        if confirmed is None:
+            return None
+        fit = refine_pose(model, confirmed.tubes, confirmed.uv_mm, confirmed.cov_mm2, previous, sigma_model=sigma)
+        rival = refine_pose(model, confirmed.tubes, confirmed.uv_mm, confirmed.cov_mm2,
+                            tilt_sign_partner(fit.fiducial_to_plane), sigma_model=sigma)
+        return _better_first(fit, rival, confirmed)
+
+    def _fit_hypothesis(self, image, pixels, uv_all, spots, tubes, start):
+        """The fit of one labelling from its linear ``start`` (FiducialToPlane): the spot profile at
+        the candidates with the start's tube directions, the pose fit from the start and from its
+        tilt-sign partner; then the profile fitted again where the better pose puts each spot and
+        with its tube directions (the template must match the spot: a few degrees off in a helix's
+        direction bias its centre), and both poses refined. Returns the :class:`PoseCandidate`, or
+        None when too few spots are confirmed."""
+        model, sigma = self.model, self.model.model_sigma_mm
+        tubes = np.asarray(tubes)
+        predicted = predict_spots(model, start, tubes)
+        if not predicted.valid.all():
+            return None
+        sf = fit_spots(pixels, image.spacing_mm, image.thickness_mm, model.tube_radius_mm, uv_all[spots],
+                       predicted.tangents, iterations=3, mask_neighbours=False)
+        good = _tube_like(sf, loose=True) & (np.linalg.norm(sf.uv_mm - uv_all[spots], axis=1) < 1.5)
+        if good.sum() < self._min_spots():
+            return None
+        tubes, uv, cov = tubes[good], sf.uv_mm[good], sf.cov_mm2[good]
+        fits = [refine_pose(model, tubes, uv, cov, s, sigma_model=sigma, iterations=8)
+                for s in (start, tilt_sign_partner(start))]
+        best = min(fits, key=lambda f: f.chi2)
+        predicted = predict_spots(model, best.fiducial_to_plane, tubes)
+        if not predicted.valid.all():
+            return None
+        confirmed = self._confirmed_spots(image, pixels, tubes, predicted.uv_mm, predicted.tangents, iterations=2,
+                                       drift_px=0)
+        if confirmed is None:
+            return None
+        fit = refine_pose(model, confirmed.tubes, confirmed.uv_mm, confirmed.cov_mm2, best.fiducial_to_plane,
+                          sigma_model=sigma)
+        rival = max(fits, key=lambda f: f.chi2)
+        # The mirrored tilt is refined again only if it was anywhere near: its χ² can only
+        # fall by about what the better centres change, far less than this margin.
+        if rival.chi2 - best.chi2 < 10 * AMBIGUITY_DCHI2:
+            rival = refine_pose(model, confirmed.tubes, confirmed.uv_mm, confirmed.cov_mm2, rival.fiducial_to_plane,
+                                sigma_model=sigma)
+        return _better_first(fit, rival, confirmed)
+
+    def _confirmed_spots(self, image, pixels, tubes, uv_mm, tangents, iterations, drift_px):
+        """The slab profile fitted at ``uv_mm`` (K,2) with the tubes' ``tangents`` (K,3) and the spots
+        that look like tubes (:func:`_tube_like`, strict); None when fewer than the model needs."""
+        sf = fit_spots(pixels, image.spacing_mm, image.thickness_mm, self.model.tube_radius_mm, uv_mm, tangents,
+                       iterations=iterations, drift_px=drift_px)
         tube_like = _tube_like(sf, loose=False)
         if tube_like.sum() < self._min_spots():
             return None
-        tubes, uv, cov = tubes[tube_like], sf.uv_mm[tube_like], sf.cov_mm2[tube_like]
-        final = refine_pose(model, tubes, uv, cov, start if known_start else best.fiducial_to_plane, sigma_model=sig)
-        if known_start:
-            rival = refine_pose(model, tubes, uv, cov, tilt_sign_partner(final.fiducial_to_plane), sigma_model=sig)
-        else:
-            rival = max(fits, key=lambda f: f.chi2)
-            # The mirrored tilt is refined again only if it was anywhere near: its χ² can only
-            # fall by about what the better centres change, far less than this margin.
-            if rival.chi2 - best.chi2 < 10 * AMBIGUITY_DCHI2:
-                rival = refine_pose(model, tubes, uv, cov, rival.fiducial_to_plane, sigma_model=sig)
-        if rival.chi2 < final.chi2:
-            final, rival = rival, final
-        return PoseCandidate(final, rival, tubes, uv)
+        return ConfirmedSpots(tubes[tube_like], sf.uv_mm[tube_like], sf.cov_mm2[tube_like])
 
     def _thesis_pose(self, image, pixels, cands, timer: StageTimer):
         model = self.model
