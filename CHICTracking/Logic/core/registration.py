@@ -71,14 +71,15 @@ class SymmetryHint(StrEnum):
     GIVEN_DIRECTION = "given direction"   # ... along the given RAS direction (--hint-ras)
 
 
-@dataclass
+@dataclass(frozen=True)
 class RegistrationResult:
-    """Outcome of one slice. Poses map F → scanner RAS (mm); ``standard_errors`` are 1-σ of the
-    thesis parameters (mm, degrees) and ``axis_deg`` of the axis direction; ``covariance`` is the
-    fit's 6x6 pose covariance they come from, over a right perturbation in the fiducial frame
-    (rad, mm; ``core.pose_covariance``), and ``target_error`` the predicted error at the target
-    point the precision was judged at (None without one); both are set once the pose is known,
-    also when it is refused as too imprecise."""
+    """Outcome of one slice, never changed once returned (a changed copy is ``dataclasses.replace``).
+    Poses map F → scanner RAS (mm); ``standard_errors`` are 1-σ of the thesis parameters (mm,
+    degrees) and ``axis_deg`` of the axis direction; ``covariance`` is the fit's 6x6 pose
+    covariance they come from, over a right perturbation in the fiducial frame (rad, mm;
+    ``core.pose_covariance``), and ``target_error`` the predicted error at the target point the
+    precision was judged at (None without one); both are set once the pose is known, also when it
+    is refused as too imprecise."""
     ok: bool
     reason: str = ""
     fiducial_to_scanner: np.ndarray | None = None
@@ -195,12 +196,12 @@ class Registrar:
         decides the precision (a tool's tip in F, a target in RAS), or None for the standard
         errors alone."""
         timer = StageTimer()
-        result = RegistrationResult(False, method=self.method, fiducial=self.model.name, timings_ms=timer.ms)
+        found = {}   # the result's fields as each step gives them: a refusal keeps what came before it
         try:
             with timer.stage("detection"):
                 pixels = self._validate(image)
                 cands = detect_spots(pixels, image.spacing_mm, self.model.tube_diameter_mm, self.roi)
-            result.candidates = len(cands)
+            found["candidates"] = len(cands)
             p2s = plane_to_scanner(image.ijk_to_ras)
             f2p_prev = None if previous is None else invert_rigid(p2s) @ np.asarray(previous, float)
             if self.method == "model":
@@ -208,29 +209,26 @@ class Registrar:
             else:
                 candidate = self._thesis_pose(image, pixels, cands, timer)
             fit, tubes, uv = candidate.fit, candidate.tubes, candidate.uv_mm
-            result.spots = len(tubes)
-            result.rms_residual_mm = fit.rms_mm
-            result.chi2, result.dof = fit.chi2, fit.dof
-            f2p, tubes, result.hint, result.reacquired = self._apply_hint(fit.fiducial_to_plane, tubes, p2s, previous)
-            result.spot_tubes = [self.model.names[k] for k in tubes]
-            result.spot_positions_ras = np.c_[uv, np.zeros(len(uv)), np.ones(len(uv))] @ p2s.T[:, :3]
+            found.update(spots=len(tubes), rms_residual_mm=fit.rms_mm, chi2=fit.chi2, dof=fit.dof)
+            f2p, tubes, found["hint"], found["reacquired"] = self._apply_hint(fit.fiducial_to_plane, tubes, p2s,
+                                                                             previous)
+            found["spot_tubes"] = [self.model.names[k] for k in tubes]
+            found["spot_positions_ras"] = np.c_[uv, np.zeros(len(uv)), np.ones(len(uv))] @ p2s.T[:, :3]
             self._verdict(fit, candidate.rival, image, f2p, tubes)
             f2s = orthonormalize(p2s @ f2p)
-            result.fiducial_to_scanner = f2s
-            result.thesis = thesis_parameters_in_plane(invert_rigid(p2s) @ f2s)
-            result.standard_errors = thesis_standard_errors(f2p, fit.covariance)
-            result.covariance = fiducial_frame_covariance(f2p, fit.covariance)
-            if target is not None:
-                result.target_error = point_error(f2s, result.covariance, target)
-            precision = precision_verdict(result.standard_errors, result.target_error, self.max_target_error_mm)
+            covariance = fiducial_frame_covariance(f2p, fit.covariance)
+            found.update(thesis=thesis_parameters_in_plane(invert_rigid(p2s) @ f2s),
+                         standard_errors=thesis_standard_errors(f2p, fit.covariance), covariance=covariance,
+                         target_error=None if target is None else point_error(f2s, covariance, target))
+            precision = precision_verdict(found["standard_errors"], found["target_error"], self.max_target_error_mm)
             if not precision.ok:
-                result.fiducial_to_scanner = None
                 raise Refusal(precision.reason)
-            result.ok = True
+            ok, reason = True, ""
+            found["fiducial_to_scanner"] = f2s
         except (Refusal, ImageError) as exc:
-            result.reason = str(exc)
-        timer.total()
-        return result
+            ok, reason = False, str(exc)
+        return RegistrationResult(ok, reason, method=self.method, fiducial=self.model.name,
+                                  timings_ms=timer.total(), **found)
 
     # ------------------------------------------------------------------ steps
     def _validate(self, image: SliceImage) -> np.ndarray:

@@ -55,7 +55,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -99,9 +99,9 @@ class PipelineConfig:
                                 max_age_s=self.continuity_age_s)
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrackingOutput:
-    """What one slice produced.
+    """What one slice produced; never changed once returned (a changed copy is ``dataclasses.replace``).
 
     `pose` is the orthonormalized FiducialToScanner when the pose gates passed, else None.
     `correction` is the core's `Correction` (inv(pose) @ target) when the pose
@@ -120,7 +120,7 @@ class TrackingOutput:
     pose: np.ndarray | None
     correction: object | None
     robot_ok: bool
-    verdicts: list[GateVerdict] = field(default_factory=list)
+    verdicts: tuple[GateVerdict, ...] = ()
     received_time: float = 0.0
     acquired_time: float = 0.0
     processing_ms: float = 0.0
@@ -300,7 +300,7 @@ class TrackingPipeline:
                 log.debug("no pose in the tracking area, retrying the full image")
                 crop = None
                 output = self._process(image, received_time, acquired_time, previous)
-            output.stream, output.previous_age_s = stream, age
+            output = replace(output, stream=stream, previous_age_s=age)
             first_reacquisition = self._record(stream, output)
         if output.result is not None and getattr(output.result, "reacquired", ""):
             # a stream of unrelated slices re-acquires every slice: INFO when continuity is lost
@@ -309,11 +309,10 @@ class TrackingPipeline:
         if log_refusal:
             _log_refusal(output)
         if crop is not None:
-            output.crop_bounds = crop.bounds
             # centre_mm is measured from pixel (0,0): the full image's, not the crop's
-            output.result.thesis = thesis_parameters(output.pose, image.ijk_to_ras)
-        output.processing_ms = (time.perf_counter() - t0) * 1e3
-        return output
+            output = replace(output, crop_bounds=crop.bounds,
+                             result=replace(output.result, thesis=thesis_parameters(output.pose, image.ijk_to_ras)))
+        return replace(output, processing_ms=(time.perf_counter() - t0) * 1e3)
 
     def recheck(self, output: TrackingOutput) -> TrackingOutput:
         """`output` judged again against the current target and clock: the correction and robot
@@ -342,14 +341,15 @@ class TrackingPipeline:
             judged = self._finish("NOT_FOUND", f"not tracked: {precision.reason}",
                                   [GateVerdict("registration", False, precision.reason)],
                                   output.received_time, output.acquired_time, t0, result)
-        judged.stream, judged.previous_age_s, judged.crop_bounds = output.stream, output.previous_age_s, output.crop_bounds
+        judged = replace(judged, stream=output.stream, previous_age_s=output.previous_age_s,
+                         crop_bounds=output.crop_bounds)
         _log_refusal(judged)
         return judged
 
     def _finish(self, name, text, verdicts, received_time, acquired_time, t0, result=None, pose=None,
                 correction=None, robot_ok=False) -> TrackingOutput:
         return TrackingOutput(result=result, status_name=name, status_text=text,
-                              pose=pose, correction=correction, robot_ok=robot_ok, verdicts=verdicts,
+                              pose=pose, correction=correction, robot_ok=robot_ok, verdicts=tuple(verdicts),
                               received_time=received_time, acquired_time=acquired_time,
                               processing_ms=(time.perf_counter() - t0) * 1e3)
 
