@@ -15,6 +15,7 @@ Gates (both return a :class:`GateVerdict`; a pose or correction that fails one m
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from enum import StrEnum
 
 import numpy as np
 
@@ -22,11 +23,24 @@ from .thesis_parameters import rotation_angles
 from .transforms import invert_rigid, log_so3, orthonormalize, rotation_angle_deg
 
 
+class Gate(StrEnum):
+    """The gates a pose or a correction passes, in order (``GateVerdict.name``; its value is what
+    the database, the supervision page and ``serve --db`` records say)."""
+    REGISTRATION = "registration"   # the registrar accepted the slice
+    PRECISION = "precision"         # its standard errors, or its predicted error at the target point
+    QUALITY = "quality"             # PoseGates
+    TARGET = "target"               # a TargetToScanner is set
+    STEP = "step"                   # StepLimits
+    IMAGE_AGE = "image_age"         # the image is recent (tracking.pipeline)
+    ROBOT = "robot"                 # the plain robot link's own gate (igtl.robot_reports.RobotVerdict.gate)
+    WORKPHASE = "workphase"         # the BRP robot link's
+
+
 @dataclass(frozen=True)
 class GateVerdict:
-    """One gate's decision on a pose or a correction: the gate's ``name`` (registration, precision,
-    quality, target, step, image_age, robot, workphase), ``ok``, and the ``reason`` when not ok."""
-    name: str
+    """One gate's decision on a pose or a correction: the gate's ``name``, ``ok``, and the
+    ``reason`` when not ok."""
+    name: Gate
     ok: bool
     reason: str = ""
 
@@ -73,12 +87,12 @@ class StepLimits:
     def check(self, correction: Correction) -> GateVerdict:
         """The ``step`` verdict on ``correction``."""
         if correction.distance_mm > self.max_translation_mm:
-            return GateVerdict("step", False, f"correction of {correction.distance_mm:.2f} mm exceeds the "
+            return GateVerdict(Gate.STEP, False, f"correction of {correction.distance_mm:.2f} mm exceeds the "
                                               f"{self.max_translation_mm:g} mm step limit")
         if correction.angle_deg > self.max_rotation_deg:
-            return GateVerdict("step", False, f"correction of {correction.angle_deg:.2f}° exceeds the "
+            return GateVerdict(Gate.STEP, False, f"correction of {correction.angle_deg:.2f}° exceeds the "
                                               f"{self.max_rotation_deg:g}° step limit")
-        return GateVerdict("step", True)
+        return GateVerdict(Gate.STEP, True)
 
 
 @dataclass(frozen=True)
@@ -95,13 +109,13 @@ class PoseGates:
     def check(self, result) -> GateVerdict:
         """The ``quality`` verdict on a registration result."""
         if not result.ok:
-            return GateVerdict("quality", False, f"pose refused: {result.reason}")
+            return GateVerdict(Gate.QUALITY, False, f"pose refused: {result.reason}")
         rms = result.rms_residual_mm
         if rms is None:
-            return GateVerdict("quality", False, "no RMS residual to judge the pose by")
+            return GateVerdict(Gate.QUALITY, False, "no RMS residual to judge the pose by")
         if rms > self.max_rms_residual_mm:
             # to the digits every other RMS of this image is written with: one value, not two
-            return GateVerdict("quality", False, f"residual {rms:.3f} mm above the {self.max_rms_residual_mm:g} mm gate")
+            return GateVerdict(Gate.QUALITY, False, f"residual {rms:.3f} mm above the {self.max_rms_residual_mm:g} mm gate")
         if result.spots < self.min_spots:
-            return GateVerdict("quality", False, f"{result.spots} spots, fewer than the {self.min_spots} the gate needs")
-        return GateVerdict("quality", True)
+            return GateVerdict(Gate.QUALITY, False, f"{result.spots} spots, fewer than the {self.min_spots} the gate needs")
+        return GateVerdict(Gate.QUALITY, True)

@@ -33,7 +33,7 @@ from scipy.stats import chi2 as chi2_dist
 
 from .classification import classify_general, classify_thesis
 from .continuity import ContinuityLimits, choose_continuous
-from .correction import GateVerdict
+from .correction import Gate, GateVerdict
 from .errors import ConfigurationError, ImageError, Refusal
 from .fiducial_check import find_symmetries
 from .fiducial_model import FiducialModel
@@ -480,12 +480,12 @@ def precision_verdict(standard_errors: dict, target_error: PointError | None,
     checked = MAX_SE if target_error is None else {k: v for k, v in MAX_SE.items() if k not in ANGLE_SE}
     loose = [f"{k} {standard_errors[k]:.2f}" for k, v in checked.items() if standard_errors[k] > v]
     if loose:
-        return GateVerdict("precision", False, "pose too imprecise to use: standard error " + ", ".join(loose))
+        return GateVerdict(Gate.PRECISION, False, "pose too imprecise to use: standard error " + ", ".join(loose))
     # not "<=": an infinite or NaN prediction must fail
     if target_error is not None and not target_error.rms_mm <= max_target_error_mm:
-        return GateVerdict("precision", False, f"pose too imprecise to use: predicted error at the target "
+        return GateVerdict(Gate.PRECISION, False, f"pose too imprecise to use: predicted error at the target "
                                                f"{target_error.rms_mm:.2f} mm > {max_target_error_mm:g} mm")
-    return GateVerdict("precision", True)
+    return GateVerdict(Gate.PRECISION, True)
 
 
 def _tube_like(sf, loose: bool) -> np.ndarray:

@@ -31,7 +31,7 @@ import pydicom
 
 from ..core.image_io import SliceImage, slices_from_dataset
 from ..tracking.pipeline import TrackingOutput, TrackingPipeline
-from ..tracking.status import VERDICT_CODES
+from ..tracking.status import Verdict
 from .database import PendingImage, TrackingDB
 from .intake import IntakeOutcome
 from .memory_budget import DEFAULT_BUDGET_BYTES, MemoryBudget, Reservation
@@ -169,7 +169,7 @@ class TrackingWorker:
         except Exception as exc:
             log.exception("cannot reload image %d", pending.image_id)
             self._store(pending, {"ok": False, "error": f"cannot reload stored image: {exc}"}, None,
-                        {"code": VERDICT_CODES["ERROR"], "name": "ERROR", "text": str(exc)}, None, None)
+                        {"code": Verdict.ERROR.code, "name": Verdict.ERROR, "text": str(exc)}, None, None)
             return
         # this worker's own line names the image and says why it was refused: the pipeline's is not needed
         output = self.pipeline.process(image, received_time=pending.received_unix, acquired_time=acquired,
@@ -184,7 +184,7 @@ class TrackingWorker:
             # The row stays pending; it is retried after a restart rather than lost.
             log.exception("cannot commit the result of image %d", pending.image_id)
             return
-        log.info("%s %s frame %d: %s", "tracked" if status["code"] == VERDICT_CODES["OK"] else "refused",
+        log.info("%s %s frame %d: %s", "tracked" if status["code"] == Verdict.OK.code else "refused",
                  pending.sop_instance_uid, pending.frame, describe_result(status))
         published = None
         if self.publish is not None and output is not None:

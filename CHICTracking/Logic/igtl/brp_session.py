@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..core.correction import Gate
 from ..core.transforms import orthonormalize
 from ..tracking.status import HALT_PHASES, StatusCode
 from .audit import APPROVED, REFUSED
@@ -248,21 +249,21 @@ class BRPSession:
         if output.pose is None or not output.robot_ok:
             return TRACKING_GATES_REFUSED
         if self._stop.is_set():
-            return RobotVerdict.refused(RobotRefusal.STOPPING, "robot link stopping", "workphase")
+            return RobotVerdict.refused(RobotRefusal.STOPPING, "robot link stopping", Gate.WORKPHASE)
         with self._lock:
             state = self.procedure.state(time.monotonic())
             if state.wait is Wait.APPROVAL:
                 return RobotVerdict.refused(RobotRefusal.AWAITING_OPERATOR, f"awaiting operator: {state.step}",
-                                            "workphase")
+                                            Gate.WORKPHASE)
             held = self.procedure.may_send_pose()
             if held:
-                return RobotVerdict.refused(RobotRefusal.NOT_IN_PHASE, held, "workphase")
+                return RobotVerdict.refused(RobotRefusal.NOT_IN_PHASE, held, Gate.WORKPHASE)
             offer = self.protocol_state.send_pose(orthonormalize(output.pose), output.acquired_time, time.monotonic())
             if not offer.messages:
-                return RobotVerdict.refused(offer.refusal, offer.reason, "workphase")
+                return RobotVerdict.refused(offer.refusal, offer.reason, Gate.WORKPHASE)
             if not self._send(offer.messages):
-                return RobotVerdict.refused(RobotRefusal.LINK_DOWN, "robot link lost while sending", "workphase")
-        return RobotVerdict.sent(offer.reason, "workphase")
+                return RobotVerdict.refused(RobotRefusal.LINK_DOWN, "robot link lost while sending", Gate.WORKPHASE)
+        return RobotVerdict.sent(offer.reason, Gate.WORKPHASE)
 
     def operator(self, command: OperatorCommand, who: str) -> Decision:
         """The operator's command (`who`: the peer or the panel that sent it): decided by the

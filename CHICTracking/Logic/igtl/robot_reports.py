@@ -21,6 +21,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from ..core.correction import Gate
 from ..core.errors import PoseError
 from ..core.transforms import require_rigid
 from ..tracking.status import StatusCode
@@ -77,7 +78,7 @@ class RobotVerdict:
     ok: bool
     kind: RobotRefusal
     reason: str
-    gate: str = "robot"
+    gate: Gate = Gate.ROBOT
 
     @property
     def name(self) -> str:
@@ -90,11 +91,11 @@ class RobotVerdict:
         return StatusCode.MANUAL_MODE if self.kind is RobotRefusal.HALTED else StatusCode.NOT_READY
 
     @classmethod
-    def sent(cls, reason: str, gate: str = "robot") -> RobotVerdict:
+    def sent(cls, reason: str, gate: Gate = Gate.ROBOT) -> RobotVerdict:
         return cls(True, RobotRefusal.SENT, reason, gate)
 
     @classmethod
-    def refused(cls, kind: RobotRefusal, reason: str, gate: str = "robot") -> RobotVerdict:
+    def refused(cls, kind: RobotRefusal, reason: str, gate: Gate = Gate.ROBOT) -> RobotVerdict:
         return cls(False, kind, reason, gate)
 
 

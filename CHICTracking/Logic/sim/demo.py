@@ -35,6 +35,7 @@ from ..igtl.robot_reports import RobotVerdict
 from ..igtl.tracking_server import TrackingServer
 from ..igtl.transport import IGTLClient
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
+from ..tracking.status import Verdict
 from .robot_sim import RobotSim, RobotSimConfig
 from .scanner_sim import ScannerSim
 
@@ -81,7 +82,7 @@ def frame_fate(output, verdict: RobotVerdict, sends: str) -> FrameFate:
     `sends` is what the link sends (Correction, NPOS)."""
     if verdict.ok:
         return FrameFate(Outcome.SENT, sends)
-    if output.status_name != "OK":
+    if output.status_name != Verdict.OK:
         return FrameFate(Outcome.REFUSED, output.status_name)
     if not output.robot_ok:   # tracked, but no correction: no TargetToScanner yet
         return FrameFate(Outcome.HELD, "no target")

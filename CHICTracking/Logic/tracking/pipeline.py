@@ -60,13 +60,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..core.continuity import ContinuityLimits
-from ..core.correction import GateVerdict, PoseGates, StepLimits, compute_correction
+from ..core.correction import Gate, GateVerdict, PoseGates, StepLimits, compute_correction
 from ..core.images import PixelBox
 from ..core.registration import MAX_TARGET_ERROR_MM, Registrar, precision_verdict
 from ..core.target_error import PointError, PointFrame, TargetPoint, point_error
 from ..core.thesis_parameters import thesis_parameters
 from ..core.transforms import orthonormalize, require_rigid
-from .status import VERDICT_CODES, StatusCode
+from .status import StatusCode, Verdict
 from .tracking_area import TrackingArea
 
 log = logging.getLogger(__name__)
@@ -116,7 +116,7 @@ class TrackingOutput:
     """
     result: object | None
     status_text: str
-    status_name: str
+    status_name: Verdict
     pose: np.ndarray | None
     correction: object | None
     robot_ok: bool
@@ -129,8 +129,8 @@ class TrackingOutput:
     previous_age_s: float | None = None
 
     @property
-    def status_code(self) -> int:
-        return VERDICT_CODES[self.status_name]
+    def status_code(self) -> StatusCode:
+        return self.status_name.code
 
     @property
     def target_error(self) -> PointError | None:
@@ -138,7 +138,7 @@ class TrackingOutput:
         (``core.target_error``), None without a point or a pose."""
         return getattr(self.result, "target_error", None)
 
-    def verdict(self, name: str) -> GateVerdict | None:
+    def verdict(self, name: Gate) -> GateVerdict | None:
         return next((v for v in self.verdicts if v.name == name), None)
 
 
@@ -322,11 +322,11 @@ class TrackingPipeline:
         `process` would have refused it."""
         if output.pose is None:
             return output
-        kept = [v for v in output.verdicts if v.name in ("registration", "quality")]
+        kept = [v for v in output.verdicts if v.name in (Gate.REGISTRATION, Gate.QUALITY)]
         t0 = time.perf_counter()
         target = self.target
         result = output.result
-        precision = GateVerdict("precision", True)
+        precision = GateVerdict(Gate.PRECISION, True)
         covariance = getattr(result, "covariance", None)
         if covariance is not None:  # another registrar's result keeps the verdict it had
             point = self._point_for(target)
@@ -338,8 +338,8 @@ class TrackingPipeline:
         if precision.ok:
             judged = self._judge(result, output.pose, kept, output.received_time, output.acquired_time, t0, target)
         else:
-            judged = self._finish("NOT_FOUND", f"not tracked: {precision.reason}",
-                                  [GateVerdict("registration", False, precision.reason)],
+            judged = self._finish(Verdict.NOT_FOUND, f"not tracked: {precision.reason}",
+                                  [GateVerdict(Gate.REGISTRATION, False, precision.reason)],
                                   output.received_time, output.acquired_time, t0, result)
         judged = replace(judged, stream=output.stream, previous_age_s=output.previous_age_s,
                          crop_bounds=output.crop_bounds)
@@ -362,19 +362,19 @@ class TrackingPipeline:
             result = self.registrar.register(image, previous=previous, target=self._point_for(target))
         except Exception as exc:  # a bad slice must not stop the stream
             log.exception("registration raised")
-            verdicts.append(GateVerdict("registration", False, f"error: {exc}"))
-            return self._finish("ERROR", f"registration error: {exc}", *times)
+            verdicts.append(GateVerdict(Gate.REGISTRATION, False, f"error: {exc}"))
+            return self._finish(Verdict.ERROR, f"registration error: {exc}", *times)
 
         if not result.ok or result.fiducial_to_scanner is None:
             reason = result.reason or "registration refused"
-            verdicts.append(GateVerdict("registration", False, reason))
-            return self._finish("NOT_FOUND", f"not tracked: {reason}", *times, result)
-        verdicts.append(GateVerdict("registration", True))
+            verdicts.append(GateVerdict(Gate.REGISTRATION, False, reason))
+            return self._finish(Verdict.NOT_FOUND, f"not tracked: {reason}", *times, result)
+        verdicts.append(GateVerdict(Gate.REGISTRATION, True))
 
         quality_verdict = self.pose_gates.check(result)
         verdicts.append(quality_verdict)
         if not quality_verdict.ok:
-            return self._finish("QUALITY", f"pose refused: {quality_verdict.reason}; {_quality_text(result)}",
+            return self._finish(Verdict.QUALITY, f"pose refused: {quality_verdict.reason}; {_quality_text(result)}",
                                 *times, result)
         pose = orthonormalize(np.asarray(result.fiducial_to_scanner, dtype=float))
         return self._judge(result, pose, verdicts, received_time, acquired_time, t0, target)
@@ -385,9 +385,9 @@ class TrackingPipeline:
         times = (verdicts, received_time, acquired_time, t0)
         quality = _quality_text(result)
         if target is None:
-            verdicts.append(GateVerdict("target", False, "no TargetToScanner received"))
-            return self._finish("OK", f"tracked; {quality}; no target", *times, result, pose)
-        verdicts.append(GateVerdict("target", True))
+            verdicts.append(GateVerdict(Gate.TARGET, False, "no TargetToScanner received"))
+            return self._finish(Verdict.OK, f"tracked; {quality}; no target", *times, result, pose)
+        verdicts.append(GateVerdict(Gate.TARGET, True))
 
         correction = compute_correction(pose, target)
         step = self.step_limits.check(correction)
@@ -397,21 +397,21 @@ class TrackingPipeline:
 
         corr_text = f"correction {correction.distance_mm:.2f} mm {correction.angle_deg:.2f} deg"
         if not step.ok:
-            return self._finish("STEP_LIMIT", f"tracked; {quality}; {corr_text} refused: {step.reason}",
+            return self._finish(Verdict.STEP_LIMIT, f"tracked; {quality}; {corr_text} refused: {step.reason}",
                                 *times, result, pose, correction)
         if not age_verdict.ok:
-            return self._finish("IMAGE_AGE", f"tracked; {quality}; {corr_text} refused: {age_verdict.reason}",
+            return self._finish(Verdict.IMAGE_AGE, f"tracked; {quality}; {corr_text} refused: {age_verdict.reason}",
                                 *times, result, pose, correction)
-        return self._finish("OK", f"tracked; {quality}; {corr_text}", *times, result, pose, correction, True)
+        return self._finish(Verdict.OK, f"tracked; {quality}; {corr_text}", *times, result, pose, correction, True)
 
     def _image_age(self, acquired_time) -> GateVerdict:
         age = self._clock() - acquired_time
         limit = self.config.max_image_age_s
         if age > limit:
-            return GateVerdict("image_age", False, f"image {age * 1e3:.0f} ms old > {limit * 1e3:.0f} ms")
+            return GateVerdict(Gate.IMAGE_AGE, False, f"image {age * 1e3:.0f} ms old > {limit * 1e3:.0f} ms")
         if age < -limit:
-            return GateVerdict("image_age", False, f"image time {-age * 1e3:.0f} ms in the future: clocks out of step")
-        return GateVerdict("image_age", True)
+            return GateVerdict(Gate.IMAGE_AGE, False, f"image time {-age * 1e3:.0f} ms in the future: clocks out of step")
+        return GateVerdict(Gate.IMAGE_AGE, True)
 
 
 def _log_refusal(output: TrackingOutput) -> None:

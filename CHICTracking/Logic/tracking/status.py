@@ -2,14 +2,14 @@
 
 `CHICStatus` goes out after every image (docs/design.md §5): its code is an
 OpenIGTLink status code (``igtl_status.h``) and its error-name field says which verdict chose the
-code. :data:`VERDICT_CODES` pairs each verdict of the pipeline with its code, so a name is never
-sent with another code. A robot link that refuses a slice every tracking gate passed sends its own
+code. :class:`Verdict` names each verdict and :data:`VERDICT_CODES` pairs it with its code
+(``Verdict.code``), so a name is never sent with another code. A robot link that refuses a slice every tracking gate passed sends its own
 gate's name instead (``ROBOT`` for the plain link, ``WORKPHASE`` for BRP), with the code its
 verdict's kind gives (``igtl.robot_reports.RobotVerdict.code``: 14 halted, else 13).
 """
 from __future__ import annotations
 
-from enum import IntEnum
+from enum import IntEnum, StrEnum
 
 
 class StatusCode(IntEnum):
@@ -26,18 +26,37 @@ class StatusCode(IntEnum):
     MANUAL_MODE = 14
 
 
+class Verdict(StrEnum):
+    """The verdict names CHICStatus carries in its error-name field (the value is the name sent)."""
+    OK = "OK"                          # tracked (with or without a correction)
+    NOT_FOUND = "NOT_FOUND"            # the registration refused the slice
+    QUALITY = "QUALITY"                # the pose gates refused the pose
+    STEP_LIMIT = "STEP_LIMIT"          # the correction is larger than one step may be
+    IMAGE_AGE = "IMAGE_AGE"            # the image is too old (or from the future)
+    ERROR = "ERROR"                    # the registration raised
+    SKIPPED = "SKIPPED"                # a newer image replaced this one before it was tracked
+    BAD_IMAGE = "BAD_IMAGE"            # an IMAGE message that is not a usable slice
+    BAD_TARGET = "BAD_TARGET"          # a TargetToScanner that cannot be a pose
+    NOT_PERMITTED = "NOT_PERMITTED"    # a message outside its sender's role (docs/security.md)
+    TARGET_OWNED = "TARGET_OWNED"      # a target (or release) from a peer that does not own it
+
+    @property
+    def code(self) -> StatusCode:
+        return VERDICT_CODES[self]
+
+
 VERDICT_CODES = {
-    "OK": StatusCode.OK,                      # tracked (with or without a correction)
-    "NOT_FOUND": StatusCode.NOT_FOUND,        # the registration refused the slice
-    "QUALITY": StatusCode.ACCESS_DENIED,      # the pose gates refused the pose
-    "STEP_LIMIT": StatusCode.OVERFLOW,        # the correction is larger than one step may be
-    "IMAGE_AGE": StatusCode.TIME_OUT,         # the image is too old (or from the future)
-    "ERROR": StatusCode.UNKNOWN_ERROR,        # the registration raised
-    "SKIPPED": StatusCode.BUSY,               # a newer image replaced this one before it was tracked
-    "BAD_IMAGE": StatusCode.CONFIG_ERROR,     # an IMAGE message that is not a usable slice
-    "BAD_TARGET": StatusCode.CONFIG_ERROR,    # a TargetToScanner that cannot be a pose
-    "NOT_PERMITTED": StatusCode.ACCESS_DENIED,  # a message outside its sender's role (docs/security.md)
-    "TARGET_OWNED": StatusCode.ACCESS_DENIED,   # a target (or release) from a peer that does not own it
+    Verdict.OK: StatusCode.OK,
+    Verdict.NOT_FOUND: StatusCode.NOT_FOUND,
+    Verdict.QUALITY: StatusCode.ACCESS_DENIED,
+    Verdict.STEP_LIMIT: StatusCode.OVERFLOW,
+    Verdict.IMAGE_AGE: StatusCode.TIME_OUT,
+    Verdict.ERROR: StatusCode.UNKNOWN_ERROR,
+    Verdict.SKIPPED: StatusCode.BUSY,
+    Verdict.BAD_IMAGE: StatusCode.CONFIG_ERROR,
+    Verdict.BAD_TARGET: StatusCode.CONFIG_ERROR,
+    Verdict.NOT_PERMITTED: StatusCode.ACCESS_DENIED,
+    Verdict.TARGET_OWNED: StatusCode.ACCESS_DENIED,
 }
 
 # The robot states (BRP workphases) in which a robot takes no motion command.
