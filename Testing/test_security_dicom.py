@@ -75,7 +75,8 @@ def associate(port, aet="SCANNER", source="127.0.0.1", tls=None, called="CHICTRA
     ae = AE(ae_title=aet)
     ae.add_requested_context(MRImageStorage, pydicom.uid.ExplicitVRLittleEndian)
     ae.add_requested_context(Verification)
-    ae.acse_timeout = ae.network_timeout = 10
+    # the server's answer, not its speed, is under test: a loaded machine answers late
+    ae.acse_timeout = ae.network_timeout = WAIT_S
     return ae.associate("127.0.0.1", port, ae_title=called, bind_address=(source, 0),
                         tls_args=(tls, "127.0.0.1") if tls is not None else None)
 
