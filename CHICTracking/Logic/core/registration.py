@@ -35,6 +35,7 @@ from .errors import ConfigurationError, ImageError, Refusal
 from .fiducial_check import find_symmetries
 from .fiducial_model import FiducialModel
 from .image_io import SliceImage
+from .pose_covariance import fiducial_frame_covariance
 from .pose_model import PoseFit, predict_spots, refine_pose, spot_jacobian, start_pose, tilt_sign_partner
 from .pose_thesis import thesis_pose
 from .spot_detection import centroids_gaussian, centroids_otsu, detect_spots
@@ -53,7 +54,9 @@ MAX_SE = {"axis_deg": 0.6, "spin_deg": 0.6, "depth_mm": 0.3, "centre_x_mm": 0.3,
 @dataclass
 class RegistrationResult:
     """Outcome of one slice. Poses map F → scanner RAS (mm); ``standard_errors`` are 1-σ of the
-    thesis parameters (mm, degrees) and ``axis_deg`` of the axis direction."""
+    thesis parameters (mm, degrees) and ``axis_deg`` of the axis direction; ``covariance`` is the
+    fit's 6x6 pose covariance they come from, over a right perturbation in the fiducial frame
+    (rad, mm; ``core.pose_covariance``), set once the pose is known (even when too imprecise)."""
     ok: bool
     reason: str = ""
     fiducial_to_scanner: np.ndarray | None = None
@@ -63,6 +66,7 @@ class RegistrationResult:
     rms_residual_mm: float | None = None
     thesis: ThesisParameters | None = None
     standard_errors: dict | None = None
+    covariance: np.ndarray | None = None
     chi2: float | None = None
     dof: int | None = None
     hint: str = ""
@@ -170,6 +174,7 @@ class Registrar:
             result.fiducial_to_scanner = f2s
             result.thesis = thesis_parameters_in_plane(invert_rigid(p2s) @ f2s)
             result.standard_errors = thesis_standard_errors(f2p, fit.covariance)
+            result.covariance = fiducial_frame_covariance(f2p, fit.covariance)
             loose = [f"{k} {result.standard_errors[k]:.2f}" for k, v in MAX_SE.items() if result.standard_errors[k] > v]
             if loose:
                 result.fiducial_to_scanner = None

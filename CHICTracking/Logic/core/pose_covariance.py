@@ -1,0 +1,61 @@
+"""A pose's covariance in the fiducial frame, and the tangent space it lives in.
+
+The registration's fit gives its covariance over a *left* perturbation of FiducialToPlane about
+the slice's plane origin (``pose_model``): ``rigid(exp(δθ), δt) · FiducialToPlane``. That frame
+changes with every slice (another plane, another crop). Poses of one frame seen in different slices
+are compared in the *fiducial frame* instead: a right perturbation
+
+    FiducialToScanner · rigid(exp(ξθ), ξt)      ξ = (ξθ rad, ξt mm), in F, about F's origin,
+
+which is the same for every slice plane, scanner frame and crop. It is also the correction's own
+frame: ``Correction = inv(FiducialToScanner) · TargetToScanner`` moves by ``rigid(exp(−ξθ), −ξt)``
+on the left when the pose moves by ξ on the right, so the correction's covariance (near zero) is the
+pose's fiducial-frame covariance.
+
+`tangent(a, b)` is the ξ that takes pose `a` to pose `b` in this parameterisation (exact: the
+rotation vector of inv(a)·b and its translation), `retract(a, ξ)` its inverse.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .transforms import exp_so3, invert_rigid, log_so3, rigid, skew
+
+
+def adjoint(matrix) -> np.ndarray:
+    """The 6x6 that carries a perturbation (δθ, δt) through ``matrix`` = (R, p):
+    ``matrix · rigid(exp(ξθ), ξt) · inv(matrix) = rigid(exp(δθ), δt)`` to first order, with
+    δθ = R ξθ and δt = R ξt + p × R ξθ."""
+    m = np.asarray(matrix, float)
+    r, p = m[:3, :3], m[:3, 3]
+    out = np.zeros((6, 6))
+    out[:3, :3] = r
+    out[3:, 3:] = r
+    out[3:, :3] = skew(p) @ r
+    return out
+
+
+def fiducial_frame_covariance(fiducial_to_plane, plane_covariance) -> np.ndarray:
+    """The 6x6 covariance over a right perturbation in F (rad, mm; module docstring) of a pose whose
+    fit gave `plane_covariance` over a left perturbation of `fiducial_to_plane` about the plane origin."""
+    to_f = adjoint(invert_rigid(fiducial_to_plane))
+    return to_f @ np.asarray(plane_covariance, float) @ to_f.T
+
+
+def plane_frame_covariance(fiducial_to_plane, fiducial_covariance) -> np.ndarray:
+    """The inverse of `fiducial_frame_covariance`: back over a left perturbation of
+    `fiducial_to_plane` about the plane origin (what ``thesis_parameters.thesis_standard_errors`` takes)."""
+    to_p = adjoint(fiducial_to_plane)
+    return to_p @ np.asarray(fiducial_covariance, float) @ to_p.T
+
+
+def tangent(a, b) -> np.ndarray:
+    """ξ (6,: rad, mm, in a's fiducial frame) with ``b = a · rigid(exp(ξθ), ξt)``."""
+    d = invert_rigid(a) @ np.asarray(b, float)
+    return np.r_[log_so3(d[:3, :3]), d[:3, 3]]
+
+
+def retract(a, xi) -> np.ndarray:
+    """``a · rigid(exp(ξθ), ξt)``: pose `a` moved by ξ (rad, mm) in its fiducial frame."""
+    xi = np.asarray(xi, float)
+    return np.asarray(a, float) @ rigid(exp_so3(xi[:3]), xi[3:])
