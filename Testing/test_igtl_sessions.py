@@ -108,6 +108,28 @@ def test_plain_closed_loop_reaches_target(loops):
     assert positions and np.allclose(positions[-1].matrix, loop.robot.pose, atol=1e-4)
 
 
+def test_plain_loop_holds_what_is_within_tolerance_and_publishes_the_fused_pose(loops):
+    """From 3 mm / 2 deg off: a few corrections reach the robot, then the frame is within the deadband
+    and every later correction is held (CHICStatus 1 HELD, with its figures) while the still frame's
+    slices are fused: FusedToScanner goes out beside each FiducialToScanner, stamped alike,
+    and the fusion started again after every correction the robot was sent."""
+    loop = loops("plain")
+    loop.target()
+    loop.frames(24)
+    assert 1 <= loop.robot.moves <= 6, loop.robot.moves
+    statuses = loop.received("CHICStatus")
+    assert statuses[-1].error_name == "HELD" and statuses[-1].code == 1, statuses[-1].status_string
+    assert "within tolerance" in statuses[-1].status_string and "fused" in statuses[-1].status_string
+    assert loop.server.stats.held >= 1 and loop.server.stats.robot_sent == loop.link.sent
+    fused = loop.received("FusedToScanner")
+    single = {round(m.timestamp, 4) for m in loop.received("FiducialToScanner")}
+    assert fused and {round(m.timestamp, 4) for m in fused} <= single
+    resets = loop.server.pipeline.loop_statistics.resets
+    # the fusion starts again after each correction, on the first still slice after it
+    assert resets.get("correction sent", 0) >= loop.link.sent - 1
+    assert pose_difference(fused[-1].matrix, loop.robot.pose).distance_mm < 0.1
+
+
 def test_robot_sim_ignores_corrections_measured_before_its_last_move():
     robot = RobotSim(START, port=0)
     robot.start()
@@ -261,8 +283,13 @@ def test_brp_refusal_is_reported_and_nothing_more_goes_out(loops, refused, name)
     assert not [e for e in loop.robot.events_of("move") if e.detail.startswith("NPOS_")]
 
 
+# no deadband: every slice's pose that shows the last one's effect goes out as NPOS, so that some
+# of their ACKs are lost (seed 1 loses the 4th, 6th and 7th)
+EVERY_POSE = PipelineConfig(deadband_sigma=0.0, min_step_mm=0.0, min_step_deg=0.0)
+
+
 def test_brp_lost_npos_acks_are_counted_not_fatal(loops):
-    loop = brp_loop(loops, robot=dict(npos_ack_loss=0.2, seed=3))
+    loop = brp_loop(loops, robot=dict(npos_ack_loss=0.2, seed=1), pipeline_config=EVERY_POSE)
     loop.frames(2)
     loop.target()
     assert wait_for(lambda: moving(loop))

@@ -57,6 +57,13 @@ def add_gate_arguments(parser, defaults: PipelineConfig) -> None:
                         help="robot gate: correction rotation (degrees, %(default)s)")
     parser.add_argument("--max-image-age-ms", type=float, default=defaults.max_image_age_s * 1e3,
                         help="robot gate: acquisition time to tracked (ms, %(default)s)")
+    parser.add_argument("--deadband-sigma", type=float, default=defaults.deadband_sigma, metavar="SIGMAS",
+                        help="deadband: a correction within this many standard deviations of zero (the "
+                             "pose's and the robot's resolution's) is held, not sent (%(default)s)")
+    parser.add_argument("--min-step-mm", type=float, default=defaults.min_step_mm,
+                        help="deadband: the robot's resolution, translation (mm per axis, %(default)s)")
+    parser.add_argument("--min-step-deg", type=float, default=defaults.min_step_deg,
+                        help="deadband: the robot's resolution, rotation (degrees per axis, %(default)s)")
     parser.add_argument("--no-crop", action="store_true",
                         help="always track the full image (default: the valid tracking area after a pose)")
     parser.add_argument("--hint-ras", type=float, nargs=3, metavar=("R", "A", "S"), default=defaults.hint_ras,
@@ -78,7 +85,9 @@ def config_from_arguments(args) -> PipelineConfig:
                           max_rotation_deg=args.max_step_deg, max_image_age_s=args.max_image_age_ms / 1e3,
                           crop=not args.no_crop, continuity_age_s=args.continuity_s,
                           continuity_mm=args.continuity_mm, continuity_deg=args.continuity_deg,
-                          hint_ras=tuple(args.hint_ras) if args.hint_ras else None)
+                          hint_ras=tuple(args.hint_ras) if args.hint_ras else None,
+                          deadband_sigma=args.deadband_sigma, min_step_mm=args.min_step_mm,
+                          min_step_deg=args.min_step_deg)
 
 
 def add_robot_arguments(parser, robot_help: str = "robot controller (it is the server)") -> None:

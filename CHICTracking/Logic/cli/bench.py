@@ -1,15 +1,19 @@
 """`chic-track bench`: the accuracy, CRLB, speed and Z-frame benchmark (``bench.accuracy``);
 `chic-track bench-streams`: published poses against the truth on streams that test the previous
 pose's scope (``bench.stream_integrity``); `chic-track bench-soak`: `serve` under load and faults
-(``bench.soak``)."""
+(``bench.soak``); `chic-track bench-loop`: the closed loop's robot moves, end distance and fused
+poses (``bench.loop``)."""
 from __future__ import annotations
 
 import sys
 
 from ..bench.accuracy import HARDER_CONDITIONS, SECTIONS, BenchOptions, run_bench
+from ..bench.loop import LoopBenchOptions
 from ..bench.soak import DicomSoakOptions, SoakOptions
 from ..core.kernel_cache import notify_first_compile
+from ..core.errors import CHICTrackingError
 from ..core.registration import Registrar
+from ..tracking.pipeline import PipelineConfig
 from .progress import Progress, say_compiling
 
 _DEFAULTS = BenchOptions()
@@ -64,6 +68,27 @@ def add_subcommand(subparsers) -> None:
                    help="which soaks to run (default: both)")
     p.add_argument("--json", metavar="FILE", help="also write the reports as JSON")
     p.set_defaults(func=run_soak_command)
+    loop = LoopBenchOptions()
+    gates = PipelineConfig()
+    p = subparsers.add_parser("bench-loop", help="the closed loop: robot moves, end distance, fused poses",
+                              description="The loop on a virtual clock (serve's pipeline, simulated slices at "
+                                          "5/s, robot-sim's gain and noise errors): a still frame, a drifting "
+                                          "frame and a 2 mm step; robot moves, final distance, time to settle, RMS "
+                                          "of the single-slice and the fused pose against the truth, fusion resets; "
+                                          "then the still frame's fused pose after 30 slices against one slice, "
+                                          "and its standard errors against its scatter. About 15 s.")
+    p.add_argument("--frames", type=int, default=loop.frames, help="frames per case (%(default)s)")
+    p.add_argument("--still-runs", type=int, default=loop.still_runs, help="seeds of the still case (%(default)s)")
+    p.add_argument("--drift-mm-s", type=float, default=loop.drift_mm_s, metavar="MM/S",
+                   help="the drift (mm/s, %(default)s)")
+    p.add_argument("--step-mm", type=float, default=loop.step_mm, help="the step (mm, %(default)s)")
+    p.add_argument("--deadband-sigma", type=float, default=gates.deadband_sigma, metavar="SIGMAS",
+                   help="a correction within this many standard deviations of zero is held (%(default)s)")
+    p.add_argument("--min-step-mm", type=float, default=gates.min_step_mm, help="(mm per axis, %(default)s)")
+    p.add_argument("--min-step-deg", type=float, default=gates.min_step_deg, help="(degrees per axis, %(default)s)")
+    p.add_argument("--seed", type=int, default=loop.seed)
+    p.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    p.set_defaults(func=run_loop)
 
 
 def run(args) -> int:
@@ -111,3 +136,28 @@ def run_soak_command(args) -> int:
             json.dump({k: r.as_dict() for k, r in reports.items()}, fh, indent=1,
                       default=lambda v: None if v != v else v)
     return 0 if all(r.ok for r in reports.values()) else 1
+
+
+def run_loop(args) -> int:
+    import json
+
+    from ..bench.loop import run_loop_bench
+    options = LoopBenchOptions(frames=args.frames, still_runs=args.still_runs, drift_mm_s=args.drift_mm_s,
+                               step_mm=args.step_mm, seed=args.seed)
+    try:
+        config = PipelineConfig(deadband_sigma=args.deadband_sigma, min_step_mm=args.min_step_mm,
+                                min_step_deg=args.min_step_deg)
+        config.deadband()
+    except CHICTrackingError as exc:
+        print(f"chic-track bench-loop: {exc}", file=sys.stderr)
+        return 2
+    with notify_first_compile(lambda: say_compiling("bench-loop")):
+        Registrar("chic").warm_up()
+    bar = Progress("bench-loop")
+    report = run_loop_bench(options, config, progress=bar)
+    bar.close()
+    print(report.text)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(report.as_dict(), fh, indent=1, default=lambda v: None if v != v else v)
+    return 0

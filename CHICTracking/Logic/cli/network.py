@@ -221,7 +221,8 @@ def _serve(args, pipeline, roles, limits, audit) -> int:
     s = server.stats
     print(f"images {s.images}, tracked {s.tracked}, skipped {s.skipped}, refused {s.refused}, "
           f"poses sent {s.poses_sent}, corrections {s.corrections_sent}, to robot {s.robot_sent}, "
-          f"not permitted {s.not_permitted}, targets refused {s.targets_refused}"
+          f"not permitted {s.not_permitted}, targets refused {s.targets_refused}; "
+          f"loop: {pipeline.loop_statistics.describe()}"
           + (f"; {server.robot.describe()}" if server.robot is not None else ""), flush=True)
     return 0
 

@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .transforms import exp_so3, invert_rigid, log_so3, rigid, skew
+from .thesis_parameters import thesis_standard_errors
+from .transforms import exp_so3, invert_rigid, log_so3, plane_to_scanner, rigid, skew
 
 
 def adjoint(matrix) -> np.ndarray:
@@ -59,3 +60,11 @@ def retract(a, xi) -> np.ndarray:
     """``a · rigid(exp(ξθ), ξt)``: pose `a` moved by ξ (rad, mm) in its fiducial frame."""
     xi = np.asarray(xi, float)
     return np.asarray(a, float) @ rigid(exp_so3(xi[:3]), xi[3:])
+
+
+def slice_standard_errors(fiducial_to_scanner, covariance, ijk_to_ras) -> dict:
+    """The registration's standard errors (``thesis_parameters.thesis_standard_errors``: depth,
+    centre, elevation, direction, twist, axis, spin; mm and degrees) of a pose with `covariance` in
+    F (module docstring) as seen in the slice `ijk_to_ras`."""
+    f2p = invert_rigid(plane_to_scanner(ijk_to_ras)) @ np.asarray(fiducial_to_scanner, float)
+    return thesis_standard_errors(f2p, plane_frame_covariance(f2p, covariance))

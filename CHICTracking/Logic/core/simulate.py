@@ -5,6 +5,14 @@ radius of a centreline (exact closest point on helices, by Newton) and inside th
 and not inside an air bubble. Intensity = background + (signal · gain − background) · coverage,
 then Rician noise ``|S + σ(n1 + i n2)|``. Only windows around each tube's crossing are rendered,
 which keeps a 160×160 slice at 4³ supersampling near 50 ms.
+
+The sub-samples lie on a fixed grid, or with ``jitter`` one at a random place in each cell of that
+grid (stratified, drawn from the slice's generator): the coverage is then right on average, and
+the rendering's own error is noise that changes from slice to slice instead of a bias that repeats
+— at the demo's pose (10° tilt) the mean pose of 200 seeded slices is off by 0.4 of a slice's
+standard error in the axis direction with the fixed 4³ grid, by at most 0.16 with jitter. What
+fuses many slices of a still frame (``tracking.pose_fusion``, the demo, ``bench-loop``) renders
+with it.
 """
 from __future__ import annotations
 
@@ -24,7 +32,8 @@ class SimulationOptions:
 
     Lengths in mm; ``tube_gain`` maps tube names to a signal factor; ``missing`` names tubes with no
     signal; ``bubbles`` air spheres (radius range ``bubble_radius_mm``) are placed inside randomly
-    chosen tubes near their crossing; ``blobs`` bright discs are placed at least 4 mm from every spot.
+    chosen tubes near their crossing; ``blobs`` bright discs are placed at least 4 mm from every spot;
+    ``jitter`` places each sub-sample at random in its cell (module docstring).
     """
     shape: tuple = (160, 160)
     signal: float = 1000.0
@@ -38,6 +47,7 @@ class SimulationOptions:
     blobs: int = 0
     blob_radius_mm: tuple = (1.0, 2.5)
     blob_signal: tuple = (800.0, 1500.0)
+    jitter: bool = False
 
     @classmethod
     def harder(cls, model: FiducialModel, rng, **overrides) -> "SimulationOptions":
@@ -144,6 +154,11 @@ def render_slice(model, fiducial_to_scanner, ijk_to_ras, options: SimulationOpti
         if i1 <= i0 or j1 <= j0:
             continue
         jj, ii, a, b, c = np.meshgrid(np.arange(j0, j1), np.arange(i0, i1), sub, sub, sub * slab, indexing="ij")
+        if options.jitter:
+            # each sub-sample anywhere in its cell of the grid, not at the cell's centre
+            a = a + rng.uniform(-0.5, 0.5, a.shape) / ss
+            b = b + rng.uniform(-0.5, 0.5, b.shape) / ss
+            c = c + rng.uniform(-0.5, 0.5, c.shape) * slab / ss
         pts_p = np.c_[((ii + a) * sp_i).ravel(), ((jj + b) * sp_j).ravel(), c.ravel()]
         xf = pts_p @ p2f[:3, :3].T + p2f[:3, 3]
         inside = _inside_tube(model, k, xf)

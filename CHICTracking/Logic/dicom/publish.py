@@ -52,8 +52,8 @@ class IGTLPublisher:
         # an output the tracking gates refused was never meant for the robot: nothing to record
         if verdict is not None and (verdict.ok or output.robot_ok):
             sends = self.tracking_server.robot.sends
-            # plain robots get the correction, BRP robots the measured pose (NPOS)
-            sent = output.correction.matrix if sends == "Correction" else output.pose
+            # plain robots get the correction, BRP robots the pose it was computed from (NPOS)
+            sent = output.correction.matrix if sends == "Correction" else output.acting_pose
             self.db.add_correction(result_id=result_id, recipient=self._robot_name(), device_name=sends,
                                    matrix=orthonormalize(np.asarray(sent, dtype=float)),
                                    delivered=verdict.ok, reason=verdict.reason)

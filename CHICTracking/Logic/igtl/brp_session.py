@@ -150,6 +150,13 @@ class BRPSession:
                     and "MOVE_TO_TARGET" in p.completed and not self.procedure.may_send_pose())
 
     @property
+    def travelling(self) -> bool:
+        """From the TGT until MOVE_TO_TARGET completed (and while a step waits for the robot to be
+        ready): the robot may be on its way, its position is polled."""
+        with self._lock:
+            return self.procedure.travelling
+
+    @property
     def pose(self) -> np.ndarray | None:
         return self.procedure.pose
 
@@ -239,10 +246,13 @@ class BRPSession:
             self._wake.set()
 
     def offer(self, output) -> RobotVerdict:
-        """Keep the latest gated pose (for CALIBRATION); in MOVE_TO_TARGET send it as NPOS."""
-        if output.pose is not None:
+        """Keep the latest gated pose (for CALIBRATION); in MOVE_TO_TARGET send it as NPOS. The pose
+        is the one the correction was computed from (``TrackingOutput.acting_pose``: fused while
+        the frame is still), so the robot moves by the correction the deadband judged."""
+        pose = output.acting_pose
+        if pose is not None:
             with self._lock:
-                self.procedure.pose = output.pose
+                self.procedure.pose = pose
             self._wake.set()
         if output.pose is None or not output.robot_ok:
             return TRACKING_GATES_REFUSED
@@ -256,7 +266,7 @@ class BRPSession:
             held = self.procedure.may_send_pose()
             if held:
                 return RobotVerdict.refused(RobotRefusal.NOT_IN_PHASE, held, "workphase")
-            offer = self.protocol_state.send_pose(orthonormalize(output.pose), output.acquired_time, time.monotonic())
+            offer = self.protocol_state.send_pose(orthonormalize(pose), output.acquired_time, time.monotonic())
             if not offer.messages:
                 return RobotVerdict.refused(offer.refusal, offer.reason, "workphase")
             if not self._send(offer.messages):

@@ -105,6 +105,11 @@ class PlainRobotLink:
         return self.connected and not self._stopping and self._status_refusal() is None
 
     @property
+    def travelling(self) -> bool:
+        """The plain protocol says nothing of motion but CURRENT_POSITION, which the loop reads."""
+        return False
+
+    @property
     def invalid_matrices(self) -> int:
         """TRANSFORMs from the robot dropped because their matrix is not rigid."""
         return self.reports.dropped

@@ -40,6 +40,11 @@ class RobotLink(Protocol):
         """An offered gated pose would go out now (the link is up, the robot takes it)."""
 
     @property
+    def travelling(self) -> bool:
+        """The robot is moving on its own (BRP: to its targeting position or the target), so the
+        frame is not still for the loop (``tracking.robot_motion``); False when the link cannot tell."""
+
+    @property
     def invalid_matrices(self) -> int: ...
 
     def start(self) -> None: ...

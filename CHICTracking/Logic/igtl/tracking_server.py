@@ -12,10 +12,15 @@ Wire names (docs/design.md §5; all frames scanner RAS, mm):
                                 EMERGENCY, MANUAL) or RETRACT_NEEDLE; answered to its sender by
                                 STATUS CHIC_OPERATOR (1 done, 13 not now and why, 10 unknown
                                 command, 5 NOT_PERMITTED without the role); audited;
-- out TRANSFORM FiducialToScanner  the tracked pose, only when the pose gates passed;
-- out TRANSFORM Correction      inv(FiducialToScanner) @ TargetToScanner, when a fresh pose passed
-                                the pose gates and a target exists (to every client; to the robot
-                                only when the robot gates pass too);
+- out TRANSFORM FiducialToScanner  the tracked pose (this slice's), only when the pose gates passed;
+- out TRANSFORM FusedToScanner  the slices of a still frame fused (``tracking.pose_fusion``; the
+                                name is FiducialToScanner fused, within the 20 bytes a device name has),
+                                after each accepted pose while the robot holds the frame still;
+- out TRANSFORM Correction      inv(pose) @ TargetToScanner, the pose being the fused one when there
+                                is one (else predicted while the frame moves, else the slice's:
+                                ``TrackingOutput.acting_pose``), when a fresh pose passed the pose
+                                gates and a target exists (to every client; to the robot only when
+                                the robot gates and the deadband pass too);
 - out STATUS CHICStatus         after every image: code 1 with the pose quality, else the code and
                                 reason of the refusal (see ``tracking.status`` for the codes); an
                                 image skipped because a newer one arrived gets code 6 BUSY, one
@@ -56,8 +61,11 @@ Latest wins: images wait in a one-slot mailbox; a tracker thread takes the newes
 is replaced before it was tracked is counted in `stats.skipped` and answered with STATUS 6.
 
 Gates before anything reaches a robot: see ``tracking.pipeline`` (registration ok, RMS residual,
-spot count, step limits, image age) and the robot link (plain: link up; BRP: MOVE_TO_TARGET).
-Every refusal goes out as CHICStatus and into the log.
+spot count, step limits, image age, the deadband) and the robot link (plain: link up; BRP:
+MOVE_TO_TARGET). Every refusal goes out as CHICStatus and into the log; a correction the deadband
+holds is CHICStatus 1 HELD. The loop hears of the robot from here: each correction (or NPOS) the
+robot link sent and each CURRENT_POSITION it reports go to the pipeline's `motion`, and a BRP
+robot travelling counts as moving (``tracking.robot_motion``).
 """
 from __future__ import annotations
 
@@ -102,6 +110,8 @@ class ServerStats:
     corrections_sent: int = 0
     robot_sent: int = 0
     planes_sent: int = 0        # PLANE_0 sent (--scan-plane)
+    fused_sent: int = 0         # FusedToScanner sent
+    held: int = 0               # corrections the deadband kept from the robot (CHICStatus HELD)
     not_permitted: int = 0      # messages outside their sender's role (NOT_PERMITTED)
     targets_refused: int = 0    # TargetToScanner refused: owned by another peer, not rigid
     processing_ms: list = field(default_factory=list)
@@ -161,8 +171,10 @@ class TrackingServer:
         self._worker = threading.Thread(target=self._track_loop, name="tracker", daemon=True)
         # The robot's own poses go to every client under the robot's device names, so an
         # operator sees where the robot says it is beside where the image says it is.
-        self.robot = None if robot is None else robot.open(RobotCallbacks(self._link_state, self.server.broadcast,
+        self.robot = None if robot is None else robot.open(RobotCallbacks(self._link_state, self._robot_pose,
                                                                           self.audit))
+        if self.robot is not None:
+            self.pipeline.motion.moving_probe = lambda: self.robot.travelling
 
     @property
     def port(self) -> int:
@@ -362,6 +374,13 @@ class TrackingServer:
         if self.on_link_state is not None:
             self.on_link_state(self._link)
 
+    def _robot_pose(self, message) -> None:
+        """A rigid robot TRANSFORM (the link's thread): a CURRENT_POSITION is news for the loop;
+        every one goes to the clients."""
+        if message.device_name == "CURRENT_POSITION":
+            self.pipeline.motion.position(message.matrix)
+        self.server.broadcast(message)
+
     def _disconnected(self, conn):
         self._image_senders.discard(conn.id)
         self.pipeline.forget_where(lambda stream: isinstance(stream, tuple) and stream[0] == conn.id)
@@ -400,6 +419,8 @@ class TrackingServer:
         # counted here rather than in publish: stats describe this server's own tracker, and
         # outputs published for other callers (dicom-serve) are accounted for by those callers
         self.stats.poses_sent += output.pose is not None
+        self.stats.fused_sent += output.fused is not None
+        self.stats.held += output.held
         self.stats.corrections_sent += published.correction is not None
         self.stats.robot_sent += published.robot_verdict is not None and published.robot_verdict.ok
         self.stats.refused += published.status_code != StatusCode.OK
@@ -430,7 +451,8 @@ class TrackingServer:
         """Send one `TrackingOutput` (tracked here or elsewhere) out as `serve` does.
 
         To every connected client: TRANSFORM FiducialToScanner when `output.pose` is set (the
-        pipeline's pose gates passed), TRANSFORM Correction (orthonormalized) when
+        pipeline's pose gates passed), FusedToScanner when `output.fused` is, TRANSFORM
+        Correction (orthonormalized) when
         `output.correction` is set; and STATUS CHICStatus to the image's sender (`sender`, the id of
         its connection) and the clients that send no images, or to every client when `sender` is
         None (an output tracked elsewhere); all stamped with `output.acquired_time`.  To the robot
@@ -443,6 +465,9 @@ class TrackingServer:
         acquired = output.acquired_time
         if output.pose is not None:
             self.server.broadcast(TransformMessage(output.pose, device_name="FiducialToScanner", timestamp=acquired))
+        if output.fused is not None:
+            self.server.broadcast(TransformMessage(orthonormalize(output.fused.matrix),
+                                                   device_name="FusedToScanner", timestamp=acquired))
         correction = None
         if output.correction is not None:
             correction = orthonormalize(np.asarray(output.correction.matrix, dtype=float))
@@ -454,6 +479,7 @@ class TrackingServer:
         if self.robot is not None:
             robot_verdict = self.robot.offer(output)
             if robot_verdict.ok:
+                self.pipeline.motion.correction_sent(acquired)
                 text += "; robot: " + robot_verdict.reason
                 self._audit_robot_send(output, robot_verdict)
             elif output.robot_ok:

@@ -40,8 +40,22 @@ robot gates -- the correction may go to a robot only if these pass too:
                        <= `max_rotation_deg` (else STATUS 8 OVERFLOW: "cannot be reached");
   4. ``image_age``     now - acquisition time <= `max_image_age_s`, and the acquisition time
                        is not more than that in the future (clocks out of step) (else STATUS 7
-                       TIME_OUT).
+                       TIME_OUT);
+  5. ``deadband``      the correction is something to correct (``tracking.deadband``: outside
+                       `deadband_sigma` standard deviations of zero, the robot's resolution
+                       `min_step_mm` / `min_step_deg` counted in, and larger than that
+                       resolution), and the image shows the effect of the last correction sent
+                       (acquired more than `settle_s` after it went out) (else STATUS 1 with the
+                       verdict HELD: nothing goes to the robot; the correction still goes to the
+                       clients).
 The robot's own workphase gate (BRP) is applied by the robot link, which knows the workphase.
+
+The loop (``tracking.loop``): while the robot holds the frame still, the accepted poses of a stream
+are fused (``tracking.pose_fusion``); while it moves, the pose is predicted ahead by the loop's
+latency (``tracking.prediction``). The correction and the deadband use the fused pose when there
+is one, else the prediction, else the slice's pose (`TrackingOutput.acting_pose`). The front end
+says what the robot does (`motion`, ``tracking.robot_motion``): `motion.correction_sent` for each
+correction the robot was sent, `motion.position` for each position it reports.
 An exception in registration never escapes: it becomes STATUS 2 UNKNOWN_ERROR with its message.
 """
 from __future__ import annotations
@@ -50,16 +64,21 @@ import logging
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from ..core.continuity import ContinuityLimits
 from ..core.correction import GateVerdict, PoseGates, StepLimits, compute_correction
 from ..core.image_io import PixelBox
+from ..core.pose_covariance import slice_standard_errors
 from ..core.registration import Registrar
 from ..core.thesis_parameters import thesis_parameters
-from ..core.transforms import orthonormalize, require_rigid
+from ..core.transforms import orthonormalize, pose_difference, require_rigid
+from .deadband import Deadband, DeadbandVerdict
+from .loop import FusionReset, LoopEstimate, StreamLoop, next_estimate
+from .pose_fusion import CHI2_RESET
+from .robot_motion import RobotMotion
 from .status import VERDICT_CODES, StatusCode
 from .tracking_area import TrackingArea
 
@@ -68,7 +87,10 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class PipelineConfig:
     """Gate thresholds. Lengths mm, angles degrees, times seconds. The pose and step defaults are
-    the core's (`PoseGates`, `StepLimits`): 0.3 mm RMS, 8 spots, 5 mm and 5 degrees per step."""
+    the core's (`PoseGates`, `StepLimits`): 0.3 mm RMS, 8 spots, 5 mm and 5 degrees per step; the
+    deadband's are ``tracking.deadband.Deadband``'s (3 sigma, the robot's resolution 0.05 mm and
+    0.05 degrees); `settle_s`: how long after a correction went out (or the robot reported motion)
+    an image still counts as taken before it acted (``tracking.robot_motion``)."""
     fiducial: str = "chic"
     method: str = "model"
     max_rms_residual_mm: float = PoseGates.max_rms_residual_mm
@@ -81,10 +103,17 @@ class PipelineConfig:
     continuity_mm: float = ContinuityLimits.max_translation_mm
     continuity_deg: float = ContinuityLimits.max_rotation_deg
     hint_ras: tuple | None = None   # the lone-slice symmetry hint (RAS direction); None: the image normal
+    deadband_sigma: float = Deadband.sigma
+    min_step_mm: float = Deadband.min_step_mm
+    min_step_deg: float = Deadband.min_step_deg
+    settle_s: float = 0.05
 
     def continuity(self) -> ContinuityLimits:
         return ContinuityLimits(max_translation_mm=self.continuity_mm, max_rotation_deg=self.continuity_deg,
                                 max_age_s=self.continuity_age_s)
+
+    def deadband(self) -> Deadband:
+        return Deadband(sigma=self.deadband_sigma, min_step_mm=self.min_step_mm, min_step_deg=self.min_step_deg)
 
 
 @dataclass
@@ -100,7 +129,9 @@ class TrackingOutput:
     `crop_bounds` (a `PixelBox`): the tracking area the result came from, None for the full image;
     the result's thesis parameters are those of the full image. `stream`: the key it was tracked
     under; `previous_age_s`: how old that stream's previous pose was (None: there was none, or it
-    was too old to count).
+    was too old to count). `loop`: what the loop made of an accepted pose (``tracking.loop``: the
+    fused pose, the prediction); `deadband`: the deadband's verdict on the correction (None: not
+    judged). The correction is computed from `acting_pose`.
     """
     result: object | None
     status_text: str
@@ -115,10 +146,43 @@ class TrackingOutput:
     crop_bounds: PixelBox | None = None
     stream: object = None
     previous_age_s: float | None = None
+    loop: LoopEstimate | None = None
+    deadband: DeadbandVerdict | None = None
 
     @property
     def status_code(self) -> int:
         return VERDICT_CODES[self.status_name]
+
+    @property
+    def fused(self):
+        """The fused estimate (``pose_fusion.FusedPose``: FusedToScanner) or None."""
+        return None if self.loop is None else self.loop.fused
+
+    @property
+    def predicted(self):
+        """The pose predicted ahead while the frame moves (``prediction.PredictedPose``) or None."""
+        return None if self.loop is None else self.loop.predicted
+
+    @property
+    def acting_pose(self) -> np.ndarray | None:
+        """The pose the correction is computed from: fused, else predicted, else `pose`."""
+        for estimate in (self.fused, self.predicted):
+            if estimate is not None:
+                return estimate.matrix
+        return self.pose
+
+    @property
+    def acting_covariance(self) -> np.ndarray | None:
+        """`acting_pose`'s covariance (6x6 in F, rad and mm; None when unknown)."""
+        for estimate in (self.fused, self.predicted):
+            if estimate is not None:
+                return estimate.covariance
+        return None if self.result is None else getattr(self.result, "covariance", None)
+
+    @property
+    def held(self) -> bool:
+        """The deadband kept the correction from the robot (verdict HELD)."""
+        return self.status_name == "HELD"
 
     def verdict(self, name: str) -> GateVerdict | None:
         return next((v for v in self.verdicts if v.name == name), None)
@@ -127,13 +191,39 @@ class TrackingOutput:
 @dataclass
 class _StreamState:
     """A stream's last accepted pose, the image and received times (s) of its slice, whether the
-    stream's latest slice was accepted (the tracking area is lost until one is) and whether it was
-    re-acquired (the log says so once per loss of continuity, not for every slice)."""
+    stream's latest slice was accepted (the tracking area is lost until one is), whether it was
+    re-acquired (the log says so once per loss of continuity, not for every slice) and its loop
+    state (``tracking.loop``)."""
     pose: np.ndarray
     acquired_time: float
     received_time: float
     last_accepted: bool = True
     reacquired: bool = False
+    loop: StreamLoop | None = None
+
+
+@dataclass
+class LoopStatistics:
+    """The loop's counts: corrections `held` by the deadband (`stale`: of them, because measured
+    before the last correction acted), `predicted` poses, and the fusion's `resets` by reason
+    (``loop.FusionReset`` values; a stream's first pose is not a reset)."""
+    held: int = 0
+    stale: int = 0
+    predicted: int = 0
+    resets: dict = field(default_factory=dict)
+
+    @property
+    def outliers(self) -> int:
+        return self.resets.get(FusionReset.OUTLIER.value, 0)
+
+    @property
+    def reset_count(self) -> int:
+        return sum(self.resets.values())
+
+    def describe(self) -> str:
+        resets = ", ".join(f"{n} {reason}" for reason, n in sorted(self.resets.items()))
+        return (f"held {self.held} ({self.stale} measured before the last correction acted), "
+                f"fusion resets {self.reset_count}{f' ({resets})' if resets else ''}")
 
 
 class TrackingPipeline:
@@ -143,7 +233,9 @@ class TrackingPipeline:
     continuity limits; pass another object with `register(image, previous=None)` to use a
     different one. `clock` returns the current time in seconds since the epoch (the image-age
     gate's "now"). At most `max_streams` streams keep a previous pose (the least recently used is
-    forgotten first); a front end calls `forget(stream)` when a stream ends.
+    forgotten first); a front end calls `forget(stream)` when a stream ends. `motion` is the
+    robot's motion as the front end reports it (``robot_motion.RobotMotion``, on the same clock);
+    `loop_statistics` counts what the loop held and reset.
     """
 
     def __init__(self, config: PipelineConfig | None = None, registrar=None, clock=time.time,
@@ -157,6 +249,9 @@ class TrackingPipeline:
                                     min_spots=self.config.min_spots).for_tubes(tubes)
         self.step_limits = StepLimits(max_translation_mm=self.config.max_translation_mm,
                                       max_rotation_deg=self.config.max_rotation_deg)
+        self.deadband = self.config.deadband()
+        self.motion = RobotMotion(self.config.settle_s, clock)
+        self.loop_statistics = LoopStatistics()
         # The area needs the registrar's model to predict where the spots fall: a registrar
         # without one tracks full images.
         model = getattr(self.registrar, "model", None)
@@ -226,9 +321,10 @@ class TrackingPipeline:
             return None, None
         return state, age
 
-    def _record(self, stream, output: TrackingOutput) -> bool:
-        """Keep `output` as `stream`'s latest slice; True when it is the stream's first
-        re-acquisition since a slice that was not re-acquired (what the log reports at INFO)."""
+    def _record(self, stream, output: TrackingOutput, loop: StreamLoop | None) -> bool:
+        """Keep `output` as `stream`'s latest slice (with its loop state); True when it is the
+        stream's first re-acquisition since a slice that was not re-acquired (what the log reports
+        at INFO)."""
         if stream is None:
             return False
         reacquired = output.result is not None and bool(getattr(output.result, "reacquired", ""))
@@ -237,7 +333,7 @@ class TrackingPipeline:
             first = reacquired and not (before is not None and before.reacquired)
             if output.pose is not None:
                 self._streams[stream] = _StreamState(output.pose, output.acquired_time, output.received_time,
-                                                     reacquired=reacquired)
+                                                     reacquired=reacquired, loop=loop)
                 self._streams.move_to_end(stream)
                 while len(self._streams) > self.max_streams:
                     self._streams.popitem(last=False)
@@ -257,6 +353,8 @@ class TrackingPipeline:
         acquired_time = received_time if acquired_time is None else float(acquired_time)
         t0 = time.perf_counter()
         with self._serial:
+            with self._lock:
+                known = stream is not None and stream in self._streams
             state, age = self._evidence(stream, received_time, acquired_time)
             previous = None if state is None else state.pose
             crop = None
@@ -265,13 +363,21 @@ class TrackingPipeline:
                     crop = self.area.crop_for(image, previous)
                 except Exception:  # a geometry the area cannot handle: the full image will do
                     log.exception("no tracking area for this slice")
-            output = self._process(crop.image if crop else image, received_time, acquired_time, previous)
+            output = self._register(crop.image if crop else image, received_time, acquired_time, previous)
             if crop is not None and output.pose is None:
                 log.debug("no pose in the tracking area, retrying the full image")
                 crop = None
-                output = self._process(image, received_time, acquired_time, previous)
+                output = self._register(image, received_time, acquired_time, previous)
             output.stream, output.previous_age_s = stream, age
-            first_reacquisition = self._record(stream, output)
+            loop = None
+            if output.pose is not None:
+                if crop is not None:
+                    # centre_mm is measured from pixel (0,0): the full image's, not the crop's
+                    output.result.thesis = thesis_parameters(output.pose, image.ijk_to_ras)
+                loop = self._estimate(output, stream, known, state, image.ijk_to_ras)
+                output = self._judge(output)
+                self._count(output)
+            first_reacquisition = self._record(stream, output, loop)
         if output.result is not None and getattr(output.result, "reacquired", ""):
             # a stream of unrelated slices re-acquires every slice: INFO when continuity is lost
             log.log(logging.INFO if first_reacquisition else logging.DEBUG, "stream %s re-acquired: %s", stream,
@@ -280,32 +386,67 @@ class TrackingPipeline:
             _log_refusal(output)
         if crop is not None:
             output.crop_bounds = crop.bounds
-            # centre_mm is measured from pixel (0,0): the full image's, not the crop's
-            output.result.thesis = thesis_parameters(output.pose, image.ijk_to_ras)
         output.processing_ms = (time.perf_counter() - t0) * 1e3
         return output
 
     def recheck(self, output: TrackingOutput) -> TrackingOutput:
-        """`output` judged again against the current target and clock: the correction and robot
-        gates for its pose, the registration and pose gates as they were (they depend on neither).
-        For a front end whose target changes between images (the Slicer module)."""
+        """`output` judged again against the current target, clock and robot motion: the correction,
+        robot gates and deadband for its pose (its loop estimate as it was), the registration and
+        pose gates as they were (they depend on none of these). For a front end whose target
+        changes between images (the Slicer module)."""
         if output.pose is None:
             return output
         kept = [v for v in output.verdicts if v.name in ("registration", "quality")]
-        t0 = time.perf_counter()
-        judged = self._judge(output.result, output.pose, kept, output.received_time, output.acquired_time, t0)
-        judged.stream, judged.previous_age_s, judged.crop_bounds = output.stream, output.previous_age_s, output.crop_bounds
+        judged = replace(output, verdicts=kept, correction=None, robot_ok=False, deadband=None)
+        judged = self._judge(judged)
         _log_refusal(judged)
         return judged
 
-    def _finish(self, name, text, verdicts, received_time, acquired_time, t0, result=None, pose=None,
-                correction=None, robot_ok=False) -> TrackingOutput:
-        return TrackingOutput(result=result, status_name=name, status_text=text,
-                              pose=pose, correction=correction, robot_ok=robot_ok, verdicts=verdicts,
-                              received_time=received_time, acquired_time=acquired_time,
-                              processing_ms=(time.perf_counter() - t0) * 1e3)
+    def _estimate(self, output: TrackingOutput, stream, known: bool, state, ijk_to_ras) -> StreamLoop | None:
+        """The loop's estimate for an accepted pose (``tracking.loop``), set on `output`; returns the
+        stream's new loop state (None for a lone slice, which keeps none)."""
+        result = output.result
+        covariance = getattr(result, "covariance", None)
+        if stream is None or state is None:
+            discontinuity = FusionReset.SCOPE if known else FusionReset.FIRST
+        elif getattr(result, "reacquired", ""):
+            discontinuity = FusionReset.REACQUIRED
+        elif not self.continuity.within(pose_difference(state.pose, output.pose)):
+            discontinuity = FusionReset.SCOPE
+        else:
+            discontinuity = None
+        estimate, loop = next_estimate(None if state is None else state.loop, output.pose, covariance,
+                                       output.acquired_time, self.motion.state(output.acquired_time), discontinuity)
+        if estimate.fused is not None:
+            estimate = replace(estimate, standard_errors=slice_standard_errors(
+                estimate.fused.matrix, estimate.fused.covariance, ijk_to_ras))
+        output.loop = estimate
+        if estimate.reset is not None and estimate.reset is not FusionReset.FIRST:
+            with self._lock:
+                resets = self.loop_statistics.resets
+                resets[estimate.reset.value] = resets.get(estimate.reset.value, 0) + 1
+            if estimate.reset is FusionReset.OUTLIER:
+                log.info("stream %s: pose %.1f chi2 from the fused estimate (limit %.1f): fusion reset", stream,
+                         estimate.chi2, CHI2_RESET)
+        return None if stream is None else loop
 
-    def _process(self, image, received_time, acquired_time, previous) -> TrackingOutput:
+    def _count(self, output: TrackingOutput) -> None:
+        with self._lock:
+            stats = self.loop_statistics
+            stats.predicted += output.predicted is not None
+            if output.held:
+                stats.held += 1
+                # a correction held for being stale never reached the deadband's own test
+                stats.stale += output.deadband is None
+
+    def _finish(self, name, text, verdicts, received_time, acquired_time, t0, result=None) -> TrackingOutput:
+        return TrackingOutput(result=result, status_name=name, status_text=text, pose=None, correction=None,
+                              robot_ok=False, verdicts=verdicts, received_time=received_time,
+                              acquired_time=acquired_time, processing_ms=(time.perf_counter() - t0) * 1e3)
+
+    def _register(self, image, received_time, acquired_time, previous) -> TrackingOutput:
+        """The registration and the pose gates: a refusal's output, or one with the pose (status
+        still to be judged, `_judge`)."""
         t0 = time.perf_counter()
         verdicts: list[GateVerdict] = []
         times = (verdicts, received_time, acquired_time, t0)
@@ -327,33 +468,50 @@ class TrackingPipeline:
         if not quality_verdict.ok:
             return self._finish("QUALITY", f"pose refused: {quality_verdict.reason}; {_quality_text(result)}",
                                 *times, result)
-        pose = orthonormalize(np.asarray(result.fiducial_to_scanner, dtype=float))
-        return self._judge(result, pose, verdicts, received_time, acquired_time, t0)
+        output = self._finish("OK", "", *times, result)
+        output.pose = orthonormalize(np.asarray(result.fiducial_to_scanner, dtype=float))
+        return output
 
-    def _judge(self, result, pose, verdicts, received_time, acquired_time, t0) -> TrackingOutput:
-        """The correction and robot gates for a pose the pose gates passed."""
-        times = (verdicts, received_time, acquired_time, t0)
-        quality = _quality_text(result)
+    def _judge(self, output: TrackingOutput) -> TrackingOutput:
+        """The correction, robot gates and deadband for a pose the pose gates passed (`output`,
+        changed in place and returned)."""
+        verdicts = output.verdicts
+        tracked = _quality_text(output.result)
+        loop_text = "" if output.loop is None else output.loop.describe()
+        if loop_text:
+            tracked += f"; {loop_text}"
         target = self.target
         if target is None:
             verdicts.append(GateVerdict("target", False, "no TargetToScanner received"))
-            return self._finish("OK", f"tracked; {quality}; no target", *times, result, pose)
+            return _status(output, "OK", f"tracked; {tracked}; no target")
         verdicts.append(GateVerdict("target", True))
 
-        correction = compute_correction(pose, target)
+        correction = compute_correction(output.acting_pose, target)
+        output.correction = correction
         step = self.step_limits.check(correction)
         verdicts.append(step)
-        age_verdict = self._image_age(acquired_time)
+        age_verdict = self._image_age(output.acquired_time)
         verdicts.append(age_verdict)
 
         corr_text = f"correction {correction.distance_mm:.2f} mm {correction.angle_deg:.2f} deg"
         if not step.ok:
-            return self._finish("STEP_LIMIT", f"tracked; {quality}; {corr_text} refused: {step.reason}",
-                                *times, result, pose, correction)
+            return _status(output, "STEP_LIMIT", f"tracked; {tracked}; {corr_text} refused: {step.reason}")
         if not age_verdict.ok:
-            return self._finish("IMAGE_AGE", f"tracked; {quality}; {corr_text} refused: {age_verdict.reason}",
-                                *times, result, pose, correction)
-        return self._finish("OK", f"tracked; {quality}; {corr_text}", *times, result, pose, correction, True)
+            return _status(output, "IMAGE_AGE", f"tracked; {tracked}; {corr_text} refused: {age_verdict.reason}")
+        motion = self.motion.state(output.acquired_time)
+        if motion.stale:
+            since = motion.since_correction_s
+            verdict = GateVerdict("deadband", False, f"measured before the last correction acted: image acquired "
+                                                     f"{abs(since) * 1e3:.0f} ms {'before' if since <= 0 else 'after'} "
+                                                     f"it went out (settle {self.motion.settle_s * 1e3:.0f} ms)")
+        else:
+            output.deadband = self.deadband.check(correction, output.acting_covariance)
+            verdict = output.deadband.gate()
+        verdicts.append(verdict)
+        if not verdict.ok:
+            return _status(output, "HELD", f"tracked; {tracked}; {corr_text} held: {verdict.reason}")
+        output.robot_ok = True
+        return _status(output, "OK", f"tracked; {tracked}; {corr_text}")
 
     def _image_age(self, acquired_time) -> GateVerdict:
         age = self._clock() - acquired_time
@@ -363,6 +521,10 @@ class TrackingPipeline:
         if age < -limit:
             return GateVerdict("image_age", False, f"image time {-age * 1e3:.0f} ms in the future: clocks out of step")
         return GateVerdict("image_age", True)
+
+def _status(output: TrackingOutput, name: str, text: str) -> TrackingOutput:
+    output.status_name, output.status_text = name, text
+    return output
 
 
 def _log_refusal(output: TrackingOutput) -> None:

@@ -14,6 +14,10 @@ Modes (`ScanPlaneFollower`):
   `margin_mm` (the motion between two slices) either way count. A candidate is kept until another
   one predicts an error smaller by `hysteresis` (the plane does not flicker between equals).
 
+The plane is placed by the pose the loop acts on (``TrackingOutput.acting_pose``): the fused pose
+while the frame is still, the pose predicted ahead by the loop's latency while it moves
+(``tracking.loop``), else the slice's.
+
 Safety: a plane comes only from an accepted pose that is continuous with its stream's previous one
 (``hint`` "continuity") or is the stream's first; the plane moves at most `PlaneStep` per update
 towards the one wanted; a refused slice, a re-acquired pose or a stream without a pose holds the
@@ -218,7 +222,8 @@ class ScanPlaneFollower:
         if not continuous and output.stream in self._streams:
             return self._hold("pose not continuous with the stream's previous one")
         self._streams.add(output.stream)
-        wanted = self._wanted(np.asarray(output.pose, float), target)
+        # the pose the loop acts on: fused while the frame is still, predicted ahead while it moves
+        wanted = self._wanted(np.asarray(output.acting_pose, float), target)
         self.plane = step_towards(self.plane, wanted, self.step)
         moved = "" if np.allclose(self.plane, wanted) else " (step-limited)"
         return PlaneDecision(self.plane, False, f"scan plane {self.mode}{moved}")

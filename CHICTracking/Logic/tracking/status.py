@@ -28,6 +28,7 @@ class StatusCode(IntEnum):
 
 VERDICT_CODES = {
     "OK": StatusCode.OK,                      # tracked (with or without a correction)
+    "HELD": StatusCode.OK,                    # tracked; the correction is nothing to correct (the deadband)
     "NOT_FOUND": StatusCode.NOT_FOUND,        # the registration refused the slice
     "QUALITY": StatusCode.ACCESS_DENIED,      # the pose gates refused the pose
     "STEP_LIMIT": StatusCode.OVERFLOW,        # the correction is larger than one step may be
