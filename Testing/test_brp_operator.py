@@ -7,7 +7,7 @@ import subprocess
 
 import pytest
 from support import chic_track, wait_for
-from test_igtl_sessions import PHASES, TARGET, Loop, moving
+from test_igtl_sessions import EVERY_POSE, PHASES, TARGET, Loop, moving
 from test_security_igtl import Peer
 
 from CHICTracking.Logic.core.transforms import pose_difference
@@ -24,7 +24,8 @@ BRISK = dict(ack_delay_s=0.05, completion_delay_s=0.1, move_s=0.3)
 def session(tmp_path):
     """session(travel_s, pace, **link) -> Loop: robot-sim that travels, `serve`'s server with the
     operator role on 127.0.0.1 only (anyone on loopback may connect, send images and targets), its
-    audit trail in a tracking database (`audit_rows()` reads it with `history --audit`)."""
+    audit trail in a tracking database (`audit_rows()` reads it with `history --audit`); no deadband,
+    so that NPOS keep flowing once the robot is in place (the procedure is under test, not the loop)."""
     made = []
 
     def make(travel_s=0.5, pace=Pace.OPERATOR, **link):
@@ -32,7 +33,7 @@ def session(tmp_path):
         anyone = PeerSet.parse(["127.0.0.0/8"])
         roles = PeerRoles(clients=anyone, images=anyone, targets=anyone, operators=PeerSet.parse(["127.0.0.1/32"]))
         loop = Loop("brp", robot_config=RobotSimConfig(protocol="brp", travel_s=travel_s, **BRISK),
-                    link_kwargs={"pace": pace, **link}, roles=roles, audit=audit.trail)
+                    link_kwargs={"pace": pace, **link}, roles=roles, audit=audit.trail, pipeline_config=EVERY_POSE)
         loop.audit = audit
         made.append(loop)
         return loop

@@ -74,7 +74,7 @@ def test_dicom_results_reach_clients_and_robot_through_the_gates(setup):
 
     assert storescu("127.0.0.1", server.port, fresh).returncode == 0
     assert server.worker.wait_idle(60)
-    assert wait_for(lambda: len(robot.events_of("recv")) >= N)
+    assert wait_for(lambda: len(robot.events_of("recv")) >= 1)
     messages = []
     assert wait_for(lambda: messages.extend(_drain(client)) or
                  sum(m.device_name == "CHICStatus" for m in messages) >= N)
@@ -82,7 +82,11 @@ def test_dicom_results_reach_clients_and_robot_through_the_gates(setup):
     assert names.count("FiducialToScanner") == N and names.count("Correction") == N
     statuses = [m for m in messages if m.device_name == "CHICStatus"]
     assert [s.code for s in statuses] == [1] * N
-    assert all("robot: Correction sent" in s.status_string for s in statuses)
+    # The series was acquired at once: the first image's correction goes to the robot; the others
+    # show the frame before it acted, and another correction from them would move the robot twice.
+    assert "robot: Correction sent" in statuses[0].status_string
+    assert all(s.error_name == "HELD" and "before the last correction acted" in s.status_string
+               for s in statuses[1:])
     rows = server.db.query("SELECT r.matrix, i.acquisition_time FROM results r JOIN images i"
                            " ON i.id = r.image_id ORDER BY i.id")
     poses = [m for m in messages if m.device_name == "FiducialToScanner"]
@@ -90,7 +94,8 @@ def test_dicom_results_reach_clients_and_robot_through_the_gates(setup):
         np.testing.assert_allclose(pose.matrix, json.loads(row["matrix"]), atol=1e-5)
     corrections = server.db.query("SELECT recipient, device_name, delivered FROM corrections ORDER BY id")
     assert [tuple(r) for r in corrections] == \
-        [("igtl-clients", "Correction", 1), (f"robot 127.0.0.1:{robot.port} (plain)", "Correction", 1)] * N
+        [("igtl-clients", "Correction", 1), (f"robot 127.0.0.1:{robot.port} (plain)", "Correction", 1)] + \
+        [("igtl-clients", "Correction", 1)] * (N - 1)
 
     # Images an hour old: tracked and stored, but the image-age gate keeps them from the robot.
     sent_before = len(robot.events_of("recv"))
@@ -101,4 +106,4 @@ def test_dicom_results_reach_clients_and_robot_through_the_gates(setup):
                  sum(m.device_name == "CHICStatus" for m in later) >= N)
     assert [m.code for m in later if m.device_name == "CHICStatus"] == [7] * N  # TIME_OUT
     assert len(robot.events_of("recv")) == sent_before
-    assert server.db.query("SELECT COUNT(*) FROM corrections WHERE recipient LIKE 'robot%'")[0][0] == N
+    assert server.db.query("SELECT COUNT(*) FROM corrections WHERE recipient LIKE 'robot%'")[0][0] == 1

@@ -282,7 +282,8 @@ def test_brp_robot_that_vanished_faults_reconnects_and_resumes_the_workflow(netn
 
     def scanner():   # a gated pose every 100 ms, as tracked slices would give
         while not stop.is_set():
-            link.offer(SimpleNamespace(pose=poses.start, robot_ok=True, acquired_time=time.time()))
+            link.offer(SimpleNamespace(pose=poses.start, acting_pose=poses.start, robot_ok=True,
+                                       acquired_time=time.time()))
             stop.wait(0.1)
 
     feeder = threading.Thread(target=scanner, daemon=True)

@@ -180,7 +180,7 @@ def test_brp_invalid_robot_poses_dropped_valid_one_kept_and_forwarded(brp):
 
 def test_brp_ack_echo_that_is_not_rigid_is_no_echo(brp):
     robot, link = brp(echo=lambda matrix: scaled_rotation(matrix))
-    link.offer(SimpleNamespace(pose=START, robot_ok=False))   # a gated pose: the session calibrates
+    link.offer(SimpleNamespace(pose=START, acting_pose=START, robot_ok=False))   # a gated pose: the session calibrates
     assert wait_for(lambda: link.faults)
     assert link.invalid_matrices == 1 and link.calibration is None
     assert "no ACK_0003 for CLB_0003 within 500 ms" in link.faults[0]
@@ -191,7 +191,7 @@ def test_brp_ack_echo_that_is_not_rigid_is_no_echo(brp):
 
 def test_brp_rigid_ack_echo_calibrates(brp):
     robot, link = brp()
-    link.offer(SimpleNamespace(pose=START, robot_ok=False))
+    link.offer(SimpleNamespace(pose=START, acting_pose=START, robot_ok=False))
     assert wait_for(lambda: link.calibration is not None)
     assert link.invalid_matrices == 0 and not link.faults
 

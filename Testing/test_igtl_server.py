@@ -54,7 +54,7 @@ def test_correction_passes_gates(start_slice):
     assert out.status_code == 1 and out.robot_ok
     expected = np.linalg.inv(START) @ TARGET
     np.testing.assert_allclose(out.correction.matrix[:3, 3], expected[:3, 3], atol=0.3)
-    assert [v.name for v in out.verdicts] == ["registration", "quality", "target", "step", "image_age"]
+    assert [v.name for v in out.verdicts] == ["registration", "quality", "target", "step", "image_age", "deadband"]
 
 
 def test_step_limit_refuses_robot(start_slice):

@@ -111,7 +111,8 @@ def test_best_sizes_its_candidate_slice_to_the_model_or_refuses():
     errors = candidates.predicted_error_mm(np.zeros(3))
     assert np.all((errors > 0) & (errors < 0.1)), errors
     follower = ScanPlaneFollower("best", zframe, candidates=candidates)
-    decision = follower.update(SimpleNamespace(pose=POSES.start, result=SimpleNamespace(ok=True, hint=""), stream="z"))
+    decision = follower.update(SimpleNamespace(pose=POSES.start, acting_pose=POSES.start,
+                                               result=SimpleNamespace(ok=True, hint=""), stream="z"))
     np.testing.assert_allclose(decision.plane, POSES.start @ candidates.planes[np.argmin(errors)], atol=1e-9)
     # the CHIC frame keeps the standard slice (its spots reach 17 mm)
     assert PlaneCandidates(MODEL, depths_mm=(0.0,), tilts_deg=(0.0,)).slice_shape == (96, 96)

@@ -10,6 +10,8 @@ and the tracking noise leave: robot-sim executes a step with a 5 % gain error pl
 one it corrects and the one before, which moved the robot), so its rotation is bounded by
 4 * sqrt(2) * the per-image axis standard error the core reports (plus the robot noise), its
 translation by 0.5 mm (the core's depth/centre errors are hundredths; 5 % of a 3 mm step is 0.15).
+Those are mostly within the deadband (tracking.deadband): the robot is sent a few corrections,
+then the rest are held while the still frame's slices are fused (FusedToScanner).
 """
 import re
 import subprocess
@@ -79,16 +81,19 @@ def test_every_image_was_tracked(loop):
     assert set(_column(table, "ok")) == {"1"}, _column(table, "reason")
 
 
-def test_the_loop_converges_after_the_first_move(loop):
+def test_the_loop_converges_after_the_first_move_then_holds(loop):
     table = loop.session.tableNode
     sent = [i for i, v in enumerate(_column(table, "correction_sent")) if v == "1"]
-    assert len(sent) >= 6
+    assert 1 <= len(sent) <= 6, sent
     distance = np.array(_column(table, "correction_distance_mm"), float)[sent]
     angle = np.array(_column(table, "correction_angle_deg"), float)[sent]
     axis_se = loop.lastResult.standard_errors["axis_deg"]
     angle_bound = 4 * np.sqrt(2) * axis_se + 3 * 0.05 * np.sqrt(3)
-    # Skip the first correction and the ones measured before the robot's first move arrived.
-    settled = slice(3, None)
     assert distance[0] > 4 * 0.5, "the simulators start at the target: nothing to correct, the test proves nothing"
-    assert distance[settled].max() < 0.5, distance
-    assert angle[settled].max() < angle_bound, (angle, angle_bound)
+    assert distance[1:].max(initial=0.0) < 0.5, distance
+    assert angle[1:].max(initial=0.0) < angle_bound, (angle, angle_bound)
+    # the last slices: the correction held (nothing to correct), the still frame fused
+    assert loop.lastResult.status_name == "HELD", loop.lastResult.status_text
+    assert "held" in loop.correctionStatus.reason and not loop.correctionStatus.ok
+    fused = loop.scene.GetFirstNodeByName("FusedToScanner")
+    assert fused is not None and loop.lastResult.output.fused.slices >= 2

@@ -93,8 +93,10 @@ def test_transverse_plane_goes_to_the_scanner_after_a_tracked_slice(live):
     assert np.linalg.norm(sent[:3, 3] - expected[:3, 3]) < CENTRE_TOL_MM
     assert angle_deg(sent[:3, 2], expected[:3, 2]) < ANGLE_TOL_DEG
     assert angle_deg(sent[:3, 0], expected[:3, 0]) < ANGLE_TOL_DEG
-    # the plane as the module's own pose puts it, and the node the connector pushed
-    np.testing.assert_allclose(sent, transverse_plane(world_matrix(logic.outputTransformNode()), PLANE_DEPTH_MM), atol=1e-4)
+    # the plane as the pose the module acts on puts it (the still frame's slices fused), and the node
+    # the connector pushed
+    acting = world_matrix(scene.GetFirstNodeByName("FusedToScanner"))
+    np.testing.assert_allclose(sent, transverse_plane(acting, PLANE_DEPTH_MM), atol=1e-4)
     np.testing.assert_allclose(sent, world_matrix(scene.GetFirstNodeByName("PLANE_0")), atol=1e-4)
     assert abs(planes[0].timestamp - logic.lastResult.time_s) < 1e-6
     status = scanner.messages(StatusMessage, "CHICScanPlane")[-1]

@@ -19,11 +19,17 @@ What the logic does with the scene:
   a timer) and, in scripts, at every new image or by `waitForTracking()`.
 - Spots as markups point lists, the fiducial's tube model under the output transform (``display``).
 - `setResliceDriver()` makes a slice view follow a transform (``reslice``).
-- `setCorrectionNodes()` keeps `Correction = inv(FiducialToScanner) · TargetToScanner` up to date,
-  written only when the pipeline's robot gates pass (step limits, image age) for the pose this
-  logic wrote and the current target (a target that is not rigid is refused, `BAD_TARGET`);
-  otherwise the node keeps its last value and `correctionStatus` says why. The gate sits before
-  the node because OpenIGTLinkIF sends an outgoing node on every modification.
+- `setCorrectionNodes()` keeps `Correction = inv(pose) · TargetToScanner` up to date, written only
+  when the pipeline's robot gates and its deadband pass (step limits, image age, something to
+  correct) for the pose this logic wrote and the current target (a target that is not rigid is
+  refused, `BAD_TARGET`); otherwise the node keeps its last value and `correctionStatus` says why
+  (HELD: within tolerance). The gate sits before the node because OpenIGTLinkIF sends an outgoing
+  node on every modification. The pose is the loop's (``tracking.loop``): while the robot holds the
+  frame still, the slices are fused and the node `FusedToScanner` holds the fused pose (world
+  RAS, beside FiducialToScanner, which stays the slice's); the correction is computed from it.
+  The loop hears of the robot from here: a Correction written while a plain robot connection is
+  open, or an NPOS the BRP link sent, is a correction sent; a change of the robot's
+  CURRENT_POSITION node (`processEvents`) is a motion; a BRP robot travelling is moving.
 - `connect()` opens the scanner or robot connection (``connections``) with the docs/design.md §5 names.
 - `targetOwner` says who set the Correction panel's target node last: ``operator`` (changed in the
   scene) or ``IP:port (robot connection)`` (a TargetToScanner the built-in connection received). A
@@ -76,6 +82,8 @@ from .volume import (crop_to_roi, node_named, set_world_matrix, slice_from_volum
 log = logging.getLogger(__name__)
 
 OUTPUT_TRANSFORM_NAME = "FiducialToScanner"
+FUSED_TRANSFORM_NAME = "FusedToScanner"
+ROBOT_POSITION_NAME = "CURRENT_POSITION"
 TARGET_TRANSFORM_NAME = "TargetToScanner"
 CORRECTION_TRANSFORM_NAME = "Correction"
 STATUS_NODE_NAME = "CHICStatus"
@@ -263,6 +271,7 @@ class CHICTrackingLogic:
             if key not in self._pipelines:
                 pipeline = TrackingPipeline(replace(self.config, fiducial=fiducial, method=method))
                 pipeline.set_target(self._target)
+                pipeline.motion.moving_probe = self._robot_travelling
                 self._pipelines[key] = pipeline
             return self._pipelines[key]
 
@@ -344,6 +353,7 @@ class CHICTrackingLogic:
         self.lastResult = result
         previous = self._written_poses.get(output_node.GetID())
         if result.ok:
+            self._write_fused(result)
             # Recorded before the write: the correction observer runs inside SetMatrixTransformToParent.
             self._written_poses[output_node.GetID()] = (result, "")
             output_node.SetAttribute(IMAGE_TIME_ATTRIBUTE, repr(result.time_s))
@@ -379,16 +389,47 @@ class CHICTrackingLogic:
         self.session.append(entry)
         self.sessionPlot.append(entry)
 
+    def _write_fused(self, result: TrackingResult) -> None:
+        """The fused pose of an accepted slice into FusedToScanner (world RAS), when there is one."""
+        fused = result.output.fused
+        if fused is None:
+            return
+        node = self.outputTransformNode(FUSED_TRANSFORM_NAME)
+        node.SetAttribute(IMAGE_TIME_ATTRIBUTE, repr(result.time_s))
+        set_world_matrix(node, orthonormalize(fused.matrix))
+
     def _offer_to_brp_robot(self, result: TrackingResult) -> None:
         """A BRP robot gets each slice as `serve` offers it: the pipeline's verdict against the
-        current target (the session keeps the pose for CALIBRATION, sends NPOS in MOVE_TO_TARGET)."""
+        current target (the session keeps the pose for CALIBRATION, sends NPOS in MOVE_TO_TARGET);
+        an NPOS sent is a correction sent for the loop."""
         robot = self._connections.get("robot")
         if not isinstance(robot, BRPConnection) or result.output is None:
             return
         output = result.output
-        if result.ok:
-            output = self._pipeline(result.fiducial, result.method).recheck(output)
-        robot.offer(output)
+        pipeline = self._pipeline(result.fiducial, result.method) if result.ok else None
+        if pipeline is not None:
+            output = pipeline.recheck(output)
+        verdict = robot.offer(output)
+        if pipeline is not None and verdict is not None and verdict.ok:
+            pipeline.motion.correction_sent(output.acquired_time)
+
+    def _robot_travelling(self) -> bool:
+        """The BRP robot may be on its way (the loop's `moving_probe`); False for a plain robot."""
+        robot = self._connections.get("robot")
+        session = robot.session if isinstance(robot, BRPConnection) else None
+        return session is not None and session.travelling
+
+    def _robot_position(self) -> None:
+        """The robot's CURRENT_POSITION node, as the robot connection last wrote it, to every pipeline's
+        loop (a change is a motion)."""
+        node = self.scene.GetFirstNodeByName(ROBOT_POSITION_NAME)
+        if node is None or not node.IsA("vtkMRMLLinearTransformNode") or "robot" not in self._connections:
+            return
+        matrix = world_matrix(node)
+        with self._pipeline_lock:
+            pipelines = list(self._pipelines.values())
+        for pipeline in pipelines:
+            pipeline.motion.position(matrix)
 
     def _update_status(self, result: TrackingResult) -> None:
         self._write_status(STATUS_NODE_NAME, result.status_code, result.status_name, result.status_text)
@@ -468,6 +509,7 @@ class CHICTrackingLogic:
         """Periodic work on the scene thread: connections' I/O, then finished live results."""
         for connection in self._connections.values():
             connection.poll()
+        self._robot_position()
         self.processTrackingResults()
 
     # ------------------------------------------------------------------ reslice
@@ -553,6 +595,11 @@ class CHICTrackingLogic:
             # The correction is expressed in the fiducial frame, so it is the node's own matrix.
             correction_node.SetMatrixTransformToParent(vtk_matrix_from_array(
                 orthonormalize(np.asarray(self.correctionStatus.correction.matrix, dtype=float))))
+            robot = self._connections.get("robot")
+            if robot is not None and not isinstance(robot, BRPConnection) and robot.state != "disconnected":
+                # a plain robot's connection sends the node as it changes: the robot was sent it
+                result = self._written_poses[track_node.GetID()][0]
+                self._pipeline(result.fiducial, result.method).motion.correction_sent(result.time_s)
 
     def _set_target(self, matrix) -> None:
         """Give every pipeline the target (None: none). Raises PoseError, leaving none, if not rigid."""
@@ -597,7 +644,7 @@ class CHICTrackingLogic:
         """Open the `role` ('scanner' or 'robot') connection: a client of host:port, or with
         `server` a server listening on port (0: any free port, see the returned connection's port).
 
-        The robot gets FiducialToScanner, Correction and CHICStatus as outgoing nodes unless
+        The robot gets FiducialToScanner, FusedToScanner, Correction and CHICStatus as outgoing nodes unless
         `outgoingNodes` says otherwise; the scanner bridge sends images and gets CHICStatus.
         `protocol` 'brp' (robot only): the BRP session of ``brp_link`` instead, which commands the
         robot's phases itself (`robotCommand` for the operator's) and needs the correction nodes
@@ -620,8 +667,8 @@ class CHICTrackingLogic:
             return connection
         if outgoingNodes is None:
             if role == "robot":
-                outgoingNodes = [self.outputTransformNode(), self.outputTransformNode(CORRECTION_TRANSFORM_NAME),
-                                 self.statusNode()]
+                outgoingNodes = [self.outputTransformNode(), self.outputTransformNode(FUSED_TRANSFORM_NAME),
+                                 self.outputTransformNode(CORRECTION_TRANSFORM_NAME), self.statusNode()]
             else:
                 outgoingNodes = [self.statusNode()]
         connection = self._connections.get(role)

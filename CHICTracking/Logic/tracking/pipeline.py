@@ -426,8 +426,11 @@ class TrackingPipeline:
                 resets = self.loop_statistics.resets
                 resets[estimate.reset.value] = resets.get(estimate.reset.value, 0) + 1
             if estimate.reset is FusionReset.OUTLIER:
-                log.info("stream %s: pose %.1f chi2 from the fused estimate (limit %.1f): fusion reset", stream,
-                         estimate.chi2, CHI2_RESET)
+                # news when a still frame's estimate goes; a frame that moves without the robot
+                # (breathing) fails every slice or two: DEBUG, as a re-acquisition's repeats are
+                held = state.loop.fused.slices
+                log.log(logging.INFO if held >= 3 else logging.DEBUG, "stream %s: pose %.1f chi2 from the estimate "
+                        "fused from %d slices (limit %.1f): fusion reset", stream, estimate.chi2, held, CHI2_RESET)
         return None if stream is None else loop
 
     def _count(self, output: TrackingOutput) -> None:
