@@ -12,6 +12,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/bench/accuracy.py
   Logic/bench/dicom_intake.py
   Logic/bench/dicom_memory.py
+  Logic/bench/loop.py
   Logic/bench/network.py
   Logic/bench/scan_plane.py
   Logic/bench/soak.py
@@ -38,6 +39,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/core/fiducial_model.py
   Logic/core/image_io.py
   Logic/core/kernel_cache.py
+  Logic/core/pose_covariance.py
   Logic/core/pose_model.py
   Logic/core/pose_thesis.py
   Logic/core/registration.py
@@ -84,6 +86,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/mrml/session.py
   Logic/mrml/volume.py
   Logic/sim/__init__.py
+  Logic/sim/closed_loop.py
   Logic/sim/demo.py
   Logic/sim/plane_following.py
   Logic/sim/robot_sim.py
@@ -91,8 +94,13 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/sim/scanner_sim.py
   Logic/sim/streams.py
   Logic/tracking/__init__.py
+  Logic/tracking/deadband.py
   Logic/tracking/latest_wins.py
+  Logic/tracking/loop.py
   Logic/tracking/pipeline.py
+  Logic/tracking/pose_fusion.py
+  Logic/tracking/prediction.py
+  Logic/tracking/robot_motion.py
   Logic/tracking/scan_plane.py
   Logic/tracking/status.py
   Logic/tracking/tracking_area.py

@@ -73,6 +73,10 @@ def test_one_row_per_tracked_slice_the_last_max_rows_against_the_truth(session):
         np.testing.assert_array_equal(plotted, [getattr(r.thesis, name) for r in results[-MAX_ROWS:]])
         se = np.array([r.standard_errors[name] for r in results[-MAX_ROWS:]])
         assert np.all(np.abs(plotted - truth[:, k]) < SE_FACTOR * se), (name, plotted, se)
+        # beside it, the fused pose's (the frame moves 1 mm a slice: each one starts the fusion again)
+        fused = column(table, f"fused_{name}")
+        np.testing.assert_array_equal(fused, [getattr(r.output.loop.thesis, name) for r in results[-MAX_ROWS:]])
+        assert all(r.output.fused.slices == 1 for r in results[-MAX_ROWS:])
     corrections = [compute_correction(pose, target) for pose in poses[-MAX_ROWS:]]
     np.testing.assert_allclose(column(table, "correction_mm"), [c.distance_mm for c in corrections], atol=MM_TOL)
     np.testing.assert_allclose(column(table, "correction_deg"), [c.angle_deg for c in corrections], atol=DEG_TOL)

@@ -194,7 +194,15 @@ def test_the_page_shows_the_live_session(browser, session):
     assert abs(float(text(browser, "correction-mm")) - correction.distance_mm) < 5 * np.hypot(se["depth_mm"], se["centre_x_mm"]) + 0.006
     assert abs(float(text(browser, "correction-deg")) - correction.angle_deg) < 5 * np.hypot(se["axis_deg"], se["spin_deg"]) + 0.006
     gates = browser.execute_script("return [...document.querySelectorAll('#gates tr')].map(r => [r.dataset.gate, r.cells[0].textContent])")
-    assert gates == [[name, "✔"] for name in ("registration", "quality", "target", "step", "image_age", "robot workphase")]
+    assert gates == [[name, "✔"] for name in ("registration", "quality", "target", "step", "image_age", "deadband",
+                                              "robot workphase")]
+    # the fused pose beside the slice's: the frame moves (a breathing trajectory the robot does not
+    # report), so the chi2 test keeps starting it again, or it holds a few slices
+    fused = view["fused"]
+    assert fused is not None and fused["slices"] >= 1
+    assert text(browser, "fused-info").startswith(f"fused: {fused['slices']} slice")
+    for key in THESIS:
+        assert float(text(browser, f"fused-{key}")) == pytest.approx(fused["thesis"][key], abs=0.006)
 
     # a refusal and its reason appear, as CHICStatus said them
     frame = feed.frame

@@ -177,6 +177,12 @@ class TrackingResult:
         return f"{self.spots} spots, RMS {self.rms_residual_mm:.3f} mm, {self.processing_ms:.0f} ms"
 
 
+def _fused_thesis(result: TrackingResult):
+    """The fused pose's thesis parameters of an accepted result (None: not fused)."""
+    loop = None if result.output is None else result.output.loop
+    return None if loop is None or loop.fused is None else loop.thesis
+
+
 @dataclass
 class CorrectionStatus:
     """Whether the Correction node holds the correction for the current poses, and why not."""
@@ -385,7 +391,8 @@ class CHICTrackingLogic:
             processing_ms=result.processing_ms, thesis=result.thesis, pose=result.matrix, correction_sent=sent,
             correction=corr.matrix if corr is not None else None,
             correction_distance_mm=corr.distance_mm if corr is not None else float("nan"),
-            correction_angle_deg=corr.angle_deg if corr is not None else float("nan"))
+            correction_angle_deg=corr.angle_deg if corr is not None else float("nan"),
+            fused_thesis=_fused_thesis(result))
         self.session.append(entry)
         self.sessionPlot.append(entry)
 

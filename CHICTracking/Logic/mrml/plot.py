@@ -1,5 +1,6 @@
 """The session as a Slicer plot chart: depth, elevation, direction, twist and the correction's size
-against time, to look at rather than read.
+against time, to look at rather than read; beside each thesis parameter of the slice, the same of
+the still frame's fused pose (``tracking.loop``; dashed, NaN where nothing was fused).
 
 `SessionPlot` keeps a vtkMRMLTableNode (`TABLE_NAME`) with one row per tracked slice (a pose that
 passed the gates) -- only the last `max_rows`, so that a long live session does not grow the scene
@@ -29,7 +30,18 @@ SERIES = (
     ("correction_mm", "correction (mm)", (0.95, 0.6, 0.1)),
     ("correction_deg", "correction (deg)", (0.4, 0.4, 0.4)),
 )
+# the fused pose's, dashed (FUSED_PREFIX + the slice's column)
+FUSED_PREFIX = "fused_"
+FUSED_SERIES = tuple((FUSED_PREFIX + column, f"fused {name}", colour) for column, name, colour in SERIES[:4])
+SERIES = SERIES + FUSED_SERIES
 COLUMNS = (TIME_COLUMN,) + tuple(column for column, _, _ in SERIES)
+
+
+def _fused_values(entry) -> dict:
+    """The fused pose's columns of a row: its thesis parameters, NaN where nothing was fused."""
+    fused = getattr(entry, "fused_thesis", None)
+    return {column: float("nan") if fused is None else float(getattr(fused, column[len(FUSED_PREFIX):]))
+            for column, _, _ in FUSED_SERIES}
 
 
 class SessionPlot:
@@ -69,6 +81,8 @@ class SessionPlot:
             series.SetPlotType(slicer.vtkMRMLPlotSeriesNode.PlotTypeScatter)
             series.SetMarkerStyle(slicer.vtkMRMLPlotSeriesNode.MarkerStyleNone)
             series.SetColor(*colour)
+            if column.startswith(FUSED_PREFIX):
+                series.SetLineStyle(slicer.vtkMRMLPlotSeriesNode.LineStyleDash)
             chart.AddAndObservePlotSeriesNodeID(series.GetID())
         chart.SetTitle("CHIC Tracking session")
         chart.SetXAxisTitle("time (s)")
@@ -93,7 +107,7 @@ class SessionPlot:
         values = {TIME_COLUMN: entry.time_s - self._start_s, "depth_mm": thesis.depth_mm,
                   "elevation_deg": thesis.elevation_deg, "direction_deg": thesis.direction_deg,
                   "twist_deg": thesis.twist_deg, "correction_mm": entry.correction_distance_mm,
-                  "correction_deg": entry.correction_angle_deg}
+                  "correction_deg": entry.correction_angle_deg, **_fused_values(entry)}
         table = node.GetTable()
         for name in COLUMNS:
             table.GetColumnByName(name).InsertNextValue(float(values[name]))

@@ -45,7 +45,9 @@ COLUMN_NAMES = tuple(name for name, _ in _COLUMNS)
 
 @dataclass
 class SessionEntry:
-    """One row. Unknown numbers are NaN; matrices are 4x4 arrays or None."""
+    """One row. Unknown numbers are NaN; matrices are 4x4 arrays or None. `fused_thesis`: the thesis
+    parameters of the still frame's fused pose (``tracking.loop``) for the plot, None when nothing
+    was fused (not a column of the table)."""
     time_s: float
     frame: int
     source: str
@@ -60,6 +62,7 @@ class SessionEntry:
     correction: np.ndarray | None = None
     correction_distance_mm: float = float("nan")
     correction_angle_deg: float = float("nan")
+    fused_thesis: object = None
 
 
 def _matrix_text(matrix) -> str:

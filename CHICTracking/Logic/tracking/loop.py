@@ -60,13 +60,15 @@ class StreamLoop:
 class LoopEstimate:
     """For one accepted pose: the `fused` estimate (None: not fused), the `predicted` pose (None:
     not predicted), why fusion started again with it (`reset`, None when it joined or nothing was
-    fused), the χ² of its test (`chi2`), the robot `motion` it was taken in and the fused pose's
-    `standard_errors` (the registration's keys, mm and degrees, in this slice; None without fusion)."""
+    fused), the χ² of its test (`chi2`), the robot `motion` it was taken in, and the fused pose's
+    thesis parameters (`thesis`, ``core.thesis_parameters.ThesisParameters``) and `standard_errors`
+    (the registration's keys, mm and degrees), both in this slice; None without fusion."""
     fused: FusedPose | None
     predicted: PredictedPose | None
     reset: FusionReset | None
     chi2: float | None
     motion: MotionState
+    thesis: object = field(default=None, compare=False)
     standard_errors: dict | None = field(default=None, compare=False)
 
     def describe(self) -> str:

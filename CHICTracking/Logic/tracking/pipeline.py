@@ -418,8 +418,9 @@ class TrackingPipeline:
         estimate, loop = next_estimate(None if state is None else state.loop, output.pose, covariance,
                                        output.acquired_time, self.motion.state(output.acquired_time), discontinuity)
         if estimate.fused is not None:
-            estimate = replace(estimate, standard_errors=slice_standard_errors(
-                estimate.fused.matrix, estimate.fused.covariance, ijk_to_ras))
+            fused = estimate.fused
+            estimate = replace(estimate, thesis=thesis_parameters(fused.matrix, ijk_to_ras),
+                               standard_errors=slice_standard_errors(fused.matrix, fused.covariance, ijk_to_ras))
         output.loop = estimate
         if estimate.reset is not None and estimate.reset is not FusionReset.FIRST:
             with self._lock:

@@ -89,7 +89,7 @@ class SupervisionFeed:
             self._frame += 1
             frame = self._frame
             if plane is not None and plane.plane is not None:
-                self._plane = (plane.plane, output.pose, frame)
+                self._plane = (plane.plane, output.acting_pose, frame)
             self._frames[frame] = (image, output, published, now, plane, self._plane)
             while len(self._frames) > self._frames_kept:
                 old, _ = self._frames.popitem(last=False)

@@ -9,11 +9,14 @@ dicom-serve without OpenIGTLink) into the page's view of that frame:
   full image, also when a tracking-area crop was registered;
 - the thesis parameters and their standard errors (mm, degrees), the RMS residual (mm), the
   CHICStatus verdict as sent and every gate's verdict with its reason, the correction (mm, degrees);
+- ``fused``: the still frame's fused pose beside the slice's (``tracking.loop``): how many slices,
+  its thesis parameters and standard errors in this slice, why fusion started again with this
+  slice; None when nothing was fused (the frame moving, a refused slice);
 - ``image``: rows, columns, pixel spacing (mm), the tube radius (mm) and the default display window
   (the 1st and 99.8th percentiles of the pixels, so that the bright tubes do not wash out the
   background).
 `history_point(output, published, frame)` is the small record of one frame that the page's time
-plots and refusal list keep. `scan_plane_view(mode, decision, plane)` is the scan plane after a
+plots and refusal list keep (the fused pose's thesis parameters as ``fused_depth_mm`` …). `scan_plane_view(mode, decision, plane)` is the scan plane after a
 frame (``serve --scan-plane``): FOLLOWED or HELD and why, and the last plane sent (its centre, unit
 normal, and tilt from the frame's axis).
 Times are seconds since the epoch.
@@ -62,11 +65,32 @@ def display_window(pixels: np.ndarray) -> list:
 
 
 def _thesis(result) -> dict | None:
-    t = getattr(result, "thesis", None)
+    return _thesis_values(getattr(result, "thesis", None))
+
+
+def _thesis_values(t) -> dict | None:
     if t is None:
         return None
     values = (t.depth_mm, t.centre_mm[0], t.centre_mm[1], t.elevation_deg, t.direction_deg, t.twist_deg)
     return {key: _number(v) for key, v in zip(THESIS_KEYS, values)}
+
+
+def fused_view(output) -> dict | None:
+    """The fused pose of one frame as the page shows it beside the slice's (module docstring)."""
+    loop = getattr(output, "loop", None)
+    if loop is None or loop.fused is None:
+        return None
+    errors = loop.standard_errors
+    return {"slices": int(loop.fused.slices), "thesis": _thesis_values(loop.thesis),
+            "standard_errors": None if errors is None else {k: _number(v) for k, v in errors.items()},
+            "reset": "" if loop.reset is None else loop.reset.value}
+
+
+def _fused_history(output) -> dict:
+    """The fused pose's thesis parameters for the time plots (None each without one)."""
+    view = fused_view(output)
+    thesis = (view or {}).get("thesis") or {}
+    return {f"fused_{key}": thesis.get(key) for key in ("depth_mm", "elevation_deg", "direction_deg", "twist_deg")}
 
 
 def _correction(correction) -> dict | None:
@@ -116,6 +140,7 @@ def frame_view(image: SliceImage, output, published, model: FiducialModel, frame
         "thesis": _thesis(result),
         "standard_errors": None if errors is None else {k: _number(v) for k, v in errors.items()},
         "correction": _correction(output.correction),
+        "fused": fused_view(output),
         "pose": None if output.pose is None else [[_number(v, 6) for v in row] for row in output.pose],
         "image": {"rows": int(rows), "cols": int(cols), "spacing_mm": [_number(s) for s in image.spacing_mm],
                   "window": display_window(image.pixels), "source": image.source,
@@ -138,7 +163,8 @@ def history_point(output, published, frame: int) -> dict:
             "depth_mm": thesis.get("depth_mm"), "elevation_deg": thesis.get("elevation_deg"),
             "direction_deg": thesis.get("direction_deg"), "twist_deg": thesis.get("twist_deg"),
             "correction_mm": None if correction is None else _number(correction.distance_mm),
-            "correction_deg": None if correction is None else _number(correction.angle_deg)}
+            "correction_deg": None if correction is None else _number(correction.angle_deg),
+            **_fused_history(output)}
 
 
 def scan_plane_view(mode: str | None, decision, plane) -> dict | None:

@@ -88,6 +88,7 @@ function showNumbers(view) {
     setText(`se-${key}`, errors ? fmt(errors[key], 3) : "–");
   }
   setText("se-axis_deg", errors ? fmt(errors.axis_deg, 3) : "–");
+  showFused(view.fused);
   setText("rms", fmt(view.rms_mm, 3));
   setText("spots", view.registered || view.spots_found ? String(view.spots_found) : "–");
   setText("hint", view.hint ? `symmetry: ${view.hint}` : "");
@@ -108,6 +109,18 @@ function showNumbers(view) {
   showScanPlane(view.scan_plane);
   const time = new Date(view.acquired_time * 1000).toLocaleTimeString();
   setText("frame-info", `frame ${view.frame} · ${time} · ${fmt(view.processing_ms, 1)} ms` + (view.image.crop ? " · tracking area" : ""));
+}
+
+// the still frame's slices fused (what the correction is computed from), beside the slice's own pose
+function showFused(fused) {
+  const thesis = fused && fused.thesis, errors = fused && fused.standard_errors;
+  for (const key of THESIS) {
+    setText(`fused-${key}`, thesis ? fmt(thesis[key], key.endsWith("deg") ? 2 : 3) : "–");
+    setText(`fused-se-${key}`, errors ? fmt(errors[key], 3) : "–");
+  }
+  setText("fused-se-axis_deg", errors ? fmt(errors.axis_deg, 3) : "–");
+  setText("fused-info", !fused ? "not fused (the frame moves, or no accepted pose)"
+    : `fused: ${fused.slices} slice${fused.slices === 1 ? "" : "s"}` + (fused.reset ? ` (started again: ${fused.reset})` : ""));
 }
 
 // the scan plane after the newest frame (serve --scan-plane): FOLLOWED or HELD and why, and the last
@@ -308,7 +321,7 @@ function drawPlots() {
   // the last two minutes, or the whole session while it is shorter
   const t1 = points[points.length - 1].t, t0 = Math.max(points[0].t, t1 - PLOT_SPAN_S);
   const recent = points.filter((p) => p.t >= t0);
-  for (const key of PLOTS) drawPlot($(`plot-${key}`), recent, [[key, "#9fc4ff", []]], t0, t1);
+  for (const key of PLOTS) drawPlot($(`plot-${key}`), recent, [[key, "#9fc4ff", []], [`fused_${key}`, "#52d273", [4, 3]]], t0, t1);
   drawPlot($("plot-correction"), recent, [["correction_mm", "#ffd24a", []], ["correction_deg", "#ffa060", [4, 3]]], t0, t1);
 }
 
