@@ -1,4 +1,5 @@
-"""The loop: the deadband's rule, the fused pose's honesty, a step corrected, a stale image held.
+"""The loop: the deadband's rule, the fused pose's honesty and resets, a step corrected, a stale
+image held.
 
 The deadband is judged on corrections of known size and covariance (pure). The rest runs real
 registrations of simulated slices: the closed loop on a virtual clock (``sim.closed_loop``, robot-sim's
@@ -18,6 +19,7 @@ from CHICTracking.Logic.sim.closed_loop import SETTLED_MM, LoopScenario, run_clo
 from CHICTracking.Logic.sim.demo import demo_poses
 from CHICTracking.Logic.tracking.deadband import Deadband, correction_covariance
 from CHICTracking.Logic.tracking.pipeline import TrackingPipeline
+from CHICTracking.Logic.tracking.pose_fusion import fuse, start_fusion
 
 SHAPE = (96, 96)
 GEOMETRY = standard_geometry(SHAPE)
@@ -78,6 +80,33 @@ def test_correction_covariance_is_the_scatter_of_corrections():
     sd = np.sqrt(np.diag(predicted))
     assert np.allclose(np.sqrt(np.diag(np.cov(parts.T))), sd, rtol=0.08)
     assert np.allclose(np.corrcoef(parts.T), predicted / np.outer(sd, sd), atol=0.08)
+
+
+def test_a_pose_the_chi2_test_throws_out_keeps_the_part_that_agrees():
+    """Pure fusion on a known covariance: 20 poses of a still frame, then one moved 2 mm (its rotation
+    agrees: the rotation is kept, the translation is the new pose's), one turned 2 deg about F's
+    origin (the translation is kept), one moved and turned (nothing is kept)."""
+    rng = np.random.default_rng(7)
+    cov = np.diag(np.r_[np.radians([0.12, 0.15, 0.03]), 0.004, 0.004, 0.04] ** 2)
+    estimate = start_fusion(retract(TARGET, rng.multivariate_normal(np.zeros(6), cov)), cov, 0.0)
+    for k in range(1, 20):
+        estimate = fuse(estimate, retract(TARGET, rng.multivariate_normal(np.zeros(6), cov)), cov, 0.2 * k).fused
+    assert estimate.slices == 20
+    for disturbance, kept in (([0, 0, 0, 2.0, 0, 0], "rotation"), ([np.radians(2.0), 0, 0, 0, 0, 0], "translation"),
+                              ([np.radians(2.0), 0, 0, 2.0, 0, 0], "")):
+        moved = retract(TARGET, disturbance)
+        pose = retract(moved, rng.multivariate_normal(np.zeros(6), cov))
+        update = fuse(estimate, pose, cov, 4.0)
+        assert update.outlier and update.kept == kept and update.fused.slices == 1
+        error = tangent(moved, update.fused.matrix)
+        if kept:
+            part = slice(0, 3) if kept == "rotation" else slice(3, 6)
+            # the kept part as precise as the 20 slices made it, not as one slice's
+            sd = np.sqrt(np.diag(update.fused.covariance))[part]
+            assert np.all(sd < 0.5 * np.sqrt(np.diag(cov))[part])
+            assert np.all(np.abs(error[part]) < 4 * sd), (kept, error, sd)
+        else:
+            np.testing.assert_allclose(update.fused.matrix, pose)
 
 
 def test_two_mm_step_is_corrected_within_three_frames(registrar):

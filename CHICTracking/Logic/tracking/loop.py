@@ -12,7 +12,8 @@ robot's motion (``robot_motion.MotionState``):
 * the frame is *still*: the pose joins the stream's fused estimate (``pose_fusion``) when there is
   one of the same motion epoch and the pose continues the previous one (same scope, not
   re-acquired, within the continuity limits); otherwise a new estimate starts with it and
-  `LoopEstimate.reset` says why (`FusionReset`). A pose the χ² test throws out starts one too.
+  `LoopEstimate.reset` says why (`FusionReset`). A pose the χ² test throws out starts one too
+  (keeping the part of the old one that agreed: `LoopEstimate.kept`).
 
 The correction and the deadband then use the fused pose when there is one, else the prediction,
 else the slice's own pose (``TrackingOutput.acting_pose``). Poses FiducialToScanner (4x4, RAS,
@@ -70,6 +71,7 @@ class LoopEstimate:
     motion: MotionState
     thesis: object = field(default=None, compare=False)
     standard_errors: dict | None = field(default=None, compare=False)
+    kept: str = ""   # after a chi2 outlier: the part of the old estimate that agreed and was kept
 
     def describe(self) -> str:
         """The loop's part of CHICStatus ("" when there is nothing to say)."""
@@ -80,7 +82,8 @@ class LoopEstimate:
         if self.fused is None:
             return "moving: not fused" if self.motion.moving else ""
         if self.reset is FusionReset.OUTLIER:
-            return f"fusion reset: chi2 {self.chi2:.1f} > {CHI2_RESET:.1f}"
+            kept = f", its {self.kept} kept" if self.kept else ""
+            return f"fusion reset: chi2 {self.chi2:.1f} > {CHI2_RESET:.1f}{kept}"
         if self.fused.slices < 2:
             return ""
         se = self.standard_errors or {}
@@ -121,6 +124,8 @@ def next_estimate(loop: StreamLoop | None, pose, covariance, acquired_time: floa
         fused, chi2 = start_fusion(timed.matrix, timed.covariance, acquired_time), None
     else:
         update = fuse(loop.fused, timed.matrix, timed.covariance, acquired_time)
-        fused, chi2 = update.fused, update.chi2
+        fused, chi2, kept = update.fused, update.chi2, update.kept
         reset = FusionReset.OUTLIER if update.outlier else None
+        return (LoopEstimate(fused, None, reset, chi2, motion, kept=kept),
+                StreamLoop(fused, motion.epoch, timed, False))
     return LoopEstimate(fused, None, reset, chi2, motion), StreamLoop(fused, motion.epoch, timed, False)

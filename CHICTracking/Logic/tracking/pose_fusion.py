@@ -10,7 +10,11 @@ The estimate is X with the information Λ = Σᵢ Σᵢ⁻¹ of the slices it ho
 
 * χ² test: when νᵀ(Σ_X + Σ_Z)⁻¹ν exceeds `CHI2_RESET` (the 1 − 10⁻³ quantile of χ²(6), 22.46) the
   pose disagrees with the estimate (the frame moved, a bad slice): the estimate starts again from Z
-  and the update says so (`FusionUpdate.outlier`).
+  and the update says so (`FusionUpdate.outlier`). When one part agrees — the rotation's 3-dof test
+  (ν_rᵀ S_rr⁻¹ ν_r against `CHI2_PART`, χ²(3) at 1 − 10⁻³, 16.27) passes while the translation's
+  fails, or the other way round — that part of the estimate is kept (`FusionUpdate.kept`): a frame
+  knocked or drifting along a line still turns as it did, and its rotation stays known from every
+  slice; the estimate restarts from Z with the information of the kept part only as its prior.
 * Otherwise Λ' = Λ + Σ_Z⁻¹ and X' = X · exp(Λ'⁻¹ Σ_Z⁻¹ ν): the information-weighted mean of the
   poses in the tangent space at the current estimate.
 
@@ -33,7 +37,9 @@ from scipy.stats import chi2 as chi2_dist
 from ..core.pose_covariance import retract, tangent
 
 CHI2_RESET = float(chi2_dist.isf(1e-3, 6))
+CHI2_PART = float(chi2_dist.isf(1e-3, 3))
 SYSTEMATIC_SHARE = 0.15
+_PARTS = {"rotation": slice(0, 3), "translation": slice(3, 6)}
 
 
 @dataclass(frozen=True)
@@ -52,11 +58,12 @@ class FusedPose:
 @dataclass(frozen=True)
 class FusionUpdate:
     """One pose fused: the new estimate `fused`; `outlier` when the χ² test threw the old estimate
-    away (the new one holds this pose alone); `chi2` the test's statistic (None: nothing to test
-    against)."""
+    away (the new one holds this pose alone, but for the part `kept`: "rotation", "translation" or
+    ""); `chi2` the test's statistic (None: nothing to test against)."""
     fused: FusedPose
     outlier: bool = False
     chi2: float | None = None
+    kept: str = ""
 
 
 def start_fusion(pose, covariance, acquired_time: float) -> FusedPose:
@@ -70,13 +77,36 @@ def fuse(estimate: FusedPose, pose, covariance, acquired_time: float) -> FusionU
     """`estimate` with one more pose of the same still frame (module docstring)."""
     cov = np.asarray(covariance, float)
     innovation = tangent(estimate.matrix, pose)
-    chi2 = float(innovation @ np.linalg.solve(estimate.covariance + cov, innovation))
-    if chi2 > CHI2_RESET:
+    spread = estimate.covariance + cov
+    chi2 = float(innovation @ np.linalg.solve(spread, innovation))
+    if chi2 <= CHI2_RESET:
+        return FusionUpdate(_updated(estimate, estimate.information, innovation, cov, estimate.slices + 1,
+                                     estimate.first_time, acquired_time), chi2=chi2)
+    kept = _agreeing_part(innovation, spread)
+    if not kept:
         return FusionUpdate(start_fusion(pose, cov, acquired_time), outlier=True, chi2=chi2)
+    part = _PARTS[kept]
+    prior = np.zeros((6, 6))
+    prior[part, part] = np.linalg.inv(np.linalg.inv(estimate.information)[part, part])
+    return FusionUpdate(_updated(estimate, prior, innovation, cov, 1, acquired_time, acquired_time),
+                        outlier=True, chi2=chi2, kept=kept)
+
+
+def _updated(estimate: FusedPose, prior, innovation, cov, slices: int, first_time, acquired_time) -> FusedPose:
+    """`estimate` moved to the information-weighted mean of its `prior` information (at the estimate)
+    and the new pose (at `innovation`, covariance `cov`)."""
     weight = np.linalg.inv(cov)
-    information = estimate.information + weight
+    information = prior + weight
     step = np.linalg.solve(information, weight @ innovation)
     share = SYSTEMATIC_SHARE ** 2
-    fused = FusedPose(retract(estimate.matrix, step), (1 - share) * np.linalg.inv(information) + share * cov,
-                      information, estimate.slices + 1, estimate.first_time, float(acquired_time))
-    return FusionUpdate(fused, chi2=chi2)
+    return FusedPose(retract(estimate.matrix, step), (1 - share) * np.linalg.inv(information) + share * cov,
+                     information, slices, float(first_time), float(acquired_time))
+
+
+def _agreeing_part(innovation, spread) -> str:
+    """The one part ("rotation", "translation") whose own 3-dof χ² test passes when the other's
+    fails; "" when both or neither pass."""
+    passes = {name: float(innovation[p] @ np.linalg.solve(spread[p, p], innovation[p])) <= CHI2_PART
+              for name, p in _PARTS.items()}
+    agreeing = [name for name, ok in passes.items() if ok]
+    return agreeing[0] if len(agreeing) == 1 else ""
