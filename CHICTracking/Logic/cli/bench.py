@@ -90,7 +90,7 @@ def add_subcommand(subparsers) -> None:
                                           "frame and a 2 mm step; robot moves, final distance, time to settle, RMS "
                                           "of the single-slice and the fused pose against the truth, fusion resets; "
                                           "then the still frame's fused pose after 30 slices against one slice, "
-                                          "and its standard errors against its scatter. About 15 s.")
+                                          "and its standard errors against its scatter. About 20 s.")
     p.add_argument("--frames", type=int, default=loop.frames, help="frames per case (%(default)s)")
     p.add_argument("--still-runs", type=int, default=loop.still_runs, help="seeds of the still case (%(default)s)")
     p.add_argument("--drift-mm-s", type=float, default=loop.drift_mm_s, metavar="MM/S",
