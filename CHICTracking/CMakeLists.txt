@@ -26,6 +26,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/cli/fiducial.py
   Logic/cli/main.py
   Logic/cli/network.py
+  Logic/cli/port_file.py
   Logic/cli/progress.py
   Logic/cli/register.py
   Logic/cli/simulate.py
@@ -46,6 +47,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/core/simulate.py
   Logic/core/spot_detection.py
   Logic/core/spot_model.py
+  Logic/core/target_error.py
   Logic/core/thesis_parameters.py
   Logic/core/transforms.py
   Logic/dicom/__init__.py

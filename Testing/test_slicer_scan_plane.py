@@ -11,7 +11,7 @@ TRANSFORM carries float32.
 import numpy as np
 import pytest
 import slicer
-from test_slicer_connections import pump
+from support.slicer_scene import pump
 
 from CHICTracking.Logic.core.fiducial_model import FiducialModel
 from CHICTracking.Logic.igtl.messages import StatusMessage, TransformMessage, image_message_from_slice
@@ -95,7 +95,7 @@ def test_transverse_plane_goes_to_the_scanner_after_a_tracked_slice(live):
     assert angle_deg(sent[:3, 0], expected[:3, 0]) < ANGLE_TOL_DEG
     # the plane as the pose the module acts on puts it (the still frame's slices fused), and the node
     # the connector pushed
-    acting = world_matrix(scene.GetFirstNodeByName("FusedToScanner"))
+    acting = world_matrix(scene.GetFirstNodeByName("FiducialToScannerFused"))
     np.testing.assert_allclose(sent, transverse_plane(acting, PLANE_DEPTH_MM), atol=1e-4)
     np.testing.assert_allclose(sent, world_matrix(scene.GetFirstNodeByName("PLANE_0")), atol=1e-4)
     assert abs(planes[0].timestamp - logic.lastResult.time_s) < 1e-6

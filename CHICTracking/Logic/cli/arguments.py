@@ -6,12 +6,16 @@ import logging
 import signal
 import sys
 import time
+from enum import Enum
 from typing import NamedTuple
 
 from ..igtl.brp_procedure import Pace
 from ..igtl.brp_protocol import BRPTimeouts
+from ..core.registration import TARGET_TOLERANCE_MM
+from ..core.target_error import PointFrame, TargetPoint
 from ..igtl.brp_session import BRPSettings
 from ..tracking.pipeline import PipelineConfig
+from .port_file import remove_port_file, write_port_file
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +45,30 @@ def parse_address(text: str, default_host: str = "127.0.0.1") -> Address:
     if not 0 <= number <= 65535:
         raise argparse.ArgumentTypeError(f"port out of range: {text!r}")
     return Address(host.strip("[]") or default_host, number)
+
+
+def add_target_point_arguments(parser, without: str, default_mm: float = PipelineConfig.max_target_error_mm) -> None:
+    """--target-fiducial or --target-ras, and --max-target-error-mm: the point whose predicted error
+    is reported and decides the precision (`target_point_from_arguments`); ``without`` says what
+    decides when neither is given."""
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--target-fiducial", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                       help="a point fixed to the fiducial (mm, fiducial frame; a tool's tip): its predicted error is "
+                            f"reported and decides the precision instead of the axis and spin standard errors ({without})")
+    where.add_argument("--target-ras", type=float, nargs=3, metavar=("R", "A", "S"),
+                       help="... or a point in scanner RAS (mm): the point of the fiducial the pose puts there")
+    parser.add_argument("--max-target-error-mm", type=float, default=default_mm,
+                        help=f"precision at the target point: its predicted 1σ error at most this (mm, %(default)s: "
+                             f"then {TARGET_TOLERANCE_MM:g} mm at the target is a 3σ event)")
+
+
+def target_point_from_arguments(args) -> TargetPoint | None:
+    """The `TargetPoint` of `add_target_point_arguments` options, or None without one."""
+    if args.target_fiducial is not None:
+        return TargetPoint(tuple(args.target_fiducial), PointFrame.FIDUCIAL)
+    if args.target_ras is not None:
+        return TargetPoint(tuple(args.target_ras), PointFrame.SCANNER)
+    return None
 
 
 def add_gate_arguments(parser, defaults: PipelineConfig) -> None:
@@ -76,6 +104,8 @@ def add_gate_arguments(parser, defaults: PipelineConfig) -> None:
     parser.add_argument("--continuity-deg", type=float, default=defaults.continuity_deg,
                         help="... and this rotation (degrees, %(default)s); otherwise the image normal "
                              "decides the symmetry, as for a lone slice")
+    add_target_point_arguments(parser, "none: the TargetToScanner's origin while a target is set, else the axis "
+                                       "and spin standard errors", defaults.max_target_error_mm)
 
 
 def config_from_arguments(args) -> PipelineConfig:
@@ -87,7 +117,8 @@ def config_from_arguments(args) -> PipelineConfig:
                           continuity_mm=args.continuity_mm, continuity_deg=args.continuity_deg,
                           hint_ras=tuple(args.hint_ras) if args.hint_ras else None,
                           deadband_sigma=args.deadband_sigma, min_step_mm=args.min_step_mm,
-                          min_step_deg=args.min_step_deg)
+                          min_step_deg=args.min_step_deg, target_point=target_point_from_arguments(args),
+                          max_target_error_mm=args.max_target_error_mm)
 
 
 def add_robot_arguments(parser, robot_help: str = "robot controller (it is the server)") -> None:
@@ -187,6 +218,21 @@ def add_log_level_argument(parser, default: str = "warning") -> None:
     parser.add_argument("--log-level", type=str.lower, choices=LOG_LEVELS, default=default)
 
 
+# `serve` and `dicom-serve` log alike. At INFO a line for: the start-up (the banner, on stdout), each
+# connection and association, each refusal (serve: the first of each verdict or robot refusal kind
+# in a minute, with the count so far -- its images come tens a second; dicom-serve: each image,
+# tracked or refused, one line), and the statistics every --stats-s while they change.
+SERVER_LOG_LEVEL = "info"
+STATISTICS_EVERY_S = 60.0
+
+
+def add_server_log_arguments(parser) -> None:
+    """`--log-level` and `--stats-s` of the two servers, with one default for both."""
+    add_log_level_argument(parser, default=SERVER_LOG_LEVEL)
+    parser.add_argument("--stats-s", type=float, default=STATISTICS_EVERY_S,
+                        help="log the statistics line this often while it changes (s, %(default)g; 0: only at the end)")
+
+
 def setup_logging(level: str) -> None:
     """Log records to stderr, one line each, at ``level`` (one of LOG_LEVELS) and above."""
     logging.basicConfig(level=getattr(logging, level.upper()),
@@ -239,16 +285,50 @@ class StopSignals:
             log.info("%s: stopping", self.received)
 
 
-def serve_until_stopped(command: str, start, banner, address, duration_s: float | None = None) -> bool:
+class Served(Enum):
+    """How `serve_until_stopped` ended."""
+    NOT_LISTENING = "not listening"        # start() failed: nothing to stop; the command exits 2
+    STOPPED = "stopped"                    # a stop signal or the duration: stop in order, exit 0
+    NO_PORT_FILE = "no port file"          # listening, but --port-file could not be written: stop, exit 2
+
+
+def serve_until_stopped(command: str, start, banner, address, duration_s: float | None = None,
+                        statistics=None, every_s: float = 0.0, port_file=None, ports=None) -> Served:
     """Start a server and keep it until SIGINT/SIGTERM or `duration_s`: `start()` binds `address`
-    and returns the port it got; `banner(port)` is the line printed once it listens. False, after a
-    one-line error on stderr, when it cannot listen (the command then exits 2)."""
+    and returns the port it got; `banner(port)` is the line printed once it listens, and
+    `ports(port)` the ports written to `port_file` (--port-file, `port_file.py`; None: none) then,
+    and removed from it at the stop. Meanwhile `statistics()` (optional: the statistics line) is
+    logged every `every_s` s (0: never) when it has changed since the last time. A one-line error
+    on stderr when it cannot listen or write the port file."""
     with StopSignals() as stop:
         try:
             port = start()
         except OSError as exc:
             print(f"chic-track {command}: cannot listen on {address}: {exc}", file=sys.stderr)
-            return False
+            return Served.NOT_LISTENING
+        if port_file is not None:
+            try:
+                write_port_file(port_file, ports(port))
+            except OSError as exc:
+                print(f"chic-track {command}: cannot write --port-file {port_file}: {exc.strerror or exc}", file=sys.stderr)
+                return Served.NO_PORT_FILE
         print(banner(port), flush=True)
-        stop.wait(duration_s)
-    return True
+        try:
+            end = None if duration_s is None else time.monotonic() + duration_s
+            period = every_s if statistics is not None and every_s > 0 else None
+            logged = statistics() if period else ""   # the banner said it all so far
+            while True:
+                left = None if end is None else end - time.monotonic()
+                if stop.received or (left is not None and left <= 0):
+                    break
+                waits = [w for w in (period, left) if w is not None]
+                stop.wait(min(waits) if waits else None)
+                if period is not None and not stop.received and (end is None or time.monotonic() < end):
+                    line = statistics()
+                    if line != logged:
+                        log.info("statistics: %s", line)
+                        logged = line
+        finally:
+            if port_file is not None:
+                remove_port_file(port_file)
+    return Served.STOPPED

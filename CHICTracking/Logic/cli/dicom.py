@@ -6,14 +6,15 @@
         [--memory-budget-mb MIB] [--memory-wait-s S]
         [--igtl-listen HOST:PORT [--robot HOST:PORT --protocol plain|brp]
          [--client IP/CIDR ...] [--image-from IP/CIDR ...] [--target-from IP/CIDR ...]] [gate options]
-        [--web HOST:PORT [--web-token TOKEN]]
+        [--web HOST:PORT [--web-token TOKEN]] [--port-file PATH]
     chic-track history --db PATH [--session ID | --all] [--csv | --json] [--refusals | --audit]
     chic-track replay --db PATH [--session ID] [--to HOST:PORT] [--speed X] [--device NAME] [--poses]
     chic-track bench-dicom [--images 60] [--size 160] [--rate HZ] [--no-crop] [--storescu-nagle] [--json]
 
 `history` writes one record per received image (``dicom.database.history_rows``): with ``--json``
 (default) one JSON object per line; with ``--csv`` a header row, the matrix flattened to
-``m00..m33``, ``centre_mm`` to ``centre_x_mm``/``centre_y_mm`` and ``crop`` to ``crop_i0..crop_j1``.
+``m00..m33``, ``centre_mm`` to ``centre_x_mm``/``centre_y_mm``, ``crop`` to ``crop_i0..crop_j1`` and
+``target_error_axes_mm`` to ``target_error_axis1_mm..target_error_axis3_mm``.
 ``history --refusals`` lists the data sets refused on receipt instead (``dicom.database.refusal_rows``):
 one line per refusal (time, sender, SOP Instance UID, C-STORE status, whole reason), or ``--json`` /
 ``--csv`` of its fields. ``history --audit`` lists the audit trail instead (``dicom.database.audit_rows``):
@@ -40,13 +41,15 @@ from ..dicom.intake import STATUS_NAMES
 from ..dicom.memory_budget import DEFAULT_BUDGET_BYTES, MIB
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
 from ..tracking.status import StatusCode
-from .arguments import (Address, add_gate_arguments, add_log_level_argument, add_robot_arguments, add_role_arguments,
-                        add_web_arguments, config_from_arguments, parse_address, robot_from_arguments,
-                        roles_from_arguments, serve_until_stopped, setup_logging, start_supervision,
-                        supervision_from_arguments)
+from .arguments import (Address, Served, add_gate_arguments, add_robot_arguments, add_role_arguments,
+                        add_server_log_arguments, add_web_arguments, config_from_arguments, parse_address,
+                        robot_from_arguments, roles_from_arguments, serve_until_stopped, setup_logging,
+                        start_supervision, supervision_from_arguments)
+from .port_file import add_port_file_argument
 from .progress import say_compiling
 
 _CSV_MATRIX = [f"m{r}{c}" for r in range(4) for c in range(4)]
+_CSV_TARGET_AXES = [f"target_error_axis{k}_mm" for k in (1, 2, 3)]
 
 
 def add_subcommand(subparsers) -> None:
@@ -88,7 +91,8 @@ def add_subcommand(subparsers) -> None:
     add_web_arguments(p)
     p.add_argument("--drain-s", type=float, default=10.0,
                    help="on shutdown, wait this long for queued images to be tracked")
-    add_log_level_argument(p, default="info")
+    add_server_log_arguments(p)
+    add_port_file_argument(p, ("dicom", "igtl", "web"))
     p.set_defaults(func=run_dicom_serve)
 
     p = subparsers.add_parser("history", help="export poses and errors from a tracking database",
@@ -158,7 +162,7 @@ def run_dicom_serve(args) -> int:
         igtl = args.igtl_listen
         igtl_text = f" igtl {igtl._replace(port=server.tracking_server.port)}" if igtl else ""
         return (f"dicom-serve listening on {args.listen._replace(port=bound)} aet {args.aet} "
-                f"session {server.session_id}{igtl_text}")
+                f"session {server.session_id}{igtl_text} store {server.store_dir}")
 
     web = supervision_from_arguments(args, server.pipeline.registrar.model)
     if web is not None:
@@ -167,7 +171,18 @@ def run_dicom_serve(args) -> int:
         if not start_supervision("dicom-serve", web):
             server.discard()
             return 2
-    if not serve_until_stopped("dicom-serve", server.start, banner, args.listen):
+    def ports(bound):
+        listening = {"dicom": bound}
+        if args.igtl_listen:
+            listening["igtl"] = server.tracking_server.port
+        if web is not None:
+            listening["web"] = web.port
+        return listening
+
+    served = serve_until_stopped("dicom-serve", server.start, banner, args.listen,
+                                 statistics=lambda: session_statistics(args.db, server.session_id),
+                                 every_s=args.stats_s, port_file=args.port_file, ports=ports)
+    if served is Served.NOT_LISTENING:
         server.discard()   # a failed start leaves no database or store folder it created
         if web is not None:
             web.stop()
@@ -176,7 +191,7 @@ def run_dicom_serve(args) -> int:
     if web is not None:
         web.stop()
     print(session_statistics(args.db, server.session_id), flush=True)
-    return 0
+    return 2 if served is Served.NO_PORT_FILE else 0
 
 
 def _policy(args):
@@ -198,7 +213,8 @@ def _tls_context(args):
 
 
 def session_statistics(db_path, session_id: int) -> str:
-    """The statistics line of a `dicom-serve` session, read back from its closed database."""
+    """The statistics line of a `dicom-serve` session, read back from its database: logged while
+    it runs (--stats-s), printed once it is closed."""
     # not connect_readonly: a read-only connection cannot fold the WAL back in, and would leave
     # the -wal and -shm files the server's close has just removed
     conn = connect(db_path)
@@ -223,13 +239,15 @@ def csv_columns() -> list[str]:
             cols += ["centre_x_mm", "centre_y_mm"]
         elif name == "crop":
             cols += ["crop_i0", "crop_i1", "crop_j0", "crop_j1"]
+        elif name == "target_error_axes_mm":
+            cols += _CSV_TARGET_AXES
         else:
             cols.append(name)
     return cols
 
 
 def csv_record(row: dict) -> dict:
-    out = {k: v for k, v in row.items() if k not in ("matrix", "centre_mm", "crop")}
+    out = {k: v for k, v in row.items() if k not in ("matrix", "centre_mm", "crop", "target_error_axes_mm")}
     matrix = row.get("matrix")
     for n, name in enumerate(_CSV_MATRIX):
         out[name] = matrix[n // 4][n % 4] if matrix else None
@@ -237,6 +255,7 @@ def csv_record(row: dict) -> dict:
     out["centre_x_mm"], out["centre_y_mm"] = centre
     crop = row.get("crop") or (None, None, None, None)
     out["crop_i0"], out["crop_i1"], out["crop_j0"], out["crop_j1"] = crop
+    out.update(zip(_CSV_TARGET_AXES, row.get("target_error_axes_mm") or (None, None, None)))
     return out
 
 

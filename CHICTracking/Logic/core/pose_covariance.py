@@ -1,19 +1,22 @@
-"""A pose's covariance in the fiducial frame, and the tangent space it lives in.
+"""A pose's covariance in the fiducial frame: the one tangent-space convention poses are compared in.
 
-The registration's fit gives its covariance over a *left* perturbation of FiducialToPlane about
-the slice's plane origin (``pose_model``): ``rigid(exp(δθ), δt) · FiducialToPlane``. That frame
-changes with every slice (another plane, another crop). Poses of one frame seen in different slices
-are compared in the *fiducial frame* instead: a right perturbation
+The fit (``pose_model.refine_pose``) gives its 6x6 covariance over a *left* perturbation of
+FiducialToPlane about the slice's plane origin: ``rigid(exp(δθ), δt) · FiducialToPlane``. That
+frame changes with every slice, crop and scanner frame. Here the covariance is carried over a
+*right* perturbation in the fiducial frame F, about F's origin:
 
-    FiducialToScanner · rigid(exp(ξθ), ξt)      ξ = (ξθ rad, ξt mm), in F, about F's origin,
+    FiducialToScanner · rigid(exp(ξθ), ξt)      ξ = (ξθ rad, ξt mm), components along F's axes,
 
-which is the same for every slice plane, scanner frame and crop. It is also the correction's own
-frame: ``Correction = inv(FiducialToScanner) · TargetToScanner`` moves by ``rigid(exp(−ξθ), −ξt)``
-on the left when the pose moves by ξ on the right, so the correction's covariance (near zero) is the
-pose's fiducial-frame covariance.
+rotation first, which means the same for every slice plane, scanner frame and crop. Its users:
 
-`tangent(a, b)` is the ξ that takes pose `a` to pose `b` in this parameterisation (exact: the
-rotation vector of inv(a)·b and its translation), `retract(a, ξ)` its inverse.
+* a point x_F fixed to F (a tool's tip, a target) moves by ``ξθ × x_F + ξt`` in F, so its
+  covariance is a linear map of this one (``core.target_error``);
+* poses of one frame seen in different slices are compared and fused in it (``tracking.fusion``):
+  `tangent(a, b)` is the ξ that takes pose `a` to pose `b` (exact: the rotation vector of
+  inv(a)·b and its translation), `retract(a, ξ)` its inverse;
+* it is also the correction's own frame: ``Correction = inv(FiducialToScanner) · TargetToScanner``
+  moves by ``rigid(exp(−ξθ), −ξt)`` on the left when the pose moves by ξ on the right, so the
+  correction's covariance (near zero) is the pose's fiducial-frame covariance.
 """
 from __future__ import annotations
 
@@ -26,7 +29,7 @@ from .transforms import exp_so3, invert_rigid, log_so3, plane_to_scanner, rigid,
 def adjoint(matrix) -> np.ndarray:
     """The 6x6 that carries a perturbation (δθ, δt) through ``matrix`` = (R, p):
     ``matrix · rigid(exp(ξθ), ξt) · inv(matrix) = rigid(exp(δθ), δt)`` to first order, with
-    δθ = R ξθ and δt = R ξt + p × R ξθ."""
+    δθ = R ξθ and δt = R ξt + p × R ξθ (rad, mm)."""
     m = np.asarray(matrix, float)
     r, p = m[:3, :3], m[:3, 3]
     out = np.zeros((6, 6))
@@ -38,7 +41,8 @@ def adjoint(matrix) -> np.ndarray:
 
 def fiducial_frame_covariance(fiducial_to_plane, plane_covariance) -> np.ndarray:
     """The 6x6 covariance over a right perturbation in F (rad, mm; module docstring) of a pose whose
-    fit gave `plane_covariance` over a left perturbation of `fiducial_to_plane` about the plane origin."""
+    fit gave `plane_covariance` over a left perturbation of `fiducial_to_plane` (4x4, mm) about the
+    plane origin."""
     to_f = adjoint(invert_rigid(fiducial_to_plane))
     return to_f @ np.asarray(plane_covariance, float) @ to_f.T
 

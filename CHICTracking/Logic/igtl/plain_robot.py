@@ -41,6 +41,7 @@ from .robot_reports import (
     RobotRefusal,
     RobotVerdict,
     RobotView,
+    describe_reply,
 )
 from .transport import IGTLClient
 
@@ -118,7 +119,10 @@ class PlainRobotLink:
         return f"plain: {self.sent} Correction(s) sent"
 
     def view(self) -> RobotView:
-        return RobotView(RobotProtocol.PLAIN, None, statistics=self.describe())
+        with self._lock:
+            status = self.robot_status
+        reply = "" if status is None else describe_reply(status)
+        return RobotView(RobotProtocol.PLAIN, None, last_reply=reply, statistics=self.describe())
 
     def _state(self, state, detail):
         if state == "connected":

@@ -13,9 +13,10 @@ Wire names (docs/design.md §5; all frames scanner RAS, mm):
                                 STATUS CHIC_OPERATOR (1 done, 13 not now and why, 10 unknown
                                 command, 5 NOT_PERMITTED without the role); audited;
 - out TRANSFORM FiducialToScanner  the tracked pose (this slice's), only when the pose gates passed;
-- out TRANSFORM FusedToScanner  the slices of a still frame fused (``tracking.pose_fusion``; the
-                                name is FiducialToScanner fused, within the 20 bytes a device name has),
-                                after each accepted pose while the robot holds the frame still;
+- out TRANSFORM FiducialToScannerFus  FiducialToScannerFused (``tracking.pose_fusion.FUSED_NAME``)
+                                in the 20 bytes a device name has (``messages.wire_device_name``):
+                                the slices of a still frame fused, after each accepted pose while
+                                the robot holds the frame still;
 - out TRANSFORM Correction      inv(pose) @ TargetToScanner, the pose being the fused one when there
                                 is one (else predicted while the frame moves, else the slice's:
                                 ``TrackingOutput.acting_pose``), when a fresh pose passed the pose
@@ -62,10 +63,13 @@ is replaced before it was tracked is counted in `stats.skipped` and answered wit
 
 Gates before anything reaches a robot: see ``tracking.pipeline`` (registration ok, RMS residual,
 spot count, step limits, image age, the deadband) and the robot link (plain: link up; BRP:
-MOVE_TO_TARGET). Every refusal goes out as CHICStatus and into the log; a correction the deadband
-holds is CHICStatus 1 HELD. The loop hears of the robot from here: each correction (or NPOS) the
-robot link sent and each CURRENT_POSITION it reports go to the pipeline's `motion`, and a BRP
-robot travelling counts as moving (``tracking.robot_motion``).
+MOVE_TO_TARGET). Every refusal goes out as CHICStatus and into `stats.refused`; a correction the
+deadband holds is CHICStatus 1 HELD. Images come at tens a second, so the log has no line per
+image: a refused slice is logged at INFO the first of its verdict in a minute, with how many so
+far, and so is a robot refusal the first of its kind (every one at DEBUG). The loop hears of the
+robot from here: each correction (or NPOS) the robot link sent and each CURRENT_POSITION it
+reports go to the pipeline's `motion`, and a BRP robot travelling counts as moving
+(``tracking.robot_motion``).
 """
 from __future__ import annotations
 
@@ -78,17 +82,21 @@ import numpy as np
 from ..core.errors import ConfigurationError
 from ..core.transforms import orthonormalize
 from ..tracking.pipeline import TrackingOutput, TrackingPipeline
+from ..tracking.pose_fusion import FUSED_NAME
 from ..tracking.status import VERDICT_CODES, StatusCode
 from .access import PeerRoles, TargetOwner
 from .audit import ACCEPTED, EVICTED, REFUSED, RELEASED, SENT, AuditTrail, peer_text
 from .brp_procedure import OperatorCommand
 from .crc import crc64
-from .messages import ProtocolError, StatusMessage, TransformMessage, slice_from_image_message
+from .messages import ProtocolError, StatusMessage, TransformMessage, slice_from_image_message, wire_device_name
 from .robot_link import RobotLinkSpec
 from .robot_reports import LinkState, RobotCallbacks, RobotVerdict
+from .throttle import LogThrottle
 from .transport import IGTLServer, Limits
 
 log = logging.getLogger(__name__)
+
+FUSED_DEVICE_NAME = wire_device_name(FUSED_NAME)   # "FiducialToScannerFus"
 
 # What only the robot says; from a client such a message is an impostor's, never a robot report.
 ROBOT_REPORTS = ("CURRENT_POSITION", "CURRENT_STATUS", "REACHABLE_TARGET", "TARGET")
@@ -110,7 +118,7 @@ class ServerStats:
     corrections_sent: int = 0
     robot_sent: int = 0
     planes_sent: int = 0        # PLANE_0 sent (--scan-plane)
-    fused_sent: int = 0         # FusedToScanner sent
+    fused_sent: int = 0         # FiducialToScannerFused sent
     held: int = 0               # corrections the deadband kept from the robot (CHICStatus HELD)
     not_permitted: int = 0      # messages outside their sender's role (NOT_PERMITTED)
     targets_refused: int = 0    # TargetToScanner refused: owned by another peer, not rigid
@@ -165,6 +173,7 @@ class TrackingServer:
         self._stop = False
         self._link = None   # the last robot link state, told to every client that connects later
         self._robot_stopped = False
+        self._refusal_log = LogThrottle()   # a line a minute per verdict and per robot refusal kind
         self.server = IGTLServer(host, port, on_message=self._received, on_connect=self._connected,
                                  on_disconnect=self._disconnected, allow=self.roles, limits=limits,
                                  on_refused=self._refused, on_evicted=self._evicted)
@@ -410,7 +419,12 @@ class TrackingServer:
                 log.exception("tracking a slice failed")
 
     def _track(self, image, received_time, acquired, stream):
-        output = self.pipeline.process(image, received_time=received_time, acquired_time=acquired, stream=stream)
+        # this server logs refusals itself, a line a minute per verdict: the images come too fast for one each
+        output = self.pipeline.process(image, received_time=received_time, acquired_time=acquired, stream=stream,
+                                       log_refusal=False)
+        if output.status_code != StatusCode.OK:
+            self._log_refusal(("slice", output.status_name), "slice refused (%s): %s", output.status_name,
+                              output.status_text)
         self.stats.tracked += 1
         self.stats.processing_ms.append(output.processing_ms)
         if len(self.stats.processing_ms) > 10000:
@@ -451,7 +465,7 @@ class TrackingServer:
         """Send one `TrackingOutput` (tracked here or elsewhere) out as `serve` does.
 
         To every connected client: TRANSFORM FiducialToScanner when `output.pose` is set (the
-        pipeline's pose gates passed), FusedToScanner when `output.fused` is, TRANSFORM
+        pipeline's pose gates passed), FiducialToScannerFused when `output.fused` is, TRANSFORM
         Correction (orthonormalized) when
         `output.correction` is set; and STATUS CHICStatus to the image's sender (`sender`, the id of
         its connection) and the clients that send no images, or to every client when `sender` is
@@ -467,7 +481,7 @@ class TrackingServer:
             self.server.broadcast(TransformMessage(output.pose, device_name="FiducialToScanner", timestamp=acquired))
         if output.fused is not None:
             self.server.broadcast(TransformMessage(orthonormalize(output.fused.matrix),
-                                                   device_name="FusedToScanner", timestamp=acquired))
+                                                   device_name=FUSED_DEVICE_NAME, timestamp=acquired))
         correction = None
         if output.correction is not None:
             correction = orthonormalize(np.asarray(output.correction.matrix, dtype=float))
@@ -486,10 +500,15 @@ class TrackingServer:
                 # every tracking gate passed, the robot side refused: that is this slice's verdict
                 code, name = robot_verdict.code, robot_verdict.gate.upper()
                 text += f"; robot refused: {robot_verdict.reason}"
-                log.info("robot gate refused: %s", robot_verdict.reason)
+                self._log_refusal(("robot", robot_verdict.kind), "robot gate refused: %s", robot_verdict.reason)
         self._answer_image(sender, code, name, text, acquired)
         return Published(clients=clients, correction=correction, robot_verdict=robot_verdict, status_code=code,
                          status_name=name, status_text=text)
+
+    def _log_refusal(self, key, message: str, *args) -> None:
+        """A refusal's line: INFO the first of `key` in a minute, with the count so far, else DEBUG."""
+        first = self._refusal_log.should_log(key)
+        log.log(logging.INFO if first else logging.DEBUG, message + " (%d so far)", *args, self._refusal_log.count(key))
 
     def _audit_robot_send(self, output, verdict) -> None:
         # plain robots get the correction, BRP robots the measured pose (NPOS): both were computed

@@ -25,7 +25,7 @@ What the logic does with the scene:
   refused, `BAD_TARGET`); otherwise the node keeps its last value and `correctionStatus` says why
   (HELD: within tolerance). The gate sits before the node because OpenIGTLinkIF sends an outgoing
   node on every modification. The pose is the loop's (``tracking.loop``): while the robot holds the
-  frame still, the slices are fused and the node `FusedToScanner` holds the fused pose (world
+  frame still, the slices are fused and the node `FiducialToScannerFused` holds the fused pose (world
   RAS, beside FiducialToScanner, which stays the slice's); the correction is computed from it.
   The loop hears of the robot from here: a Correction written while a plain robot connection is
   open, or an NPOS the BRP link sent, is a correction sent; a change of the robot's
@@ -66,6 +66,7 @@ from ..igtl.audit import AuditTrail
 from ..igtl.brp_procedure import OperatorCommand, Pace
 from ..tracking.latest_wins import LatestWinsWorker
 from ..tracking.pipeline import PipelineConfig, TrackingOutput, TrackingPipeline
+from ..tracking.pose_fusion import FUSED_NAME
 from ..tracking.status import VERDICT_CODES
 from .brp_link import BRPConnection
 from .connections import (IMAGE_TIME_ATTRIBUTE, SENDER_ATTRIBUTE, STATUS_CODE_ATTRIBUTE, STATUS_NAME_ATTRIBUTE,
@@ -82,7 +83,7 @@ from .volume import (crop_to_roi, node_named, set_world_matrix, slice_from_volum
 log = logging.getLogger(__name__)
 
 OUTPUT_TRANSFORM_NAME = "FiducialToScanner"
-FUSED_TRANSFORM_NAME = "FusedToScanner"
+FUSED_TRANSFORM_NAME = FUSED_NAME   # FiducialToScannerFused (on OpenIGTLink its first 20 bytes)
 ROBOT_POSITION_NAME = "CURRENT_POSITION"
 TARGET_TRANSFORM_NAME = "TargetToScanner"
 CORRECTION_TRANSFORM_NAME = "Correction"
@@ -392,12 +393,12 @@ class CHICTrackingLogic:
             correction=corr.matrix if corr is not None else None,
             correction_distance_mm=corr.distance_mm if corr is not None else float("nan"),
             correction_angle_deg=corr.angle_deg if corr is not None else float("nan"),
-            fused_thesis=_fused_thesis(result))
+            standard_errors=result.standard_errors, fused_thesis=_fused_thesis(result))
         self.session.append(entry)
         self.sessionPlot.append(entry)
 
     def _write_fused(self, result: TrackingResult) -> None:
-        """The fused pose of an accepted slice into FusedToScanner (world RAS), when there is one."""
+        """The fused pose of an accepted slice into FiducialToScannerFused (world RAS), when there is one."""
         fused = result.output.fused
         if fused is None:
             return
@@ -651,7 +652,7 @@ class CHICTrackingLogic:
         """Open the `role` ('scanner' or 'robot') connection: a client of host:port, or with
         `server` a server listening on port (0: any free port, see the returned connection's port).
 
-        The robot gets FiducialToScanner, FusedToScanner, Correction and CHICStatus as outgoing nodes unless
+        The robot gets FiducialToScanner, FiducialToScannerFused, Correction and CHICStatus as outgoing nodes unless
         `outgoingNodes` says otherwise; the scanner bridge sends images and gets CHICStatus.
         `protocol` 'brp' (robot only): the BRP session of ``brp_link`` instead, which commands the
         robot's phases itself (`robotCommand` for the operator's) and needs the correction nodes

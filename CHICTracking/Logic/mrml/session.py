@@ -45,9 +45,10 @@ COLUMN_NAMES = tuple(name for name, _ in _COLUMNS)
 
 @dataclass
 class SessionEntry:
-    """One row. Unknown numbers are NaN; matrices are 4x4 arrays or None. `fused_thesis`: the thesis
-    parameters of the still frame's fused pose (``tracking.loop``) for the plot, None when nothing
-    was fused (not a column of the table)."""
+    """One row. Unknown numbers are NaN; matrices are 4x4 arrays or None; `standard_errors` the
+    registration's (``core.thesis_parameters.SE_KEYS``), None when unknown; `fused_thesis` the
+    thesis parameters of the still frame's fused pose (``tracking.loop``) for the plot, None when
+    nothing was fused (neither is a column of the table)."""
     time_s: float
     frame: int
     source: str
@@ -62,6 +63,7 @@ class SessionEntry:
     correction: np.ndarray | None = None
     correction_distance_mm: float = float("nan")
     correction_angle_deg: float = float("nan")
+    standard_errors: dict | None = None
     fused_thesis: object = None
 
 
@@ -117,7 +119,7 @@ def entry_from_history(row: dict) -> SessionEntry:
         time_s=time_s if time_s is not None else _time_s(row["received"]),
         frame=int(row["frame"]), source=row.get("source") or "", ok=accepted, reason=reason,
         spots=int(row.get("spots") or 0), rms_residual_mm=_nan_if_none(row.get("rms_residual_mm")),
-        thesis=thesis, pose=pose)
+        thesis=thesis, pose=pose, standard_errors=row.get("standard_errors"))
 
 
 def read_session_entries(db_path, session_id: int | None = None) -> list[SessionEntry]:

@@ -30,7 +30,12 @@ this module re-orthonormalized (docs/design.md §1).
 Gates, in order (each yields a `GateVerdict`; the first failure sets the STATUS code):
 
 pose gates -- a pose is published (`FiducialToScanner`) only if all pass:
-  1. ``registration``  the registrar returned ok (else STATUS 4 NOT_FOUND with its reason);
+  1. ``registration``  the registrar returned ok (else STATUS 4 NOT_FOUND with its reason). Its
+                       precision check is judged at the target point when there is one
+                       (`TrackingPipeline.target_point`: `PipelineConfig.target_point`, else the
+                       TargetToScanner's origin while a target is set): the predicted 1σ error
+                       there at most `max_target_error_mm` instead of the axis and spin standard
+                       errors (``core.registration.precision_verdict``);
   2. ``quality``       `PoseGates`: RMS spot residual <= `max_rms_residual_mm` and at least
                        `min_spots` spots, capped at the model's tube count (else STATUS 5
                        ACCESS_DENIED).
@@ -72,7 +77,8 @@ from ..core.continuity import ContinuityLimits
 from ..core.correction import GateVerdict, PoseGates, StepLimits, compute_correction
 from ..core.image_io import PixelBox
 from ..core.pose_covariance import slice_standard_errors
-from ..core.registration import Registrar
+from ..core.registration import MAX_TARGET_ERROR_MM, Registrar, precision_verdict
+from ..core.target_error import PointError, PointFrame, TargetPoint, point_error
 from ..core.thesis_parameters import thesis_parameters
 from ..core.transforms import orthonormalize, pose_difference, require_rigid
 from .deadband import Deadband, DeadbandVerdict
@@ -90,7 +96,11 @@ class PipelineConfig:
     the core's (`PoseGates`, `StepLimits`): 0.3 mm RMS, 8 spots, 5 mm and 5 degrees per step; the
     deadband's are ``tracking.deadband.Deadband``'s (3 sigma, the robot's resolution 0.05 mm and
     0.05 degrees); `settle_s`: how long after a correction went out (or the robot reported motion)
-    an image still counts as taken before it acted (``tracking.robot_motion``)."""
+    an image still counts as taken before it acted (``tracking.robot_motion``).
+    ``target_point``: the point the precision is judged at (a tool's tip fixed to the fiducial, or
+    a RAS point); None: the TargetToScanner's origin while a target is set, else no point (the
+    axis and spin standard errors). ``max_target_error_mm``: the predicted 1σ error allowed there
+    (``core.registration.MAX_TARGET_ERROR_MM``)."""
     fiducial: str = "chic"
     method: str = "model"
     max_rms_residual_mm: float = PoseGates.max_rms_residual_mm
@@ -107,6 +117,8 @@ class PipelineConfig:
     min_step_mm: float = Deadband.min_step_mm
     min_step_deg: float = Deadband.min_step_deg
     settle_s: float = 0.05
+    target_point: TargetPoint | None = None
+    max_target_error_mm: float = MAX_TARGET_ERROR_MM
 
     def continuity(self) -> ContinuityLimits:
         return ContinuityLimits(max_translation_mm=self.continuity_mm, max_rotation_deg=self.continuity_deg,
@@ -155,7 +167,7 @@ class TrackingOutput:
 
     @property
     def fused(self):
-        """The fused estimate (``pose_fusion.FusedPose``: FusedToScanner) or None."""
+        """The fused estimate (``pose_fusion.FusedPose``: FiducialToScannerFused) or None."""
         return None if self.loop is None else self.loop.fused
 
     @property
@@ -183,6 +195,12 @@ class TrackingOutput:
     def held(self) -> bool:
         """The deadband kept the correction from the robot (verdict HELD)."""
         return self.status_name == "HELD"
+
+    @property
+    def target_error(self) -> PointError | None:
+        """The predicted error at the target point the precision was judged at
+        (``core.target_error``), None without a point or a pose."""
+        return getattr(self.result, "target_error", None)
 
     def verdict(self, name: str) -> GateVerdict | None:
         return next((v for v in self.verdicts if v.name == name), None)
@@ -243,7 +261,8 @@ class TrackingPipeline:
         self.config = config or PipelineConfig()
         self.continuity = self.config.continuity()
         self.registrar = registrar or Registrar(fiducial=self.config.fiducial, method=self.config.method,
-                                                hint_ras=self.config.hint_ras, continuity=self.continuity)
+                                                hint_ras=self.config.hint_ras, continuity=self.continuity,
+                                                max_target_error_mm=self.config.max_target_error_mm)
         tubes = len(getattr(getattr(self.registrar, "model", None), "tubes", ())) or self.config.min_spots
         self.pose_gates = PoseGates(max_rms_residual_mm=self.config.max_rms_residual_mm,
                                     min_spots=self.config.min_spots).for_tubes(tubes)
@@ -281,6 +300,17 @@ class TrackingPipeline:
     def target(self) -> np.ndarray | None:
         with self._lock:
             return None if self._target is None else self._target.copy()
+
+    def target_point(self) -> TargetPoint | None:
+        """The point the precision is judged at now: the configured one, else the current
+        TargetToScanner's origin (RAS), else None."""
+        return self._point_for(self.target)
+
+    def _point_for(self, target) -> TargetPoint | None:
+        """`target_point` for the TargetToScanner ``target`` (4x4 RAS, or None) read once."""
+        if self.config.target_point is not None:
+            return self.config.target_point
+        return None if target is None else TargetPoint(tuple(float(v) for v in target[:3, 3]), PointFrame.SCANNER)
 
     def previous_pose(self, stream) -> np.ndarray | None:
         """The last accepted FiducialToScanner of `stream` (however old), or None."""
@@ -357,17 +387,18 @@ class TrackingPipeline:
                 known = stream is not None and stream in self._streams
             state, age = self._evidence(stream, received_time, acquired_time)
             previous = None if state is None else state.pose
+            target = self.target   # read once: the precision point and the correction agree
             crop = None
             if self.area is not None and state is not None and state.last_accepted:
                 try:
                     crop = self.area.crop_for(image, previous)
                 except Exception:  # a geometry the area cannot handle: the full image will do
                     log.exception("no tracking area for this slice")
-            output = self._register(crop.image if crop else image, received_time, acquired_time, previous)
+            output = self._register(crop.image if crop else image, received_time, acquired_time, previous, target)
             if crop is not None and output.pose is None:
                 log.debug("no pose in the tracking area, retrying the full image")
                 crop = None
-                output = self._register(image, received_time, acquired_time, previous)
+                output = self._register(image, received_time, acquired_time, previous, target)
             output.stream, output.previous_age_s = stream, age
             loop = None
             if output.pose is not None:
@@ -375,7 +406,7 @@ class TrackingPipeline:
                     # centre_mm is measured from pixel (0,0): the full image's, not the crop's
                     output.result.thesis = thesis_parameters(output.pose, image.ijk_to_ras)
                 loop = self._estimate(output, stream, known, state, image.ijk_to_ras)
-                output = self._judge(output)
+                output = self._judge(output, target)
                 self._count(output)
             first_reacquisition = self._record(stream, output, loop)
         if output.result is not None and getattr(output.result, "reacquired", ""):
@@ -393,12 +424,31 @@ class TrackingPipeline:
         """`output` judged again against the current target, clock and robot motion: the correction,
         robot gates and deadband for its pose (its loop estimate as it was), the registration and
         pose gates as they were (they depend on none of these). For a front end whose target
-        changes between images (the Slicer module)."""
+        changes between images (the Slicer module). The precision is judged again at the new
+        target point: a pose too imprecise there is refused as `process` would have refused it."""
         if output.pose is None:
             return output
         kept = [v for v in output.verdicts if v.name in ("registration", "quality")]
-        judged = replace(output, verdicts=kept, correction=None, robot_ok=False, deadband=None)
-        judged = self._judge(judged)
+        t0 = time.perf_counter()
+        target = self.target
+        result = output.result
+        precision = GateVerdict("precision", True)
+        covariance = getattr(result, "covariance", None)
+        if covariance is not None:  # another registrar's result keeps the verdict it had
+            point = self._point_for(target)
+            error = None if point is None else point_error(output.pose, covariance, point)
+            precision = precision_verdict(result.standard_errors, error, self.config.max_target_error_mm)
+            # refused here, a copy without its matrix: what the registrar would have given
+            result = (replace(result, target_error=error) if precision.ok else
+                      replace(result, ok=False, reason=precision.reason, fiducial_to_scanner=None, target_error=error))
+        if precision.ok:
+            judged = replace(output, result=result, verdicts=kept, correction=None, robot_ok=False, deadband=None)
+            judged = self._judge(judged, target)
+        else:
+            judged = self._finish("NOT_FOUND", f"not tracked: {precision.reason}",
+                                  [GateVerdict("registration", False, precision.reason)],
+                                  output.received_time, output.acquired_time, t0, result)
+            judged.stream, judged.previous_age_s, judged.crop_bounds = output.stream, output.previous_age_s, output.crop_bounds
         _log_refusal(judged)
         return judged
 
@@ -448,14 +498,14 @@ class TrackingPipeline:
                               robot_ok=False, verdicts=verdicts, received_time=received_time,
                               acquired_time=acquired_time, processing_ms=(time.perf_counter() - t0) * 1e3)
 
-    def _register(self, image, received_time, acquired_time, previous) -> TrackingOutput:
-        """The registration and the pose gates: a refusal's output, or one with the pose (status
-        still to be judged, `_judge`)."""
+    def _register(self, image, received_time, acquired_time, previous, target) -> TrackingOutput:
+        """The registration (its precision judged at ``target``'s point, `_point_for`) and the pose
+        gates: a refusal's output, or one with the pose (status still to be judged, `_judge`)."""
         t0 = time.perf_counter()
         verdicts: list[GateVerdict] = []
         times = (verdicts, received_time, acquired_time, t0)
         try:
-            result = self.registrar.register(image, previous=previous)
+            result = self.registrar.register(image, previous=previous, target=self._point_for(target))
         except Exception as exc:  # a bad slice must not stop the stream
             log.exception("registration raised")
             verdicts.append(GateVerdict("registration", False, f"error: {exc}"))
@@ -476,15 +526,15 @@ class TrackingPipeline:
         output.pose = orthonormalize(np.asarray(result.fiducial_to_scanner, dtype=float))
         return output
 
-    def _judge(self, output: TrackingOutput) -> TrackingOutput:
+    def _judge(self, output: TrackingOutput, target) -> TrackingOutput:
         """The correction, robot gates and deadband for a pose the pose gates passed (`output`,
-        changed in place and returned)."""
+        changed in place and returned), against ``target`` (the TargetToScanner read once for the
+        slice, or None)."""
         verdicts = output.verdicts
         tracked = _quality_text(output.result)
         loop_text = "" if output.loop is None else output.loop.describe()
         if loop_text:
             tracked += f"; {loop_text}"
-        target = self.target
         if target is None:
             verdicts.append(GateVerdict("target", False, "no TargetToScanner received"))
             return _status(output, "OK", f"tracked; {tracked}; no target")
@@ -542,6 +592,9 @@ def _quality_text(result) -> str:
     rms = result.rms_residual_mm
     rms_text = "n/a" if rms is None else f"{rms:.3f} mm"
     text = f"spots {result.spots}, rms {rms_text}"
+    error = getattr(result, "target_error", None)
+    if error is not None:
+        text += f", predicted error at the target {error.rms_mm:.2f} mm"
     if getattr(result, "hint", ""):
         text += f", hint {result.hint}"
     if getattr(result, "reacquired", ""):

@@ -26,6 +26,8 @@ each, its RMS over poses is 0.10 of a slice's standard error per axis with the u
 covariance; without the share the standard errors would shrink as 1/√n for ever while the error
 stops at that bias, and the χ² test would throw out slices whose only fault is to share it. A
 still frame of 30 slices is thus known to √(0.98/30 + β²) = 0.24 of one slice's standard error.
+
+The fused pose is published as `FUSED_NAME`, FiducialToScannerFused: FiducialToScanner, fused.
 """
 from __future__ import annotations
 
@@ -36,6 +38,9 @@ from scipy.stats import chi2 as chi2_dist
 
 from ..core.pose_covariance import retract, tangent
 
+# The fused pose's name (the transform, the Slicer node, the page); OpenIGTLink carries its first
+# 20 bytes (``igtl.messages.wire_device_name``).
+FUSED_NAME = "FiducialToScannerFused"
 CHI2_RESET = float(chi2_dist.isf(1e-3, 6))
 CHI2_PART = float(chi2_dist.isf(1e-3, 3))
 SYSTEMATIC_SHARE = 0.15
