@@ -117,9 +117,10 @@ def test_each_tracked_image_gets_one_info_log_line(server, files, caplog):
         mine = [r for r in caplog.records
                 if r.name == "CHICTracking.Logic.dicom.worker" and ds.SOPInstanceUID in r.getMessage()]
         assert len(mine) == 1 and mine[0].levelno == logging.INFO
-        # the spots and the RMS residual once (the STATUS text's), then the time and the outcome
-        assert re.fullmatch(rf"tracked {ds.SOPInstanceUID} frame 0: OK tracked; spots 9, rms 0\.0\d\d mm[^;]*; "
-                            r"[^;]+, [0-9.]+ ms, published", mine[0].getMessage()), mine[0].getMessage()
+        # the spots and the RMS residual once (the STATUS text's), the loop's and the target's parts
+        # (fusion, no target), then the time and the outcome
+        assert re.fullmatch(rf"tracked {ds.SOPInstanceUID} frame 0: OK tracked; spots 9, rms 0\.0\d\d mm[^;]*"
+                            r"(?:; [^;]+)+, [0-9.]+ ms, published", mine[0].getMessage()), mine[0].getMessage()
         assert mine[0].getMessage().count("rms") == 1
 
 

@@ -483,11 +483,19 @@ def test_serve_brp_session_with_cpp_brp_robot(cpp_bin):
     assert_nothing_ignored(log)
 
 
+# scanner-sim images the fiducial standing still at the target it sends, and the C++ robot has no
+# motion model: every correction is within the deadband (tracking.deadband), so without it every pose
+# goes out as NPOS (these tests are about the phases and the NPOS exchange, not the loop)
+NO_DEADBAND = ("--deadband-sigma", "0", "--min-step-mm", "0", "--min-step-deg", "0")
+
+
 def start_serve(tmp_path, *options):
-    """`chic-track serve` on a port it chose, logging at info to a file; (process, port, log path)."""
+    """`chic-track serve` on a port it chose, without the deadband (`NO_DEADBAND`), logging at info to
+    a file; (process, port, log path)."""
     log = tmp_path / "serve.log"
     with open(log, "w") as err:
-        proc, ports = chic_listening("serve", "--listen", "127.0.0.1:0", "--log-level", "info", *options, log=log,
+        proc, ports = chic_listening("serve", "--listen", "127.0.0.1:0", "--log-level", "info", *NO_DEADBAND,
+                                     *options, log=log,
                                      stdout=subprocess.PIPE, stderr=err, text=True)
     return proc, ports["igtl"], log
 

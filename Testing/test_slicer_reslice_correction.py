@@ -150,7 +150,11 @@ def test_correction_follows_a_new_pose(tracked, scene):
     image = simulated_slice(seed=8, depth_mm=3.0).image
     update_volume_from_slice(volume, image)
     assert logic.register(volume, track).ok
-    expected = np.linalg.inv(world(track)) @ world(target)
+    # the frame moved 3 mm: the χ² test starts the fusion again but keeps the rotation of the first
+    # slice (tracking.pose_fusion), and the correction is computed from that fused pose
+    fused = world(scene.GetFirstNodeByName("FiducialToScannerFused"))
+    assert "fusion reset: chi2" in logic.lastResult.status_text, logic.lastResult.status_text
+    expected = np.linalg.inv(fused) @ world(target)
     assert logic.correctionStatus.ok
     np.testing.assert_allclose(array_from_vtk_matrix(correction.GetMatrixTransformToParent()), expected, atol=1e-6)
     table = logic.session.tableNode
