@@ -60,6 +60,8 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/dicom/peer_policy.py
   Logic/dicom/publish.py
   Logic/dicom/replay.py
+  Logic/dicom/result_record.py
+  Logic/dicom/serve_record.py
   Logic/dicom/server.py
   Logic/dicom/tls.py
   Logic/dicom/worker.py
@@ -70,6 +72,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/igtl/brp_protocol.py
   Logic/igtl/brp_session.py
   Logic/igtl/crc.py
+  Logic/igtl/image_answers.py
   Logic/igtl/messages.py
   Logic/igtl/plain_robot.py
   Logic/igtl/robot_link.py
