@@ -53,8 +53,10 @@ def test_speed_0_delivers_every_slice_and_prints_what_serve_answered(session_db)
     finally:
         out, err = stop(serve)
     assert done.returncode == 0, done.stderr
-    # "images 9, tracked 9, skipped 0, refused 1, poses sent 8, ...": the statistics serve prints at its stop
-    stats = {name: int(n) for name, n in (item.rsplit(" ", 1) for item in out.strip().splitlines()[-1].split(", "))}
+    # "images 9, tracked 9, skipped 0, refused 1, poses sent 8, ...; loop: ...": the statistics serve
+    # prints at its stop, the counts before the loop's part
+    counts = out.strip().splitlines()[-1].split("; ")[0]
+    stats = {name: int(n) for name, n in (item.rsplit(" ", 1) for item in counts.split(", "))}
     images = TRACKED + 1
     assert (stats["images"], stats["tracked"], stats["skipped"], stats["refused"]) == (images, images, 0, 1), out
     *pose_lines, summary = done.stdout.strip().splitlines()
