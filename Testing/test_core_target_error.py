@@ -7,9 +7,11 @@ what its number of samples gives."""
 import numpy as np
 import pytest
 
-from CHICTracking.Logic.core.pose_covariance import fiducial_frame_covariance
+from CHICTracking.Logic.core.pose_covariance import (fiducial_frame_covariance, plane_frame_covariance, retract,
+                                                     slice_standard_errors, tangent)
 from CHICTracking.Logic.core.registration import MAX_SE, MAX_TARGET_ERROR_MM, TARGET_TOLERANCE_MM, precision_verdict
 from CHICTracking.Logic.core.target_error import PointFrame, TargetPoint, point_error
+from CHICTracking.Logic.core.thesis_parameters import thesis_standard_errors
 from CHICTracking.Logic.core.transforms import exp_so3, perturb, rigid, skew
 
 POINT = TargetPoint((10.0, -5.0, 80.0), PointFrame.FIDUCIAL)
@@ -54,6 +56,25 @@ def test_sampled_perturbations_scatter_the_point_as_predicted(pose):
     values, vectors = np.linalg.eigh(sample)
     assert abs(vectors[:, -1] @ error.axis_directions_ras[0]) > 0.99
     assert np.sqrt(values[-1]) == pytest.approx(error.axes_mm[0], rel=0.05)
+
+
+def test_one_convention_for_the_target_error_and_the_loop(pose):
+    """The fiducial-frame covariance is over the same right perturbation that `tangent` / `retract`
+    (the fusion's) measure: a small ξ retracted moves a point of F by ξθ × x + ξt, as `point_error`
+    assumes; the conversion back to the plane frame gives the registration's standard errors again."""
+    f2p, p2s, plane_cov = pose
+    f2s = p2s @ f2p
+    xi = np.r_[np.radians([0.02, -0.03, 0.01]), 0.01, 0.02, -0.015]
+    moved = retract(f2s, xi)
+    assert np.allclose(tangent(f2s, moved), xi, atol=1e-12)
+    x = np.r_[POINT.position_mm, 1.0]
+    shift_f = (np.linalg.inv(f2s) @ moved @ x)[:3] - POINT.position_mm
+    # to first order: the second, |ξθ|² |x| / 2, is 2e-5 mm here
+    assert np.allclose(shift_f, np.cross(xi[:3], POINT.position_mm) + xi[3:], atol=5e-5)
+    cov = fiducial_frame_covariance(f2p, plane_cov)
+    assert np.allclose(plane_frame_covariance(f2p, cov), plane_cov, rtol=1e-9, atol=1e-15)
+    geometry = p2s @ np.diag([0.5, 0.5, 1.0, 1.0])   # a slice of 0.5 mm pixels whose plane frame is p2s
+    assert slice_standard_errors(f2s, cov, geometry) == pytest.approx(thesis_standard_errors(f2p, plane_cov))
 
 
 def test_a_ras_point_is_the_fiducial_point_the_pose_puts_there(pose):

@@ -7,12 +7,14 @@ import re
 
 from CHICTracking.Logic.igtl.brp_protocol import PHASES
 from CHICTracking.Logic.igtl.robot_reports import RobotRefusal
-from CHICTracking.Logic.sim.demo import (DemoRow, FrameFate, Outcome, header_line, link_history, row_line, run_demo)
+from CHICTracking.Logic.sim.demo import (DemoRow, FrameFate, LoopHold, Outcome, header_line, link_history, row_line,
+                                         run_demo)
 from CHICTracking.Logic.tracking.status import VERDICT_CODES
 
 NUMBERS = r"(?:\s*-?\d+\.\d+/\s*-?\d+\.\d+|\s*-)"
-HELD = "|".join(re.escape(k.value) for k in RobotRefusal if k is not RobotRefusal.SENT) + "|no target"
-ROW = re.compile(rf"\s*(\d+) {NUMBERS} {NUMBERS} {NUMBERS} (\S+)\s+(sent NPOS|held: (?:{HELD})|refused: (?:"
+HELD = "|".join([re.escape(k.value) for k in RobotRefusal if k is not RobotRefusal.SENT]
+               + [re.escape(k.value) for k in LoopHold] + ["no target"])
+ROW = re.compile(rf"\s*(\d+) {NUMBERS} {NUMBERS} {NUMBERS} {NUMBERS} (\S+)\s+(sent NPOS|held: (?:{HELD})|refused: (?:"
                  + "|".join(VERDICT_CODES) + r"))\s+(.*)")
 # the robot's answers as the BRP link words them: a STATUS, an ACK TRANSFORM, an ACK STRING
 ANSWER = re.compile(r"STATUS \S+ \d+( .*)?|TRANSFORM ACK_\S+|ACK_\S+ '.*'|-")
@@ -23,8 +25,8 @@ def test_the_brp_demo_says_what_became_of_each_frame():
     summary = run_demo(duration_s=10.0, rate_hz=5.0, protocol="brp", out=out)
     lines = out.getvalue().splitlines()
     header = lines.index(header_line())
-    assert header_line().split() == ["frame", "pose", "err", "mm/deg", "to", "target", "mm/deg", "correction",
-                                     "mm/deg", "phase", "status", "robot's", "last", "answer"]
+    assert header_line().split() == ["frame", "pose", "err", "mm/deg", "fused", "err", "mm/deg", "to", "target",
+                                     "mm/deg", "correction", "mm/deg", "phase", "status", "robot's", "last", "answer"]
     rows = lines[header + 1:lines.index("summary:")]
     parsed = [ROW.fullmatch(line) for line in rows]
     assert all(parsed), [line for line, m in zip(rows, parsed) if not m]
@@ -60,10 +62,11 @@ def test_the_brp_demo_says_what_became_of_each_frame():
 
 def test_a_row_keeps_every_text_whole_and_history_loses_only_repeats():
     reply = "STATUS CURRENT_STATUS 1 MOVE_TO_TARGET robot reports a long answer that runs on and on"
-    line = row_line(DemoRow(7, None, None, None, "MOVE_TO_TARGET",
+    line = row_line(DemoRow(7, None, None, None, None, "MOVE_TO_TARGET",
                             FrameFate(Outcome.HELD, RobotRefusal.NOT_IN_PHASE.value), reply))
     assert line.endswith(f" MOVE_TO_TARGET held: {RobotRefusal.NOT_IN_PHASE.value} {reply}"), line
     assert str(FrameFate(Outcome.REFUSED, "STEP_LIMIT")) == "refused: STEP_LIMIT"
     assert str(FrameFate(Outcome.SENT, "Correction")) == "sent Correction"
+    assert str(FrameFate(Outcome.HELD, LoopHold.WITHIN_TOLERANCE)) == "held: within tolerance"
     assert link_history(["A", "A", "B", "B", "B", "A", "C", "C"]) == ["A", "B", "A", "C"]
     assert link_history([]) == []

@@ -163,14 +163,14 @@ def test_the_gates_are_labelled_from_one_table(browser):
         assert wait_for(lambda: feed.frame == 1, 30)
         rows = lambda: browser.execute_script(  # noqa: E731
             "return [...document.querySelectorAll('#gates tr')].map(r => [r.dataset.gate, r.cells[1].textContent])")
-        assert wait_for(lambda: len(rows()) == 6, 10), rows()
+        assert wait_for(lambda: len(rows()) == 7, 10), rows()
     finally:
         client.close()
         server.stop(flush_s=0.2)
         web.stop()
         robot.stop()
     names = [name for name, _ in rows()]
-    assert names == ["registration", "quality", "target", "step", "image_age", "robot"]
+    assert names == ["registration", "quality", "target", "step", "image_age", "deadband", "robot"]
     assert rows() == [[name, GATE_LABELS[name]] for name in names]
     for _, label in rows():
         words = label.split()

@@ -10,13 +10,15 @@ from CHICTracking.Logic.igtl.transport import IGTLClient
 from CHICTracking.Logic.sim.demo import demo_poses
 from CHICTracking.Logic.sim.robot_sim import RobotSim, RobotSimConfig
 from CHICTracking.Logic.sim.scanner_sim import ScannerSim
-from CHICTracking.Logic.tracking.pipeline import TrackingPipeline
+from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipeline
 
 from .waiting import WAIT_S, wait_for
 
 GEOMETRY = standard_geometry()
 _POSES = demo_poses(GEOMETRY)
 TARGET, START = _POSES.target, _POSES.start
+# no deadband: every slice's pose that shows the last one's effect goes to the robot (NPOS tests)
+EVERY_POSE = PipelineConfig(deadband_sigma=0.0, min_step_mm=0.0, min_step_deg=0.0)
 PHASES = ("START_UP", "CALIBRATION", "PLANNING", "TARGETING", "MOVE_TO_TARGET", "STOP", "EMERGENCY", "MANUAL")
 
 

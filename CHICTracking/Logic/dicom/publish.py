@@ -38,8 +38,9 @@ def corrections_of(output: TrackingOutput, published, robot) -> list[CorrectionR
     verdict = published.robot_verdict
     # an output the tracking gates refused was never meant for the robot: nothing to record
     if verdict is not None and (verdict.ok or output.robot_ok):
-        # plain robots get the correction, BRP robots the measured pose (NPOS)
-        sent = output.correction.matrix if robot.sends == "Correction" else output.pose
+        # plain robots get the correction, BRP robots the pose it was computed from (NPOS: the
+        # fused or predicted pose when the loop has one, ``TrackingOutput.acting_pose``)
+        sent = output.correction.matrix if robot.sends == "Correction" else output.acting_pose
         host, port = robot.address
         records.append(CorrectionRecord(f"robot {host}:{port} ({robot.protocol})", robot.sends,
                                         orthonormalize(np.asarray(sent, dtype=float)), verdict.ok, verdict.reason))

@@ -367,6 +367,14 @@ def decode(header: Header, body: bytes, check_crc: bool = True) -> MessageBase:
     return message
 
 
+def wire_device_name(name: str) -> str:
+    """The device name a transform or node called `name` goes out as: its first 20 bytes (UTF-8,
+    never half a character). That is what the header's fixed field keeps, and what the OpenIGTLink
+    library itself sends for a longer name (so OpenIGTLinkIF and this package agree on the wire)."""
+    encoded = name.encode("utf-8")[:MAX_DEVICE_NAME_BYTES]
+    return encoded.decode("utf-8", errors="ignore")
+
+
 def encode(message: MessageBase) -> bytes:
     """Header + body bytes. Raises ValueError for a device name over 20 bytes or a bad type name."""
     name = message.device_name.encode("utf-8")

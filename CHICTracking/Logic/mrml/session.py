@@ -46,7 +46,9 @@ COLUMN_NAMES = tuple(name for name, _ in _COLUMNS)
 @dataclass
 class SessionEntry:
     """One row. Unknown numbers are NaN; matrices are 4x4 arrays or None; `standard_errors` the
-    registration's (``core.thesis_parameters.SE_KEYS``), None when unknown (not a table column)."""
+    registration's (``core.thesis_parameters.SE_KEYS``), None when unknown; `fused_thesis` the
+    thesis parameters of the still frame's fused pose (``tracking.loop``) for the plot, None when
+    nothing was fused (neither is a column of the table)."""
     time_s: float
     frame: int
     source: str
@@ -62,6 +64,7 @@ class SessionEntry:
     correction_distance_mm: float = float("nan")
     correction_angle_deg: float = float("nan")
     standard_errors: dict | None = None
+    fused_thesis: object = None
 
 
 def _matrix_text(matrix) -> str:

@@ -13,12 +13,17 @@ dicom-serve without OpenIGTLink) into the page's view of that frame:
   the target point (``target_error_mm``, mm; None without a point), the CHICStatus verdict as sent
   and every gate's verdict with its reason and its label (`GATE_LABELS`), the correction (mm,
   degrees);
+- ``fused``: the still frame's fused pose beside the slice's (``tracking.loop``): how many slices,
+  its thesis parameters and standard errors in this slice (with its own ``direction_defined``), why
+  fusion started again with this slice; None when nothing was fused (the frame moving, a refused
+  slice);
 - ``image``: rows, columns, pixel spacing (mm), the tube radius (mm) and the default display window
   (the 1st and 99.8th percentiles of the pixels, so that the bright tubes do not wash out the
   background).
 `history_point(output, published, frame)` is the small record of one frame that the page's time
-plots and refusal list keep: ``t`` is the image's acquisition time (the plots' time axis), and the
-direction is None where it is undefined. `scan_plane_view(mode, decision, plane)` is the scan plane after a
+plots and refusal list keep: ``t`` is the image's acquisition time (the plots' time axis), the
+direction is None where it is undefined, and the fused pose's thesis parameters are
+``fused_depth_mm`` … (None without one). `scan_plane_view(mode, decision, plane)` is the scan plane after a
 frame (``serve --scan-plane``): FOLLOWED or HELD and why, and the last plane sent (its centre, unit
 normal, and tilt from the frame's axis).
 Times are seconds since the epoch.
@@ -39,7 +44,7 @@ THESIS_KEYS = ("depth_mm", "centre_x_mm", "centre_y_mm", "elevation_deg", "direc
 # What the page calls each gate (`GateVerdict.name`, and `RobotVerdict.gate` of the robot links):
 # the one table of the gates' labels.
 GATE_LABELS = {"registration": "registration", "quality": "pose quality", "target": "target",
-               "step": "step limit", "image_age": "image age", "robot": "robot link",
+               "step": "step limit", "image_age": "image age", "deadband": "deadband", "robot": "robot link",
                "workphase": "robot workphase"}
 
 
@@ -73,11 +78,35 @@ def display_window(pixels: np.ndarray) -> list:
 
 
 def _thesis(result) -> dict | None:
-    t = getattr(result, "thesis", None)
+    return _thesis_values(getattr(result, "thesis", None))
+
+
+def _thesis_values(t) -> dict | None:
     if t is None:
         return None
     values = (t.depth_mm, t.centre_mm[0], t.centre_mm[1], t.elevation_deg, t.direction_deg, t.twist_deg)
     return {key: _number(v) for key, v in zip(THESIS_KEYS, values)}
+
+
+def fused_view(output) -> dict | None:
+    """The fused pose of one frame as the page shows it beside the slice's (module docstring)."""
+    loop = getattr(output, "loop", None)
+    if loop is None or loop.fused is None:
+        return None
+    errors = loop.standard_errors
+    return {"slices": int(loop.fused.slices), "thesis": _thesis_values(loop.thesis),
+            "standard_errors": None if errors is None else {k: _number(v) for k, v in errors.items()},
+            "direction_defined": loop.thesis is None or direction_defined(loop.thesis.elevation_deg, errors),
+            "reset": "" if loop.reset is None else loop.reset.value}
+
+
+def _fused_history(output) -> dict:
+    """The fused pose's thesis parameters for the time plots (None each without one)."""
+    view = fused_view(output) or {}
+    thesis = dict(view.get("thesis") or {})
+    if not view.get("direction_defined", True):
+        thesis["direction_deg"] = None
+    return {f"fused_{key}": thesis.get(key) for key in ("depth_mm", "elevation_deg", "direction_deg", "twist_deg")}
 
 
 def _correction(correction) -> dict | None:
@@ -138,6 +167,7 @@ def frame_view(image: SliceImage, output, published, model: FiducialModel, frame
         "target_error_mm": None if output.target_error is None else _number(output.target_error.rms_mm),
         "direction_defined": _direction_defined(result),
         "correction": _correction(output.correction),
+        "fused": fused_view(output),
         "pose": None if output.pose is None else [[_number(v, 6) for v in row] for row in output.pose],
         "image": {"rows": int(rows), "cols": int(cols), "spacing_mm": [_number(s) for s in image.spacing_mm],
                   "window": display_window(image.pixels), "source": image.source,
@@ -161,7 +191,8 @@ def history_point(output, published, frame: int) -> dict:
             "depth_mm": thesis.get("depth_mm"), "elevation_deg": thesis.get("elevation_deg"),
             "direction_deg": direction, "twist_deg": thesis.get("twist_deg"),
             "correction_mm": None if correction is None else _number(correction.distance_mm),
-            "correction_deg": None if correction is None else _number(correction.angle_deg)}
+            "correction_deg": None if correction is None else _number(correction.angle_deg),
+            **_fused_history(output)}
 
 
 def scan_plane_view(mode: str | None, decision, plane) -> dict | None:
