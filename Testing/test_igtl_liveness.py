@@ -216,8 +216,10 @@ def test_server_frees_the_connections_of_clients_that_vanished(netns):
         reasons = {c.id: c.close_reason for c in conns}
         assert len(closed) == 2, (closed, reasons)
         assert max(closed.values()) <= VANISHED_S, (closed, reasons)
-        for reason in reasons.values():   # noticed as vanished, not closed by anything else
-            assert "timed out" in reason or "not reading" in reason, reasons
+        # noticed as vanished, not closed by anything else; with the link cut the kernel may give up
+        # on the retransmissions with "no route to host" before our own timeout does
+        for reason in reasons.values():
+            assert any(why in reason for why in ("timed out", "not reading", "No route to host")), reasons
         assert server.server.client_count() == 0
     finally:
         server.stop()
