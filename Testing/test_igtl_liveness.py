@@ -216,8 +216,10 @@ def test_server_frees_the_connections_of_clients_that_vanished(netns):
         reasons = {c.id: c.close_reason for c in conns}
         assert len(closed) == 2, (closed, reasons)
         assert max(closed.values()) <= VANISHED_S, (closed, reasons)
-        for reason in reasons.values():   # noticed as vanished, not closed by anything else
-            assert "timed out" in reason or "not reading" in reason, reasons
+        # noticed as vanished, not closed by anything else; with the link cut the kernel may give up
+        # on the retransmissions with "no route to host" before our own timeout does
+        for reason in reasons.values():
+            assert any(why in reason for why in ("timed out", "not reading", "No route to host")), reasons
         assert server.server.client_count() == 0
     finally:
         server.stop()
@@ -282,7 +284,8 @@ def test_brp_robot_that_vanished_faults_reconnects_and_resumes_the_workflow(netn
 
     def scanner():   # a gated pose every 100 ms, as tracked slices would give
         while not stop.is_set():
-            link.offer(SimpleNamespace(pose=poses.start, robot_ok=True, acquired_time=time.time()))
+            link.offer(SimpleNamespace(pose=poses.start, acting_pose=poses.start, robot_ok=True,
+                                       acquired_time=time.time()))
             stop.wait(0.1)
 
     feeder = threading.Thread(target=scanner, daemon=True)

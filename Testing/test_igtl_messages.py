@@ -6,7 +6,8 @@ import pyigtl
 import pytest
 
 from CHICTracking.Logic.igtl.messages import (HEADER_SIZE, ImageMessage, ProtocolError, RawMessage, StatusMessage,
-                                              StringMessage, TransformMessage, decode, encode, parse_header)
+                                              StringMessage, TransformMessage, decode, encode, parse_header,
+                                              wire_device_name)
 
 
 def roundtrip(message):
@@ -96,6 +97,16 @@ def test_device_name_over_20_bytes_refused():
     with pytest.raises(ValueError, match="over 20 bytes"):
         encode(TransformMessage(np.eye(4), device_name="X" * 21))
     encode(TransformMessage(np.eye(4), device_name="X" * 20))
+
+
+def test_a_longer_name_goes_out_as_its_first_20_bytes():
+    """What the OpenIGTLink library's 20-byte header field keeps (FiducialToScannerFused, issue 25's
+    name for the fused pose, is 22), never half a UTF-8 character."""
+    assert wire_device_name("FiducialToScannerFused") == "FiducialToScannerFus"
+    assert wire_device_name("FiducialToScanner") == "FiducialToScanner"
+    assert wire_device_name("x" * 19 + "é") == "x" * 19   # é is 2 bytes: it would be cut in half
+    _, back = roundtrip(TransformMessage(np.eye(4), device_name=wire_device_name("FiducialToScannerFused")))
+    assert back.device_name == "FiducialToScannerFus"
 
 
 def test_crc_mismatch_refused():

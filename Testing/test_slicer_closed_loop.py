@@ -11,9 +11,12 @@ one it corrects and the one before, which moved the robot), so its rotation is b
 4 * sqrt(2) * the per-image axis standard error the core reports (plus the robot noise), its
 translation by 0.5 mm (the core's depth/centre errors are hundredths; 5 % of a 3 mm step is 0.15).
 
-The robot's first move comes when it does: slices keep coming until enough corrections were
-measured after it (seen in the tracked poses: the fiducial jumps by the first correction), however
-many came before it on a loaded machine.
+Those are mostly within the deadband (tracking.deadband): the robot is sent a few corrections,
+then the rest are held while the still frame's slices are fused (FiducialToScannerFused).
+
+The robot's first move comes when it does: slices keep coming until enough were imaged after it
+(seen in the tracked poses: the fiducial jumps by the first correction), however many came before
+it on a loaded machine, and until the loop holds its correction on a fused still frame.
 """
 import subprocess
 import time
@@ -30,7 +33,8 @@ from CHICTracking.Logic.mrml.logic import CHICTrackingLogic
 ROOT = Path(__file__).resolve().parents[1]
 RATE_HZ = 4
 MIN_ROWS = 9           # slices tracked, as in 3 s of scanner-sim at 4 a second less the first
-MIN_SETTLED = 3        # corrections measured after the robot's first move
+MIN_SETTLED = 3        # slices imaged after the robot's first move
+MAX_MOVES_AFTER = 5    # corrections sent after the first move (the deadband holds the rest)
 GUARD_S = 180.0        # only against a hung simulator: starting Python with numba under load takes long
 
 
@@ -52,9 +56,12 @@ def after_first_move(table) -> np.ndarray:
                      for pose in poses])
 
 
-def _enough(table) -> bool:
-    sent = np.array([v == "1" for v in _column(table, "correction_sent")], bool)
-    return table.GetNumberOfRows() >= MIN_ROWS and int((sent & after_first_move(table)).sum()) >= MIN_SETTLED
+def _enough(logic) -> bool:
+    """Enough slices after the first move, and the latest one's correction held on a fused frame."""
+    table, last = logic.session.tableNode, logic.lastResult
+    return (table.GetNumberOfRows() >= MIN_ROWS and int(after_first_move(table).sum()) >= MIN_SETTLED
+            and last is not None and last.status_name == "HELD" and last.output is not None
+            and last.output.fused is not None and last.output.fused.slices >= 2)
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +83,7 @@ def loop(tmp_path_factory):
                                               "--rate", str(RATE_HZ), "--duration", str(GUARD_S)),
                                    cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + GUARD_S
-    while scanner.poll() is None and time.monotonic() < deadline and not _enough(logic.session.tableNode):
+    while scanner.poll() is None and time.monotonic() < deadline and not _enough(logic):
         logic.processEvents()
         if not logic.isTracking and scene.GetFirstNodeByName("ScannerSlice") is not None:
             logic.startTracking(scene.GetFirstNodeByName("ScannerSlice"))
@@ -101,7 +108,7 @@ def test_every_image_was_tracked(loop):
     assert set(_column(table, "ok")) == {"1"}, _column(table, "reason")
 
 
-def test_the_loop_converges_after_the_first_move(loop):
+def test_the_loop_converges_after_the_first_move_then_holds(loop):
     table = loop.session.tableNode
     sent = np.array([v == "1" for v in _column(table, "correction_sent")], bool)
     distance = np.array(_column(table, "correction_distance_mm"), float)
@@ -112,6 +119,11 @@ def test_the_loop_converges_after_the_first_move(loop):
     settled = sent & after_first_move(table)
     assert sent.sum() >= 1 and distance[sent][0] > 4 * 0.5, \
         "the simulators start at the target: nothing to correct, the test proves nothing"
-    assert settled.sum() >= MIN_SETTLED, (distance, settled)
-    assert distance[settled].max() < 0.5, distance
-    assert angle[settled].max() < angle_bound, (angle, angle_bound)
+    assert after_first_move(table).sum() >= MIN_SETTLED and settled.sum() <= MAX_MOVES_AFTER, (distance, settled)
+    assert distance[settled].max(initial=0.0) < 0.5, distance
+    assert angle[settled].max(initial=0.0) < angle_bound, (angle, angle_bound)
+    # the last slices: the correction held (nothing to correct), the still frame fused
+    assert loop.lastResult.status_name == "HELD", loop.lastResult.status_text
+    assert "held" in loop.correctionStatus.reason and not loop.correctionStatus.ok
+    fused = loop.scene.GetFirstNodeByName("FiducialToScannerFused")
+    assert fused is not None and loop.lastResult.output.fused.slices >= 2

@@ -34,6 +34,7 @@ class Gate(StrEnum):
     IMAGE_AGE = "image_age"         # the image is recent (tracking.pipeline)
     ROBOT = "robot"                 # the plain robot link's own gate (igtl.robot_reports.RobotVerdict.gate)
     WORKPHASE = "workphase"         # the BRP robot link's
+    DEADBAND = "deadband"           # the correction is something to correct (tracking.deadband)
 
 
 @dataclass(frozen=True)

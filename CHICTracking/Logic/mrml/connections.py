@@ -19,7 +19,9 @@ Two ways to connect, behind one interface (`connect(host, port, outgoing_nodes, 
   matrix is written the node carries the sender in SENDER_ATTRIBUTE, so an observer of the node
   can tell a connection's change from the operator's.
 
-Device names are node names (docs/design.md §5). The robot (BRP) is a server, so the robot connection is
+Device names are node names (docs/design.md §5), an outgoing one cut to the header's 20 bytes as the
+OpenIGTLink library cuts it (``igtl.messages.wire_device_name``: FiducialToScannerFused goes out as
+FiducialToScannerFus). The robot (BRP) is a server, so the robot connection is
 normally a client; a scanner bridge may be either (`chic-track scanner-sim` connects to a server).
 Acquisition times travel as the node attribute IMAGE_TIME_ATTRIBUTE (seconds since the epoch):
 an incoming IMAGE's header timestamp is put on its volume node, tracking copies it to the pose
@@ -219,9 +221,9 @@ class BridgedConnection:
             self._import(*received)
 
     def _send(self, node):
-        from ..igtl.messages import StatusMessage, TransformMessage
+        from ..igtl.messages import StatusMessage, TransformMessage, wire_device_name
 
-        name = node.GetName()
+        name = wire_device_name(node.GetName())   # as OpenIGTLinkIF would send it
         stamp = node.GetAttribute(IMAGE_TIME_ATTRIBUTE)
         stamp = float(stamp) if stamp else time.time()
         if node.IsA("vtkMRMLLinearTransformNode"):

@@ -29,6 +29,7 @@ class StatusCode(IntEnum):
 class Verdict(StrEnum):
     """The verdict names CHICStatus carries in its error-name field (the value is the name sent)."""
     OK = "OK"                          # tracked (with or without a correction)
+    HELD = "HELD"                      # tracked; the correction is nothing to correct (the deadband)
     NOT_FOUND = "NOT_FOUND"            # the registration refused the slice
     QUALITY = "QUALITY"                # the pose gates refused the pose
     STEP_LIMIT = "STEP_LIMIT"          # the correction is larger than one step may be
@@ -47,6 +48,7 @@ class Verdict(StrEnum):
 
 VERDICT_CODES = {
     Verdict.OK: StatusCode.OK,
+    Verdict.HELD: StatusCode.OK,
     Verdict.NOT_FOUND: StatusCode.NOT_FOUND,
     Verdict.QUALITY: StatusCode.ACCESS_DENIED,
     Verdict.STEP_LIMIT: StatusCode.OVERFLOW,

@@ -96,6 +96,7 @@ function showNumbers(view) {
   if (undefinedDirection) { setText("thesis-direction_deg", UNDEFINED); setText("se-direction_deg", UNDEFINED); }
   $("thesis-direction_deg").title = undefinedDirection ? "undefined: the elevation is within 2σ of 0" : "";
   setText("se-axis_deg", errors ? fmt(errors.axis_deg, 3) : "–");
+  showFused(view.fused);
   setText("target-error", fmt(view.target_error_mm, 3));
   setText("rms", fmt(view.rms_mm, 3));
   setText("spots", view.registered || view.spots_found ? String(view.spots_found) : "–");
@@ -117,6 +118,19 @@ function showNumbers(view) {
   showScanPlane(view.scan_plane);
   const time = new Date(view.acquired_time * 1000).toLocaleTimeString();
   setText("frame-info", `frame ${view.frame} · ${time} · ${fmt(view.processing_ms, 1)} ms` + (view.image.crop ? " · tracking area" : ""));
+}
+
+// the still frame's slices fused (what the correction is computed from), beside the slice's own pose
+function showFused(fused) {
+  const thesis = fused && fused.thesis, errors = fused && fused.standard_errors;
+  for (const key of THESIS) {
+    setText(`fused-${key}`, thesis ? fmt(thesis[key], key.endsWith("deg") ? 2 : 3) : "–");
+    setText(`fused-se-${key}`, errors ? fmt(errors[key], 3) : "–");
+  }
+  if (thesis && fused.direction_defined === false) { setText("fused-direction_deg", UNDEFINED); setText("fused-se-direction_deg", UNDEFINED); }
+  setText("fused-se-axis_deg", errors ? fmt(errors.axis_deg, 3) : "–");
+  setText("fused-info", !fused ? "not fused (the frame moves, or no accepted pose)"
+    : `FiducialToScannerFused: ${fused.slices} slice${fused.slices === 1 ? "" : "s"}` + (fused.reset ? ` (started again: ${fused.reset})` : ""));
 }
 
 // the scan plane after the newest frame (serve --scan-plane): FOLLOWED or HELD and why, and the last
@@ -325,7 +339,8 @@ function drawPlots() {
   const span = Math.max(newest - Math.max(oldest, newest - PLOT_SPAN_S), 1);
   const t0 = newest - span;
   const recent = points.filter((p) => p.t >= t0).sort((a, b) => a.t - b.t || a.frame - b.frame);
-  for (const key of PLOTS) drawPlot($(`plot-${key}`), recent, [[key, "#9fc4ff", []]], t0, newest);
+  // the fused pose first: on a still frame it lies on the slices' points, which stay readable on top
+  for (const key of PLOTS) drawPlot($(`plot-${key}`), recent, [[`fused_${key}`, "#52d273", [4, 3]], [key, "#9fc4ff", []]], t0, newest);
   drawPlot($("plot-correction"), recent, [["correction_mm", "#ffd24a", []], ["correction_deg", "#ffa060", [4, 3]]], t0, newest);
 }
 
