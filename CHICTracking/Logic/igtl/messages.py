@@ -393,8 +393,10 @@ def encode(message: MessageBase) -> bytes:
 
 def restamp(data: bytes, timestamp: float) -> bytes:
     """An encoded message with its header timestamp replaced (the CRC covers the body only)."""
-    sec = int(timestamp)
-    frac = _igtl_nanosec_to_frac(int((timestamp - sec) * 1e9))
+    # clamped to the header's two 32-bit fields: a decoded stamp near 2**32 s can round up to it in a
+    # float, and a message that was read must encode again (the fuzzer's find)
+    sec = min(max(int(timestamp), 0), 0xFFFFFFFF)
+    frac = min(max(_igtl_nanosec_to_frac(int((timestamp - sec) * 1e9)), 0), 0xFFFFFFFF)
     return data[:34] + struct.pack(">II", sec, frac) + data[42:]
 
 
