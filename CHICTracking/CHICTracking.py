@@ -24,8 +24,11 @@ from typing import Annotated  # noqa: E402
 
 import slicer  # noqa: E402
 from slicer.parameterNodeWrapper import Choice, Minimum, parameterNodeWrapper  # noqa: E402
-from slicer.ScriptedLoadableModule import (ScriptedLoadableModule, ScriptedLoadableModuleLogic,  # noqa: E402
-                                           ScriptedLoadableModuleTest)
+from slicer.ScriptedLoadableModule import (  # noqa: E402
+    ScriptedLoadableModule,
+    ScriptedLoadableModuleLogic,
+    ScriptedLoadableModuleTest,
+)
 
 # Slicer looks the widget class up here, at start-up: the widget module imports only what Slicer bundles.
 from CHICTracking.Widget.widget import CHICTrackingWidget  # noqa: E402,F401

@@ -3,12 +3,27 @@ import numpy as np
 import pytest
 
 from CHICTracking.Logic.core.errors import StateError
-from CHICTracking.Logic.igtl.brp_protocol import (Acknowledged, Arrived, BRPNavigation, BRPTimeouts, Completed, Fault,
-                                                  Halted, NotReady, PhaseEntered, PoseAcknowledged, PoseUnacknowledged,
-                                                  PositionFlag, QueryRefused, ReachableTarget, Refused,
-                                                  RetractAnswered, StateReported)
-from CHICTracking.Logic.igtl.robot_reports import RobotRefusal
+from CHICTracking.Logic.igtl.brp_protocol import (
+    Acknowledged,
+    Arrived,
+    BRPNavigation,
+    BRPTimeouts,
+    Completed,
+    Fault,
+    Halted,
+    NotReady,
+    PhaseEntered,
+    PoseAcknowledged,
+    PoseUnacknowledged,
+    PositionFlag,
+    QueryRefused,
+    ReachableTarget,
+    Refused,
+    RetractAnswered,
+    StateReported,
+)
 from CHICTracking.Logic.igtl.messages import StatusMessage, StringMessage, TransformMessage
+from CHICTracking.Logic.igtl.robot_reports import RobotRefusal
 
 T = BRPTimeouts(ack_s=2.0, completion_s=10.0, npos_ack_s=2.0, npos_window=2, missing_acks_fault=3)
 POSE = np.array([[0, -1, 0, 5.0], [1, 0, 0, -3.0], [0, 0, 1, 20.0], [0, 0, 0, 1]])

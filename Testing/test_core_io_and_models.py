@@ -14,8 +14,15 @@ from CHICTracking.Logic.core.correction import StepLimits, compute_correction
 from CHICTracking.Logic.core.errors import ImageError, ModelError
 from CHICTracking.Logic.core.fiducial_check import check_model
 from CHICTracking.Logic.core.fiducial_model import FiducialModel
-from CHICTracking.Logic.core.image_io import (SliceImage, image_from_array, read_image, read_images,
-                                              slices_from_dataset, write_dicom_series, write_nrrd)
+from CHICTracking.Logic.core.image_io import (
+    SliceImage,
+    image_from_array,
+    read_image,
+    read_images,
+    slices_from_dataset,
+    write_dicom_series,
+    write_nrrd,
+)
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
 from CHICTracking.Logic.core.thesis_parameters import pose_from_thesis_parameters, rotation_from_angles
 from CHICTracking.Logic.core.transforms import rigid, rotation_angle_deg

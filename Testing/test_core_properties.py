@@ -9,10 +9,22 @@ from hypothesis import strategies as st
 
 from CHICTracking.Logic.core.correction import compute_correction
 from CHICTracking.Logic.core.errors import PoseError
-from CHICTracking.Logic.core.thesis_parameters import (pose_from_thesis_parameters, rotation_angles,
-                                                       rotation_from_angles, thesis_parameters, wrap_deg)
-from CHICTracking.Logic.core.transforms import (MAX_TRANSLATION_MM, exp_so3, invert_rigid, orthonormalize,
-                                                pose_difference, require_rigid, rigid)
+from CHICTracking.Logic.core.thesis_parameters import (
+    pose_from_thesis_parameters,
+    rotation_angles,
+    rotation_from_angles,
+    thesis_parameters,
+    wrap_deg,
+)
+from CHICTracking.Logic.core.transforms import (
+    MAX_TRANSLATION_MM,
+    exp_so3,
+    invert_rigid,
+    orthonormalize,
+    pose_difference,
+    require_rigid,
+    rigid,
+)
 
 settings.register_profile("chic", max_examples=150, deadline=None)
 settings.load_profile("chic")

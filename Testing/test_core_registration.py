@@ -15,8 +15,13 @@ from CHICTracking.Logic.core.registration import Registrar
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, spot_truth, standard_geometry
 from CHICTracking.Logic.core.stage_timer import StageTimer
 from CHICTracking.Logic.core.thesis_parameters import pose_from_thesis_parameters, thesis_parameters, wrap_deg
-from CHICTracking.Logic.core.transforms import (angle_between_deg, exp_so3, invert_rigid, plane_to_scanner,
-                                                pose_difference)
+from CHICTracking.Logic.core.transforms import (
+    angle_between_deg,
+    exp_so3,
+    invert_rigid,
+    plane_to_scanner,
+    pose_difference,
+)
 
 GEOM = standard_geometry()
 CHIC_POSES = [(0, 0, 0, 0), (6, 10, 70, -20), (-8, 20, 150, 35), (4, 30, 250, 80), (-3, 40, 320, -120)]

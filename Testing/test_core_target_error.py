@@ -7,8 +7,13 @@ what its number of samples gives."""
 import numpy as np
 import pytest
 
-from CHICTracking.Logic.core.pose_covariance import (fiducial_frame_covariance, plane_frame_covariance, retract,
-                                                     slice_standard_errors, tangent)
+from CHICTracking.Logic.core.pose_covariance import (
+    fiducial_frame_covariance,
+    plane_frame_covariance,
+    retract,
+    slice_standard_errors,
+    tangent,
+)
 from CHICTracking.Logic.core.registration import MAX_SE, MAX_TARGET_ERROR_MM, TARGET_TOLERANCE_MM, precision_verdict
 from CHICTracking.Logic.core.target_error import PointFrame, TargetPoint, point_error
 from CHICTracking.Logic.core.thesis_parameters import thesis_standard_errors

@@ -7,8 +7,16 @@ import re
 
 from CHICTracking.Logic.igtl.brp_protocol import PHASES
 from CHICTracking.Logic.igtl.robot_reports import RobotRefusal
-from CHICTracking.Logic.sim.demo import (DemoRow, FrameFate, LoopHold, Outcome, header_line, link_history, row_line,
-                                         run_demo)
+from CHICTracking.Logic.sim.demo import (
+    DemoRow,
+    FrameFate,
+    LoopHold,
+    Outcome,
+    header_line,
+    link_history,
+    row_line,
+    run_demo,
+)
 from CHICTracking.Logic.tracking.status import VERDICT_CODES
 
 NUMBERS = r"(?:\s*-?\d+\.\d+/\s*-?\d+\.\d+|\s*-)"

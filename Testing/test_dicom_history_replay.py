@@ -16,11 +16,11 @@ from support import intake_and_track, wait_for
 from CHICTracking.Logic.bench.dicom_intake import simulated_slices, write_series
 from CHICTracking.Logic.cli import dicom as dicom_commands
 from CHICTracking.Logic.core.image_io import slices_from_dataset
+from CHICTracking.Logic.core.target_error import PointFrame, TargetPoint
 from CHICTracking.Logic.dicom import replay
 from CHICTracking.Logic.dicom.database import load_session_poses
 from CHICTracking.Logic.igtl.messages import slice_from_image_message
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
-from CHICTracking.Logic.core.target_error import PointFrame, TargetPoint
 from CHICTracking.Logic.igtl.transport import IGTLServer
 from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipeline
 

@@ -19,7 +19,6 @@ from CHICTracking.Logic.igtl.transport import IGTLClient
 from CHICTracking.Logic.sim.robot_sim import RobotSim
 from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipeline
 
-
 pytestmark = pytest.mark.skipif(not dcmtk_tool("storescu"), reason="dcmtk storescu not installed")
 N = 3
 

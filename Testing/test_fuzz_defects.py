@@ -11,8 +11,18 @@ import pytest
 from CHICTracking.Logic.core.image_io import SliceImage
 from CHICTracking.Logic.core.registration import Registrar
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
-from CHICTracking.Logic.igtl.messages import (HEADER_SIZE, IANA_ASCII, IANA_LATIN1, IANA_UTF8, ProtocolError,
-                                              RawMessage, StringMessage, decode, encode, parse_header)
+from CHICTracking.Logic.igtl.messages import (
+    HEADER_SIZE,
+    IANA_ASCII,
+    IANA_LATIN1,
+    IANA_UTF8,
+    ProtocolError,
+    RawMessage,
+    StringMessage,
+    decode,
+    encode,
+    parse_header,
+)
 from CHICTracking.Logic.sim.demo import demo_poses
 
 GEOMETRY = standard_geometry()

@@ -27,8 +27,8 @@ from support import WAIT_S, chic_track, wait_for
 
 from CHICTracking.Logic.core.simulate import standard_geometry
 from CHICTracking.Logic.igtl.access import PeerRoles, PeerSet
-from CHICTracking.Logic.igtl.brp_protocol import BRPTimeouts
 from CHICTracking.Logic.igtl.brp_procedure import Pace
+from CHICTracking.Logic.igtl.brp_protocol import BRPTimeouts
 from CHICTracking.Logic.igtl.brp_session import BRPSettings
 from CHICTracking.Logic.igtl.plain_robot import PlainRobotLink
 from CHICTracking.Logic.igtl.robot_link import RobotLinkSpec

@@ -12,8 +12,8 @@ from support import WAIT_S, rigid_about, wait_for
 
 from CHICTracking.Logic.core.errors import PoseError
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
-from CHICTracking.Logic.igtl.brp_protocol import BRPTimeouts
 from CHICTracking.Logic.igtl.brp_procedure import Pace
+from CHICTracking.Logic.igtl.brp_protocol import BRPTimeouts
 from CHICTracking.Logic.igtl.brp_session import BRPSession, BRPSettings
 from CHICTracking.Logic.igtl.messages import StatusMessage, StringMessage, TransformMessage, image_message_from_slice
 from CHICTracking.Logic.igtl.robot_link import RobotLinkSpec

@@ -5,9 +5,19 @@ import numpy as np
 import pyigtl
 import pytest
 
-from CHICTracking.Logic.igtl.messages import (HEADER_SIZE, ImageMessage, ProtocolError, RawMessage, StatusMessage,
-                                              StringMessage, TransformMessage, decode, encode, parse_header,
-                                              wire_device_name)
+from CHICTracking.Logic.igtl.messages import (
+    HEADER_SIZE,
+    ImageMessage,
+    ProtocolError,
+    RawMessage,
+    StatusMessage,
+    StringMessage,
+    TransformMessage,
+    decode,
+    encode,
+    parse_header,
+    wire_device_name,
+)
 
 
 def roundtrip(message):

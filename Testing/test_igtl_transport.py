@@ -9,8 +9,14 @@ import numpy as np
 import pytest
 from support import WAIT_S, wait_for
 
-from CHICTracking.Logic.igtl.messages import (HEADER_SIZE, ImageMessage, RawMessage, StatusMessage, TransformMessage,
-                                              encode)
+from CHICTracking.Logic.igtl.messages import (
+    HEADER_SIZE,
+    ImageMessage,
+    RawMessage,
+    StatusMessage,
+    TransformMessage,
+    encode,
+)
 from CHICTracking.Logic.igtl.throttle import LogThrottle
 from CHICTracking.Logic.igtl.transport import IGTLClient, IGTLServer, Limits
 
@@ -41,7 +47,7 @@ def closed_by_peer(sock, timeout=WAIT_S):
                 return True
     except ConnectionResetError:
         return True
-    except socket.timeout:
+    except TimeoutError:
         return False
 
 

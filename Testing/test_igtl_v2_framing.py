@@ -12,8 +12,17 @@ from support import WAIT_S, rigid_about, wait_for
 
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
 from CHICTracking.Logic.igtl.crc import crc64
-from CHICTracking.Logic.igtl.messages import (HEADER_SIZE, ImageMessage, ProtocolError, StatusMessage, StringMessage,
-                                              TransformMessage, decode, image_message_from_slice, parse_header)
+from CHICTracking.Logic.igtl.messages import (
+    HEADER_SIZE,
+    ImageMessage,
+    ProtocolError,
+    StatusMessage,
+    StringMessage,
+    TransformMessage,
+    decode,
+    image_message_from_slice,
+    parse_header,
+)
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
 from CHICTracking.Logic.igtl.transport import IGTLClient
 from CHICTracking.Logic.sim.demo import demo_poses

@@ -17,9 +17,9 @@ import pytest
 from pydicom.uid import DeflatedExplicitVRLittleEndian, RLELossless
 
 from CHICTracking.Logic.core import limits
+from CHICTracking.Logic.core.dicom_io import check_dicom_inflation
 from CHICTracking.Logic.core.errors import ImageError, ModelError
 from CHICTracking.Logic.core.fiducial_model import MAX_MODEL_FILE_BYTES, FiducialModel
-from CHICTracking.Logic.core.dicom_io import check_dicom_inflation
 from CHICTracking.Logic.core.image_io import MAX_IMAGE_PIXELS, read_images
 from CHICTracking.Logic.dicom.database import TrackingDB
 from CHICTracking.Logic.dicom.intake import Intake, StoreStatus

@@ -17,16 +17,26 @@ from CHICTracking.Logic.core.fiducial_model import FiducialModel
 from CHICTracking.Logic.core.image_io import SliceImage
 from CHICTracking.Logic.core.simulate import SimulationOptions, add_rician_noise, simulate_slice, standard_geometry
 from CHICTracking.Logic.core.transforms import pose_difference
-from CHICTracking.Logic.igtl.messages import (StringMessage, TransformMessage, image_message_from_slice,
-                                              slice_from_image_message)
+from CHICTracking.Logic.igtl.messages import (
+    StringMessage,
+    TransformMessage,
+    image_message_from_slice,
+    slice_from_image_message,
+)
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
 from CHICTracking.Logic.igtl.transport import IGTLClient, IGTLServer
 from CHICTracking.Logic.sim.demo import demo_poses
 from CHICTracking.Logic.sim.plane_following import point_error_sigma_mm, run_plane_following
 from CHICTracking.Logic.sim.scanner_sim import ScannerSim, Trajectory
 from CHICTracking.Logic.tracking.pipeline import TrackingPipeline
-from CHICTracking.Logic.tracking.scan_plane import (PlaneCandidates, PlaneStep, ScanPlaneFollower, plane_geometry,
-                                                    step_towards, transverse_plane)
+from CHICTracking.Logic.tracking.scan_plane import (
+    PlaneCandidates,
+    PlaneStep,
+    ScanPlaneFollower,
+    plane_geometry,
+    step_towards,
+    transverse_plane,
+)
 
 GEOMETRY = standard_geometry()
 POSES = demo_poses(GEOMETRY)

@@ -18,8 +18,13 @@ from CHICTracking.Logic.cli.main import main
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
 from CHICTracking.Logic.dicom.serve_record import ServeRecord
 from CHICTracking.Logic.igtl.access import PeerRoles, PeerSet
-from CHICTracking.Logic.igtl.messages import (ImageMessage, StatusMessage, StringMessage, TransformMessage,
-                                              image_message_from_slice)
+from CHICTracking.Logic.igtl.messages import (
+    ImageMessage,
+    StatusMessage,
+    StringMessage,
+    TransformMessage,
+    image_message_from_slice,
+)
 from CHICTracking.Logic.igtl.robot_link import RobotLinkSpec
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
 from CHICTracking.Logic.igtl.transport import Limits

@@ -23,6 +23,7 @@ from CHICTracking.Logic.mrml.volume import slice_from_volume_node, world_matrix
 from CHICTracking.Logic.sim.sample_data import simulated_slice
 from CHICTracking.Logic.tracking.pipeline import PipelineConfig
 
+
 class Robot:
     """A server playing the robot controller; records what it receives."""
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import slicer
 
+from CHICTracking.Logic.core.direction_rule import direction_defined
 from CHICTracking.Logic.core.fiducial_model import FiducialModel
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
-from CHICTracking.Logic.core.direction_rule import direction_defined
 from CHICTracking.Logic.core.thesis_parameters import ThesisParameters, pose_from_thesis_parameters
 from CHICTracking.Logic.mrml.logic import CHICTrackingLogic
 from CHICTracking.Logic.mrml.plot import TABLE_NAME

@@ -24,8 +24,13 @@ from CHICTracking.Logic.core.tool_model import NeedleTool
 from CHICTracking.Logic.core.transforms import exp_so3, log_so3
 from CHICTracking.Logic.mrml.logic import CHICTrackingLogic
 from CHICTracking.Logic.mrml.plan import ELLIPSOID_MODEL_NAME, TRAJECTORY_MODEL_NAME, TrajectoryPlanner
-from CHICTracking.Logic.mrml.volume import (array_from_vtk_matrix, set_world_matrix, update_volume_from_slice,
-                                            vtk_matrix_from_array, world_matrix)
+from CHICTracking.Logic.mrml.volume import (
+    array_from_vtk_matrix,
+    set_world_matrix,
+    update_volume_from_slice,
+    vtk_matrix_from_array,
+    world_matrix,
+)
 from CHICTracking.Logic.sim.sample_data import simulated_slice
 from CHICTracking.Logic.tracking.pipeline import PipelineConfig
 

@@ -19,7 +19,7 @@ from CHICTracking.Logic.mrml.logic import CHICTrackingLogic
 from CHICTracking.Logic.mrml.volume import array_from_vtk_matrix
 
 POSE = np.array([[0.0, -1.0, 0.0, 12.5], [1.0, 0.0, 0.0, -3.25], [0.0, 0.0, 1.0, 40.125], [0, 0, 0, 1]])
-ACQUIRED = dt.datetime(2026, 5, 4, 10, 30, 15, 250000, tzinfo=dt.timezone.utc)
+ACQUIRED = dt.datetime(2026, 5, 4, 10, 30, 15, 250000, tzinfo=dt.UTC)
 
 
 def _image(db, session, uid, acquired=None):

@@ -7,8 +7,14 @@ import numpy as np
 import pytest
 
 from CHICTracking.Logic.dicom import database as tdb
-from CHICTracking.Logic.dicom.database import (DatabaseError, FrameRecord, TrackingDB, connect, history_rows,
-                                               load_session_poses)
+from CHICTracking.Logic.dicom.database import (
+    DatabaseError,
+    FrameRecord,
+    TrackingDB,
+    connect,
+    history_rows,
+    load_session_poses,
+)
 from CHICTracking.Logic.igtl.audit import AuditEvent
 
 

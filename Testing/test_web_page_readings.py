@@ -14,10 +14,10 @@ import pytest
 import support
 from support import headless_chromium, wait_for
 
+from CHICTracking.Logic.core.direction_rule import direction_defined
 from CHICTracking.Logic.core.fiducial_model import FiducialModel
 from CHICTracking.Logic.core.image_io import write_dicom_series
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
-from CHICTracking.Logic.core.direction_rule import direction_defined
 from CHICTracking.Logic.core.thesis_parameters import pose_from_thesis_parameters
 from CHICTracking.Logic.dicom.server import DicomServer
 from CHICTracking.Logic.igtl.messages import TransformMessage, image_message_from_slice

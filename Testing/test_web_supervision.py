@@ -37,8 +37,13 @@ from CHICTracking.Logic.core.correction import compute_correction
 from CHICTracking.Logic.core.fiducial_model import FiducialModel
 from CHICTracking.Logic.core.image_io import SliceImage, write_dicom_series
 from CHICTracking.Logic.core.registration import MAX_TARGET_ERROR_MM
-from CHICTracking.Logic.core.simulate import (SimulationOptions, add_rician_noise, simulate_slice, spot_truth,
-                                              standard_geometry)
+from CHICTracking.Logic.core.simulate import (
+    SimulationOptions,
+    add_rician_noise,
+    simulate_slice,
+    spot_truth,
+    standard_geometry,
+)
 from CHICTracking.Logic.core.thesis_parameters import thesis_parameters
 from CHICTracking.Logic.igtl.brp_procedure import Pace
 from CHICTracking.Logic.igtl.brp_session import BRPSettings

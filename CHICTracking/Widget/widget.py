@@ -17,8 +17,13 @@ import slicer
 from slicer.ScriptedLoadableModule import ScriptedLoadableModuleWidget
 from slicer.util import VTKObservationMixin
 
-from CHICTracking.Widget.panel_text import (AWAITED_STYLE, BRP_HALT_BUTTONS, BRP_PROCEDURE_BUTTONS, robot_panel_texts,
-                                            thesis_texts)
+from CHICTracking.Widget.panel_text import (
+    AWAITED_STYLE,
+    BRP_HALT_BUTTONS,
+    BRP_PROCEDURE_BUTTONS,
+    robot_panel_texts,
+    thesis_texts,
+)
 from CHICTracking.Widget.ui_contract import UI_WIDGETS
 
 REFRESH_INTERVAL_MS = 50

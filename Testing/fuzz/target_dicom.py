@@ -39,8 +39,15 @@ import numpy as np
 import pydicom
 from memory import MEMORY_SLACK_BYTES, Bound, bounded
 from pydicom.filereader import read_preamble
-from pydicom.uid import (CTImageStorage, DeflatedExplicitVRLittleEndian, ExplicitVRBigEndian, ExplicitVRLittleEndian,
-                         ImplicitVRLittleEndian, JPEGBaseline8Bit, RLELossless)
+from pydicom.uid import (
+    CTImageStorage,
+    DeflatedExplicitVRLittleEndian,
+    ExplicitVRBigEndian,
+    ExplicitVRLittleEndian,
+    ImplicitVRLittleEndian,
+    JPEGBaseline8Bit,
+    RLELossless,
+)
 
 from CHICTracking.Logic.core.dicom_io import read_transfer_syntax
 from CHICTracking.Logic.core.errors import ImageError

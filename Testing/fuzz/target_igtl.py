@@ -27,9 +27,23 @@ import numpy as np
 import pyigtl
 
 import CHICTracking.Logic.core.image_io  # noqa: F401  (imported by the first IMAGE otherwise: not the decoder's memory)
-from CHICTracking.Logic.igtl.messages import (HEADER_SIZE, IANA_ASCII, IANA_LATIN1, IANA_UTF8, ImageMessage,
-                                              ProtocolError, RawMessage, StatusMessage, StringMessage, TransformMessage,
-                                              decode, encode, parse_header, slice_from_image_message, split_body)
+from CHICTracking.Logic.igtl.messages import (
+    HEADER_SIZE,
+    IANA_ASCII,
+    IANA_LATIN1,
+    IANA_UTF8,
+    ImageMessage,
+    ProtocolError,
+    RawMessage,
+    StatusMessage,
+    StringMessage,
+    TransformMessage,
+    decode,
+    encode,
+    parse_header,
+    slice_from_image_message,
+    split_body,
+)
 from CHICTracking.Logic.igtl.transport import Limits
 
 LIMITS = Limits()

@@ -28,8 +28,13 @@ import numpy as np
 from memory import Bound, bounded
 
 from CHICTracking.Logic.core.errors import ImageError
-from CHICTracking.Logic.core.image_io import (MAX_IMAGE_FILE_BYTES, MAX_IMAGE_PIXELS, image_from_array, read_images,
-                                              write_nrrd)
+from CHICTracking.Logic.core.image_io import (
+    MAX_IMAGE_FILE_BYTES,
+    MAX_IMAGE_PIXELS,
+    image_from_array,
+    read_images,
+    write_nrrd,
+)
 
 _ROOT = Path(tempfile.mkdtemp(prefix="chic-fuzz-nrrd-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None))
 atexit.register(shutil.rmtree, _ROOT, True)

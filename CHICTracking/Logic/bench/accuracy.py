@@ -279,7 +279,7 @@ class BenchOptions:
     seed: int = 7
 
     @classmethod
-    def quick(cls, **overrides) -> "BenchOptions":
+    def quick(cls, **overrides) -> BenchOptions:
         """A small run: 2 draws, 3 depths, 80 harder poses, 10 timing slices."""
         return cls(**{"draws": 2, "depths": 3, "harder": 80, "timing_images": 10, **overrides})
 

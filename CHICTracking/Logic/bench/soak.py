@@ -283,7 +283,7 @@ class _Robot:
         while time.monotonic() < end and not self._stop.is_set():
             try:
                 accepted.append(listener.accept()[0])
-            except socket.timeout:
+            except TimeoutError:
                 pass
         self.hangs += 1
         for sock in accepted:          # what it was sent and never read

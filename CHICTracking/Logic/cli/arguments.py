@@ -9,10 +9,10 @@ import time
 from enum import Enum
 from typing import NamedTuple
 
-from ..igtl.brp_procedure import Pace
-from ..igtl.brp_protocol import BRPTimeouts
 from ..core.registration import TARGET_TOLERANCE_MM
 from ..core.target_error import PointFrame, TargetPoint
+from ..igtl.brp_procedure import Pace
+from ..igtl.brp_protocol import BRPTimeouts
 from ..igtl.brp_session import BRPSettings
 from ..tracking.pipeline import PipelineConfig
 from .port_file import remove_port_file, write_port_file

@@ -45,17 +45,39 @@ from ..core.thesis_parameters import STANDARD_ERROR_KEYS
 from ..core.transforms import pose_difference
 from ..dicom import replay as replay_module
 from ..dicom import server as server_module
-from ..dicom.database import (AUDIT_FIELDS, HISTORY_FIELDS, REFUSAL_FIELDS, audit_rows, connect, connect_readonly,
-                              history_rows, refusal_counts, refusal_rows)
+from ..dicom.database import (
+    AUDIT_FIELDS,
+    HISTORY_FIELDS,
+    REFUSAL_FIELDS,
+    audit_rows,
+    connect,
+    connect_readonly,
+    history_rows,
+    refusal_counts,
+    refusal_rows,
+)
 from ..dicom.intake import status_phrase
-from ..dicom.replay import Outcome, ReplayOptions
 from ..dicom.memory_budget import DEFAULT_BUDGET_BYTES, MIB
+from ..dicom.replay import Outcome, ReplayOptions
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
 from ..tracking.status import StatusCode
-from .arguments import (Address, Served, add_gate_arguments, add_robot_arguments, add_role_arguments,
-                        add_server_log_arguments, add_web_arguments, config_from_arguments, parse_address,
-                        robot_from_arguments, roles_from_arguments, serve_until_stopped, setup_logging,
-                        start_supervision, supervision_from_arguments)
+from .arguments import (
+    Address,
+    Served,
+    add_gate_arguments,
+    add_robot_arguments,
+    add_role_arguments,
+    add_server_log_arguments,
+    add_web_arguments,
+    config_from_arguments,
+    parse_address,
+    robot_from_arguments,
+    roles_from_arguments,
+    serve_until_stopped,
+    setup_logging,
+    start_supervision,
+    supervision_from_arguments,
+)
 from .port_file import add_port_file_argument
 from .progress import Progress, say_compiling
 

@@ -22,10 +22,24 @@ from ..sim.robot_sim import RobotSimConfig
 from ..tracking.pipeline import PipelineConfig
 from ..tracking.scan_plane import MODES as SCAN_PLANE_MODES
 from ..tracking.scan_plane import PlaneStep, ScanPlaneFollower
-from .arguments import (Address, Served, add_gate_arguments, add_log_level_argument, add_robot_arguments,
-                        add_role_arguments, add_server_log_arguments, add_web_arguments, config_from_arguments,
-                        parse_address, robot_from_arguments, roles_from_arguments, serve_until_stopped,
-                        setup_logging, start_supervision, supervision_from_arguments)
+from .arguments import (
+    Address,
+    Served,
+    add_gate_arguments,
+    add_log_level_argument,
+    add_robot_arguments,
+    add_role_arguments,
+    add_server_log_arguments,
+    add_web_arguments,
+    config_from_arguments,
+    parse_address,
+    robot_from_arguments,
+    roles_from_arguments,
+    serve_until_stopped,
+    setup_logging,
+    start_supervision,
+    supervision_from_arguments,
+)
 from .port_file import add_port_file_argument
 from .progress import say_compiling
 

@@ -21,8 +21,15 @@ from scipy.spatial.transform import Rotation
 from ..core.errors import ImageError, ModelError
 from ..core.fiducial_model import FiducialModel
 from ..core.image_io import image_from_array, read_image, write_dicom_series, write_nrrd
-from ..core.simulate import (SERIES_DESCRIPTION_CHARS, SimulationOptions, reslice, series_description,
-                             simulate_slice, standard_geometry, truth_record)
+from ..core.simulate import (
+    SERIES_DESCRIPTION_CHARS,
+    SimulationOptions,
+    reslice,
+    series_description,
+    simulate_slice,
+    standard_geometry,
+    truth_record,
+)
 from ..core.thesis_parameters import pose_from_thesis_parameters
 
 PLANES = {"axial": np.eye(3),

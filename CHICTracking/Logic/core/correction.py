@@ -102,7 +102,7 @@ class PoseGates:
     max_rms_residual_mm: float = 0.3
     min_spots: int = 8
 
-    def for_tubes(self, tube_count: int) -> "PoseGates":
+    def for_tubes(self, tube_count: int) -> PoseGates:
         """These gates for a model of ``tube_count`` tubes: one with fewer tubes than ``min_spots``
         (the Z-frame has 7 rods) needs them all."""
         return self if tube_count >= self.min_spots else replace(self, min_spots=int(tube_count))

@@ -115,7 +115,7 @@ class FiducialModel:
 
     # ---------------------------------------------------------------- construction / export
     @classmethod
-    def from_dict(cls, data: dict) -> "FiducialModel":
+    def from_dict(cls, data: dict) -> FiducialModel:
         """The model of a parsed JSON object (module docstring). Anything else -- a missing field, a
         field of another type or length, a number that is not finite, a tube without extent -- is
         a ModelError naming the field."""
@@ -140,7 +140,7 @@ class FiducialModel:
                    top.number("model_sigma_mm", 0.02))
 
     @classmethod
-    def load(cls, name_or_path) -> "FiducialModel":
+    def load(cls, name_or_path) -> FiducialModel:
         """A built-in model by name (``chic``, ``zframe``) or a JSON file path."""
         if isinstance(name_or_path, FiducialModel):
             return name_or_path
@@ -164,7 +164,7 @@ class FiducialModel:
                 "model_sigma_mm": self.model_sigma_mm,
                 "tubes": [t.as_dict() for t in self.tubes]}
 
-    def scaled(self, factor: float) -> "FiducialModel":
+    def scaled(self, factor: float) -> FiducialModel:
         """The same layout with every length multiplied by ``factor`` (helix pitch divided)."""
         tubes = []
         for t in self.tubes:

@@ -12,8 +12,15 @@ defining module:
 """
 from __future__ import annotations
 
-from .dicom_io import (check_dicom_inflation, declared_dicom_pixels, frame_dtype, parse_elements,
-                       pixel_decode_failure, series_info, slices_from_dataset)
+from .dicom_io import (
+                       check_dicom_inflation,
+                       declared_dicom_pixels,
+                       frame_dtype,
+                       parse_elements,
+                       pixel_decode_failure,
+                       series_info,
+                       slices_from_dataset,
+)
 from .image_scan import ImageScan, UnreadableInput, read_image, read_images, scan_images
 from .image_writers import write_dicom_series, write_nrrd
 from .images import ImageVolume, PixelBox, SeriesInfo, SliceImage, image_from_array

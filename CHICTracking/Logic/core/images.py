@@ -59,7 +59,7 @@ class SliceImage:
     def shape(self) -> tuple:
         return self.pixels.shape
 
-    def cropped(self, box: PixelBox) -> "SliceImage":
+    def cropped(self, box: PixelBox) -> SliceImage:
         """The sub-image inside ``box``, with its geometry moved to match."""
         m = self.ijk_to_ras.copy()
         m[:3, 3] = self.ijk_to_ras[:3, :3] @ [box.i0, box.j0, 0] + self.ijk_to_ras[:3, 3]

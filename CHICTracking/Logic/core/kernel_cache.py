@@ -8,8 +8,8 @@ Python or numba, changed code), compiles them, about 15 s on a 2-core machine. B
 """
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Callable, Iterator
 
 from numba.core import event
 

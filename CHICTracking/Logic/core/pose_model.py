@@ -241,7 +241,7 @@ class PlaneMap:
     b: np.ndarray
     rms_mm: np.ndarray
 
-    def __getitem__(self, h) -> "PlaneMap":
+    def __getitem__(self, h) -> PlaneMap:
         return PlaneMap(self.a[h], self.b[h], self.rms_mm[h])
 
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import StrEnum
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 from scipy.stats import chi2 as chi2_dist
@@ -143,7 +143,7 @@ def _better_first(fit: PoseFit, rival: PoseFit, spots: ConfirmedSpots) -> PoseCa
     return PoseCandidate(fit, rival, spots.tubes, spots.uv_mm)
 
 
-@lru_cache(maxsize=None)
+@cache
 def chi2_limit(dof: int) -> float:
     """The χ² a fit with ``dof`` degrees of freedom may reach before it is refused."""
     return float(chi2_dist.isf(CHI2_P_REFUSE, max(int(dof), 1)))

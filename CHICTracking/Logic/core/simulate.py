@@ -50,7 +50,7 @@ class SimulationOptions:
     jitter: bool = False
 
     @classmethod
-    def harder(cls, model: FiducialModel, rng, **overrides) -> "SimulationOptions":
+    def harder(cls, model: FiducialModel, rng, **overrides) -> SimulationOptions:
         """docs/design.md §4's harder conditions: σ = 100, per-tube gain 55–100 %, three bubbles, two blobs."""
         opts = dict(sigma=100.0, tube_gain={n: float(g) for n, g in zip(model.names, rng.uniform(0.55, 1.0, len(model.names)))},
                     bubbles=3, blobs=2)

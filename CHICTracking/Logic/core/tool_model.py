@@ -43,7 +43,7 @@ class NeedleTool:
     description: str = ""
 
     @classmethod
-    def load(cls, name_or_path=DEFAULT_TOOL) -> "NeedleTool":
+    def load(cls, name_or_path=DEFAULT_TOOL) -> NeedleTool:
         """A built-in tool by name (``chic_bore``) or a JSON file path. ToolError says what is wrong."""
         if isinstance(name_or_path, NeedleTool):
             return name_or_path
@@ -62,7 +62,7 @@ class NeedleTool:
         return cls.from_dict(data, str(path))
 
     @classmethod
-    def from_dict(cls, data, where: str = "tool") -> "NeedleTool":
+    def from_dict(cls, data, where: str = "tool") -> NeedleTool:
         """The tool of a JSON object (the module docstring's format); ToolError naming ``where``."""
         if not isinstance(data, dict):
             raise ToolError(f"{where}: a tool is a JSON object, not {type(data).__name__}")

@@ -15,7 +15,7 @@ audit trail logs a flood and stores it once per host and kind a minute, with its
 from __future__ import annotations
 
 import threading
-from typing import Callable
+from collections.abc import Callable
 
 from ..igtl.access import PeerSet
 

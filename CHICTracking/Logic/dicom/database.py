@@ -61,9 +61,10 @@ import json
 import sqlite3
 import threading
 import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 from ..core.errors import CHICTrackingError
 
@@ -257,7 +258,7 @@ class Instant:
     unix: float
 
     @classmethod
-    def at(cls, unix: float) -> "Instant":
+    def at(cls, unix: float) -> Instant:
         """The instant `unix` seconds after the epoch."""
         return cls(_iso(unix), unix)
 
@@ -276,7 +277,7 @@ def utc_now() -> Instant:
 
 
 def _iso(unix: float) -> str:
-    return _dt.datetime.fromtimestamp(unix, _dt.timezone.utc).isoformat(timespec="microseconds")
+    return _dt.datetime.fromtimestamp(unix, _dt.UTC).isoformat(timespec="microseconds")
 
 
 def connect(path: str | Path, migrations: dict[int, Callable] | None = None,

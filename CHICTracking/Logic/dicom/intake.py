@@ -42,18 +42,25 @@ import sqlite3
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
 from pathlib import Path
-from typing import Callable
 
 import pydicom
 from pydicom.dataset import Dataset
 from pydicom.uid import UID, EnhancedMRImageStorage, LegacyConvertedEnhancedMRImageStorage, MRImageStorage
 
+from ..core.dicom_io import (
+    check_dicom_inflation,
+    declared_dicom_pixels,
+    frame_dtype,
+    parse_elements,
+    pixel_decode_failure,
+    series_info,
+    slices_from_dataset,
+)
 from ..core.errors import CHICTrackingError, ImageError, one_line
-from ..core.dicom_io import (check_dicom_inflation, declared_dicom_pixels, frame_dtype, parse_elements,
-                             pixel_decode_failure, series_info, slices_from_dataset)
 from ..core.images import SliceImage
 from ..core.limits import MAX_IMAGE_PIXELS, check_declared_pixels, check_file_size
 from .database import FrameRecord, Instant, TrackingDB, utc_now

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 MIB = 1 << 20
 DEFAULT_BUDGET_BYTES = 1024 * MIB   # `dicom-serve --memory-budget-mb`: room for a 2^26-pixel image
@@ -22,7 +22,7 @@ class Reservation:
     """Bytes held in a `MemoryBudget`; `release(nbytes)` gives back part (or, without an argument,
     all) of them. Releasing more than is held gives back what is held."""
 
-    def __init__(self, budget: "MemoryBudget", nbytes: int):
+    def __init__(self, budget: MemoryBudget, nbytes: int):
         self._budget = budget
         self.nbytes = nbytes
 

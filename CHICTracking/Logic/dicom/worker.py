@@ -24,8 +24,8 @@ import logging
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import pydicom
 
@@ -138,7 +138,7 @@ class TrackingWorker:
                 self._track(pending)
                 self._last_id = pending.image_id
 
-    def _take_cached(self, image_id: int) -> "_Cached | None":
+    def _take_cached(self, image_id: int) -> _Cached | None:
         with self._cache_lock:
             cached = self._cache.pop(image_id, None)
             # Frames handed over after the worker had already read them from disk are stale.
@@ -163,7 +163,7 @@ class TrackingWorker:
             if cached is not None:
                 cached.release()
 
-    def _track_frame(self, pending: PendingImage, cached: "_Cached | None") -> None:
+    def _track_frame(self, pending: PendingImage, cached: _Cached | None) -> None:
         try:
             image, acquired = (cached.image, cached.acquired_unix) if cached is not None else self._load(pending)
         except Exception as exc:

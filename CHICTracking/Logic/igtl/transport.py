@@ -348,7 +348,7 @@ class Connection:
         except ProtocolError as exc:
             log.warning("%s: malformed message, closing: %s", self.peer, exc)
             self.close(f"protocol error: {exc}")
-        except asyncio.TimeoutError as exc:
+        except TimeoutError as exc:
             if exc.errno is not None:
                 # the socket's own ETIMEDOUT (TimeoutError is an OSError): the kernel gave up on data
                 # the peer left unacknowledged (TCP_USER_TIMEOUT), e.g. a peer that stopped reading
@@ -632,7 +632,7 @@ class IGTLClient:
         self._closing = False
         try:
             self.io.run(self._open(timeout), timeout=timeout + 1.0)
-        except (OSError, asyncio.TimeoutError, TimeoutError) as exc:
+        except (OSError, TimeoutError) as exc:
             self._set_state("disconnected", str(exc))
             if self.reconnect:
                 self.io.call(self._schedule_retry)
@@ -688,7 +688,7 @@ class IGTLClient:
             try:
                 await self._open(timeout=2.0)
                 return
-            except (OSError, asyncio.TimeoutError) as exc:
+            except (TimeoutError, OSError) as exc:
                 self._set_state("disconnected", f"retry in {min(delay * 2, self.max_backoff_s):.1f} s: {exc}")
                 delay = min(delay * 2, self.max_backoff_s)
 

@@ -72,8 +72,13 @@ from ..tracking.pipeline import PipelineConfig, TrackingOutput, TrackingPipeline
 from ..tracking.pose_fusion import FUSED_NAME
 from ..tracking.status import VERDICT_CODES
 from .brp_link import BRPConnection
-from .connections import (IMAGE_TIME_ATTRIBUTE, SENDER_ATTRIBUTE, STATUS_CODE_ATTRIBUTE, STATUS_NAME_ATTRIBUTE,
-                          make_connection)
+from .connections import (
+    IMAGE_TIME_ATTRIBUTE,
+    SENDER_ATTRIBUTE,
+    STATUS_CODE_ATTRIBUTE,
+    STATUS_NAME_ATTRIBUTE,
+    make_connection,
+)
 from .display import set_display_visibility, update_spot_markups, update_tube_model
 from .plan import TrajectoryPlanner
 from .plot import SessionPlot
@@ -81,8 +86,14 @@ from .reslice import MODES as RESLICE_MODES
 from .reslice import apply_reslice, show_volume_in_slice_view
 from .scan_plane_link import ScanPlaneLink
 from .session import SessionEntry, SessionRecord, read_session_entries
-from .volume import (crop_to_roi, node_named, set_world_matrix, slice_from_volume_node, vtk_matrix_from_array,
-                     world_matrix)
+from .volume import (
+    crop_to_roi,
+    node_named,
+    set_world_matrix,
+    slice_from_volume_node,
+    vtk_matrix_from_array,
+    world_matrix,
+)
 
 log = logging.getLogger(__name__)
 

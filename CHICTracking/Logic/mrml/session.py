@@ -201,7 +201,7 @@ class SessionRecord:
         centre = getattr(thesis, "centre_mm", None)
         values = {
             "time_s": entry.time_s,
-            "time_utc": _dt.datetime.fromtimestamp(entry.time_s, _dt.timezone.utc).isoformat(timespec="milliseconds"),
+            "time_utc": _dt.datetime.fromtimestamp(entry.time_s, _dt.UTC).isoformat(timespec="milliseconds"),
             "frame": entry.frame, "source": entry.source or "", "ok": int(bool(entry.ok)),
             "reason": entry.reason or "", "spots": int(entry.spots),
             "rms_residual_mm": entry.rms_residual_mm, "processing_ms": entry.processing_ms,

@@ -32,9 +32,9 @@ import numpy as np
 from ..core.simulate import SimulationOptions, standard_geometry
 from ..core.thesis_parameters import pose_from_thesis_parameters
 from ..core.transforms import PoseDifference, exp_so3, pose_difference
-from ..igtl.messages import TransformMessage
 from ..igtl.brp_procedure import Pace
 from ..igtl.brp_session import BRPSettings
+from ..igtl.messages import TransformMessage
 from ..igtl.robot_link import RobotLinkSpec
 from ..igtl.robot_reports import RobotVerdict
 from ..igtl.tracking_server import TrackingServer

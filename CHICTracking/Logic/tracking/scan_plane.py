@@ -30,9 +30,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.crlb import pose_covariance
-from ..core.registration import SymmetryHint
 from ..core.errors import ConfigurationError
 from ..core.fiducial_model import FiducialModel
+from ..core.registration import SymmetryHint
 from ..core.simulate import SimulationOptions
 from ..core.transforms import exp_so3, invert_rigid, log_so3, orthonormalize, plane_to_scanner, rigid
 

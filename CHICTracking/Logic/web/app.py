@@ -99,7 +99,7 @@ def create_app(feed: SupervisionFeed, channels: PageChannels, token: str | None 
                     yield f"data: {_json(feed.message(cursor))}\n\n"
                     try:
                         await asyncio.wait_for(flag.wait(), heartbeat_s)
-                    except asyncio.TimeoutError:
+                    except TimeoutError:
                         pass
             finally:
                 feed.remove_listener(wake)

@@ -34,9 +34,9 @@ import math
 
 import numpy as np
 
+from ..core.direction_rule import direction_defined
 from ..core.fiducial_model import FiducialModel
 from ..core.image_io import SliceImage
-from ..core.direction_rule import direction_defined
 from ..core.transforms import angle_between_deg, orthonormalize
 from ..tracking.tracking_area import ras_to_pixels, slice_crossings
 
