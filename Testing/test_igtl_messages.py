@@ -5,6 +5,7 @@ import numpy as np
 import pyigtl
 import pytest
 
+from CHICTracking.Logic.igtl.device_name import DeviceName
 from CHICTracking.Logic.igtl.messages import (
     HEADER_SIZE,
     ImageMessage,
@@ -117,6 +118,18 @@ def test_a_longer_name_goes_out_as_its_first_20_bytes():
     assert wire_device_name("x" * 19 + "é") == "x" * 19   # é is 2 bytes: it would be cut in half
     _, back = roundtrip(TransformMessage(np.eye(4), device_name=wire_device_name("FiducialToScannerFused")))
     assert back.device_name == "FiducialToScannerFus"
+
+
+def test_device_name_fits_or_is_cut():
+    """One type for the 20-byte fields: a name that fits is itself, a longer one is refused unless cut."""
+    assert DeviceName("CHICStatus") == "CHICStatus" and DeviceName("CHICStatus").wire == b"CHICStatus"
+    with pytest.raises(ValueError):
+        DeviceName("é" * 11)                                   # 22 bytes
+    assert DeviceName.cut("é" * 11) == "é" * 10                # 20 bytes, whole characters
+    assert DeviceName.cut("x" * 18 + "€") == "x" * 18          # € is 3 bytes: 21 would be too many
+    # a STATUS error name cut to fit encodes (a plain [:20] of characters would be 40 bytes here)
+    _, back = roundtrip(StatusMessage(1, 0, DeviceName.cut("é" * 20), "t", device_name="CHICStatus"))
+    assert back.error_name == "é" * 10
 
 
 def test_crc_mismatch_refused():

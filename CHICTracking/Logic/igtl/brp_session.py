@@ -58,6 +58,7 @@ from .brp_protocol import (
     RobotPosition,
     StateReported,
 )
+from .device_name import DeviceName
 from .robot_reports import (
     TRACKING_GATES_REFUSED,
     LinkReports,
@@ -348,7 +349,8 @@ class BRPSession:
                 self._report(StatusCode.UNKNOWN_ERROR, "FAULT", e.reason)
             elif isinstance(e, StateReported):
                 self._link = ""
-                self._report(StatusCode.OK, e.phase[:20], f"robot reports {e.phase}: resuming there, no START_UP")
+                self._report(StatusCode.OK, DeviceName.cut(e.phase),
+                             f"robot reports {e.phase}: resuming there, no START_UP")
             elif isinstance(e, Arrived):
                 self._report(StatusCode.OK, "MOVE_TO_TARGET", "robot reports the target reached")
             elif isinstance(e, RetractAnswered):

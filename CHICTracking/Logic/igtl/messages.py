@@ -34,11 +34,12 @@ from pyigtl.messages import MessageBase, _igtl_frac_to_nanosec, _igtl_nanosec_to
 
 from ..core.errors import CHICTrackingError
 from .crc import crc64
+from .device_name import MAX_NAME_BYTES, DeviceName
 
 log = logging.getLogger(__name__)
 
 HEADER_SIZE = 58
-MAX_DEVICE_NAME_BYTES = 20
+MAX_DEVICE_NAME_BYTES = MAX_NAME_BYTES
 MAX_TYPE_BYTES = 12
 _HEADER = struct.Struct(">H12s20sIIQQ")
 
@@ -159,8 +160,8 @@ class StatusMessage(MessageBase):
 
     def _pack_content(self):
         name = self.error_name.encode("utf-8")
-        if len(name) > 20:
-            raise ValueError("STATUS error name longer than 20 bytes")
+        if len(name) > MAX_NAME_BYTES:
+            raise ValueError(f"STATUS error name longer than {MAX_NAME_BYTES} bytes")
         return (struct.pack(">Hq20s", self.code, self.subcode, name)
                 + self.status_string.encode("utf-8") + b"\0")
 
@@ -367,12 +368,10 @@ def decode(header: Header, body: bytes, check_crc: bool = True) -> MessageBase:
     return message
 
 
-def wire_device_name(name: str) -> str:
-    """The device name a transform or node called `name` goes out as: its first 20 bytes (UTF-8,
-    never half a character). That is what the header's fixed field keeps, and what the OpenIGTLink
-    library itself sends for a longer name (so OpenIGTLinkIF and this package agree on the wire)."""
-    encoded = name.encode("utf-8")[:MAX_DEVICE_NAME_BYTES]
-    return encoded.decode("utf-8", errors="ignore")
+def wire_device_name(name: str) -> DeviceName:
+    """The device name a transform or node called `name` goes out as (``DeviceName.cut``: its
+    first 20 bytes of UTF-8, never half a character)."""
+    return DeviceName.cut(name)
 
 
 def encode(message: MessageBase) -> bytes:

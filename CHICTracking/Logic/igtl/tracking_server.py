@@ -14,7 +14,7 @@ Wire names (docs/design.md §5; all frames scanner RAS, mm):
                                 command, 5 NOT_PERMITTED without the role); audited;
 - out TRANSFORM FiducialToScanner  the tracked pose (this slice's), only when the pose gates passed;
 - out TRANSFORM FiducialToScannerFus  FiducialToScannerFused (``tracking.pose_fusion.FUSED_NAME``)
-                                in the 20 bytes a device name has (``messages.wire_device_name``):
+                                in the 20 bytes a device name has (``device_name.DeviceName.cut``):
                                 the slices of a still frame fused, after each accepted pose while
                                 the robot holds the frame still;
 - out TRANSFORM Correction      inv(pose) @ TargetToScanner, the pose being the fused one when there
@@ -89,7 +89,8 @@ from .access import PeerRoles, TargetOwner
 from .audit import ACCEPTED, EVICTED, REFUSED, RELEASED, SENT, AuditTrail, peer_text
 from .brp_procedure import OperatorCommand
 from .crc import crc64
-from .messages import ProtocolError, StatusMessage, TransformMessage, slice_from_image_message, wire_device_name
+from .device_name import DeviceName
+from .messages import ProtocolError, StatusMessage, TransformMessage, slice_from_image_message
 from .robot_link import RobotLinkSpec
 from .robot_reports import LinkState, RobotCallbacks, RobotVerdict
 from .throttle import LogThrottle
@@ -97,7 +98,7 @@ from .transport import IGTLServer, Limits
 
 log = logging.getLogger(__name__)
 
-FUSED_DEVICE_NAME = wire_device_name(FUSED_NAME)   # "FiducialToScannerFus"
+FUSED_DEVICE_NAME = DeviceName.cut(FUSED_NAME)   # "FiducialToScannerFus"
 
 # What only the robot says; from a client such a message is an impostor's, never a robot report.
 ROBOT_REPORTS = ("CURRENT_POSITION", "CURRENT_STATUS", "REACHABLE_TARGET", "TARGET")
@@ -300,7 +301,7 @@ class TrackingServer:
                               decision.text)
 
     def _answer_operator(self, conn, code, name, text) -> None:
-        self.server.send(conn, StatusMessage(code, 0, name[:20], text, device_name=OPERATOR_DEVICE))
+        self.server.send(conn, StatusMessage(code, 0, DeviceName.cut(name), text, device_name=OPERATOR_DEVICE))
 
     def _target(self, conn, message) -> None:
         owner = self._owner.other_than(conn)
@@ -382,7 +383,8 @@ class TrackingServer:
             self.on_untracked(name, text, timestamp)
 
     def _status_to(self, conn, code, name, text, timestamp=None):
-        self.server.send(conn, StatusMessage(code, 0, name[:20], text, device_name="CHICStatus", timestamp=timestamp))
+        self.server.send(conn, StatusMessage(code, 0, DeviceName.cut(name), text, device_name="CHICStatus",
+                                             timestamp=timestamp))
 
     def _answer_image(self, sender, code, name, text, acquired):
         """CHICStatus for an image stamped `acquired` (s): to its sender, the connection with id
@@ -390,12 +392,13 @@ class TrackingServer:
         def addressed(conn):   # on the I/O thread, where _image_senders changes
             return conn.id == sender or conn.id not in self._image_senders
 
-        self.server.broadcast(StatusMessage(code, 0, name[:20], text, device_name="CHICStatus", timestamp=acquired),
+        self.server.broadcast(StatusMessage(code, 0, DeviceName.cut(name), text, device_name="CHICStatus",
+                                            timestamp=acquired),
                               to=None if sender is None else addressed)
 
     def _link_state(self, state: LinkState):
-        self._link = LinkState(state.code, state.name[:20], state.text)
-        self.server.broadcast(StatusMessage(state.code, 0, state.name[:20], state.text, device_name="CHICRobotLink"))
+        self._link = LinkState(state.code, DeviceName.cut(state.name), state.text)
+        self.server.broadcast(StatusMessage(state.code, 0, self._link.name, state.text, device_name="CHICRobotLink"))
         if self.on_link_state is not None:
             self.on_link_state(self._link)
 

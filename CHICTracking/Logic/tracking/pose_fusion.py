@@ -39,7 +39,7 @@ from scipy.stats import chi2 as chi2_dist
 from ..core.pose_covariance import retract, tangent
 
 # The fused pose's name (the transform, the Slicer node, the page); OpenIGTLink carries its first
-# 20 bytes (``igtl.messages.wire_device_name``).
+# 20 bytes (``igtl.device_name.DeviceName.cut``).
 FUSED_NAME = "FiducialToScannerFused"
 CHI2_RESET = float(chi2_dist.isf(1e-3, 6))
 CHI2_PART = float(chi2_dist.isf(1e-3, 3))
