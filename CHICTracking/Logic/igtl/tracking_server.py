@@ -81,7 +81,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..core.errors import ConfigurationError
+from ..core.images import SliceImage
 from ..core.transforms import orthonormalize
+from ..tracking.latest_wins import LatestWinsMailbox
 from ..tracking.pipeline import TrackingOutput, TrackingPipeline
 from ..tracking.pose_fusion import FUSED_NAME
 from ..tracking.status import VERDICT_CODES, StatusCode
@@ -136,6 +138,15 @@ class ImageStream:
     peer: str
 
 
+@dataclass(frozen=True)
+class _Waiting:
+    """An IMAGE's slice in the mailbox: its times (s, epoch) and its stream."""
+    image: SliceImage
+    received_time: float
+    acquired: float           # the header timestamp, or the received time when the sender left it 0
+    stream: ImageStream
+
+
 @dataclass
 class Published:
     """What `TrackingServer.publish` sent for one output."""
@@ -181,9 +192,7 @@ class TrackingServer:
         self.on_link_state = None
         self.scan_plane = None   # a tracking.scan_plane.ScanPlaneFollower: PLANE_0 to the image's sender
         self._image_senders: set[int] = set()   # connections that sent an IMAGE (I/O thread only)
-        self._mailbox = None
-        self._cond = threading.Condition()
-        self._stop = False
+        self._mailbox: LatestWinsMailbox[_Waiting] = LatestWinsMailbox()
         self._link = None   # the last robot link state, told to every client that connects later
         self._robot_stopped = False
         self._refusal_log = LogThrottle()   # a line a minute per verdict and per robot refusal kind
@@ -225,9 +234,7 @@ class TrackingServer:
         finished and published to the clients, one still waiting is dropped), then the clients:
         their queues get up to `flush_s` s to go out before the server closes."""
         self.stop_robot(flush_s)
-        with self._cond:
-            self._stop = True
-            self._cond.notify_all()
+        self._mailbox.close()
         self._worker.join(timeout=10)
         self.server.stop(flush_s)
 
@@ -365,17 +372,14 @@ class TrackingServer:
             log.warning("unusable IMAGE from %s: %s", conn.peer, exc)
             self._untracked("BAD_IMAGE", str(exc), message.timestamp or None, acquired, conn.id)
             return
-        with self._cond:
-            replaced = self._mailbox
-            # A stream is one device's images on one connection: a pose measured on another
-            # connection or device is no evidence for this one (tracking.pipeline).
-            self._mailbox = (image, received_time, acquired, ImageStream(conn.id, message.device_name,
-                                                                         peer_text(conn.peer)))
-            self._cond.notify()
+        # A stream is one device's images on one connection: a pose measured on another
+        # connection or device is no evidence for this one (tracking.pipeline).
+        stream = ImageStream(conn.id, message.device_name, peer_text(conn.peer))
+        replaced = self._mailbox.put(_Waiting(image, received_time, acquired, stream))
         if replaced is not None:
             self.stats.skipped += 1
-            self._untracked("SKIPPED", "skipped: a newer image arrived before it was tracked", replaced[2],
-                            replaced[2], replaced[3].connection)
+            self._untracked("SKIPPED", "skipped: a newer image arrived before it was tracked", replaced.acquired,
+                            replaced.acquired, replaced.stream.connection)
 
     def _untracked(self, name, text, timestamp, acquired, sender):
         self._answer_image(sender, VERDICT_CODES[name], name, text, acquired)
@@ -424,16 +428,9 @@ class TrackingServer:
 
     # -- tracker thread ------------------------------------------------------------------------
     def _track_loop(self):
-        while True:
-            with self._cond:
-                while self._mailbox is None and not self._stop:
-                    self._cond.wait()
-                if self._stop:
-                    return
-                image, received_time, acquired, stream = self._mailbox
-                self._mailbox = None
+        while (waiting := self._mailbox.take()) is not None:
             try:
-                self._track(image, received_time, acquired, stream)
+                self._track(waiting.image, waiting.received_time, waiting.acquired, waiting.stream)
             except Exception:  # the server must outlive any one slice
                 log.exception("tracking a slice failed")
 
