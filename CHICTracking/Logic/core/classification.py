@@ -21,7 +21,7 @@ from itertools import combinations
 import numpy as np
 
 from .errors import ClassificationError
-from .fiducial_model import FiducialModel
+from .fiducial_model import FiducialModel, TubeRole
 from .pose_model import PlaneMap, linear_plane_poses
 
 
@@ -168,9 +168,9 @@ def circle_angles(uv, ellipse: Ellipse) -> np.ndarray:
 def classify_thesis(model: FiducialModel, uv, tolerance_deg: float = 8.0) -> dict:
     """Thesis labelling of exactly nine CHIC spots ``uv`` (N,2, mm; plane frame, normal toward
     the viewer). Returns {tube name: spot index}."""
-    reds = [t.name for t in model.tubes if t.role == "cruciate"]
-    greens = [t.name for t in model.tubes if t.role == "twist"]
-    blues = [t.name for t in model.tubes if t.role == "helix"]
+    reds = [t.name for t in model.tubes if t.role == TubeRole.CRUCIATE]
+    greens = [t.name for t in model.tubes if t.role == TubeRole.TWIST]
+    blues = [t.name for t in model.tubes if t.role == TubeRole.HELIX]
     if (len(reds), len(greens), len(blues)) != (4, 2, 3):
         raise ClassificationError("the thesis classification needs the CHIC layout (4 cruciate, 2 twist, 3 helix tubes)")
     uv = np.asarray(uv, float)

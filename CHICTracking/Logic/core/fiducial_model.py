@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
@@ -32,15 +33,31 @@ MODELS_DIR = Path(__file__).with_name("models")
 # A model file is a few kilobytes; past this it is not one, and it is refused on its size before it
 # is read: parsing JSON allocates a few tens of times the text (docs/design.md §9, "Input limits").
 MAX_MODEL_FILE_BYTES = 1 << 20
-ROLES = ("cruciate", "helix", "twist", "rod")
+
+
+class TubeRole(StrEnum):
+    """A tube's part in the design (its colour in the views; the thesis method labels and fits by it)."""
+    CRUCIATE = "cruciate"   # thesis red: their angles about the axis give the in-plane rotation
+    HELIX = "helix"         # thesis blue: their angles, past that rotation, give the depth
+    TWIST = "twist"         # thesis green
+    ROD = "rod"             # any other tube (the default)
+
+
+class TubeKind(StrEnum):
+    """A tube centreline's shape (the model file's ``type``)."""
+    LINE = "line"     # a straight segment p0_mm -> p1_mm
+    HELIX = "helix"   # radius_mm about F's z, angle t0_deg + w_deg_per_mm * z over z_range_mm
+
+
+ROLES = tuple(r.value for r in TubeRole)
 
 
 @dataclass(frozen=True)
 class Tube:
     """One tube centreline. Helix angles in degrees, lengths in mm (fiducial frame)."""
     name: str
-    role: str
-    kind: str                      # "line" or "helix"
+    role: TubeRole
+    kind: TubeKind
     p0_mm: tuple = (0.0, 0.0, 0.0)
     p1_mm: tuple = (0.0, 0.0, 0.0)
     radius_mm: float = 0.0
@@ -50,7 +67,7 @@ class Tube:
 
     def as_dict(self) -> dict:
         d = {"name": self.name, "role": self.role, "type": self.kind}
-        if self.kind == "line":
+        if self.kind == TubeKind.LINE:
             d.update(p0_mm=list(self.p0_mm), p1_mm=list(self.p1_mm))
         else:
             d.update(radius_mm=self.radius_mm, t0_deg=self.t0_deg,
@@ -102,7 +119,7 @@ class FiducialModel:
         kind = np.zeros(m, np.int64)
         p0, d, helix, zlim = np.zeros((m, 3)), np.zeros((m, 3)), np.zeros((m, 3)), np.zeros((m, 2))
         for k, t in enumerate(self.tubes):
-            if t.kind == "line":
+            if t.kind == TubeKind.LINE:
                 p0[k], d[k] = t.p0_mm, np.subtract(t.p1_mm, t.p0_mm)
                 zlim[k] = sorted((t.p0_mm[2], t.p1_mm[2]))
             else:
@@ -128,11 +145,12 @@ class FiducialModel:
             role, kind = t.text("role", "rod"), t.text("type", "helix")
             if role not in ROLES:
                 raise ModelError(f"{t.where}: role {role!r} is not one of {ROLES}")
-            if kind == "line":
-                tubes.append(Tube(name, role, "line", t.numbers("p0_mm", 3), t.numbers("p1_mm", 3)))
-            elif kind == "helix":
-                tubes.append(Tube(name, role, "helix", radius_mm=t.number("radius_mm"), t0_deg=t.number("t0_deg"),
-                                  w_deg_per_mm=t.number("w_deg_per_mm"), z_range_mm=t.numbers("z_range_mm", 2)))
+            if kind == TubeKind.LINE:
+                tubes.append(Tube(name, TubeRole(role), TubeKind.LINE, t.numbers("p0_mm", 3), t.numbers("p1_mm", 3)))
+            elif kind == TubeKind.HELIX:
+                tubes.append(Tube(name, TubeRole(role), TubeKind.HELIX, radius_mm=t.number("radius_mm"),
+                                  t0_deg=t.number("t0_deg"), w_deg_per_mm=t.number("w_deg_per_mm"),
+                                  z_range_mm=t.numbers("z_range_mm", 2)))
             else:
                 raise ModelError(f"{t.where}: type {kind!r} is not 'line' or 'helix'")
         return cls(top.text("name"), tubes, top.number("tube_diameter_mm"),
@@ -168,11 +186,11 @@ class FiducialModel:
         """The same layout with every length multiplied by ``factor`` (helix pitch divided)."""
         tubes = []
         for t in self.tubes:
-            if t.kind == "line":
-                tubes.append(Tube(t.name, t.role, "line", tuple(np.multiply(t.p0_mm, factor)),
+            if t.kind == TubeKind.LINE:
+                tubes.append(Tube(t.name, t.role, TubeKind.LINE, tuple(np.multiply(t.p0_mm, factor)),
                                   tuple(np.multiply(t.p1_mm, factor))))
             else:
-                tubes.append(Tube(t.name, t.role, "helix", radius_mm=t.radius_mm * factor, t0_deg=t.t0_deg,
+                tubes.append(Tube(t.name, t.role, TubeKind.HELIX, radius_mm=t.radius_mm * factor, t0_deg=t.t0_deg,
                                   w_deg_per_mm=t.w_deg_per_mm / factor,
                                   z_range_mm=tuple(np.multiply(t.z_range_mm, factor))))
         return FiducialModel(self.name, tubes, self.tube_diameter_mm * factor, self.axis_hint, self.description,
@@ -191,7 +209,7 @@ class FiducialModel:
         """Each tube's centreline sampled at ``n`` points, list of (n,3) arrays in F (mm)."""
         out = []
         for t in self.tubes:
-            if t.kind == "line":
+            if t.kind == TubeKind.LINE:
                 s = np.linspace(0, 1, n)[:, None]
                 out.append(np.asarray(t.p0_mm) + s * np.subtract(t.p1_mm, t.p0_mm))
             else:
@@ -273,9 +291,9 @@ def _check_tube(t: Tube, model_name: str) -> None:
     numbers = np.r_[t.p0_mm, t.p1_mm, t.radius_mm, t.t0_deg, t.w_deg_per_mm, t.z_range_mm].astype(float)
     if numbers.shape != (11,) or not np.all(np.isfinite(numbers)):
         raise ModelError(f"{where}: a coordinate is missing or not finite")
-    if t.kind == "line" and not np.any(np.subtract(t.p1_mm, t.p0_mm)):
+    if t.kind == TubeKind.LINE and not np.any(np.subtract(t.p1_mm, t.p0_mm)):
         raise ModelError(f"{where}: p0_mm and p1_mm are the same point")
-    if t.kind == "helix" and not (t.radius_mm > 0 and t.z_range_mm[0] < t.z_range_mm[1]):
+    if t.kind == TubeKind.HELIX and not (t.radius_mm > 0 and t.z_range_mm[0] < t.z_range_mm[1]):
         raise ModelError(f"{where}: a helix needs radius_mm > 0 and z_range_mm increasing")
 
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from .classification import fit_ellipse
 from .errors import ClassificationError
-from .fiducial_model import FiducialModel
+from .fiducial_model import FiducialModel, TubeRole
 from .thesis_parameters import wrap_deg
 from .transforms import rigid, rot_x, rot_z
 
@@ -56,11 +56,11 @@ def thesis_pose(model: FiducialModel, labels: dict, uv) -> ThesisPose:
         r1 = rot_z(np.radians(eta)) @ rot_x(np.radians(alpha))
         m = {n: r1.T @ np.r_[uv[i] - centre, 0.0] for n, i in labels.items()}
         ang = {n: np.degrees(np.arctan2(v[1], v[0])) for n, v in m.items()}
-        psi = _circmean_deg([wrap_deg(ang[n] - tubes[n].t0_deg) for n in labels if tubes[n].role == "cruciate"])
+        psi = _circmean_deg([wrap_deg(ang[n] - tubes[n].t0_deg) for n in labels if tubes[n].role == TubeRole.CRUCIATE])
         depths = []
         for n in labels:
             t = tubes[n]
-            if t.role == "helix" and t.w_deg_per_mm != 0:
+            if t.role == TubeRole.HELIX and t.w_deg_per_mm != 0:
                 z_spot = wrap_deg(ang[n] - psi - t.t0_deg) / t.w_deg_per_mm
                 depths.append(z_spot - m[n][2])
         depths = np.array(depths)

@@ -48,7 +48,21 @@ from .target_error import PointError, TargetPoint, point_error
 from .thesis_parameters import ThesisParameters, thesis_parameters_in_plane, thesis_standard_errors
 from .transforms import invert_rigid, orthonormalize, plane_to_scanner
 
-METHODS = ("model", "thesis")
+
+class RegistrationMethod(StrEnum):
+    """How a slice's pose is found (``Registrar``; its value is what ``--method``, ``register --json``
+    and the database say)."""
+    MODEL = "model"     # the fiducial model's spots fitted by weighted least squares (core.pose_model)
+    THESIS = "thesis"   # the thesis's closed form from the nine labelled centroids (core.pose_thesis)
+
+
+class Centroid(StrEnum):
+    """How the thesis method takes a spot's centre (core.spot_detection)."""
+    GAUSSIAN = "gaussian"   # a Gaussian fitted to the spot (thesis §5.1.1)
+    OTSU = "otsu"           # the intensity-weighted centre of the peak's component above Otsu's threshold
+
+
+METHODS = tuple(m.value for m in RegistrationMethod)
 CHI2_P_REFUSE = 1e-4
 AMBIGUITY_DCHI2 = 9.0
 HINT_MARGIN = 0.05
@@ -95,7 +109,7 @@ class RegistrationResult:
     dof: int | None = None
     hint: SymmetryHint | None = None   # None: refused before a pose was chosen
     reacquired: str = ""
-    method: str = "model"
+    method: RegistrationMethod = RegistrationMethod.MODEL
     fiducial: str = "chic"
     candidates: int = 0
     timings_ms: dict = field(default_factory=dict)
@@ -125,6 +139,17 @@ class PoseCandidate:
     rival: PoseFit | None
     tubes: np.ndarray
     uv_mm: np.ndarray
+
+
+@dataclass(frozen=True)
+class SymmetryChoice:
+    """The pose chosen among the model's symmetric ones (``Registrar._apply_hint``):
+    ``fiducial_to_plane`` (4x4, mm), ``tubes`` (K,) the spots' tube indices relabelled to it, what
+    decided (``hint``) and, when a previous pose was given but could not decide, why (``reacquired``)."""
+    fiducial_to_plane: np.ndarray
+    tubes: np.ndarray
+    hint: SymmetryHint
+    reacquired: str = ""
 
 
 @dataclass(frozen=True)
@@ -159,15 +184,16 @@ class Registrar:
     ``max_target_error_mm``: the precision required at a target point (1σ, mm), when one is given.
     """
 
-    def __init__(self, fiducial="chic", method: str = "model", roi=None, centroid: str = "gaussian",
-                 max_rms_mm: float = 0.5, hint_ras=None, continuity: ContinuityLimits | None = None,
+    def __init__(self, fiducial="chic", method: str = RegistrationMethod.MODEL, roi=None,
+                 centroid: str = Centroid.GAUSSIAN, max_rms_mm: float = 0.5, hint_ras=None,
+                 continuity: ContinuityLimits | None = None,
                  max_target_error_mm: float = MAX_TARGET_ERROR_MM):
         if method not in METHODS:
             raise ConfigurationError(f"method {method!r} is not one of {METHODS}")
         self.model = FiducialModel.load(fiducial)
-        self.method = method
+        self.method = RegistrationMethod(method)
         self.roi = roi
-        self.centroid = centroid
+        self.centroid = Centroid(centroid)
         self.max_rms_mm = max_rms_mm
         self.hint_ras = None if hint_ras is None else np.asarray(hint_ras, float)
         self.continuity = continuity or ContinuityLimits()
@@ -204,14 +230,15 @@ class Registrar:
             found["candidates"] = len(cands)
             p2s = plane_to_scanner(image.ijk_to_ras)
             f2p_prev = None if previous is None else invert_rigid(p2s) @ np.asarray(previous, float)
-            if self.method == "model":
+            if self.method is RegistrationMethod.MODEL:
                 candidate = self._model_pose(image, pixels, cands, f2p_prev, timer)
             else:
                 candidate = self._thesis_pose(image, pixels, cands, timer)
             fit, tubes, uv = candidate.fit, candidate.tubes, candidate.uv_mm
             found.update(spots=len(tubes), rms_residual_mm=fit.rms_mm, chi2=fit.chi2, dof=fit.dof)
-            f2p, tubes, found["hint"], found["reacquired"] = self._apply_hint(fit.fiducial_to_plane, tubes, p2s,
-                                                                             previous)
+            choice = self._apply_hint(fit.fiducial_to_plane, tubes, p2s, previous)
+            f2p, tubes = choice.fiducial_to_plane, choice.tubes
+            found.update(hint=choice.hint, reacquired=choice.reacquired)
             found["spot_tubes"] = [self.model.names[k] for k in tubes]
             found["spot_positions_ras"] = np.c_[uv, np.zeros(len(uv)), np.ones(len(uv))] @ p2s.T[:, :3]
             self._verdict(fit, candidate.rival, image, f2p, tubes)
@@ -373,7 +400,7 @@ class Registrar:
         spacing = np.array(image.spacing_mm)
         half = int(np.ceil(2.5 * model.tube_radius_mm / min(spacing)))
         with timer.stage("detection"):     # centroids belong to detection
-            ij = (centroids_gaussian if self.centroid == "gaussian" else centroids_otsu)(pixels, cands, half)
+            ij = (centroids_gaussian if self.centroid is Centroid.GAUSSIAN else centroids_otsu)(pixels, cands, half)
         uv_all = ij * spacing
         with timer.stage("classification"):
             labels = classify_thesis(model, uv_all)
@@ -412,11 +439,11 @@ class Registrar:
         order = np.argsort(tubes)
         return np.array(spots)[order], np.array(tubes)[order]
 
-    def _apply_hint(self, f2p, tubes, p2s, previous):
+    def _apply_hint(self, f2p, tubes, p2s, previous) -> SymmetryChoice:
         """Choose among the model's symmetric poses: by continuity with ``previous`` (scanner) when
-        it decides, else by the default hint. Returns (pose, tubes, hint, reacquired)."""
+        it decides, else by the default hint."""
         if not self.symmetries:
-            return f2p, tubes, SymmetryHint.NONE_NEEDED, ""
+            return SymmetryChoice(f2p, tubes, SymmetryHint.NONE_NEEDED)
         options = [(f2p, tubes)]
         for s in self.symmetries:
             # Pose·S⁻¹ predicts the same spots with tube k relabelled as perm[k].
@@ -427,7 +454,7 @@ class Registrar:
             choice = choose_continuous([p2s @ o[0] for o in options], np.asarray(previous, float), self.continuity)
             if choice.index is not None:
                 f2p, tubes = options[choice.index]
-                return f2p, np.asarray(tubes), SymmetryHint.CONTINUITY, ""
+                return SymmetryChoice(f2p, np.asarray(tubes), SymmetryHint.CONTINUITY)
             reacquired = choice.reason
         if self.hint_ras is not None:
             direction, hint = invert_rigid(p2s)[:3, :3] @ self.hint_ras, SymmetryHint.GIVEN_DIRECTION
@@ -439,15 +466,15 @@ class Registrar:
             raise Refusal(f"symmetric poses not resolved: the {hint} is nearly perpendicular to the fiducial axis"
                           + (f", and the {reacquired}" if reacquired else ""))
         f2p, tubes = options[order[0]]
-        return f2p, np.asarray(tubes), hint, reacquired
+        return SymmetryChoice(f2p, np.asarray(tubes), hint, reacquired)
 
     def _verdict(self, fit: PoseFit, rival, image, f2p, tubes):
         model = self.model
-        if len(tubes) < (len(model.tubes) if self.method == "thesis" else self._min_spots()):
+        if len(tubes) < (len(model.tubes) if self.method is RegistrationMethod.THESIS else self._min_spots()):
             raise Refusal(f"{len(tubes)} spots matched; {model.name} needs {self._min_spots()}")
         if not fit.converged:
             raise Refusal("the pose fit did not converge")
-        if self.method == "model" and fit.dof > 0:
+        if self.method is RegistrationMethod.MODEL and fit.dof > 0:
             limit = chi2_limit(fit.dof)
             if fit.chi2 > limit:
                 raise Refusal(f"residual {fit.rms_mm:.3f} mm RMS is more than the noise explains "

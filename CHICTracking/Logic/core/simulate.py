@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .fiducial_model import FiducialModel
+from .fiducial_model import FiducialModel, TubeKind
 from .images import ImageVolume, SliceImage
 from .thesis_parameters import thesis_parameters
 from .transforms import invert_rigid, plane_to_scanner
@@ -92,7 +92,7 @@ def _inside_tube(model: FiducialModel, k: int, xf):
     """Mask of F points (N,3) within the tube radius of tube k's centreline and its extent."""
     t = model.tubes[k]
     rad = model.tube_radius_mm
-    if t.kind == "line":
+    if t.kind == TubeKind.LINE:
         p0, d = np.asarray(t.p0_mm), np.subtract(t.p1_mm, t.p0_mm)
         s = (xf - p0) @ d / (d @ d)
         c = p0 + s[:, None] * d

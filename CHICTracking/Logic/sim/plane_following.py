@@ -30,7 +30,7 @@ from ..core.transforms import PoseDifference, exp_so3, invert_rigid, plane_to_sc
 from ..igtl.messages import TransformMessage
 from ..igtl.tracking_server import TrackingServer
 from ..tracking.pipeline import TrackingPipeline
-from ..tracking.scan_plane import PlaneCandidates, ScanPlaneFollower
+from ..tracking.scan_plane import PlaneCandidates, ScanPlaneFollower, ScanPlaneMode
 from .demo import demo_poses
 from .scanner_sim import ScannerSim
 
@@ -118,7 +118,8 @@ def run_plane_following(mode: str, slices: int = 40, travel_mm: float = 40.0, ti
             done.notify_all()
 
     server = TrackingServer(pipeline, port=0, on_output=on_output)
-    follower = None if mode == "off" else ScanPlaneFollower(mode, pipeline.registrar.model, candidates=candidates)
+    follower = (None if mode == ScanPlaneMode.OFF
+                else ScanPlaneFollower(mode, pipeline.registrar.model, candidates=candidates))
     server.scan_plane = follower
     server.start()
     options = SimulationOptions()
@@ -176,7 +177,7 @@ def _wait(predicate, timeout_s: float) -> bool:
     return bool(predicate())
 
 
-def run_travel_demo(modes=("off", "transverse", "best"), slices: int = 40, travel_mm: float = 40.0,
+def run_travel_demo(modes=tuple(ScanPlaneMode), slices: int = 40, travel_mm: float = 40.0,
                     tilt_deg: float = 25.0, seed: int = 0, out=None) -> list[PlaneRun]:
     """`run_plane_following` for each of `modes`, printing one row per slice as it is tracked and a
     summary per mode (tracked share, pose and target RMS against the truth next to their bounds)."""

@@ -77,7 +77,7 @@ class LatestWinsWorker:
         self._idle = threading.Condition(self._lock)
         self._mailbox: LatestWinsMailbox[Any] = LatestWinsMailbox()
         self._busy = False
-        self._results: list = []
+        self._results: list[Any] = []
         self.submitted = 0
         self.processed = 0
         self.skipped = 0
@@ -108,7 +108,7 @@ class LatestWinsWorker:
                 self._results.append(result)
                 self.processed += 1
 
-    def take_results(self) -> list:
+    def take_results(self) -> list[Any]:
         """Everything finished since the last call, oldest first."""
         with self._lock:
             results, self._results = self._results, []

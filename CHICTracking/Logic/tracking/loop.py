@@ -93,8 +93,16 @@ class LoopEstimate:
         return f"fused {self.fused.slices} slices{sigma}"
 
 
+@dataclass(frozen=True)
+class LoopStep:
+    """What `next_estimate` gives for one accepted pose: its `estimate` and the stream's new loop
+    state (`loop`, for the next pose of the stream)."""
+    estimate: LoopEstimate
+    loop: StreamLoop
+
+
 def next_estimate(loop: StreamLoop | None, pose, covariance, acquired_time: float, motion: MotionState,
-                  discontinuity: FusionReset | None) -> tuple[LoopEstimate, StreamLoop]:
+                  discontinuity: FusionReset | None) -> LoopStep:
     """The estimate for one accepted pose (FiducialToScanner, its covariance in F or None) of a
     stream whose loop state is `loop` (None: none kept), and the stream's new loop state.
     `discontinuity` is why the pose does not continue the previous one (None: it does)."""
@@ -104,14 +112,14 @@ def next_estimate(loop: StreamLoop | None, pose, covariance, acquired_time: floa
     if motion.stale:
         # taken before the last correction acted: of a still period that is over, and no velocity
         # may be read across that correction's jump
-        return LoopEstimate(None, None, None, None, motion), StreamLoop(None, still_epoch, timed, False)
+        return LoopStep(LoopEstimate(None, None, None, None, motion), StreamLoop(None, still_epoch, timed, False))
     if motion.moving:
         predicted = None
         if (loop is not None and loop.last_moving and discontinuity is None and motion.latency_s is not None):
             predicted = predict_constant_velocity(loop.last, timed, motion.latency_s)
-        return LoopEstimate(None, predicted, None, None, motion), StreamLoop(None, still_epoch, timed, True)
+        return LoopStep(LoopEstimate(None, predicted, None, None, motion), StreamLoop(None, still_epoch, timed, True))
     if timed.covariance is None:
-        return LoopEstimate(None, None, None, None, motion), StreamLoop(None, motion.epoch, timed, False)
+        return LoopStep(LoopEstimate(None, None, None, None, motion), StreamLoop(None, motion.epoch, timed, False))
     reset = discontinuity
     if reset is None and (still_epoch is None or loop.fused is None or still_epoch != motion.epoch):
         if still_epoch is None:
@@ -126,6 +134,6 @@ def next_estimate(loop: StreamLoop | None, pose, covariance, acquired_time: floa
         update = fuse(loop.fused, timed.matrix, timed.covariance, acquired_time)
         fused, chi2, kept = update.fused, update.chi2, update.kept
         reset = FusionReset.OUTLIER if update.outlier else None
-        return (LoopEstimate(fused, None, reset, chi2, motion, kept=kept),
-                StreamLoop(fused, motion.epoch, timed, False))
-    return LoopEstimate(fused, None, reset, chi2, motion), StreamLoop(fused, motion.epoch, timed, False)
+        return LoopStep(LoopEstimate(fused, None, reset, chi2, motion, kept=kept),
+                        StreamLoop(fused, motion.epoch, timed, False))
+    return LoopStep(LoopEstimate(fused, None, reset, chi2, motion), StreamLoop(fused, motion.epoch, timed, False))

@@ -77,7 +77,7 @@ from ..core.continuity import ContinuityLimits
 from ..core.correction import Gate, GateVerdict, PoseGates, StepLimits, compute_correction
 from ..core.images import PixelBox
 from ..core.pose_covariance import slice_standard_errors
-from ..core.registration import MAX_TARGET_ERROR_MM, Registrar, precision_verdict
+from ..core.registration import MAX_TARGET_ERROR_MM, Registrar, RegistrationMethod, precision_verdict
 from ..core.target_error import PointError, PointFrame, TargetPoint, point_error
 from ..core.thesis_parameters import thesis_parameters
 from ..core.transforms import orthonormalize, pose_difference, require_rigid
@@ -102,7 +102,7 @@ class PipelineConfig:
     axis and spin standard errors). ``max_target_error_mm``: the predicted 1σ error allowed there
     (``core.registration.MAX_TARGET_ERROR_MM``)."""
     fiducial: str = "chic"
-    method: str = "model"
+    method: str = RegistrationMethod.MODEL   # a RegistrationMethod value (the Registrar takes it as one)
     max_rms_residual_mm: float = PoseGates.max_rms_residual_mm
     min_spots: int = PoseGates.min_spots
     max_translation_mm: float = StepLimits.max_translation_mm
@@ -466,8 +466,9 @@ class TrackingPipeline:
             discontinuity = FusionReset.SCOPE
         else:
             discontinuity = None
-        estimate, loop = next_estimate(None if state is None else state.loop, output.pose, covariance,
-                                       output.acquired_time, self.motion.state(output.acquired_time), discontinuity)
+        step = next_estimate(None if state is None else state.loop, output.pose, covariance,
+                             output.acquired_time, self.motion.state(output.acquired_time), discontinuity)
+        estimate, loop = step.estimate, step.loop
         if estimate.fused is not None:
             fused = estimate.fused
             estimate = replace(estimate, thesis=thesis_parameters(fused.matrix, ijk_to_ras),

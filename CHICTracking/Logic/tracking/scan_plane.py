@@ -26,6 +26,7 @@ last plane, and the decision says why (`PlaneDecision.reason`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
@@ -36,7 +37,15 @@ from ..core.registration import SymmetryHint
 from ..core.simulate import SimulationOptions
 from ..core.transforms import exp_so3, invert_rigid, log_so3, orthonormalize, plane_to_scanner, rigid
 
-MODES = ("off", "transverse", "best")
+
+class ScanPlaneMode(StrEnum):
+    """How the scan plane follows the frame (``serve --scan-plane``; see the module docstring)."""
+    OFF = "off"                 # it does not: the scanner keeps its own plane
+    TRANSVERSE = "transverse"   # perpendicular to the frame's axis, through its point at F-z = depth_mm
+    BEST = "best"               # the candidate plane in F predicting the smallest error at the target
+
+
+MODES = tuple(m.value for m in ScanPlaneMode)
 
 
 def plane_matrix(centre, x_axis, normal) -> np.ndarray:
@@ -89,7 +98,15 @@ def step_towards(current, wanted, step: PlaneStep) -> np.ndarray:
     return orthonormalize(rigid(exp_so3(rotation * fraction) @ current[:3, :3], current[:3, 3] + shift * fraction))
 
 
-FOLLOWED, HELD = "FOLLOWED", "HELD"   # CHICScanPlane status names (docs/design.md §5)
+
+
+class PlaneState(StrEnum):
+    """The CHICScanPlane status names (docs/design.md §5)."""
+    FOLLOWED = "FOLLOWED"   # the plane moved with this slice's pose (or is where it should be)
+    HELD = "HELD"           # the last plane stays: this slice may not move it
+
+
+FOLLOWED, HELD = PlaneState.FOLLOWED, PlaneState.HELD
 
 
 @dataclass(frozen=True)
@@ -101,7 +118,7 @@ class PlaneDecision:
     reason: str
 
     @property
-    def state(self) -> str:
+    def state(self) -> PlaneState:
         """The CHICScanPlane status name: HELD or FOLLOWED."""
         return HELD if self.held else FOLLOWED
 
@@ -197,13 +214,15 @@ class ScanPlaneFollower:
 
     def __init__(self, mode: str, model: FiducialModel, depth_mm: float | None = None, step: PlaneStep | None = None,
                  candidates: PlaneCandidates | None = None, hysteresis: float = 0.1):
-        if mode not in MODES or mode == "off":
+        if mode not in MODES or mode == ScanPlaneMode.OFF:
             raise ValueError(f"scan plane mode {mode!r}: one of transverse, best")
-        self.mode = mode
+        self.mode = ScanPlaneMode(mode)
         extent = model.axial_extent_mm()
         self.depth_mm = float((extent[:, 0].max() + extent[:, 1].min()) / 2) if depth_mm is None else float(depth_mm)
         self.step = step or PlaneStep()
-        self.candidates = candidates if candidates is not None or mode != "best" else PlaneCandidates(model)
+        if candidates is None and self.mode is ScanPlaneMode.BEST:
+            candidates = PlaneCandidates(model)
+        self.candidates = candidates
         self.hysteresis = hysteresis
         self.plane: np.ndarray | None = None   # the last plane sent
         self.last_decision: PlaneDecision | None = None   # what the last `update` said
@@ -235,7 +254,7 @@ class ScanPlaneFollower:
         return PlaneDecision(None, True, f"scan plane held: {why}")
 
     def _wanted(self, f2s, target) -> np.ndarray:
-        if self.mode == "transverse":
+        if self.mode is ScanPlaneMode.TRANSVERSE:
             return transverse_plane(f2s, self.depth_mm)
         point_f = np.zeros(3) if target is None else (invert_rigid(f2s) @ np.r_[np.asarray(target)[:3, 3], 1.0])[:3]
         errors = self.candidates.predicted_error_mm(point_f)
