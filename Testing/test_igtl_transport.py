@@ -1,5 +1,6 @@
 """Transport robustness: malformed input closes only the offending connection, the server keeps
 serving with bounded memory, and queues overflow by dropping the oldest, counted."""
+import logging
 import os
 import socket
 import struct
@@ -255,6 +256,17 @@ def test_log_throttle_one_line_per_key_a_window():
     assert not throttle.should_log(("refused", "127.0.0.2"))
     now[0] += 0.1
     assert throttle.should_log(("refused", "127.0.0.2")) and throttle.count(("refused", "127.0.0.2")) == 3
+
+
+def test_log_throttle_logs_info_once_a_window_and_debug_else(caplog):
+    throttle = LogThrottle(window_s=60.0, clock=lambda: 0.0)
+    logger = logging.getLogger("test.throttle")
+    with caplog.at_level(logging.DEBUG, logger="test.throttle"):
+        for _ in range(3):
+            throttle.log(logger, "slice", "slice refused (%s)", "RMS")
+    assert [(r.levelno, r.getMessage()) for r in caplog.records] == [
+        (logging.INFO, "slice refused (RMS) (1 so far)"), (logging.DEBUG, "slice refused (RMS) (2 so far)"),
+        (logging.DEBUG, "slice refused (RMS) (3 so far)")]
 
 
 def test_allow_list():

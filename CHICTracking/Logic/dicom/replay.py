@@ -52,7 +52,7 @@ from ..core.image_io import slices_from_dataset
 from ..igtl.image_answers import Answer, ImageAnswers
 from ..igtl.messages import TransformMessage, image_message_from_slice
 from ..igtl.transport import IGTLClient
-from ..tracking.status import StatusCode
+from ..tracking.status import StatusCode, Verdict
 from .database import DatabaseError, connect_readonly, history_rows
 
 log = logging.getLogger(__name__)
@@ -206,7 +206,7 @@ def _outcome(answer: Answer | None, awaited: bool) -> Outcome:
         return Outcome.UNANSWERED if awaited else Outcome.SENT
     if answer.code == StatusCode.OK:
         return Outcome.TRACKED
-    return Outcome.SKIPPED if answer.verdict == "SKIPPED" else Outcome.REFUSED
+    return Outcome.SKIPPED if answer.verdict == Verdict.SKIPPED else Outcome.REFUSED
 
 
 def replay(db_path, host: str, port: int, session_id: int | None = None, options: ReplayOptions = ReplayOptions(),

@@ -22,14 +22,28 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
+from enum import StrEnum
 
 from .throttle import LogThrottle
 
 log = logging.getLogger(__name__)
 
-# outcomes: what happened to the request
-ACCEPTED, REFUSED, SENT, RELEASED, EVICTED = "accepted", "refused", "sent", "released", "evicted"
-APPROVED = "approved"   # an operator's command the robot procedure took (igtl.brp_session): every one a row
+
+
+class AuditOutcome(StrEnum):
+    """What happened to a request (``AuditEvent.outcome``; the value is what the log and the
+    database's audit rows say)."""
+    ACCEPTED = "accepted"
+    REFUSED = "refused"
+    SENT = "sent"
+    RELEASED = "released"
+    EVICTED = "evicted"
+    APPROVED = "approved"   # an operator's command the robot procedure took (igtl.brp_session): every one a row
+
+
+# the names every caller imports
+ACCEPTED, REFUSED, SENT = AuditOutcome.ACCEPTED, AuditOutcome.REFUSED, AuditOutcome.SENT
+RELEASED, EVICTED, APPROVED = AuditOutcome.RELEASED, AuditOutcome.EVICTED, AuditOutcome.APPROVED
 # what a peer can make happen at any rate: logged and stored once a minute per peer host, counted
 FLOODABLE = (REFUSED, EVICTED)
 # what comes with every image: logged at INFO once a minute per peer, counted (every one stored)
@@ -45,7 +59,7 @@ class AuditEvent:
     device name; ``reason``: why (a refusal's reason, a correction's target source); ``time_unix``:
     seconds since the epoch."""
     action: str
-    outcome: str
+    outcome: AuditOutcome
     peer: str
     identity: str
     reason: str
@@ -78,15 +92,13 @@ class AuditTrail:
         self._lock = threading.Lock()   # the I/O and the tracker thread both record
         self._throttle = LogThrottle()
 
-    def record(self, action: str, outcome: str, peer, identity: str = "", reason: str = "") -> AuditEvent:
+    def record(self, action: str, outcome: AuditOutcome, peer, identity: str = "", reason: str = "") -> AuditEvent:
         event = AuditEvent(action, outcome, peer_text(peer), identity, reason, time.time())
         with self._lock:
             self.counts[(action, outcome)] += 1
         if (action, outcome) in PER_IMAGE:
-            key = (event.peer, action, outcome)
-            level = logging.INFO if self._throttle.should_log(key) else logging.DEBUG
-            log.log(level, "audit: %s %s to %s (%s): %s (%d so far)", action, outcome, event.peer, identity or "-",
-                    reason or "-", self._throttle.count(key))
+            self._throttle.log(log, (event.peer, action, outcome), "audit: %s %s to %s (%s): %s", action, outcome,
+                               event.peer, identity or "-", reason or "-")
         elif outcome not in FLOODABLE:
             log.info("audit: %s %s from %s (%s): %s", action, outcome, event.peer, identity or "-", reason or "-")
         else:

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 
@@ -191,9 +192,15 @@ class PoseOffer:
 
 
 # -- the machine ---------------------------------------------------------------------------------
+class _Sent(StrEnum):
+    """What a pending message was: a phase command (STRING CMD_*), or a transfer (TRANSFORM CLB_* / TGT_*)."""
+    COMMAND = "command"
+    TRANSFER = "transfer"
+
+
 @dataclass
 class _Pending:
-    kind: str            # "command" or "transfer"
+    kind: _Sent
     name: str            # the phase, or CLB / TGT
     ident: str
     sent: float
@@ -302,7 +309,7 @@ class BRPNavigation:
             self.not_ready = None
         if self.refused is not None and self.refused.name == phase:
             self.refused = None
-        self.pending = _Pending("command", phase, ident, now, now + self.timeouts.ack_s,
+        self.pending = _Pending(_Sent.COMMAND, phase, ident, now, now + self.timeouts.ack_s,
                                 completes="" if phase in NO_COMPLETION else phase)
         if phase in HALT_PHASES:
             self.halted = True
@@ -324,7 +331,7 @@ class BRPNavigation:
         if self.refused is not None and self.refused.name == prefix:
             self.refused = None
         m = np.asarray(matrix, dtype=float)
-        self.pending = _Pending("transfer", prefix, ident, now, now + self.timeouts.ack_s, matrix=m,
+        self.pending = _Pending(_Sent.TRANSFER, prefix, ident, now, now + self.timeouts.ack_s, matrix=m,
                                 completes=TRANSFERS[prefix])
         return [TransformMessage(m, device_name=f"{prefix}_{ident}")]
 
@@ -409,7 +416,7 @@ class BRPNavigation:
 
     def _command_ack(self, message, now) -> list:
         p = self.pending
-        if p is None or p.kind != "command" or message.device_name != f"ACK_{p.ident}" or p.acked is not None:
+        if p is None or p.kind is not _Sent.COMMAND or message.device_name != f"ACK_{p.ident}" or p.acked is not None:
             return []   # a late or repeated ACK of something already settled
         if message.string != p.name:
             return self._fault(f"ACK_{p.ident} echoed '{message.string}', not '{p.name}'")
@@ -426,7 +433,7 @@ class BRPNavigation:
             self._missing_in_row = 0
             return [PoseAcknowledged(name, now - sent)]
         p = self.pending
-        if p is None or p.kind != "transfer" or name != f"ACK_{p.ident}" or p.acked is not None:
+        if p is None or p.kind is not _Sent.TRANSFER or name != f"ACK_{p.ident}" or p.acked is not None:
             return []
         if not np.allclose(message.matrix, p.matrix, atol=ECHO_TOLERANCE):
             return self._fault(f"ACK_{p.ident} does not echo {p.name}_{p.ident}")
@@ -441,7 +448,7 @@ class BRPNavigation:
             self.halted, self.phase, self.pending = True, robot_phase, None
             self._npos.clear()
             return [Halted(robot_phase, message.status_string)]
-        if p is None or p.kind != "command" or p.acked is None or robot_phase != p.name:
+        if p is None or p.kind is not _Sent.COMMAND or p.acked is None or robot_phase != p.name:
             return []   # the robot's state, reported on its own or before it took the command
         if message.code != StatusCode.OK:
             return self._refuse(p.name, message.code, message.status_string)
@@ -458,14 +465,14 @@ class BRPNavigation:
         p = self.pending
         if p is not None and p.acked is not None and name == p.completes:
             self.pending = None
-            if p.kind == "command" and self.phase != p.name:
+            if p.kind is _Sent.COMMAND and self.phase != p.name:
                 self.phase = p.name   # a robot that completes without a CURRENT_STATUS first
             if code == StatusCode.NOT_READY:
                 self.not_ready = NotReady(p.name, message.status_string)
                 return [self.not_ready]
             if code != StatusCode.OK:
                 return self._refuse(p.name, code, message.status_string)
-            (self.completed if p.kind == "command" else self.transferred).add(p.name)
+            (self.completed if p.kind is _Sent.COMMAND else self.transferred).add(p.name)
             self.stats.handshake_s[p.name] = now - p.sent
             events = [Completed(p.name, now - p.sent, message.status_string)]
             if p.name in HALT_PHASES:
@@ -512,7 +519,7 @@ class BRPNavigation:
             events.append(QueryRefused("CURRENT_STATUS", 0, f"no answer within {self.timeouts.ack_s * 1e3:.0f} ms"))
         p = self.pending
         if p is not None and now > p.deadline:
-            label = f"{p.name}_{p.ident}" if p.kind == "transfer" else f"CMD_{p.ident} {p.name}"
+            label = f"{p.name}_{p.ident}" if p.kind is _Sent.TRANSFER else f"CMD_{p.ident} {p.name}"
             if p.acked is None:
                 events += self._fault(f"no ACK_{p.ident} for {label} within {self.timeouts.ack_s * 1e3:.0f} ms")
             else:

@@ -69,7 +69,7 @@ from .robot_reports import (
     RobotView,
     describe_reply,
 )
-from .transport import IGTLClient
+from .transport import ClientState, IGTLClient
 
 log = logging.getLogger(__name__)
 
@@ -227,7 +227,7 @@ class BRPSession:
 
     def _state(self, state, detail):
         with self._lock:
-            if state == "connected":
+            if state == ClientState.CONNECTED:
                 self._link = ""
                 self.procedure.connected(time.monotonic())
             else:
@@ -235,8 +235,9 @@ class BRPSession:
                 self.procedure.disconnected()
             self._reported_state = None
             self._announced = ""
-        if state != "connected":
-            self._report(StatusCode.TIME_OUT if state != "connecting" else StatusCode.NOT_READY, state.upper(), detail)
+        if state != ClientState.CONNECTED:
+            code = StatusCode.TIME_OUT if state != ClientState.CONNECTING else StatusCode.NOT_READY
+            self._report(code, state.upper(), detail)
         self._wake.set()
 
     # -- from the tracking side ------------------------------------------------------------------

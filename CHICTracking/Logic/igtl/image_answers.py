@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .transport import ClientState
+
 # the stamp's round trip (float -> 32.32 -> float, twice) moves it by a few float steps of 0.24 us;
 # images stamped closer than this are told apart by their order, as images sharing a stamp are
 STAMP_TOLERANCE_S = 5e-6
@@ -95,8 +97,8 @@ class ImageAnswers:
                                             self._take_pose(message.timestamp))
                 self._cond.notify_all()
 
-    def state(self, state: str, detail: str) -> None:
-        if state == "disconnected":   # "closed" is the client's own close
+    def state(self, state: ClientState, detail: str) -> None:
+        if state == ClientState.DISCONNECTED:   # "closed" is the client's own close
             with self._cond:
                 self.lost = detail or state
                 self._cond.notify_all()

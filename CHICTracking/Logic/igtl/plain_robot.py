@@ -43,7 +43,7 @@ from .robot_reports import (
     RobotView,
     describe_reply,
 )
-from .transport import IGTLClient
+from .transport import ClientState, IGTLClient
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +79,7 @@ class PlainRobotLink:
 
     @property
     def connected(self) -> bool:
-        return self.client.state == "connected"
+        return self.client.state is ClientState.CONNECTED
 
     @property
     def phase(self) -> str | None:
@@ -125,7 +125,7 @@ class PlainRobotLink:
         return RobotView(RobotProtocol.PLAIN, None, last_reply=reply, statistics=self.describe())
 
     def _state(self, state, detail):
-        if state == "connected":
+        if state == ClientState.CONNECTED:
             with self._lock:
                 self.robot_status = None   # a new session: the robot has not said anything yet
         log.info("robot link %s:%d %s %s", *self.address, state, detail)

@@ -10,12 +10,15 @@ hide another peer's first event; `LogThrottle` keeps a window per key instead::
 
 `should_log(key)` is True for the first event of `key` and then for the first one `window_s`
 seconds (or more) after the last True; `count(key)` is how many events of `key` there were so far.
+`log(logger, key, message, *args)` is the usual use of both: the line at INFO when it opens a window,
+at DEBUG otherwise, with the count so far.
 At most `max_keys` keys are kept (the least recently seen is forgotten first, and starts again at
 its first event), so a peer inventing keys cannot grow it without bound. Thread-safe.
 """
 from __future__ import annotations
 
 import collections
+import logging
 import threading
 import time
 from dataclasses import dataclass
@@ -61,3 +64,9 @@ class LogThrottle:
         with self._lock:
             entry = self._keys.get(key)
             return entry.count if entry is not None else 0
+
+    def log(self, logger: logging.Logger, key, message: str, *args, level: int = logging.INFO) -> None:
+        """Count one event of `key` and log `message % args` with " (N so far)": at `level` when it
+        opens a window, else at DEBUG (every event stays in a debug log)."""
+        opened = self.should_log(key)
+        logger.log(level if opened else logging.DEBUG, message + " (%d so far)", *args, self.count(key))

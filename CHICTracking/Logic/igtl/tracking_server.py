@@ -526,8 +526,7 @@ class TrackingServer:
 
     def _log_refusal(self, key, message: str, *args) -> None:
         """A refusal's line: INFO the first of `key` in a minute, with the count so far, else DEBUG."""
-        first = self._refusal_log.should_log(key)
-        log.log(logging.INFO if first else logging.DEBUG, message + " (%d so far)", *args, self._refusal_log.count(key))
+        self._refusal_log.log(log, key, message, *args)
 
     def _audit_robot_send(self, output, verdict) -> None:
         # plain robots get the correction, BRP robots the measured pose (NPOS): both were computed

@@ -9,7 +9,7 @@ Client API (also the Slicer module's fallback when OpenIGTLinkIF is absent)::
     client.connect("127.0.0.1", 18944, timeout=5.0)       # ConnectionError if it cannot
     client.send(TransformMessage(matrix, device_name="TargetToScanner"))   # -> bool (queued)
     item = client.receive(timeout=1.0)   # Received(message, received_time) or None
-    client.state                         # "disconnected" | "connecting" | "connected" | "closed"
+    client.state                         # a ClientState: disconnected, connecting, connected, closed
     client.close(flush_s=1.0)            # nothing new is queued; what is gets up to 1 s
 
 `on_message(received)` and `on_state(state, detail)` are called on the I/O thread: keep them short
@@ -78,6 +78,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
+from enum import StrEnum
 
 from ..core.errors import ConfigurationError
 from .access import PeerRoles, PeerSet, peer_ip
@@ -577,6 +578,14 @@ class IGTLServer:
             self.io.stop()
 
 
+class ClientState(StrEnum):
+    """Where an `IGTLClient` is (``client.state``, and what ``on_state`` is told)."""
+    DISCONNECTED = "disconnected"   # not connected: before `connect`, after a lost link (retrying or not)
+    CONNECTING = "connecting"       # a connection attempt under way
+    CONNECTED = "connected"
+    CLOSED = "closed"               # the client's own `close`: it stays closed
+
+
 class IGTLClient:
     """A connection to an OpenIGTLink server, optionally reconnecting with back-off.
 
@@ -598,24 +607,24 @@ class IGTLClient:
         self.io = io or IOLoop("igtl-client")
         self._conn: Connection | None = None
         self._target = None
-        self._state = "disconnected"
+        self._state = ClientState.DISCONNECTED
         self._closing = False
         self._connected = threading.Event()
         self._retry_task = None
 
     @property
-    def state(self) -> str:
+    def state(self) -> ClientState:
         return self._state
 
     @property
     def connection(self) -> Connection | None:
         return self._conn
 
-    def _set_state(self, state, detail=""):
+    def _set_state(self, state: ClientState, detail: str = "") -> None:
         if state == self._state:
             return
         self._state = state
-        if state == "connected":
+        if state is ClientState.CONNECTED:
             self._connected.set()
         else:
             self._connected.clear()
@@ -633,7 +642,7 @@ class IGTLClient:
         try:
             self.io.run(self._open(timeout), timeout=timeout + 1.0)
         except (OSError, TimeoutError) as exc:
-            self._set_state("disconnected", str(exc))
+            self._set_state(ClientState.DISCONNECTED, str(exc))
             if self.reconnect:
                 self.io.call(self._schedule_retry)
             raise ConnectionError(f"cannot connect to {host}:{port}: {exc}") from None
@@ -642,10 +651,10 @@ class IGTLClient:
         return self._connected.wait(timeout)
 
     async def _open(self, timeout):
-        self._set_state("connecting", f"{self._target[0]}:{self._target[1]}")
+        self._set_state(ClientState.CONNECTING, f"{self._target[0]}:{self._target[1]}")
         reader, writer = await asyncio.wait_for(asyncio.open_connection(*self._target, limit=_READ_BUFFER), timeout)
         self._conn = Connection(reader, writer, self.limits, self._received, self._lost)
-        self._set_state("connected", f"{self._target[0]}:{self._target[1]}")
+        self._set_state(ClientState.CONNECTED, f"{self._target[0]}:{self._target[1]}")
 
     def _received(self, conn, received):
         if self._on_message is not None:
@@ -669,9 +678,9 @@ class IGTLClient:
             return
         self._conn = None
         if self._closing:
-            self._set_state("closed", conn.close_reason)
+            self._set_state(ClientState.CLOSED, conn.close_reason)
             return
-        self._set_state("disconnected", conn.close_reason)
+        self._set_state(ClientState.DISCONNECTED, conn.close_reason)
         if self.reconnect:
             self._schedule_retry()
 
@@ -689,7 +698,7 @@ class IGTLClient:
                 await self._open(timeout=2.0)
                 return
             except (TimeoutError, OSError) as exc:
-                self._set_state("disconnected", f"retry in {min(delay * 2, self.max_backoff_s):.1f} s: {exc}")
+                self._set_state(ClientState.DISCONNECTED, f"retry in {min(delay * 2, self.max_backoff_s):.1f} s: {exc}")
                 delay = min(delay * 2, self.max_backoff_s)
 
     def send(self, message) -> bool:
@@ -730,7 +739,7 @@ class IGTLClient:
             if conn is not None:
                 await conn.flush(flush_s)
                 conn.close("client closing")
-            self._set_state("closed", "")
+            self._set_state(ClientState.CLOSED, "")
 
         try:
             self.io.run(shut(), timeout=5 + flush_s)
