@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.transforms import orthonormalize
+from ..igtl.robot_reports import RobotSends
 from ..tracking.pipeline import TrackingOutput
 from .database import CorrectionRecord, TrackingDB
 
@@ -40,7 +41,7 @@ def corrections_of(output: TrackingOutput, published, robot) -> list[CorrectionR
     if verdict is not None and (verdict.ok or output.robot_ok):
         # plain robots get the correction, BRP robots the pose it was computed from (NPOS: the
         # fused or predicted pose when the loop has one, ``TrackingOutput.acting_pose``)
-        sent = output.correction.matrix if robot.sends == "Correction" else output.acting_pose
+        sent = output.correction.matrix if robot.sends == RobotSends.CORRECTION else output.acting_pose
         host, port = robot.address
         records.append(CorrectionRecord(f"robot {host}:{port} ({robot.protocol})", robot.sends,
                                         orthonormalize(np.asarray(sent, dtype=float)), verdict.ok, verdict.reason))

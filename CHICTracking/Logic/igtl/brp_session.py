@@ -65,6 +65,7 @@ from .robot_reports import (
     RobotCallbacks,
     RobotProtocol,
     RobotRefusal,
+    RobotSends,
     RobotVerdict,
     RobotView,
     describe_reply,
@@ -105,7 +106,7 @@ class BRPSession:
     the protocol established it ("DISCONNECTED" while the link is down, "FAULT" after a fault);
     `last_reply` the robot's last ACK or STATUS in words."""
     protocol = RobotProtocol.BRP
-    sends = "NPOS"
+    sends = RobotSends.NPOS
 
     def __init__(self, host: str, port: int, callbacks: RobotCallbacks | None = None,
                  settings: BRPSettings | None = None, io=None):

@@ -39,6 +39,7 @@ from .robot_reports import (
     RobotCallbacks,
     RobotProtocol,
     RobotRefusal,
+    RobotSends,
     RobotVerdict,
     RobotView,
     describe_reply,
@@ -47,12 +48,12 @@ from .transport import ClientState, IGTLClient
 
 log = logging.getLogger(__name__)
 
-_STATE_CODES = {"connected": StatusCode.OK, "connecting": StatusCode.NOT_READY}
+_STATE_CODES = {ClientState.CONNECTED: StatusCode.OK, ClientState.CONNECTING: StatusCode.NOT_READY}
 
 
 class PlainRobotLink:
     protocol = RobotProtocol.PLAIN
-    sends = "Correction"
+    sends = RobotSends.CORRECTION
 
     def __init__(self, host: str, port: int, callbacks: RobotCallbacks | None = None, io=None):
         self.address = (host, int(port))

@@ -58,6 +58,13 @@ class RobotProtocol(StrEnum):
     BRP = "brp"
 
 
+class RobotSends(StrEnum):
+    """What a robot link sends the robot for an accepted output (its ``sends``; the value is what
+    the audit rows and the database's correction records say)."""
+    CORRECTION = "Correction"   # plain: TRANSFORM Correction, inv(pose) @ TargetToScanner
+    NPOS = "NPOS"               # BRP: TRANSFORM NPOS_<id>, the pose itself (``TrackingOutput.acting_pose``)
+
+
 class RobotRefusal(StrEnum):
     """Why a robot link did not send an offered pose (SENT: it did)."""
     SENT = "sent"
