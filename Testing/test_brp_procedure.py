@@ -71,7 +71,8 @@ class Robot:
                 self._receive(StatusMessage(1, 0, "", "", device_name=phase), now)
         elif name[:4] in ("CLB_", "TGT_"):
             self._receive(TransformMessage(m.matrix, device_name="ACK_" + name[4:]), now)
-            self._receive(StatusMessage(1, 0, "", "", device_name="CALIBRATION" if name[:3] == "CLB" else "TARGET"), now)
+            self._receive(StatusMessage(1, 0, "", "", device_name="CALIBRATION" if name[:3] == "CLB" else "TARGET"),
+                          now)
 
 
 def procedure(pace=Pace.AUTO, **kwargs):

@@ -8,7 +8,8 @@ import pytest
 
 SUITE = {
     "test_runtime_skip.py": "import pytest\n\ndef test_needs_a_tool():\n    pytest.skip('dcmtk not installed')\n",
-    "test_import_skip.py": "import pytest\npytest.importorskip('no_such_package_anywhere')\n\ndef test_x():\n    pass\n",
+    "test_import_skip.py": "import pytest\npytest.importorskip('no_such_package_anywhere')\n\n"
+                           "def test_x():\n    pass\n",
     "test_fine.py": "def test_ok():\n    assert True\n",
 }
 

@@ -96,7 +96,7 @@ def test_the_predicted_error_at_a_point_is_calibrated(tmp_path):
     rows = lines(out)
     assert len(rows) == DRAWS and all(r["ok"] for r in rows)
     x = np.r_[POINT_F, 1.0]
-    errors = [np.sum((np.asarray(r["matrix"]) @ x - truth @ x)[:3] ** 2) for r, truth in zip(rows, truths)]
+    errors = [np.sum((np.asarray(r["matrix"]) @ x - truth @ x)[:3] ** 2) for r, truth in zip(rows, truths, strict=True)]
     predicted = [r["target_error_mm"] ** 2 for r in rows]
     for r in rows:
         axes = r["target_error_axes_mm"]

@@ -54,7 +54,8 @@ def test_dicom_geometry_hand_worked(tmp_path):
 
 def test_dicom_oblique_and_series_order(tmp_path):
     geom = standard_geometry((32, 32), 0.7, 2.5, centre_ras=(5, -3, 12),
-                             rotation=np.array([[0.8, -0.6, 0], [0.6, 0.8, 0], [0, 0, 1.0]]) @ np.array([[1, 0, 0], [0, 0.6, -0.8], [0, 0.8, 0.6]]))
+                             rotation=np.array([[0.8, -0.6, 0], [0.6, 0.8, 0], [0, 0, 1.0]])
+                             @ np.array([[1, 0, 0], [0, 0.6, -0.8], [0, 0.8, 0.6]]))
     slices = []
     for k in (2, 0, 1):                                  # written out of order
         g = geom.copy()
@@ -197,11 +198,12 @@ def test_cli_register_json_and_exit_codes(tmp_path, capsys):
     err = np.linalg.inv(truth) @ np.array(line["matrix"])
     assert np.linalg.norm(err[:3, 3]) < 0.2 and rotation_angle_deg(err) < 1.0
     noise = SliceImage(np.hypot(40 + rng.normal(0, 50, (160, 160)), rng.normal(0, 50, (160, 160))), geom)
-    vol = image_from_array(np.stack([good.pixels, noise.pixels]), np.c_[geom[:, :2], [0, 0, 2, 0], geom[:, 3]], thickness_mm=2)
+    vol = image_from_array(np.stack([good.pixels, noise.pixels]), np.c_[geom[:, :2], [0, 0, 2, 0], geom[:, 3]],
+                           thickness_mm=2)
     write_nrrd(vol, tmp_path / "two.nrrd")
     assert cli_main(["register", str(tmp_path / "two.nrrd"), "--json"]) == 1
     lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
-    assert [l["slice"] for l in lines] == [0, 1] and lines[0]["ok"] and not lines[1]["ok"] and lines[1]["error"]
+    assert [line["slice"] for line in lines] == [0, 1] and lines[0]["ok"] and not lines[1]["ok"] and lines[1]["error"]
     garbage = tmp_path / "g.dcm"
     garbage.write_text("not an image")
     assert cli_main(["register", str(garbage)]) == 2
@@ -223,7 +225,7 @@ def test_console_script_simulate_and_register(tmp_path):
     assert len(truth) == 2 and truth[0]["thesis"]["elevation_deg"] == pytest.approx(20)
     out = subprocess.run(exe + ["register", str(tmp_path / "sim"), "--json"], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
-    for line, t in zip(out.stdout.splitlines(), truth):
+    for line, t in zip(out.stdout.splitlines(), truth, strict=True):
         r = json.loads(line)
         assert abs(r["depth_mm"] - t["thesis"]["depth_mm"]) < 0.3
         assert abs(r["elevation_deg"] - t["thesis"]["elevation_deg"]) < 1.0

@@ -194,7 +194,8 @@ def _pose(p, geometry):
 def test_thesis_parameters_round_trip_the_pose(p, geometry):
     pose = _pose(p, geometry)
     t = thesis_parameters(pose, geometry)
-    again = pose_from_thesis_parameters(t.depth_mm, t.elevation_deg, t.direction_deg, t.twist_deg, t.centre_mm, geometry)
+    again = pose_from_thesis_parameters(t.depth_mm, t.elevation_deg, t.direction_deg, t.twist_deg, t.centre_mm,
+                                        geometry)
     np.testing.assert_allclose(again[:3, :3], pose[:3, :3], atol=EULER_ATOL, rtol=0)
     np.testing.assert_allclose(again[:3, 3], pose[:3, 3], atol=EULER_ATOL * 100.0, rtol=0)   # x depth, centre (mm)
 

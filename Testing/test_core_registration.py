@@ -55,7 +55,8 @@ def _check(result, truth, geom, bound, ratio=None, mm_floor=0.01, deg_floor=0.05
     assert abs(te.depth_mm - tt.depth_mm) < ratio["depth_mm"] * bound["depth_mm"] + mm_floor
     assert (np.hypot(*np.subtract(te.centre_mm, tt.centre_mm))
             < ratio["centre"] * np.hypot(bound["centre_x_mm"], bound["centre_y_mm"]) + mm_floor)
-    assert angle_between_deg(result.fiducial_to_scanner[:3, 2], truth[:3, 2]) < ratio["axis_deg"] * bound["axis_deg"] + deg_floor
+    assert angle_between_deg(result.fiducial_to_scanner[:3, 2], truth[:3, 2]) \
+        < ratio["axis_deg"] * bound["axis_deg"] + deg_floor
     assert abs(wrap_deg(te.twist_deg - tt.twist_deg)) < ratio["twist_deg"] * bound["twist_deg"] + deg_floor
 
 
@@ -72,7 +73,8 @@ def test_model_method_round_trip(registrars, params):
 
 def test_oblique_scanner_plane_and_256(registrars):
     from scipy.spatial.transform import Rotation
-    geom = standard_geometry((256, 256), centre_ras=(12, -30, 40), rotation=Rotation.from_euler("xyz", [25, -35, 60], degrees=True).as_matrix())
+    geom = standard_geometry((256, 256), centre_ras=(12, -30, 40),
+                             rotation=Rotation.from_euler("xyz", [25, -35, 60], degrees=True).as_matrix())
     truth = pose_from_thesis_parameters(3, 25, 200, 10, (50.0, 70.0), geom)
     opts = SimulationOptions(shape=(256, 256))
     image = simulate_slice("chic", truth, geom, opts, np.random.default_rng(5))
@@ -148,7 +150,7 @@ def _noise(shape=(160, 160), seed=0):
 
 
 def test_no_fiducial_is_refused(registrars):
-    for m, reg in registrars.items():
+    for reg in registrars.values():
         r = reg.register(_noise())
         assert not r.ok and r.fiducial_to_scanner is None
         assert "spots" in r.reason
@@ -246,7 +248,9 @@ def test_flip_symmetry_resolved_by_hint():
     assert default.ok and flipped.ok
     assert default.fiducial_to_scanner[:3, 2] @ GEOM[:3, 2] > 0 > flipped.fiducial_to_scanner[:3, 2] @ GEOM[:3, 2]
     assert flipped.rms_residual_mm == pytest.approx(default.rms_residual_mm, rel=1e-6)
-    tube_at = lambda r: dict(zip(r.spot_tubes, map(tuple, np.round(r.spot_positions_ras, 6))))
+    def tube_at(r):
+        return dict(zip(r.spot_tubes, map(tuple, np.round(r.spot_positions_ras, 6)), strict=True))
+
     a, b = tube_at(default), tube_at(flipped)
     assert a["R0"] == b["R3"] and a["B1"] == b["B3"] and a["G1"] == b["G2"]
     assert default.hint == "image normal" and flipped.hint == "given direction"
@@ -359,7 +363,8 @@ def test_tilt_sign_the_image_cannot_tell_is_refused():
     """With every tube straight, the mirrored tilt predicts the same spots: ambiguous, refused."""
     straight = _chic_with(lambda d: [t.update(w_deg_per_mm=0.0) for t in d["tubes"]])
     truth = pose_from_thesis_parameters(0, 20, 30, 0, (40.0, 40.0), GEOM)
-    r = Registrar(straight).register(simulate_slice(straight, truth, GEOM, SimulationOptions(), np.random.default_rng(1)))
+    r = Registrar(straight).register(simulate_slice(straight, truth, GEOM, SimulationOptions(),
+                                                    np.random.default_rng(1)))
     assert not r.ok and r.reason.startswith("tilt sign ambiguous")
 
 

@@ -99,7 +99,7 @@ def test_the_ellipsoid_axes_are_largest_first_and_make_up_the_rms(pose):
     error = point_error(p2s @ f2p, fiducial_frame_covariance(f2p, plane_cov), POINT)
     assert list(error.axes_mm) == sorted(error.axes_mm, reverse=True)
     assert np.hypot.reduce(error.axes_mm) == pytest.approx(error.rms_mm)
-    for length, direction in zip(error.axes_mm, error.axis_directions_ras):
+    for length, direction in zip(error.axes_mm, error.axis_directions_ras, strict=True):
         assert np.allclose(error.covariance_ras_mm2 @ direction, length ** 2 * direction, atol=1e-12)
     assert error.as_dict() == {"target_error_mm": round(error.rms_mm, 4),
                                "target_error_axes_mm": [round(a, 4) for a in error.axes_mm]}

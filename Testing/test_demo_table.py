@@ -37,7 +37,7 @@ def test_the_brp_demo_says_what_became_of_each_frame():
                                      "mm/deg", "correction", "mm/deg", "phase", "status", "robot's", "last", "answer"]
     rows = lines[header + 1:lines.index("summary:")]
     parsed = [ROW.fullmatch(line) for line in rows]
-    assert all(parsed), [line for line, m in zip(rows, parsed) if not m]
+    assert all(parsed), [line for line, m in zip(rows, parsed, strict=True) if not m]
     phases = [m.group(2) for m in parsed]
     statuses = [m.group(3) for m in parsed]
     assert set(phases) <= set(PHASES) | {"CONNECTING", "DISCONNECTED", "FAULT"}, phases
@@ -48,7 +48,8 @@ def test_the_brp_demo_says_what_became_of_each_frame():
     # the first frames come before the robot is in MOVE_TO_TARGET: held, and why; a pose goes out
     # only in MOVE_TO_TARGET
     assert statuses[0].startswith("held: ") and phases[0] != "MOVE_TO_TARGET", rows[0]
-    assert all(phase == "MOVE_TO_TARGET" for phase, status in zip(phases, statuses) if status == "sent NPOS")
+    assert all(phase == "MOVE_TO_TARGET" for phase, status in zip(phases, statuses, strict=True)
+               if status == "sent NPOS")
     assert "sent NPOS" in statuses, rows   # 10 s is time enough to reach MOVE_TO_TARGET (about 3 s)
 
     # the summary counts what the status column says
@@ -58,13 +59,14 @@ def test_the_brp_demo_says_what_became_of_each_frame():
     assert [int(said.group(k)) for k in (1, 2, 4)] == [counts[Outcome.SENT], counts[Outcome.HELD],
                                                        counts[Outcome.REFUSED]]
     assert sum(counts.values()) == len(rows) == summary.tracked
-    held = {why: sum(s == f"held: {why}" for s in statuses) for why in {s[6:] for s in statuses if s.startswith("held")}}
+    held = {why: sum(s == f"held: {why}" for s in statuses)
+            for why in {s[6:] for s in statuses if s.startswith("held")}}
     assert dict(part.rsplit(" ", 1) for part in said.group(3).split(", ")) == {
         why: str(n) for why, n in held.items()}
 
     # the robot link's history: every step once, in order
     history = re.search(r"robot link: (.*)", out.getvalue()).group(1).split(" -> ")
-    assert all(a != b for a, b in zip(history, history[1:])), history
+    assert all(a != b for a, b in zip(history, history[1:], strict=False)), history
     assert history[:4] == ["CONNECTING", "START_UP", "CALIBRATION", "PLANNING"] and "MOVE_TO_TARGET" in history, history
 
 

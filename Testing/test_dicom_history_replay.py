@@ -130,7 +130,7 @@ def test_replay_streams_every_image_and_the_poses(session_db):
     assert len(images) == 4 and len(transforms) == 3
     assert {m.device_name for m in transforms} == {"FiducialToScanner"}
     rows = load_session_poses(db)
-    for message, path in zip(images, files):
+    for message, path in zip(images, files, strict=True):
         original = slices_from_dataset(pydicom.dcmread(path))[0]
         received = slice_from_image_message(message)
         np.testing.assert_allclose(received.pixels, original.pixels, rtol=1e-6, atol=1e-3)
@@ -186,7 +186,7 @@ def test_replay_into_serve_reproduces_the_stored_poses(session_db):
     assert [image.answer.code for image in report.images] == [1, 1, 1, 4]
     assert report.refusals() == {("NOT_FOUND", 4): 1}
     rows = load_session_poses(db)
-    for image, row in zip(report.images[:3], rows):
+    for image, row in zip(report.images[:3], rows, strict=True):
         assert image.timestamp == pytest.approx(_t(row), abs=1e-3)
         np.testing.assert_allclose(image.answer.pose, row["matrix"], atol=1e-3)
         np.testing.assert_allclose(image.stored_pose, row["matrix"])

@@ -87,7 +87,7 @@ def test_dicom_results_reach_clients_and_robot_through_the_gates(setup):
     rows = server.db.query("SELECT r.matrix, i.acquisition_time FROM results r JOIN images i"
                            " ON i.id = r.image_id ORDER BY i.id")
     poses = [m for m in messages if m.device_name == "FiducialToScanner"]
-    for pose, row in zip(poses, rows):
+    for pose, row in zip(poses, rows, strict=True):
         np.testing.assert_allclose(pose.matrix, json.loads(row["matrix"]), atol=1e-5)
     corrections = server.db.query("SELECT recipient, device_name, delivered FROM corrections ORDER BY id")
     assert [tuple(r) for r in corrections] == \

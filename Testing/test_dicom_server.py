@@ -98,7 +98,7 @@ def test_series_poses_match_the_truth(server, data):
     assert _responses(proc) == ["Success"] * N_SERIES
     rows = _rows(server)
     truths = simulated_poses(N_SERIES + 4)[:N_SERIES]
-    for path, truth in zip(data["series"], truths):
+    for path, truth in zip(data["series"], truths, strict=True):
         row = rows[(_uid(path), 0)]
         assert row["ok"] and row["published"] is True and row["status_code"] == 1
         image = slices_from_dataset(pydicom.dcmread(path))[0]

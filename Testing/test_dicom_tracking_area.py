@@ -69,7 +69,8 @@ def test_a_crop_that_loses_the_fiducial_is_retried_at_full_size(slices, first_po
         pipeline._streams["s"].pose = shifted
     seen = []
     register = pipeline.registrar.register
-    pipeline.registrar.register = lambda image, previous=None, target=None: seen.append(image.pixels.shape) or register(image, previous, target)
+    pipeline.registrar.register = (lambda image, previous=None, target=None:
+                                   seen.append(image.pixels.shape) or register(image, previous, target))
     out = pipeline.process(slices[1], stream="s")
     assert len(seen) == 2 and seen[0] != slices[1].pixels.shape and seen[1] == slices[1].pixels.shape
     assert out.pose is not None and out.crop_bounds is None
@@ -109,5 +110,5 @@ def test_worker_crops_after_the_first_pose_with_unchanged_results(tmp_path, slic
     cropped = _track_all(tmp_path, files, crop=True)
     assert [r["crop"] is None for r in full] == [True] * len(files)
     assert cropped[0]["crop"] is None and all(r["crop"] is not None for r in cropped[1:])
-    for a, b in zip(full, cropped):
+    for a, b in zip(full, cropped, strict=True):
         np.testing.assert_allclose(json.loads(b["matrix"]), json.loads(a["matrix"]), atol=0.02)

@@ -40,7 +40,7 @@ def check_records(rows, slices):
     """The two tracked slices: poses near the truth, the standard errors of `register --json`, the
     hint, and the second re-acquired (its previous pose not continuous); the noise image refused."""
     assert [r["ok"] for r in rows] == [True, True, False]
-    for row, truth in zip(rows, slices):
+    for row, truth in zip(rows, slices, strict=False):
         error = pose_difference(truth.fiducial_to_scanner, np.asarray(row["matrix"]))
         assert error.distance_mm < 1.0 and error.angle_deg < 2.0, error
         assert list(row["standard_errors"]) == list(STANDARD_ERROR_KEYS)
@@ -77,7 +77,7 @@ def test_history_reads_what_serve_db_recorded(tmp_path, stream):
     rows = [json.loads(line) for line in history(db, "--json").splitlines()]
     assert len(rows) == 3 and all(list(r) == list(HISTORY_FIELDS) for r in rows)
     check_records(rows, slices)
-    for row, status in zip(rows, statuses):
+    for row, status in zip(rows, statuses, strict=True):
         assert row["device_name"] == "ScannerSlice" and row["sender"] == scanner.address
         assert row["sop_instance_uid"] is None and row["source"] is None and row["series_number"] is None
         assert row["status"] and (row["status_code"] == 1) == (status == "OK") and row["committed"]

@@ -1,8 +1,8 @@
 """Interop with the OpenIGTLink C++ reference (Debian libopenigtlink-dev + openigtlink-examples).
 
 The session fixture builds Debian's example programs, Testing/cpp/igtl_checker.cxx and our BRP robot
-controller Testing/cpp/brp_robot.cxx with CMake into a temporary folder. A missing compiler or library fails these tests: CI installs them
-(Testing/install-test-deps.sh).
+controller Testing/cpp/brp_robot.cxx with CMake into a temporary folder. A missing compiler or library
+fails these tests: CI installs them (Testing/install-test-deps.sh).
 """
 import json
 import os
@@ -168,7 +168,7 @@ def test_tracker_client_transforms(cpp_bin, server):
     finally:
         proc.kill()
     printed = parse_printed_matrices(proc.communicate()[0])
-    for received, matrix in zip(server.got[:10], printed):
+    for received, matrix in zip(server.got[:10], printed, strict=False):
         assert received.message.device_name == "Tracker"
         np.testing.assert_allclose(received.message.matrix, matrix, atol=1e-4, rtol=1e-5)
         assert abs(received.message.timestamp - received.received_time) < 5.0
@@ -213,7 +213,8 @@ def test_reference_client_slice_tracked_by_serve(cpp_bin, tmp_path):
     try:
         proc = subprocess.run([str(cpp_bin / "igtl_checker"), "track", "127.0.0.1", str(server.port), str(raw),
                                str(shape[1]), str(shape[0]),
-                               *(f"{x:.9g}" for x in (*spacing, *directions, *centre))], capture_output=True, text=True, timeout=30)
+                               *(f"{x:.9g}" for x in (*spacing, *directions, *centre))],
+                              capture_output=True, text=True, timeout=30)
     finally:
         server.stop()
     assert proc.returncode == 0, proc.stderr

@@ -77,7 +77,8 @@ def _free_subnet() -> ipaddress.IPv4Network:
     taken = [ipaddress.ip_interface(word).network for line in used.splitlines()
              for word in line.split()[3:4]]
     for _ in range(100):
-        net = ipaddress.ip_network(f"10.{random.randint(64, 250)}.{random.randint(0, 255)}.{4 * random.randint(0, 63)}/30")
+        net = ipaddress.ip_network(f"10.{random.randint(64, 250)}.{random.randint(0, 255)}."
+                                   f"{4 * random.randint(0, 63)}/30")
         if not any(net.overlaps(t) for t in taken):
             return net
     raise AssertionError("no free /30 in 10.64.0.0/10")
@@ -174,7 +175,7 @@ def _check_backoff(events, attempts):
     2 s, and says so ("retry in 0.2 s: ..."); each attempt ends within the connect timeout.
     `events`: the reports from the loss on."""
     gaps, tries, announced = [], [], []
-    for previous, current in zip(events, events[1:]):
+    for previous, current in zip(events, events[1:], strict=False):
         if previous[2] == "DISCONNECTED" and current[2] == "CONNECTING":
             gaps.append(current[0] - previous[0])
             announced.append(previous[3])
@@ -182,9 +183,9 @@ def _check_backoff(events, attempts):
             tries.append(current[0] - previous[0])
     assert len(gaps) >= attempts, events
     expected = [min(0.1 * 2 ** k, MAX_BACKOFF_S) for k in range(attempts)]
-    for k, (gap, delay) in enumerate(zip(gaps, expected)):
+    for k, (gap, delay) in enumerate(zip(gaps, expected, strict=False)):
         assert delay * 0.95 <= gap <= delay + SLACK_S, (k, [f"{g:.2f}" for g in gaps])
-    for text, delay in zip(announced[1:attempts], expected[1:]):
+    for text, delay in zip(announced[1:attempts], expected[1:], strict=True):
         assert text.startswith(f"retry in {delay:.1f} s"), announced
     assert all(t <= CONNECT_TIMEOUT_S + SLACK_S for t in tries), tries
 
@@ -303,7 +304,8 @@ def test_brp_robot_that_vanished_faults_reconnects_and_resumes_the_workflow(netn
         # the protocol notices too: NPOS left without their ACK
         timeouts = BRPTimeouts()
         assert fault is not None, recorder.after(t0)
-        assert fault[0] - t0 <= timeouts.npos_ack_s * -(-timeouts.missing_acks_fault // timeouts.npos_window) + MARGIN_S, fault
+        windows = -(-timeouts.missing_acks_fault // timeouts.npos_window)   # rounded up
+        assert fault[0] - t0 <= timeouts.npos_ack_s * windows + MARGIN_S, fault
         assert wait_for(lambda: _told(seen, t0, "CHICRobotLink", "DISCONNECTED"))
 
         acked = link.stats.npos_acked

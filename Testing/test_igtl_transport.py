@@ -162,7 +162,7 @@ def test_client_that_never_reads_is_bounded_then_dropped(server):
         server.broadcast(image)
         # as fast as the reading client takes them, whatever a loaded machine does to its reader
         # thread: a few messages behind at most, far from its queue's limit (16 of these)
-        assert wait_for(lambda: reading_conn.stats.sent >= k - 4)
+        assert wait_for(lambda k=k: reading_conn.stats.sent >= k - 4)
         assert lazy_conn._queued_bytes <= 4 << 20
     assert lazy_conn.stats.dropped_out > 0
     # past the stall timeout (counted from the last byte the peer's kernel took, whenever that

@@ -142,7 +142,7 @@ def test_the_layer_checker_catches_each_kind_of_violation():
                 "core/bad.py:5: CHICTracking.Logic.igtl.messages", "core/bad.py:6: CHICTracking.Logic.core.transforms",
                 "core/bad.py:7: CHICTracking.Widget", "tracking/bad.py:1: CHICTracking.Logic.mrml"]
     assert len(found) == len(expected), found
-    for prefix, message in zip(expected, found):
+    for prefix, message in zip(expected, found, strict=True):
         assert message.startswith(prefix), (prefix, message)
 
 

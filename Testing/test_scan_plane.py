@@ -102,7 +102,8 @@ def test_the_best_plane_predicts_the_bound_and_tilts_for_a_distant_target():
     for k in (0, 3):
         geometry = plane_geometry(pose @ candidates.planes[k], (96, 96), 0.5, 2.0)
         covariance = pose_covariance(MODEL, pose, geometry, SimulationOptions(shape=(96, 96)))
-        assert errors[k] == pytest.approx(point_error_sigma_mm(covariance, pose, geometry, (pose @ np.r_[target_f, 1])[:3]), rel=0.02)
+        assert errors[k] == pytest.approx(point_error_sigma_mm(covariance, pose, geometry,
+                                                               (pose @ np.r_[target_f, 1])[:3]), rel=0.02)
     # across the axis the axis direction is least precise (thesis section 6: about 0.32 vs 0.07 degrees),
     # which a target 40 mm along the axis feels: a tilted plane predicts several times less error
     assert np.argmin(errors) != 0 and errors.min() < errors[0] / 3

@@ -34,6 +34,7 @@ from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipelin
 
 GEOMETRY = standard_geometry()
 POSES = demo_poses(GEOMETRY)
+ANY_PEER = PeerRoles()   # frozen: one instance serves as every default
 
 
 def shifted(pose, mm):
@@ -55,7 +56,7 @@ class Audited:
     def __init__(self, db):
         self.db, self._made = db, []
 
-    def server(self, roles=PeerRoles(), robot=None, limits=None) -> TrackingServer:
+    def server(self, roles=ANY_PEER, robot=None, limits=None) -> TrackingServer:
         session = ServeRecord(self.db, "serve test")
         server = TrackingServer(TrackingPipeline(PipelineConfig(crop=False)), port=0, roles=roles, robot=robot,
                                 audit=session.trail, limits=limits)

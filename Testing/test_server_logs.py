@@ -105,7 +105,8 @@ def test_serve_logs_start_up_once_connections_refusals_and_statistics_not_every_
     assert out.startswith("images 10, tracked 10, skipped 0, refused 5") and "serving on" not in out
     assert not [m for m in info if "listening" in m]                       # the banner was the start-up line
     refused = [m for m in info if m.startswith("slice refused")]
-    assert len(refused) == 1 and refused[0].startswith("slice refused (NOT_FOUND): ") and refused[0].endswith("(1 so far)")
+    assert (len(refused) == 1 and refused[0].startswith("slice refused (NOT_FOUND): ")
+            and refused[0].endswith("(1 so far)"))
     sent = [m for m in info if m.startswith("audit: correction sent")]
     assert len(sent) == 1 and sent[0].endswith("(1 so far)"), sent
     assert any(re.fullmatch(r"client \('127\.0\.0\.1', \d+\) connected \(1 now\)", m) for m in info), info

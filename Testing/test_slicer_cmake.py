@@ -41,7 +41,8 @@ def test_every_script_and_resource_is_listed():
     scripts = _cmake_list(text, "MODULE_PYTHON_SCRIPTS")
     resources = _cmake_list(text, "MODULE_PYTHON_RESOURCES")
     for listed, present, variable in ((scripts, _tree("CHICTracking.py", "Logic/**/*.py", "Widget/*.py"), "SCRIPTS"),
-                                      (resources, _tree("Resources/**/*", "Logic/**/*.json", "Logic/web/static/*"), "RESOURCES")):
+                                      (resources, _tree("Resources/**/*", "Logic/**/*.json", "Logic/web/static/*"),
+                                       "RESOURCES")):
         assert listed == present, (f"MODULE_PYTHON_{variable}: add {sorted(present - listed)}, "
                                    f"remove {sorted(listed - present)}")
     assert all((MODULE_DIR / f).is_file() for f in scripts | resources)

@@ -48,14 +48,15 @@ def test_panel_and_plot_show_no_direction_where_it_is_undefined(registered):
     # at zero tilt the estimated elevation is about its own error: within 2 sigma most of the time
     assert sum(undefined[:6]) >= 3 and not undefined[6], [(r.thesis.elevation_deg, r.standard_errors["elevation_deg"])
                                                           for r in results]
-    for result, u, value in zip(results, undefined, plotted):
+    for result, u, value in zip(results, undefined, plotted, strict=True):
         texts = thesis_texts(result.thesis, result.standard_errors)
         if u:
             assert texts.direction == UNDEFINED == "—" and np.isnan(value), (texts, value)
             # what the dash replaces: an error bar of tens of degrees
             assert result.standard_errors["direction_deg"] > 5 * result.standard_errors["elevation_deg"]
         else:
-            assert texts.direction == f"{result.thesis.direction_deg:.2f} ± {result.standard_errors['direction_deg']:.2f}"
+            assert texts.direction == (f"{result.thesis.direction_deg:.2f} ± "
+                                       f"{result.standard_errors['direction_deg']:.2f}")
             assert value == result.thesis.direction_deg
         assert texts.twist.startswith(f"{result.thesis.twist_deg:.2f} ± ")   # the twist stays defined
     assert abs(plotted[6] - 30.0) < 3.0

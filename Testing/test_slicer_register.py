@@ -138,7 +138,8 @@ def test_oblique_plane(logic, scene):
     tilt = rigid_about([1, 1, 0], 35, [0, 0, 0])[:3, :3]
     geometry = standard_geometry((160, 160), 0.5, 2.0, centre_ras=(12.0, -7.0, 30.0), rotation=tilt)
     truth = pose_from_thesis_parameters(-6.0, 20.0, 140.0, 75.0, (41.0, 38.0), geometry)
-    image = simulate_slice(FiducialModel.load("chic"), truth, geometry, SimulationOptions(sigma=50), np.random.default_rng(5))
+    image = simulate_slice(FiducialModel.load("chic"), truth, geometry, SimulationOptions(sigma=50),
+                           np.random.default_rng(5))
     volume = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "oblique")
     update_volume_from_slice(volume, image)
     output = logic.outputTransformNode("ObliquePose")
@@ -151,7 +152,8 @@ def test_dicom_read_by_a_slicer_storage_node(logic, scene, tmp_path):
     tilt = rigid_about([0.3, 1, 0.2], 25, [0, 0, 0])[:3, :3]
     geometry = standard_geometry((160, 160), 0.5, 2.0, centre_ras=(-20.0, 15.0, -40.0), rotation=tilt)
     truth = pose_from_thesis_parameters(4.0, 15.0, 250.0, 10.0, (40.0, 39.0), geometry)
-    image = simulate_slice(FiducialModel.load("chic"), truth, geometry, SimulationOptions(sigma=50), np.random.default_rng(9))
+    image = simulate_slice(FiducialModel.load("chic"), truth, geometry, SimulationOptions(sigma=50),
+                           np.random.default_rng(9))
     files = write_dicom_series([image], tmp_path / "dicom")
     volume = read_volume(scene, files[0], "dicom")
     output = logic.outputTransformNode("DicomPose")

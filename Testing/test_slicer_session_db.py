@@ -75,7 +75,8 @@ def number(table, row, column):
 
 def table_snapshot(logic):
     table = logic.session.tableNode
-    return [[table.GetCellText(r, c) for c in range(table.GetNumberOfColumns())] for r in range(table.GetNumberOfRows())]
+    return [[table.GetCellText(r, c) for c in range(table.GetNumberOfColumns())]
+            for r in range(table.GetNumberOfRows())]
 
 
 def test_latest_session_fills_the_table_and_the_pose_sequence(logic, database):

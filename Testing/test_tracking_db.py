@@ -132,9 +132,11 @@ def test_records_migrate_from_version_4(tmp_path):
     conn = connect(path, target_version=4)   # as CHICTracking of schema 4 left it
     conn.execute("INSERT INTO sessions(started, source) VALUES ('2026-01-01T00:00:00+00:00', 'dicom-serve')")
     for k in (1, 2):
-        conn.execute("INSERT INTO images(session_id, sop_instance_uid, frame, n_frames, sop_class_uid, series_instance_uid,"
-                     " received, received_unix, rows, columns, ijk_to_ras, file_path, content_sha256)"
-                     f" VALUES (1, '1.2.3.{k}', 0, 1, '1.2.840.10008.5.1.4.1.1.4', '1.2.3', '2026-01-01T00:00:0{k}+00:00',"
+        conn.execute("INSERT INTO images(session_id, sop_instance_uid, frame, n_frames, sop_class_uid,"
+                     " series_instance_uid, received, received_unix, rows, columns, ijk_to_ras, file_path,"
+                     " content_sha256)"
+                     f" VALUES (1, '1.2.3.{k}', 0, 1, '1.2.840.10008.5.1.4.1.1.4', '1.2.3',"
+                     f" '2026-01-01T00:00:0{k}+00:00',"
                      f" {k}.0, 4, 5, '[]', '/x/{k}.dcm', 'd{k}')")
     conn.execute("INSERT INTO results(image_id, ok, matrix, status, committed, committed_unix, target_error_mm)"
                  " VALUES (2, 1, '[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]',"

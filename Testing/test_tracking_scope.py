@@ -35,7 +35,8 @@ def wrong(truth, pose) -> bool:
 def unrelated():
     slices = unrelated_slices(24, seed=5)
     alone = [Registrar("chic").register(s.image) for s in slices]
-    assert not any(r.ok and wrong(s.fiducial_to_scanner, r.fiducial_to_scanner) for s, r in zip(slices, alone))
+    assert not any(r.ok and wrong(s.fiducial_to_scanner, r.fiducial_to_scanner)
+                   for s, r in zip(slices, alone, strict=True))
     return slices, sum(r.ok for r in alone)
 
 
@@ -43,7 +44,7 @@ def test_pipeline_one_stream_of_unrelated_poses(unrelated):
     slices, accepted_alone = unrelated
     pipeline = TrackingPipeline()
     outputs = [pipeline.process(s.image, stream="one") for s in slices]
-    poses = [(s, o) for s, o in zip(slices, outputs) if o.pose is not None]
+    poses = [(s, o) for s, o in zip(slices, outputs, strict=True) if o.pose is not None]
     assert not [k for k, (s, o) in enumerate(poses) if wrong(s.fiducial_to_scanner, o.pose)]
     assert len(poses) >= accepted_alone
     # Every later slice was offered the previous pose and refused it as evidence, saying why.
@@ -90,7 +91,7 @@ def test_dicom_serve_one_series_per_pose(unrelated, tmp_path):
     db, _ = intake_and_track(tmp_path / "db.sqlite", tmp_path / "store", files, crop=True)
     rows = db.query("SELECT r.ok, r.matrix FROM results r ORDER BY r.image_id")
     db.close()
-    accepted = [(s, np.array(json.loads(r["matrix"]))) for s, r in zip(slices, rows) if r["ok"]]
+    accepted = [(s, np.array(json.loads(r["matrix"]))) for s, r in zip(slices, rows, strict=True) if r["ok"]]
     assert len(rows) == len(slices)
     assert not [p for s, p in accepted if wrong(s.fiducial_to_scanner, p)]
     assert len(accepted) >= accepted_alone
@@ -105,9 +106,10 @@ def test_dicom_serve_coronal_then_axial_series_are_not_refused(tmp_path):
     axial = standard_geometry(SAMPLE_SHAPE, PIXEL_MM, SLAB_MM)
     centre = (PIXEL_MM * (SAMPLE_SHAPE[1] - 1) / 2, PIXEL_MM * (SAMPLE_SHAPE[0] - 1) / 2)
     poses = [pose_from_thesis_parameters(0, 0, 0, 0, centre, coronal)]
-    poses += [pose_from_thesis_parameters(depth, 20, 90, twist, centre, axial) for depth, twist in ((0, 10), (2, -30), (-2, 60))]
+    poses += [pose_from_thesis_parameters(depth, 20, 90, twist, centre, axial)
+              for depth, twist in ((0, 10), (2, -30), (-2, 60))]
     series = []
-    for geometry, pose in zip((coronal, axial, axial, axial), poses):
+    for geometry, pose in zip((coronal, axial, axial, axial), poses, strict=True):
         series.append([SimulatedSlice(simulate_slice("chic", pose, geometry, SimulationOptions(shape=SAMPLE_SHAPE),
                                                      rng), pose) for _ in range(2)])
     files = []
@@ -148,20 +150,23 @@ def test_still_frame_with_the_slice_normal_reversed_every_other_image():
     slices = reversed_normal_slices(8, seed=4)
     pipeline = TrackingPipeline()
     outputs = [pipeline.process(s.image, stream="s") for s in slices]
-    assert all(o.pose is not None and not wrong(s.fiducial_to_scanner, o.pose) for s, o in zip(slices, outputs))
+    assert all(o.pose is not None and not wrong(s.fiducial_to_scanner, o.pose)
+               for s, o in zip(slices, outputs, strict=True))
     assert outputs[0].result.hint == "image normal"
     assert [o.result.hint for o in outputs[1:]] == ["continuity"] * (len(slices) - 1)
     assert all("hint continuity" in o.status_text for o in outputs[1:])
     # Without a stream each image is a lone slice: every reversed one comes out 180° turned.
     lone = [TrackingPipeline().process(s.image) for s in slices[1::2]]
-    assert all(pose_difference(s.fiducial_to_scanner, o.pose).angle_deg > 170 for s, o in zip(slices[1::2], lone))
+    assert all(pose_difference(s.fiducial_to_scanner, o.pose).angle_deg > 170
+               for s, o in zip(slices[1::2], lone, strict=True))
 
 
 def test_slow_trajectory_uses_continuity_and_a_jump_re_acquires():
     slices = trajectory_slices(16, step_mm=0.5, step_deg=0.5, jump_at=8, jump_mm=40.0, seed=3)
     pipeline = TrackingPipeline()
     outputs = [pipeline.process(s.image, stream="s") for s in slices]
-    assert all(o.pose is not None and not wrong(s.fiducial_to_scanner, o.pose) for s, o in zip(slices, outputs))
+    assert all(o.pose is not None and not wrong(s.fiducial_to_scanner, o.pose)
+               for s, o in zip(slices, outputs, strict=True))
     hints = [o.result.hint for o in outputs]
     assert hints[1:8] == ["continuity"] * 7 and hints[9:] == ["continuity"] * 7
     assert hints[8] == "image normal" and outputs[8].result.reacquired.startswith("previous pose not continuous")

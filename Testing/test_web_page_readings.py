@@ -73,7 +73,8 @@ def colour_at(driver, canvas, x, y) -> tuple:
     """The colour the canvas shows at CSS pixel (x, y)."""
     return tuple(driver.execute_script("""
         const c = document.getElementById(arguments[0]), d = window.devicePixelRatio || 1;
-        return [...c.getContext('2d').getImageData(Math.round(arguments[1] * d), Math.round(arguments[2] * d), 1, 1).data];
+        const x = Math.round(arguments[1] * d), y = Math.round(arguments[2] * d);
+        return [...c.getContext('2d').getImageData(x, y, 1, 1).data];
         """, canvas, x, y)[:3])
 
 
@@ -83,7 +84,8 @@ def test_plots_on_acquisition_time_a_burst_as_points_and_no_direction_near_zero_
     # together with it in one burst (received within a second), tilted 0.0 degrees: no direction
     burst = dicom_files(tmp_path / "volume", 12.0, [-3.0, -1.0, 1.0, 3.0], now - dt.timedelta(seconds=60), 0.0, 1)
     spread = dicom_files(tmp_path / "spread", 0.0, [0.0, 0.0, 0.0, 0.0], now - dt.timedelta(seconds=40), 10.0, 2)
-    server = DicomServer(tmp_path / "t.sqlite", host="127.0.0.1", port=0, pipeline=TrackingPipeline(PipelineConfig(crop=False)))
+    server = DicomServer(tmp_path / "t.sqlite", host="127.0.0.1", port=0,
+                         pipeline=TrackingPipeline(PipelineConfig(crop=False)))
     feed = SupervisionFeed(MODEL)
     follow_dicom_server(feed, server)
     web = SupervisionServer(feed, port=0)
@@ -116,7 +118,7 @@ def test_plots_on_acquisition_time_a_burst_as_points_and_no_direction_near_zero_
         assert [v["direction_defined"] for v in views] == [not u for u in undefined]
         assert undefined[:4] == [False] * 4 and any(undefined[4:]), [v["thesis"] for v in views]
         assert len(plotted(browser, "plot-direction_deg", "direction_deg")["points"]) == undefined.count(False)
-        for u, v in zip(undefined, views):
+        for u, v in zip(undefined, views, strict=True):
             if u:    # there the error bar is tens of degrees: what a reader would take for an alarm
                 assert v["standard_errors"]["direction_deg"] > 5 * v["standard_errors"]["elevation_deg"], v
         newest = undefined[-1]
@@ -128,7 +130,7 @@ def test_plots_on_acquisition_time_a_burst_as_points_and_no_direction_near_zero_
                 path, = dicom_files(tmp_path / f"more{seed}", 0.0, [0.0], now, 0.0, seed)
                 frame = feed.frame
                 assert server.intake.accept_part10(path.read_bytes(), sender="test").ok
-                assert wait_for(lambda: feed.frame > frame, 30)
+                assert wait_for(lambda frame=frame: feed.frame > frame, 30)
                 view = feed.view(feed.frame)
                 if not view["direction_defined"]:
                     break

@@ -187,24 +187,30 @@ def test_the_page_shows_the_live_session(browser, session):
             found = {tube: (i, j) for tube, i, j in drawn[kind]}
             assert set(found) == set(expected), kind
             for tube, (i, j) in found.items():
-                assert np.hypot(i - expected[tube][0], j - expected[tube][1]) < 0.25, (kind, tube, (i, j), expected[tube])
+                assert np.hypot(i - expected[tube][0], j - expected[tube][1]) < 0.25, \
+                    (kind, tube, (i, j), expected[tube])
 
     # the numbers: as the server computed them, and the truth within 5 of the standard errors shown
     view = feed.view(newest)
     true = thesis_parameters(truth, GEOMETRY)
-    true = dict(zip(THESIS, (true.depth_mm, *true.centre_mm, true.elevation_deg, true.direction_deg, true.twist_deg)))
+    true = dict(zip(THESIS, (true.depth_mm, *true.centre_mm, true.elevation_deg, true.direction_deg, true.twist_deg),
+                    strict=True))
     for key in THESIS:
         shown, sigma = float(text(browser, f"thesis-{key}")), float(text(browser, f"se-{key}"))
-        assert shown == pytest.approx(view["thesis"][key], abs=0.006) and sigma == pytest.approx(view["standard_errors"][key], abs=6e-4)
+        assert shown == pytest.approx(view["thesis"][key], abs=0.006)
+        assert sigma == pytest.approx(view["standard_errors"][key], abs=6e-4)
         assert abs(shown - true[key]) < 5 * sigma + 0.006, (key, shown, true[key], sigma)
     assert float(text(browser, "rms")) == pytest.approx(view["rms_mm"], abs=6e-4) and view["rms_mm"] < 0.05
     # a target is set: the precision is judged at its origin, and the page shows the error there
     assert float(text(browser, "target-error")) == pytest.approx(view["target_error_mm"], abs=6e-4)
     assert 0 < view["target_error_mm"] < MAX_TARGET_ERROR_MM
     correction, se = compute_correction(truth, POSES.target), view["standard_errors"]
-    assert abs(float(text(browser, "correction-mm")) - correction.distance_mm) < 5 * np.hypot(se["depth_mm"], se["centre_x_mm"]) + 0.006
-    assert abs(float(text(browser, "correction-deg")) - correction.angle_deg) < 5 * np.hypot(se["axis_deg"], se["spin_deg"]) + 0.006
-    gates = browser.execute_script("return [...document.querySelectorAll('#gates tr')].map(r => [r.dataset.gate, r.cells[0].textContent])")
+    assert abs(float(text(browser, "correction-mm")) - correction.distance_mm) \
+        < 5 * np.hypot(se["depth_mm"], se["centre_x_mm"]) + 0.006
+    assert abs(float(text(browser, "correction-deg")) - correction.angle_deg) \
+        < 5 * np.hypot(se["axis_deg"], se["spin_deg"]) + 0.006
+    gates = browser.execute_script("return [...document.querySelectorAll('#gates tr')]"
+                                   ".map(r => [r.dataset.gate, r.cells[0].textContent])")
     assert gates == [[name, "✔"] for name in ("registration", "quality", "target", "step", "image_age", "deadband",
                                               "workphase")]
     # the fused pose beside the slice's: the frame moves (a breathing trajectory the robot does not
@@ -225,7 +231,8 @@ def test_the_page_shows_the_live_session(browser, session):
         "return [...document.querySelectorAll('#refusals tr')].map(r => [...r.cells].map(c => c.textContent))")
     assert wait_for(lambda: any(row[2] == "NOT_FOUND" and row[3] == refusal["text"] for row in rows())), rows()
     assert text(browser, "status-name") == "NOT_FOUND"
-    registration = browser.execute_script("const r = document.querySelector('#gates tr'); return [...r.cells].map(c => c.textContent)")
+    registration = browser.execute_script("const r = document.querySelector('#gates tr'); "
+                                          "return [...r.cells].map(c => c.textContent)")
     assert registration[0] == "✘" and registration[1] == "registration" and registration[2] in refusal["text"]
 
     # the frame counters (refreshed by the heartbeat) and the push latency, over ten more frames
@@ -262,7 +269,8 @@ def test_the_page_shows_the_scan_plane_and_every_refusal(browser, session, tmp_p
         return {m.device_name: m for m in received[start:]}
 
     def plane_shown() -> dict:
-        return {k: text(browser, f"plane-{k}") for k in ("mode", "state", "reason", "centre", "normal", "tilt", "frame")}
+        return {k: text(browser, f"plane-{k}")
+                for k in ("mode", "state", "reason", "centre", "normal", "tilt", "frame")}
 
     try:
         image = simulate_slice("chic", POSES.start, GEOMETRY, SimulationOptions(), np.random.default_rng(11))
@@ -272,7 +280,8 @@ def test_the_page_shows_the_scan_plane_and_every_refusal(browser, session, tmp_p
         plane, pose = sent["PLANE_0"].matrix, sent["FiducialToScanner"].matrix
         assert wait_for(lambda: plane_shown()["frame"] == f"#{frame}"), plane_shown()
         shown = plane_shown()
-        assert shown["mode"] == "transverse" and shown["state"] == "FOLLOWED" and shown["reason"] == followed.status_string
+        assert shown["mode"] == "transverse" and shown["state"] == "FOLLOWED", shown
+        assert shown["reason"] == followed.status_string
         # the plane as PLANE_0 carried it, to the digits shown (rounded twice: the view's JSON, the
         # page's text); its tilt from the axis of the pose sent
         assert np.abs(numbers(shown["centre"]) - plane[:3, 3]).max() <= 0.0056
@@ -296,7 +305,8 @@ def test_the_page_shows_the_scan_plane_and_every_refusal(browser, session, tmp_p
         assert bad.error_name == "BAD_IMAGE" and "3 slices" in bad.status_string
         rows = lambda: browser.execute_script(  # noqa: E731
             "return [...document.querySelectorAll('#refusals tr')].map(r => [...r.cells].map(c => c.textContent))")
-        assert wait_for(lambda: rows() and rows()[0][0] == "image" and rows()[0][2:] == ["BAD_IMAGE", bad.status_string]), rows()
+        assert wait_for(lambda: rows() and rows()[0][0] == "image"
+                        and rows()[0][2:] == ["BAD_IMAGE", bad.status_string]), rows()
         assert feed.frame == frame + 1 and text(browser, "counter-bad_images") == str(server.stats.bad_images)
 
         # tracked again, for the picture README and the user guide show
@@ -329,8 +339,8 @@ def test_a_non_local_bind_requires_the_token(browser):
             assert status(base + path + "?token=wrong") == 403, path
             assert status(base + path, {"Authorization": "Bearer wrong"}) == 403, path
         assert status(f"{base}/slice/1", {"Cookie": f"chic_supervision_token={token}"}) == 200
-        with urllib.request.urlopen(urllib.request.Request(f"{base}/events", headers={"Authorization": f"Bearer {token}"}),
-                                    timeout=WAIT_S) as events:
+        request = urllib.request.Request(f"{base}/events", headers={"Authorization": f"Bearer {token}"})
+        with urllib.request.urlopen(request, timeout=WAIT_S) as events:
             first = json.loads(events.readline().decode().removeprefix("data: "))
         assert first["frame"]["status"]["name"] == "OK"
 
@@ -484,7 +494,8 @@ def test_dicom_serve_feeds_the_page(tmp_path):
         server.stop(drain_s=0)
     view = message["frame"]
     assert view["status"]["name"] == "OK" and message["link"] is None
-    assert {k: message["counters"][k] for k in ("received", "tracked", "skipped")} == {"received": 1, "tracked": 1, "skipped": 0}
+    assert {k: message["counters"][k] for k in ("received", "tracked", "skipped")} \
+        == {"received": 1, "tracked": 1, "skipped": 0}
     truth = spot_truth(MODEL, POSES.start, GEOMETRY)
     assert len(view["spots"]) == 9
     for spot in view["spots"]:

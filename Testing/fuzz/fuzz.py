@@ -106,7 +106,8 @@ def _launcher(name: str) -> Path:
     """An executable that runs this target: libFuzzer starts its argv[0] again for -fork, -merge
     and -minimize_crash, and this script's argv[0] alone does not say which target."""
     path = Path(tempfile.gettempdir()) / f"chic-fuzz-{name}-{os.getuid()}"
-    path.write_text(f"#!/bin/sh\nexec {shlex.quote(sys.executable)} {shlex.quote(str(HERE / 'fuzz.py'))} run {name} \"$@\"\n")
+    path.write_text(f"#!/bin/sh\nexec {shlex.quote(sys.executable)} {shlex.quote(str(HERE / 'fuzz.py'))} "
+                    f"run {name} \"$@\"\n")
     path.chmod(0o755)
     return path
 

@@ -113,7 +113,7 @@ def _check(data: bytes) -> None:
         assert volumes is not None, "an image the intake stored does not read for register"
         read = [volume.slice(k) for volume in volumes for k in range(volume.num_slices)]
         assert len(read) == len(outcome.slices), "register reads another number of frames"
-        for a, b in zip(sorted(read, key=_order), sorted(outcome.slices, key=_order)):
+        for a, b in zip(sorted(read, key=_order), sorted(outcome.slices, key=_order), strict=True):
             np.testing.assert_array_equal(a.ijk_to_ras, b.ijk_to_ras)
             np.testing.assert_array_equal(a.pixels, b.pixels)
         _session.close()

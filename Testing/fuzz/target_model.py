@@ -41,7 +41,8 @@ def check(data: bytes) -> None:
         return
     assert np.isfinite(model.tube_diameter_mm) and model.tube_diameter_mm > 0, "tube diameter"
     assert np.isfinite(model.model_sigma_mm) and model.model_sigma_mm > 0, "model sigma"
-    assert model.axis_hint.shape == (3,) and np.all(np.isfinite(model.axis_hint)) and np.any(model.axis_hint), "axis hint"
+    assert (model.axis_hint.shape == (3,) and np.all(np.isfinite(model.axis_hint))
+            and np.any(model.axis_hint)), "axis hint"
     for array in model.kernel_arrays:
         assert np.all(np.isfinite(array)), "a tube number is not finite"
     for t in model.tubes:

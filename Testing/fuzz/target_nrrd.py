@@ -62,7 +62,8 @@ def _check(data: bytes) -> None:
         image = volume.slice(k)
         si, sj = image.spacing_mm
         assert si > 0 and sj > 0 and image.thickness_mm > 0, "a zero spacing or thickness"
-        assert abs(image.ijk_to_ras[:3, 0] @ image.ijk_to_ras[:3, 1]) <= 1e-4 * si * sj, "rows and columns not perpendicular"
+        assert abs(image.ijk_to_ras[:3, 0] @ image.ijk_to_ras[:3, 1]) <= 1e-4 * si * sj, \
+            "rows and columns not perpendicular"
     write_nrrd(volume, _AGAIN, compress=False)
     again = read_images(_AGAIN)[0]
     np.testing.assert_allclose(again.slice_to_ras, volume.slice_to_ras, rtol=1e-6, atol=1e-6)
@@ -110,7 +111,8 @@ def seeds() -> dict:
     axial = np.diag([0.5, 0.5, 2.0, 1.0])
     axial[:3, 3] = [-4.0, -4.0, 10.0]
     c, s = np.cos(0.4), np.sin(0.4)
-    oblique = np.array([[0.5 * c, 0.0, 2.0 * s, 3.0], [0.0, 0.5, 0.0, -2.0], [-0.5 * s, 0.0, 2.0 * c, 7.0], [0, 0, 0, 1]])
+    oblique = np.array([[0.5 * c, 0.0, 2.0 * s, 3.0], [0.0, 0.5, 0.0, -2.0], [-0.5 * s, 0.0, 2.0 * c, 7.0],
+                        [0, 0, 0, 1]])
     volumes = {
         "slice_2d_gzip": (image_from_array(rng.uniform(0, 1000, (16, 16)), axial), True),
         "slice_2d_raw": (image_from_array(rng.uniform(0, 1000, (12, 16)), oblique), False),

@@ -15,7 +15,8 @@ class Peer:
     def __init__(self, port, source="127.0.0.1"):
         self.sock = socket.create_connection(("127.0.0.1", port), timeout=WAIT_S, source_address=(source, 0))
         self.sock.settimeout(None)
-        self.address = "%s:%d" % self.sock.getsockname()
+        host, port = self.sock.getsockname()
+        self.address = f"{host}:{port}"
         self.messages, self.closed = [], threading.Event()
         threading.Thread(target=self._read, daemon=True).start()
 

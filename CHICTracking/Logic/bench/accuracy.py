@@ -125,7 +125,8 @@ def _timing(registrars, shape, n, rng):
             previous = r.fiducial_to_scanner if r.ok else None
             for st in stages:
                 stages[st].append(r.timings_ms.get(st, np.nan))
-        out[name] = {st: {"median_ms": float(np.nanmedian(v)), "p95_ms": float(np.nanpercentile(v, 95))} for st, v in stages.items()}
+        out[name] = {st: {"median_ms": float(np.nanmedian(v)), "p95_ms": float(np.nanpercentile(v, 95))}
+                     for st, v in stages.items()}
     return out
 
 
@@ -152,13 +153,15 @@ def harder_images(n_total, rng):
         for _ in range(per):
             allc = cond == "all combined"
             shape = (256, 256) if cond == "256x256" or allc else (160, 160)
-            rot = Rotation.from_euler("xyz", rng.uniform(-40, 40, 3), degrees=True).as_matrix() if cond == "oblique plane" or allc else None
+            rot = (Rotation.from_euler("xyz", rng.uniform(-40, 40, 3), degrees=True).as_matrix()
+                   if cond == "oblique plane" or allc else None)
             geom = standard_geometry(shape, rotation=rot)
             opts = SimulationOptions.harder(model, rng, shape=shape) if allc else SimulationOptions(shape=shape)
             if cond == "sigma 100":
                 opts.sigma = 100.0
             if cond == "gain 55-100%":
-                opts.tube_gain = {n: float(g) for n, g in zip(model.names, rng.uniform(0.55, 1.0, len(model.names)))}
+                opts.tube_gain = {n: float(g)
+                                  for n, g in zip(model.names, rng.uniform(0.55, 1.0, len(model.names)), strict=True)}
             if cond == "bubbles":
                 opts.bubbles = 3
             if cond == "blobs":
@@ -247,9 +250,11 @@ def _plots(rows, out: Path):
     fig, axes = plt.subplots(2, 3, figsize=(14, 8))
     for ax, (key, xi, xlabel) in zip(axes.ravel(), [("axis", 1, "tilt (deg)"), ("depth", 1, "tilt (deg)"),
                                                       ("twist", 3, "twist (deg)"), ("elevation", 1, "tilt (deg)"),
-                                                      ("depth", 0, "depth (mm)"), ("direction", 1, "tilt (deg)")]):
+                                                      ("depth", 0, "depth (mm)"), ("direction", 1, "tilt (deg)")],
+                                     strict=True):
         for m, mk in (("model", "o"), ("thesis", "x")):
-            pts = [(r["params"][xi], r[key]) for r in rows if r["method"] == m and r["ok"] and np.isfinite(r.get(key, np.nan))]
+            pts = [(r["params"][xi], r[key]) for r in rows
+                   if r["method"] == m and r["ok"] and np.isfinite(r.get(key, np.nan))]
             if pts:
                 x, y = np.array(pts).T
                 ax.plot(x + (0.3 if m == "thesis" else -0.3), y, mk, ms=3, alpha=0.5, label=m)
@@ -308,9 +313,12 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
                      + [(f"tilt {a}°", (0, a, 0, 0)) for a in (15, 30, 45, 60)]
                      + [(f"twist {t}°", (0, 0, 0, t)) for t in (15, 30, 45, 60, 90)])
     depths = np.arange(options.depths) * 2.0 - (options.depths - 1)
-    protocol = [(f"twist {tw} tilt {ti} depth {d:g}", (float(d), ti, ti, tw)) for tw in TWISTS_25 for ti in TILTS_25 for d in depths]
-    n_total = (("thesis-groups" in sections) * len(thesis_groups) + ("protocol" in sections) * len(protocol)) * options.draws \
-        + (("harder" in sections) + ("target" in sections)) * len(HARDER_CONDITIONS) * max(options.harder // len(HARDER_CONDITIONS), 1)
+    protocol = [(f"twist {tw} tilt {ti} depth {d:g}", (float(d), ti, ti, tw))
+                for tw in TWISTS_25 for ti in TILTS_25 for d in depths]
+    n_total = (("thesis-groups" in sections) * len(thesis_groups)
+               + ("protocol" in sections) * len(protocol)) * options.draws \
+        + (("harder" in sections) + ("target" in sections)) * len(HARDER_CONDITIONS) \
+        * max(options.harder // len(HARDER_CONDITIONS), 1)
     done = 0
 
     def step():
@@ -321,7 +329,8 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
 
     if "thesis-groups" in sections:
         rows = _run_set(thesis_groups, registrars, options.draws, rng, step)
-        t, s = _table("Thesis §5.3.2 simulation groups (normal sections 5-40 mm from the end, 30° tilted, tilts 15-60°, twists 15-90°)",
+        t, s = _table("Thesis §5.3.2 simulation groups (normal sections 5-40 mm from the end, 30° tilted, "
+                      "tilts 15-60°, twists 15-90°)",
                       rows, registrars)
         text.append(t)
         report["thesis_groups"] = s
@@ -329,7 +338,8 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
 
     if "protocol" in sections:
         rows25 = _run_set(protocol, registrars, options.draws, rng, step)
-        t, s = _table("25-group protocol (Table 6-2: twist 0-20° x tilt 0-40°, 2 mm depth steps), Table 6-3 form", rows25, registrars)
+        t, s = _table("25-group protocol (Table 6-2: twist 0-20° x tilt 0-40°, 2 mm depth steps), Table 6-3 form",
+                      rows25, registrars)
         text.append(t)
         report["protocol_25"] = s
         per_tilt = {}
@@ -339,18 +349,21 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
             st = _stats(sub, "axis")
             bound = _crlb_rms(sub, "axis")
             per_tilt[ti] = {"rms_deg": st["rms"], "crlb_deg": bound}
-            lines.append(f"  tilt {ti:2d}°: axis RMS {st['rms']:.3f}°  CRLB {bound:.3f}°  ratio {st['rms'] / bound:.2f}")
+            lines.append(f"  tilt {ti:2d}°: axis RMS {st['rms']:.3f}°  CRLB {bound:.3f}°  "
+                         f"ratio {st['rms'] / bound:.2f}")
         text.append("\n".join(lines))
         report["axis_by_tilt"] = per_tilt
         _plots(rows25, out)
 
     if "harder" in sections:
         hard = harder_conditions(registrars, options.harder, rng, step)
-        lines = ["Harder conditions (docs/design.md §4), each alone and all together; random poses in the central range",
+        lines = ["Harder conditions (docs/design.md §4), each alone and all together; "
+                 "random poses in the central range",
                  f"  {'condition':16}{'method':8}{'registered':>12}{'ok but >1 mm/2°':>17}{'max err among ok':>20}"]
         for cond, per in hard.items():
             for m, h in per.items():
-                lines.append(f"  {cond:16}{m:8}{h['ok']:5d}/{h['n']:<3d}{100 * h['ok'] / max(h['n'], 1):5.1f}%{h['bad_ok']:12d}"
+                lines.append(f"  {cond:16}{m:8}{h['ok']:5d}/{h['n']:<3d}{100 * h['ok'] / max(h['n'], 1):5.1f}%"
+                             f"{h['bad_ok']:12d}"
                              f"{h['max_t']:11.3f} mm {h['max_r']:5.2f}°")
             top = sorted(per["model"]["reasons"].items(), key=lambda kv: -kv[1])[:3]
             if top:
@@ -361,9 +374,11 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
     if "target" in sections:
         gates = target_gates(options.harder, rng, step)
         arms = "/".join(f"{a:g}" for a in TARGET_LEVER_ARMS_MM)
-        lines = [f"Precision gate at a target point on F's axis (<= {MAX_TARGET_ERROR_MM:g} mm 1σ) against the axis/spin "
+        lines = [f"Precision gate at a target point on F's axis (<= {MAX_TARGET_ERROR_MM:g} mm 1σ) "
+                 "against the axis/spin "
                  f"gate (<= 0.6°), harder conditions (model method)",
-                 f"  {'':14}{'gate':14}{'accepted':>10}{'ok but >1 mm/2°':>17}   >{TARGET_TOLERANCE_MM:g} mm off at {arms} mm"]
+                 f"  {'':14}{'gate':14}{'accepted':>10}{'ok but >1 mm/2°':>17}   "
+                 f">{TARGET_TOLERANCE_MM:g} mm off at {arms} mm"]
         for part, per in gates.items():
             for g, h in per.items():
                 lines.append(f"  {part:14}{g:14}{h['ok']:5d}/{h['n']:<4d}{h['wrong']:13d}   "
@@ -372,11 +387,14 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
         report["target"] = gates
 
     if "timing" in sections:
-        timing = {f"{s[0]}x{s[1]}": _timing(registrars, s, options.timing_images, rng) for s in ((160, 160), (256, 256))}
-        lines = ["Time per slice (ms, median / p95) on this machine; 'tracking' = the model method given the previous pose"]
+        timing = {f"{s[0]}x{s[1]}": _timing(registrars, s, options.timing_images, rng)
+                  for s in ((160, 160), (256, 256))}
+        lines = ["Time per slice (ms, median / p95) on this machine; "
+                 "'tracking' = the model method given the previous pose"]
         for size, per in timing.items():
             for m, st in per.items():
-                lines.append(f"  {size} {m:8} " + "  ".join(f"{k} {v['median_ms']:.1f}/{v['p95_ms']:.1f}" for k, v in st.items()))
+                lines.append(f"  {size} {m:8} "
+                             + "  ".join(f"{k} {v['median_ms']:.1f}/{v['p95_ms']:.1f}" for k, v in st.items()))
         text.append("\n".join(lines))
         report["timing"] = timing
 

@@ -89,7 +89,8 @@ class LoopBenchReport:
         return {"options": asdict(self.options), "motion": asdict(self.motion),
                 "deadband": {"sigma": self.config.deadband_sigma, "min_step_mm": self.config.min_step_mm,
                              "min_step_deg": self.config.min_step_deg},
-                "cases": [asdict(c) for c in self.cases], "still_fusion": None if self.still is None else asdict(self.still)}
+                "cases": [asdict(c) for c in self.cases],
+                "still_fusion": None if self.still is None else asdict(self.still)}
 
     @property
     def text(self) -> str:
@@ -158,7 +159,8 @@ def _figures(name: str, runs: list[LoopRun], after: int = 0) -> CaseFigures:
         pairs = [e for run in runs for e in _errors(run, which)]
         if not pairs:
             return float("nan"), float("nan")
-        return (float(np.sqrt(np.mean([d ** 2 for d, _ in pairs]))), float(np.sqrt(np.mean([a ** 2 for _, a in pairs]))))
+        return (float(np.sqrt(np.mean([d ** 2 for d, _ in pairs]))),
+                float(np.sqrt(np.mean([a ** 2 for _, a in pairs]))))
     settles = [run.settle_time_s(after) for run in runs]
     single, fused = rms("pose"), rms("fused")
     return CaseFigures(name, len(runs), sum(len(r.frames) for r in runs), sum(r.robot_moves for r in runs),
@@ -194,7 +196,7 @@ def _still_fusion(runs: list[LoopRun]) -> StillFusion | None:
     all_mm, all_rad = _rms_parts(all_errors)
     predicted_mm = float(np.sqrt(np.mean(np.trace(covariances[:, 3:, 3:], axis1=1, axis2=2))))
     predicted_rad = float(np.sqrt(np.mean(np.trace(covariances[:, :3, :3], axis1=1, axis2=2))))
-    whitened = np.mean([e @ np.linalg.solve(c, e) for e, c in zip(all_errors, covariances)])
+    whitened = np.mean([e @ np.linalg.solve(c, e) for e, c in zip(all_errors, covariances, strict=True)])
     return StillFusion(len(picked), FUSED_SLICES, fused_mm, float(np.degrees(fused_rad)), single_mm,
                        float(np.degrees(single_rad)), fused_mm / single_mm, fused_rad / single_rad,
                        all_mm / predicted_mm, all_rad / predicted_rad, float(np.sqrt(whitened / 6)))

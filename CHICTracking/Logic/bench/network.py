@@ -209,7 +209,8 @@ def _wake_up_delays(seconds: float, window_s: float = 0.005) -> None:
 
 def benchmark_child(env, call: str) -> subprocess.Popen:
     """A Python child running `call` from this module, returned once it has printed "ready"."""
-    child = subprocess.Popen([sys.executable, "-c", f"from CHICTracking.Logic.bench.network import {call.split('(')[0]}; {call}"],
+    child = subprocess.Popen([sys.executable, "-c",
+                              f"from CHICTracking.Logic.bench.network import {call.split('(')[0]}; {call}"],
                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True)
     if child.stdout.readline().strip() != "ready":
         child.kill()
@@ -394,8 +395,10 @@ def run_bench(rates=(10.0, 30.0, 100.0), seconds=5.0, size=256, json_path=None, 
     rows.append(bench_track(seconds, size))
     print(f"{'mode':<7} {'rate/s':>7} {'sent':>6} {'answered':>8} {'skipped':>7} {'p50 ms':>8} {'p99 ms':>8} "
           f"{'max ms':>8} {'answers/s':>9} {'cpu %':>6}", file=out)
+    def f(v):
+        return f"{v:8.2f}" if v is not None else f"{'-':>8}"
+
     for r in rows:
-        f = (lambda v: f"{v:8.2f}" if v is not None else f"{'-':>8}")
         print(f"{r['mode']:<7} {r['rate_hz']:>7.0f} {r['sent']:>6} {r['answered']:>8} {r.get('skipped', '-'):>7} "
               f"{f(r['p50_ms'])} {f(r['p99_ms'])} {f(r['max_ms'])} "
               f"{'-' if r['answers_per_s'] is None else format(r['answers_per_s'], '.1f'):>9} "

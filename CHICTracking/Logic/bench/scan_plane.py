@@ -19,7 +19,8 @@ def _cell(value, digits=3) -> str:
     return "–" if value is None else f"{value:.{digits}f}"
 
 
-def run_bench(slices: int = 40, travel_mm: float = 40.0, tilt_deg: float = 25.0, seed: int = 0, out=None) -> list[PlaneRun]:
+def run_bench(slices: int = 40, travel_mm: float = 40.0, tilt_deg: float = 25.0, seed: int = 0,
+              out=None) -> list[PlaneRun]:
     out = out or sys.stdout
     print(f"scan plane following: the frame travels {travel_mm:g} mm along its axis and tilts {tilt_deg:g} deg "
           f"over {slices} slices", file=out)

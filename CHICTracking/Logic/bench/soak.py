@@ -96,7 +96,8 @@ class SoakReport:
     def ok(self) -> bool:
         rss = self.rss_mib
         return (not self.unanswered and not self.answered_twice and not self.lost and not self.gate_violations
-                and not self.readers_disconnected and not self.crashes and rss.get("max", 0) - rss.get("start", 0) <= self.options.memory_bound_mib)
+                and not self.readers_disconnected and not self.crashes
+                and rss.get("max", 0) - rss.get("start", 0) <= self.options.memory_bound_mib)
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -265,8 +266,10 @@ class _Robot:
 
     def _run(self):
         while not self._stop.is_set():
+            # B023: the greeting runs only while this period's server does (it stops before the next)
             server = IGTLServer("127.0.0.1", self.port, on_message=self._received,
-                                on_connect=lambda c: server.send(c, StatusMessage(1, 0, "OK", "", device_name="CURRENT_STATUS")))
+                                on_connect=lambda c: server.send(  # noqa: B023
+                                    c, StatusMessage(1, 0, "OK", "", device_name="CURRENT_STATUS")))
             server.start()
             self._stop.wait(self.period_s)
             server.stop()
@@ -460,7 +463,8 @@ def _account_clients(report, readers, slow, silent, live):
             continue
         stats = live[str(local_port)]
         sent = stats.get("sent", 0)
-        report.clients.append({"kind": kind, "received": received, "sent": sent, "dropped": stats.get("dropped_out", 0)})
+        report.clients.append({"kind": kind, "received": received, "sent": sent,
+                               "dropped": stats.get("dropped_out", 0)})
         report.lost += max(sent - received, 0)
     for port in silent.ports():
         stats = live.get(str(port), {})
@@ -488,7 +492,8 @@ def _account_answers(report, sent_at, answers, poses):
 def _check_gates(report, robot, answers, blanks, options):
     """Every Correction a robot got: for an image whose CHICStatus said OK and 'robot: Correction
     sent', not a blank one, within the step limit."""
-    passed = {key for key, got in answers.items() if got and got[0][1] == StatusCode.OK and "robot: Correction sent" in got[0][2]}
+    passed = {key for key, got in answers.items()
+              if got and got[0][1] == StatusCode.OK and "robot: Correction sent" in got[0][2]}
     for stamp, distance in robot.corrections:
         key = round(stamp, 6)
         if key in blanks:
@@ -503,22 +508,27 @@ def _check_gates(report, robot, answers, blanks, options):
 
 def _print(report, out):
     s, r = report.server, report.robot
-    f = (lambda v: "-" if v is None else f"{v:.1f}")
+    def f(v):
+        return "-" if v is None else f"{v:.1f}"
+
     lat, pose, machine = report.latency, report.pose_latency, report.machine
     print(f"images {report.images_sent}, answered {report.answered}, unanswered {report.unanswered}, "
-          f"answered twice {report.answered_twice}; CHICStatus " + ", ".join(f"{k} {v}" for k, v in sorted(report.statuses.items())),
+          f"answered twice {report.answered_twice}; CHICStatus "
+          + ", ".join(f"{k} {v}" for k, v in sorted(report.statuses.items())),
           file=out)
     print(f"serve: tracked {s.get('tracked')}, skipped {s.get('skipped')}, refused {s.get('refused')}, "
           f"poses {s.get('poses_sent')}, corrections {s.get('corrections_sent')}, to robot {s.get('robot_sent')}; "
           f"connections {s.get('accepted')}; CPU {report.server_cpu_percent:.0f} %", file=out)
     print(f"latency ms (image -> CHICStatus): p50 {f(lat['p50_ms'])} p99 {f(lat['p99_ms'])} max {f(lat['max_ms'])}; "
           f"(-> FiducialToScanner): p50 {f(pose['p50_ms'])} p99 {f(pose['p99_ms'])}; "
-          f"machine stalls per 5 ms: p50 {f(machine['p50_ms'])} p99 {f(machine['p99_ms'])} max {f(machine['max_ms'])}", file=out)
+          f"machine stalls per 5 ms: p50 {f(machine['p50_ms'])} p99 {f(machine['p99_ms'])} "
+          f"max {f(machine['max_ms'])}", file=out)
     for c in report.clients:
         if c["sent"] is None:
             print(f"  {c['kind']:<11} received {c['received']:>7}, DISCONNECTED by serve", file=out)
         else:
-            print(f"  {c['kind']:<11} received {c['received']:>7}, serve sent {c['sent']:>7}, dropped {c['dropped']:>6}",
+            print(f"  {c['kind']:<11} received {c['received']:>7}, serve sent {c['sent']:>7}, "
+                  f"dropped {c['dropped']:>6}",
                   file=out)
     print(f"messages lost {report.lost}; reading clients disconnected {report.readers_disconnected}; dropped and "
           f"counted by serve {report.dropped}; silent clients disconnected {report.silent_disconnects}", file=out)
@@ -632,12 +642,13 @@ def run_dicom_soak(options: DicomSoakOptions, folder, out=None) -> DicomSoakRepo
         start_count = len(acknowledged)
         killed = threading.Event()
 
-        def on_ack():
+        def on_ack(start_count=start_count, killed=killed, server=server):   # this start's, bound now
             if len(acknowledged) - start_count >= options.kill_every and not killed.is_set():
                 killed.set()
                 os.kill(server.pid, signal.SIGKILL)
 
-        senders = [threading.Thread(target=_send, args=(tool, port, pending[k::options.senders], sent, acknowledged, lock, on_ack))
+        senders = [threading.Thread(target=_send,
+                                    args=(tool, port, pending[k::options.senders], sent, acknowledged, lock, on_ack))
                    for k in range(options.senders)]
         for s in senders:
             s.start()

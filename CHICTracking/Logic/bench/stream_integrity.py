@@ -58,7 +58,7 @@ def _wrong(truth, pose) -> bool:
 
 
 def _figures(stream, front_end, slices, poses, results=()) -> StreamFigures:
-    published = [(s, p) for s, p in zip(slices, poses) if p is not None]
+    published = [(s, p) for s, p in zip(slices, poses, strict=True) if p is not None]
     return StreamFigures(stream, front_end, len(slices), len(published),
                          sum(_wrong(s.fiducial_to_scanner, p) for s, p in published),
                          sum(getattr(r, "hint", None) == SymmetryHint.CONTINUITY for r in results),

@@ -74,17 +74,20 @@ def zframe_report(volume_path=ZFRAME_VOLUME, baseline_path=ZFRAME_BASELINE, slic
         spread_t = float(np.max(np.linalg.norm(origins - mean_t, axis=1)))
         spread_r = float(max(rotation_angle_deg(mean_r.T @ r) for r in rots))
         out.update(spread_mm=spread_t, spread_deg=spread_r)
-        lines.append(f"  slice-to-slice spread: {spread_t:.3f} mm, {spread_r:.3f}° (largest from the mean of {len(poses)} slices)")
+        lines.append(f"  slice-to-slice spread: {spread_t:.3f} mm, {spread_r:.3f}° "
+                     f"(largest from the mean of {len(poses)} slices)")
         if baseline_path.exists():
             base = baseline_zframe_to_ras(baseline_path)
             mean_pose = rigid(mean_r, mean_t)
             diff = invert_rigid(base) @ mean_pose
             out.update(baseline_diff_mm=float(np.linalg.norm(diff[:3, 3])), baseline_diff_deg=rotation_angle_deg(diff),
                        baseline_diff_vector_mm=diff[:3, 3].tolist(), baseline_diff_axis=log_so3(diff[:3, :3]).tolist())
-            lines.append(f"  difference from baseline.tfm (mean pose in the baseline's frame): {np.linalg.norm(diff[:3, 3]):.3f} mm "
+            lines.append("  difference from baseline.tfm (mean pose in the baseline's frame): "
+                         f"{np.linalg.norm(diff[:3, 3]):.3f} mm "
                          f"{np.round(diff[:3, 3], 3).tolist()}, {rotation_angle_deg(diff):.3f}°")
-            lines.append("  (ZFrameRegistration fits all slices 6-11 at once and takes the rod centroids by its own threshold;"
-                         " here every slice is fitted alone with the rod diameter of models/zframe.json, so the difference"
+            lines.append("  (ZFrameRegistration fits all slices 6-11 at once and takes the rod centroids by its own "
+                         "threshold; here every slice is fitted alone with the rod diameter of models/zframe.json, so "
+                         "the difference"
                          " mixes per-slice noise with the two methods' centroid definitions)")
     out["text"] = "\n".join(lines)
     return out

@@ -54,7 +54,8 @@ def add_target_point_arguments(parser, without: str, default_mm: float = Pipelin
     where = parser.add_mutually_exclusive_group()
     where.add_argument("--target-fiducial", type=float, nargs=3, metavar=("X", "Y", "Z"),
                        help="a point fixed to the fiducial (mm, fiducial frame; a tool's tip): its predicted error is "
-                            f"reported and decides the precision instead of the axis and spin standard errors ({without})")
+                            "reported and decides the precision instead of the axis and spin standard errors "
+                            f"({without})")
     where.add_argument("--target-ras", type=float, nargs=3, metavar=("R", "A", "S"),
                        help="... or a point in scanner RAS (mm): the point of the fiducial the pose puts there")
     parser.add_argument("--max-target-error-mm", type=float, default=default_mm,
@@ -95,7 +96,8 @@ def add_gate_arguments(parser, defaults: PipelineConfig) -> None:
     parser.add_argument("--no-crop", action="store_true",
                         help="always track the full image (default: the valid tracking area after a pose)")
     parser.add_argument("--hint-ras", type=float, nargs=3, metavar=("R", "A", "S"), default=defaults.hint_ras,
-                        help="the symmetry hint of a lone slice: a RAS direction the frame's axis hint points along (default: the image normal)")
+                        help="the symmetry hint of a lone slice: a RAS direction the frame's axis hint points along "
+                             "(default: the image normal)")
     parser.add_argument("--continuity-s", type=float, default=defaults.continuity_age_s,
                         help="a stream's previous pose is evidence for its next slice for this long "
                              "(s, %(default)s)")
@@ -310,7 +312,8 @@ def serve_until_stopped(command: str, start, banner, address, duration_s: float 
             try:
                 write_port_file(port_file, ports(port))
             except OSError as exc:
-                print(f"chic-track {command}: cannot write --port-file {port_file}: {exc.strerror or exc}", file=sys.stderr)
+                print(f"chic-track {command}: cannot write --port-file {port_file}: {exc.strerror or exc}",
+                      file=sys.stderr)
                 return Served.NO_PORT_FILE
         print(banner(port), flush=True)
         try:

@@ -37,7 +37,8 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--sections", nargs="+", choices=SECTIONS, help="run only these parts (default: all)")
     p.add_argument("--seed", type=int, default=_DEFAULTS.seed)
     p.set_defaults(func=run)
-    p = subparsers.add_parser("bench-streams", help="wrong poses per front end on interleaved, reversed and jumping streams")
+    p = subparsers.add_parser("bench-streams",
+                              help="wrong poses per front end on interleaved, reversed and jumping streams")
     p.add_argument("--count", type=int, default=60, help="unrelated poses (the other streams are a fraction of it)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=run_streams)
@@ -67,9 +68,11 @@ def add_subcommand(subparsers) -> None:
     dicom = DicomSoakOptions()
     p.add_argument("--dicom-images", type=int, default=dicom.images, metavar="N",
                    help="dicom-serve: images sent, by several storescu at once (%(default)s)")
-    p.add_argument("--dicom-senders", type=int, default=dicom.senders, metavar="N", help="... storescu at once (%(default)s)")
+    p.add_argument("--dicom-senders", type=int, default=dicom.senders, metavar="N",
+                   help="... storescu at once (%(default)s)")
     p.add_argument("--kill-every", type=int, default=dicom.kill_every, metavar="N",
-                   help="... dicom-serve is killed (SIGKILL) after this many Success statuses, and restarted (%(default)s)")
+                   help="... dicom-serve is killed (SIGKILL) after this many Success statuses, "
+                        "and restarted (%(default)s)")
     memory = DicomMemoryOptions()
     p.add_argument("--memory-images", type=int, default=memory.images, metavar="N",
                    help="dicom-memory: large images sent, by several storescu at once (%(default)s)")

@@ -307,7 +307,7 @@ def csv_record(row: dict) -> dict:
     out.update({column: errors.get(key) for key, column in _CSV_STANDARD_ERRORS.items()})
     crop = row.get("crop") or (None, None, None, None)
     out["crop_i0"], out["crop_i1"], out["crop_j0"], out["crop_j1"] = crop
-    out.update(zip(_CSV_TARGET_AXES, row.get("target_error_axes_mm") or (None, None, None)))
+    out.update(zip(_CSV_TARGET_AXES, row.get("target_error_axes_mm") or (None, None, None), strict=True))
     return out
 
 
@@ -431,7 +431,8 @@ def pose_line(image) -> str:
     if image.stored_pose is not None:
         d = pose_difference(image.stored_pose, image.answer.pose)
         stored = f"; {d.distance_mm:.3f} mm {d.angle_deg:.3f} deg from the stored pose"
-    return f"image {image.index} {image.sop_instance_uid} frame {image.frame}: FiducialToScanner {json.dumps(matrix)}{stored}"
+    return (f"image {image.index} {image.sop_instance_uid} frame {image.frame}: "
+            f"FiducialToScanner {json.dumps(matrix)}{stored}")
 
 
 # --- bench-dicom ------------------------------------------------------------------------------

@@ -64,7 +64,7 @@ def axis_words(axis) -> str:
     """A rotation axis in the fiducial frame F, as words: a coordinate axis, a line in the x-y
     plane by its angle from x, or the unit vector."""
     for name, unit in (("x", (1, 0, 0)), ("y", (0, 1, 0)), ("z", (0, 0, 1))):
-        if abs(abs(sum(a * u for a, u in zip(axis, unit))) - 1) < 1e-6:
+        if abs(abs(sum(a * u for a, u in zip(axis, unit, strict=True))) - 1) < 1e-6:
             return f"F's {name} axis"
     if abs(axis[2]) < 1e-6:
         angle = math.degrees(math.atan2(axis[1], axis[0])) % 180

@@ -150,7 +150,8 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=run_robot_sim)
 
-    p = subparsers.add_parser("demo", parents=[common], help="closed loop on loopback: scanner-sim -> serve -> robot-sim")
+    p = subparsers.add_parser("demo", parents=[common],
+                              help="closed loop on loopback: scanner-sim -> serve -> robot-sim")
     p.add_argument("--protocol", choices=["plain", "brp"], default="plain")
     p.add_argument("--duration", type=float, default=8.0, help="seconds (the demo ends by itself)")
     p.add_argument("--rate", type=float, default=5.0, help="images per second")
@@ -324,7 +325,8 @@ def run_scanner_sim(args) -> int:
     geometry = standard_geometry(shape=shape)
     base = demo_poses(geometry, shape).target
     trajectory = Trajectory(base, args.amplitude_mm, args.amplitude_deg, args.period)
-    sim = ScannerSim(args.connect.host, args.connect.port, rate_hz=args.rate, trajectory=trajectory, follow=args.follow_robot,
+    sim = ScannerSim(args.connect.host, args.connect.port, rate_hz=args.rate, trajectory=trajectory,
+                     follow=args.follow_robot,
                      geometry=geometry, options=SimulationOptions(shape=shape), seed=args.seed)
     try:
         sim.connect()
@@ -351,7 +353,8 @@ def run_robot_sim(args) -> int:
     setup_logging(args.log_level)
     start = demo_poses(standard_geometry()).start
     try:
-        config = RobotSimConfig(protocol=args.protocol, ack=not args.no_ack, disconnect_after_moves=args.disconnect_after,
+        config = RobotSimConfig(protocol=args.protocol, ack=not args.no_ack,
+                                disconnect_after_moves=args.disconnect_after,
                                 ack_delay_s=args.ack_delay_ms / 1e3, completion_delay_s=args.completion_delay_ms / 1e3,
                                 start_up_not_ready=args.not_ready, npos_ack_loss=args.npos_ack_loss,
                                 reachable_name=args.reachable_name, workspace_mm=args.workspace_mm,

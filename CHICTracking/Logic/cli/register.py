@@ -30,7 +30,8 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--roi", type=int, nargs=4, metavar=("I0", "J0", "I1", "J1"),
                    help="pixel box to search: columns I0..I1-1, rows J0..J1-1 (default: the whole slice)")
     p.add_argument("--hint-ras", type=float, nargs=3, metavar=("R", "A", "S"),
-                   help="the symmetry hint of a lone slice: a RAS direction the frame's axis hint points along (default: the image normal)")
+                   help="the symmetry hint of a lone slice: a RAS direction the frame's axis hint points along "
+                        "(default: the image normal)")
     add_target_point_arguments(p, "none: the axis and spin standard errors decide")
     p.add_argument("--json", action="store_true", help="one JSON line per slice and per unreadable file")
     p.set_defaults(func=run)
@@ -83,7 +84,7 @@ def run(args) -> int:
     bar = Progress("register", total)
     refused = 0
     for volumes, labels in inputs:
-        for vol, label in zip(volumes, labels):
+        for vol, label in zip(volumes, labels, strict=True):
             for image in vol.slices():
                 with warnings.catch_warnings(record=True) as caught:
                     warnings.simplefilter("always")

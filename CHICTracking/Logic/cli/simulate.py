@@ -34,7 +34,8 @@ from ..core.thesis_parameters import pose_from_thesis_parameters
 
 PLANES = {"axial": np.eye(3),
           "coronal": Rotation.from_euler("x", 90, degrees=True).as_matrix(),
-          "sagittal": Rotation.from_euler("y", 90, degrees=True).as_matrix() @ Rotation.from_euler("x", 90, degrees=True).as_matrix()}
+          "sagittal": Rotation.from_euler("y", 90, degrees=True).as_matrix()
+          @ Rotation.from_euler("x", 90, degrees=True).as_matrix()}
 
 
 def add_subcommand(subparsers) -> None:
@@ -48,14 +49,16 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--elevation", type=float, default=0.0, help="degrees")
     p.add_argument("--direction", type=float, default=0.0, help="degrees")
     p.add_argument("--twist", type=float, default=0.0, help="degrees")
-    p.add_argument("--centre", type=float, nargs=2, default=None, metavar=("X", "Y"), help="mm from the image origin (default: image centre)")
+    p.add_argument("--centre", type=float, nargs=2, default=None, metavar=("X", "Y"),
+                   help="mm from the image origin (default: image centre)")
     p.add_argument("--slices", type=int, default=1)
     p.add_argument("--step", type=float, default=2.0, help="mm between slices")
     p.add_argument("--shape", type=int, nargs=2, default=(160, 160), metavar=("ROWS", "COLS"))
     p.add_argument("--pixel", type=float, default=0.5, help="mm")
     p.add_argument("--slab", type=float, default=2.0, help="slice thickness, mm")
     p.add_argument("--sigma", type=float, default=SimulationOptions.sigma, help="Rician noise σ (signal 1000)")
-    p.add_argument("--harder", action="store_true", help="docs/design.md §4 harder conditions (σ 100, gains, bubbles, blobs)")
+    p.add_argument("--harder", action="store_true",
+                   help="docs/design.md §4 harder conditions (σ 100, gains, bubbles, blobs)")
     p.add_argument("--bubbles", type=int, default=None)
     p.add_argument("--blobs", type=int, default=None)
     p.add_argument("--missing", nargs="*", default=(), help="tube names with no signal")
@@ -82,7 +85,8 @@ def run(args) -> int:
     geom0 = standard_geometry(shape, args.pixel, args.slab, rotation=rot)
     centre = args.centre or (args.pixel * (shape[1] - 1) / 2, args.pixel * (shape[0] - 1) / 2)
     pose = pose_from_thesis_parameters(args.depth, args.elevation, args.direction, args.twist, centre, geom0)
-    opts = SimulationOptions.harder(model, rng, shape=shape) if args.harder else SimulationOptions(shape=shape, sigma=args.sigma)
+    opts = (SimulationOptions.harder(model, rng, shape=shape) if args.harder
+            else SimulationOptions(shape=shape, sigma=args.sigma))
     if args.bubbles is not None:
         opts.bubbles = args.bubbles
     if args.blobs is not None:

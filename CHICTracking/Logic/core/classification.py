@@ -172,7 +172,8 @@ def classify_thesis(model: FiducialModel, uv, tolerance_deg: float = 8.0) -> dic
     greens = [t.name for t in model.tubes if t.role == "twist"]
     blues = [t.name for t in model.tubes if t.role == "helix"]
     if (len(reds), len(greens), len(blues)) != (4, 2, 3):
-        raise ClassificationError("the thesis classification needs the CHIC layout (4 cruciate, 2 twist, 3 helix tubes)")
+        raise ClassificationError("the thesis classification needs the CHIC layout "
+                                  "(4 cruciate, 2 twist, 3 helix tubes)")
     uv = np.asarray(uv, float)
     if len(uv) != 9:
         raise ClassificationError(f"the thesis classification needs exactly 9 spots, found {len(uv)}")
@@ -181,7 +182,9 @@ def classify_thesis(model: FiducialModel, uv, tolerance_deg: float = 8.0) -> dic
     # The affine map to a circle can mirror (it keeps orientation only if det > 0, which it is).
     ccw = np.argsort(ang)
     sorted_ang = ang[ccw]
-    order_of = lambda names: sorted(names, key=lambda n: next(t.t0_deg for t in model.tubes if t.name == n))
+    def order_of(names):
+        return sorted(names, key=lambda n: next(t.t0_deg for t in model.tubes if t.name == n))
+
     passing = []
     for s in range(9):
         red_pos = [(s + 2 * q) % 9 for q in range(4)]

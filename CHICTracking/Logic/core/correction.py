@@ -116,7 +116,9 @@ class PoseGates:
             return GateVerdict(Gate.QUALITY, False, "no RMS residual to judge the pose by")
         if rms > self.max_rms_residual_mm:
             # to the digits every other RMS of this image is written with: one value, not two
-            return GateVerdict(Gate.QUALITY, False, f"residual {rms:.3f} mm above the {self.max_rms_residual_mm:g} mm gate")
+            return GateVerdict(Gate.QUALITY, False,
+                               f"residual {rms:.3f} mm above the {self.max_rms_residual_mm:g} mm gate")
         if result.spots < self.min_spots:
-            return GateVerdict(Gate.QUALITY, False, f"{result.spots} spots, fewer than the {self.min_spots} the gate needs")
+            return GateVerdict(Gate.QUALITY, False,
+                               f"{result.spots} spots, fewer than the {self.min_spots} the gate needs")
         return GateVerdict(Gate.QUALITY, True)

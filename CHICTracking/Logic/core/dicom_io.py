@@ -218,9 +218,10 @@ def slices_from_dataset(ds, source: str | None = None) -> list:
     out = []
     for f in range(nframes):
         if per_frame is not None or shared is not None:
-            groups = [g for g in ((per_frame[f] if per_frame is not None and f < len(per_frame) else None), shared) if g is not None]
+            own = per_frame[f] if per_frame is not None and f < len(per_frame) else None
+            groups = [g for g in (own, shared) if g is not None]
 
-            def find(seq_name, attr):
+            def find(seq_name, attr, groups=groups):
                 for g in groups:
                     item = _first(g, seq_name)
                     if item is not None and attr in item:

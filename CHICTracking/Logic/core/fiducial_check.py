@@ -98,12 +98,13 @@ def find_symmetries(model: FiducialModel, tol_mm: float = 1e-3, samples: int = 9
     ref = curves[0]
     other = curves[1] if m > 1 else curves[0]
     src = np.array([ref[0], ref[-1], other[samples // 3]])
-    for k, rev_k, l, pick in product(range(m), (False, True), range(m), range(samples)):
-        if l == k:
+    for k, rev_k, k_other, pick in product(range(m), (False, True), range(m), range(samples)):
+        if k_other == k:
             continue
         ck = curves[k][::-1] if rev_k else curves[k]
-        dst = np.array([ck[0], ck[-1], curves[l][pick]])
-        if np.any(np.abs(np.linalg.norm(src[:, None] - src[None], axis=-1) - np.linalg.norm(dst[:, None] - dst[None], axis=-1)) > 10 * tol_mm):
+        dst = np.array([ck[0], ck[-1], curves[k_other][pick]])
+        if np.any(np.abs(np.linalg.norm(src[:, None] - src[None], axis=-1)
+                         - np.linalg.norm(dst[:, None] - dst[None], axis=-1)) > 10 * tol_mm):
             continue
         t = _kabsch(src, dst)
         if np.allclose(t, np.eye(4), atol=1e-6):
@@ -112,7 +113,8 @@ def find_symmetries(model: FiducialModel, tol_mm: float = 1e-3, samples: int = 9
         for c in curves:
             mapped = c @ t[:3, :3].T + t[:3, 3]
             hit = [j for j, cj in enumerate(curves)
-                   if np.max(np.linalg.norm(mapped - cj, axis=1)) < tol_mm or np.max(np.linalg.norm(mapped - cj[::-1], axis=1)) < tol_mm]
+                   if np.max(np.linalg.norm(mapped - cj, axis=1)) < tol_mm
+                   or np.max(np.linalg.norm(mapped - cj[::-1], axis=1)) < tol_mm]
             if len(hit) != 1:
                 break
             perm.append(hit[0])

@@ -70,7 +70,7 @@ def _scan_dicom_files(paths, source: str, named: bool) -> ImageScan:
     groups, unreadable, notes, skipped = {}, [], [], 0
     for p in paths:
         try:
-            read = _read_file(p, lambda: read_dicom_file(p, named or p.suffix.lower() in DICOM_SUFFIXES),
+            read = _read_file(p, lambda p=p: read_dicom_file(p, named or p.suffix.lower() in DICOM_SUFFIXES),
                               unreadable, notes)
         except NotDicom:
             skipped += 1

@@ -87,7 +87,8 @@ def read_nrrd(path) -> ImageVolume:
         dirs = np.diag(np.r_[spacings, np.ones(3 - len(spacings))])[:data.ndim]
     dirs = np.array([d for d in dirs if d is not None and not np.all(np.isnan(np.asarray(d, float)))], float)
     if dirs.ndim != 2 or dirs.shape[0] != data.ndim or dirs.shape[1] not in (2, 3):
-        raise ImageError(f"NRRD has space directions of shape {dirs.shape} for {data.ndim} axes in 2-D or 3-D space", str(path))
+        raise ImageError(f"NRRD has space directions of shape {dirs.shape} for {data.ndim} axes in 2-D or 3-D space",
+                         str(path))
     origin = np.atleast_1d(np.asarray(hdr.get("space origin", np.zeros(dirs.shape[1])), float))
     if origin.shape != (dirs.shape[1],):
         raise ImageError(f"NRRD space origin has {origin.size} coordinates in {dirs.shape[1]}-D space", str(path))

@@ -92,7 +92,8 @@ def _crossings(kind, p0, d, helix, zlim, tubes, pose, points, tangents):
     """Each listed tube's crossing with the plane z = 0 of ``pose`` (FiducialToPlane), written to
     ``points``/``tangents`` in the plane frame; False if some tube does not cross it."""
     for q in range(len(tubes)):
-        c, ct, ok, _ = tube_crossing(kind, p0, d, helix, zlim, tubes[q], pose[2, 0], pose[2, 1], pose[2, 2], -pose[2, 3])
+        c, ct, ok, _ = tube_crossing(kind, p0, d, helix, zlim, tubes[q],
+                                     pose[2, 0], pose[2, 1], pose[2, 2], -pose[2, 3])
         if not ok:
             return False
         for i in range(3):
@@ -219,8 +220,8 @@ def refine_pose(model: FiducialModel, tubes, uv, cov, fiducial_to_plane, iterati
 
 def tube_lines(model: FiducialModel):
     """Each tube as a line in F: (points a (M,3), projectors P = I − ûûᵀ (M,3,3) onto the plane
-    across its unit direction û, P·a (M,3)); straight tubes exactly, helices by chord. Computed once per model (it is on the
-    per-slice path)."""
+    across its unit direction û, P·a (M,3)); straight tubes exactly, helices by chord. Computed once
+    per model (it is on the per-slice path)."""
     cached = getattr(model, "_chord_lines", None)
     if cached is None:
         ends = np.array([c for c in model.centreline_points(2)])

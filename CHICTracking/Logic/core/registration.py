@@ -299,9 +299,10 @@ class Registrar:
         spots, tubes = tried
         if set(hyp.spots.tolist()) != set(spots.tolist()):
             return False
-        mine = dict(zip(hyp.spots.tolist(), hyp.tubes.tolist()))
-        theirs = dict(zip(spots.tolist(), tubes.tolist()))
-        return mine == theirs or any(all(s.permutation[theirs[k]] == v for k, v in mine.items()) for s in self.symmetries)
+        mine = dict(zip(hyp.spots.tolist(), hyp.tubes.tolist(), strict=True))
+        theirs = dict(zip(spots.tolist(), tubes.tolist(), strict=True))
+        return mine == theirs or any(all(s.permutation[theirs[k]] == v for k, v in mine.items())
+                                     for s in self.symmetries)
 
     def _fit_tracked(self, image, pixels, uv_all, spots, tubes, previous):
         """The fit while tracking: the previous pose (``previous``, FiducialToPlane) already gives
@@ -458,7 +459,8 @@ class Registrar:
             r_ax = rival.fiducial_to_plane[:3, 2]
             f_ax = fit.fiducial_to_plane[:3, 2]
             if np.degrees(np.arccos(np.clip(r_ax @ f_ax, -1, 1))) > 0.5:
-                raise Refusal(f"tilt sign ambiguous: the mirrored tilt fits almost as well (dchi2 {rival.chi2 - fit.chi2:.1f})")
+                raise Refusal("tilt sign ambiguous: the mirrored tilt fits almost as well "
+                              f"(dchi2 {rival.chi2 - fit.chi2:.1f})")
         # Whole slab inside every matched tube: its centreline extent ± the slab's reach along it
         # (half the slab over the tube's slope to the plane, projected on F's z).
         cross = model.intersect_plane(f2p[2, :3], -f2p[2, 3])

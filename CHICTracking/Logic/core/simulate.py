@@ -52,7 +52,8 @@ class SimulationOptions:
     @classmethod
     def harder(cls, model: FiducialModel, rng, **overrides) -> SimulationOptions:
         """docs/design.md §4's harder conditions: σ = 100, per-tube gain 55–100 %, three bubbles, two blobs."""
-        opts = dict(sigma=100.0, tube_gain={n: float(g) for n, g in zip(model.names, rng.uniform(0.55, 1.0, len(model.names)))},
+        gains = rng.uniform(0.55, 1.0, len(model.names))
+        opts = dict(sigma=100.0, tube_gain={n: float(g) for n, g in zip(model.names, gains, strict=True)},
                     bubbles=3, blobs=2)
         opts.update(overrides)
         return cls(**opts)
@@ -173,7 +174,8 @@ def render_slice(model, fiducial_to_scanner, ijk_to_ras, options: SimulationOpti
         cover = inside.reshape(j1 - j0, i1 - i0, -1).mean(axis=2)
         gain = float(options.tube_gain.get(tube.name, 1.0))
         region = img[j0:j1, i0:i1]
-        img[j0:j1, i0:i1] = np.maximum(region, options.background + (options.signal * gain - options.background) * cover)
+        img[j0:j1, i0:i1] = np.maximum(region,
+                                       options.background + (options.signal * gain - options.background) * cover)
     if options.blobs:
         uv = np.array(spots_uv).reshape(-1, 2)
         jj, ii = np.mgrid[0:rows, 0:cols]

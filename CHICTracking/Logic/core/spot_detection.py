@@ -172,7 +172,7 @@ def centroids_gaussian(pixels, candidates: SpotCandidates, half_window_px: int) 
         gi, gj, v = gi.ravel() + i0, gj.ravel() + j0, win.ravel()
         bg = float(np.percentile(v, 20))
 
-        def resid(p):
+        def resid(p, gi=gi, gj=gj, v=v):
             x0, y0, a, b, sx, sy, r = p
             dx, dy = (gi - x0) / sx, (gj - y0) / sy
             q = (dx * dx - 2 * r * dx * dy + dy * dy) / (2 * (1 - r * r))

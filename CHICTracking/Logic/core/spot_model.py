@@ -403,6 +403,6 @@ def fit_spots(pixels, spacing, thickness, radius, uv0, directions, iterations: i
     if mask_neighbours:
         weight = _without_neighbours(spots.table, spots.pu, spots.pv, uv, spots.steps, spots.reach, weight, spots.count,
                                      spots.reach_mm)
-    uv, amp, bg, cov, weight, s2 = _gauss_newton(data, weight, spots.table, spots.grad_u, spots.grad_v, spots.pu, spots.pv,
-                                                    uv, spots.steps, spots.reach, spots.count, iterations)
+    uv, amp, bg, cov, weight, s2 = _gauss_newton(data, weight, spots.table, spots.grad_u, spots.grad_v, spots.pu,
+                                                    spots.pv, uv, spots.steps, spots.reach, spots.count, iterations)
     return SpotFit(uv, cov, amp, bg, np.sqrt(s2), (inside & (weight == 0)).sum(1))

@@ -46,7 +46,8 @@ def wrap_deg(a):
 
 def thesis_parameters(fiducial_to_scanner, ijk_to_ras) -> ThesisParameters:
     """Thesis parameters of a pose seen in the slice with geometry ``ijk_to_ras``."""
-    return thesis_parameters_in_plane(invert_rigid(plane_to_scanner(ijk_to_ras)) @ np.asarray(fiducial_to_scanner, float))
+    return thesis_parameters_in_plane(invert_rigid(plane_to_scanner(ijk_to_ras))
+                                      @ np.asarray(fiducial_to_scanner, float))
 
 
 def thesis_parameters_in_plane(fiducial_to_plane) -> ThesisParameters:
@@ -124,7 +125,7 @@ def thesis_standard_errors(fiducial_to_plane, covariance) -> dict:
     se = np.sqrt(np.clip(np.diag(jac @ covariance @ jac.T), 0, None))
     ax = np.asarray(fiducial_to_plane)[:3, 2]
     axis_var = np.trace((np.eye(3) - np.outer(ax, ax)) @ covariance[:3, :3])
-    out = {k: float(v) for k, v in zip(SE_KEYS, se)}
+    out = {k: float(v) for k, v in zip(SE_KEYS, se, strict=True)}
     # Frame-free companions of elevation/direction and twist, defined at every elevation:
     # the tilt of the axis and the spin about it.
     out["axis_deg"] = float(np.degrees(np.sqrt(max(axis_var, 0.0))))

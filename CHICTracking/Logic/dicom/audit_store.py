@@ -104,7 +104,7 @@ class AuditStore:
             except Exception:   # the log has every event; the server keeps serving
                 log.exception("cannot store %d audit row(s)", len(batch))
                 continue
-            for (row, _), row_id in zip(new, ids):
+            for (row, _), row_id in zip(new, ids, strict=True):
                 row.row_id = row_id
 
     def close(self, timeout_s: float = 10.0) -> None:

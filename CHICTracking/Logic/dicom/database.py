@@ -719,7 +719,7 @@ def audit_rows(conn: sqlite3.Connection, session_id: int | None = None, all_sess
     selected = [f if f in columns else "1" for f in AUDIT_FIELDS]
     rows = conn.execute(f"SELECT {', '.join(selected)} FROM audit {where.sql} ORDER BY id",
                         where.params).fetchall()
-    return [dict(zip(AUDIT_FIELDS, tuple(r))) for r in rows]
+    return [dict(zip(AUDIT_FIELDS, tuple(r), strict=True)) for r in rows]
 
 
 REFUSAL_FIELDS = ("session_id", "received", "sender", "sop_instance_uid", "sop_class_uid", "status_code",
@@ -773,7 +773,8 @@ def connect_readonly(path: str | Path) -> sqlite3.Connection:
         raise DatabaseError(f"{path}: {exc}") from exc
     if not 1 <= version <= SCHEMA_VERSION:
         conn.close()
-        what = "not a tracking database" if version == 0 else f"schema version {version}, newer than this program's {SCHEMA_VERSION}"
+        what = ("not a tracking database" if version == 0
+                else f"schema version {version}, newer than this program's {SCHEMA_VERSION}")
         raise DatabaseError(f"{path}: {what}")
     return conn
 

@@ -323,16 +323,18 @@ class Intake:
                 check_file_size(len(part10), "data set")
                 inflated = check_dicom_inflation(part10, "data set")
             except ImageError as exc:
-                raise _image_refusal(exc, StoreStatus.CANNOT_UNDERSTAND)
+                raise _image_refusal(exc, StoreStatus.CANNOT_UNDERSTAND) from exc
             try:
                 dataset = pydicom.dcmread(io.BytesIO(part10), defer_size=_DEFERRED_BYTES)
             except Exception as exc:
-                raise _Refused(StoreStatus.CANNOT_UNDERSTAND, f"data set does not parse: {one_line(exc, REASON_MAX_CHARS)}")
+                raise _Refused(StoreStatus.CANNOT_UNDERSTAND,
+                               f"data set does not parse: {one_line(exc, REASON_MAX_CHARS)}") from exc
             reservation = self._reserve(intake_cost(len(part10), inflated, dataset))
             try:
                 parse_elements(dataset, "data set")
             except Exception as exc:
-                raise _Refused(StoreStatus.CANNOT_UNDERSTAND, f"data set does not parse: {one_line(exc, REASON_MAX_CHARS)}")
+                raise _Refused(StoreStatus.CANNOT_UNDERSTAND,
+                               f"data set does not parse: {one_line(exc, REASON_MAX_CHARS)}") from exc
             sop_uid = _text(dataset.get("SOPInstanceUID"))
             sop_class = _text(dataset.get("SOPClassUID"))
             outcome = self._accept(part10, dataset, sop_uid, sop_class, sender, negotiated_sop_class,
@@ -342,7 +344,8 @@ class Intake:
             outcome = IntakeOutcome(refusal.status, refusal.reason, refusal.comment, no_room=refusal.no_room)
         except Exception as exc:  # anything unforeseen is a refusal, never a dead server
             log.exception("intake failed")
-            outcome = IntakeOutcome(StoreStatus.CANNOT_UNDERSTAND, f"cannot process data set: {one_line(exc, REASON_MAX_CHARS)}",
+            outcome = IntakeOutcome(StoreStatus.CANNOT_UNDERSTAND,
+                                    f"cannot process data set: {one_line(exc, REASON_MAX_CHARS)}",
                                     "cannot process the data set")
         if outcome.ok and not outcome.duplicate and self.on_stored is not None:
             reservation.release(reservation.nbytes - sum(s.pixels.nbytes for s in outcome.slices))
@@ -372,7 +375,8 @@ class Intake:
         limit = self.budget.limit_bytes
         if nbytes > limit:
             raise _Refused(StoreStatus.OUT_OF_RESOURCES, f"needs {nbytes / MIB:.4g} MiB to decode, over the whole "
-                                                         f"--memory-budget-mb {limit / MIB:.4g}", "over the memory budget")
+                                                         f"--memory-budget-mb {limit / MIB:.4g}",
+                           "over the memory budget")
         raise _Refused(StoreStatus.OUT_OF_RESOURCES,
                        f"no room in the --memory-budget-mb {limit / MIB:.4g} for its {nbytes / MIB:.4g} MiB after "
                        f"{self.memory_wait_s:g} s: send it again later",
@@ -424,7 +428,8 @@ class Intake:
             except sqlite3.Error as exc:
                 # Not acknowledged, so the file must not look stored either.
                 path.unlink(missing_ok=True)
-                raise _Refused(StoreStatus.OUT_OF_RESOURCES, f"database write failed: {one_line(exc, REASON_MAX_CHARS)}")
+                raise _Refused(StoreStatus.OUT_OF_RESOURCES,
+                               f"database write failed: {one_line(exc, REASON_MAX_CHARS)}") from exc
         return IntakeOutcome(StoreStatus.SUCCESS, image_ids=ids, slices=slices,
                              acquired_unix=acquired.timestamp() if acquired else None)
 
@@ -435,18 +440,18 @@ class Intake:
         try:   # before a byte is decoded: a small data set may declare a huge image
             check_declared_pixels(declared_dicom_pixels(ds, "data set"), "data set")
         except ImageError as exc:
-            raise _image_refusal(exc, StoreStatus.DATASET_DOES_NOT_MATCH)
+            raise _image_refusal(exc, StoreStatus.DATASET_DOES_NOT_MATCH) from exc
         ts = getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", None)
         try:
-            ds.pixel_array  # decoded once here, cached by pydicom for slices_from_dataset
+            _ = ds.pixel_array  # decoded once here, cached by pydicom for slices_from_dataset
         except Exception as exc:
             short = f"cannot decode {UID(ts).name if ts else 'the pixel data'}"
             raise _Refused(StoreStatus.CANNOT_UNDERSTAND, pixel_decode_failure(ds, exc),
-                           short if len(short) <= ERROR_COMMENT_MAX else "cannot decode the pixel data")
+                           short if len(short) <= ERROR_COMMENT_MAX else "cannot decode the pixel data") from exc
         try:
             slices = slices_from_dataset(ds, "data set")
         except ImageError as exc:
-            raise _image_refusal(exc, StoreStatus.DATASET_DOES_NOT_MATCH)
+            raise _image_refusal(exc, StoreStatus.DATASET_DOES_NOT_MATCH) from exc
         if not slices:
             raise _Refused(StoreStatus.DATASET_DOES_NOT_MATCH, "no frames")
         return slices
@@ -470,7 +475,8 @@ class Intake:
             _fsync_dir(folder)
             return final
         except OSError as exc:
-            raise _Refused(StoreStatus.OUT_OF_RESOURCES, f"cannot store file: {one_line(exc, REASON_MAX_CHARS)}")
+            raise _Refused(StoreStatus.OUT_OF_RESOURCES,
+                           f"cannot store file: {one_line(exc, REASON_MAX_CHARS)}") from exc
 
 
 def _dataset_offset(part10: bytes) -> int:

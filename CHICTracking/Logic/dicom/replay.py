@@ -173,7 +173,8 @@ class _Frames:
         """The `SliceImage` of `row`, or None (logged) when its file cannot be read back."""
         path = row["source"]
         if path is None:
-            log.warning("cannot replay %s frame %s: received over OpenIGTLink, no file was stored (serve keeps no pixels)",
+            log.warning("cannot replay %s frame %s: received over OpenIGTLink, "
+                        "no file was stored (serve keeps no pixels)",
                         row["device_name"], row["frame"])
             return None
         try:

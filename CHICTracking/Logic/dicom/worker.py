@@ -92,7 +92,7 @@ class TrackingWorker:
         with their ``reservation``, which is released once each frame is tracked or dropped."""
         self.submitted += len(outcome.image_ids)
         with self._cache_lock:
-            for image_id, image in zip(outcome.image_ids, outcome.slices):
+            for image_id, image in zip(outcome.image_ids, outcome.slices, strict=True):
                 self._cache[image_id] = _Cached(image, outcome.acquired_unix, outcome.reservation, image.pixels.nbytes)
         self._idle.clear()
         self._wake.set()

@@ -41,9 +41,9 @@ class AuditEvent:
     """One decision. ``action``: association, connection, target, release, correction, operator
     (an operator's command), or for a message refused NOT_PERMITTED image or robot_report;
     ``outcome``: accepted, refused, sent, released, approved or evicted; ``peer``: ``IP:port`` of the
-    sender (the Slicer panel and its user for the panel's commands; the    robot's address for a correction); ``identity``: the calling AE title or the OpenIGTLink
-    device name; ``reason``: why (a refusal's reason, a correction's target source); ``time_unix``:
-    seconds since the epoch."""
+    sender (the Slicer panel and its user for the panel's commands; the robot's address for a
+    correction); ``identity``: the calling AE title or the OpenIGTLink device name; ``reason``: why
+    (a refusal's reason, a correction's target source); ``time_unix``: seconds since the epoch."""
     action: str
     outcome: str
     peer: str

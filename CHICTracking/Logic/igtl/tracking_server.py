@@ -50,8 +50,8 @@ RELEASE_TARGET, only `operators` peers CHIC_OPERATOR (answered on CHIC_OPERATOR,
 message outside its sender's role, and a robot report (CURRENT_POSITION, CURRENT_STATUS,
 REACHABLE_TARGET, TARGET) from a client -- robot reports are taken only from the robot link this
 server opened -- is answered with CHICStatus code 5 NOT_PERMITTED (an IMAGE's stamped with the image's
-timestamp, as every image's answer is), counted in `stats.not_permitted`, audited, and changes nothing. Targets taken and
-refused, releases, every message refused NOT_PERMITTED, refused and evicted connections (the
+timestamp, as every image's answer is), counted in `stats.not_permitted`, audited, and changes nothing.
+Targets taken and refused, releases, every message refused NOT_PERMITTED, refused and evicted connections (the
 transport's slots by host and role) and every correction sent to the robot (with the peer whose
 target it came from) go to the audit trail (``audit.AuditTrail``, which logs and stores refusals
 once a minute per peer host and kind, with their count).
@@ -493,7 +493,8 @@ class TrackingServer:
         tracking gate passed) and the link's own gates pass (plain: link up and robot status OK,
         sends Correction; BRP: MOVE_TO_TARGET, sends NPOS).  The CHICStatus carries the pipeline's
         verdict with the robot's answer appended; a robot refusal of an output the tracking gates
-        passed becomes the verdict (13 NOT_READY, 14 MANUAL_MODE).  Returns what was sent, so a caller can record each send.
+        passed becomes the verdict (13 NOT_READY, 14 MANUAL_MODE).  Returns what was sent, so a
+        caller can record each send.
         """
         acquired = output.acquired_time
         if output.pose is not None:

@@ -56,7 +56,7 @@ def update_spot_markups(scene, model, positions_ras, tube_names) -> dict:
     names = list(tube_names) if tube_names is not None else []
     names += [""] * (len(positions) - len(names))
     by_role: dict[str, list] = {}
-    for position, name in zip(positions, names):
+    for position, name in zip(positions, names, strict=True):
         role = _role_of(model, name) if name else "unlabelled"
         by_role.setdefault(role, []).append((position, name or "?"))
     nodes = {}
@@ -80,7 +80,7 @@ def tube_polydata(model, samples_per_tube: int = 60) -> vtk.vtkPolyData:
     points = vtk.vtkPoints()
     lines = vtk.vtkCellArray()
     colours = []
-    for tube, centreline in zip(model.tubes, model.centreline_points(samples_per_tube)):
+    for tube, centreline in zip(model.tubes, model.centreline_points(samples_per_tube), strict=True):
         centreline = np.asarray(centreline, dtype=float)
         first = points.GetNumberOfPoints()
         for p in centreline:
@@ -132,6 +132,7 @@ def set_display_visibility(scene, show_spots: bool, show_model: bool) -> None:
         for index in range(scene.GetNumberOfNodesByClass(cls)):
             node = scene.GetNthNodeByClass(index, cls)
             name = node.GetName() or ""
-            ours = name.startswith(prefix_or_suffix) if cls.endswith("FiducialNode") else name.endswith(" " + prefix_or_suffix)
+            ours = (name.startswith(prefix_or_suffix) if cls.endswith("FiducialNode")
+                    else name.endswith(" " + prefix_or_suffix))
             if ours and node.GetDisplayNode() is not None:
                 node.GetDisplayNode().SetVisibility(bool(show))

@@ -103,7 +103,7 @@ class SessionPlot:
         if not entry.ok or entry.thesis is None:
             return
         node = self.tableNode
-        self.chartNode   # the series exist from the first row, so the chart can be shown at once
+        _ = self.chartNode   # the series exist from the first row, so the chart can be shown at once
         if self._start_s is None:
             self._start_s = entry.time_s
         thesis = entry.thesis

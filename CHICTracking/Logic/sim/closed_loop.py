@@ -53,7 +53,8 @@ class LoopScenario:
 
     def disturbance(self, t: float, frame: int) -> np.ndarray:
         """Drift(t): the motion of the robot's base in scanner RAS at time `t` (s) of `frame`."""
-        shift = self.drift_mm_s * t + (self.step_mm if self.step_frame is not None and frame >= self.step_frame else 0.0)
+        shift = self.drift_mm_s * t + (self.step_mm if self.step_frame is not None and frame >= self.step_frame
+                                       else 0.0)
         out = np.eye(4)
         out[0, 3] = shift
         return out

@@ -154,7 +154,7 @@ COLUMNS = (
 def table_line(cells) -> str:
     """One line of the table from its cells, in `COLUMNS` order."""
     return " ".join(f"{cell:{column.align}{column.width}}" if column.width else cell
-                    for column, cell in zip(COLUMNS, cells)).rstrip()
+                    for column, cell in zip(COLUMNS, cells, strict=True)).rstrip()
 
 
 def header_line() -> str:
@@ -237,8 +237,8 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
                 converged_at[0] = output.acquired_time
             summary.fates[fate] += 1
             rows[0] += 1
-            print(row_line(DemoRow(rows[0], err, fused, dist, step, robot_link.phase, fate, robot_link.view().last_reply)),
-                  file=out, flush=True)
+            print(row_line(DemoRow(rows[0], err, fused, dist, step, robot_link.phase, fate,
+                                   robot_link.view().last_reply)), file=out, flush=True)
 
     pipeline = TrackingPipeline(PipelineConfig())
     server = TrackingServer(pipeline, port=0, robot=link, on_output=row)
@@ -253,7 +253,8 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
     scanner_holder["scanner"] = scanner
     pace = "; BRP pace auto (a simulation: no operator approves the phases)" if protocol == "brp" else ""
     print(f"CHICTracking demo: {protocol} robot, {rate_hz:g} images/s for {duration_s:g} s{pace}; "
-          f"start {summary.start_distance.distance_mm:.2f} mm / {summary.start_distance.angle_deg:.2f} deg off target", file=out)
+          f"start {summary.start_distance.distance_mm:.2f} mm / {summary.start_distance.angle_deg:.2f} deg off target",
+          file=out)
     print(header_line(), file=out)
     try:
         scanner.run(duration_s=duration_s)

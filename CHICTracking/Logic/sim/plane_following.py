@@ -133,7 +133,7 @@ def run_plane_following(mode: str, slices: int = 40, travel_mm: float = 40.0, ti
             stamp = scanner.send_frame(s)
             truth = scanner.truth_at(stamp)
             with done:
-                if not done.wait_for(lambda: len(outputs) > k, timeout_s):
+                if not done.wait_for(lambda k=k: len(outputs) > k, timeout_s):
                     raise TimeoutError(f"slice {k} was not tracked within {timeout_s} s")
             output = outputs[k]
             # the next slice is taken in the plane this one yielded

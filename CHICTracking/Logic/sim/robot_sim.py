@@ -419,7 +419,8 @@ class RobotSim:
         if self.config.protocol == "plain":
             if m.message_type == "TRANSFORM" and m.device_name == "Correction" and self._fresh(m):
                 self._move_by(m.matrix, "Correction")
-                self.server.send(conn, StatusMessage(StatusCode.OK, 0, "MOVED", "correction applied", device_name="CURRENT_STATUS"))
+                self.server.send(conn, StatusMessage(StatusCode.OK, 0, "MOVED", "correction applied",
+                                                     device_name="CURRENT_STATUS"))
             return
         prefix = m.device_name[:m.device_name.find("_") + 1]
         if (m.message_type, prefix) not in (("STRING", "CMD_"), ("TRANSFORM", "CLB_"), ("TRANSFORM", "TGT_"),

@@ -449,7 +449,8 @@ class TrackingPipeline:
             judged = self._finish(Verdict.NOT_FOUND, f"not tracked: {precision.reason}",
                                   [GateVerdict(Gate.REGISTRATION, False, precision.reason)],
                                   output.received_time, output.acquired_time, t0, result)
-            judged.stream, judged.previous_age_s, judged.crop_bounds = output.stream, output.previous_age_s, output.crop_bounds
+            judged.stream, judged.previous_age_s, judged.crop_bounds = (output.stream, output.previous_age_s,
+                                                                        output.crop_bounds)
         _log_refusal(judged)
         return judged
 
@@ -574,7 +575,8 @@ class TrackingPipeline:
         if age > limit:
             return GateVerdict(Gate.IMAGE_AGE, False, f"image {age * 1e3:.0f} ms old > {limit * 1e3:.0f} ms")
         if age < -limit:
-            return GateVerdict(Gate.IMAGE_AGE, False, f"image time {-age * 1e3:.0f} ms in the future: clocks out of step")
+            return GateVerdict(Gate.IMAGE_AGE, False,
+                               f"image time {-age * 1e3:.0f} ms in the future: clocks out of step")
         return GateVerdict(Gate.IMAGE_AGE, True)
 
 def _status(output: TrackingOutput, name: Verdict, text: str) -> TrackingOutput:

@@ -120,7 +120,8 @@ class PlaneCandidates:
     candidate left, ConfigurationError.
     """
 
-    def __init__(self, model: FiducialModel, depths_mm=(-8.0, 0.0, 8.0), tilts_deg=(0.0, 15.0, 30.0), directions: int = 8, margin_mm: float = 3.0, options: SimulationOptions | None = None,
+    def __init__(self, model: FiducialModel, depths_mm=(-8.0, 0.0, 8.0), tilts_deg=(0.0, 15.0, 30.0),
+                 directions: int = 8, margin_mm: float = 3.0, options: SimulationOptions | None = None,
                  pixel_mm: float = 0.5, slab_mm: float = 2.0):
         self.model = model
         cut = [plane_f for depth in depths_mm for tilt in tilts_deg for k in range(directions if tilt > 0 else 1)
@@ -132,7 +133,7 @@ class PlaneCandidates:
             options = SimulationOptions(shape=(max(96, 32 * int(np.ceil(needed / 32))),) * 2)
         half_mm = (np.array(options.shape[::-1]) - 1) / 2 * pixel_mm   # (x, y) from the slice centre
         planes, frames, covariances = [], [], []
-        for plane_f, (reach_x, reach_y) in zip(cut, reach.reshape(-1, 2)):
+        for plane_f, (reach_x, reach_y) in zip(cut, reach.reshape(-1, 2), strict=True):
             if reach_x + pixel_mm > half_mm[0] or reach_y + pixel_mm > half_mm[1]:
                 continue
             geometry = plane_geometry(plane_f, options.shape, pixel_mm, slab_mm)

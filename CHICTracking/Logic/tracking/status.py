@@ -3,9 +3,10 @@
 `CHICStatus` goes out after every image (docs/design.md §5): its code is an
 OpenIGTLink status code (``igtl_status.h``) and its error-name field says which verdict chose the
 code. :class:`Verdict` names each verdict and :data:`VERDICT_CODES` pairs it with its code
-(``Verdict.code``), so a name is never sent with another code. A robot link that refuses a slice every tracking gate passed sends its own
-gate's name instead (``ROBOT`` for the plain link, ``WORKPHASE`` for BRP), with the code its
-verdict's kind gives (``igtl.robot_reports.RobotVerdict.code``: 14 halted, else 13).
+(``Verdict.code``), so a name is never sent with another code. A robot link that refuses a slice
+every tracking gate passed sends its own gate's name instead (``ROBOT`` for the plain link,
+``WORKPHASE`` for BRP), with the code its verdict's kind gives
+(``igtl.robot_reports.RobotVerdict.code``: 14 halted, else 13).
 """
 from __future__ import annotations
 

@@ -63,7 +63,8 @@ def predicted_crossings(model: FiducialModel, fiducial_to_scanner: np.ndarray, i
     if len(crossings.tubes) == 0:
         return []
     ij = ras_to_pixels(crossings.points_ras, ijk_to_ras)
-    return [{"tube": model.names[k], "i": _number(i), "j": _number(j)} for k, (i, j) in zip(crossings.tubes, ij)]
+    return [{"tube": model.names[k], "i": _number(i), "j": _number(j)}
+            for k, (i, j) in zip(crossings.tubes, ij, strict=True)]
 
 
 def display_window(pixels: np.ndarray) -> list:
@@ -85,7 +86,7 @@ def _thesis_values(t) -> dict | None:
     if t is None:
         return None
     values = (t.depth_mm, t.centre_mm[0], t.centre_mm[1], t.elevation_deg, t.direction_deg, t.twist_deg)
-    return {key: _number(v) for key, v in zip(THESIS_KEYS, values)}
+    return {key: _number(v) for key, v in zip(THESIS_KEYS, values, strict=True)}
 
 
 def fused_view(output) -> dict | None:
@@ -141,7 +142,8 @@ def frame_view(image: SliceImage, output, published, model: FiducialModel, frame
     spots = []
     if result is not None and len(getattr(result, "spot_tubes", [])):
         ij = ras_to_pixels(result.spot_positions_ras, image.ijk_to_ras)
-        spots = [{"tube": tube, "i": _number(i), "j": _number(j)} for tube, (i, j) in zip(result.spot_tubes, ij)]
+        spots = [{"tube": tube, "i": _number(i), "j": _number(j)}
+                 for tube, (i, j) in zip(result.spot_tubes, ij, strict=True)]
     errors = None if result is None else getattr(result, "standard_errors", None)
     rows, cols = image.pixels.shape
     crop = output.crop_bounds
