@@ -132,30 +132,31 @@ def run_soak_command(args) -> int:
     import json
     import tempfile
 
-    from ..bench.dicom_memory import run_dicom_memory
-    from ..bench.soak import run_dicom_soak, run_soak
-    reports = {}
+    from ..bench.dicom_memory import DicomMemoryReport, run_dicom_memory
+    from ..bench.soak import DicomSoakReport, SoakReport, run_dicom_soak, run_soak
+    reports: dict[str, SoakReport | DicomSoakReport | DicomMemoryReport] = {}
     parts = args.parts or SOAK_PARTS
     if "serve" in parts:
-        options = SoakOptions(duration_s=args.duration, rate_hz=args.rate, size=args.size,
-                              slow_readers=args.slow_readers, silent_clients=args.silent_clients,
-                              robot_period_s=args.robot_period, robot_hang_s=args.robot_hang,
-                              warm_s=min(SoakOptions.warm_s, args.duration / 4))
-        reports["serve"] = run_soak(options)
+        serve_options = SoakOptions(duration_s=args.duration, rate_hz=args.rate, size=args.size,
+                                    slow_readers=args.slow_readers, silent_clients=args.silent_clients,
+                                    robot_period_s=args.robot_period, robot_hang_s=args.robot_hang,
+                                    warm_s=min(SoakOptions.warm_s, args.duration / 4))
+        reports["serve"] = run_soak(serve_options)
     if "dicom" in parts:
-        options = DicomSoakOptions(images=args.dicom_images, senders=args.dicom_senders, kill_every=args.kill_every)
+        dicom_options = DicomSoakOptions(images=args.dicom_images, senders=args.dicom_senders,
+                                         kill_every=args.kill_every)
         with tempfile.TemporaryDirectory(prefix="chic-bench-soak-") as folder:
             try:
-                reports["dicom"] = run_dicom_soak(options, folder)
+                reports["dicom"] = run_dicom_soak(dicom_options, folder)
             except FileNotFoundError as exc:
                 print(f"chic-track bench-soak: {exc}", file=sys.stderr)
                 return 2
     if "dicom-memory" in parts:
-        options = DicomMemoryOptions(images=args.memory_images, size=args.memory_size, senders=args.memory_senders,
-                                     budget_mb=args.memory_budget_mb)
+        memory_options = DicomMemoryOptions(images=args.memory_images, size=args.memory_size,
+                                            senders=args.memory_senders, budget_mb=args.memory_budget_mb)
         with tempfile.TemporaryDirectory(prefix="chic-bench-soak-") as folder:
             try:
-                reports["dicom-memory"] = run_dicom_memory(options, folder)
+                reports["dicom-memory"] = run_dicom_memory(memory_options, folder)
             except FileNotFoundError as exc:
                 print(f"chic-track bench-soak: {exc}", file=sys.stderr)
                 return 2

@@ -201,8 +201,8 @@ def run_dicom_serve(args) -> int:
         return 2
 
     def banner(bound):
-        igtl = args.igtl_listen
-        igtl_text = f" igtl {igtl._replace(port=server.tracking_server.port)}" if igtl else ""
+        igtl, tracking_server = args.igtl_listen, server.tracking_server   # --igtl-listen: it has one
+        igtl_text = f" igtl {igtl._replace(port=tracking_server.port)}" if igtl and tracking_server else ""
         return (f"dicom-serve listening on {args.listen._replace(port=bound)} aet {args.aet} "
                 f"session {server.session_id}{igtl_text} store {server.store_dir}")
 
@@ -215,7 +215,7 @@ def run_dicom_serve(args) -> int:
             return 2
     def ports(bound):
         listening = {"dicom": bound}
-        if args.igtl_listen:
+        if args.igtl_listen and server.tracking_server is not None:
             listening["igtl"] = server.tracking_server.port
         if web is not None:
             listening["web"] = web.port

@@ -142,7 +142,7 @@ def main(argv=None) -> int:
     except OutputError as exc:
         cause = exc.__cause__
         why = ("its reader has gone (broken pipe)" if isinstance(cause, BrokenPipeError)
-               else (cause.strerror or str(cause)).lower())
+               else (getattr(cause, "strerror", None) or str(cause)).lower())   # raised from an OSError
         print(f"chic-track: cannot write to standard output: {why}; stopped", file=sys.stderr)
         # What is still buffered would fail again when Python flushes stdout at exit.
         devnull = os.open(os.devnull, os.O_WRONLY)

@@ -373,7 +373,7 @@ def run_robot_sim(args) -> int:
     if served is Served.NOT_LISTENING:
         return 2
     robot.stop()
-    kinds = {}
+    kinds: dict[str, int] = {}
     for e in robot.events:
         kinds[e.kind] = kinds.get(e.kind, 0) + 1
     print(f"robot-sim START_UP {robot.start_ups}, moves {robot.moves}; events: "

@@ -41,7 +41,8 @@ def ring_order(model: FiducialModel) -> np.ndarray:
     if cached is None:
         cross = model.intersect_plane([0, 0, 1.0], 0.0)
         pts = np.where(cross.valid[:, None], cross.points, np.array([c.mean(0) for c in model.centreline_points(5)]))
-        cached = model._ring_order = np.argsort(np.arctan2(pts[:, 1], pts[:, 0]))
+        # a per-model cache, not a field (the model's eq and repr stay its own)
+        cached = model._ring_order = np.argsort(np.arctan2(pts[:, 1], pts[:, 0]))  # type: ignore[attr-defined]
     return cached
 
 

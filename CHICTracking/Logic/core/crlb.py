@@ -35,14 +35,14 @@ from .thesis_parameters import thesis_standard_errors
 from .transforms import invert_rigid, perturb, plane_to_scanner
 
 
-def pose_crlb(model, fiducial_to_scanner, ijk_to_ras, options: SimulationOptions = None) -> dict:
+def pose_crlb(model, fiducial_to_scanner, ijk_to_ras, options: SimulationOptions | None = None) -> dict:
     """1-σ lower bounds (``depth_mm`` … ``twist_deg``, ``axis_deg``) for one simulated slice, from
     the spots present (the tubes cut and not in ``options.missing``)."""
     f2p = invert_rigid(plane_to_scanner(ijk_to_ras)) @ np.asarray(fiducial_to_scanner, float)
     return thesis_standard_errors(f2p, pose_covariance(model, fiducial_to_scanner, ijk_to_ras, options))
 
 
-def pose_covariance(model, fiducial_to_scanner, ijk_to_ras, options: SimulationOptions = None) -> np.ndarray:
+def pose_covariance(model, fiducial_to_scanner, ijk_to_ras, options: SimulationOptions | None = None) -> np.ndarray:
     """The 6x6 lower bound of the pose covariance for one simulated slice: over a left perturbation
     (rotation vector rad, translation mm) of FiducialToPlane about the plane origin, from the spots
     present (the tubes cut and not in ``options.missing``)."""

@@ -94,7 +94,7 @@ def find_symmetries(model: FiducialModel, tol_mm: float = 1e-3, samples: int = 9
     """Every rigid motion (not the identity) mapping the tube centrelines onto themselves."""
     curves = [np.asarray(c) for c in model.centreline_points(samples)]
     m = len(curves)
-    found = []
+    found: list[Symmetry] = []
     ref = curves[0]
     other = curves[1] if m > 1 else curves[0]
     src = np.array([ref[0], ref[-1], other[samples // 3]])

@@ -49,7 +49,7 @@ class Tube:
     z_range_mm: tuple = (0.0, 0.0)
 
     def as_dict(self) -> dict:
-        d = {"name": self.name, "role": self.role, "type": self.kind}
+        d: dict[str, object] = {"name": self.name, "role": self.role, "type": self.kind}
         if self.kind == "line":
             d.update(p0_mm=list(self.p0_mm), p1_mm=list(self.p1_mm))
         else:
@@ -195,7 +195,7 @@ class FiducialModel:
                 s = np.linspace(0, 1, n)[:, None]
                 out.append(np.asarray(t.p0_mm) + s * np.subtract(t.p1_mm, t.p0_mm))
             else:
-                z = np.linspace(*t.z_range_mm, n)
+                z = np.linspace(t.z_range_mm[0], t.z_range_mm[1], n)
                 a = np.radians(t.t0_deg + t.w_deg_per_mm * z)
                 out.append(np.c_[t.radius_mm * np.cos(a), t.radius_mm * np.sin(a), z])
         return out

@@ -67,7 +67,10 @@ def _read_file(p: Path, read, unreadable: list, notes: list):
 
 
 def _scan_dicom_files(paths, source: str, named: bool) -> ImageScan:
-    groups, unreadable, notes, skipped = {}, [], [], 0
+    groups: dict[str, tuple] = {}
+    unreadable: list[UnreadableInput] = []
+    notes: list[str] = []
+    skipped = 0
     for p in paths:
         try:
             read = _read_file(p, lambda p=p: read_dicom_file(p, named or p.suffix.lower() in DICOM_SUFFIXES),
@@ -81,10 +84,10 @@ def _scan_dicom_files(paths, source: str, named: bool) -> ImageScan:
     volumes = []
     for series, slices in sorted(groups.values(), key=lambda g: (g[0].number is None, g[0].number or 0)):
         # One volume per series and orientation; within it, slices ordered along the normal.
-        by_orient = {}
+        by_orient: dict[tuple, list] = {}
         for s in slices:
             n = s.ijk_to_ras[:3, 2] / s.thickness_mm
-            okey = tuple(np.round(np.r_[s.ijk_to_ras[:3, 0] / s.spacing_mm[0], n], 4))
+            okey: tuple[float, ...] = tuple(np.r_[s.ijk_to_ras[:3, 0] / s.spacing_mm[0], n].round(4))
             by_orient.setdefault((okey, s.pixels.shape), []).append(s)
         for (okey, _), group in by_orient.items():
             n = np.array(okey[3:])
@@ -114,7 +117,8 @@ def scan_images(path) -> ImageScan:
         if not files:
             return ImageScan(unreadable=[UnreadableInput(str(p), "empty folder")])
         return _scan_dicom_files(files, str(p), named=False)
-    unreadable, notes = [], []
+    unreadable: list[UnreadableInput] = []
+    notes: list[str] = []
     try:
         with open(p, "rb") as fh:
             head = fh.read(132)

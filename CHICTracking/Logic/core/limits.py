@@ -33,7 +33,7 @@ def check_declared_pixels(count: int, source: str) -> None:
                          MAX_IMAGE_PIXELS)
 
 
-def inflated_size(data: bytes, decompressor, limit: int) -> int:
+def inflated_size(data: bytes | memoryview, decompressor, limit: int) -> int:
     """How many bytes ``data`` inflates to through ``decompressor`` (a fresh ``zlib.decompressobj``
     or ``bz2.BZ2Decompressor``), counted 64 KiB at a time and kept nowhere: ``limit`` + 1 as soon as
     it is past ``limit``. Corrupt data count up to where they fail (the reader then refuses them)."""

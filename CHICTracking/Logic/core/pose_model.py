@@ -229,7 +229,7 @@ def tube_lines(model: FiducialModel):
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         proj = np.eye(3) - d[:, :, None] * d[:, None, :]
         cached = (ends[:, 0], proj, np.einsum("mab,mb->ma", proj, ends[:, 0]))
-        model._chord_lines = cached
+        model._chord_lines = cached   # type: ignore[attr-defined]  # a per-model cache, not a field (eq, repr)
     return cached
 
 

@@ -51,24 +51,20 @@ def thesis_pose(model: FiducialModel, labels: dict, uv) -> ThesisPose:
     ellipse = fit_ellipse(uv[list(labels.values())])
     centre, a, b, phi = ellipse.centre_mm, ellipse.major_mm, ellipse.minor_mm, ellipse.angle_rad
     alpha = np.degrees(np.arccos(np.clip(b / a, -1, 1)))
-    best = None
+    best: tuple[float, float, float, np.ndarray] | None = None
     for eta in (np.degrees(phi) + 90.0, np.degrees(phi) - 90.0):
         r1 = rot_z(np.radians(eta)) @ rot_x(np.radians(alpha))
         m = {n: r1.T @ np.r_[uv[i] - centre, 0.0] for n, i in labels.items()}
         ang = {n: np.degrees(np.arctan2(v[1], v[0])) for n, v in m.items()}
         psi = _circmean_deg([wrap_deg(ang[n] - tubes[n].t0_deg) for n in labels if tubes[n].role == "cruciate"])
-        depths = []
-        for n in labels:
-            t = tubes[n]
-            if t.role == "helix" and t.w_deg_per_mm != 0:
-                z_spot = wrap_deg(ang[n] - psi - t.t0_deg) / t.w_deg_per_mm
-                depths.append(z_spot - m[n][2])
-        depths = np.array(depths)
+        depths = np.array([wrap_deg(ang[n] - psi - tubes[n].t0_deg) / tubes[n].w_deg_per_mm - m[n][2]
+                           for n in labels if tubes[n].role == "helix" and tubes[n].w_deg_per_mm != 0])
         if len(depths) == 0:
             raise ClassificationError("no helix spot: the depth is unobservable")
         spread = float(np.ptp(depths))
         if best is None or spread < best[0]:
             best = (spread, eta, psi, depths)
+    assert best is not None   # each of the two branches sets it or raises
     _, eta, psi, depths = best
     depth = float(depths.mean())
     r = rot_z(np.radians(eta)) @ rot_x(np.radians(alpha)) @ rot_z(np.radians(psi))

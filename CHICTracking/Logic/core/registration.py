@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from enum import StrEnum
 from functools import cache
+from typing import Any
 
 import numpy as np
 from scipy.stats import chi2 as chi2_dist
@@ -100,12 +101,13 @@ class RegistrationResult:
     candidates: int = 0
     timings_ms: dict = field(default_factory=dict)
 
-    def as_dict(self, source: str = "", slice_index=None) -> dict:
+    def as_dict(self, source: str | None = "", slice_index=None) -> dict:
         """One line of ``chic-track register --json`` (docs/design.md §6)."""
         if not self.ok:
             return {"source": source, "slice": slice_index, "ok": False, "error": self.reason,
                     "method": self.method, "fiducial": self.fiducial}
         t = self.thesis
+        assert t is not None and self.rms_residual_mm is not None   # an accepted result has both
         return {"source": source, "slice": slice_index, "ok": True,
                 "matrix": orthonormalize(self.fiducial_to_scanner).tolist(), "spots": self.spots,
                 "rms_residual_mm": round(self.rms_residual_mm, 4), "depth_mm": t.depth_mm,
@@ -196,7 +198,7 @@ class Registrar:
         decides the precision (a tool's tip in F, a target in RAS), or None for the standard
         errors alone."""
         timer = StageTimer()
-        found = {}   # the result's fields as each step gives them: a refusal keeps what came before it
+        found: dict[str, Any] = {}   # the result's fields as each step gives them: a refusal keeps what came before it
         try:
             with timer.stage("detection"):
                 pixels = self._validate(image)
@@ -267,7 +269,7 @@ class Registrar:
             if not acceptable(best):
                 # Hypotheses level by level, best linear fit first; the first whose full fit the
                 # noise explains wins.
-                tried = []
+                tried: list[tuple[np.ndarray, np.ndarray]] = []
                 for level in classify_general(model, uv_all, keep=6):
                     for hyp in level:
                         if any(self._symmetric_labels(hyp, s) for s in tried):

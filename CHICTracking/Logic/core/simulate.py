@@ -17,6 +17,7 @@ with it.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -53,8 +54,8 @@ class SimulationOptions:
     def harder(cls, model: FiducialModel, rng, **overrides) -> SimulationOptions:
         """docs/design.md §4's harder conditions: σ = 100, per-tube gain 55–100 %, three bubbles, two blobs."""
         gains = rng.uniform(0.55, 1.0, len(model.names))
-        opts = dict(sigma=100.0, tube_gain={n: float(g) for n, g in zip(model.names, gains, strict=True)},
-                    bubbles=3, blobs=2)
+        opts: dict[str, Any] = dict(sigma=100.0, bubbles=3, blobs=2,
+                                    tube_gain={n: float(g) for n, g in zip(model.names, gains, strict=True)})
         opts.update(overrides)
         return cls(**opts)
 
@@ -110,7 +111,7 @@ def spot_truth(model: FiducialModel, fiducial_to_scanner, ijk_to_ras) -> dict:
     f2p = invert_rigid(plane_to_scanner(ijk_to_ras)) @ fiducial_to_scanner
     cross = model.intersect_plane(f2p[2, :3], -f2p[2, 3])
     sp = np.linalg.norm(ijk_to_ras[:3, :2], axis=0)
-    out = {}
+    out: dict[str, list[float] | None] = {}
     for k, name in enumerate(model.names):
         if cross.inside[k]:
             p = f2p[:3, :3] @ cross.points[k] + f2p[:3, 3]
@@ -120,7 +121,8 @@ def spot_truth(model: FiducialModel, fiducial_to_scanner, ijk_to_ras) -> dict:
     return out
 
 
-def render_slice(model, fiducial_to_scanner, ijk_to_ras, options: SimulationOptions = None, rng=None) -> np.ndarray:
+def render_slice(model, fiducial_to_scanner, ijk_to_ras, options: SimulationOptions | None = None,
+                 rng=None) -> np.ndarray:
     """The noise-free slice (rows j, columns i) of ``model`` at ``fiducial_to_scanner``."""
     model = FiducialModel.load(model)
     options = options or SimulationOptions()
@@ -201,7 +203,7 @@ def add_rician_noise(pixels, sigma: float, rng) -> np.ndarray:
     return np.hypot(pixels + rng.normal(0, sigma, pixels.shape), rng.normal(0, sigma, pixels.shape))
 
 
-def simulate_slice(model, fiducial_to_scanner, ijk_to_ras, options: SimulationOptions = None, rng=None,
+def simulate_slice(model, fiducial_to_scanner, ijk_to_ras, options: SimulationOptions | None = None, rng=None,
                    source: str = "simulated") -> SliceImage:
     """A noisy simulated slice (see :func:`render_slice`) as a :class:`SliceImage`."""
     options = options or SimulationOptions()

@@ -62,7 +62,7 @@ def detect_spots(pixels, spacing_mm, tube_diameter_mm: float, roi=None, k_sigma:
     # Merge maxima closer than 0.8 diameter: one tube, split by a bubble or by noise.
     pos = np.c_[ii * si, jj * sj]
     close = np.linalg.norm(pos[:, None] - pos[None], axis=-1) <= 0.8 * tube_diameter_mm
-    keep = []
+    keep: list[int] = []
     for n in range(len(ii)):
         if not close[n, keep].any():
             keep.append(n)

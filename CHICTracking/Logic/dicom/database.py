@@ -64,7 +64,10 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import numpy as np
 
 from ..core.errors import CHICTrackingError
 
@@ -346,7 +349,7 @@ class FrameRecord:
     frame: int
     rows: int
     columns: int
-    ijk_to_ras: Sequence[Sequence[float]]   # 4x4, mm, scanner RAS
+    ijk_to_ras: np.ndarray | Sequence[Sequence[float]]   # 4x4, mm, scanner RAS
 
 
 @dataclass(frozen=True)
@@ -356,7 +359,7 @@ class CorrectionRecord:
     gate (``reason``)."""
     recipient: str
     device_name: str
-    matrix: Sequence[Sequence[float]]
+    matrix: np.ndarray | Sequence[Sequence[float]]
     delivered: bool
     reason: str = ""
 
@@ -545,13 +548,20 @@ class TrackingDB:
         return self._write(write)
 
 
-def _geometry(frame: FrameRecord) -> str:
+def _geometry(frame: FrameRecord) -> str | None:
     return _json([list(map(float, r)) for r in frame.ijk_to_ras])
+
+
+def _inserted_id(cursor: sqlite3.Cursor) -> int:
+    """The id of the row an INSERT just wrote (typed Optional by sqlite3: None before any INSERT)."""
+    row_id = cursor.lastrowid
+    assert row_id is not None
+    return row_id
 
 
 def _insert_result(c: sqlite3.Connection, image_id: int, result: dict, crop, status) -> int:
     committed = utc_now()
-    return c.execute(
+    return _inserted_id(c.execute(
         "INSERT INTO results(image_id, ok, reason, matrix, rms_residual_mm, spots,"
         " spot_positions_ras, depth_mm, centre_mm, elevation_deg, direction_deg, twist_deg,"
         " method, fiducial, timings_ms, crop, status, committed, committed_unix,"
@@ -566,15 +576,15 @@ def _insert_result(c: sqlite3.Connection, image_id: int, result: dict, crop, sta
          _json(list(crop) if crop is not None else None), _json(status),
          committed.iso, committed.unix, result.get("target_error_mm"),
          _json(result.get("target_error_axes_mm")), _json(result.get("standard_errors")),
-         _text(result.get("hint")), _text(result.get("reacquired")))).lastrowid
+         _text(result.get("hint")), _text(result.get("reacquired")))))
 
 
 def _insert_correction(c: sqlite3.Connection, result_id: int | None, correction: CorrectionRecord) -> int:
-    return c.execute(
+    return _inserted_id(c.execute(
         "INSERT INTO corrections(result_id, recipient, device_name, matrix, sent, delivered, reason)"
         " VALUES (?,?,?,?,?,?,?)",
         (result_id, correction.recipient, correction.device_name, _json(correction.matrix), utc_now().iso,
-         int(correction.delivered), correction.reason)).lastrowid
+         int(correction.delivered), correction.reason)))
 
 
 def _text(value) -> str | None:

@@ -348,6 +348,7 @@ class Intake:
                                     f"cannot process data set: {one_line(exc, REASON_MAX_CHARS)}",
                                     "cannot process the data set")
         if outcome.ok and not outcome.duplicate and self.on_stored is not None:
+            assert reservation is not None   # reserved before the data set was parsed
             reservation.release(reservation.nbytes - sum(s.pixels.nbytes for s in outcome.slices))
             outcome.reservation = reservation
             self.on_stored(outcome)
@@ -359,13 +360,13 @@ class Intake:
         else:
             log.warning("refused %s (%s) from %s: %s %s", sop_uid, sop_class, sender,
                         outcome.status.hex, outcome.reason)
-            refusal = IntakeRefusal(received.unix, sender, sop_uid, sop_class, outcome.status, outcome.reason)
+            record = IntakeRefusal(received.unix, sender, sop_uid, sop_class, outcome.status, outcome.reason)
             try:
-                self.db.add_refusal(self.session_id, refusal)
+                self.db.add_refusal(self.session_id, record)
             except sqlite3.Error:
                 log.exception("could not record the refusal")
             if self.on_refused is not None:
-                self.on_refused(refusal)
+                self.on_refused(record)
         return outcome
 
     def _reserve(self, nbytes: int) -> Reservation:

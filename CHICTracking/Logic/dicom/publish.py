@@ -40,6 +40,7 @@ def corrections_of(output: TrackingOutput, published, robot) -> list[CorrectionR
     if verdict is not None and (verdict.ok or output.robot_ok):
         # plain robots get the correction, BRP robots the pose it was computed from (NPOS: the
         # fused or predicted pose when the loop has one, ``TrackingOutput.acting_pose``)
+        assert output.correction is not None   # what the robot gates judged
         sent = output.correction.matrix if robot.sends == "Correction" else output.acting_pose
         host, port = robot.address
         records.append(CorrectionRecord(f"robot {host}:{port} ({robot.protocol})", robot.sends,

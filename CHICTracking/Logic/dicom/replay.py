@@ -126,7 +126,7 @@ class ReplayReport:
     def refusals(self) -> dict[tuple[str, int], int]:
         """The refused images by the verdict (error name) and code the server gave them."""
         return dict(Counter((image.answer.verdict, image.answer.code) for image in self.images
-                            if image.outcome is Outcome.REFUSED))
+                            if image.outcome is Outcome.REFUSED and image.answer is not None))   # refused: answered
 
 
 def send_offsets(times, speed: float, max_gap_s: float) -> list[float]:

@@ -20,7 +20,7 @@ from ..tracking.pipeline import TrackingOutput
 class ResultRecord:
     """What ``TrackingDB.add_result`` stores of one tracked slice (see the module docstring)."""
     line: dict
-    crop: tuple | None
+    crop: list | None   # PixelBox.as_bounds: [i0, i1, j0, j1]
     status: dict
 
 

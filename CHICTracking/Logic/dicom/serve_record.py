@@ -21,6 +21,7 @@ import collections
 import logging
 import threading
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
@@ -30,14 +31,18 @@ from .database import FrameRecord, Instant, ServedSlice, TrackingDB
 from .publish import corrections_of
 from .result_record import result_record
 
+if TYPE_CHECKING:
+    from ..igtl.tracking_server import ImageStream, Published
+    from ..tracking.pipeline import TrackingOutput
+
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class _Tracked:
     """One slice as the tracker handed it over: its `TrackingOutput`, the `Published`, its geometry."""
-    output: object
-    published: object
+    output: TrackingOutput
+    published: Published
     frame: FrameRecord
 
 
@@ -73,7 +78,7 @@ class SliceStore:
 
     def _served(self, tracked: _Tracked) -> ServedSlice:
         output, published = tracked.output, tracked.published
-        stream = output.stream   # an igtl.tracking_server.ImageStream
+        stream = cast("ImageStream", output.stream)   # the key TrackingServer tracks a slice under
         record = result_record(output, None, None, published)
         return ServedSlice(stream.device_name, stream.peer, Instant.at(output.received_time),
                            Instant.at(output.acquired_time).iso, tracked.frame, record.line, record.crop,

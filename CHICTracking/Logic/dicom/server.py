@@ -44,7 +44,7 @@ from pathlib import Path
 
 from pydicom.dataset import Dataset
 from pynetdicom import AE, ALL_TRANSFER_SYNTAXES, AllStoragePresentationContexts, evt
-from pynetdicom.sop_class import Verification
+from pynetdicom.sop_class import Verification  # type: ignore[attr-defined]  # made at import
 
 from ..core.errors import ConfigurationError
 from ..igtl.audit import REFUSED, AuditTrail
@@ -58,7 +58,7 @@ from .intake import Intake, StoreStatus
 from .memory_budget import DEFAULT_BUDGET_BYTES, MIB, MemoryBudget
 from .peer_policy import AssociationPolicy
 from .publish import IGTLPublisher
-from .tls import start_scp
+from .tls import _AssociationServer, start_scp
 from .worker import TrackingWorker
 
 log = logging.getLogger(__name__)
@@ -123,7 +123,7 @@ class DicomServer:
                              budget=self.budget, memory_wait_s=memory_wait_s)
         self.watcher = FolderWatcher(watch_dir, self.intake) if watch_dir else None
         self._acse_timeout_s = acse_timeout_s
-        self._server = None
+        self._server: _AssociationServer | None = None
         self._igtl_started = False
         self._open_associations: set[int] = set()   # accepted and not ended: their end gets a line
 
@@ -210,6 +210,7 @@ class DicomServer:
         ae.maximum_associations = _UNSHARED
         ae.maximum_pdu_size = 1 << 20  # large PDUs cut per-PDU overhead; bounded per association
         for context in AllStoragePresentationContexts:
+            assert context.abstract_syntax is not None   # each storage context names its SOP class
             ae.add_supported_context(context.abstract_syntax, ALL_TRANSFER_SYNTAXES)
         ae.add_supported_context(Verification)
         handlers = [(evt.EVT_REQUESTED, self._on_requested), (evt.EVT_C_STORE, self._on_store),
@@ -237,7 +238,7 @@ class DicomServer:
         if drain_s > 0 and not self.worker.wait_idle(drain_s):
             log.warning("stopping with images still untracked; they are tracked at the next start")
         self.worker.stop()
-        if self._igtl_started:
+        if self._igtl_started and self.tracking_server is not None:
             self.tracking_server.stop()
         self._audit_store.close()
         self.db.end_session(self.session_id)

@@ -20,7 +20,9 @@ import socket
 import socketserver
 import ssl
 import threading
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from pynetdicom import evt
 from pynetdicom.transport import ThreadedAssociationServer
@@ -52,7 +54,7 @@ class _AssociationServer(ThreadedAssociationServer):
     TLS handshake runs on the association's thread."""
 
     handshake_timeout_s = 10.0
-    on_refused = None
+    on_refused: Callable[[Any, str], None] | None = None   # start_scp sets it and admission
     admission: HostAdmission | None = None
     # the listen backlog (socketserver's default: 5): a burst of connections to be refused must
     # not leave the scanner's in the kernel, waiting for a SYN retry
@@ -70,17 +72,20 @@ class _AssociationServer(ThreadedAssociationServer):
         self.bind(evt.EVT_CONN_OPEN, self._on_conn_open)
 
     def get_request(self):
+        assert self.socket is not None   # accepting: the server is bound
         return self.socket.accept()
 
     def verify_request(self, request, client_address) -> bool:
         # on the accept thread: False closes the socket (socketserver's shutdown_request)
         host = client_address[0]
+        admission = self.admission
+        assert admission is not None   # set by start_scp before the server serves
         with self._lock:
-            reason = self.admission.refusal(host, lambda: self._held(host))
+            reason = admission.refusal(host, lambda: self._held(host))
             if reason is None:
                 self._pending[host] += 1
         if reason is not None:
-            self.admission.refused_connection(host, reason)
+            admission.refused_connection(host, reason)
         return reason is None
 
     def _held(self, host: str) -> int:
@@ -120,6 +125,7 @@ class _AssociationServer(ThreadedAssociationServer):
     def _handshake(self, request, client_address):
         """The TLS socket once its handshake is done, or None (closed, reported) if it failed."""
         request.settimeout(self.handshake_timeout_s)
+        assert self.ssl_context is not None   # a handshake only on a TLS server
         request = self.ssl_context.wrap_socket(request, server_side=True, do_handshake_on_connect=False)
         with self._lock:
             self._handshaking.add(request)
@@ -130,6 +136,7 @@ class _AssociationServer(ThreadedAssociationServer):
         except OSError as exc:   # ssl.SSLError too
             request.close()
             try:
+                assert self.on_refused is not None   # set by start_scp
                 self.on_refused(client_address, f"TLS handshake failed: {exc}")
             except Exception:
                 log.exception("%s: refusal handler failed", client_address)
@@ -155,7 +162,7 @@ class _AssociationServer(ThreadedAssociationServer):
 
 
 def start_scp(ae, address, evt_handlers, ssl_context: ssl.SSLContext | None, on_refused,
-              admission: HostAdmission, handshake_timeout_s: float = 10.0):
+              admission: HostAdmission, handshake_timeout_s: float = 10.0) -> _AssociationServer:
     """Start `ae` as an SCP on `address` in a background thread, as ``AE.start_server(block=False)``
     does, with `admission` on accept and the handshake above when `ssl_context` is given. Returns
     the server (``shutdown()`` stops it; ``server_address`` is where it listens)."""

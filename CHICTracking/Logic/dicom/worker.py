@@ -90,10 +90,12 @@ class TrackingWorker:
     def submit(self, outcome: IntakeOutcome) -> None:
         """Hand over the freshly committed frames of a stored instance (``Intake``'s ``on_stored``),
         with their ``reservation``, which is released once each frame is tracked or dropped."""
+        reservation = outcome.reservation
+        assert reservation is not None   # Intake reserves a stored instance's frames before on_stored
         self.submitted += len(outcome.image_ids)
         with self._cache_lock:
             for image_id, image in zip(outcome.image_ids, outcome.slices, strict=True):
-                self._cache[image_id] = _Cached(image, outcome.acquired_unix, outcome.reservation, image.pixels.nbytes)
+                self._cache[image_id] = _Cached(image, outcome.acquired_unix, reservation, image.pixels.nbytes)
         self._idle.clear()
         self._wake.set()
 

@@ -391,12 +391,12 @@ class BRPProcedure:
             pending = p.pending.name if p.pending is not None else "CURRENT_STATUS"
             return ProcedureState(p.phase, pending, Wait.ROBOT)
         step, wait = self._wanted()
-        phase = _PHASE_OF.get(step, step)
+        phase = None if step is None else _PHASE_OF.get(step, step)
         if self._block is not None and (phase == self._block.phase or self._block.wait is Wait.STATE_UNKNOWN):
             return ProcedureState(p.phase, self._block.phase, self._block.wait, self._block.detail)
         if wait is not None:
             return ProcedureState(p.phase, step, wait)
-        if step is None:
+        if step is None or phase is None:
             return ProcedureState(p.phase, None, None)
         if not self._approved_for(phase):
             return ProcedureState(p.phase, phase, Wait.APPROVAL)
@@ -422,6 +422,7 @@ class BRPProcedure:
         state = self.state(now)
         if state.wait is Wait.NOT_READY:
             if self._not_ready is None or self._not_ready.step != state.step:
+                assert state.step is not None   # NOT_READY names the step it holds
                 self._waiting(state.step, now, state.detail)   # a hold counts toward the ready timeout
             self._check_ready_timeout(now)
         if state.wait is not None or state.step is None:
@@ -484,7 +485,7 @@ class BRPProcedure:
         if state.wait is Wait.ROBOT:
             return Decision(command, False, f"{state.step} is still awaiting the robot; {command} must wait")
         step, _ = self._wanted()
-        phase = _PHASE_OF.get(step, step)
+        phase = None if step is None else _PHASE_OF.get(step, step)
         if phase != command.value:
             awaited = f"the next step is {phase}" if phase else "no phase is to be commanded now"
             return Decision(command, False, f"not awaiting {command}: robot in {p.phase}, {awaited}")

@@ -428,6 +428,7 @@ class BRPNavigation:
         p = self.pending
         if p is None or p.kind != "transfer" or name != f"ACK_{p.ident}" or p.acked is not None:
             return []
+        assert p.matrix is not None   # a transfer carries its matrix
         if not np.allclose(message.matrix, p.matrix, atol=ECHO_TOLERANCE):
             return self._fault(f"ACK_{p.ident} does not echo {p.name}_{p.ident}")
         p.acked, p.deadline = now, now + self.timeouts.completion_s
@@ -445,7 +446,7 @@ class BRPNavigation:
             return []   # the robot's state, reported on its own or before it took the command
         if message.code != StatusCode.OK:
             return self._refuse(p.name, message.code, message.status_string)
-        events = [] if self.phase == p.name else [PhaseEntered(p.name)]
+        events: list = [] if self.phase == p.name else [PhaseEntered(p.name)]
         self.phase = p.name
         if not p.completes:
             self.pending = None
@@ -467,7 +468,7 @@ class BRPNavigation:
                 return self._refuse(p.name, code, message.status_string)
             (self.completed if p.kind == "command" else self.transferred).add(p.name)
             self.stats.handshake_s[p.name] = now - p.sent
-            events = [Completed(p.name, now - p.sent, message.status_string)]
+            events: list = [Completed(p.name, now - p.sent, message.status_string)]
             if p.name in HALT_PHASES:
                 events.append(Halted(p.name, message.status_string))
             return events
@@ -496,7 +497,7 @@ class BRPNavigation:
     # -- time --------------------------------------------------------------------------------------
     def tick(self, now: float) -> list:
         """Events for what timed out by `now`."""
-        events = []
+        events: list = []
         for name, sent in list(self._npos.items()):
             if now - sent > self.timeouts.npos_ack_s:
                 del self._npos[name]

@@ -179,13 +179,14 @@ class ImageMessage(pyigtl.ImageMessage):
     centres to world mm (columns = axis direction x spacing, column 3 = voxel (0,0,0) centre).
     `world_coordinate_system` is "ras" (default here) or "lps"; received LPS is converted to RAS.
     """
+    ijk_to_world_matrix: np.ndarray   # pyigtl's attribute, always a float array here
 
     def __init__(self, image=None, ijk_to_world_matrix=None, world_coordinate_system="ras",
                  timestamp=None, device_name=None):
         super().__init__(image=image, ijk_to_world_matrix=ijk_to_world_matrix,
                          world_coordinate_system=world_coordinate_system,
                          timestamp=timestamp, device_name=device_name)
-        self.ijk_to_world_matrix = np.asarray(self.ijk_to_world_matrix, dtype=float)
+        self.ijk_to_world_matrix = np.asarray(self.ijk_to_world_matrix, dtype=np.float64)
 
     def _size_ijk(self):
         shape = self.image.shape

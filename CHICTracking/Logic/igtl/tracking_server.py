@@ -84,7 +84,8 @@ from ..core.errors import ConfigurationError
 from ..core.transforms import orthonormalize
 from ..tracking.pipeline import TrackingOutput, TrackingPipeline
 from ..tracking.pose_fusion import FUSED_NAME
-from ..tracking.status import VERDICT_CODES, StatusCode
+from ..tracking.scan_plane import ScanPlaneFollower
+from ..tracking.status import VERDICT_CODES, StatusCode, Verdict
 from .access import PeerRoles, TargetOwner
 from .audit import ACCEPTED, EVICTED, REFUSED, RELEASED, SENT, AuditTrail, peer_text
 from .brp_procedure import OperatorCommand
@@ -178,12 +179,12 @@ class TrackingServer:
         self.slice_observers: list = []
         self.on_untracked = None
         self.on_link_state = None
-        self.scan_plane = None   # a tracking.scan_plane.ScanPlaneFollower: PLANE_0 to the image's sender
+        self.scan_plane: ScanPlaneFollower | None = None   # PLANE_0 to the image's sender
         self._image_senders: set[int] = set()   # connections that sent an IMAGE (I/O thread only)
-        self._mailbox = None
+        self._mailbox: tuple | None = None   # (image, received_time, acquired, ImageStream): the newest only
         self._cond = threading.Condition()
         self._stop = False
-        self._link = None   # the last robot link state, told to every client that connects later
+        self._link: LinkState | None = None   # the last robot link state, told to every client that connects later
         self._robot_stopped = False
         self._refusal_log = LogThrottle()   # a line a minute per verdict and per robot refusal kind
         self.server = IGTLServer(host, port, on_message=self._received, on_connect=self._connected,
@@ -270,7 +271,7 @@ class TrackingServer:
         self.stats.not_permitted += 1
         image = message.message_type == "IMAGE"
         # an IMAGE's answer carries its stamp, as every image's CHICStatus does: its sender pairs them
-        self._status_to(conn, VERDICT_CODES["NOT_PERMITTED"], "NOT_PERMITTED", reason,
+        self._status_to(conn, VERDICT_CODES[Verdict.NOT_PERMITTED], "NOT_PERMITTED", reason,
                         timestamp=(message.timestamp or None) if image else None)
         action = "image" if image else _REFUSED_ACTIONS.get(message.device_name, "message")
         self.audit.record(action, REFUSED, conn.peer, message.device_name, f"NOT_PERMITTED: {reason}")
@@ -282,7 +283,7 @@ class TrackingServer:
         if conn.peer[0] not in self.roles.operators:
             self.stats.not_permitted += 1
             reason = f"{conn.peer[0]} has no operator role ({_ROLE_OPTIONS['operator']})"
-            self._answer_operator(conn, VERDICT_CODES["NOT_PERMITTED"], "NOT_PERMITTED", reason)
+            self._answer_operator(conn, VERDICT_CODES[Verdict.NOT_PERMITTED], "NOT_PERMITTED", reason)
             self.audit.record("operator", REFUSED, conn.peer, message.string.strip()[:40], f"NOT_PERMITTED: {reason}")
             return
         try:
@@ -332,7 +333,7 @@ class TrackingServer:
             return
         owner = self._owner.name or "nobody"
         reason = f"not the target owner (owner: {owner})"
-        self._status_to(conn, VERDICT_CODES["TARGET_OWNED"], "TARGET_OWNED", reason)
+        self._status_to(conn, VERDICT_CODES[Verdict.TARGET_OWNED], "TARGET_OWNED", reason)
         self.audit.record("release", REFUSED, conn.peer, "RELEASE_TARGET", f"TARGET_OWNED: {reason}")
 
     def _owner_status(self) -> StatusMessage:
@@ -427,8 +428,9 @@ class TrackingServer:
                     self._cond.wait()
                 if self._stop:
                     return
-                image, received_time, acquired, stream = self._mailbox
-                self._mailbox = None
+                mailbox, self._mailbox = self._mailbox, None
+            assert mailbox is not None   # woken with an image, not to stop
+            image, received_time, acquired, stream = mailbox
             try:
                 self._track(image, received_time, acquired, stream)
             except Exception:  # the server must outlive any one slice
@@ -467,6 +469,7 @@ class TrackingServer:
         """The scan plane after this slice, to the connection that sent its image: TRANSFORM PLANE_0
         when the plane moves, and STATUS CHICScanPlane (1 followed, 13 held) with the reason.
         Returns the `PlaneDecision`."""
+        assert self.scan_plane is not None   # sent only when the plane follows
         decision = self.scan_plane.update(output, self.pipeline.target)
         conn = self.server.connections.get(stream.connection)
         if conn is None:
@@ -509,6 +512,7 @@ class TrackingServer:
         clients = self.server.client_count()
         robot_verdict = None
         text = output.status_text
+        name: str   # the verdict, or the refusing robot gate's name (below)
         code, name = output.status_code, output.status_name
         if self.robot is not None:
             robot_verdict = self.robot.offer(output)
@@ -534,6 +538,7 @@ class TrackingServer:
         # plain robots get the correction, BRP robots the measured pose (NPOS): both were computed
         # against the target of the peer named here
         sent = output.correction
+        assert self.robot is not None   # a send to the robot happened
         self.audit.record("correction", SENT, self.robot.address, self.robot.sends,
                           f"{sent.distance_mm:.2f} mm, {sent.angle_deg:.2f} deg toward the target of "
                           f"{self._target_source or 'nobody'}; {verdict.reason}")

@@ -405,8 +405,8 @@ class IGTLServer:
         self._on_disconnect = on_disconnect or (lambda c: None)
         self._own_io = io is None
         self.io = io or IOLoop("igtl-server")
-        self._listener = None
-        self._accept_task = None
+        self._listener: socket.socket | None = None   # from start() until stop()
+        self._accept_task: asyncio.Task | None = None
         self._pending: set[socket.socket] = set()
         self.connections: dict[int, Connection] = {}
         self.accepted = 0
@@ -425,16 +425,18 @@ class IGTLServer:
         log.debug("OpenIGTLink server listening on %s:%d", self.host, self.port)   # the command prints its banner
         return self.port
 
-    async def _start_accepting(self):
+    async def _start_accepting(self) -> asyncio.Task:
         return asyncio.ensure_future(self._accept_loop())
 
     async def _accept_loop(self):
         # our own accept loop, not asyncio.start_server: a socket accepted here is always either
         # wrapped in a Connection or closed, also when the server stops in between
         loop = asyncio.get_running_loop()
+        listener = self._listener
+        assert listener is not None   # started by start(), after the listener is set
         while not self._stopping:
             try:
-                sock, peer = await loop.sock_accept(self._listener)
+                sock, peer = await loop.sock_accept(listener)
             except asyncio.CancelledError:
                 return
             except OSError as exc:
@@ -561,6 +563,7 @@ class IGTLServer:
         """Stop accepting, give every client's queue up to `flush_s` s to go out, close them all."""
         async def shutdown():
             self._stopping = True
+            assert self._accept_task is not None and self._listener is not None   # run only when started
             self._accept_task.cancel()
             await asyncio.gather(self._accept_task, return_exceptions=True)
             self._listener.close()
@@ -597,11 +600,11 @@ class IGTLClient:
         self._own_io = io is None
         self.io = io or IOLoop("igtl-client")
         self._conn: Connection | None = None
-        self._target = None
+        self._target: tuple[str, int] | None = None   # set by connect()
         self._state = "disconnected"
         self._closing = False
         self._connected = threading.Event()
-        self._retry_task = None
+        self._retry_task: asyncio.Future | None = None
 
     @property
     def state(self) -> str:
@@ -642,6 +645,7 @@ class IGTLClient:
         return self._connected.wait(timeout)
 
     async def _open(self, timeout):
+        assert self._target is not None   # opened only after connect() named the peer
         self._set_state("connecting", f"{self._target[0]}:{self._target[1]}")
         reader, writer = await asyncio.wait_for(asyncio.open_connection(*self._target, limit=_READ_BUFFER), timeout)
         self._conn = Connection(reader, writer, self.limits, self._received, self._lost)
@@ -664,7 +668,7 @@ class IGTLClient:
                 self.dropped_in += 1
                 _warn_counted(self.dropped_in, "receive queue full, oldest dropped", conn.peer)
 
-    def _lost(self, conn):
+    def _lost(self, conn: Connection):
         if conn is not self._conn:
             return
         self._conn = None

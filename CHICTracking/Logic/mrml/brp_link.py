@@ -52,7 +52,7 @@ class BRPConnection:
         self.settings = settings or BRPSettings()
         self.session: BRPSession | None = None
         self._lock = threading.Lock()
-        self._link_states = collections.deque(maxlen=64)
+        self._link_states: collections.deque[LinkState] = collections.deque(maxlen=64)
         self._poses: dict = {}
 
     def connect(self, host: str, port: int, outgoing_nodes=(), server: bool = False) -> None:

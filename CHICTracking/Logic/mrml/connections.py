@@ -109,7 +109,7 @@ class _ServerTransport:
     def __init__(self, host, port):
         from ..igtl.transport import IGTLServer
 
-        self._received = collections.deque(maxlen=RECEIVE_QUEUE)
+        self._received: collections.deque[tuple] = collections.deque(maxlen=RECEIVE_QUEUE)   # (received, peer)
         self._lock = threading.Lock()
         self._server = IGTLServer(host, port, on_message=self._on_message)
         self.port = self._server.start()
@@ -166,9 +166,9 @@ class BridgedConnection:
     def __init__(self, scene, name: str):
         self.scene = scene
         self.name = name
-        self._transport = None
-        self._observations = []
-        self._dirty = set()
+        self._transport: _ServerTransport | _ClientTransport | None = None
+        self._observations: list[tuple] = []   # (node, observer tag)
+        self._dirty: set[str] = set()          # node IDs
         self.accept_transform = lambda device_name, peer: peer
 
     def connect(self, host: str, port: int, outgoing_nodes=(), server: bool = False) -> None:
@@ -223,16 +223,18 @@ class BridgedConnection:
     def _send(self, node):
         from ..igtl.messages import StatusMessage, TransformMessage, wire_device_name
 
+        transport = self._transport
+        assert transport is not None   # poll sends only when connected
         name = wire_device_name(node.GetName())   # as OpenIGTLinkIF would send it
         stamp = node.GetAttribute(IMAGE_TIME_ATTRIBUTE)
         stamp = float(stamp) if stamp else time.time()
         if node.IsA("vtkMRMLLinearTransformNode"):
-            self._transport.send(TransformMessage(world_matrix(node), device_name=name, timestamp=stamp))
+            transport.send(TransformMessage(world_matrix(node), device_name=name, timestamp=stamp))
         elif node.IsA("vtkMRMLTextNode"):
-            self._transport.send(StatusMessage(code=int(node.GetAttribute(STATUS_CODE_ATTRIBUTE) or 1),
-                                               error_name=node.GetAttribute(STATUS_NAME_ATTRIBUTE) or "",
-                                               status_string=node.GetText() or "", device_name=name,
-                                               timestamp=stamp))
+            transport.send(StatusMessage(code=int(node.GetAttribute(STATUS_CODE_ATTRIBUTE) or 1),
+                                         error_name=node.GetAttribute(STATUS_NAME_ATTRIBUTE) or "",
+                                         status_string=node.GetText() or "", device_name=name,
+                                         timestamp=stamp))
 
     def _import(self, received, peer):
         from ..igtl.messages import ImageMessage, TransformMessage, slice_from_image_message

@@ -158,6 +158,7 @@ class TrajectoryPlanner:
 
     # ------------------------------------------------------------------ the plan
     def _update(self, write: bool) -> None:
+        assert self._nodes is not None   # called while a plan's nodes are set
         target_points, entry_points, track_node, target_node = self._nodes
         target, entry = _first_point(target_points), _first_point(entry_points)
         missing = [node.GetName() for node, point in ((target_points, target), (entry_points, entry)) if point is None]
@@ -190,6 +191,7 @@ class TrajectoryPlanner:
 
     def _refresh_error(self, state: PlanState) -> None:
         """The predicted error at the planned target for the track node's pose now, and the models."""
+        assert self._nodes is not None and state.planned is not None   # called while a plan is shown
         track_node = self._nodes[2]
         line = state.planned.trajectory
         covariance = self._covariance_of(track_node)

@@ -14,6 +14,8 @@ there (the application); headless, the nodes alone are kept.
 """
 from __future__ import annotations
 
+from typing import Any
+
 import slicer
 import vtk
 
@@ -25,7 +27,7 @@ CHART_NAME = "CHICTracking plot"   # the session table is "CHICTracking session"
 MAX_ROWS = 600   # 2.5 minutes at 4 images a second
 TIME_COLUMN = "time_s"
 # (column, series name, colour): what each line shows
-SERIES = (
+SERIES: tuple[tuple[str, str, tuple[float, float, float]], ...] = (
     ("depth_mm", "depth (mm)", (0.85, 0.2, 0.2)),
     ("elevation_deg", "elevation (deg)", (0.2, 0.5, 0.9)),
     ("direction_deg", "direction (deg)", (0.2, 0.7, 0.3)),
@@ -53,7 +55,8 @@ class SessionPlot:
     def __init__(self, scene, max_rows: int = MAX_ROWS):
         self.scene = scene
         self.max_rows = int(max_rows)
-        self._table = self._chart = None
+        self._table: Any = None   # vtkMRMLTableNode, vtkMRMLPlotChartNode (VTK has no type information)
+        self._chart: Any = None
         self._start_s = None   # time of the first row plotted (s since the epoch)
 
     @property

@@ -115,8 +115,11 @@ def entry_from_history(row: dict) -> SessionEntry:
                                   direction_deg=_nan_if_none(row.get("direction_deg")),
                                   twist_deg=_nan_if_none(row.get("twist_deg")))
     time_s = _time_s(row.get("acquisition_time"))
+    if time_s is None:
+        time_s = _time_s(row["received"])
+    assert time_s is not None   # every row has the time it was received
     return SessionEntry(
-        time_s=time_s if time_s is not None else _time_s(row["received"]),
+        time_s=time_s,
         frame=int(row["frame"]), source=row.get("source") or "", ok=accepted, reason=reason,
         spots=int(row.get("spots") or 0), rms_residual_mm=_nan_if_none(row.get("rms_residual_mm")),
         thesis=thesis, pose=pose, standard_errors=row.get("standard_errors"))

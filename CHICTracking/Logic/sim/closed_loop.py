@@ -138,6 +138,7 @@ def run_closed_loop(scenario: LoopScenario, seed: int = 0, motion: MotionModel |
                                   received_time=t, acquired_time=t, stream=STREAM)
         fused = output.fused
         if output.robot_ok:
+            assert output.correction is not None   # robot_ok: a correction passed the robot gates
             robot = robot @ motion.execute(output.correction.matrix, robot_rng)
             pipeline.motion.correction_sent(t, now=clock.now)
             pipeline.motion.position(robot, now=clock.now)

@@ -211,8 +211,8 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
     # a simulation: nobody approves the BRP phases, so they are paced automatically (and it says so)
     link = RobotLinkSpec(protocol, "127.0.0.1", robot.port, BRPSettings(pace=Pace.AUTO))
     lock = threading.Lock()
-    scanner_holder = {}
-    server_holder = {}
+    scanner_holder: dict[str, ScannerSim] = {}
+    server_holder: dict[str, TrackingServer] = {}
     rows = [0]
     converged_at = [None]   # the acquisition time the truth first came within the convergence limits
 
@@ -225,6 +225,7 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
         corr = output.correction
         step = None if corr is None else PoseDifference(corr.distance_mm, corr.angle_deg)
         robot_link = server_holder["server"].robot
+        assert robot_link is not None   # the demo's server always has its robot link
         fate = frame_fate(output, verdict, robot_link.sends)
         with lock:
             if err is not None:

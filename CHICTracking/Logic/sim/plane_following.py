@@ -29,7 +29,7 @@ from ..core.simulate import SimulationOptions, standard_geometry
 from ..core.transforms import PoseDifference, exp_so3, invert_rigid, plane_to_scanner, pose_difference, skew
 from ..igtl.messages import TransformMessage
 from ..igtl.tracking_server import TrackingServer
-from ..tracking.pipeline import TrackingPipeline
+from ..tracking.pipeline import TrackingOutput, TrackingPipeline
 from ..tracking.scan_plane import PlaneCandidates, ScanPlaneFollower
 from .demo import demo_poses
 from .scanner_sim import ScannerSim
@@ -109,7 +109,7 @@ def run_plane_following(mode: str, slices: int = 40, travel_mm: float = 40.0, ti
     target = poses.target
     trajectory = AxialTravel(poses.start, travel_mm, tilt_deg)
     pipeline = TrackingPipeline()
-    outputs = []
+    outputs: list[TrackingOutput] = []
     done = threading.Condition()
 
     def on_output(output, verdict):
@@ -133,7 +133,8 @@ def run_plane_following(mode: str, slices: int = 40, travel_mm: float = 40.0, ti
             stamp = scanner.send_frame(s)
             truth = scanner.truth_at(stamp)
             with done:
-                if not done.wait_for(lambda k=k: len(outputs) > k, timeout_s):
+                # B023: the wait ends before the loop moves on
+                if not done.wait_for(lambda: len(outputs) > k, timeout_s):  # noqa: B023
                     raise TimeoutError(f"slice {k} was not tracked within {timeout_s} s")
             output = outputs[k]
             # the next slice is taken in the plane this one yielded
@@ -153,18 +154,19 @@ def run_plane_following(mode: str, slices: int = 40, travel_mm: float = 40.0, ti
                     bounds.append(bound)
                     pose_bounds.append((point_error_sigma_mm(covariance, truth, imaged_in, truth[:3, 3]),
                                         float(np.degrees(np.sqrt(np.trace(covariance[:3, :3]))))))
+            decision = None if follower is None else follower.last_decision
             row = PlaneSlice(k, travel_mm * s, tilt_deg * s, output.status_name, output.status_text, difference,
-                             target_error, bound, "fixed" if follower is None else follower.last_decision.reason)
+                             target_error, bound, "fixed" if decision is None else decision.reason)
             rows.append(row)
             if on_slice is not None:
                 on_slice(row)
     finally:
         scanner.close()
         server.stop(flush_s=0.2)
-    pose_bounds = np.reshape(pose_bounds, (-1, 2))
+    pose_sigmas = np.reshape(pose_bounds, (-1, 2))   # (mm, degrees) per tracked slice
     return PlaneRun(mode, slices, len(errors_mm), _rms(errors_mm), _rms(errors_deg), _rms(target_errors),
-                    _rms(bounds) if predict else None, _rms(pose_bounds[:, 0]) if predict else None,
-                    _rms(pose_bounds[:, 1]) if predict else None, tuple(rows))
+                    _rms(bounds) if predict else None, _rms(pose_sigmas[:, 0]) if predict else None,
+                    _rms(pose_sigmas[:, 1]) if predict else None, tuple(rows))
 
 
 def _wait(predicate, timeout_s: float) -> bool:

@@ -171,8 +171,8 @@ class RobotSim:
         self._lock = threading.Lock()
         self.pose = orthonormalize(np.asarray(initial_pose, dtype=float))
         self.phase = "IDLE"
-        self.calibration = None
-        self.target = None
+        self.calibration: np.ndarray | None = None   # CLB_<id>: ZFrameToScanner
+        self.target: np.ndarray | None = None
         self.moving = False
         self.in_position = False     # at the targeting position of the current target
         self.reached_target = False  # MOVE_TO_TARGET completed, needle not retracted

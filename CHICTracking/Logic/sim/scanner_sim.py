@@ -29,6 +29,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -40,6 +41,12 @@ from ..igtl.transport import IGTLClient
 from ..tracking.scan_plane import plane_geometry
 
 log = logging.getLogger(__name__)
+
+
+class PoseTrajectory(Protocol):
+    """What the scanner images: FiducialToScanner (4x4, mm) at `t` (seconds, or a fraction of a sweep)."""
+
+    def at(self, t: float) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -60,7 +67,7 @@ class Trajectory:
 
 
 class ScannerSim:
-    def __init__(self, host, port, rate_hz=5.0, trajectory: Trajectory | None = None, follow=None,
+    def __init__(self, host, port, rate_hz=5.0, trajectory: PoseTrajectory | None = None, follow=None,
                  geometry=None, options: SimulationOptions | None = None, fiducial="chic",
                  device_name="ScannerSlice", seed=0):
         self.address = (host, int(port))
@@ -75,7 +82,7 @@ class ScannerSim:
         self._rng = np.random.default_rng(seed)
         self._truth_times: list[float] = []
         self._truth_poses: list[np.ndarray] = []
-        self._robot_pose = None
+        self._robot_pose: np.ndarray | None = None   # the followed robot's CURRENT_POSITION
         self._robot_pose_event = threading.Event()
         self.sent = 0
         self.late = 0
@@ -84,7 +91,8 @@ class ScannerSim:
         self._imaging.set()
         # queue_size=0: what the server sends is handled as it arrives (_server_message), nothing is kept
         self.client = IGTLClient(on_message=self._server_message, queue_size=0)
-        self.robot_client = None
+        self.robot_client: IGTLClient | None = None
+        self._follow: tuple[str, int] | None = None   # the robot's (host, port)
         if follow is not None:
             # queue_size=0: only the latest position matters and _robot_message keeps it
             self.robot_client = IGTLClient(on_message=self._robot_message, on_state=self._robot_state,
@@ -118,19 +126,22 @@ class ScannerSim:
             self._robot_pose_event.set()
 
     def _robot_state(self, state, detail):
-        if state == "connected":
+        if state == "connected" and self.robot_client is not None:
             self.robot_client.send(StringMessage("CURRENT_POSITION", device_name="CURRENT_POSITION"))
 
     def connect(self, timeout=5.0):
         self.client.connect(*self.address, timeout=timeout)
         if self.robot_client is not None:
+            assert self._follow is not None   # set with robot_client
             self.robot_client.connect(*self._follow, timeout=timeout)
             if not self._robot_pose_event.wait(timeout):
                 raise ConnectionError("robot sent no CURRENT_POSITION")
 
     def true_pose(self, t: float) -> np.ndarray:
         if self.robot_client is not None:
+            assert self._robot_pose is not None   # connect() waited for the first CURRENT_POSITION
             return self._robot_pose.copy()
+        assert self.trajectory is not None   # no robot to follow: a trajectory (checked at construction)
         return self.trajectory.at(t)
 
     def frame(self, t: float):

@@ -42,8 +42,9 @@ class FusionReset(StrEnum):
     OUTLIER = "χ² outlier"
 
 
-_AFTER_MOTION = {MotionEvent.CORRECTION: FusionReset.CORRECTION, MotionEvent.MOVED: FusionReset.MOVED,
-                 MotionEvent.MOVING: FusionReset.MOVING}
+_AFTER_MOTION: dict[MotionEvent | None, FusionReset] = {
+    MotionEvent.CORRECTION: FusionReset.CORRECTION, MotionEvent.MOVED: FusionReset.MOVED,
+    MotionEvent.MOVING: FusionReset.MOVING}
 
 
 @dataclass(frozen=True)
@@ -113,7 +114,7 @@ def next_estimate(loop: StreamLoop | None, pose, covariance, acquired_time: floa
     if timed.covariance is None:
         return LoopEstimate(None, None, None, None, motion), StreamLoop(None, motion.epoch, timed, False)
     reset = discontinuity
-    if reset is None and (still_epoch is None or loop.fused is None or still_epoch != motion.epoch):
+    if reset is None and (still_epoch is None or loop is None or loop.fused is None or still_epoch != motion.epoch):
         if still_epoch is None:
             reset = FusionReset.FIRST
         elif motion.correction_epoch > still_epoch:
@@ -123,6 +124,7 @@ def next_estimate(loop: StreamLoop | None, pose, covariance, acquired_time: floa
     if reset is not None:
         fused, chi2 = start_fusion(timed.matrix, timed.covariance, acquired_time), None
     else:
+        assert loop is not None and loop.fused is not None   # no reset: the still period's fusion goes on
         update = fuse(loop.fused, timed.matrix, timed.covariance, acquired_time)
         fused, chi2, kept = update.fused, update.chi2, update.kept
         reset = FusionReset.OUTLIER if update.outlier else None

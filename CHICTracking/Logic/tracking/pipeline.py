@@ -74,10 +74,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..core.continuity import ContinuityLimits
-from ..core.correction import Gate, GateVerdict, PoseGates, StepLimits, compute_correction
+from ..core.correction import Correction, Gate, GateVerdict, PoseGates, StepLimits, compute_correction
 from ..core.images import PixelBox
 from ..core.pose_covariance import slice_standard_errors
-from ..core.registration import MAX_TARGET_ERROR_MM, Registrar, precision_verdict
+from ..core.registration import MAX_TARGET_ERROR_MM, Registrar, RegistrationResult, precision_verdict
 from ..core.target_error import PointError, PointFrame, TargetPoint, point_error
 from ..core.thesis_parameters import thesis_parameters
 from ..core.transforms import orthonormalize, pose_difference, require_rigid
@@ -146,13 +146,14 @@ class TrackingOutput:
     fused pose, the prediction); `deadband`: the deadband's verdict on the correction (None: not
     judged). The correction is computed from `acting_pose`.
     """
-    result: object | None
+    result: RegistrationResult | None
     status_text: str
     status_name: Verdict
     pose: np.ndarray | None
-    correction: object | None
+    correction: Correction | None
     robot_ok: bool
-    verdicts: tuple[GateVerdict, ...] = ()
+    # the stages append their verdicts while the output is built up, before it is returned
+    verdicts: list[GateVerdict] = field(default_factory=list)
     received_time: float = 0.0
     acquired_time: float = 0.0
     processing_ms: float = 0.0
@@ -405,12 +406,13 @@ class TrackingPipeline:
             if output.pose is not None:
                 if crop is not None:
                     # centre_mm is measured from pixel (0,0): the full image's, not the crop's
+                    assert output.result is not None   # a pose comes with its result
                     output.result = replace(output.result, thesis=thesis_parameters(output.pose, image.ijk_to_ras))
                 loop = self._estimate(output, stream, known, state, image.ijk_to_ras)
                 output = self._judge(output, target)
                 self._count(output)
             first_reacquisition = self._record(stream, output, loop)
-        if output.result is not None and getattr(output.result, "reacquired", ""):
+        if output.result is not None and getattr(output.result, "reacquired", None):
             # a stream of unrelated slices re-acquires every slice: INFO when continuity is lost
             log.log(logging.INFO if first_reacquisition else logging.DEBUG, "stream %s re-acquired: %s", stream,
                     output.result.reacquired)
@@ -436,6 +438,7 @@ class TrackingPipeline:
         precision = GateVerdict(Gate.PRECISION, True)
         covariance = getattr(result, "covariance", None)
         if covariance is not None:  # another registrar's result keeps the verdict it had
+            assert result is not None and result.standard_errors is not None   # they come with the covariance
             point = self._point_for(target)
             error = None if point is None else point_error(output.pose, covariance, point)
             precision = precision_verdict(result.standard_errors, error, self.config.max_target_error_mm)
@@ -557,6 +560,7 @@ class TrackingPipeline:
         motion = self.motion.state(output.acquired_time)
         if motion.stale:
             since = motion.since_correction_s
+            assert since is not None   # stale: a correction went out
             verdict = GateVerdict(Gate.DEADBAND, False, f"measured before the last correction acted: image acquired "
                                                      f"{abs(since) * 1e3:.0f} ms {'before' if since <= 0 else 'after'} "
                                                      f"it went out (settle {self.motion.settle_s * 1e3:.0f} ms)")

@@ -238,6 +238,7 @@ class ScanPlaneFollower:
     def _wanted(self, f2s, target) -> np.ndarray:
         if self.mode == "transverse":
             return transverse_plane(f2s, self.depth_mm)
+        assert self.candidates is not None   # every mode but transverse has its candidate planes
         point_f = np.zeros(3) if target is None else (invert_rigid(f2s) @ np.r_[np.asarray(target)[:3, 3], 1.0])[:3]
         errors = self.candidates.predicted_error_mm(point_f)
         best = int(np.argmin(errors))

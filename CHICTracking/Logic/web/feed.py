@@ -31,6 +31,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import OrderedDict, deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -72,14 +73,16 @@ class SupervisionFeed:
     def __init__(self, model: FiducialModel, history_size: int = 600, refusal_size: int = 200,
                  frames_kept: int = 8, clock=time.time):
         self.model = model
-        self.counters = lambda: {}
-        self.link = lambda: None
-        self.plane_mode = lambda: None
+        # what the front end it follows tells (follow_tracking_server, follow_dicom_server)
+        self.counters: Callable[[], dict[str, int]] = lambda: {}
+        self.link: Callable[[], dict | None] = lambda: None
+        self.plane_mode: Callable[[], str | None] = lambda: None
         self._clock = clock
         self._lock = threading.Lock()
         # frame -> (image, output, published, observed_time, plane decision, last plane sent)
         self._frames: OrderedDict = OrderedDict()
-        self._plane = None   # the last plane sent: (plane 4x4, the pose it came from, its frame)
+        # the last plane sent: (plane 4x4, the pose it came from, its frame)
+        self._plane: tuple[np.ndarray, np.ndarray | None, int] | None = None
         self._frames_kept = frames_kept
         self._views: OrderedDict = OrderedDict()    # frame -> its view, built on demand
         self._frame = 0

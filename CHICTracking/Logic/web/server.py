@@ -46,9 +46,9 @@ class SupervisionServer:
         self.token = token or (secrets.token_urlsafe(16) if needs_token(host) else None)
         self.heartbeat_s = heartbeat_s
         self._channels = PageChannels()
-        self._server = None
-        self._thread = None
-        self._loop = None
+        self._server: uvicorn.Server | None = None   # from start() until stop()
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
 
     @property
     def url(self) -> str:
@@ -68,29 +68,30 @@ class SupervisionServer:
         app = create_app(self.feed, self._channels, self.token, self.heartbeat_s, page_hosts(self.host, self.port))
         config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off", ws="none",
                                 timeout_graceful_shutdown=1)
-        self._server = uvicorn.Server(config)
-        self._thread = threading.Thread(target=self._run, args=(sock,), name="supervision-web", daemon=True)
-        self._thread.start()
+        server = self._server = uvicorn.Server(config)
+        thread = self._thread = threading.Thread(target=self._run, args=(server, sock), name="supervision-web",
+                                                 daemon=True)
+        thread.start()
         deadline = time.monotonic() + timeout_s
-        while not self._server.started:
-            if not self._thread.is_alive() or time.monotonic() > deadline:
+        while not server.started:
+            if not thread.is_alive() or time.monotonic() > deadline:
                 raise OSError(f"the supervision page did not start on {self.host}:{self.port}")
             time.sleep(0.01)
         log.debug("supervision page on %s", self.url)   # the command prints it once, on stdout
         return self.port
 
-    def _run(self, sock) -> None:
+    def _run(self, server: uvicorn.Server, sock) -> None:
         loop = asyncio.new_event_loop()
         self._loop = loop
         try:
-            loop.run_until_complete(self._server.serve(sockets=[sock]))
+            loop.run_until_complete(server.serve(sockets=[sock]))
         finally:
             loop.close()
             sock.close()
 
     def stop(self) -> None:
         """End every event stream, then the server (its thread is joined, at most a few seconds)."""
-        if self._server is None:
+        if self._server is None or self._thread is None:
             return
         loop = self._loop
         if loop is not None and not loop.is_closed():
