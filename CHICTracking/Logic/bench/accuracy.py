@@ -13,6 +13,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -50,7 +51,8 @@ def _run_set(poses, registrars, draws, rng, step):
     options = SimulationOptions()
     rows = []
     for label, params in poses:
-        truth = pose_from_thesis_parameters(*params, CENTRE, geom)
+        depth, elevation, direction, twist = params
+        truth = pose_from_thesis_parameters(depth, elevation, direction, twist, CENTRE, geom)
         clean = render_slice("chic", truth, geom, options, rng)
         bound = pose_crlb("chic", truth, geom, options)
         for _ in range(draws):
@@ -85,7 +87,7 @@ def _crlb_rms(rows, key):
 
 def _table(title, rows, methods):
     lines = [title, f"{'':10}{'':8}{'mean':>9}{'SD':>9}{'RMS':>9}{'CRLB':>9}{'RMS/CRLB':>9}{'n':>6}"]
-    summary = {}
+    summary: dict[str, dict] = {}
     for m in methods:
         mr = [r for r in rows if r["method"] == m]
         summary[m] = {}
@@ -112,13 +114,14 @@ def _timing(registrars, shape, n, rng):
     start = rng.uniform([-10, 0, 0, -90], [10, 40, 360, 90])
     for k in range(n):
         params = start + k * np.array([0.1, 0.2, 0.5, 0.3])
-        p = pose_from_thesis_parameters(*params, centre, geom)
+        depth, elevation, direction, twist = params
+        p = pose_from_thesis_parameters(depth, elevation, direction, twist, centre, geom)
         images.append(SliceImage(add_rician_noise(render_slice("chic", p, geom, opts, rng), opts.sigma, rng), geom))
     out = {}
     runs = [(name, reg, False) for name, reg in registrars.items()] + [("tracking", registrars["model"], True)]
     for name, reg, track in runs:
         reg.register(images[0])
-        stages = {"detection": [], "classification": [], "pose": [], "total": []}
+        stages: dict[str, list[float]] = {"detection": [], "classification": [], "pose": [], "total": []}
         previous = None
         for im in images:
             r = reg.register(im, previous=previous if track else None)
@@ -179,8 +182,9 @@ def harder_conditions(registrars, n_total, rng, step=lambda: None) -> dict:
     """Registration rate and worst accepted error per harder condition (and all combined), over
     `n_total` random poses split evenly: {condition: {method: {n, ok, bad_ok (accepted yet off by more
     than 1 mm or 2 deg), max_t (mm), max_r (deg), reasons}}}."""
-    out = {cond: {m: {"n": 0, "ok": 0, "bad_ok": 0, "max_t": 0.0, "max_r": 0.0, "reasons": {}} for m in registrars}
-           for cond in HARDER_CONDITIONS}
+    out: dict[str, dict[str, dict[str, Any]]] = {
+        cond: {m: {"n": 0, "ok": 0, "bad_ok": 0, "max_t": 0.0, "max_r": 0.0, "reasons": {}} for m in registrars}
+        for cond in HARDER_CONDITIONS}
     for shot in harder_images(n_total, rng):
         for m, reg in registrars.items():
             r = reg.register(shot.image)
@@ -212,8 +216,9 @@ def target_gates(n_total, rng, step=lambda: None, lever_arms_mm=TARGET_LEVER_ARM
     the gates named "axis/spin" and "point L mm"."""
     points = {arm: TargetPoint((0.0, 0.0, float(arm)), PointFrame.FIDUCIAL) for arm in lever_arms_mm}
     gates = ["axis/spin"] + [f"point {arm:g} mm" for arm in lever_arms_mm]
-    out = {part: {g: {"n": 0, "ok": 0, "wrong": 0, "off_mm": {arm: 0 for arm in lever_arms_mm}} for g in gates}
-           for part in ("all", "all combined")}
+    out: dict[str, dict[str, dict[str, Any]]] = {
+        part: {g: {"n": 0, "ok": 0, "wrong": 0, "off_mm": {arm: 0 for arm in lever_arms_mm}} for g in gates}
+        for part in ("all", "all combined")}
     registrar = Registrar("chic", max_target_error_mm=math.inf)
     for shot in harder_images(n_total, rng):
         r = registrar.register(shot.image, target=points[lever_arms_mm[0]])
@@ -228,6 +233,7 @@ def target_gates(n_total, rng, step=lambda: None, lever_arms_mm=TARGET_LEVER_ARM
         wrong = e["translation"] > 1.0 or e["rotation"] > 2.0
         off = {arm: float(np.linalg.norm((r.fiducial_to_scanner - shot.truth)[:3] @ np.r_[p.position_mm, 1.0]))
                for arm, p in points.items()}
+        assert r.standard_errors is not None   # an accepted result has its standard errors
         verdicts = {"axis/spin": precision_verdict(r.standard_errors, None)}
         for arm, p in points.items():
             verdicts[f"point {arm:g} mm"] = precision_verdict(r.standard_errors,
@@ -305,7 +311,7 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
     sections = options.sections
     rng = np.random.default_rng(options.seed)
     registrars = {m: Registrar("chic", m) for m in ("model", "thesis")}
-    report = {"draws": options.draws}
+    report: dict[str, Any] = {"draws": options.draws}
     text = []
 
     thesis_groups = ([(f"normal {d} mm from end", (-25 + d, 0, 0, 0)) for d in (5, 10, 20, 30, 40)]

@@ -106,8 +106,8 @@ def run_bench(images: int = 60, size: int = 160, crop: bool = True, fiducial: st
     """
     from ..dicom.server import DicomServer
 
-    with tempfile.TemporaryDirectory(prefix="chic-bench-dicom-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="chic-bench-dicom-") as folder:
+        tmp = Path(folder)
         files = write_series(simulated_slices(images, (size, size), fiducial=fiducial), tmp / "in")
         done = threading.Event()
         latencies, commits = [], []

@@ -90,6 +90,7 @@ def _send(tool: str, port: int, files, answers: dict, lock) -> None:
     proc = subprocess.Popen([tool, "-v", "-nh", "-aec", "CHICTRACK", "127.0.0.1", str(port), *map(str, files)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env={**os.environ, "TCP_NODELAY": "1"})
+    assert proc.stdout is not None   # a PIPE
     current = None
     for line in proc.stdout:
         if "Sending file:" in line:
@@ -118,7 +119,8 @@ def run_dicom_memory(options: DicomMemoryOptions, folder, out=None) -> DicomMemo
     server, port = start_dicom_serve(db, folder / "store", "--memory-budget-mb", f"{options.budget_mb:g}")
     try:
         start = memory_mib(server.pid)
-        answers, lock = {}, threading.Lock()
+        answers: dict[str, str] = {}   # path -> the status storescu printed
+        lock = threading.Lock()
         senders = [threading.Thread(target=_send, args=(tool, port, files[k::options.senders], answers, lock))
                    for k in range(options.senders)]
         for sender in senders:

@@ -155,18 +155,21 @@ def _tick(progress, done, total):
 def _figures(name: str, runs: list[LoopRun], after: int = 0) -> CaseFigures:
     """A case's figures over its runs: moves and frames summed, the worst final distance and
     settle time, RMS over every frame of every run."""
-    def rms(which):
+    def rms(which) -> tuple[float, float]:
         pairs = [e for run in runs for e in _errors(run, which)]
         if not pairs:
             return float("nan"), float("nan")
         return (float(np.sqrt(np.mean([d ** 2 for d, _ in pairs]))),
                 float(np.sqrt(np.mean([a ** 2 for _, a in pairs]))))
     settles = [run.settle_time_s(after) for run in runs]
-    single, fused = rms("pose"), rms("fused")
+    settled = [s for s in settles if s is not None]
+    (single_mm, single_deg), (fused_mm, fused_deg) = rms("pose"), rms("fused")
+    statistics = [r.statistics for r in runs if r.statistics is not None]   # every run has its own
     return CaseFigures(name, len(runs), sum(len(r.frames) for r in runs), sum(r.robot_moves for r in runs),
                        max(r.final.distance_mm for r in runs), max(r.final.angle_deg for r in runs),
-                       None if any(s is None for s in settles) else max(settles), *single, *fused,
-                       sum(r.statistics.reset_count for r in runs), sum(r.statistics.outliers for r in runs))
+                       None if len(settled) < len(settles) else max(settled), single_mm, single_deg,
+                       fused_mm, fused_deg,
+                       sum(s.reset_count for s in statistics), sum(s.outliers for s in statistics))
 
 
 def _errors(run: LoopRun, which: str) -> list:

@@ -87,7 +87,8 @@ def bench_pyigtl(rate, seconds, pixels) -> dict:
                 server.send_message(pyigtl.TransformMessage(np.eye(4), device_name="Echo", timestamp=m.timestamp),
                                     wait=False)
 
-    sent_at, lat = {}, []
+    sent_at: dict[float, float] = {}   # header stamp -> send time (s)
+    lat: list[float] = []
 
     def collect():
         while not stop.is_set():
@@ -125,10 +126,11 @@ def _stamp_header(stamp):
 
 
 def bench_echo(rate, seconds, pixels) -> dict:
-    server = IGTLServer("127.0.0.1", 0, on_message=lambda conn, r: server.send(
+    server: IGTLServer = IGTLServer("127.0.0.1", 0, on_message=lambda conn, r: server.send(
         conn, TransformMessage(np.eye(4), device_name="Echo", timestamp=r.message.timestamp)))
     server.start()
-    sent_at, lat = {}, []
+    sent_at: dict[float, float] = {}
+    lat: list[float] = []
 
     def got(received):
         t = sent_at.pop(round(received.message.timestamp, 6), None)
@@ -212,6 +214,7 @@ def benchmark_child(env, call: str) -> subprocess.Popen:
     child = subprocess.Popen([sys.executable, "-c",
                               f"from CHICTracking.Logic.bench.network import {call.split('(')[0]}; {call}"],
                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True)
+    assert child.stdin is not None and child.stdout is not None   # both PIPE
     if child.stdout.readline().strip() != "ready":
         child.kill()
         raise RuntimeError(f"benchmark child {call} did not start")
@@ -225,7 +228,9 @@ def bench_serve(rates, seconds, size) -> list[dict]:
     child = benchmark_child(env, f"_serve_child({port})")
     rows, probe = [], None
     try:
-        sent_at, lat, skipped = {}, [], [0]
+        sent_at: dict[float, float] = {}
+        lat: list[float] = []
+        skipped = [0]
         lock = threading.Lock()
 
         def got(received):
@@ -247,6 +252,7 @@ def bench_serve(rates, seconds, size) -> list[dict]:
             with lock:
                 sent_at.clear()
             probe = benchmark_child(env, f"_wake_up_delays({seconds})")
+            assert probe.stdin is not None   # benchmark_child: a PIPE
             probe.stdin.write("start\n")
             probe.stdin.flush()
             cpu0 = process_cpu_s(child.pid)
@@ -268,6 +274,7 @@ def bench_serve(rates, seconds, size) -> list[dict]:
     finally:
         if probe is not None and probe.poll() is None:
             probe.kill()
+        assert child.stdin is not None   # benchmark_child: a PIPE
         child.stdin.close()
         child.wait(timeout=15)
     return rows
@@ -279,7 +286,8 @@ def bench_track(seconds, size) -> dict:
 
     geometry, frames = simulated_frames(size)
     pipeline = TrackingPipeline()
-    times, t0 = [], time.perf_counter()
+    times: list[float] = []
+    t0 = time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         image = SliceImage(frames[len(times) % len(frames)].astype(float), geometry)
         start = time.perf_counter()
@@ -300,9 +308,10 @@ def bench_brp(seconds: float, ack_delay_s: float = 0.2, completion_delay_s: floa
 
     from ..core.simulate import standard_geometry
     from ..igtl.brp_procedure import Pace
-    from ..igtl.brp_session import BRPSettings
+    from ..igtl.brp_session import BRPSession, BRPSettings
     from ..igtl.messages import TransformMessage
     from ..igtl.robot_link import RobotLinkSpec
+    from ..igtl.robot_reports import RobotProtocol
     from ..igtl.tracking_server import TrackingServer
     from ..igtl.transport import IGTLClient
     from ..sim.demo import demo_poses
@@ -318,8 +327,10 @@ def bench_brp(seconds: float, ack_delay_s: float = 0.2, completion_delay_s: floa
     robot.start()
     # a benchmark: the phases are paced automatically (no operator)
     server = TrackingServer(TrackingPipeline(), port=0,
-                            robot=RobotLinkSpec("brp", "127.0.0.1", robot.port, BRPSettings(pace=Pace.AUTO)))
+                            robot=RobotLinkSpec(RobotProtocol.BRP, "127.0.0.1", robot.port,
+                                                BRPSettings(pace=Pace.AUTO)))
     link = server.robot
+    assert isinstance(link, BRPSession)   # its statistics and faults are the BRP session's
     server.start()
     operator = IGTLClient()
     operator.connect("127.0.0.1", server.port)

@@ -112,16 +112,19 @@ def _serve_child(port: int, robot_port: int, max_step_mm: float) -> None:
     input stops it in order and prints its statistics (JSON)."""
     import logging
 
+    from ..igtl.plain_robot import PlainRobotLink
     from ..igtl.robot_link import RobotLinkSpec
+    from ..igtl.robot_reports import RobotProtocol
     from ..igtl.tracking_server import TrackingServer
     from ..tracking.pipeline import PipelineConfig, TrackingPipeline
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     # every client of the soak comes from 127.0.0.1: the whole server is that host's
     server = TrackingServer(TrackingPipeline(PipelineConfig(max_translation_mm=max_step_mm)), "127.0.0.1", port,
-                            robot=RobotLinkSpec("plain", "127.0.0.1", robot_port),
+                            robot=RobotLinkSpec(RobotProtocol.PLAIN, "127.0.0.1", robot_port),
                             limits=Limits(max_per_host=Limits.max_clients))
     robot = server.robot
+    assert isinstance(robot, PlainRobotLink)   # its count of Corrections sent is the plain link's
     server.start()
     print("ready", flush=True)
 
@@ -267,7 +270,7 @@ class _Robot:
     def _run(self):
         while not self._stop.is_set():
             # B023: the greeting runs only while this period's server does (it stops before the next)
-            server = IGTLServer("127.0.0.1", self.port, on_message=self._received,
+            server: IGTLServer = IGTLServer("127.0.0.1", self.port, on_message=self._received,
                                 on_connect=lambda c: server.send(  # noqa: B023
                                     c, StatusMessage(1, 0, "OK", "", device_name="CURRENT_STATUS")))
             server.start()
@@ -324,10 +327,16 @@ def run_soak(options: SoakOptions, out=None) -> SoakReport:
         child = subprocess.Popen([sys.executable, "-c", "from CHICTracking.Logic.bench.soak import _serve_child; "
                                   f"_serve_child({port}, {robot_port}, {options.max_step_mm})"],
                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log_file, env=env, text=True)
+    assert child.stdin is not None and child.stdout is not None   # both PIPE
     if child.stdout.readline().strip() != "ready":
         child.kill()
         raise RuntimeError("the soak's serve did not start")
-    sent_at, answers, poses, blanks = {}, {}, {}, set()
+    # by the image's header stamp (rounded to 1 µs): when it was sent, its CHICStatus answers
+    # (received time, code, text), when its pose came, which images were blank
+    sent_at: dict[float, float] = {}
+    answers: dict[float, list[tuple[float, int, str]]] = {}
+    poses: dict[float, float] = {}
+    blanks: set[float] = set()
     lock = threading.Lock()
 
     def scanner_got(received):
@@ -354,6 +363,7 @@ def run_soak(options: SoakOptions, out=None) -> SoakReport:
         slow = [_RawReader(port, options.slow_read_bytes_per_s) for _ in range(options.slow_readers)]
         silent = _Silent(port, options.silent_clients)
         probe = benchmark_child(env, f"_wake_up_delays({options.duration_s})")
+        assert probe.stdin is not None   # benchmark_child: a PIPE
         probe.stdin.write("start\n")
         probe.stdin.flush()
         rss, cpu0, t0 = [], process_cpu_s(child.pid), time.monotonic()
@@ -583,6 +593,7 @@ def start_dicom_serve(db, store, *options):
     proc = subprocess.Popen([sys.executable, "-m", "CHICTracking.Logic.cli", "dicom-serve", "--listen", "127.0.0.1:0",
                              "--db", str(db), "--store", str(store), "--no-crop", "--log-level", "ERROR", *options],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    assert proc.stdout is not None   # a PIPE
     line = proc.stdout.readline()
     if not line.startswith("dicom-serve listening on"):
         proc.kill()
@@ -596,6 +607,7 @@ def _send(tool, port, files, sent, acknowledged, lock, on_ack):
     proc = subprocess.Popen([tool, "-v", "-aec", "CHICTRACK", "127.0.0.1", str(port), *map(str, files)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env={**os.environ, "TCP_NODELAY": "1"})
+    assert proc.stdout is not None   # a PIPE
     current = None
     for line in proc.stdout:
         if "Sending file:" in line:
@@ -632,7 +644,9 @@ def run_dicom_soak(options: DicomSoakOptions, folder, out=None) -> DicomSoakRepo
     files = write_series(simulated_slices(options.images, shape=(options.size,) * 2, fiducial=None), folder / "in")
     uid_of = {str(p): str(pydicom.dcmread(p, stop_before_pixels=True).SOPInstanceUID) for p in files}
     db, store = folder / "tracking.sqlite", folder / "store"
-    sent, acknowledged, lock = {}, set(), threading.Lock()
+    sent: dict[str, int] = {}        # path -> C-STOREs begun
+    acknowledged: set[str] = set()   # paths answered Success
+    lock = threading.Lock()
     print(f"bench-soak dicom: {options.images} images from {options.senders} storescu at once, SIGKILL every "
           f"{options.kill_every} Success", file=out, flush=True)
     while len(acknowledged) < options.images:

@@ -11,6 +11,7 @@ it means is ``LPS_TO_RAS · inverse(T_itk) · LPS_TO_RAS``.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -54,18 +55,21 @@ def zframe_report(volume_path=ZFRAME_VOLUME, baseline_path=ZFRAME_BASELINE, slic
     except ImageError as exc:
         return {"text": f"Z-frame reference unreadable: {exc}", "slices": []}
     reg = Registrar("zframe", "model")
-    rows, poses = [], []
+    rows: list[dict] = []
+    poses: list[np.ndarray] = []
     lines = ["Z-frame, real MR images (CoverTemplateMasked.nrrd), each slice registered on its own"]
     for k in slices:
         r = reg.register(vol.slice(k))
+        matrix = None if not r.ok or r.fiducial_to_scanner is None else r.fiducial_to_scanner.tolist()
         rows.append({"slice": k, "ok": r.ok, "reason": r.reason, "spots": r.spots, "rms_residual_mm": r.rms_residual_mm,
-                     "matrix": None if not r.ok else r.fiducial_to_scanner.tolist()})
+                     "matrix": matrix})
         if r.ok:
+            assert r.fiducial_to_scanner is not None   # an accepted result has its pose
             poses.append(r.fiducial_to_scanner)
             lines.append(f"  slice {k:2d}: ok, {r.spots} rods, residual {r.rms_residual_mm:.3f} mm RMS")
         else:
             lines.append(f"  slice {k:2d}: refused ({r.spots} rods): {r.reason}")
-    out = {"slices": rows}
+    out: dict[str, Any] = {"slices": rows}
     if poses:
         origins = np.array([p[:3, 3] for p in poses])
         mean_t = origins.mean(0)

@@ -78,6 +78,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
+from typing import Any
 
 from ..core.errors import ConfigurationError
 from .access import PeerRoles, PeerSet, peer_ip
@@ -133,7 +134,7 @@ class Limits:
 
 @dataclass
 class Received:
-    message: object
+    message: Any   # a decoded message (messages.decode): pyigtl's classes carry no type information
     received_time: float
 
 

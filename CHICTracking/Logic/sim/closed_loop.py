@@ -25,7 +25,7 @@ from ..core.fiducial_model import FiducialModel
 from ..core.pose_covariance import tangent
 from ..core.simulate import SimulationOptions, simulate_slice, standard_geometry
 from ..core.transforms import PoseDifference, pose_difference
-from ..tracking.pipeline import PipelineConfig, TrackingPipeline
+from ..tracking.pipeline import LoopStatistics, PipelineConfig, TrackingPipeline
 from .demo import demo_poses
 from .robot_sim import MotionModel
 
@@ -89,7 +89,7 @@ class LoopRun:
     frames: list = field(default_factory=list)
     moves: list = field(default_factory=list)
     final: PoseDifference = PoseDifference(0.0, 0.0)
-    statistics: object = None
+    statistics: LoopStatistics | None = None
 
     @property
     def robot_moves(self) -> int:
