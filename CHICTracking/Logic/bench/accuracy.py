@@ -13,6 +13,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -50,7 +51,8 @@ def _run_set(poses, registrars, draws, rng, step):
     options = SimulationOptions()
     rows = []
     for label, params in poses:
-        truth = pose_from_thesis_parameters(*params, CENTRE, geom)
+        depth, elevation, direction, twist = params
+        truth = pose_from_thesis_parameters(depth, elevation, direction, twist, CENTRE, geom)
         clean = render_slice("chic", truth, geom, options, rng)
         bound = pose_crlb("chic", truth, geom, options)
         for _ in range(draws):
@@ -85,7 +87,7 @@ def _crlb_rms(rows, key):
 
 def _table(title, rows, methods):
     lines = [title, f"{'':10}{'':8}{'mean':>9}{'SD':>9}{'RMS':>9}{'CRLB':>9}{'RMS/CRLB':>9}{'n':>6}"]
-    summary = {}
+    summary: dict[str, dict] = {}
     for m in methods:
         mr = [r for r in rows if r["method"] == m]
         summary[m] = {}
@@ -112,20 +114,22 @@ def _timing(registrars, shape, n, rng):
     start = rng.uniform([-10, 0, 0, -90], [10, 40, 360, 90])
     for k in range(n):
         params = start + k * np.array([0.1, 0.2, 0.5, 0.3])
-        p = pose_from_thesis_parameters(*params, centre, geom)
+        depth, elevation, direction, twist = params
+        p = pose_from_thesis_parameters(depth, elevation, direction, twist, centre, geom)
         images.append(SliceImage(add_rician_noise(render_slice("chic", p, geom, opts, rng), opts.sigma, rng), geom))
     out = {}
     runs = [(name, reg, False) for name, reg in registrars.items()] + [("tracking", registrars["model"], True)]
     for name, reg, track in runs:
         reg.register(images[0])
-        stages = {"detection": [], "classification": [], "pose": [], "total": []}
+        stages: dict[str, list[float]] = {"detection": [], "classification": [], "pose": [], "total": []}
         previous = None
         for im in images:
             r = reg.register(im, previous=previous if track else None)
             previous = r.fiducial_to_scanner if r.ok else None
             for st in stages:
                 stages[st].append(r.timings_ms.get(st, np.nan))
-        out[name] = {st: {"median_ms": float(np.nanmedian(v)), "p95_ms": float(np.nanpercentile(v, 95))} for st, v in stages.items()}
+        out[name] = {st: {"median_ms": float(np.nanmedian(v)), "p95_ms": float(np.nanpercentile(v, 95))}
+                     for st, v in stages.items()}
     return out
 
 
@@ -152,13 +156,15 @@ def harder_images(n_total, rng):
         for _ in range(per):
             allc = cond == "all combined"
             shape = (256, 256) if cond == "256x256" or allc else (160, 160)
-            rot = Rotation.from_euler("xyz", rng.uniform(-40, 40, 3), degrees=True).as_matrix() if cond == "oblique plane" or allc else None
+            rot = (Rotation.from_euler("xyz", rng.uniform(-40, 40, 3), degrees=True).as_matrix()
+                   if cond == "oblique plane" or allc else None)
             geom = standard_geometry(shape, rotation=rot)
             opts = SimulationOptions.harder(model, rng, shape=shape) if allc else SimulationOptions(shape=shape)
             if cond == "sigma 100":
                 opts.sigma = 100.0
             if cond == "gain 55-100%":
-                opts.tube_gain = {n: float(g) for n, g in zip(model.names, rng.uniform(0.55, 1.0, len(model.names)))}
+                opts.tube_gain = {n: float(g)
+                                  for n, g in zip(model.names, rng.uniform(0.55, 1.0, len(model.names)), strict=True)}
             if cond == "bubbles":
                 opts.bubbles = 3
             if cond == "blobs":
@@ -176,8 +182,9 @@ def harder_conditions(registrars, n_total, rng, step=lambda: None) -> dict:
     """Registration rate and worst accepted error per harder condition (and all combined), over
     `n_total` random poses split evenly: {condition: {method: {n, ok, bad_ok (accepted yet off by more
     than 1 mm or 2 deg), max_t (mm), max_r (deg), reasons}}}."""
-    out = {cond: {m: {"n": 0, "ok": 0, "bad_ok": 0, "max_t": 0.0, "max_r": 0.0, "reasons": {}} for m in registrars}
-           for cond in HARDER_CONDITIONS}
+    out: dict[str, dict[str, dict[str, Any]]] = {
+        cond: {m: {"n": 0, "ok": 0, "bad_ok": 0, "max_t": 0.0, "max_r": 0.0, "reasons": {}} for m in registrars}
+        for cond in HARDER_CONDITIONS}
     for shot in harder_images(n_total, rng):
         for m, reg in registrars.items():
             r = reg.register(shot.image)
@@ -209,8 +216,9 @@ def target_gates(n_total, rng, step=lambda: None, lever_arms_mm=TARGET_LEVER_ARM
     the gates named "axis/spin" and "point L mm"."""
     points = {arm: TargetPoint((0.0, 0.0, float(arm)), PointFrame.FIDUCIAL) for arm in lever_arms_mm}
     gates = ["axis/spin"] + [f"point {arm:g} mm" for arm in lever_arms_mm]
-    out = {part: {g: {"n": 0, "ok": 0, "wrong": 0, "off_mm": {arm: 0 for arm in lever_arms_mm}} for g in gates}
-           for part in ("all", "all combined")}
+    out: dict[str, dict[str, dict[str, Any]]] = {
+        part: {g: {"n": 0, "ok": 0, "wrong": 0, "off_mm": {arm: 0 for arm in lever_arms_mm}} for g in gates}
+        for part in ("all", "all combined")}
     registrar = Registrar("chic", max_target_error_mm=math.inf)
     for shot in harder_images(n_total, rng):
         r = registrar.register(shot.image, target=points[lever_arms_mm[0]])
@@ -225,6 +233,7 @@ def target_gates(n_total, rng, step=lambda: None, lever_arms_mm=TARGET_LEVER_ARM
         wrong = e["translation"] > 1.0 or e["rotation"] > 2.0
         off = {arm: float(np.linalg.norm((r.fiducial_to_scanner - shot.truth)[:3] @ np.r_[p.position_mm, 1.0]))
                for arm, p in points.items()}
+        assert r.standard_errors is not None   # an accepted result has its standard errors
         verdicts = {"axis/spin": precision_verdict(r.standard_errors, None)}
         for arm, p in points.items():
             verdicts[f"point {arm:g} mm"] = precision_verdict(r.standard_errors,
@@ -247,9 +256,11 @@ def _plots(rows, out: Path):
     fig, axes = plt.subplots(2, 3, figsize=(14, 8))
     for ax, (key, xi, xlabel) in zip(axes.ravel(), [("axis", 1, "tilt (deg)"), ("depth", 1, "tilt (deg)"),
                                                       ("twist", 3, "twist (deg)"), ("elevation", 1, "tilt (deg)"),
-                                                      ("depth", 0, "depth (mm)"), ("direction", 1, "tilt (deg)")]):
+                                                      ("depth", 0, "depth (mm)"), ("direction", 1, "tilt (deg)")],
+                                     strict=True):
         for m, mk in (("model", "o"), ("thesis", "x")):
-            pts = [(r["params"][xi], r[key]) for r in rows if r["method"] == m and r["ok"] and np.isfinite(r.get(key, np.nan))]
+            pts = [(r["params"][xi], r[key]) for r in rows
+                   if r["method"] == m and r["ok"] and np.isfinite(r.get(key, np.nan))]
             if pts:
                 x, y = np.array(pts).T
                 ax.plot(x + (0.3 if m == "thesis" else -0.3), y, mk, ms=3, alpha=0.5, label=m)
@@ -300,7 +311,7 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
     sections = options.sections
     rng = np.random.default_rng(options.seed)
     registrars = {m: Registrar("chic", m) for m in ("model", "thesis")}
-    report = {"draws": options.draws}
+    report: dict[str, Any] = {"draws": options.draws}
     text = []
 
     thesis_groups = ([(f"normal {d} mm from end", (-25 + d, 0, 0, 0)) for d in (5, 10, 20, 30, 40)]
@@ -308,9 +319,12 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
                      + [(f"tilt {a}°", (0, a, 0, 0)) for a in (15, 30, 45, 60)]
                      + [(f"twist {t}°", (0, 0, 0, t)) for t in (15, 30, 45, 60, 90)])
     depths = np.arange(options.depths) * 2.0 - (options.depths - 1)
-    protocol = [(f"twist {tw} tilt {ti} depth {d:g}", (float(d), ti, ti, tw)) for tw in TWISTS_25 for ti in TILTS_25 for d in depths]
-    n_total = (("thesis-groups" in sections) * len(thesis_groups) + ("protocol" in sections) * len(protocol)) * options.draws \
-        + (("harder" in sections) + ("target" in sections)) * len(HARDER_CONDITIONS) * max(options.harder // len(HARDER_CONDITIONS), 1)
+    protocol = [(f"twist {tw} tilt {ti} depth {d:g}", (float(d), ti, ti, tw))
+                for tw in TWISTS_25 for ti in TILTS_25 for d in depths]
+    n_total = (("thesis-groups" in sections) * len(thesis_groups)
+               + ("protocol" in sections) * len(protocol)) * options.draws \
+        + (("harder" in sections) + ("target" in sections)) * len(HARDER_CONDITIONS) \
+        * max(options.harder // len(HARDER_CONDITIONS), 1)
     done = 0
 
     def step():
@@ -321,7 +335,8 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
 
     if "thesis-groups" in sections:
         rows = _run_set(thesis_groups, registrars, options.draws, rng, step)
-        t, s = _table("Thesis §5.3.2 simulation groups (normal sections 5-40 mm from the end, 30° tilted, tilts 15-60°, twists 15-90°)",
+        t, s = _table("Thesis §5.3.2 simulation groups (normal sections 5-40 mm from the end, 30° tilted, "
+                      "tilts 15-60°, twists 15-90°)",
                       rows, registrars)
         text.append(t)
         report["thesis_groups"] = s
@@ -329,7 +344,8 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
 
     if "protocol" in sections:
         rows25 = _run_set(protocol, registrars, options.draws, rng, step)
-        t, s = _table("25-group protocol (Table 6-2: twist 0-20° x tilt 0-40°, 2 mm depth steps), Table 6-3 form", rows25, registrars)
+        t, s = _table("25-group protocol (Table 6-2: twist 0-20° x tilt 0-40°, 2 mm depth steps), Table 6-3 form",
+                      rows25, registrars)
         text.append(t)
         report["protocol_25"] = s
         per_tilt = {}
@@ -339,18 +355,21 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
             st = _stats(sub, "axis")
             bound = _crlb_rms(sub, "axis")
             per_tilt[ti] = {"rms_deg": st["rms"], "crlb_deg": bound}
-            lines.append(f"  tilt {ti:2d}°: axis RMS {st['rms']:.3f}°  CRLB {bound:.3f}°  ratio {st['rms'] / bound:.2f}")
+            lines.append(f"  tilt {ti:2d}°: axis RMS {st['rms']:.3f}°  CRLB {bound:.3f}°  "
+                         f"ratio {st['rms'] / bound:.2f}")
         text.append("\n".join(lines))
         report["axis_by_tilt"] = per_tilt
         _plots(rows25, out)
 
     if "harder" in sections:
         hard = harder_conditions(registrars, options.harder, rng, step)
-        lines = ["Harder conditions (docs/design.md §4), each alone and all together; random poses in the central range",
+        lines = ["Harder conditions (docs/design.md §4), each alone and all together; "
+                 "random poses in the central range",
                  f"  {'condition':16}{'method':8}{'registered':>12}{'ok but >1 mm/2°':>17}{'max err among ok':>20}"]
         for cond, per in hard.items():
             for m, h in per.items():
-                lines.append(f"  {cond:16}{m:8}{h['ok']:5d}/{h['n']:<3d}{100 * h['ok'] / max(h['n'], 1):5.1f}%{h['bad_ok']:12d}"
+                lines.append(f"  {cond:16}{m:8}{h['ok']:5d}/{h['n']:<3d}{100 * h['ok'] / max(h['n'], 1):5.1f}%"
+                             f"{h['bad_ok']:12d}"
                              f"{h['max_t']:11.3f} mm {h['max_r']:5.2f}°")
             top = sorted(per["model"]["reasons"].items(), key=lambda kv: -kv[1])[:3]
             if top:
@@ -361,9 +380,11 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
     if "target" in sections:
         gates = target_gates(options.harder, rng, step)
         arms = "/".join(f"{a:g}" for a in TARGET_LEVER_ARMS_MM)
-        lines = [f"Precision gate at a target point on F's axis (<= {MAX_TARGET_ERROR_MM:g} mm 1σ) against the axis/spin "
+        lines = [f"Precision gate at a target point on F's axis (<= {MAX_TARGET_ERROR_MM:g} mm 1σ) "
+                 "against the axis/spin "
                  f"gate (<= 0.6°), harder conditions (model method)",
-                 f"  {'':14}{'gate':14}{'accepted':>10}{'ok but >1 mm/2°':>17}   >{TARGET_TOLERANCE_MM:g} mm off at {arms} mm"]
+                 f"  {'':14}{'gate':14}{'accepted':>10}{'ok but >1 mm/2°':>17}   "
+                 f">{TARGET_TOLERANCE_MM:g} mm off at {arms} mm"]
         for part, per in gates.items():
             for g, h in per.items():
                 lines.append(f"  {part:14}{g:14}{h['ok']:5d}/{h['n']:<4d}{h['wrong']:13d}   "
@@ -372,11 +393,14 @@ def run_bench(options: BenchOptions, out_dir, progress=None) -> BenchReport:
         report["target"] = gates
 
     if "timing" in sections:
-        timing = {f"{s[0]}x{s[1]}": _timing(registrars, s, options.timing_images, rng) for s in ((160, 160), (256, 256))}
-        lines = ["Time per slice (ms, median / p95) on this machine; 'tracking' = the model method given the previous pose"]
+        timing = {f"{s[0]}x{s[1]}": _timing(registrars, s, options.timing_images, rng)
+                  for s in ((160, 160), (256, 256))}
+        lines = ["Time per slice (ms, median / p95) on this machine; "
+                 "'tracking' = the model method given the previous pose"]
         for size, per in timing.items():
             for m, st in per.items():
-                lines.append(f"  {size} {m:8} " + "  ".join(f"{k} {v['median_ms']:.1f}/{v['p95_ms']:.1f}" for k, v in st.items()))
+                lines.append(f"  {size} {m:8} "
+                             + "  ".join(f"{k} {v['median_ms']:.1f}/{v['p95_ms']:.1f}" for k, v in st.items()))
         text.append("\n".join(lines))
         report["timing"] = timing
 

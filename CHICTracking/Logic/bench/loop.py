@@ -89,7 +89,8 @@ class LoopBenchReport:
         return {"options": asdict(self.options), "motion": asdict(self.motion),
                 "deadband": {"sigma": self.config.deadband_sigma, "min_step_mm": self.config.min_step_mm,
                              "min_step_deg": self.config.min_step_deg},
-                "cases": [asdict(c) for c in self.cases], "still_fusion": None if self.still is None else asdict(self.still)}
+                "cases": [asdict(c) for c in self.cases],
+                "still_fusion": None if self.still is None else asdict(self.still)}
 
     @property
     def text(self) -> str:
@@ -154,17 +155,21 @@ def _tick(progress, done, total):
 def _figures(name: str, runs: list[LoopRun], after: int = 0) -> CaseFigures:
     """A case's figures over its runs: moves and frames summed, the worst final distance and
     settle time, RMS over every frame of every run."""
-    def rms(which):
+    def rms(which) -> tuple[float, float]:
         pairs = [e for run in runs for e in _errors(run, which)]
         if not pairs:
             return float("nan"), float("nan")
-        return (float(np.sqrt(np.mean([d ** 2 for d, _ in pairs]))), float(np.sqrt(np.mean([a ** 2 for _, a in pairs]))))
+        return (float(np.sqrt(np.mean([d ** 2 for d, _ in pairs]))),
+                float(np.sqrt(np.mean([a ** 2 for _, a in pairs]))))
     settles = [run.settle_time_s(after) for run in runs]
-    single, fused = rms("pose"), rms("fused")
+    settled = [s for s in settles if s is not None]
+    (single_mm, single_deg), (fused_mm, fused_deg) = rms("pose"), rms("fused")
+    statistics = [r.statistics for r in runs if r.statistics is not None]   # every run has its own
     return CaseFigures(name, len(runs), sum(len(r.frames) for r in runs), sum(r.robot_moves for r in runs),
                        max(r.final.distance_mm for r in runs), max(r.final.angle_deg for r in runs),
-                       None if any(s is None for s in settles) else max(settles), *single, *fused,
-                       sum(r.statistics.reset_count for r in runs), sum(r.statistics.outliers for r in runs))
+                       None if len(settled) < len(settles) else max(settled), single_mm, single_deg,
+                       fused_mm, fused_deg,
+                       sum(s.reset_count for s in statistics), sum(s.outliers for s in statistics))
 
 
 def _errors(run: LoopRun, which: str) -> list:
@@ -194,7 +199,7 @@ def _still_fusion(runs: list[LoopRun]) -> StillFusion | None:
     all_mm, all_rad = _rms_parts(all_errors)
     predicted_mm = float(np.sqrt(np.mean(np.trace(covariances[:, 3:, 3:], axis1=1, axis2=2))))
     predicted_rad = float(np.sqrt(np.mean(np.trace(covariances[:, :3, :3], axis1=1, axis2=2))))
-    whitened = np.mean([e @ np.linalg.solve(c, e) for e, c in zip(all_errors, covariances)])
+    whitened = np.mean([e @ np.linalg.solve(c, e) for e, c in zip(all_errors, covariances, strict=True)])
     return StillFusion(len(picked), FUSED_SLICES, fused_mm, float(np.degrees(fused_rad)), single_mm,
                        float(np.degrees(single_rad)), fused_mm / single_mm, fused_rad / single_rad,
                        all_mm / predicted_mm, all_rad / predicted_rad, float(np.sqrt(whitened / 6)))

@@ -96,7 +96,8 @@ class SoakReport:
     def ok(self) -> bool:
         rss = self.rss_mib
         return (not self.unanswered and not self.answered_twice and not self.lost and not self.gate_violations
-                and not self.readers_disconnected and not self.crashes and rss.get("max", 0) - rss.get("start", 0) <= self.options.memory_bound_mib)
+                and not self.readers_disconnected and not self.crashes
+                and rss.get("max", 0) - rss.get("start", 0) <= self.options.memory_bound_mib)
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -111,16 +112,19 @@ def _serve_child(port: int, robot_port: int, max_step_mm: float) -> None:
     input stops it in order and prints its statistics (JSON)."""
     import logging
 
+    from ..igtl.plain_robot import PlainRobotLink
     from ..igtl.robot_link import RobotLinkSpec
+    from ..igtl.robot_reports import RobotProtocol
     from ..igtl.tracking_server import TrackingServer
     from ..tracking.pipeline import PipelineConfig, TrackingPipeline
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     # every client of the soak comes from 127.0.0.1: the whole server is that host's
     server = TrackingServer(TrackingPipeline(PipelineConfig(max_translation_mm=max_step_mm)), "127.0.0.1", port,
-                            robot=RobotLinkSpec("plain", "127.0.0.1", robot_port),
+                            robot=RobotLinkSpec(RobotProtocol.PLAIN, "127.0.0.1", robot_port),
                             limits=Limits(max_per_host=Limits.max_clients))
     robot = server.robot
+    assert isinstance(robot, PlainRobotLink)   # its count of Corrections sent is the plain link's
     server.start()
     print("ready", flush=True)
 
@@ -265,8 +269,10 @@ class _Robot:
 
     def _run(self):
         while not self._stop.is_set():
-            server = IGTLServer("127.0.0.1", self.port, on_message=self._received,
-                                on_connect=lambda c: server.send(c, StatusMessage(1, 0, "OK", "", device_name="CURRENT_STATUS")))
+            # B023: the greeting runs only while this period's server does (it stops before the next)
+            server: IGTLServer = IGTLServer("127.0.0.1", self.port, on_message=self._received,
+                                on_connect=lambda c: server.send(  # noqa: B023
+                                    c, StatusMessage(1, 0, "OK", "", device_name="CURRENT_STATUS")))
             server.start()
             self._stop.wait(self.period_s)
             server.stop()
@@ -321,10 +327,16 @@ def run_soak(options: SoakOptions, out=None) -> SoakReport:
         child = subprocess.Popen([sys.executable, "-c", "from CHICTracking.Logic.bench.soak import _serve_child; "
                                   f"_serve_child({port}, {robot_port}, {options.max_step_mm})"],
                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log_file, env=env, text=True)
+    assert child.stdin is not None and child.stdout is not None   # both PIPE
     if child.stdout.readline().strip() != "ready":
         child.kill()
         raise RuntimeError("the soak's serve did not start")
-    sent_at, answers, poses, blanks = {}, {}, {}, set()
+    # by the image's header stamp (rounded to 1 µs): when it was sent, its CHICStatus answers
+    # (received time, code, text), when its pose came, which images were blank
+    sent_at: dict[float, float] = {}
+    answers: dict[float, list[tuple[float, int, str]]] = {}
+    poses: dict[float, float] = {}
+    blanks: set[float] = set()
     lock = threading.Lock()
 
     def scanner_got(received):
@@ -351,6 +363,7 @@ def run_soak(options: SoakOptions, out=None) -> SoakReport:
         slow = [_RawReader(port, options.slow_read_bytes_per_s) for _ in range(options.slow_readers)]
         silent = _Silent(port, options.silent_clients)
         probe = benchmark_child(env, f"_wake_up_delays({options.duration_s})")
+        assert probe.stdin is not None   # benchmark_child: a PIPE
         probe.stdin.write("start\n")
         probe.stdin.flush()
         rss, cpu0, t0 = [], process_cpu_s(child.pid), time.monotonic()
@@ -460,7 +473,8 @@ def _account_clients(report, readers, slow, silent, live):
             continue
         stats = live[str(local_port)]
         sent = stats.get("sent", 0)
-        report.clients.append({"kind": kind, "received": received, "sent": sent, "dropped": stats.get("dropped_out", 0)})
+        report.clients.append({"kind": kind, "received": received, "sent": sent,
+                               "dropped": stats.get("dropped_out", 0)})
         report.lost += max(sent - received, 0)
     for port in silent.ports():
         stats = live.get(str(port), {})
@@ -488,7 +502,8 @@ def _account_answers(report, sent_at, answers, poses):
 def _check_gates(report, robot, answers, blanks, options):
     """Every Correction a robot got: for an image whose CHICStatus said OK and 'robot: Correction
     sent', not a blank one, within the step limit."""
-    passed = {key for key, got in answers.items() if got and got[0][1] == StatusCode.OK and "robot: Correction sent" in got[0][2]}
+    passed = {key for key, got in answers.items()
+              if got and got[0][1] == StatusCode.OK and "robot: Correction sent" in got[0][2]}
     for stamp, distance in robot.corrections:
         key = round(stamp, 6)
         if key in blanks:
@@ -503,22 +518,27 @@ def _check_gates(report, robot, answers, blanks, options):
 
 def _print(report, out):
     s, r = report.server, report.robot
-    f = (lambda v: "-" if v is None else f"{v:.1f}")
+    def f(v):
+        return "-" if v is None else f"{v:.1f}"
+
     lat, pose, machine = report.latency, report.pose_latency, report.machine
     print(f"images {report.images_sent}, answered {report.answered}, unanswered {report.unanswered}, "
-          f"answered twice {report.answered_twice}; CHICStatus " + ", ".join(f"{k} {v}" for k, v in sorted(report.statuses.items())),
+          f"answered twice {report.answered_twice}; CHICStatus "
+          + ", ".join(f"{k} {v}" for k, v in sorted(report.statuses.items())),
           file=out)
     print(f"serve: tracked {s.get('tracked')}, skipped {s.get('skipped')}, refused {s.get('refused')}, "
           f"poses {s.get('poses_sent')}, corrections {s.get('corrections_sent')}, to robot {s.get('robot_sent')}; "
           f"connections {s.get('accepted')}; CPU {report.server_cpu_percent:.0f} %", file=out)
     print(f"latency ms (image -> CHICStatus): p50 {f(lat['p50_ms'])} p99 {f(lat['p99_ms'])} max {f(lat['max_ms'])}; "
           f"(-> FiducialToScanner): p50 {f(pose['p50_ms'])} p99 {f(pose['p99_ms'])}; "
-          f"machine stalls per 5 ms: p50 {f(machine['p50_ms'])} p99 {f(machine['p99_ms'])} max {f(machine['max_ms'])}", file=out)
+          f"machine stalls per 5 ms: p50 {f(machine['p50_ms'])} p99 {f(machine['p99_ms'])} "
+          f"max {f(machine['max_ms'])}", file=out)
     for c in report.clients:
         if c["sent"] is None:
             print(f"  {c['kind']:<11} received {c['received']:>7}, DISCONNECTED by serve", file=out)
         else:
-            print(f"  {c['kind']:<11} received {c['received']:>7}, serve sent {c['sent']:>7}, dropped {c['dropped']:>6}",
+            print(f"  {c['kind']:<11} received {c['received']:>7}, serve sent {c['sent']:>7}, "
+                  f"dropped {c['dropped']:>6}",
                   file=out)
     print(f"messages lost {report.lost}; reading clients disconnected {report.readers_disconnected}; dropped and "
           f"counted by serve {report.dropped}; silent clients disconnected {report.silent_disconnects}", file=out)
@@ -573,6 +593,7 @@ def start_dicom_serve(db, store, *options):
     proc = subprocess.Popen([sys.executable, "-m", "CHICTracking.Logic.cli", "dicom-serve", "--listen", "127.0.0.1:0",
                              "--db", str(db), "--store", str(store), "--no-crop", "--log-level", "ERROR", *options],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    assert proc.stdout is not None   # a PIPE
     line = proc.stdout.readline()
     if not line.startswith("dicom-serve listening on"):
         proc.kill()
@@ -586,6 +607,7 @@ def _send(tool, port, files, sent, acknowledged, lock, on_ack):
     proc = subprocess.Popen([tool, "-v", "-aec", "CHICTRACK", "127.0.0.1", str(port), *map(str, files)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env={**os.environ, "TCP_NODELAY": "1"})
+    assert proc.stdout is not None   # a PIPE
     current = None
     for line in proc.stdout:
         if "Sending file:" in line:
@@ -622,7 +644,9 @@ def run_dicom_soak(options: DicomSoakOptions, folder, out=None) -> DicomSoakRepo
     files = write_series(simulated_slices(options.images, shape=(options.size,) * 2, fiducial=None), folder / "in")
     uid_of = {str(p): str(pydicom.dcmread(p, stop_before_pixels=True).SOPInstanceUID) for p in files}
     db, store = folder / "tracking.sqlite", folder / "store"
-    sent, acknowledged, lock = {}, set(), threading.Lock()
+    sent: dict[str, int] = {}        # path -> C-STOREs begun
+    acknowledged: set[str] = set()   # paths answered Success
+    lock = threading.Lock()
     print(f"bench-soak dicom: {options.images} images from {options.senders} storescu at once, SIGKILL every "
           f"{options.kill_every} Success", file=out, flush=True)
     while len(acknowledged) < options.images:
@@ -632,12 +656,13 @@ def run_dicom_soak(options: DicomSoakOptions, folder, out=None) -> DicomSoakRepo
         start_count = len(acknowledged)
         killed = threading.Event()
 
-        def on_ack():
+        def on_ack(start_count=start_count, killed=killed, server=server):   # this start's, bound now
             if len(acknowledged) - start_count >= options.kill_every and not killed.is_set():
                 killed.set()
                 os.kill(server.pid, signal.SIGKILL)
 
-        senders = [threading.Thread(target=_send, args=(tool, port, pending[k::options.senders], sent, acknowledged, lock, on_ack))
+        senders = [threading.Thread(target=_send,
+                                    args=(tool, port, pending[k::options.senders], sent, acknowledged, lock, on_ack))
                    for k in range(options.senders)]
         for s in senders:
             s.start()

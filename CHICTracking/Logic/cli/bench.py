@@ -37,7 +37,8 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--sections", nargs="+", choices=SECTIONS, help="run only these parts (default: all)")
     p.add_argument("--seed", type=int, default=_DEFAULTS.seed)
     p.set_defaults(func=run)
-    p = subparsers.add_parser("bench-streams", help="wrong poses per front end on interleaved, reversed and jumping streams")
+    p = subparsers.add_parser("bench-streams",
+                              help="wrong poses per front end on interleaved, reversed and jumping streams")
     p.add_argument("--count", type=int, default=60, help="unrelated poses (the other streams are a fraction of it)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=run_streams)
@@ -67,9 +68,11 @@ def add_subcommand(subparsers) -> None:
     dicom = DicomSoakOptions()
     p.add_argument("--dicom-images", type=int, default=dicom.images, metavar="N",
                    help="dicom-serve: images sent, by several storescu at once (%(default)s)")
-    p.add_argument("--dicom-senders", type=int, default=dicom.senders, metavar="N", help="... storescu at once (%(default)s)")
+    p.add_argument("--dicom-senders", type=int, default=dicom.senders, metavar="N",
+                   help="... storescu at once (%(default)s)")
     p.add_argument("--kill-every", type=int, default=dicom.kill_every, metavar="N",
-                   help="... dicom-serve is killed (SIGKILL) after this many Success statuses, and restarted (%(default)s)")
+                   help="... dicom-serve is killed (SIGKILL) after this many Success statuses, "
+                        "and restarted (%(default)s)")
     memory = DicomMemoryOptions()
     p.add_argument("--memory-images", type=int, default=memory.images, metavar="N",
                    help="dicom-memory: large images sent, by several storescu at once (%(default)s)")
@@ -129,30 +132,31 @@ def run_soak_command(args) -> int:
     import json
     import tempfile
 
-    from ..bench.dicom_memory import run_dicom_memory
-    from ..bench.soak import run_dicom_soak, run_soak
-    reports = {}
+    from ..bench.dicom_memory import DicomMemoryReport, run_dicom_memory
+    from ..bench.soak import DicomSoakReport, SoakReport, run_dicom_soak, run_soak
+    reports: dict[str, SoakReport | DicomSoakReport | DicomMemoryReport] = {}
     parts = args.parts or SOAK_PARTS
     if "serve" in parts:
-        options = SoakOptions(duration_s=args.duration, rate_hz=args.rate, size=args.size,
-                              slow_readers=args.slow_readers, silent_clients=args.silent_clients,
-                              robot_period_s=args.robot_period, robot_hang_s=args.robot_hang,
-                              warm_s=min(SoakOptions.warm_s, args.duration / 4))
-        reports["serve"] = run_soak(options)
+        serve_options = SoakOptions(duration_s=args.duration, rate_hz=args.rate, size=args.size,
+                                    slow_readers=args.slow_readers, silent_clients=args.silent_clients,
+                                    robot_period_s=args.robot_period, robot_hang_s=args.robot_hang,
+                                    warm_s=min(SoakOptions.warm_s, args.duration / 4))
+        reports["serve"] = run_soak(serve_options)
     if "dicom" in parts:
-        options = DicomSoakOptions(images=args.dicom_images, senders=args.dicom_senders, kill_every=args.kill_every)
+        dicom_options = DicomSoakOptions(images=args.dicom_images, senders=args.dicom_senders,
+                                         kill_every=args.kill_every)
         with tempfile.TemporaryDirectory(prefix="chic-bench-soak-") as folder:
             try:
-                reports["dicom"] = run_dicom_soak(options, folder)
+                reports["dicom"] = run_dicom_soak(dicom_options, folder)
             except FileNotFoundError as exc:
                 print(f"chic-track bench-soak: {exc}", file=sys.stderr)
                 return 2
     if "dicom-memory" in parts:
-        options = DicomMemoryOptions(images=args.memory_images, size=args.memory_size, senders=args.memory_senders,
-                                     budget_mb=args.memory_budget_mb)
+        memory_options = DicomMemoryOptions(images=args.memory_images, size=args.memory_size,
+                                            senders=args.memory_senders, budget_mb=args.memory_budget_mb)
         with tempfile.TemporaryDirectory(prefix="chic-bench-soak-") as folder:
             try:
-                reports["dicom-memory"] = run_dicom_memory(options, folder)
+                reports["dicom-memory"] = run_dicom_memory(memory_options, folder)
             except FileNotFoundError as exc:
                 print(f"chic-track bench-soak: {exc}", file=sys.stderr)
                 return 2

@@ -201,8 +201,8 @@ def run_dicom_serve(args) -> int:
         return 2
 
     def banner(bound):
-        igtl = args.igtl_listen
-        igtl_text = f" igtl {igtl._replace(port=server.tracking_server.port)}" if igtl else ""
+        igtl, tracking_server = args.igtl_listen, server.tracking_server   # --igtl-listen: it has one
+        igtl_text = f" igtl {igtl._replace(port=tracking_server.port)}" if igtl and tracking_server else ""
         return (f"dicom-serve listening on {args.listen._replace(port=bound)} aet {args.aet} "
                 f"session {server.session_id}{igtl_text} store {server.store_dir}")
 
@@ -215,7 +215,7 @@ def run_dicom_serve(args) -> int:
             return 2
     def ports(bound):
         listening = {"dicom": bound}
-        if args.igtl_listen:
+        if args.igtl_listen and server.tracking_server is not None:
             listening["igtl"] = server.tracking_server.port
         if web is not None:
             listening["web"] = web.port
@@ -307,7 +307,7 @@ def csv_record(row: dict) -> dict:
     out.update({column: errors.get(key) for key, column in _CSV_STANDARD_ERRORS.items()})
     crop = row.get("crop") or (None, None, None, None)
     out["crop_i0"], out["crop_i1"], out["crop_j0"], out["crop_j1"] = crop
-    out.update(zip(_CSV_TARGET_AXES, row.get("target_error_axes_mm") or (None, None, None)))
+    out.update(zip(_CSV_TARGET_AXES, row.get("target_error_axes_mm") or (None, None, None), strict=True))
     return out
 
 
@@ -431,7 +431,8 @@ def pose_line(image) -> str:
     if image.stored_pose is not None:
         d = pose_difference(image.stored_pose, image.answer.pose)
         stored = f"; {d.distance_mm:.3f} mm {d.angle_deg:.3f} deg from the stored pose"
-    return f"image {image.index} {image.sop_instance_uid} frame {image.frame}: FiducialToScanner {json.dumps(matrix)}{stored}"
+    return (f"image {image.index} {image.sop_instance_uid} frame {image.frame}: "
+            f"FiducialToScanner {json.dumps(matrix)}{stored}")
 
 
 # --- bench-dicom ------------------------------------------------------------------------------

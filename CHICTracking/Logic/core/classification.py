@@ -41,7 +41,8 @@ def ring_order(model: FiducialModel) -> np.ndarray:
     if cached is None:
         cross = model.intersect_plane([0, 0, 1.0], 0.0)
         pts = np.where(cross.valid[:, None], cross.points, np.array([c.mean(0) for c in model.centreline_points(5)]))
-        cached = model._ring_order = np.argsort(np.arctan2(pts[:, 1], pts[:, 0]))
+        # a per-model cache, not a field (the model's eq and repr stay its own)
+        cached = model._ring_order = np.argsort(np.arctan2(pts[:, 1], pts[:, 0]))  # type: ignore[attr-defined]
     return cached
 
 
@@ -172,7 +173,8 @@ def classify_thesis(model: FiducialModel, uv, tolerance_deg: float = 8.0) -> dic
     greens = [t.name for t in model.tubes if t.role == TubeRole.TWIST]
     blues = [t.name for t in model.tubes if t.role == TubeRole.HELIX]
     if (len(reds), len(greens), len(blues)) != (4, 2, 3):
-        raise ClassificationError("the thesis classification needs the CHIC layout (4 cruciate, 2 twist, 3 helix tubes)")
+        raise ClassificationError("the thesis classification needs the CHIC layout "
+                                  "(4 cruciate, 2 twist, 3 helix tubes)")
     uv = np.asarray(uv, float)
     if len(uv) != 9:
         raise ClassificationError(f"the thesis classification needs exactly 9 spots, found {len(uv)}")
@@ -181,7 +183,9 @@ def classify_thesis(model: FiducialModel, uv, tolerance_deg: float = 8.0) -> dic
     # The affine map to a circle can mirror (it keeps orientation only if det > 0, which it is).
     ccw = np.argsort(ang)
     sorted_ang = ang[ccw]
-    order_of = lambda names: sorted(names, key=lambda n: next(t.t0_deg for t in model.tubes if t.name == n))
+    def order_of(names):
+        return sorted(names, key=lambda n: next(t.t0_deg for t in model.tubes if t.name == n))
+
     passing = []
     for s in range(9):
         red_pos = [(s + 2 * q) % 9 for q in range(4)]

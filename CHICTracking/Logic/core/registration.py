@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from enum import StrEnum
 from functools import cache
+from typing import Any
 
 import numpy as np
 from scipy.stats import chi2 as chi2_dist
@@ -114,12 +115,13 @@ class RegistrationResult:
     candidates: int = 0
     timings_ms: dict = field(default_factory=dict)
 
-    def as_dict(self, source: str = "", slice_index=None) -> dict:
+    def as_dict(self, source: str | None = "", slice_index=None) -> dict:
         """One line of ``chic-track register --json`` (docs/design.md §6)."""
         if not self.ok:
             return {"source": source, "slice": slice_index, "ok": False, "error": self.reason,
                     "method": self.method, "fiducial": self.fiducial}
         t = self.thesis
+        assert t is not None and self.rms_residual_mm is not None   # an accepted result has both
         return {"source": source, "slice": slice_index, "ok": True,
                 "matrix": orthonormalize(self.fiducial_to_scanner).tolist(), "spots": self.spots,
                 "rms_residual_mm": round(self.rms_residual_mm, 4), "depth_mm": t.depth_mm,
@@ -222,7 +224,7 @@ class Registrar:
         decides the precision (a tool's tip in F, a target in RAS), or None for the standard
         errors alone."""
         timer = StageTimer()
-        found = {}   # the result's fields as each step gives them: a refusal keeps what came before it
+        found: dict[str, Any] = {}   # the result's fields as each step gives them: a refusal keeps what came before it
         try:
             with timer.stage("detection"):
                 pixels = self._validate(image)
@@ -294,7 +296,7 @@ class Registrar:
             if not acceptable(best):
                 # Hypotheses level by level, best linear fit first; the first whose full fit the
                 # noise explains wins.
-                tried = []
+                tried: list[tuple[np.ndarray, np.ndarray]] = []
                 for level in classify_general(model, uv_all, keep=6):
                     for hyp in level:
                         if any(self._symmetric_labels(hyp, s) for s in tried):
@@ -326,9 +328,10 @@ class Registrar:
         spots, tubes = tried
         if set(hyp.spots.tolist()) != set(spots.tolist()):
             return False
-        mine = dict(zip(hyp.spots.tolist(), hyp.tubes.tolist()))
-        theirs = dict(zip(spots.tolist(), tubes.tolist()))
-        return mine == theirs or any(all(s.permutation[theirs[k]] == v for k, v in mine.items()) for s in self.symmetries)
+        mine = dict(zip(hyp.spots.tolist(), hyp.tubes.tolist(), strict=True))
+        theirs = dict(zip(spots.tolist(), tubes.tolist(), strict=True))
+        return mine == theirs or any(all(s.permutation[theirs[k]] == v for k, v in mine.items())
+                                     for s in self.symmetries)
 
     def _fit_tracked(self, image, pixels, uv_all, spots, tubes, previous):
         """The fit while tracking: the previous pose (``previous``, FiducialToPlane) already gives
@@ -485,7 +488,8 @@ class Registrar:
             r_ax = rival.fiducial_to_plane[:3, 2]
             f_ax = fit.fiducial_to_plane[:3, 2]
             if np.degrees(np.arccos(np.clip(r_ax @ f_ax, -1, 1))) > 0.5:
-                raise Refusal(f"tilt sign ambiguous: the mirrored tilt fits almost as well (dchi2 {rival.chi2 - fit.chi2:.1f})")
+                raise Refusal("tilt sign ambiguous: the mirrored tilt fits almost as well "
+                              f"(dchi2 {rival.chi2 - fit.chi2:.1f})")
         # Whole slab inside every matched tube: its centreline extent ± the slab's reach along it
         # (half the slab over the tube's slope to the plane, projected on F's z).
         cross = model.intersect_plane(f2p[2, :3], -f2p[2, 3])

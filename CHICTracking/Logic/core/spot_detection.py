@@ -62,7 +62,7 @@ def detect_spots(pixels, spacing_mm, tube_diameter_mm: float, roi=None, k_sigma:
     # Merge maxima closer than 0.8 diameter: one tube, split by a bubble or by noise.
     pos = np.c_[ii * si, jj * sj]
     close = np.linalg.norm(pos[:, None] - pos[None], axis=-1) <= 0.8 * tube_diameter_mm
-    keep = []
+    keep: list[int] = []
     for n in range(len(ii)):
         if not close[n, keep].any():
             keep.append(n)
@@ -172,7 +172,7 @@ def centroids_gaussian(pixels, candidates: SpotCandidates, half_window_px: int) 
         gi, gj, v = gi.ravel() + i0, gj.ravel() + j0, win.ravel()
         bg = float(np.percentile(v, 20))
 
-        def resid(p):
+        def resid(p, gi=gi, gj=gj, v=v):
             x0, y0, a, b, sx, sy, r = p
             dx, dy = (gi - x0) / sx, (gj - y0) / sy
             q = (dx * dx - 2 * r * dx * dy + dy * dy) / (2 * (1 - r * r))

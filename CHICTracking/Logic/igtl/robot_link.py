@@ -17,7 +17,7 @@ from typing import Protocol, runtime_checkable
 from .brp_procedure import Decision, OperatorCommand
 from .brp_session import BRPSession, BRPSettings
 from .plain_robot import PlainRobotLink
-from .robot_reports import RobotCallbacks, RobotProtocol, RobotVerdict, RobotView
+from .robot_reports import RobotCallbacks, RobotProtocol, RobotSends, RobotVerdict, RobotView
 
 
 @runtime_checkable
@@ -25,7 +25,7 @@ class RobotLink(Protocol):
     """A robot link (see the module's docstring)."""
     address: tuple[str, int]
     protocol: RobotProtocol
-    sends: str
+    sends: RobotSends
 
     @property
     def phase(self) -> str | None: ...

@@ -25,7 +25,7 @@ from ..core.fiducial_model import FiducialModel
 from ..core.pose_covariance import tangent
 from ..core.simulate import SimulationOptions, simulate_slice, standard_geometry
 from ..core.transforms import PoseDifference, pose_difference
-from ..tracking.pipeline import PipelineConfig, TrackingPipeline
+from ..tracking.pipeline import LoopStatistics, PipelineConfig, TrackingPipeline
 from .demo import demo_poses
 from .robot_sim import MotionModel
 
@@ -53,7 +53,8 @@ class LoopScenario:
 
     def disturbance(self, t: float, frame: int) -> np.ndarray:
         """Drift(t): the motion of the robot's base in scanner RAS at time `t` (s) of `frame`."""
-        shift = self.drift_mm_s * t + (self.step_mm if self.step_frame is not None and frame >= self.step_frame else 0.0)
+        shift = self.drift_mm_s * t + (self.step_mm if self.step_frame is not None and frame >= self.step_frame
+                                       else 0.0)
         out = np.eye(4)
         out[0, 3] = shift
         return out
@@ -88,7 +89,7 @@ class LoopRun:
     frames: list = field(default_factory=list)
     moves: list = field(default_factory=list)
     final: PoseDifference = PoseDifference(0.0, 0.0)
-    statistics: object = None
+    statistics: LoopStatistics | None = None
 
     @property
     def robot_moves(self) -> int:
@@ -137,6 +138,7 @@ def run_closed_loop(scenario: LoopScenario, seed: int = 0, motion: MotionModel |
                                   received_time=t, acquired_time=t, stream=STREAM)
         fused = output.fused
         if output.robot_ok:
+            assert output.correction is not None   # robot_ok: a correction passed the robot gates
             robot = robot @ motion.execute(output.correction.matrix, robot_rng)
             pipeline.motion.correction_sent(t, now=clock.now)
             pipeline.motion.position(robot, now=clock.now)

@@ -154,7 +154,7 @@ COLUMNS = (
 def table_line(cells) -> str:
     """One line of the table from its cells, in `COLUMNS` order."""
     return " ".join(f"{cell:{column.align}{column.width}}" if column.width else cell
-                    for column, cell in zip(COLUMNS, cells)).rstrip()
+                    for column, cell in zip(COLUMNS, cells, strict=True)).rstrip()
 
 
 def header_line() -> str:
@@ -211,8 +211,8 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
     # a simulation: nobody approves the BRP phases, so they are paced automatically (and it says so)
     link = RobotLinkSpec(protocol, "127.0.0.1", robot.port, BRPSettings(pace=Pace.AUTO))
     lock = threading.Lock()
-    scanner_holder = {}
-    server_holder = {}
+    scanner_holder: dict[str, ScannerSim] = {}
+    server_holder: dict[str, TrackingServer] = {}
     rows = [0]
     converged_at = [None]   # the acquisition time the truth first came within the convergence limits
 
@@ -225,6 +225,7 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
         corr = output.correction
         step = None if corr is None else PoseDifference(corr.distance_mm, corr.angle_deg)
         robot_link = server_holder["server"].robot
+        assert robot_link is not None   # the demo's server always has its robot link
         fate = frame_fate(output, verdict, robot_link.sends)
         with lock:
             if err is not None:
@@ -237,8 +238,8 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
                 converged_at[0] = output.acquired_time
             summary.fates[fate] += 1
             rows[0] += 1
-            print(row_line(DemoRow(rows[0], err, fused, dist, step, robot_link.phase, fate, robot_link.view().last_reply)),
-                  file=out, flush=True)
+            print(row_line(DemoRow(rows[0], err, fused, dist, step, robot_link.phase, fate,
+                                   robot_link.view().last_reply)), file=out, flush=True)
 
     pipeline = TrackingPipeline(PipelineConfig())
     server = TrackingServer(pipeline, port=0, robot=link, on_output=row)
@@ -253,7 +254,8 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
     scanner_holder["scanner"] = scanner
     pace = "; BRP pace auto (a simulation: no operator approves the phases)" if protocol == "brp" else ""
     print(f"CHICTracking demo: {protocol} robot, {rate_hz:g} images/s for {duration_s:g} s{pace}; "
-          f"start {summary.start_distance.distance_mm:.2f} mm / {summary.start_distance.angle_deg:.2f} deg off target", file=out)
+          f"start {summary.start_distance.distance_mm:.2f} mm / {summary.start_distance.angle_deg:.2f} deg off target",
+          file=out)
     print(header_line(), file=out)
     try:
         scanner.run(duration_s=duration_s)

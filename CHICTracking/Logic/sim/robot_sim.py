@@ -171,8 +171,8 @@ class RobotSim:
         self._lock = threading.Lock()
         self.pose = orthonormalize(np.asarray(initial_pose, dtype=float))
         self.phase = "IDLE"
-        self.calibration = None
-        self.target = None
+        self.calibration: np.ndarray | None = None   # CLB_<id>: ZFrameToScanner
+        self.target: np.ndarray | None = None
         self.moving = False
         self.in_position = False     # at the targeting position of the current target
         self.reached_target = False  # MOVE_TO_TARGET completed, needle not retracted
@@ -419,7 +419,8 @@ class RobotSim:
         if self.config.protocol == "plain":
             if m.message_type == "TRANSFORM" and m.device_name == "Correction" and self._fresh(m):
                 self._move_by(m.matrix, "Correction")
-                self.server.send(conn, StatusMessage(StatusCode.OK, 0, "MOVED", "correction applied", device_name="CURRENT_STATUS"))
+                self.server.send(conn, StatusMessage(StatusCode.OK, 0, "MOVED", "correction applied",
+                                                     device_name="CURRENT_STATUS"))
             return
         prefix = m.device_name[:m.device_name.find("_") + 1]
         if (m.message_type, prefix) not in (("STRING", "CMD_"), ("TRANSFORM", "CLB_"), ("TRANSFORM", "TGT_"),
