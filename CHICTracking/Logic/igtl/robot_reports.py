@@ -24,6 +24,7 @@ import numpy as np
 from ..core.correction import Gate
 from ..core.errors import PoseError
 from ..core.transforms import require_rigid
+from ..tracking.robot_protocol import RobotProtocol
 from ..tracking.status import StatusCode
 from .audit import AuditTrail
 from .throttle import LogThrottle
@@ -50,12 +51,6 @@ class RobotCallbacks:
     on_link_state: Callable[[LinkState], None] = lambda state: None
     on_robot_pose: Callable[[object], None] = lambda message: None
     audit: AuditTrail = field(default_factory=AuditTrail)
-
-
-class RobotProtocol(StrEnum):
-    """What a robot controller speaks (docs/design.md §8)."""
-    PLAIN = "plain"
-    BRP = "brp"
 
 
 class RobotRefusal(StrEnum):
