@@ -74,6 +74,22 @@ def test_a_robot_still_moving_after_done_delays_the_sample():
     np.testing.assert_allclose(sample.reported, step)
 
 
+def test_the_robots_motion_error_is_its_report_against_the_commanded_motion_from_its_start():
+    rec, _ = _recorder()
+    start = _shifted(TARGET, (-1.0, 0.0, 0.0))
+    rec.robot_position(start, 99.0)
+    commanded = rigid(np.eye(3), [0.0, 2.0, 0.0])
+    rec.move_sent(TARGET, 100.0, MoveKind.CORRECTION, commanded=commanded)
+    went = start @ commanded
+    went[:3, 3] += [0.0, 0.0, 0.1]
+    rec.robot_position(went, 100.1)
+    rec.robot_done(100.2)
+    sample = rec.tracked(went, 101.0)
+    np.testing.assert_allclose(sample.start, start)
+    np.testing.assert_allclose(sample.motion_error.translation_mm, [0.0, 0.0, 0.1], atol=1e-12)
+    assert summarize([sample]).motion.worst_mm == pytest.approx(0.1)
+
+
 def test_a_report_before_the_move_is_not_the_robots_account_of_it():
     rec, _ = _recorder()
     rec.robot_position(_shifted(TARGET, (5.0, 0.0, 0.0)), 99.0)
@@ -186,6 +202,7 @@ def test_a_row_has_every_column_and_gives_the_sample_back():
     assert sample_record(again) == row
     bare = sample_record(AccuracySample(1.0, 0.9, RobotProtocol.PLAIN, MoveKind.CORRECTION, TARGET, TARGET))
     assert bare["reported_dx_mm"] is None and bare["tracking_distance_mm"] is None and bare["reported"] is None
+    assert bare["motion_distance_mm"] is None and bare["start"] is None
 
 
 def test_pose_offset_is_zero_for_the_same_pose():

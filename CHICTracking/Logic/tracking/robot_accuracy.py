@@ -4,12 +4,15 @@
 A robot link tells an `AccuracyRecorder` what happens, each event with its time (s since the epoch,
 the clock of the image acquisition times, as ``robot_motion``'s):
 
-* `move_sent(requested, time_s, move, commanded, name)` — the robot was sent a move towards the
+* `move_sent(requested, time_s, move, commanded, name, measured_s)` — the robot was sent a move towards the
   requested pose `requested` (TargetToScanner, 4x4 scanner RAS mm): a plain TRANSFORM Correction,
   a BRP NPOS (`commanded`: the motion asked for, 4x4 in the fiducial frame F, ``inv(pose) ·
   target``; `name` the message, so that only its own ACK completes it), or the BRP phase
-  MOVE_TO_TARGET (entered: the robot moves on its own, `commanded` None). A new move replaces one
-  still pending: only the last one is sampled;
+  MOVE_TO_TARGET (entered: the robot moves on its own, `commanded` None). The robot's last
+  position report then is where the move starts (`start`). A new move replaces one still pending:
+  only the last one is sampled -- but not one computed on an image acquired (`measured_s`) before
+  the pending move, already done, settled: the robot ignores such a stale move (robot-sim does,
+  ``sim.robot_sim``), and so does the record (`stale_moves` counts them);
 * `robot_done(time_s, name)` — the robot says it carried it out: plain, STATUS CURRENT_STATUS OK
   after the Correction; BRP, the NPOS acknowledged or STATUS MOVE_TO_TARGET 1;
 * `robot_position(matrix, time_s)` — a CURRENT_POSITION (4x4 RAS mm): the latest one since the move
@@ -21,7 +24,9 @@ the clock of the image acquisition times, as ``robot_motion``'s):
 * `cancel()` — the move will not be completed (link lost, halt, refusal, fault).
 
 A move is *settled* `settle_s` after the later of its completion and the last position report that
-was a motion; the first pose tracked on an image acquired after that is its `AccuracySample`,
+was a motion -- with `report_required` (BRP, whose ACK comes before the robot moves) only once a
+position report came after the completion; the first pose tracked on an image acquired after that
+is its `AccuracySample`,
 given to `on_sample` (called outside the recorder's lock, on the caller's thread) and returned.
 A front end feeds `tracked` before it offers the same image's pose to the robot: a correction
 sent from that image starts the next move.
@@ -30,12 +35,15 @@ The differences (`PoseOffset`, "reached" against a reference) are in scanner RAS
 of the origin of F (mm, reached − reference), the rotation vector of ``R_reached · R_referenceᵀ``
 (degrees) and, with a target point, the displacement of that point: the point of F that the
 requested pose puts at the target, ``x_F = inv(requested) · target_ras``, carried by each pose
-(``reached · x_F − reference · x_F``, mm). `summarize` gives a session's figures: the bias (the
+(``reached · x_F − reference · x_F``, mm). The robot's own motion error compares, by its own
+account, where it went with where the commanded motion from where it started leads
+(``reported`` against ``start · commanded``). `summarize` gives a session's figures: the bias (the
 mean difference vector and its norm), the RMS and the worst of each, in mm, degrees and mm at the
 target.
 """
 from __future__ import annotations
 
+import json
 import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -100,7 +108,10 @@ class AccuracySample:
 
     The differences: `tracked_error` (tracked against requested: what the closed loop achieved),
     `reported_error` (reported against requested: what the robot says it did) and
-    `tracking_error` (tracked against reported: what the images say of the robot's account)."""
+    `tracking_error` (tracked against reported: what the images say of the robot's account) and
+    `motion_error` (reported against ``start · commanded``: the robot's execution of the motion it was
+    sent, by its own account; None without a start, a report or a commanded motion). `start` is the
+    robot's last CURRENT_POSITION when the move was sent (4x4 RAS mm, None: none yet)."""
     time_s: float
     done_s: float
     protocol: RobotProtocol
@@ -112,6 +123,7 @@ class AccuracySample:
     target_ras: np.ndarray | None = None
     predicted_mm: float | None = None
     predicted_target_mm: float | None = None
+    start: np.ndarray | None = None
 
     @property
     def point_fiducial(self) -> np.ndarray | None:
@@ -132,6 +144,12 @@ class AccuracySample:
     def tracking_error(self) -> PoseOffset | None:
         return None if self.reported is None else pose_offset(self.reported, self.tracked, self.point_fiducial)
 
+    @property
+    def motion_error(self) -> PoseOffset | None:
+        if self.start is None or self.reported is None or self.commanded is None:
+            return None
+        return pose_offset(self.start @ self.commanded, self.reported, self.point_fiducial)
+
 
 @dataclass
 class _Move:
@@ -140,22 +158,28 @@ class _Move:
     sent_s: float
     commanded: np.ndarray | None
     name: str
+    start: np.ndarray | None
     done_s: float | None = None
     reported: np.ndarray | None = None
+    reported_after_done: bool = False
 
 
 class AccuracyRecorder:
     """The state machine of the module docstring, for one robot link speaking `protocol`.
     `on_sample(AccuracySample)` gets every sample; `target_point` (``core.target_error.TargetPoint``
     or None: the front end's configured point, a tool tip in F or a RAS point) gives the samples
-    their target. `settle_s`: how long the robot's position must have been still. Thread-safe."""
+    their target. `settle_s`: how long the robot's position must have been still (s);
+    `report_required`: a move settles only after a position report that came once it was done.
+    Thread-safe."""
 
     def __init__(self, protocol: RobotProtocol, on_sample: Callable[[AccuracySample], None] | None = None,
-                 target_point: TargetPoint | None = None, settle_s: float = 0.05):
+                 target_point: TargetPoint | None = None, settle_s: float = 0.05, report_required: bool = False):
         self.protocol = RobotProtocol(protocol)
         self.on_sample = on_sample or (lambda sample: None)
         self.target_point = target_point
         self.settle_s = float(settle_s)
+        self.report_required = bool(report_required)
+        self.stale_moves = 0
         self._lock = threading.Lock()
         self._pending: _Move | None = None
         self._position: np.ndarray | None = None
@@ -168,10 +192,15 @@ class AccuracyRecorder:
         with self._lock:
             return self._pending is not None
 
-    def move_sent(self, requested, time_s: float, move: MoveKind, commanded=None, name: str = "") -> None:
+    def move_sent(self, requested, time_s: float, move: MoveKind, commanded=None, name: str = "",
+                  measured_s: float | None = None) -> None:
         with self._lock:
+            p = self._pending
+            if p is not None and p.done_s is not None and measured_s is not None and measured_s <= self._settled(p):
+                self.stale_moves += 1
+                return
             self._pending = _Move(np.array(requested, float), MoveKind(move), float(time_s),
-                                  None if commanded is None else np.array(commanded, float), name)
+                                  None if commanded is None else np.array(commanded, float), name, self._position)
 
     def robot_done(self, time_s: float, name: str = "") -> None:
         """The robot completed the move named `name` ("" : whichever is pending)."""
@@ -190,6 +219,7 @@ class AccuracyRecorder:
                     self._moved_s = float(time_s)
             if self._pending is not None:
                 self._pending.reported = m
+                self._pending.reported_after_done = self._pending.done_s is not None
 
     def cancel(self) -> None:
         with self._lock:
@@ -199,10 +229,9 @@ class AccuracyRecorder:
         """The sample this pose completes, or None (no move done and settled before `acquired_s`)."""
         with self._lock:
             p = self._pending
-            if p is None or p.done_s is None:
+            if p is None or p.done_s is None or (self.report_required and not p.reported_after_done):
                 return None
-            settled = p.done_s if self._moved_s is None else max(p.done_s, self._moved_s)
-            if float(acquired_s) <= settled + self.settle_s:
+            if float(acquired_s) <= self._settled(p):
                 return None
             self._pending = None
             self.samples += 1
@@ -210,6 +239,11 @@ class AccuracyRecorder:
         sample = _sample(self.protocol, p, np.array(pose, float), float(acquired_s), covariance, point)
         self.on_sample(sample)
         return sample
+
+
+    def _settled(self, p: _Move) -> float:
+        """When the done move `p` settles (s; lock held)."""
+        return (p.done_s if self._moved_s is None else max(p.done_s, self._moved_s)) + self.settle_s
 
 
 def _sample(protocol, p: _Move, pose, acquired_s, covariance, point: TargetPoint | None) -> AccuracySample:
@@ -223,7 +257,7 @@ def _sample(protocol, p: _Move, pose, acquired_s, covariance, point: TargetPoint
             x_f = (invert_rigid(p.requested) @ np.r_[target_ras, 1.0])[:3]
             predicted_target = point_error(pose, covariance, TargetPoint(tuple(x_f), PointFrame.FIDUCIAL)).rms_mm
     return AccuracySample(acquired_s, p.done_s, protocol, p.move, p.requested, pose, p.reported, p.commanded,
-                          target_ras, predicted, predicted_target)
+                          target_ras, predicted, predicted_target, p.start)
 
 
 # -- a session's figures ------------------------------------------------------------------------------
@@ -286,11 +320,13 @@ def offset_statistics(offsets: Iterable[PoseOffset]) -> OffsetStatistics | None:
 class AccuracySummary:
     """A session's figures: `count` samples; `tracked` (tracked against requested), `reported`
     (reported against requested) and `tracking` (tracked against reported) statistics, the last
-    two over the samples with a report (None when none has one)."""
+    two over the samples with a report (None when none has one); `motion` (the robot's motion
+    error) over the samples that have one."""
     count: int
     tracked: OffsetStatistics | None
     reported: OffsetStatistics | None
     tracking: OffsetStatistics | None
+    motion: OffsetStatistics | None = None
 
     def describe(self) -> str:
         """The summary in a few clauses, `tracked` first."""
@@ -301,6 +337,8 @@ class AccuracySummary:
             parts.append(f"reported vs requested: {self.reported.describe()}")
         if self.tracking is not None:
             parts.append(f"tracked vs reported: {self.tracking.describe()}")
+        if self.motion is not None:
+            parts.append(f"robot motion error: {self.motion.describe()}")
         return "; ".join(parts)
 
 
@@ -309,7 +347,8 @@ def summarize(samples: Iterable[AccuracySample]) -> AccuracySummary:
     reported = [s for s in samples if s.reported is not None]
     return AccuracySummary(len(samples), offset_statistics(s.tracked_error for s in samples),
                            offset_statistics(s.reported_error for s in reported),
-                           offset_statistics(s.tracking_error for s in reported))
+                           offset_statistics(s.tracking_error for s in reported),
+                           offset_statistics(s.motion_error for s in samples if s.motion_error is not None))
 
 
 # -- one row per sample: the columns of `history --accuracy --csv` and of the Slicer table -------------
@@ -319,6 +358,7 @@ ACCURACY_COLUMNS = (
     "reported_dx_mm", "reported_dy_mm", "reported_dz_mm", "reported_distance_mm", "reported_angle_deg",
     "reported_target_mm", "tracking_distance_mm", "tracking_angle_deg", "tracking_target_mm",
     "predicted_mm", "predicted_target_mm", "target_ras", "requested", "tracked", "reported", "commanded",
+    "motion_distance_mm", "motion_angle_deg", "start",
 )
 
 
@@ -345,11 +385,20 @@ def sample_record(sample: AccuracySample) -> dict:
     row.update(_offset_fields("tracked", sample.tracked_error, True))
     row.update(_offset_fields("reported", sample.reported_error, True))
     row.update(_offset_fields("tracking", sample.tracking_error, False))
+    motion = sample.motion_error
+    row.update(motion_distance_mm=None if motion is None else motion.distance_mm,
+               motion_angle_deg=None if motion is None else motion.angle_deg, start=_listed(sample.start))
     row.update(predicted_mm=sample.predicted_mm, predicted_target_mm=sample.predicted_target_mm,
                target_ras=_listed(sample.target_ras), requested=_listed(sample.requested),
                tracked=_listed(sample.tracked), reported=_listed(sample.reported),
                commanded=_listed(sample.commanded))
     return {k: row[k] for k in ACCURACY_COLUMNS}
+
+
+def table_cells(row: dict) -> dict:
+    """A `sample_record` row (or one with more keys, e.g. a database's ``session_id``) as table cells:
+    numbers and words as they are, matrices and the target point as JSON text (row-major)."""
+    return {k: json.dumps(v) if isinstance(v, list) else v for k, v in row.items()}
 
 
 def sample_from_record(row: dict) -> AccuracySample:
@@ -360,4 +409,4 @@ def sample_from_record(row: dict) -> AccuracySample:
     return AccuracySample(float(row["time_s"]), float(row["done_s"]), RobotProtocol(row["protocol"]),
                           MoveKind(row["move"]), matrix("requested"), matrix("tracked"), matrix("reported"),
                           matrix("commanded"), matrix("target_ras"), row.get("predicted_mm"),
-                          row.get("predicted_target_mm"))
+                          row.get("predicted_target_mm"), matrix("start"))
