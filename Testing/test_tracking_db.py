@@ -151,7 +151,7 @@ def test_records_migrate_from_version_4(tmp_path):
     read.close()
 
     with TrackingDB(path) as db:             # migrated to the current version
-        assert db.query("PRAGMA user_version")[0][0] == tdb.SCHEMA_VERSION == 5
+        assert db.query("PRAGMA user_version")[0][0] == tdb.SCHEMA_VERSION >= 5
         assert db.query("PRAGMA foreign_keys")[0][0] == 1 and db.query("PRAGMA integrity_check")[0][0] == "ok"
         images = [r[1] for r in db.query("PRAGMA table_info(images)")]
         assert {"series_number", "series_description", "device_name"} <= set(images)
@@ -175,6 +175,39 @@ def test_records_migrate_from_version_4(tmp_path):
     assert after[:2] == before
     assert [(r["device_name"], r["hint"], r["standard_errors"]) for r in after[2:]] == [
         ("ScannerSlice", "continuity", {"depth_mm": 0.01})]
+
+
+def test_accuracy_table_migrates_from_version_5(tmp_path):
+    """Version 6 adds the accuracy samples (requested against reached): a version-5 file reads as
+    it is (none), migrates on open keeping its rows, then stores samples and gives them back by session."""
+    from CHICTracking.Logic.tracking.robot_accuracy import AccuracySample, MoveKind, sample_record
+    from CHICTracking.Logic.tracking.robot_protocol import RobotProtocol
+
+    path = tmp_path / "v5.sqlite"
+    conn = connect(path, target_version=5)   # as CHICTracking of schema 5 left it
+    conn.execute("INSERT INTO sessions(started, source) VALUES ('2026-01-01T00:00:00+00:00', 'serve')")
+    conn.close()
+    read = tdb.connect_readonly(path)        # read as it is
+    assert tdb.accuracy_rows(read) == []
+    read.close()
+    reached = np.eye(4)
+    reached[:3, 3] = [0.3, 0.0, 0.4]
+    sample = AccuracySample(1767225601.5, 1767225601.4, RobotProtocol.PLAIN, MoveKind.CORRECTION, np.eye(4),
+                            reached, reported=np.eye(4))
+    with TrackingDB(path) as db:             # migrated to the current version
+        assert db.query("PRAGMA user_version")[0][0] == tdb.SCHEMA_VERSION == 6
+        assert db.query("SELECT COUNT(*) FROM sessions")[0][0] == 1
+        s2 = db.start_session("serve", "chic", "model")
+        db.add_accuracy(1, [sample_record(sample)])
+        db.add_accuracy(s2, [sample_record(sample), sample_record(sample)])
+        (row,) = db.query("SELECT time, tracked_distance_mm, reported_distance_mm, reported_target_mm FROM accuracy"
+                          " WHERE session_id = 1")
+        assert tuple(row) == ("2026-01-01T00:00:01.500000+00:00", pytest.approx(0.5), 0.0, None)
+    read = tdb.connect_readonly(path)
+    assert len(tdb.accuracy_rows(read)) == 2 and len(tdb.accuracy_rows(read, all_sessions=True)) == 3
+    (first,) = tdb.accuracy_rows(read, 1)
+    read.close()
+    assert first == {"session_id": 1, **sample_record(sample)}
 
 
 def test_not_a_database_is_a_clear_error(tmp_path):

@@ -7,7 +7,7 @@
         [--igtl-listen HOST:PORT [--robot HOST:PORT --protocol plain|brp]
          [--client IP/CIDR ...] [--image-from IP/CIDR ...] [--target-from IP/CIDR ...]] [gate options]
         [--web HOST:PORT [--web-token TOKEN]] [--port-file PATH]
-    chic-track history --db PATH [--session ID | --all] [--csv | --json] [--refusals | --audit]
+    chic-track history --db PATH [--session ID | --all] [--csv | --json] [--refusals | --audit | --accuracy]
     chic-track replay --db PATH [--session ID] [--to HOST:PORT] [--speed X] [--max-gap-s S] [--answer-timeout-s S]
         [--device NAME] [--poses]
     chic-track bench-dicom [--images 60] [--size 160] [--rate HZ] [--no-crop] [--storescu-nagle] [--json]
@@ -23,6 +23,12 @@ one line per refusal (time, sender, SOP Instance UID, C-STORE status, whole reas
 ``--csv`` of its fields. ``history --audit`` lists the audit trail instead (``dicom.database.audit_rows``):
 one line per row (time, peer, AE title or device, action, outcome, reason, and "x N" when the row
 stands for N refusals or evictions from that host within a minute), or ``--json`` / ``--csv`` of its fields.
+``history --accuracy``: requested against reached (``dicom.database.accuracy_rows``,
+``tracking.robot_accuracy``): per session the number of moves sampled and, for tracked and reported
+against requested, tracked against reported and the robot's motion error (reported against where
+the commanded motion from its start leads), the bias (mean difference vector, mm and degrees, and
+at the target point), the RMS and the worst; ``--json`` / ``--csv`` one row per sample
+(``session_id`` and ``robot_accuracy.ACCURACY_COLUMNS``, matrices as JSON text in CSV).
 `replay` prints what the server answered (``dicom.replay.ReplayReport``), progress on stderr meanwhile;
 with ``--poses`` first a line per pose the server sent back. Exit codes: 0 done; 1 `replay` could
 not read some images back, had an image unanswered or lost its connection (a line on stderr),
@@ -49,6 +55,7 @@ from ..dicom.database import (
     AUDIT_FIELDS,
     HISTORY_FIELDS,
     REFUSAL_FIELDS,
+    accuracy_rows,
     audit_rows,
     connect,
     connect_readonly,
@@ -60,6 +67,7 @@ from ..dicom.intake import status_phrase
 from ..dicom.memory_budget import DEFAULT_BUDGET_BYTES, MIB
 from ..dicom.replay import Outcome, ReplayOptions
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
+from ..tracking.robot_accuracy import ACCURACY_COLUMNS, sample_from_record, summarize, table_cells
 from ..tracking.status import StatusCode
 from .arguments import (
     Address,
@@ -146,6 +154,10 @@ def add_subcommand(subparsers) -> None:
                    help="the audit trail instead: targets, releases, corrections sent to a robot, refused "
                         "associations, connections and messages, evicted connections (text, one line each, "
                         "refusals from one host counted a minute a line, unless --json or --csv)")
+    p.add_argument("--accuracy", action="store_true",
+                   help="requested against reached instead: per session the bias, RMS and worst of the "
+                        "robot's moves (mm, degrees, mm at the target; text unless --json or --csv, which "
+                        "give one row per move)")
     p.set_defaults(func=run_history)
 
     p = subparsers.add_parser("replay", help="stream a stored session out as OpenIGTLink IMAGE messages",
@@ -323,9 +335,17 @@ def run_history(args, out=None) -> int:
                 "SELECT 1 FROM sessions WHERE id=?", (args.session,)).fetchone():
             print(f"chic-track history: no session {args.session} in {args.db}", file=sys.stderr)
             return 2
-        if args.refusals and args.audit:
-            print("chic-track history: --refusals and --audit are two different lists: give one", file=sys.stderr)
+        if sum((args.refusals, args.audit, args.accuracy)) > 1:
+            print("chic-track history: --refusals, --audit and --accuracy are different lists: give one",
+                  file=sys.stderr)
             return 2
+        if args.accuracy:
+            rows = accuracy_rows(conn, args.session, all_sessions=args.all)
+            if args.csv or args.json:
+                return write_records([table_cells(r) if args.csv else r for r in rows],
+                                     ("session_id",) + ACCURACY_COLUMNS, None, args, out)
+            out.writelines(line + "\n" for line in accuracy_lines(rows))
+            return 0
         if args.refusals:
             return write_records(refusal_rows(conn, args.session, all_sessions=args.all), REFUSAL_FIELDS, refusal_line,
                                  args, out)
@@ -360,6 +380,25 @@ def write_records(rows, fields, text_line, args, out) -> int:
         for row in rows:
             out.write(text_line(row) + "\n")
     return 0
+
+
+def accuracy_lines(rows) -> list[str]:
+    """`history --accuracy` as text: per session its samples' summary (``robot_accuracy.summarize``)."""
+    sessions: dict[int, list] = {}
+    for row in rows:
+        sessions.setdefault(row["session_id"], []).append(sample_from_record(row))
+    if not sessions:
+        return ["no accuracy samples (no move of a robot was recorded)"]
+    lines = []
+    for session_id, samples in sessions.items():
+        summary = summarize(samples)
+        kinds = ", ".join(sorted({f"{s.protocol} {s.move}" for s in samples}))
+        lines.append(f"session {session_id}: {summary.count} move(s) ({kinds})")
+        for name, stats in (("tracked vs requested", summary.tracked), ("reported vs requested", summary.reported),
+                            ("tracked vs reported", summary.tracking), ("robot motion error", summary.motion)):
+            if stats is not None:
+                lines.append(f"  {name}: {stats.describe()}")
+    return lines
 
 
 def refusal_line(row) -> str:

@@ -37,6 +37,14 @@ gains ``series_number`` and ``series_description`` (DICOM SeriesNumber, SeriesDe
 ``file_path`` and ``content_sha256`` -- a DICOM image has all four (a CHECK says so). Rows stored
 before version 5 have NULL in the new columns.
 
+Version 6 adds ``accuracy``: one row per move a robot carried out, requested against reached
+(``tracking.robot_accuracy``; docs/robot-accuracy.md): the session, the acquisition time of the
+image tracked after the move (ISO-8601 UTC and Unix seconds) and when the robot said it was done,
+the protocol and the move, the main figures as columns for queries (tracked and reported against
+requested: mm at F's origin, degrees, mm at the target point; NULL where unknown) and ``record``,
+the whole row (``robot_accuracy.sample_record``: the matrices, the differences, the prediction) as
+JSON.
+
 Durability: WAL with ``synchronous=FULL`` so a transaction is on disk when ``commit`` returns; a
 C-STORE is acknowledged only after that, which is what makes ``kill -9`` (and power loss) lose
 nothing that was acknowledged.  One ``TrackingDB`` object is shared by the association threads and
@@ -68,7 +76,7 @@ from typing import Any
 
 from ..core.errors import CHICTrackingError
 
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 
 _SCHEMA_V1 = """
 CREATE TABLE sessions (
@@ -242,9 +250,36 @@ def _migrate_4_to_5_records(conn: sqlite3.Connection) -> None:
                             f"{broken[0][0]}, row {broken[0][1]})")
 
 
+_ACCURACY_V6 = """
+CREATE TABLE accuracy (
+    id                   INTEGER PRIMARY KEY,
+    session_id           INTEGER NOT NULL REFERENCES sessions(id),
+    time                 TEXT NOT NULL,
+    time_unix            REAL NOT NULL,
+    done_unix            REAL NOT NULL,
+    protocol             TEXT NOT NULL,
+    move                 TEXT NOT NULL,
+    tracked_distance_mm  REAL NOT NULL,
+    tracked_angle_deg    REAL NOT NULL,
+    tracked_target_mm    REAL,
+    reported_distance_mm REAL,
+    reported_angle_deg   REAL,
+    reported_target_mm   REAL,
+    record               TEXT NOT NULL
+);
+CREATE INDEX accuracy_session ON accuracy(session_id, id);
+"""
+
+
+def _migrate_5_to_6_accuracy(conn: sqlite3.Connection) -> None:
+    # requested against reached (issue 24): sessions stored before have no rows
+    _run_script(conn, _ACCURACY_V6)
+
+
 MIGRATIONS: dict[int, Callable[[sqlite3.Connection], None]] = {0: _migrate_0_to_1, 1: _migrate_1_to_2,
                                                                2: _migrate_2_to_3, 3: _migrate_3_to_4_target_error,
-                                                               4: _migrate_4_to_5_records}
+                                                               4: _migrate_4_to_5_records,
+                                                               5: _migrate_5_to_6_accuracy}
 
 
 class DatabaseError(CHICTrackingError, RuntimeError):
@@ -495,6 +530,19 @@ class TrackingDB:
         committed = time.time()
         return [StoredResult(rid, committed) for rid in ids]
 
+    def add_accuracy(self, session_id: int, records: Sequence[dict]) -> list[int]:
+        """Store accuracy samples of session `session_id` in one transaction: each a
+        ``tracking.robot_accuracy.sample_record`` row (its keys ``ACCURACY_COLUMNS``). Returns their ids."""
+        def insert(c):
+            return [c.execute(
+                "INSERT INTO accuracy(session_id, time, time_unix, done_unix, protocol, move, tracked_distance_mm,"
+                " tracked_angle_deg, tracked_target_mm, reported_distance_mm, reported_angle_deg, reported_target_mm,"
+                " record) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                (session_id, _iso(r["time_s"]), r["time_s"], r["done_s"], r["protocol"], r["move"],
+                 r["tracked_distance_mm"], r["tracked_angle_deg"], r["tracked_target_mm"], r["reported_distance_mm"],
+                 r["reported_angle_deg"], r["reported_target_mm"], json.dumps(r))).lastrowid for r in records]
+        return self._write(insert)
+
     def add_refusal(self, session_id: int | None, refusal) -> None:
         """Store a data set refused on receipt: ``refusal`` is an ``intake.IntakeRefusal`` (any
         object with its fields: ``received`` Unix seconds, ``sender``, ``sop_instance_uid``,
@@ -720,6 +768,19 @@ def audit_rows(conn: sqlite3.Connection, session_id: int | None = None, all_sess
     rows = conn.execute(f"SELECT {', '.join(selected)} FROM audit {where.sql} ORDER BY id",
                         where.params).fetchall()
     return [dict(zip(AUDIT_FIELDS, tuple(r))) for r in rows]
+
+
+def accuracy_rows(conn: sqlite3.Connection, session_id: int | None = None, all_sessions: bool = False) -> list[dict]:
+    """The accuracy samples (oldest first) of one session (None: the latest) or every session: each
+    its ``session_id`` and the stored ``robot_accuracy.sample_record`` row. A database older than
+    version 6 has none (empty list)."""
+    if not conn.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name='accuracy'").fetchone():
+        return []
+    where = session_filter(conn, session_id, all_sessions)
+    if where is None:
+        return []
+    rows = conn.execute(f"SELECT session_id, record FROM accuracy {where.sql} ORDER BY id", where.params).fetchall()
+    return [{"session_id": r["session_id"], **json.loads(r["record"])} for r in rows]
 
 
 REFUSAL_FIELDS = ("session_id", "received", "sender", "sop_instance_uid", "sop_class_uid", "status_code",

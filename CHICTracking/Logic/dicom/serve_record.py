@@ -10,7 +10,8 @@ the sender left it 0), its geometry (rows, columns, ``ijk_to_ras``; not its pixe
 no image files, so `replay` has nothing to send of such a session), the ``results`` row as
 `dicom-serve` stores one (``result_record``, the CHICStatus as sent) and the corrections offered
 (``publish.corrections_of``). IMAGEs answered without being tracked (SKIPPED for a newer one,
-BAD_IMAGE) are counted in `serve`'s statistics line, not stored.
+BAD_IMAGE) are counted in `serve`'s statistics line, not stored. Each move the robot carried out
+goes to the ``accuracy`` table (``accuracy_store``).
 
 The queue holds at most ``max_queued`` slices: beyond that (a disk slower than the scanner) the
 oldest is dropped, counted in ``dropped`` and logged once a minute. ``close`` writes what is left.
@@ -25,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..igtl.throttle import LogThrottle
+from .accuracy_store import AccuracyStore
 from .audit_store import AuditSession
 from .database import FrameRecord, Instant, ServedSlice, TrackingDB
 from .publish import corrections_of
@@ -115,19 +117,23 @@ class SliceStore:
 
 class ServeRecord:
     """The tracking database session of `serve --db`: ``trail`` is the ``AuditTrail`` to give the
-    server, `follow(server)` records each slice it tracks, ``close()`` writes what is queued and
-    ends the session."""
+    server, `follow(server)` records each slice it tracks and each accuracy sample of its robot
+    link (``accuracy_store.AccuracyStore``), ``close()`` writes what is queued and ends the session."""
 
     def __init__(self, db_path, source: str, fiducial: str | None = None, method: str | None = None):
         self._audit = AuditSession(db_path, source, fiducial, method)
         self.db, self.session_id, self.trail = self._audit.db, self._audit.session_id, self._audit.trail
         self.slices = SliceStore(self.db, self.session_id)
+        self.accuracy = AccuracyStore(self.db, self.session_id)
 
     def follow(self, server) -> None:
-        """Record every slice the ``TrackingServer`` `server` tracks, and what its robot link was offered."""
+        """Record every slice the ``TrackingServer`` `server` tracks, what its robot link was
+        offered and what each move the robot made reached."""
         self.slices.robot = server.robot
         server.slice_observers.append(self.slices)
+        server.accuracy_observers.append(self.accuracy)
 
     def close(self) -> None:
         self.slices.close()
+        self.accuracy.close()
         self._audit.close()

@@ -50,6 +50,7 @@ from ..core.errors import ConfigurationError
 from ..igtl.audit import REFUSED, AuditTrail
 from ..igtl.tracking_server import TrackingServer
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
+from .accuracy_store import AccuracyStore
 from .admission import HostAdmission
 from .audit_store import AuditStore
 from .database import TrackingDB, connect, utc_now
@@ -117,6 +118,11 @@ class DicomServer:
             self.tracking_server = TrackingServer(self.pipeline, *igtl_listen, robot=robot, roles=roles,
                                                   audit=self.audit)
             publish = IGTLPublisher(self.tracking_server, self.db)
+        # each move the robot carried out, requested against reached
+        self._accuracy_store = None
+        if self.tracking_server is not None and self.tracking_server.robot is not None:
+            self._accuracy_store = AccuracyStore(self.db, self.session_id)
+            self.tracking_server.accuracy_observers.append(self._accuracy_store)
         self.budget = MemoryBudget(int(memory_budget_mb * MIB))
         self.worker = TrackingWorker(self.db, self.pipeline, publish=publish, on_result=on_result, budget=self.budget)
         self.intake = Intake(self.db, self.store_dir, self.session_id, on_stored=self.worker.submit,
@@ -239,6 +245,8 @@ class DicomServer:
         self.worker.stop()
         if self._igtl_started:
             self.tracking_server.stop()
+        if self._accuracy_store is not None:
+            self._accuracy_store.close()
         self._audit_store.close()
         self.db.end_session(self.session_id)
         self.db.close()

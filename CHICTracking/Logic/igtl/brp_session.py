@@ -22,6 +22,13 @@ back-off; the robot's code and text for a refusal; 2 FAULT (timeout, broken echo
 13/7 while connecting / disconnected. While the robot travels its position is polled (2/s) and
 the remaining distance to the reachable target is reported.
 
+Requested against reached (`accuracy`, ``tracking.robot_accuracy``; `RobotCallbacks.on_accuracy`):
+MOVE_TO_TARGET entered is a move to the target, done at its completion (STATUS MOVE_TO_TARGET 1);
+each NPOS a move by inv(pose) · target, done at its ACK; a refusal, halt, fault or the link lost
+drops the move in hand. Its sample is the next pose offered from an image acquired once the
+robot's CURRENT_POSITION reports settled after that (at least one report after it was done: a
+robot that reports no position gives no sample), the last of them the robot's account.
+
 Every TRANSFORM from the robot must be rigid (``robot_reports.LinkReports.rigid``) before the
 protocol sees it: one that is not is dropped, counted in `invalid_matrices` and reported.
 """
@@ -35,7 +42,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..core.correction import Gate
-from ..core.transforms import orthonormalize
+from ..core.transforms import invert_rigid, orthonormalize
+from ..tracking.robot_accuracy import AccuracyRecorder, MoveKind
 from ..tracking.status import HALT_PHASES, StatusCode
 from .audit import APPROVED, REFUSED
 from .brp_procedure import BRPProcedure, Decision, OperatorCommand, Pace, ProcedureState, Wait
@@ -50,6 +58,7 @@ from .brp_protocol import (
     Halted,
     NotReady,
     PhaseEntered,
+    PoseAcknowledged,
     PoseUnacknowledged,
     QueryRefused,
     ReachableTarget,
@@ -128,6 +137,9 @@ class BRPSession:
         self._reported_remaining: float | None = None
         self._announced = ""   # the phase "robot in ..." was last reported for
         self.reports = LinkReports(self.callbacks)
+        # an NPOS is acknowledged before the robot moves: its position reports say when it is done
+        self.accuracy = AccuracyRecorder(self.protocol, lambda sample: self.callbacks.on_accuracy(sample),
+                                         report_required=True)
         # queue_size=0: every message is handled as it arrives (_received); a queue nobody reads would overflow
         self.client = IGTLClient(on_message=self._received, on_state=self._state, reconnect=True, io=io, queue_size=0)
         self._thread = threading.Thread(target=self._run, name="brp-session", daemon=True)
@@ -232,6 +244,7 @@ class BRPSession:
             else:
                 self._link = "DISCONNECTED"
                 self.procedure.disconnected()
+                self.accuracy.cancel()
             self._reported_state = None
             self._announced = ""
         if state != "connected":
@@ -250,7 +263,10 @@ class BRPSession:
     def offer(self, output) -> RobotVerdict:
         """Keep the latest gated pose (for CALIBRATION); in MOVE_TO_TARGET send it as NPOS. The pose
         is the one the correction was computed from (``TrackingOutput.acting_pose``: fused while
-        the frame is still), so the robot moves by the correction the deadband judged."""
+        the frame is still), so the robot moves by the correction the deadband judged. The slice's
+        pose first completes the accuracy sample of the last move, if it settled before."""
+        if output.pose is not None:
+            self.accuracy.tracked(output.pose, output.acquired_time, getattr(output.result, "covariance", None))
         pose = output.acting_pose
         if pose is not None:
             with self._lock:
@@ -268,10 +284,16 @@ class BRPSession:
             held = self.procedure.may_send_pose()
             if held:
                 return RobotVerdict.refused(RobotRefusal.NOT_IN_PHASE, held, Gate.WORKPHASE)
-            offer = self.protocol_state.send_pose(orthonormalize(pose), output.acquired_time, time.monotonic())
+            measured = orthonormalize(pose)
+            offer = self.protocol_state.send_pose(measured, output.acquired_time, time.monotonic())
             if not offer.messages:
                 return RobotVerdict.refused(offer.refusal, offer.reason, Gate.WORKPHASE)
+            target = self.procedure.target
+            if target is not None:   # before it goes out: its ACK may come back before send() returns
+                self.accuracy.move_sent(target, time.time(), MoveKind.NPOS, commanded=invert_rigid(measured) @ target,
+                                        name=offer.messages[0].device_name, measured_s=output.acquired_time)
             if not self._send(offer.messages):
+                self.accuracy.cancel()
                 return RobotVerdict.refused(RobotRefusal.LINK_DOWN, "robot link lost while sending", Gate.WORKPHASE)
         return RobotVerdict.sent(offer.reason, Gate.WORKPHASE)
 
@@ -315,6 +337,7 @@ class BRPSession:
     def _handle(self, events, now) -> None:
         """What each protocol event does to the session and its reports (lock held)."""
         self.procedure.on_events(events, now)
+        self._account(events)
         for e in events:
             if isinstance(e, RobotPosition):
                 self.robot_position = e.matrix
@@ -360,6 +383,26 @@ class BRPSession:
                 log.info("BRP %s: no ACK within %.0f ms", e.name, self.timeouts.npos_ack_s * 1e3)
             elif isinstance(e, Acknowledged):
                 log.debug("BRP %s acknowledged after %.0f ms", e.name, e.latency_s * 1e3)
+
+    def _account(self, events) -> None:
+        """What the protocol's events mean for the accuracy record (lock held)."""
+        wall = time.time()   # the image acquisition times' clock
+        for e in events:
+            if isinstance(e, RobotPosition):
+                self.accuracy.robot_position(e.matrix, wall)
+            elif isinstance(e, PoseAcknowledged):
+                self.accuracy.robot_done(wall, e.name.replace("ACK_", "NPOS_", 1))
+            elif isinstance(e, (PhaseEntered, Completed)):
+                name = e.phase if isinstance(e, PhaseEntered) else e.name
+                if name != "MOVE_TO_TARGET" or self.procedure.target is None:
+                    continue
+                # a robot may complete without a CURRENT_STATUS first: then the move starts here
+                if isinstance(e, PhaseEntered) or not self.accuracy.pending:
+                    self.accuracy.move_sent(self.procedure.target, wall, MoveKind.MOVE_TO_TARGET)
+                if isinstance(e, Completed):
+                    self.accuracy.robot_done(wall)
+            elif isinstance(e, (Refused, Halted, Fault)) or (isinstance(e, NotReady) and e.name == "MOVE_TO_TARGET"):
+                self.accuracy.cancel()
 
     def _report_state(self, now) -> None:
         """CHICRobotLink when what the procedure waits for changed (lock held)."""

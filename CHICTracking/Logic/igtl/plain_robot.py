@@ -21,15 +21,22 @@ DISCONNECTED and reconnects with back-off.
 
 Link states (`RobotCallbacks.on_link_state`): code 1 connected, 13 NOT_READY connecting, 7 TIME_OUT
 disconnected. Every matrix from the robot is checked first (``robot_reports.LinkReports.rigid``).
+
+Requested against reached (`accuracy`, ``tracking.robot_accuracy``; `RobotCallbacks.on_accuracy`):
+a Correction sent is a move towards the TargetToScanner it was computed for, done when the robot's
+next CURRENT_STATUS says OK (any other code, or the link lost, drops it); its sample is the next
+pose offered from an image acquired after that, its CURRENT_POSITION the robot's account.
 """
 from __future__ import annotations
 
 import logging
 import threading
+import time
 
 import numpy as np
 
 from ..core.transforms import orthonormalize
+from ..tracking.robot_accuracy import AccuracyRecorder, MoveKind
 from ..tracking.status import HALT_PHASES, StatusCode
 from .brp_procedure import Decision, OperatorCommand
 from .messages import StatusMessage, TransformMessage
@@ -63,6 +70,7 @@ class PlainRobotLink:
         self.sent = 0
         self._stopping = False
         self.reports = LinkReports(self.callbacks)
+        self.accuracy = AccuracyRecorder(self.protocol, lambda sample: self.callbacks.on_accuracy(sample))
         # queue_size=0: every message is handled as it arrives (_received); a queue nobody reads would overflow
         self.client = IGTLClient(on_message=self._received, on_state=self._state, reconnect=True, io=io, queue_size=0)
 
@@ -128,6 +136,8 @@ class PlainRobotLink:
         if state == "connected":
             with self._lock:
                 self.robot_status = None   # a new session: the robot has not said anything yet
+        else:
+            self.accuracy.cancel()   # a Correction in flight is not known to be carried out
         log.info("robot link %s:%d %s %s", *self.address, state, detail)
         self.reports.state(_STATE_CODES.get(state, StatusCode.TIME_OUT), state.upper(), detail)
 
@@ -136,7 +146,10 @@ class PlainRobotLink:
         if message.message_type == "STATUS" and message.device_name == "CURRENT_STATUS":
             with self._lock:
                 self.robot_status = message
-            if message.code != StatusCode.OK:
+            if message.code == StatusCode.OK:
+                self.accuracy.robot_done(time.time())
+            else:
+                self.accuracy.cancel()
                 log.warning("robot status %d %s: %s", message.code, message.error_name, message.status_string)
         elif message.message_type == "TRANSFORM" and message.device_name == "CURRENT_POSITION":
             position = self.reports.rigid(message)
@@ -144,6 +157,7 @@ class PlainRobotLink:
                 return
             with self._lock:
                 self.robot_position = position
+            self.accuracy.robot_position(position, time.time())
             self.callbacks.on_robot_pose(message)
 
     def on_target(self, target) -> None:
@@ -153,7 +167,10 @@ class PlainRobotLink:
         return Decision(command, False, "the plain robot protocol has no phases to command (BRP has)")
 
     def offer(self, output) -> RobotVerdict:
-        """Send the correction of `output` if every gate passed; the verdict says why not."""
+        """Send the correction of `output` if every gate passed; the verdict says why not. Its pose
+        first completes the accuracy sample of the last Correction, if it settled before."""
+        if output.pose is not None:
+            self.accuracy.tracked(output.pose, output.acquired_time, getattr(output.result, "covariance", None))
         if output.correction is None or not output.robot_ok:
             return TRACKING_GATES_REFUSED
         if self._stopping:
@@ -164,7 +181,12 @@ class PlainRobotLink:
         if refusal is not None:
             return refusal
         matrix = orthonormalize(np.asarray(output.correction.matrix, dtype=float))
+        # before it goes out: the robot's answer may come back before send() returns. The target
+        # is the one the correction was computed for: acting pose · correction
+        self.accuracy.move_sent(output.acting_pose @ matrix, time.time(), MoveKind.CORRECTION, commanded=matrix,
+                                measured_s=output.acquired_time)
         if not self.client.send(TransformMessage(matrix, device_name="Correction", timestamp=output.acquired_time)):
+            self.accuracy.cancel()
             return RobotVerdict.refused(RobotRefusal.LINK_DOWN, "robot link lost while sending")
         self.sent += 1
         return RobotVerdict.sent("Correction sent")

@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
+from ..tracking.robot_accuracy import AccuracyRecorder
 from .brp_procedure import Decision, OperatorCommand
 from .brp_session import BRPSession, BRPSettings
 from .plain_robot import PlainRobotLink
@@ -46,6 +47,10 @@ class RobotLink(Protocol):
 
     @property
     def invalid_matrices(self) -> int: ...
+
+    accuracy: AccuracyRecorder
+    """Requested against reached (``tracking.robot_accuracy``): the link feeds it and its samples go
+    to `RobotCallbacks.on_accuracy`; a front end sets its `target_point` (its configured point)."""
 
     def start(self) -> None: ...
 

@@ -24,6 +24,7 @@ import numpy as np
 from ..core.correction import Gate
 from ..core.errors import PoseError
 from ..core.transforms import require_rigid
+from ..tracking.robot_accuracy import AccuracySample
 from ..tracking.robot_protocol import RobotProtocol
 from ..tracking.status import StatusCode
 from .audit import AuditTrail
@@ -46,11 +47,14 @@ class LinkState:
 class RobotCallbacks:
     """What a robot link calls: `on_link_state(LinkState)` for every change of the link or the
     procedure, `on_robot_pose(TransformMessage)` for each rigid CURRENT_POSITION / reachable
-    target the robot sends, and `audit` for the operator's decisions and what is sent to the
-    robot. Called on the link's threads: they must not block."""
+    target the robot sends, `audit` for the operator's decisions and what is sent to the
+    robot, and `on_accuracy(AccuracySample)` for each move the robot carried out, requested
+    against reached (``tracking.robot_accuracy``). Called on the link's threads (`on_accuracy` on
+    the thread that offers the poses): they must not block."""
     on_link_state: Callable[[LinkState], None] = lambda state: None
     on_robot_pose: Callable[[object], None] = lambda message: None
     audit: AuditTrail = field(default_factory=AuditTrail)
+    on_accuracy: Callable[[AccuracySample], None] = lambda sample: None
 
 
 class RobotRefusal(StrEnum):

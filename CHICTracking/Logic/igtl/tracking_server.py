@@ -162,7 +162,11 @@ class TrackingServer:
     `publish(output)` sends an output tracked elsewhere (dicom-serve) to the clients and the robot
     exactly as a tracked slice's. `robot` (a `RobotLinkSpec`) is opened here, reporting to this
     server; `self.robot` is the link. `on_link_state(LinkState)` (an attribute, None by default)
-    sees every link state the robot link reports, as the clients are told it.
+    sees every link state the robot link reports, as the clients are told it. Each of
+    `accuracy_observers` (a list, empty by default) is called with every
+    ``tracking.robot_accuracy.AccuracySample`` the robot link records (requested against reached,
+    its target point the pipeline's configured one), on the tracker thread: `serve --db`'s record and
+    the page follow them.
     """
 
     def __init__(self, pipeline: TrackingPipeline, host="127.0.0.1", port=18944, robot: RobotLinkSpec | None = None,
@@ -176,6 +180,7 @@ class TrackingServer:
         self._target_source = ""   # the peer whose target the pipeline holds
         self._on_output = on_output
         self.slice_observers: list = []
+        self.accuracy_observers: list = []
         self.on_untracked = None
         self.on_link_state = None
         self.scan_plane = None   # a tracking.scan_plane.ScanPlaneFollower: PLANE_0 to the image's sender
@@ -193,9 +198,10 @@ class TrackingServer:
         # The robot's own poses go to every client under the robot's device names, so an
         # operator sees where the robot says it is beside where the image says it is.
         self.robot = None if robot is None else robot.open(RobotCallbacks(self._link_state, self._robot_pose,
-                                                                          self.audit))
+                                                                          self.audit, self._accuracy))
         if self.robot is not None:
             self.pipeline.motion.moving_probe = lambda: self.robot.travelling
+            self.robot.accuracy.target_point = self.pipeline.config.target_point
 
     @property
     def port(self) -> int:
@@ -405,6 +411,12 @@ class TrackingServer:
         if message.device_name == "CURRENT_POSITION":
             self.pipeline.motion.position(message.matrix)
         self.server.broadcast(message)
+
+    def _accuracy(self, sample) -> None:
+        log.debug("robot accuracy: %s %s, tracked %.2f mm %.2f deg from the requested pose", sample.protocol,
+                  sample.move, sample.tracked_error.distance_mm, sample.tracked_error.angle_deg)
+        for observer in list(self.accuracy_observers):
+            observer(sample)
 
     def _disconnected(self, conn):
         self._image_senders.discard(conn.id)
