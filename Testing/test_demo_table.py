@@ -62,6 +62,11 @@ def test_the_brp_demo_says_what_became_of_each_frame():
     assert dict(part.rsplit(" ", 1) for part in said.group(3).split(", ")) == {
         why: str(n) for why, n in held.items()}
 
+    # requested against reached, one line over the moves the robot carried out (the move to the
+    # target among them)
+    accuracy = re.search(r"requested vs reached \(tracked after each move\): n (\d+), bias ", out.getvalue())
+    assert accuracy and int(accuracy.group(1)) == summary.accuracy.count >= 1, out.getvalue()
+
     # the robot link's history: every step once, in order
     history = re.search(r"robot link: (.*)", out.getvalue()).group(1).split(" -> ")
     assert all(a != b for a, b in zip(history, history[1:])), history

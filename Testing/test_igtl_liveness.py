@@ -228,7 +228,8 @@ def test_server_frees_the_connections_of_clients_that_vanished(netns):
 # -- the robot link ------------------------------------------------------------------------------
 
 def _correction():
-    return SimpleNamespace(correction=SimpleNamespace(matrix=np.eye(4)), robot_ok=True, acquired_time=time.time())
+    return SimpleNamespace(correction=SimpleNamespace(matrix=np.eye(4)), robot_ok=True, acquired_time=time.time(),
+                           pose=None, acting_pose=np.eye(4), result=None)
 
 
 def test_plain_robot_that_vanished_is_reported_and_reconnected_with_backoff(netns, served):
@@ -285,7 +286,7 @@ def test_brp_robot_that_vanished_faults_reconnects_and_resumes_the_workflow(netn
     def scanner():   # a gated pose every 100 ms, as tracked slices would give
         while not stop.is_set():
             link.offer(SimpleNamespace(pose=poses.start, acting_pose=poses.start, robot_ok=True,
-                                       acquired_time=time.time()))
+                                       acquired_time=time.time(), result=None))
             stop.wait(0.1)
 
     feeder = threading.Thread(target=scanner, daemon=True)

@@ -182,7 +182,8 @@ def test_brp_invalid_robot_poses_dropped_valid_one_kept_and_forwarded(brp):
 def test_brp_ack_echo_that_is_not_rigid_is_no_echo(brp):
     # the echo robot answers at once: 2 s is what a loaded machine needs for the START_UP's ACK
     robot, link = brp(echo=lambda matrix: scaled_rotation(matrix), ack_s=2.0)
-    link.offer(SimpleNamespace(pose=START, acting_pose=START, robot_ok=False))   # a gated pose: the session calibrates
+    # a gated pose: the session calibrates
+    link.offer(SimpleNamespace(pose=START, acting_pose=START, robot_ok=False, acquired_time=0.0, result=None))
     assert wait_for(lambda: link.faults)
     assert link.invalid_matrices == 1 and link.calibration is None
     assert "no ACK_0003 for CLB_0003 within 2000 ms" in link.faults[0]
@@ -193,7 +194,7 @@ def test_brp_ack_echo_that_is_not_rigid_is_no_echo(brp):
 
 def test_brp_rigid_ack_echo_calibrates(brp):
     robot, link = brp()
-    link.offer(SimpleNamespace(pose=START, acting_pose=START, robot_ok=False))
+    link.offer(SimpleNamespace(pose=START, acting_pose=START, robot_ok=False, acquired_time=0.0, result=None))
     assert wait_for(lambda: link.calibration is not None)
     assert link.invalid_matrices == 0 and not link.faults
 

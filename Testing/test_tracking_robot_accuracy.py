@@ -62,7 +62,7 @@ def test_a_robot_still_moving_after_done_delays_the_sample():
     rec, samples = _recorder()
     rec.robot_position(TARGET, 99.0)
     rec.move_sent(TARGET, 100.0, MoveKind.NPOS, name="NPOS_0001")
-    rec.robot_done(100.1, name="ACK_0002".replace("ACK", "NPOS"))   # another NPOS's ACK: not ours
+    rec.robot_done(100.1, name="NPOS_0002")   # another NPOS's ACK: not ours
     assert rec.tracked(TARGET, 101.0) is None
     rec.robot_done(100.2, name="NPOS_0001")
     step = _shifted(TARGET, (0.0, 0.5, 0.0))
@@ -88,6 +88,37 @@ def test_the_robots_motion_error_is_its_report_against_the_commanded_motion_from
     np.testing.assert_allclose(sample.start, start)
     np.testing.assert_allclose(sample.motion_error.translation_mm, [0.0, 0.0, 0.1], atol=1e-12)
     assert summarize([sample]).motion.worst_mm == pytest.approx(0.1)
+
+
+def test_a_move_measured_before_the_pending_one_settled_does_not_replace_it():
+    """The robot ignores a move computed on an image taken before its last move settled (stale):
+    so does the record; one measured after replaces it."""
+    rec, _ = _recorder()
+    rec.move_sent(TARGET, 100.0, MoveKind.MOVE_TO_TARGET)
+    rec.robot_done(100.5)
+    later = _shifted(TARGET, (1.0, 0.0, 0.0))
+    rec.move_sent(later, 100.6, MoveKind.NPOS, measured_s=100.5 + SETTLE)   # on an image of the move
+    assert rec.stale_moves == 1
+    sample = rec.tracked(TARGET, 100.7)
+    assert sample.move is MoveKind.MOVE_TO_TARGET
+    rec.move_sent(TARGET, 101.0, MoveKind.CORRECTION)
+    rec.robot_done(101.1)
+    rec.move_sent(later, 101.2, MoveKind.NPOS, measured_s=101.2)          # after it settled: the robot acts
+    assert rec.stale_moves == 1
+    rec.robot_done(101.3)
+    np.testing.assert_allclose(rec.tracked(later, 101.4).requested, later)
+
+
+def test_with_report_required_a_move_settles_only_on_a_report_after_it_was_done():
+    """BRP: an NPOS is acknowledged before the robot moves; a robot that ignored it reports nothing."""
+    rec = AccuracyRecorder(RobotProtocol.BRP, settle_s=SETTLE, report_required=True)
+    rec.robot_position(TARGET, 99.0)
+    rec.move_sent(TARGET, 100.0, MoveKind.NPOS, name="NPOS_0001")
+    rec.robot_position(TARGET, 100.05)           # before the ACK: not the move's end
+    rec.robot_done(100.1, name="NPOS_0001")
+    assert rec.tracked(TARGET, 101.0) is None
+    rec.robot_position(TARGET, 101.1)
+    assert rec.tracked(TARGET, 101.2).protocol is RobotProtocol.BRP
 
 
 def test_a_report_before_the_move_is_not_the_robots_account_of_it():

@@ -177,3 +177,48 @@ def test_the_gates_are_labelled_from_one_table(browser):
         assert len(set(words)) == len(words), label
     # every gate a verdict can name has a label: the pipeline's (GateVerdict names) and the links'
     assert set(GATE_LABELS) == set(names) | {"workphase"}
+
+
+def test_the_robot_accuracy_table_shows_the_feeds_last_moves(browser):
+    """serve with a plain robot-sim: a slice off the target sends a correction, the robot moves, and
+    a slice of where it went (acquired after it said it was done) completes the move's sample; the
+    page's "Robot accuracy" rows are the feed's, newest first."""
+    poses = demo_poses(GEOMETRY)
+    robot = RobotSim(poses.start, port=0)
+    robot.start()
+    server = TrackingServer(TrackingPipeline(), port=0, robot=RobotLinkSpec("plain", "127.0.0.1", robot.port))
+    feed = SupervisionFeed(MODEL)
+    follow_tracking_server(feed, server)
+    web = SupervisionServer(feed, port=0)
+    web.start()
+    server.start()
+    client = IGTLClient(queue_size=64)
+    rng = np.random.default_rng(5)
+    try:
+        browser.get(web.url)
+        client.connect("127.0.0.1", server.port)
+        client.send(TransformMessage(poses.target, device_name="TargetToScanner"))
+        assert wait_for(lambda: server.pipeline.target is not None, 10)
+        for _ in range(6):   # each slice where the robot is now, once the one before was tracked
+            frame = feed.frame
+            image = simulate_slice(MODEL, robot.pose, GEOMETRY, SimulationOptions(), rng)
+            client.send(image_message_from_slice(image, device_name="Slice", timestamp=time.time()))
+            assert wait_for(lambda before=frame: feed.frame > before, 30)
+            if feed.accuracy_records:
+                break
+        records = feed.accuracy_records
+        assert records, "no move sampled"
+        rows = lambda: browser.execute_script(  # noqa: E731
+            "return [...document.querySelectorAll('#accuracy tbody tr')]"
+            ".map(r => [Number(r.dataset.t), ...[...r.cells].slice(1).map(c => c.textContent)])")
+        cell = lambda v: "–" if v is None else f"{v:.3f}"  # noqa: E731
+        expected = [[r["t"], f"{r['protocol']} {r['move']}", *(cell(r[k]) for k in (
+            "tracked_mm", "tracked_deg", "tracked_target_mm", "reported_mm", "reported_deg", "predicted_mm"))]
+            for r in reversed(records)]
+        assert wait_for(lambda: rows() == expected, 10), (rows(), expected)
+    finally:
+        client.close()
+        server.stop(flush_s=0.2)
+        web.stop()
+        robot.stop()
+    assert records[0]["move"] == "correction" and records[0]["reported_mm"] is not None

@@ -14,7 +14,9 @@ correction the gates and the deadband let through, 30 ms after the image):
 Per case: robot moves, the frame's final distance from the target (mm, degrees), the time to
 settle (s, from the start or the step: to the first frame after which it stays within 0.15 mm and
 0.2 deg), the RMS of the single-slice and of the fused pose against the truth (mm, degrees; fused:
-the frames that have a fused pose) and the fusion's resets (χ² outliers among them).
+the frames that have a fused pose) and the fusion's resets (χ² outliers among them). Over every
+move of every case, requested against reached (``tracking.robot_accuracy``: the pose tracked after
+each move against the target): how many moves, the bias, RMS and worst (mm, degrees).
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from ..core.registration import Registrar
 from ..sim.closed_loop import SETTLED_DEG, SETTLED_MM, LoopRun, LoopScenario, run_closed_loop
 from ..sim.robot_sim import MotionModel
 from ..tracking.pipeline import PipelineConfig
+from ..tracking.robot_accuracy import AccuracySummary, summarize
 
 FUSED_SLICES = 30   # the still frame's fused pose is judged after this many slices
 
@@ -84,12 +87,14 @@ class LoopBenchReport:
     config: PipelineConfig
     cases: list = field(default_factory=list)
     still: StillFusion | None = None
+    accuracy: AccuracySummary | None = None
 
     def as_dict(self) -> dict:
         return {"options": asdict(self.options), "motion": asdict(self.motion),
                 "deadband": {"sigma": self.config.deadband_sigma, "min_step_mm": self.config.min_step_mm,
                              "min_step_deg": self.config.min_step_deg},
-                "cases": [asdict(c) for c in self.cases], "still_fusion": None if self.still is None else asdict(self.still)}
+                "cases": [asdict(c) for c in self.cases], "still_fusion": None if self.still is None else asdict(self.still),
+                "accuracy": _accuracy_dict(self.accuracy)}
 
     @property
     def text(self) -> str:
@@ -114,6 +119,9 @@ class LoopBenchReport:
                          f"{s.calibration_6d:.2f} (6-D)")
         else:
             lines.append(f"still frame: no run fused {FUSED_SLICES} slices")
+        tracked = None if self.accuracy is None else self.accuracy.tracked
+        lines.append("requested vs reached, every move (tracked after it): "
+                     + ("no move" if tracked is None else tracked.describe()))
         return "\n".join(lines)
 
 
@@ -143,7 +151,17 @@ def run_loop_bench(options: LoopBenchOptions | None = None, config: PipelineConf
                            seed=options.seed, motion=motion, config=config, registrar=registrar)
     _tick(progress, total, total)
     report.cases.append(_figures(f"step {options.step_mm:g} mm at frame {step_frame}", [step], after=step_frame))
+    report.accuracy = summarize(sample for run in still + [drift, step] for sample in run.accuracy)
     return report
+
+
+def _accuracy_dict(summary: AccuracySummary | None) -> dict | None:
+    """Requested against reached in the JSON: moves sampled, bias, RMS, worst (mm, degrees)."""
+    t = None if summary is None else summary.tracked
+    if t is None:
+        return None
+    return {"moves": t.count, "bias_mm": t.bias_norm_mm, "rms_mm": t.rms_mm, "worst_mm": t.worst_mm,
+            "bias_deg": t.bias_norm_deg, "rms_deg": t.rms_deg, "worst_deg": t.worst_deg}
 
 
 def _tick(progress, done, total):

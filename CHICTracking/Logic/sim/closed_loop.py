@@ -7,7 +7,9 @@ own error is noise, not a bias the fusion would keep), tracked by `TrackingPipel
 virtual clock; a correction every gate and the deadband pass is executed by robot-sim's
 `MotionModel` (its gain and noise errors) `latency_s` after the image's acquisition, and reported to
 the pipeline as `serve` reports it (``robot_motion``: the correction sent, then the robot's new
-CURRENT_POSITION).
+CURRENT_POSITION). Each move is recorded as the robot links record it (``tracking.robot_accuracy``:
+the correction sent, the robot's report and completion at once, the sample from the next tracked
+slice), the robot's report being its own pose, without the disturbance it does not know of.
 
 A `LoopScenario` says where the frame starts and what moves it besides the robot: a drift of
 `drift_mm_s` along scanner R (the robot's base or the patient creeping) and a step of `step_mm`
@@ -26,6 +28,8 @@ from ..core.pose_covariance import tangent
 from ..core.simulate import SimulationOptions, simulate_slice, standard_geometry
 from ..core.transforms import PoseDifference, pose_difference
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
+from ..tracking.robot_accuracy import AccuracyRecorder, MoveKind
+from ..tracking.robot_protocol import RobotProtocol
 from .demo import demo_poses
 from .robot_sim import MotionModel
 
@@ -83,12 +87,14 @@ class LoopFrame:
 @dataclass
 class LoopRun:
     """A scenario's frames, the robot's moves (frame indices), the frame's end pose and its
-    distance to the target, and the pipeline's loop statistics."""
+    distance to the target, the pipeline's loop statistics and the moves' accuracy samples
+    (``tracking.robot_accuracy.AccuracySample``)."""
     scenario: LoopScenario
     frames: list = field(default_factory=list)
     moves: list = field(default_factory=list)
     final: PoseDifference = PoseDifference(0.0, 0.0)
     statistics: object = None
+    accuracy: list = field(default_factory=list)
 
     @property
     def robot_moves(self) -> int:
@@ -128,6 +134,9 @@ def run_closed_loop(scenario: LoopScenario, seed: int = 0, motion: MotionModel |
     robot_rng = np.random.default_rng((seed, 1))
     robot = poses.start.copy()
     run = LoopRun(scenario)
+    recorder = AccuracyRecorder(RobotProtocol.PLAIN, run.accuracy.append, pipeline.config.target_point,
+                                pipeline.config.settle_s)
+    recorder.robot_position(robot, 0.0)
     period = 1.0 / scenario.rate_hz
     for k in range(scenario.frames):
         t = k * period
@@ -136,10 +145,16 @@ def run_closed_loop(scenario: LoopScenario, seed: int = 0, motion: MotionModel |
         output = pipeline.process(simulate_slice(model, truth, geometry, options, image_rng),
                                   received_time=t, acquired_time=t, stream=STREAM)
         fused = output.fused
+        if output.pose is not None:
+            recorder.tracked(output.pose, t, getattr(output.result, "covariance", None))
         if output.robot_ok:
+            recorder.move_sent(poses.target, clock.now, MoveKind.CORRECTION, commanded=output.correction.matrix,
+                               measured_s=t)
             robot = robot @ motion.execute(output.correction.matrix, robot_rng)
             pipeline.motion.correction_sent(t, now=clock.now)
             pipeline.motion.position(robot, now=clock.now)
+            recorder.robot_position(robot, clock.now)
+            recorder.robot_done(clock.now)
             run.moves.append(k)
         loop = output.loop
         run.frames.append(LoopFrame(

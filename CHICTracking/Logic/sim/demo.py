@@ -10,8 +10,10 @@ slices, what the correction is computed from), the true remaining distance to th
 correction, the robot's phase, what became of the frame (`FrameFate`: sent, held by the deadband
 or the robot link and why, refused by a tracking gate and why) and the robot's last answer; then a
 summary counting the same, the robot's moves and those after the frame first came within 0.15 mm
-and 0.2 deg of the target (`CONVERGED_MM`, `CONVERGED_DEG`), the end distance, the loop's counts
-and the robot link's states without repeats. The scanner renders with jittered sub-samples
+and 0.2 deg of the target (`CONVERGED_MM`, `CONVERGED_DEG`), the end distance, the loop's counts,
+requested against reached over the moves the robot carried out (``tracking.robot_accuracy``: n,
+bias, RMS, worst of the pose tracked after each move against the target) and the robot link's
+states without repeats. The scanner renders with jittered sub-samples
 (``SimulationOptions.jitter``) so that its own error is noise, not a bias the fusion would keep.
 It ends by itself after `duration_s`.
 (``chic-track demo --travel``, the scan plane following a travelling frame, is
@@ -40,6 +42,7 @@ from ..igtl.robot_reports import RobotVerdict
 from ..igtl.tracking_server import TrackingServer
 from ..igtl.transport import IGTLClient
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
+from ..tracking.robot_accuracy import AccuracySummary, summarize
 from ..tracking.status import Verdict
 from .robot_sim import RobotSim, RobotSimConfig
 from .scanner_sim import ScannerSim
@@ -191,6 +194,7 @@ class DemoSummary:
     final_distance: PoseDifference = PoseDifference(0.0, 0.0)
     link_states: list = field(default_factory=list)
     loop: str = ""
+    accuracy: AccuracySummary | None = None
 
     def count(self, outcome: Outcome) -> int:
         return sum(n for fate, n in self.fates.items() if fate.outcome is outcome)
@@ -242,6 +246,8 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
 
     pipeline = TrackingPipeline(PipelineConfig())
     server = TrackingServer(pipeline, port=0, robot=link, on_output=row)
+    samples = []
+    server.accuracy_observers.append(samples.append)
     server_holder["server"] = server
     server.start()
     operator = IGTLClient(on_message=lambda r: _link_message(r, summary))
@@ -270,6 +276,7 @@ def run_demo(duration_s=10.0, rate_hz=5.0, protocol="plain", seed=0, out=None) -
     summary.moves_after_convergence = _moves_after(robot, converged_at[0])
     summary.final_distance = pose_difference(robot.pose, target)
     summary.loop = pipeline.loop_statistics.describe()
+    summary.accuracy = summarize(samples)
     _print_summary(summary, out)
     return summary
 
@@ -320,6 +327,10 @@ def _print_summary(s: DemoSummary, out):
           f"end {s.final_distance.distance_mm:.3f} mm / {s.final_distance.angle_deg:.3f} deg", file=out)
     if s.loop:
         print(f"  loop: {s.loop}", file=out)
+    if s.accuracy is not None:
+        tracked = s.accuracy.tracked
+        print("  requested vs reached (tracked after each move): "
+              + ("no move sampled" if tracked is None else tracked.describe()), file=out)
     phases = link_history([name for code, name, _ in s.link_states])
     if phases:
         print(f"  robot link: {' -> '.join(phases)}", file=out)

@@ -9,6 +9,9 @@ listeners: no image work, no JSON, no I/O, no waiting on a page. `untracked(name
 (BAD_IMAGE, SKIPPED) to the refusals, as cheaply, without waking the pages: the next frame or
 heartbeat brings it (a SKIPPED image's newer one is about to be observed; at 30 images/s, half of
 them skipped, a wake-up each would double the messages a loaded browser must keep up with).
+`accuracy(sample)` (one of `TrackingServer.accuracy_observers`, on the tracker thread) keeps the
+last `ACCURACY_KEPT` moves the robot carried out, requested against reached (``snapshot.accuracy_point``),
+and wakes the pages; every message carries them all (five small records).
 `refused_on_receipt(refusal)` (`dicom.intake.Intake.on_refused`, on an association's thread) adds a
 DICOM data set `dicom-serve` refused with a C-STORE failure, counted apart (``data_sets_refused``),
 and wakes the pages: no frame need follow it. The refusals, each with its `RefusalKind`, are every
@@ -38,7 +41,9 @@ import numpy as np
 
 from ..core.fiducial_model import FiducialModel
 from ..igtl.robot_reports import LinkState
-from .snapshot import frame_view, history_point, scan_plane_view
+from .snapshot import accuracy_point, frame_view, history_point, scan_plane_view
+
+ACCURACY_KEPT = 5   # the page's "Robot accuracy" table: the last five moves
 
 
 class RefusalKind(StrEnum):
@@ -89,6 +94,7 @@ class SupervisionFeed:
         self._refusal_count = 0
         self._data_sets_refused = 0
         self._coalesced = 0
+        self._accuracy: deque = deque(maxlen=ACCURACY_KEPT)
         self._listeners: list = []
 
     # -- the tracker's side ------------------------------------------------------------------
@@ -137,6 +143,22 @@ class SupervisionFeed:
             listeners = list(self._listeners)
         for wake in listeners:
             wake()
+
+    def accuracy(self, sample) -> None:
+        """A move the robot carried out (a ``tracking.robot_accuracy.AccuracySample``): kept among
+        the last `ACCURACY_KEPT`, the pages woken."""
+        record = accuracy_point(sample)
+        with self._lock:
+            self._accuracy.append(record)
+            listeners = list(self._listeners)
+        for wake in listeners:
+            wake()
+
+    @property
+    def accuracy_records(self) -> list[dict]:
+        """The last `ACCURACY_KEPT` moves' records, oldest first."""
+        with self._lock:
+            return list(self._accuracy)
 
     def _add_refusal(self, record) -> None:   # with the lock held
         self._refusal_seq += 1
@@ -208,15 +230,18 @@ class SupervisionFeed:
             cursor.messages += 1
             counters = {"frames": self._frame, "refusals": self._refusal_count,
                         "data_sets_refused": self._data_sets_refused, "page_frames_coalesced": self._coalesced}
+            accuracy = list(self._accuracy)
         counters.update(self.counters())
         return {"server_time": self._clock(), "frame": view, "history": history, "refusals": refusals,
-                "counters": counters, "link": self.link(), "page_coalesced": cursor.coalesced}
+                "counters": counters, "link": self.link(), "page_coalesced": cursor.coalesced,
+                "accuracy": accuracy}
 
 
 def follow_tracking_server(feed: SupervisionFeed, server) -> None:
-    """Feed `feed` from `serve`'s `TrackingServer`: its observer hooks, stats, robot link and scan
-    plane mode."""
+    """Feed `feed` from `serve`'s `TrackingServer`: its observer hooks, stats, robot link (and its
+    accuracy samples) and scan plane mode."""
     server.slice_observers.append(feed.observe)
+    server.accuracy_observers.append(feed.accuracy)
     server.on_untracked = feed.untracked
     feed.plane_mode = lambda: getattr(server.scan_plane, "mode", None)
     stats = server.stats
@@ -236,6 +261,7 @@ def follow_dicom_server(feed: SupervisionFeed, dicom_server) -> None:
     tracking_server = dicom_server.tracking_server
     if tracking_server is not None:
         feed.link = lambda: robot_link_view(tracking_server.robot, tracking_server.link_state)
+        tracking_server.accuracy_observers.append(feed.accuracy)
 
 
 def robot_link_view(robot, link_state) -> dict | None:

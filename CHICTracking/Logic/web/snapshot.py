@@ -23,9 +23,13 @@ dicom-serve without OpenIGTLink) into the page's view of that frame:
 `history_point(output, published, frame)` is the small record of one frame that the page's time
 plots and refusal list keep: ``t`` is the image's acquisition time (the plots' time axis), the
 direction is None where it is undefined, and the fused pose's thesis parameters are
-``fused_depth_mm`` … (None without one). `scan_plane_view(mode, decision, plane)` is the scan plane after a
-frame (``serve --scan-plane``): FOLLOWED or HELD and why, and the last plane sent (its centre, unit
-normal, and tilt from the frame's axis).
+``fused_depth_mm`` … (None without one). `accuracy_point(sample)` is one move the robot carried
+out as the page's "Robot accuracy" table shows it (``tracking.robot_accuracy.AccuracySample``):
+when, which move, how far the tracked and the reported poses are from the requested one (mm at F's
+origin, degrees, mm at the target point) and the tracked pose's predicted error.
+`scan_plane_view(mode, decision, plane)` is the scan plane after a frame (``serve --scan-plane``):
+FOLLOWED or HELD and why, and the last plane sent (its centre, unit normal, and tilt from the
+frame's axis).
 Times are seconds since the epoch.
 """
 from __future__ import annotations
@@ -193,6 +197,17 @@ def history_point(output, published, frame: int) -> dict:
             "correction_mm": None if correction is None else _number(correction.distance_mm),
             "correction_deg": None if correction is None else _number(correction.angle_deg),
             **_fused_history(output)}
+
+
+def accuracy_point(sample) -> dict:
+    """One accuracy sample as the page's table shows it (module docstring); None where unknown."""
+    tracked, reported = sample.tracked_error, sample.reported_error
+    return {"t": _number(sample.time_s, 4), "protocol": str(sample.protocol), "move": str(sample.move),
+            "tracked_mm": _number(tracked.distance_mm), "tracked_deg": _number(tracked.angle_deg),
+            "tracked_target_mm": _number(tracked.target_mm),
+            "reported_mm": None if reported is None else _number(reported.distance_mm),
+            "reported_deg": None if reported is None else _number(reported.angle_deg),
+            "predicted_mm": _number(sample.predicted_mm)}
 
 
 def scan_plane_view(mode: str | None, decision, plane) -> dict | None:

@@ -27,6 +27,7 @@ const page = {
   latencies: [],       // push latency per frame pushed live (ms): observe() on the server to here
   messages: 0,
   plotted: {},         // canvas id -> series -> {points: [[x, y], ...], lines}: what the plots drew
+  accuracyShown: "",   // the accuracy records the table shows (JSON)
 };
 window.chicSupervision = page;   // for tests and the console
 
@@ -67,6 +68,7 @@ function receive(message) {
   if (message.refusals.length) showRefusals(message.refusals);
   showCounters(message.counters);
   showLink(message.link);
+  showAccuracy(message.accuracy || []);
   if (message.history.length) drawPlots();
   page.messages += 1;
   const median = sortedMedian(page.latencies);
@@ -168,6 +170,25 @@ function showLink(link) {
   setText("awaiting", link.awaiting || "–");
   setText("waiting", link.waiting || "");
   setText("remaining", link.remaining_mm == null ? "–" : `${link.remaining_mm.toFixed(1)} mm`);
+}
+
+// requested against reached: the server's last five moves, newest on top, redrawn only when they change
+function showAccuracy(records) {
+  const key = JSON.stringify(records);
+  if (key === page.accuracyShown) return;
+  page.accuracyShown = key;
+  $("accuracy").tBodies[0].replaceChildren(...[...records].reverse().map((r) => {
+    const row = document.createElement("tr");
+    row.dataset.t = r.t;
+    for (const text of [new Date(r.t * 1000).toLocaleTimeString(), `${r.protocol} ${r.move}`, fmt(r.tracked_mm, 3),
+                        fmt(r.tracked_deg, 3), fmt(r.tracked_target_mm, 3), fmt(r.reported_mm, 3),
+                        fmt(r.reported_deg, 3), fmt(r.predicted_mm, 3)]) {
+      const td = document.createElement("td");
+      td.textContent = text;
+      row.append(td);
+    }
+    return row;
+  }));
 }
 
 // the new ones on top, the list cut at 50 rows (not redrawn: at 30 images/s most messages bring one)
