@@ -104,3 +104,31 @@ def test_dicom_results_reach_clients_and_robot_through_the_gates(setup):
     assert [m.code for m in later if m.device_name == "CHICStatus"] == [7] * N  # TIME_OUT
     assert len(robot.events_of("recv")) == sent_before
     assert server.db.query("SELECT COUNT(*) FROM corrections WHERE recipient LIKE 'robot%'")[0][0] == 1
+
+
+def test_dicom_serve_records_each_move_the_robot_carried_out(setup, tmp_path):
+    """Requested against reached (tracking.robot_accuracy): the robot moves on the first image's
+    correction and says so (CURRENT_STATUS OK); an image acquired after that settled completes the
+    move's sample, stored in the session's accuracy table."""
+    server, client, robot, fresh, old = setup
+    target = Registrar("chic").register(slices_from_dataset(pydicom.dcmread(fresh[0]))[0]).fiducial_to_scanner
+    target = target @ np.array([[1, 0, 0, 1.0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    client.send(TransformMessage(target, device_name="TargetToScanner"))
+    assert wait_for(lambda: server.pipeline.target is not None)
+    link = server.tracking_server.robot
+    assert storescu("127.0.0.1", server.port, fresh[:1]).returncode == 0
+    assert wait_for(lambda: link.robot_status is not None)   # the robot's CURRENT_STATUS after its move
+    done = time.time()
+    # acquired once the move settled (the pipeline's settle time after the robot said it was done)
+    assert wait_for(lambda: time.time() > done + 2 * server.pipeline.config.settle_s)
+    after = write_series([simulated_slices(2 * N, seed=21)[1]], tmp_path / "after")
+    ds = pydicom.dcmread(after[0])
+    when = time.time()
+    ds.AcquisitionDateTime = time.strftime("%Y%m%d%H%M%S", time.localtime(when)) + f"{when % 1:.6f}"[1:]
+    ds.save_as(after[0])
+    assert storescu("127.0.0.1", server.port, after).returncode == 0
+    assert server.worker.wait_idle(60)
+    stored = lambda: server.db.query("SELECT session_id, protocol, move, reported_distance_mm FROM accuracy")  # noqa: E731
+    assert wait_for(lambda: len(stored()) == 1), stored()
+    (row,) = stored()
+    assert tuple(row)[:3] == (server.session_id, "plain", "correction") and row["reported_distance_mm"] is not None
