@@ -282,8 +282,10 @@ class OffsetStatistics:
     worst_target_mm: float | None = None
 
     def describe(self) -> str:
-        """One line: n, bias, RMS, worst (mm, degrees, at the target)."""
-        text = (f"n {self.count}, bias {self.bias_norm_mm:.2f} mm {self.bias_norm_deg:.2f} deg, "
+        """One line: n, bias (its length, and its vector in RAS mm), RMS, worst (mm, degrees, at the
+        target)."""
+        vector = ", ".join(f"{v:.2f}" for v in self.bias_mm)
+        text = (f"n {self.count}, bias {self.bias_norm_mm:.2f} mm (RAS {vector}) {self.bias_norm_deg:.2f} deg, "
                 f"RMS {self.rms_mm:.2f} mm {self.rms_deg:.2f} deg, "
                 f"worst {self.worst_mm:.2f} mm {self.worst_deg:.2f} deg")
         if self.target_count:
