@@ -43,13 +43,14 @@ def test_a_sample_is_the_first_pose_acquired_after_the_move_settled():
     rec, samples = _recorder()
     reached = _shifted(TARGET, (0.3, 0.0, 0.0))
     rec.move_sent(TARGET, 100.0, MoveKind.CORRECTION, commanded=np.eye(4))
+    assert rec.pending_move is MoveKind.CORRECTION
     assert rec.tracked(reached, 100.5) is None, "not done yet"
     rec.robot_position(reached, 100.9)
     rec.robot_done(101.0)
     assert rec.tracked(reached, 100.99) is None, "acquired before the robot said it was done"
     assert rec.tracked(reached, 101.0 + SETTLE) is None, "acquired before the settle time ran out"
     sample = rec.tracked(reached, 101.0 + 2 * SETTLE)
-    assert samples == [sample] and rec.samples == 1 and not rec.pending
+    assert samples == [sample] and rec.samples == 1 and not rec.pending and rec.pending_move is None
     assert sample.move is MoveKind.CORRECTION and sample.protocol is RobotProtocol.PLAIN
     assert sample.time_s == pytest.approx(101.1) and sample.done_s == 101.0
     np.testing.assert_allclose(sample.reported, reached)

@@ -397,7 +397,7 @@ class BRPSession:
                 if name != "MOVE_TO_TARGET" or self.procedure.target is None:
                     continue
                 # a robot may complete without a CURRENT_STATUS first: then the move starts here
-                if isinstance(e, PhaseEntered) or not self.accuracy.pending:
+                if isinstance(e, PhaseEntered) or self.accuracy.pending_move is not MoveKind.MOVE_TO_TARGET:
                     self.accuracy.move_sent(self.procedure.target, wall, MoveKind.MOVE_TO_TARGET)
                 if isinstance(e, Completed):
                     self.accuracy.robot_done(wall)

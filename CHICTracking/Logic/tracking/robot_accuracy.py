@@ -192,6 +192,12 @@ class AccuracyRecorder:
         with self._lock:
             return self._pending is not None
 
+    @property
+    def pending_move(self) -> MoveKind | None:
+        """What the pending move is (None: none)."""
+        with self._lock:
+            return None if self._pending is None else self._pending.move
+
     def move_sent(self, requested, time_s: float, move: MoveKind, commanded=None, name: str = "",
                   measured_s: float | None = None) -> None:
         with self._lock:
