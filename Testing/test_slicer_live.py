@@ -81,14 +81,14 @@ def test_images_faster_than_registration_latest_wins(scene, frames):
     # has started it (the worker takes a frame when it gets to it, which may be after the next one
     # arrived on a loaded machine).
     started, release = threading.Event(), threading.Event()
-    register = logic._track_image
+    register = logic.tracker.track_image
 
     def slow_register(*args, **kwargs):
         started.set()
         release.wait(2 * WAIT_S)
         return register(*args, **kwargs)
 
-    logic._track_image = slow_register
+    logic.tracker.track_image = slow_register
     logic.startTracking(volume, output)
     (first, _), *others = frames
     update_volume_from_slice(volume, first)

@@ -2,8 +2,8 @@
 `igtl.brp_session.BRPSession` as `chic-track serve` (docs/design.md §8), on the project's own
 OpenIGTLink client.
 
-It has the interface of ``connections`` (`connect`, `disconnect`, `state`, `port`, `poll`) plus
-what BRP needs: `offer(output)` for each tracked slice (NPOS in MOVE_TO_TARGET), `on_target` for
+It is a ``robot_connection.SceneRobot`` (`connect`, `disconnect`, `state`, `port`, `poll`):
+`offer_slice` for each tracked slice (NPOS in MOVE_TO_TARGET), `on_target` for
 the TargetToScanner, `command(phase)` for the operator's buttons (the panel is the operator: in
 operator pace START_UP, TARGETING and MOVE_TO_TARGET go out only when its button is pressed, each
 press audited) and `view()` for the panel. The session runs on its own threads; the scene is
@@ -19,10 +19,11 @@ from __future__ import annotations
 import collections
 import getpass
 import threading
+from dataclasses import replace
 
 from ..core.errors import ConfigurationError
 from ..igtl.audit import AuditTrail
-from ..igtl.brp_procedure import Decision, OperatorCommand
+from ..igtl.brp_procedure import Decision, OperatorCommand, Pace
 from ..igtl.brp_session import BRPSession, BRPSettings
 from ..igtl.robot_reports import LinkState, RobotCallbacks, RobotProtocol, RobotView
 from .volume import node_named, set_world_matrix
@@ -44,6 +45,7 @@ class BRPConnection:
     status node (the logic's, an OpenIGTLinkIF status node when that extension is loaded);
     `audit` records the operator's commands; `settings` (``brp_session.BRPSettings``) the pace
     (operator by default), timeouts and ready timeout."""
+    protocol = RobotProtocol.BRP
 
     def __init__(self, scene, write_status, audit: AuditTrail | None = None, settings: BRPSettings | None = None):
         self.scene = scene
@@ -55,10 +57,15 @@ class BRPConnection:
         self._link_states = collections.deque(maxlen=64)
         self._poses: dict = {}
 
-    def connect(self, host: str, port: int, outgoing_nodes=(), server: bool = False) -> None:
+    def connect(self, host: str, port: int, outgoing_nodes=(), server: bool = False,
+                pace: Pace | None = None) -> None:
+        """Connect to the controller at host:port (`outgoing_nodes` unused: BRP sends its own
+        messages); `pace` (None: as set) says who paces the motion phases."""
         if server:
             raise ConfigurationError("a BRP robot controller is the server: connect to it")
         self.disconnect()
+        if pace is not None:
+            self.settings = replace(self.settings, pace=Pace(pace))
         self.session = BRPSession(host, int(port), RobotCallbacks(self._link_state, self._robot_pose, self.audit),
                                   self.settings)
         self.session.start()
@@ -96,9 +103,21 @@ class BRPConnection:
             set_world_matrix(node_named(self.scene, device, "vtkMRMLLinearTransformNode"), matrix)
 
     # -- what the module asks ------------------------------------------------------------------------
-    def offer(self, output):
-        """The session's verdict on one tracked slice (None without a session)."""
-        return None if self.session is None else self.session.offer(output)
+    @property
+    def travelling(self) -> bool:
+        """The robot may be on its way to its targeting position or the target."""
+        return self.session is not None and self.session.travelling
+
+    def offer_slice(self, output, judge) -> bool:
+        """Each slice as `serve` offers it: an accepted pose judged against the current target
+        (`judge()`; the session keeps it for CALIBRATION, sends NPOS in MOVE_TO_TARGET). True: an
+        NPOS went out."""
+        if output is None or self.session is None:
+            return False
+        return self.session.offer(judge() if output.pose is not None else output).ok
+
+    def correction_written(self) -> bool:
+        return False   # the robot is sent NPOS by the session, never the Correction node
 
     def on_target(self, target) -> None:
         if self.session is not None:

@@ -10,14 +10,18 @@ use the driver's z as "N" and x as "T"), the slice plane is placed through the f
 - ``off``:        the view is left where it is.
 
 The matrices are written to the slice node's SliceToRAS followed by `UpdateMatrices()`, so the
-view, its XYToRAS and anything linked to it update together.
+view, its XYToRAS and anything linked to it update together. `ResliceDrivers` keeps views following
+transform nodes as they change.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+import slicer
 
 from ..core.errors import ConfigurationError
-from .volume import vtk_matrix_from_array
+from .volume import vtk_matrix_from_array, world_matrix
 
 MODES = ("off", "transverse", "inplane", "inplane90")
 
@@ -60,3 +64,49 @@ def show_volume_in_slice_view(scene, slice_node, volume_node) -> None:
         composite = composites.GetItemAsObject(index)
         if composite.GetLayoutName() == layout_name:
             composite.SetBackgroundVolumeID(volume_node.GetID() if volume_node is not None else None)
+
+
+@dataclass
+class _Driver:
+    transform_node: object
+    observer_tag: int
+    mode: str
+
+
+class ResliceDrivers:
+    """Slice views each following a transform node's world pose (one driver per slice node)."""
+
+    def __init__(self, scene):
+        self.scene = scene
+        self._drivers: dict = {}   # slice node ID -> _Driver
+
+    def drive(self, slice_node, transform_node, mode: str, volume_node=None) -> None:
+        """Make `slice_node` follow `transform_node` in `mode`; ``off`` (or no transform) releases
+        the view. `volume_node` is shown as the view's background so the live image appears in it."""
+        if mode not in MODES:
+            raise ConfigurationError(f"unknown reslice mode {mode!r}; expected one of {MODES}")
+        self.release(slice_node.GetID())
+        if mode == "off" or transform_node is None:
+            return
+
+        def follow(caller=None, event=None):
+            apply_reslice(slice_node, world_matrix(transform_node), mode)
+
+        tag = transform_node.AddObserver(slicer.vtkMRMLTransformableNode.TransformModifiedEvent, follow)
+        self._drivers[slice_node.GetID()] = _Driver(transform_node, tag, mode)
+        follow()
+        if volume_node is not None:
+            show_volume_in_slice_view(self.scene, slice_node, volume_node)
+
+    def mode(self, slice_node) -> str:
+        driver = self._drivers.get(slice_node.GetID())
+        return "off" if driver is None else driver.mode
+
+    def release(self, slice_id: str) -> None:
+        driver = self._drivers.pop(slice_id, None)
+        if driver is not None:
+            driver.transform_node.RemoveObserver(driver.observer_tag)
+
+    def clear(self) -> None:
+        for slice_id in list(self._drivers):
+            self.release(slice_id)
