@@ -93,13 +93,18 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/mrml/__init__.py
   Logic/mrml/brp_link.py
   Logic/mrml/connections.py
+  Logic/mrml/correction_owner.py
   Logic/mrml/display.py
+  Logic/mrml/live_tracker.py
   Logic/mrml/logic.py
   Logic/mrml/plan.py
   Logic/mrml/plot.py
   Logic/mrml/reslice.py
+  Logic/mrml/robot_connection.py
   Logic/mrml/scan_plane_link.py
   Logic/mrml/session.py
+  Logic/mrml/status_node.py
+  Logic/mrml/tracking_result.py
   Logic/mrml/volume.py
   Logic/sim/__init__.py
   Logic/sim/closed_loop.py

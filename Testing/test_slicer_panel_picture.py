@@ -32,8 +32,8 @@ from CHICTracking.Widget.ui_contract import PARAMETER_BINDINGS, UI_WIDGETS  # no
 
 ROOT = Path(__file__).resolve().parents[1]
 UI_FILE = ROOT / "CHICTracking" / "Resources" / "UI" / "CHICTracking.ui"
-# The operator opened Connections to reach the robot's buttons; the other sections keep the .ui's state.
-EXPANDED = {"connectionsCollapsibleButton"}
+# The operator opened Move to reach the robot's buttons; the other sections keep the .ui's state.
+EXPANDED = {"moveCollapsibleButton"}
 
 SESSION = textwrap.dedent(f"""
     sys.path.append({str(ROOT / "Testing")!r})

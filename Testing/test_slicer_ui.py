@@ -16,7 +16,13 @@ QtWidgets = pytest.importorskip("PySide6.QtWidgets")
 QtUiTools = pytest.importorskip("PySide6.QtUiTools")
 QtCore = pytest.importorskip("PySide6.QtCore")
 
-from CHICTracking.Widget.ui_contract import PARAMETER_BINDINGS, SESSION_ACTIONS_LAYOUT, UI_WIDGETS  # noqa: E402
+from CHICTracking.Widget.ui_contract import (  # noqa: E402
+    EXPANDED_SECTIONS,
+    PARAMETER_BINDINGS,
+    SECTIONS,
+    SESSION_ACTIONS_LAYOUT,
+    UI_WIDGETS,
+)
 
 MODULE_DIR = Path(__file__).resolve().parents[1] / "CHICTracking"
 UI_FILE = MODULE_DIR / "Resources" / "UI" / "CHICTracking.ui"
@@ -80,6 +86,21 @@ def test_widget_code_uses_only_contract_widgets():
     used = set(re.findall(r"self\.ui\.(\w+)", WIDGET_SOURCE.read_text()))
     assert used, "widget.py reaches no widget through self.ui: the scan is broken"
     assert used <= set(UI_WIDGETS), sorted(used - set(UI_WIDGETS))
+
+
+def test_sections_follow_the_procedure_and_advanced_is_collapsed(loaded_ui):
+    top = loaded_ui.layout()
+    sections = [top.itemAt(i).widget() for i in range(top.count()) if isinstance(top.itemAt(i).widget(),
+                                                                                   ctkCollapsibleButton)]
+    assert [s.property("text") for s in sections] == ["Connect", "Register", "Plan", "Move", "Session", "Advanced"]
+    assert tuple(s.objectName() for s in sections) == SECTIONS
+    assert {s.objectName() for s in sections if not s.property("collapsed")} == set(EXPANDED_SECTIONS)
+    advanced = loaded_ui.findChild(ctkCollapsibleButton, "advancedCollapsibleButton")
+    for name in ("methodComboBox", "roiSelector", "resliceModeComboBox", "resliceViewComboBox", "gatesLabel"):
+        assert advanced.findChild(QtCore.QObject, name) is not None, name
+    move = loaded_ui.findChild(ctkCollapsibleButton, "moveCollapsibleButton")
+    assert move.findChild(QtCore.QObject, "brpAwaitingLabel") is not None
+    assert move.findChild(QtCore.QObject, "correctionStatusLabel") is not None
 
 
 def test_load_session_button_sits_in_the_session_actions_layout(loaded_ui):

@@ -86,3 +86,12 @@ def robot_panel_texts(view) -> RobotPanelTexts:
     return RobotPanelTexts(phase=f"{view.phase} (pace {view.pace}){fault}",
                            reply=f"{view.last_reply}\n{view.statistics}", awaiting=awaiting, buttons=buttons,
                            highlighted=highlighted)
+
+
+def gates_text(config) -> str:
+    """The Advanced section's line of the pipeline's gates (a `tracking.pipeline.PipelineConfig`):
+    the pose's fit, the step a correction may make, the image's age and the precision at the target."""
+    return (f"RMS ≤ {config.max_rms_residual_mm:g} mm, ≥ {config.min_spots} spots; "
+            f"step ≤ {config.max_translation_mm:g} mm / {config.max_rotation_deg:g}°; "
+            f"image age ≤ {config.max_image_age_s:g} s; "
+            f"predicted error at the target ≤ {config.max_target_error_mm:g} mm (1σ)")

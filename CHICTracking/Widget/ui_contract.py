@@ -6,56 +6,14 @@ Testing/test_slicer_ui.py checks the .ui file against it (and that widget.py use
 `SlicerParameterName` bindings are listed in PARAMETER_BINDINGS (widget -> parameter node field).
 """
 
+# The sections in the order a procedure runs; the advanced settings last, collapsed by default.
+SECTIONS = ("connectCollapsibleButton", "registerCollapsibleButton", "planCollapsibleButton",
+            "moveCollapsibleButton", "sessionCollapsibleButton", "advancedCollapsibleButton")
+EXPANDED_SECTIONS = ("connectCollapsibleButton", "registerCollapsibleButton")
+
 UI_WIDGETS = {
-    # Inputs
-    "inputsCollapsibleButton": "ctkCollapsibleButton",
-    "inputVolumeSelector": "qMRMLNodeComboBox",
-    "sliceIndexSpinBox": "QSpinBox",
-    "fiducialComboBox": "QComboBox",
-    "fiducialFileButton": "QPushButton",
-    "methodComboBox": "QComboBox",
-    "roiSelector": "qMRMLNodeComboBox",
-    # Tracking
-    "trackingCollapsibleButton": "ctkCollapsibleButton",
-    "outputTransformSelector": "qMRMLNodeComboBox",
-    "registerButton": "QPushButton",
-    "registerAllButton": "QPushButton",
-    "trackLiveButton": "QPushButton",
-    "showSpotsCheckBox": "QCheckBox",
-    "showModelCheckBox": "QCheckBox",
-    "statusLabel": "QLabel",
-    "lastRefusalLabel": "QLabel",
-    "liveStatsLabel": "QLabel",
-    # Thesis parameters of the last pose
-    "depthLabel": "QLabel",
-    "centreLabel": "QLabel",
-    "elevationLabel": "QLabel",
-    "directionLabel": "QLabel",
-    "twistLabel": "QLabel",
-    # Reslice
-    "resliceCollapsibleButton": "ctkCollapsibleButton",
-    "resliceViewComboBox": "QComboBox",
-    "resliceModeComboBox": "QComboBox",
-    # Correction
-    "correctionCollapsibleButton": "ctkCollapsibleButton",
-    "targetTransformSelector": "qMRMLNodeComboBox",
-    "correctionTransformSelector": "qMRMLNodeComboBox",
-    "correctionStatusLabel": "QLabel",
-    "targetOwnerLabel": "QLabel",
-    "allowRemoteTargetCheckBox": "QCheckBox",
-    # Plan
-    "planCollapsibleButton": "ctkCollapsibleButton",
-    "planTargetSelector": "qMRMLNodeComboBox",
-    "planTargetPlaceWidget": "qSlicerMarkupsPlaceWidget",
-    "planEntrySelector": "qMRMLNodeComboBox",
-    "planEntryPlaceWidget": "qSlicerMarkupsPlaceWidget",
-    "planToolLabel": "QLabel",
-    "planToolButton": "QPushButton",
-    "planLengthLabel": "QLabel",
-    "planErrorLabel": "QLabel",
-    "planStatusLabel": "QLabel",
-    # Connections
-    "connectionsCollapsibleButton": "ctkCollapsibleButton",
+    # Connect: the scanner and the robot
+    "connectCollapsibleButton": "ctkCollapsibleButton",
     "connectionKindLabel": "QLabel",
     "scannerHostLineEdit": "QLineEdit",
     "scannerPortSpinBox": "QSpinBox",
@@ -67,10 +25,44 @@ UI_WIDGETS = {
     "robotServerCheckBox": "QCheckBox",
     "robotConnectButton": "QPushButton",
     "robotStateLabel": "QLabel",
+    "robotProtocolComboBox": "QComboBox",
     "scanPlaneCheckBox": "QCheckBox",
     "scanPlaneModeComboBox": "QComboBox",
     "scanPlaneStateLabel": "QLabel",
-    "robotProtocolComboBox": "QComboBox",
+    # Register: the fiducial, live tracking, the pose ± standard errors
+    "registerCollapsibleButton": "ctkCollapsibleButton",
+    "inputVolumeSelector": "qMRMLNodeComboBox",
+    "sliceIndexSpinBox": "QSpinBox",
+    "fiducialComboBox": "QComboBox",
+    "fiducialFileButton": "QPushButton",
+    "outputTransformSelector": "qMRMLNodeComboBox",
+    "registerButton": "QPushButton",
+    "registerAllButton": "QPushButton",
+    "trackLiveButton": "QPushButton",
+    "showSpotsCheckBox": "QCheckBox",
+    "showModelCheckBox": "QCheckBox",
+    "statusLabel": "QLabel",
+    "lastRefusalLabel": "QLabel",
+    "liveStatsLabel": "QLabel",
+    "depthLabel": "QLabel",
+    "centreLabel": "QLabel",
+    "elevationLabel": "QLabel",
+    "directionLabel": "QLabel",
+    "twistLabel": "QLabel",
+    # Plan: target, entry, the predicted error at the target, the requested TargetToScanner
+    "planCollapsibleButton": "ctkCollapsibleButton",
+    "planTargetSelector": "qMRMLNodeComboBox",
+    "planTargetPlaceWidget": "qSlicerMarkupsPlaceWidget",
+    "planEntrySelector": "qMRMLNodeComboBox",
+    "planEntryPlaceWidget": "qSlicerMarkupsPlaceWidget",
+    "planToolLabel": "QLabel",
+    "planToolButton": "QPushButton",
+    "planLengthLabel": "QLabel",
+    "planErrorLabel": "QLabel",
+    "planStatusLabel": "QLabel",
+    "targetTransformSelector": "qMRMLNodeComboBox",
+    # Move: the BRP phases (what awaits approval) or the plain corrections
+    "moveCollapsibleButton": "ctkCollapsibleButton",
     "brpPhaseLabel": "QLabel",
     "brpReplyLabel": "QLabel",
     "brpAwaitingLabel": "QLabel",
@@ -83,6 +75,10 @@ UI_WIDGETS = {
     "brpManualButton": "QPushButton",
     "brpStopButton": "QPushButton",
     "brpEmergencyButton": "QPushButton",
+    "correctionTransformSelector": "qMRMLNodeComboBox",
+    "correctionStatusLabel": "QLabel",
+    "targetOwnerLabel": "QLabel",
+    "allowRemoteTargetCheckBox": "QCheckBox",
     # Session
     "sessionCollapsibleButton": "ctkCollapsibleButton",
     "sessionRowsLabel": "QLabel",
@@ -90,6 +86,13 @@ UI_WIDGETS = {
     "clearSessionButton": "QPushButton",
     "loadSessionButton": "QPushButton",
     "showPlotButton": "QPushButton",
+    # Advanced (collapsed): method, ROI, reslice, the gates
+    "advancedCollapsibleButton": "ctkCollapsibleButton",
+    "methodComboBox": "QComboBox",
+    "roiSelector": "qMRMLNodeComboBox",
+    "resliceViewComboBox": "QComboBox",
+    "resliceModeComboBox": "QComboBox",
+    "gatesLabel": "QLabel",
 }
 
 # The Session panel's row for actions on stored sessions; it holds loadSessionButton.

@@ -21,6 +21,7 @@ from CHICTracking.Widget.panel_text import (
     AWAITED_STYLE,
     BRP_HALT_BUTTONS,
     BRP_PROCEDURE_BUTTONS,
+    gates_text,
     robot_panel_texts,
     thesis_texts,
 )
@@ -93,6 +94,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.planEntrySelector.connect("currentNodeChanged(vtkMRMLNode*)", self.updatePlanNodes)
         self.ui.planToolButton.connect("clicked()", self.onChoosePlanTool)
         self.ui.planToolLabel.text = self.logic.plan.tool.name
+        self.ui.gatesLabel.text = gates_text(self.logic.config)
         self.ui.outputTransformSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.onOutputChanged)
         self.ui.inputVolumeSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.onInputChanged)
         self.ui.scannerConnectButton.connect("toggled(bool)", lambda on: self.onConnect("scanner", on))
