@@ -34,8 +34,11 @@ ROOT = Path(__file__).resolve().parents[1]
 UI_FILE = ROOT / "CHICTracking" / "Resources" / "UI" / "CHICTracking.ui"
 # The operator opened Move to reach the robot's buttons; the other sections keep the .ui's state.
 EXPANDED = {"moveCollapsibleButton"}
+# For the plan's picture the operator opened Plan instead.
+PLAN_EXPANDED = {"planCollapsibleButton"}
 
-SESSION = textwrap.dedent(f"""
+# The widget set up as Slicer sets it up, with the real scene logic, and the sample data's imports.
+WIDGET_SETUP = textwrap.dedent(f"""
     sys.path.append({str(ROOT / "Testing")!r})
     from support import WAIT_S, rigid_about, wait_for
     import qt
@@ -51,24 +54,39 @@ SESSION = textwrap.dedent(f"""
     from CHICTracking.Logic.mrml.volume import update_volume_from_slice, vtk_matrix_from_array
     from CHICTracking.Logic.sim.robot_sim import RobotSim, RobotSimConfig
     from CHICTracking.Logic.sim.sample_data import simulated_slice
-
     truth = simulated_slice(seed=1).fiducial_to_scanner
+    scene = slicer.mrmlScene
+    seeds = iter(range(100, 10_000))
+""")
+
+# What the widget code wrote to each widget, and the parameter node's values, as the script's JSON.
+REPORT = textwrap.dedent("""
+    def shown(control):
+        return {key: value for key, value in vars(control).items() if isinstance(value, (str, bool, int, float))}
+
+    def as_shown(value):
+        return value.GetName() if hasattr(value, 'GetName') else value
+
+    print(json.dumps({'widgets': {name: shown(getattr(ui, name)) for name in UI_WIDGETS},
+                      'parameters': {name: as_shown(value) for name, value in vars(widget._parameterNode).items()},
+                      'errors': calls['error'], 'messages': status_messages}))
+""")
+
+SESSION = WIDGET_SETUP + textwrap.dedent("""
     robot = RobotSim(truth, port=0, config=RobotSimConfig(protocol='brp', ack_delay_s=0.02, completion_delay_s=0.05,
                                                           move_s=0.2, travel_s=0.3))
     robot.start()
-    scene = slicer.mrmlScene
     volume = scene.AddNewNodeByClass('vtkMRMLScalarVolumeNode', 'ScannerSlice')
     target = scene.AddNewNodeByClass('vtkMRMLLinearTransformNode', 'TargetToScanner')
     target.SetMatrixTransformToParent(vtk_matrix_from_array(truth @ rigid_about([0, 0, 1], 1.0, [1.0, 0.5, 0.0])))
     # the parameter node: its defaults, and what the operator chose in the panel
     fields = [name for name in module.CHICTrackingParameterNode.__annotations__]
-    parameters = {{name: getattr(module.CHICTrackingParameterNode, name, None) for name in fields}}
+    parameters = {name: getattr(module.CHICTrackingParameterNode, name, None) for name in fields}
     parameters.update(inputVolume=volume, targetTransform=target, robotHost='127.0.0.1', robotPort=robot.port,
                       robotProtocol='brp')
     widget._parameterNode = types.SimpleNamespace(**parameters)
     ui.fiducialComboBox.currentText = 'chic'
 
-    seeds = iter(range(100, 10_000))
     def register_fresh():
         # a new image of the still frame (new noise), registered as the Register button does
         update_volume_from_slice(volume, simulated_slice(seed=next(seeds)).image)
@@ -90,18 +108,35 @@ SESSION = textwrap.dedent(f"""
     widget.refreshStatus()
     robot.stop()
     logic.cleanup()
+""") + REPORT
 
-    def shown(control):
-        return {{key: value for key, value in vars(control).items() if isinstance(value, (str, bool, int, float))}}
 
-    def as_shown(value):
-        return value.GetName() if hasattr(value, 'GetName') else value
-
-    print(json.dumps({{'widgets': {{name: shown(getattr(ui, name)) for name in UI_WIDGETS}},
-                      'parameters': {{name: as_shown(value) for name, value in vars(widget._parameterNode).items()}},
-                      'errors': calls['error'], 'messages': status_messages}}))
-""")
-
+# A plan: target and entry points in the scene, the frame tracked, the predicted error at the target.
+PLAN_SESSION = WIDGET_SETUP + textwrap.dedent("""
+    import numpy as np
+    import vtk
+    volume = scene.AddNewNodeByClass('vtkMRMLScalarVolumeNode', 'ScannerSlice')
+    # the target 2 mm from where the bore's tip is now, the entry 80 mm back along a line 2 degrees off its axis
+    target_ras = truth[:3, 3] + [1.5, -1.0, 0.8]
+    axis = truth[:3, :3] @ rigid_about([1, 0, 0], 2.0, [0, 0, 0])[:3, 2]
+    points = {}
+    for name, position in (('PlanTarget', target_ras), ('PlanEntry', target_ras - 80.0 * axis)):
+        points[name] = scene.AddNewNodeByClass('vtkMRMLMarkupsFiducialNode', name)
+        points[name].AddControlPoint(vtk.vtkVector3d(*position))
+    fields = [name for name in module.CHICTrackingParameterNode.__annotations__]
+    parameters = {name: getattr(module.CHICTrackingParameterNode, name, None) for name in fields}
+    parameters.update(inputVolume=volume, planTarget=points['PlanTarget'], planEntry=points['PlanEntry'])
+    widget._parameterNode = types.SimpleNamespace(**parameters)
+    ui.fiducialComboBox.currentText = 'chic'
+    widget.updatePlanNodes()
+    for _ in range(2):   # a pose to plan the roll from, then a new image of the still frame
+        update_volume_from_slice(volume, simulated_slice(seed=next(seeds)).image)
+        widget.onRegister()
+        widget.onTimer()
+        assert logic.lastResult.ok, logic.lastResult.reason
+    widget.refreshStatus()
+    logic.cleanup()
+""") + REPORT
 
 class qMRMLWidget(QtWidgets.QWidget):
     pass
@@ -141,10 +176,10 @@ def _apply_shown(widget, shown):
         widget.setEnabled(shown["enabled"])
 
 
-def render_panel(state) -> "QtGui.QImage":
+def render_panel(state, expanded=frozenset(EXPANDED), robot_connected=True) -> "QtGui.QImage":
     """The .ui with `state` (the session's JSON) applied, as an image: laid out at its minimum width
     (the narrowest that shows every widget unclipped; Slicer's module panel widens to it), and the
-    height its word-wrapped labels need at that width."""
+    height its word-wrapped labels need at that width. `expanded`: the sections the operator opened."""
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])  # noqa: F841 (kept while drawing)
     loader = QtUiTools.QUiLoader()
     for cls in (qMRMLWidget, qMRMLNodeComboBox, ctkCollapsibleButton):
@@ -156,7 +191,7 @@ def render_panel(state) -> "QtGui.QImage":
     assert panel is not None, loader.errorString()
     for section in panel.findChildren(ctkCollapsibleButton):
         section.setTitle(section.property("text"))
-        collapsed = bool(section.property("collapsed")) and section.objectName() not in EXPANDED
+        collapsed = bool(section.property("collapsed")) and section.objectName() not in expanded
         for child in section.findChildren(QtWidgets.QWidget, options=QtCore.Qt.FindDirectChildrenOnly):
             child.setVisible(not collapsed)
         if collapsed:   # the title line alone, as ctk draws a collapsed section
@@ -165,7 +200,7 @@ def render_panel(state) -> "QtGui.QImage":
     for name, parameter in PARAMETER_BINDINGS.items():
         _apply_parameter(panel.findChild(QtWidgets.QWidget, name), state["parameters"][parameter])
     # the robot's Connect button is a toggle: the connection is open
-    panel.findChild(QtWidgets.QPushButton, "robotConnectButton").setChecked(True)
+    panel.findChild(QtWidgets.QPushButton, "robotConnectButton").setChecked(robot_connected)
     for name, shown in state["widgets"].items():
         _apply_shown(panel.findChild(QtWidgets.QWidget, name), shown)
     panel.layout().activate()
@@ -202,3 +237,21 @@ def test_the_panel_mid_procedure_renders_what_the_widget_shows(tmp_path):
     assert QtGui.QImage(str(picture)).size() == image.size()
     if os.environ.get("CHIC_PANEL_SCREENSHOT"):   # the extension's screenshot: docs/slicer-panel.png
         shutil.copy(picture, os.environ["CHIC_PANEL_SCREENSHOT"])
+
+
+def test_the_panel_with_a_plan_renders_the_trajectory_and_the_predicted_error(tmp_path):
+    state = run_script(SLICER_LIKE_LOADING + GUI_STUBS + PLAN_SESSION)
+    assert state["errors"] == [], state["errors"]
+    widgets = state["widgets"]
+    assert widgets["planLengthLabel"]["text"] == "80.0 mm"
+    assert widgets["planErrorLabel"]["text"].startswith("1σ ") and " 3σ " in widgets["planErrorLabel"]["text"]
+    assert widgets["planStatusLabel"]["text"].startswith("TargetToScanner set for tool chic_bore")
+    assert widgets["correctionStatusLabel"]["text"] == "Correction up to date"
+    assert state["parameters"]["targetTransform"] == "TargetToScanner"
+
+    image = render_panel(state, expanded=PLAN_EXPANDED, robot_connected=False)
+    assert min(image.width(), image.height()) > 300
+    picture = tmp_path / "slicer-plan-verify.png"
+    assert image.save(str(picture))
+    if os.environ.get("CHIC_PLAN_SCREENSHOT"):   # the README's picture of the plan: docs/slicer-plan-verify.png
+        shutil.copy(picture, os.environ["CHIC_PLAN_SCREENSHOT"])

@@ -288,7 +288,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
 
     # ------------------------------------------------------------------ plan
     def updatePlanNodes(self, *unused):
-        """Plan from the chosen point lists into the Correction panel's target (TargetToScanner,
+        """Plan from the chosen point lists into the Plan section's target (TargetToScanner,
         created when none is chosen), with the roll of the output transform's pose."""
         if self._parameterNode is None:
             return
