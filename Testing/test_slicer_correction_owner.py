@@ -1,7 +1,7 @@
 """The correction and target ownership on a real vtkMRMLScene: Correction = inv(pose) · target for a
 gated pose, a non-rigid target refused (BAD_TARGET) and given to nobody, the robot told the target and
-a written Correction counted as sent only while the robot takes it, a remote target refused while the
-operator's is set."""
+a written Correction counted as sent only while the robot takes it, the precision judged where the
+target puts the tool's tip, a remote target refused while the operator's is set."""
 import numpy as np
 import pytest
 import slicer
@@ -64,6 +64,18 @@ def test_a_target_that_is_not_rigid_is_refused_and_given_to_nobody(owned):
     owner.set_nodes(track, target, correction)
     assert not owner.status.ok and f"({Verdict.BAD_TARGET})" in owner.status.reason
     assert owner.target is None and robot.targets[-1] is None
+
+
+def test_the_precision_is_judged_where_the_target_puts_the_tools_tip(owned):
+    scene, tracker, _, robot, track, target, correction = owned
+    tip_mm = (0.0, 5.0, 80.0)   # a tool whose tip is not F's origin
+    owner = CorrectionOwner(tracker, lambda: robot, lambda: tip_mm)
+    wanted = world_matrix(track) @ rigid_about([0, 0, 1], 1.0, [1.0, 0.5, 0.0])
+    set_world_matrix(target, wanted)
+    owner.set_nodes(track, target, correction)
+    point = tracker.pipeline("chic", "model").target_point()
+    np.testing.assert_allclose(point.position_mm, (wanted @ np.r_[tip_mm, 1.0])[:3], atol=1e-9)
+    owner.clear()
 
 
 def test_a_remote_target_is_refused_while_the_operators_is_set(owned):

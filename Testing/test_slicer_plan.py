@@ -231,3 +231,25 @@ def test_through_the_logic_the_first_tracked_pose_sets_the_roll_and_the_correcti
     set_world_matrix(track, rigid_about([0, 0, 1], 1, [0.5, 0, 0]) @ world_matrix(track))
     assert logic.plan.state.error is None and not _visible(ELLIPSOID_MODEL_NAME, scene)
     logic.cleanup()
+
+
+def test_with_the_fused_pose_as_the_track_node_the_ellipsoid_is_the_fused_prediction(scene):
+    logic = CHICTrackingLogic(scene)
+    volume = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "Slice")
+    track = logic.outputTransformNode()
+    for seed in (31, 32, 33):   # slices of a still frame: fused
+        update_volume_from_slice(volume, simulated_slice(seed=seed).image)
+        result = logic.register(volume, track)
+        assert result.ok, result.reason
+    fused_node = logic.outputTransformNode("FiducialToScannerFused")
+    fused = result.output.fused
+    assert fused is not None and fused.slices == 3
+    target = world_matrix(fused_node)[:3, 3] + [1.0, 0.5, 0.0]
+    logic.plan.setNodes(_points(scene, "Target", target), _points(scene, "Entry", target - [0.0, 0.0, 70.0]),
+                        fused_node, logic.outputTransformNode("TargetToScanner"))
+    expected = point_error(world_matrix(fused_node), fused.covariance, TargetPoint(tuple(target), PointFrame.SCANNER))
+    assert logic.plan.state.error.rms_mm == pytest.approx(expected.rms_mm, rel=1e-6)
+    single = point_error(result.matrix, result.covariance, TargetPoint(tuple(target), PointFrame.SCANNER))
+    assert expected.rms_mm < single.rms_mm   # three slices' evidence, not one's
+    assert _visible(ELLIPSOID_MODEL_NAME, scene)
+    logic.cleanup()

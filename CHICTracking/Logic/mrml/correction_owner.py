@@ -55,11 +55,14 @@ class CorrectionNodes:
 
 
 class CorrectionOwner:
-    """See the module docstring. `robot()` is the current robot connection (None: none)."""
+    """See the module docstring. `robot()` is the current robot connection (None: none);
+    `tool_tip()` the tool's tip in F (mm) that the target puts at the target point (the plan's tool)."""
 
-    def __init__(self, tracker: LiveTracker, robot: Callable[[], object]):
+    def __init__(self, tracker: LiveTracker, robot: Callable[[], object],
+                 tool_tip: Callable[[], tuple] = lambda: (0.0, 0.0, 0.0)):
         self._tracker = tracker
         self._robot = robot
+        self._tool_tip = tool_tip
         self.nodes: CorrectionNodes | None = None
         self.status = CorrectionStatus(False, NO_NODES)
         self.target = None                # TargetToScanner as the pipelines hold it (None: none)
@@ -126,15 +129,15 @@ class CorrectionOwner:
             self._tracker.correction_sent(self._tracker.written(nodes.track).result)
 
     def set_target(self, matrix) -> None:
-        """Give every pipeline and the robot the target (None: none). Raises PoseError, leaving
-        none, if not rigid."""
+        """Give every pipeline (with the tool's tip: the precision gate judges where the target puts
+        it) and the robot the target (None: none). Raises PoseError, leaving none, if not rigid."""
         try:
             self.target = None if matrix is None else require_rigid(matrix, "TargetToScanner")
         except PoseError:
             self.target = None
             raise
         finally:
-            self._tracker.set_target(self.target)
+            self._tracker.set_target(self.target, self._tool_tip())
             robot = self._robot()
             if robot is not None:
                 robot.on_target(self.target)

@@ -53,6 +53,13 @@ class WrittenPose:
 
 
 @dataclass
+class _PoseWritten:
+    """A pose this tracker wrote to a node (world RAS) and its 6x6 covariance (right perturbation in F)."""
+    matrix: np.ndarray
+    covariance: np.ndarray | None
+
+
+@dataclass
 class _LiveSession:
     volume: object
     output: object
@@ -81,9 +88,11 @@ class LiveTracker:
         self._lock = threading.Lock()
         self._stream = None             # (fiducial, method, volume node ID) tracked last
         self._target = None             # TargetToScanner as the pipelines hold it (None: none)
+        self._tip_mm = (0.0, 0.0, 0.0)  # the tool's tip in F (mm), the point the target is judged at
         self._first_seen: dict = {}     # volume node ID -> (image data MTime, time first seen)
         self._models: dict = {}
         self._written: dict = {}        # output node ID -> WrittenPose
+        self._covariances: dict = {}    # node ID -> _PoseWritten (the output and the fused node)
         self._live: _LiveSession | None = None
 
     # ------------------------------------------------------------------ pipelines (any thread)
@@ -92,7 +101,7 @@ class LiveTracker:
             key = (fiducial, method)
             if key not in self._pipelines:
                 pipeline = TrackingPipeline(replace(self.config, fiducial=fiducial, method=method))
-                pipeline.set_target(self._target)
+                pipeline.set_target(self._target, self._tip_mm)
                 pipeline.motion.moving_probe = self._moving_probe
                 self._pipelines[key] = pipeline
             return self._pipelines[key]
@@ -101,12 +110,13 @@ class LiveTracker:
         with self._lock:
             return list(self._pipelines.values())
 
-    def set_target(self, target) -> None:
-        """Every pipeline's TargetToScanner (rigid 4x4 world RAS, or None)."""
+    def set_target(self, target, tip_mm=(0.0, 0.0, 0.0)) -> None:
+        """Every pipeline's TargetToScanner (rigid 4x4 world RAS, or None) and the tool's tip (F, mm)
+        it puts at the target: the precision gate judges the predicted error there."""
         with self._lock:
-            self._target = target
+            self._target, self._tip_mm = target, tuple(float(v) for v in tip_mm)
             for pipeline in self._pipelines.values():
-                pipeline.set_target(target)
+                pipeline.set_target(target, self._tip_mm)
 
     def robot_position(self, matrix) -> None:
         """The robot's reported position (world RAS) to every pipeline's loop: a change is a motion."""
@@ -201,6 +211,7 @@ class LiveTracker:
             self._write_fused(result)
             # Recorded before the write: the correction observer runs inside SetMatrixTransformToParent.
             self._written[output_node.GetID()] = WrittenPose(result)
+            self._covariances[output_node.GetID()] = _PoseWritten(result.matrix, result.covariance)
             output_node.SetAttribute(IMAGE_TIME_ATTRIBUTE, repr(result.time_s))
             set_world_matrix(output_node, result.matrix)
         elif previous is not None:
@@ -224,8 +235,11 @@ class LiveTracker:
         if fused is None:
             return
         node = self.output_node(FUSED_TRANSFORM_NAME)
+        matrix = orthonormalize(fused.matrix)
+        # Recorded before the write: the plan's observer asks for the covariance inside it.
+        self._covariances[node.GetID()] = _PoseWritten(matrix, fused.covariance)
         node.SetAttribute(IMAGE_TIME_ATTRIBUTE, repr(result.time_s))
-        set_world_matrix(node, orthonormalize(fused.matrix))
+        set_world_matrix(node, matrix)
 
     def written(self, track_node) -> WrittenPose | None:
         """The pose this tracker wrote to `track_node` last (None: never)."""
@@ -239,8 +253,12 @@ class LiveTracker:
 
     def tracked_covariance(self, track_node):
         """The pose covariance (6x6, right perturbation in F) of the pose `track_node` holds, when
-        this tracker wrote it; None otherwise (nothing tracked, or changed outside tracking)."""
-        return self.written(track_node).result.covariance if self.holds_written_pose(track_node) else None
+        this tracker wrote it (the slice's in the output node, the fused one in FiducialToScannerFused);
+        None otherwise (nothing tracked, or changed outside tracking)."""
+        written = self._covariances.get(track_node.GetID())
+        if written is None or not np.allclose(world_matrix(track_node), written.matrix, atol=SAME_POSE_TOLERANCE):
+            return None
+        return written.covariance
 
     # ------------------------------------------------------------------ live
     def start(self, volume_node, output_node, fiducial: str, method: str, slice_index: int | None = None) -> None:

@@ -70,7 +70,7 @@ class CHICTrackingLogic:
         self.brpPace = Pace.OPERATOR    # who paces a BRP robot's motion phases (auto: simulations only)
         self.tracker = LiveTracker(scene, self.config, self._robot_travelling, self._after_result)
         self.links = Connections(scene, self._write_status, self.audit, self._accept_remote_transform)
-        self.correction = CorrectionOwner(self.tracker, lambda: self.links.robot)
+        self.correction = CorrectionOwner(self.tracker, lambda: self.links.robot, lambda: self.plan.tool.tip_mm)
         self._scan_plane = ScanPlaneLink(scene, self._write_status, self.fiducialModel)
         self._reslice = ResliceDrivers(scene)
         self.plan = TrajectoryPlanner(scene, self.tracker.tracked_covariance)

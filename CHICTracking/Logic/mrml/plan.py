@@ -25,8 +25,9 @@ Shown in the views, in world RAS (no parent transform):
 The predicted error is that of the point of F the current pose puts at the target
 (``TargetPoint`` in scanner RAS): the correction computed from this pose moves the frame by
 inv(T_track)·T_request in F, so the tip lands off the target by the current pose's error carried to
-that point (first order). It is the point the precision gate judges with the built-in tool, whose
-tip is F's origin (docs/design.md §7).
+that point (first order). It is the point the precision gate judges: where the target puts the
+tool's tip (the logic gives the pipelines this tool's tip with the target, docs/design.md §7). The
+covariance is that of the pose the track node holds: the fused one for FiducialToScannerFused.
 """
 from __future__ import annotations
 

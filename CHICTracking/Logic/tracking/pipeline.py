@@ -32,8 +32,8 @@ Gates, in order (each yields a `GateVerdict`; the first failure sets the STATUS 
 pose gates -- a pose is published (`FiducialToScanner`) only if all pass:
   1. ``registration``  the registrar returned ok (else STATUS 4 NOT_FOUND with its reason). Its
                        precision check is judged at the target point when there is one
-                       (`TrackingPipeline.target_point`: `PipelineConfig.target_point`, else the
-                       TargetToScanner's origin while a target is set): the predicted 1σ error
+                       (`TrackingPipeline.target_point`: `PipelineConfig.target_point`, else where
+                       the TargetToScanner puts the tool's tip while a target is set): the predicted 1σ error
                        there at most `max_target_error_mm` instead of the axis and spin standard
                        errors (``core.registration.precision_verdict``);
   2. ``quality``       `PoseGates`: RMS spot residual <= `max_rms_residual_mm` and at least
@@ -283,12 +283,15 @@ class TrackingPipeline:
         # tracked one at a time, so a stream's state changes between its own slices only.
         self._serial = threading.Lock()
         self._target: np.ndarray | None = None
+        self._tip = np.zeros(3)   # the tool's tip in F (mm), with the target
         self._streams: OrderedDict = OrderedDict()
 
     # -- state shared with the network side ---------------------------------------------------
-    def set_target(self, target_to_scanner) -> None:
-        """Keep the requested pose (4x4 RAS, mm); None forgets it. Raises PoseError, keeping the
-        previous target, if the matrix is not rigid (`require_rigid`): a target is never repaired."""
+    def set_target(self, target_to_scanner, tip_mm=(0.0, 0.0, 0.0)) -> None:
+        """Keep the requested pose (4x4 RAS, mm); None forgets it. `tip_mm` (F, mm): the tool's tip,
+        which the target puts at the point the precision is judged at (F's origin for a tool whose
+        tip it is). Raises PoseError, keeping the previous target, if the matrix is not rigid
+        (`require_rigid`): a target is never repaired."""
         if target_to_scanner is None:
             with self._lock:
                 self._target = None
@@ -296,6 +299,7 @@ class TrackingPipeline:
         m = require_rigid(target_to_scanner, "TargetToScanner")
         with self._lock:
             self._target = m
+            self._tip = np.asarray(tip_mm, dtype=float).reshape(3)
 
     @property
     def target(self) -> np.ndarray | None:
@@ -303,15 +307,19 @@ class TrackingPipeline:
             return None if self._target is None else self._target.copy()
 
     def target_point(self) -> TargetPoint | None:
-        """The point the precision is judged at now: the configured one, else the current
-        TargetToScanner's origin (RAS), else None."""
+        """The point the precision is judged at now: the configured one, else where the current
+        TargetToScanner puts the tool's tip (RAS; its origin for a tip at F's origin), else None."""
         return self._point_for(self.target)
 
     def _point_for(self, target) -> TargetPoint | None:
         """`target_point` for the TargetToScanner ``target`` (4x4 RAS, or None) read once."""
         if self.config.target_point is not None:
             return self.config.target_point
-        return None if target is None else TargetPoint(tuple(float(v) for v in target[:3, 3]), PointFrame.SCANNER)
+        if target is None:
+            return None
+        with self._lock:
+            tip = self._tip.copy()
+        return TargetPoint(tuple(float(v) for v in target[:3, :3] @ tip + target[:3, 3]), PointFrame.SCANNER)
 
     def previous_pose(self, stream) -> np.ndarray | None:
         """The last accepted FiducialToScanner of `stream` (however old), or None."""
