@@ -61,6 +61,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/core/trajectory.py
   Logic/core/transforms.py
   Logic/dicom/__init__.py
+  Logic/dicom/accuracy_store.py
   Logic/dicom/admission.py
   Logic/dicom/audit_store.py
   Logic/dicom/database.py
@@ -91,6 +92,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/igtl/tracking_server.py
   Logic/igtl/transport.py
   Logic/mrml/__init__.py
+  Logic/mrml/accuracy.py
   Logic/mrml/brp_link.py
   Logic/mrml/connections.py
   Logic/mrml/correction_owner.py
@@ -121,7 +123,9 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/tracking/pipeline.py
   Logic/tracking/pose_fusion.py
   Logic/tracking/prediction.py
+  Logic/tracking/robot_accuracy.py
   Logic/tracking/robot_motion.py
+  Logic/tracking/robot_protocol.py
   Logic/tracking/scan_plane.py
   Logic/tracking/status.py
   Logic/tracking/tracking_area.py

@@ -1,6 +1,7 @@
 """The robot connections on a real vtkMRMLScene: the plain and the BRP robot behind one interface (what
 the logic asks of either, disconnected), a plain robot connected takes the Correction node, and asking
 for the other protocol replaces the robot's connection (real sockets, robot-sim for BRP)."""
+import numpy as np
 import pytest
 import slicer
 from support import wait_for
@@ -34,7 +35,8 @@ def connections(scene):
                          ids=["plain", "brp"])
 def test_either_robot_answers_the_same_questions_when_disconnected(scene, make):
     robot = make(scene)
-    assert robot.state == "disconnected" and not robot.travelling and not robot.correction_written()
+    assert robot.state == "disconnected" and not robot.travelling
+    assert not robot.correction_written(np.eye(4), np.eye(4), 0.0)
     assert robot.offer_slice(None, lambda: None) is False
     robot.on_target(None)
     decision = robot.command(OperatorCommand.STOP)
@@ -53,10 +55,12 @@ def test_a_connected_plain_robot_takes_the_correction_and_brp_replaces_it(scene)
     try:
         links.connect("robot", "127.0.0.1", port, [], False, "plain", Pace.OPERATOR)
         assert wait_for(lambda: plain_robot.client_count() == 1)
-        assert links.robot.protocol is RobotProtocol.PLAIN and links.robot.correction_written()
+        assert links.robot.protocol is RobotProtocol.PLAIN
+        assert links.robot.correction_written(np.eye(4), np.eye(4), 0.0) and links.robot.accuracy.pending
 
         links.connect("robot", "127.0.0.1", brp_robot.port, [], False, "brp", Pace.OPERATOR)
-        assert links.robot.protocol is RobotProtocol.BRP and not links.robot.correction_written()
+        assert links.robot.protocol is RobotProtocol.BRP
+        assert not links.robot.correction_written(np.eye(4), np.eye(4), 0.0)
         assert wait_for(lambda: plain_robot.client_count() == 0)   # the plain connection was closed
     finally:
         links.close()

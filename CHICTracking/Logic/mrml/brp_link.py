@@ -44,11 +44,14 @@ class BRPConnection:
     """A BRP robot link in a scene. `write_status(node name, code, error name, text)` fills a
     status node (the logic's, an OpenIGTLinkIF status node when that extension is loaded);
     `audit` records the operator's commands; `settings` (``brp_session.BRPSettings``) the pace
-    (operator by default), timeouts and ready timeout."""
+    (operator by default), timeouts and ready timeout; `on_accuracy(AccuracySample)` each move
+    the robot carried out (called where the slices are offered: the scene thread)."""
     protocol = RobotProtocol.BRP
 
-    def __init__(self, scene, write_status, audit: AuditTrail | None = None, settings: BRPSettings | None = None):
+    def __init__(self, scene, write_status, audit: AuditTrail | None = None, settings: BRPSettings | None = None,
+                 on_accuracy=None):
         self.scene = scene
+        self._on_accuracy = on_accuracy or (lambda sample: None)
         self._write_status = write_status
         self.audit = audit or AuditTrail()
         self.settings = settings or BRPSettings()
@@ -66,8 +69,8 @@ class BRPConnection:
         self.disconnect()
         if pace is not None:
             self.settings = replace(self.settings, pace=Pace(pace))
-        self.session = BRPSession(host, int(port), RobotCallbacks(self._link_state, self._robot_pose, self.audit),
-                                  self.settings)
+        self.session = BRPSession(host, int(port), RobotCallbacks(self._link_state, self._robot_pose, self.audit,
+                                                                  self._on_accuracy), self.settings)
         self.session.start()
 
     def disconnect(self) -> None:
@@ -104,6 +107,11 @@ class BRPConnection:
 
     # -- what the module asks ------------------------------------------------------------------------
     @property
+    def accuracy(self):
+        """The session's requested-against-reached record (None: not connected)."""
+        return None if self.session is None else self.session.accuracy
+
+    @property
     def travelling(self) -> bool:
         """The robot may be on its way to its targeting position or the target."""
         return self.session is not None and self.session.travelling
@@ -116,7 +124,7 @@ class BRPConnection:
             return False
         return self.session.offer(judge() if output.pose is not None else output).ok
 
-    def correction_written(self) -> bool:
+    def correction_written(self, requested, commanded, measured_s: float) -> bool:
         return False   # the robot is sent NPOS by the session, never the Correction node
 
     def on_target(self, target) -> None:

@@ -235,7 +235,7 @@ class BridgedConnection:
                                                timestamp=stamp))
 
     def _import(self, received, peer):
-        from ..igtl.messages import ImageMessage, TransformMessage, slice_from_image_message
+        from ..igtl.messages import ImageMessage, StatusMessage, TransformMessage, slice_from_image_message
 
         message = received.message
 
@@ -251,6 +251,12 @@ class BridgedConnection:
             stamp = float(message.timestamp) if message.timestamp > 0 else time.time()
             volume.SetAttribute(IMAGE_TIME_ATTRIBUTE, repr(stamp))
             update_volume_from_slice(volume, image)
+        elif isinstance(message, StatusMessage):
+            from .status_node import write_status  # status_node uses this module's attribute names
+
+            node = write_status(self.scene, message.device_name, message.code, message.error_name,
+                                message.status_string)
+            node.Modified()   # each STATUS is news (a robot's CURRENT_STATUS OK after every Correction), alike or not
         elif isinstance(message, TransformMessage):
             try:
                 matrix = require_rigid(message.matrix, f"TRANSFORM {message.device_name}")

@@ -122,11 +122,12 @@ class CorrectionOwner:
         if not self.status.ok:
             return
         nodes.correction.SetAttribute(IMAGE_TIME_ATTRIBUTE, nodes.track.GetAttribute(IMAGE_TIME_ATTRIBUTE) or "")
-        nodes.correction.SetMatrixTransformToParent(vtk_matrix_from_array(
-            orthonormalize(np.asarray(self.status.correction.matrix, dtype=float))))
+        matrix = orthonormalize(np.asarray(self.status.correction.matrix, dtype=float))
+        nodes.correction.SetMatrixTransformToParent(vtk_matrix_from_array(matrix))
         robot = self._robot()
-        if robot is not None and robot.correction_written():
-            self._tracker.correction_sent(self._tracker.written(nodes.track).result)
+        result = self._tracker.written(nodes.track).result
+        if robot is not None and robot.correction_written(self.target, matrix, result.time_s):
+            self._tracker.correction_sent(result)
 
     def set_target(self, matrix) -> None:
         """Give every pipeline (with the tool's tip: the precision gate judges where the target puts

@@ -20,6 +20,9 @@ The logic is a facade over parts, each a module with one job:
   requested TargetToScanner; the trajectory and the 3σ ellipsoid of the predicted error at the target.
 - ``session`` / ``plot``: `session` records every pose with time, quality and the correction sent;
   `loadSession()` fills it from the tracking database, `sessionPlot` plots it, `newSession()` empties both.
+- ``accuracy``: `accuracySamples` (this session's moves the robot carried out, requested against
+  reached, from the robot's connection, plain or BRP), `accuracyTable` (the CHICRobotAccuracy table
+  and its chart), `accuracySummary()`.
 - ``reslice`` (`setResliceDriver`) and ``scan_plane_link`` (`setScanPlaneMode`, `scanPlaneState`).
 
 The loop (``tracking.loop``) hears of the robot from here: a Correction written while a plain robot
@@ -31,17 +34,20 @@ CLI refuse the same poses.
 from __future__ import annotations
 
 from ..core.errors import ConfigurationError, StateError
+from ..core.target_error import PointFrame, TargetPoint
 from ..dicom.audit_store import AuditSession
 from ..igtl.audit import AuditTrail
 from ..igtl.brp_procedure import OperatorCommand, Pace
 from ..tracking.pipeline import PipelineConfig
+from ..tracking.robot_accuracy import AccuracySample, AccuracySummary, summarize
+from .accuracy import AccuracyTable
 from .correction_owner import OPERATOR, CorrectionOwner, CorrectionStatus
 from .display import set_display_visibility
 from .live_tracker import FUSED_TRANSFORM_NAME, OUTPUT_TRANSFORM_NAME, STATUS_NODE_NAME, LiveTracker
 from .plan import TrajectoryPlanner
 from .plot import SessionPlot
 from .reslice import ResliceDrivers
-from .robot_connection import CONNECTOR_NAMES, NOT_BRP, Connections
+from .robot_connection import CONNECTOR_NAMES, NOT_BRP, ROBOT_POSITION_NAME, Connections
 from .scan_plane_link import ScanPlaneLink
 from .session import SessionEntry, SessionRecord, read_session_entries
 from .status_node import status_node, write_status
@@ -52,7 +58,6 @@ __all__ = ["CHICTrackingLogic", "CorrectionStatus", "TrackingResult", "OPERATOR"
            "OUTPUT_TRANSFORM_NAME", "FUSED_TRANSFORM_NAME", "STATUS_NODE_NAME", "ROBOT_POSITION_NAME",
            "TARGET_TRANSFORM_NAME", "CORRECTION_TRANSFORM_NAME"]
 
-ROBOT_POSITION_NAME = "CURRENT_POSITION"
 TARGET_TRANSFORM_NAME = "TargetToScanner"
 CORRECTION_TRANSFORM_NAME = "Correction"
 
@@ -69,7 +74,10 @@ class CHICTrackingLogic:
         self._audit_session = None
         self.brpPace = Pace.OPERATOR    # who paces a BRP robot's motion phases (auto: simulations only)
         self.tracker = LiveTracker(scene, self.config, self._robot_travelling, self._after_result)
-        self.links = Connections(scene, self._write_status, self.audit, self._accept_remote_transform)
+        self.accuracyTable = AccuracyTable(scene)
+        self.accuracySamples: list[AccuracySample] = []   # this session's moves, requested against reached
+        self.links = Connections(scene, self._write_status, self.audit, self._accept_remote_transform,
+                                 self._accuracy_sample)
         self.correction = CorrectionOwner(self.tracker, lambda: self.links.robot, lambda: self.plan.tool.tip_mm)
         self._scan_plane = ScanPlaneLink(scene, self._write_status, self.fiducialModel)
         self._reslice = ResliceDrivers(scene)
@@ -198,6 +206,15 @@ class CHICTrackingLogic:
         self.session.append(entry)
         self.sessionPlot.append(entry)
 
+    def _accuracy_sample(self, sample: AccuracySample) -> None:
+        """A move the robot carried out (from its connection, on the scene thread): into the record."""
+        self.accuracySamples.append(sample)
+        self.accuracyTable.append(sample)
+
+    def accuracySummary(self) -> AccuracySummary:
+        """This session's requested-against-reached figures (bias, RMS, worst; ``tracking.robot_accuracy``)."""
+        return summarize(self.accuracySamples)
+
     def _robot_travelling(self) -> bool:
         """The robot may be on its way (the loop's `moving_probe`)."""
         robot = self.links.robot
@@ -255,6 +272,9 @@ class CHICTrackingLogic:
         connection = self.links.connect(role, host, port, outgoingNodes, server, protocol, Pace(self.brpPace))
         if role == "robot":
             connection.on_target(self.correction.target)
+            # the accuracy samples' target: the configured point, else where a target puts the tool's tip
+            connection.accuracy.target_point = (self.config.target_point
+                                                or TargetPoint(tuple(self.plan.tool.tip_mm), PointFrame.FIDUCIAL))
         else:
             self._register_scan_plane_nodes()
         return connection
@@ -334,9 +354,11 @@ class CHICTrackingLogic:
         return self.session.replace(entries)
 
     def newSession(self) -> None:
-        """Empty the session table, its pose sequence and its plot."""
+        """Empty the session table, its pose sequence and its plot, and the accuracy record."""
         self.session.clear()
         self.sessionPlot.clear()
+        self.accuracySamples.clear()
+        self.accuracyTable.clear()
 
     # ------------------------------------------------------------------ teardown
     def cleanup(self) -> None:

@@ -15,14 +15,23 @@ def status_node(scene, name: str):
     return node_named(scene, name, class_name)
 
 
-def write_status(scene, node_name: str, code: int, name: str, text: str) -> None:
-    """Set status node `node_name` to (code, error name, text) in one modification."""
+def write_status(scene, node_name: str, code: int, name: str, text: str):
+    """Set status node `node_name` to (code, error name, text) in one modification; the node."""
     node = status_node(scene, node_name)
     if node.IsA("vtkMRMLIGTLStatusNode"):
         node.SetStatus(int(code), 0, str(name), text)
-        return
+        return node
     was_modifying = node.StartModify()
     node.SetAttribute(STATUS_CODE_ATTRIBUTE, str(int(code)))
     node.SetAttribute(STATUS_NAME_ATTRIBUTE, str(name))
     node.SetText(text)
     node.EndModify(was_modifying)
+    return node
+
+
+def status_code(node) -> int | None:
+    """The code a status node holds (None: none yet)."""
+    if node.IsA("vtkMRMLIGTLStatusNode"):
+        return int(node.GetCode())
+    code = node.GetAttribute(STATUS_CODE_ATTRIBUTE)
+    return int(code) if code else None
