@@ -34,8 +34,10 @@ ROOT = Path(__file__).resolve().parents[1]
 UI_FILE = ROOT / "CHICTracking" / "Resources" / "UI" / "CHICTracking.ui"
 # The operator opened Move to reach the robot's buttons; the other sections keep the .ui's state.
 EXPANDED = {"moveCollapsibleButton"}
-# For the plan's picture the operator opened Plan instead.
-PLAN_EXPANDED = {"planCollapsibleButton"}
+# For the plan's picture the operator opened Plan and Verify instead.
+PLAN_EXPANDED = {"planCollapsibleButton", "verifyCollapsibleButton"}
+# The accuracy table's columns the picture shows (the table node has all of history's CSV columns).
+ACCURACY_SHOWN = ("move", "tracked_distance_mm", "tracked_angle_deg", "reported_distance_mm", "tracked_target_mm")
 
 # The widget set up as Slicer sets it up, with the real scene logic, and the sample data's imports.
 WIDGET_SETUP = textwrap.dedent(f"""
@@ -54,6 +56,8 @@ WIDGET_SETUP = textwrap.dedent(f"""
     from CHICTracking.Logic.mrml.volume import update_volume_from_slice, vtk_matrix_from_array
     from CHICTracking.Logic.sim.robot_sim import RobotSim, RobotSimConfig
     from CHICTracking.Logic.sim.sample_data import simulated_slice
+    import numpy as np
+    ACCURACY_SHOWN = {list(ACCURACY_SHOWN)!r}
     truth = simulated_slice(seed=1).fiducial_to_scanner
     scene = slicer.mrmlScene
     seeds = iter(range(100, 10_000))
@@ -69,7 +73,7 @@ REPORT = textwrap.dedent("""
 
     print(json.dumps({'widgets': {name: shown(getattr(ui, name)) for name in UI_WIDGETS},
                       'parameters': {name: as_shown(value) for name, value in vars(widget._parameterNode).items()},
-                      'errors': calls['error'], 'messages': status_messages}))
+                      'errors': calls['error'], 'messages': status_messages, **globals().get('extra', {})}))
 """)
 
 SESSION = WIDGET_SETUP + textwrap.dedent("""
@@ -111,30 +115,51 @@ SESSION = WIDGET_SETUP + textwrap.dedent("""
 """) + REPORT
 
 
-# A plan: target and entry points in the scene, the frame tracked, the predicted error at the target.
+# A plan and its moves: target and entry points in the scene, a plain robot-sim moving the frame by the
+# Corrections, the frame imaged where the robot put it; the predicted error at the target, and the
+# moves requested against reached.
 PLAN_SESSION = WIDGET_SETUP + textwrap.dedent("""
-    import numpy as np
     import vtk
+    from CHICTracking.Logic.core.fiducial_model import FiducialModel
+    from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
+    from CHICTracking.Logic.sim.demo import demo_poses
+    from CHICTracking.Logic.sim.robot_sim import MotionModel
+    geometry = standard_geometry()
+    poses = demo_poses(geometry)
+    # half of each step carried out: a few moves to show
+    robot = RobotSim(poses.start, port=0, config=RobotSimConfig(
+        motion=MotionModel(gain_error=-0.5, noise_mm=0.05, noise_deg=0.05), seed=5))
+    robot.start()
     volume = scene.AddNewNodeByClass('vtkMRMLScalarVolumeNode', 'ScannerSlice')
-    # the target 2 mm from where the bore's tip is now, the entry 80 mm back along a line 2 degrees off its axis
-    target_ras = truth[:3, 3] + [1.5, -1.0, 0.8]
-    axis = truth[:3, :3] @ rigid_about([1, 0, 0], 2.0, [0, 0, 0])[:3, 2]
+    # the target where the demo's target pose puts the bore's tip, the entry 80 mm back along its axis
+    target_ras, axis = poses.target[:3, 3], poses.target[:3, 2]
     points = {}
     for name, position in (('PlanTarget', target_ras), ('PlanEntry', target_ras - 80.0 * axis)):
         points[name] = scene.AddNewNodeByClass('vtkMRMLMarkupsFiducialNode', name)
         points[name].AddControlPoint(vtk.vtkVector3d(*position))
     fields = [name for name in module.CHICTrackingParameterNode.__annotations__]
     parameters = {name: getattr(module.CHICTrackingParameterNode, name, None) for name in fields}
-    parameters.update(inputVolume=volume, planTarget=points['PlanTarget'], planEntry=points['PlanEntry'])
+    parameters.update(inputVolume=volume, planTarget=points['PlanTarget'], planEntry=points['PlanEntry'],
+                      robotHost='127.0.0.1', robotPort=robot.port, robotProtocol='plain')
     widget._parameterNode = types.SimpleNamespace(**parameters)
     ui.fiducialComboBox.currentText = 'chic'
     widget.updatePlanNodes()
-    for _ in range(2):   # a pose to plan the roll from, then a new image of the still frame
-        update_volume_from_slice(volume, simulated_slice(seed=next(seeds)).image)
+    widget.onConnect('robot', True)
+    model, rng = FiducialModel.load('chic'), np.random.default_rng(5)
+
+    def image_where_the_robot_is():
+        update_volume_from_slice(volume, simulate_slice(model, robot.pose, geometry, SimulationOptions(), rng))
         widget.onRegister()
         widget.onTimer()
-        assert logic.lastResult.ok, logic.lastResult.reason
+        return len(logic.accuracySamples) >= 2
+
+    assert wait_for(image_where_the_robot_is, 3 * WAIT_S), (len(logic.accuracySamples), robot.moves)
     widget.refreshStatus()
+    widget.onTimer()
+    robot.stop()
+    table = logic.accuracyTable.tableNode.GetTable()
+    extra = {'accuracy': {name: [table.GetColumnByName(name).GetValue(row) for row in range(table.GetNumberOfRows())]
+                          for name in ACCURACY_SHOWN}}
     logic.cleanup()
 """) + REPORT
 
@@ -144,6 +169,10 @@ class qMRMLWidget(QtWidgets.QWidget):
 
 class qMRMLNodeComboBox(QtWidgets.QComboBox):
     """Shows the selected node's name, as Slicer's node selector does."""
+
+
+class qMRMLTableView(QtWidgets.QTableWidget):
+    """Shows a table node's columns, as Slicer's table view does."""
 
 
 class ctkCollapsibleButton(QtWidgets.QGroupBox):
@@ -176,13 +205,32 @@ def _apply_shown(widget, shown):
         widget.setEnabled(shown["enabled"])
 
 
+def _apply_table(view, columns):
+    """The table node's `columns` (name -> cells) in `view`, numbers to 0.01, sized to show them all."""
+    rows = max((len(cells) for cells in columns.values()), default=0)
+    view.setColumnCount(len(columns))
+    view.setRowCount(rows)
+    view.setHorizontalHeaderLabels(list(columns))
+    for c, cells in enumerate(columns.values()):
+        for r, cell in enumerate(cells):
+            view.setItem(r, c, QtWidgets.QTableWidgetItem(cell if isinstance(cell, str) else f"{cell:.2f}"))
+    view.resizeColumnsToContents()
+    view.setHorizontalScrollBarPolicy(QtCore.Qt.ScrollBarAlwaysOff)
+    view.setVerticalScrollBarPolicy(QtCore.Qt.ScrollBarAlwaysOff)
+    frame = 2 * view.frameWidth()
+    heights = sum(view.rowHeight(r) for r in range(rows))
+    widths = sum(view.columnWidth(c) for c in range(len(columns)))
+    view.setFixedHeight(view.horizontalHeader().sizeHint().height() + heights + frame)
+    view.setMinimumWidth(view.verticalHeader().sizeHint().width() + widths + frame)
+
+
 def render_panel(state, expanded=frozenset(EXPANDED), robot_connected=True) -> "QtGui.QImage":
     """The .ui with `state` (the session's JSON) applied, as an image: laid out at its minimum width
     (the narrowest that shows every widget unclipped; Slicer's module panel widens to it), and the
     height its word-wrapped labels need at that width. `expanded`: the sections the operator opened."""
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])  # noqa: F841 (kept while drawing)
     loader = QtUiTools.QUiLoader()
-    for cls in (qMRMLWidget, qMRMLNodeComboBox, ctkCollapsibleButton):
+    for cls in (qMRMLWidget, qMRMLNodeComboBox, ctkCollapsibleButton, qMRMLTableView):
         loader.registerCustomWidget(cls)
     ui_file = QtCore.QFile(str(UI_FILE))
     assert ui_file.open(QtCore.QFile.ReadOnly)
@@ -203,6 +251,7 @@ def render_panel(state, expanded=frozenset(EXPANDED), robot_connected=True) -> "
     panel.findChild(QtWidgets.QPushButton, "robotConnectButton").setChecked(robot_connected)
     for name, shown in state["widgets"].items():
         _apply_shown(panel.findChild(QtWidgets.QWidget, name), shown)
+    _apply_table(panel.findChild(qMRMLTableView, "accuracyTableView"), state.get("accuracy", {}))
     panel.layout().activate()
     width = panel.minimumSizeHint().width()
     panel.resize(width, panel.heightForWidth(width))
@@ -239,17 +288,20 @@ def test_the_panel_mid_procedure_renders_what_the_widget_shows(tmp_path):
         shutil.copy(picture, os.environ["CHIC_PANEL_SCREENSHOT"])
 
 
-def test_the_panel_with_a_plan_renders_the_trajectory_and_the_predicted_error(tmp_path):
+def test_the_panel_with_a_plan_renders_the_trajectory_the_predicted_error_and_the_moves(tmp_path):
     state = run_script(SLICER_LIKE_LOADING + GUI_STUBS + PLAN_SESSION)
     assert state["errors"] == [], state["errors"]
     widgets = state["widgets"]
     assert widgets["planLengthLabel"]["text"] == "80.0 mm"
     assert widgets["planErrorLabel"]["text"].startswith("1σ ") and " 3σ " in widgets["planErrorLabel"]["text"]
     assert widgets["planStatusLabel"]["text"].startswith("TargetToScanner set for tool chic_bore")
-    assert widgets["correctionStatusLabel"]["text"] == "Correction up to date"
     assert state["parameters"]["targetTransform"] == "TargetToScanner"
+    # the moves the robot made, requested against reached: the summary and the table's rows
+    lines = widgets["accuracySummaryLabel"]["text"].split("\n")
+    assert lines[0] == f"{len(state['accuracy']['move'])} moves" and lines[1].startswith("tracked vs requested: RMS ")
+    assert len(state["accuracy"]["move"]) >= 2 and set(state["accuracy"]["move"]) == {"correction"}
 
-    image = render_panel(state, expanded=PLAN_EXPANDED, robot_connected=False)
+    image = render_panel(state, expanded=PLAN_EXPANDED)
     assert min(image.width(), image.height()) > 300
     picture = tmp_path / "slicer-plan-verify.png"
     assert image.save(str(picture))

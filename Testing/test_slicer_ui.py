@@ -1,7 +1,7 @@
 """CHICTracking.ui against what the widget code reaches (PySide6 QUiLoader, offscreen).
 
 Slicer's custom widgets (qMRMLWidget, qMRMLNodeComboBox, ctkCollapsibleButton,
-qSlicerMarkupsPlaceWidget) are registered
+qSlicerMarkupsPlaceWidget, qMRMLTableView) are registered
 as stand-in classes of the same names, so the loader builds every widget the file declares and
 a widget renamed or retyped in the .ui (or used under a new name in widget.py) fails here.
 """
@@ -46,11 +46,15 @@ class qSlicerMarkupsPlaceWidget(QtWidgets.QWidget):
     pass
 
 
+class qMRMLTableView(QtWidgets.QTableView):
+    pass
+
+
 @pytest.fixture(scope="module")
 def loaded_ui():
     app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([])
     loader = QtUiTools.QUiLoader()
-    for cls in (qMRMLWidget, qMRMLNodeComboBox, ctkCollapsibleButton, qSlicerMarkupsPlaceWidget):
+    for cls in (qMRMLWidget, qMRMLNodeComboBox, ctkCollapsibleButton, qSlicerMarkupsPlaceWidget, qMRMLTableView):
         loader.registerCustomWidget(cls)
     ui_file = QtCore.QFile(str(UI_FILE))
     assert ui_file.open(QtCore.QFile.ReadOnly)
@@ -92,7 +96,8 @@ def test_sections_follow_the_procedure_and_advanced_is_collapsed(loaded_ui):
     top = loaded_ui.layout()
     sections = [top.itemAt(i).widget() for i in range(top.count()) if isinstance(top.itemAt(i).widget(),
                                                                                    ctkCollapsibleButton)]
-    assert [s.property("text") for s in sections] == ["Connect", "Register", "Plan", "Move", "Session", "Advanced"]
+    assert [s.property("text") for s in sections] == ["Connect", "Register", "Plan", "Move", "Verify", "Session",
+                                                             "Advanced"]
     assert tuple(s.objectName() for s in sections) == SECTIONS
     assert {s.objectName() for s in sections if not s.property("collapsed")} == set(EXPANDED_SECTIONS)
     advanced = loaded_ui.findChild(ctkCollapsibleButton, "advancedCollapsibleButton")
@@ -101,6 +106,8 @@ def test_sections_follow_the_procedure_and_advanced_is_collapsed(loaded_ui):
     move = loaded_ui.findChild(ctkCollapsibleButton, "moveCollapsibleButton")
     assert move.findChild(QtCore.QObject, "brpAwaitingLabel") is not None
     assert move.findChild(QtCore.QObject, "correctionStatusLabel") is not None
+    verify = loaded_ui.findChild(ctkCollapsibleButton, "verifyCollapsibleButton")
+    assert verify.findChild(QtCore.QObject, "accuracyTableView") is not None
 
 
 def test_load_session_button_sits_in_the_session_actions_layout(loaded_ui):

@@ -95,3 +95,22 @@ def gates_text(config) -> str:
             f"step ≤ {config.max_translation_mm:g} mm / {config.max_rotation_deg:g}°; "
             f"image age ≤ {config.max_image_age_s:g} s; "
             f"predicted error at the target ≤ {config.max_target_error_mm:g} mm (1σ)")
+
+
+def _offset_line(label: str, stats) -> str:
+    line = f"{label}: RMS {stats.rms_mm:.2f} mm {stats.rms_deg:.2f}°, worst {stats.worst_mm:.2f} mm"
+    if stats.target_count:
+        line += f", at the target RMS {stats.rms_target_mm:.2f} mm"
+    return line
+
+
+def accuracy_text(summary) -> str:
+    """The Verify section's figures of a ``tracking.robot_accuracy.AccuracySummary``: the moves, then
+    one line each for tracked and reported against requested (RMS, worst; mm, degrees, at the target)."""
+    if not summary.count:
+        return "no move carried out yet"
+    lines = [f"{summary.count} move{'s' if summary.count != 1 else ''}",
+             _offset_line("tracked vs requested", summary.tracked)]
+    if summary.reported is not None:
+        lines.append(_offset_line("robot's report vs requested", summary.reported))
+    return "\n".join(lines)

@@ -8,7 +8,8 @@ Testing/test_slicer_ui.py checks the .ui file against it (and that widget.py use
 
 # The sections in the order a procedure runs; the advanced settings last, collapsed by default.
 SECTIONS = ("connectCollapsibleButton", "registerCollapsibleButton", "planCollapsibleButton",
-            "moveCollapsibleButton", "sessionCollapsibleButton", "advancedCollapsibleButton")
+            "moveCollapsibleButton", "verifyCollapsibleButton", "sessionCollapsibleButton",
+            "advancedCollapsibleButton")
 EXPANDED_SECTIONS = ("connectCollapsibleButton", "registerCollapsibleButton")
 
 UI_WIDGETS = {
@@ -79,6 +80,11 @@ UI_WIDGETS = {
     "correctionStatusLabel": "QLabel",
     "targetOwnerLabel": "QLabel",
     "allowRemoteTargetCheckBox": "QCheckBox",
+    # Verify: requested against reached, a table and a plot
+    "verifyCollapsibleButton": "ctkCollapsibleButton",
+    "accuracySummaryLabel": "QLabel",
+    "accuracyTableView": "qMRMLTableView",
+    "showAccuracyPlotButton": "QPushButton",
     # Session
     "sessionCollapsibleButton": "ctkCollapsibleButton",
     "sessionRowsLabel": "QLabel",

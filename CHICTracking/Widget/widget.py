@@ -21,6 +21,7 @@ from CHICTracking.Widget.panel_text import (
     AWAITED_STYLE,
     BRP_HALT_BUTTONS,
     BRP_PROCEDURE_BUTTONS,
+    accuracy_text,
     gates_text,
     robot_panel_texts,
     thesis_texts,
@@ -52,6 +53,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self._parameterNodeGuiTag = None
         self._timer = None
         self._shownResult = None
+        self._shownSamples = -1   # the accuracy samples the Verify section shows (-1: none shown yet)
 
     # ------------------------------------------------------------------ setup
     def setup(self):
@@ -109,6 +111,8 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.clearSessionButton.connect("clicked()", self.onClearSession)
         self.ui.loadSessionButton.connect("clicked()", self.onLoadSession)
         self.ui.showPlotButton.connect("clicked()", self.onShowPlot)
+        self.ui.showAccuracyPlotButton.connect("clicked()", self.onShowAccuracyPlot)
+        self.ui.accuracyTableView.setMRMLTableNode(self.logic.accuracyTable.tableNode)
 
         self.addObserver(slicer.mrmlScene, slicer.mrmlScene.StartCloseEvent, self.onSceneStartClose)
         self.addObserver(slicer.mrmlScene, slicer.mrmlScene.EndCloseEvent, self.onSceneEndClose)
@@ -386,6 +390,10 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         if not self.logic.sessionPlot.show():
             slicer.util.showStatusMessage("No plot view here; the chart is the node 'CHICTracking plot'", 5000)
 
+    def onShowAccuracyPlot(self):
+        if not self.logic.accuracyTable.show():
+            slicer.util.showStatusMessage("No plot view here; the chart is the node 'CHICRobotAccuracy plot'", 5000)
+
     # ------------------------------------------------------------------ status
     def onTimer(self):
         self.logic.processEvents()
@@ -398,6 +406,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.scanPlaneStateLabel.text = self.logic.scanPlaneState.text
         self.refreshRobotPanel()
         self.refreshPlan()
+        self.refreshAccuracy()
         if self.logic.isTracking:
             stats = self.logic.trackingStatistics()
             self.ui.liveStatsLabel.text = (f"{stats['frames']} images, {stats['processed']} registered, "
@@ -414,6 +423,15 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             button = getattr(self.ui, name)
             button.text = text
             button.styleSheet = AWAITED_STYLE if name == texts.highlighted else ""
+
+    def refreshAccuracy(self):
+        """The Verify section: the record's figures; the table view shows the table node (a new one
+        after the scene was closed)."""
+        samples = len(self.logic.accuracySamples)
+        if samples != self._shownSamples:
+            self._shownSamples = samples
+            self.ui.accuracySummaryLabel.text = accuracy_text(self.logic.accuracySummary())
+            self.ui.accuracyTableView.setMRMLTableNode(self.logic.accuracyTable.tableNode)
 
     def refreshStatus(self):
         result = self.logic.lastResult
