@@ -49,7 +49,7 @@ from .plot import SessionPlot
 from .reslice import ResliceDrivers
 from .robot_connection import CONNECTOR_NAMES, NOT_BRP, ROBOT_POSITION_NAME, Connections
 from .scan_plane_link import ScanPlaneLink
-from .session import SessionEntry, SessionRecord, read_session_entries
+from .session import SessionRecord, entry_from_result, read_session_entries
 from .status_node import status_node, write_status
 from .tracking_result import TrackingResult
 from .volume import node_named, world_matrix
@@ -193,16 +193,8 @@ class CHICTrackingLogic:
             self.tracker.correction_sent(result)
         if live:
             self._scan_plane.update(result, self.correction.target)
-        correction = self.correctionStatus if result.ok and self.correction.nodes is not None else None
-        corr = correction.correction if correction is not None and correction.ok else None
-        entry = SessionEntry(
-            time_s=result.time_s, frame=result.frame if result.frame is not None else -1, source=result.source,
-            ok=result.ok, reason=result.reason, spots=result.spots, rms_residual_mm=result.rms_residual_mm,
-            processing_ms=result.processing_ms, thesis=result.thesis, pose=result.matrix,
-            correction_sent=corr is not None, correction=corr.matrix if corr is not None else None,
-            correction_distance_mm=corr.distance_mm if corr is not None else float("nan"),
-            correction_angle_deg=corr.angle_deg if corr is not None else float("nan"),
-            standard_errors=result.standard_errors, fused_thesis=result.fused_thesis)
+        status = self.correctionStatus if result.ok and self.correction.nodes is not None else None
+        entry = entry_from_result(result, status.correction if status is not None and status.ok else None)
         self.session.append(entry)
         self.sessionPlot.append(entry)
 

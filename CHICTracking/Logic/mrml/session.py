@@ -122,6 +122,19 @@ def entry_from_history(row: dict) -> SessionEntry:
         thesis=thesis, pose=pose, standard_errors=row.get("standard_errors"))
 
 
+def entry_from_result(result, correction=None) -> SessionEntry:
+    """The row of one tracked slice (``tracking_result.TrackingResult``); `correction`: the
+    ``core.correction.Correction`` sent for it (None: none sent)."""
+    return SessionEntry(
+        time_s=result.time_s, frame=result.frame if result.frame is not None else -1, source=result.source,
+        ok=result.ok, reason=result.reason, spots=result.spots, rms_residual_mm=result.rms_residual_mm,
+        processing_ms=result.processing_ms, thesis=result.thesis, pose=result.matrix,
+        correction_sent=correction is not None, correction=None if correction is None else correction.matrix,
+        correction_distance_mm=float("nan") if correction is None else correction.distance_mm,
+        correction_angle_deg=float("nan") if correction is None else correction.angle_deg,
+        standard_errors=result.standard_errors, fused_thesis=result.fused_thesis)
+
+
 def read_session_entries(db_path, session_id: int | None = None) -> list[SessionEntry]:
     """The rows of one stored session (default: the latest), in received order.
 
