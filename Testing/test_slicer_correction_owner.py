@@ -53,7 +53,7 @@ def test_the_correction_follows_the_target(owned):
     np.testing.assert_allclose(world_matrix(track) @ world_matrix(correction), wanted, atol=1e-5)
     np.testing.assert_allclose(robot.targets[-1], wanted, atol=1e-9)
     assert owner.target_owner == OPERATOR
-    assert not robot.correction_written(wanted, np.eye(4), 0.0)   # disconnected: the Correction went to no robot
+    assert not robot.correction_written(wanted, np.eye(4), None)   # disconnected: the Correction went to no robot
 
 
 def test_a_target_that_is_not_rigid_is_refused_and_given_to_nobody(owned):

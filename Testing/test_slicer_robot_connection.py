@@ -1,6 +1,8 @@
 """The robot connections on a real vtkMRMLScene: the plain and the BRP robot behind one interface (what
 the logic asks of either, disconnected), a plain robot connected takes the Correction node, and asking
 for the other protocol replaces the robot's connection (real sockets, robot-sim for BRP)."""
+import types
+
 import numpy as np
 import pytest
 import slicer
@@ -36,7 +38,7 @@ def connections(scene):
 def test_either_robot_answers_the_same_questions_when_disconnected(scene, make):
     robot = make(scene)
     assert robot.state == "disconnected" and not robot.travelling
-    assert not robot.correction_written(np.eye(4), np.eye(4), 0.0)
+    assert not robot.correction_written(np.eye(4), np.eye(4), None)
     assert robot.offer_slice(None, lambda: None) is False
     robot.on_target(None)
     decision = robot.command(OperatorCommand.STOP)
@@ -56,11 +58,12 @@ def test_a_connected_plain_robot_takes_the_correction_and_brp_replaces_it(scene)
         links.connect("robot", "127.0.0.1", port, [], False, "plain", Pace.OPERATOR)
         assert wait_for(lambda: plain_robot.client_count() == 1)
         assert links.robot.protocol is RobotProtocol.PLAIN
-        assert links.robot.correction_written(np.eye(4), np.eye(4), 0.0) and links.robot.accuracy.pending
+        refused = types.SimpleNamespace(pose=None, acquired_time=0.0)   # a slice whose pose completes no sample
+        assert links.robot.correction_written(np.eye(4), np.eye(4), refused) and links.robot.accuracy.pending
 
         links.connect("robot", "127.0.0.1", brp_robot.port, [], False, "brp", Pace.OPERATOR)
         assert links.robot.protocol is RobotProtocol.BRP
-        assert not links.robot.correction_written(np.eye(4), np.eye(4), 0.0)
+        assert not links.robot.correction_written(np.eye(4), np.eye(4), None)
         assert wait_for(lambda: plain_robot.client_count() == 0)   # the plain connection was closed
     finally:
         links.close()

@@ -124,7 +124,7 @@ class BRPConnection:
             return False
         return self.session.offer(judge() if output.pose is not None else output).ok
 
-    def correction_written(self, requested, commanded, measured_s: float) -> bool:
+    def correction_written(self, requested, commanded, output) -> bool:
         return False   # the robot is sent NPOS by the session, never the Correction node
 
     def on_target(self, target) -> None:

@@ -126,7 +126,7 @@ class CorrectionOwner:
         nodes.correction.SetMatrixTransformToParent(vtk_matrix_from_array(matrix))
         robot = self._robot()
         result = self._tracker.written(nodes.track).result
-        if robot is not None and robot.correction_written(self.target, matrix, result.time_s):
+        if robot is not None and robot.correction_written(self.target, matrix, result.output):
             self._tracker.correction_sent(result)
 
     def set_target(self, matrix) -> None:

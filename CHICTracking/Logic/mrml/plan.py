@@ -109,7 +109,7 @@ class TrajectoryPlanner:
         """Plan from the point lists `targetPoints` and `entryPoints` with the roll of `trackNode`'s
         pose into `targetNode`, now and at every change (module docstring); a None ends the plan."""
         nodes = (targetPoints, entryPoints, trackNode, targetNode)
-        if self._nodes is not None and all(a is b for a, b in zip(nodes, self._nodes)):
+        if self._nodes is not None and all(a is b for a, b in zip(nodes, self._nodes, strict=True)):
             return
         self.clear()
         if any(node is None for node in nodes):

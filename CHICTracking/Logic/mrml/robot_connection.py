@@ -62,10 +62,10 @@ class SceneRobot(Protocol):
         """Each tracked slice's pipeline output; `judge()` gives it rechecked against the current
         target when the link needs that. True: a correction went to the robot."""
 
-    def correction_written(self, requested, commanded, measured_s: float) -> bool:
+    def correction_written(self, requested, commanded, output) -> bool:
         """The Correction node was just written (`commanded`, 4x4 in F, towards `requested`, the
-        TargetToScanner, from an image acquired at `measured_s`): True when that is the robot being
-        sent it."""
+        TargetToScanner, computed from the pipeline output `output`): True when that is the robot
+        being sent it."""
 
     def on_target(self, target) -> None: ...
 
@@ -132,18 +132,23 @@ class PlainRobotConnection:
         if position is not None:
             self.accuracy.robot_position(world_matrix(position), now)
 
-    def offer_slice(self, output, judge) -> bool:
-        """A plain robot gets the Correction node, not the slice; an accepted pose completes the
-        accuracy sample of the last Correction once it settled."""
+    def _tracked(self, output) -> None:
+        """An accepted pose completes the accuracy sample of the last Correction once it settled."""
         if output is not None and output.pose is not None:
             self.accuracy.tracked(output.pose, output.acquired_time, getattr(output.result, "covariance", None))
+
+    def offer_slice(self, output, judge) -> bool:
+        """A plain robot gets the Correction node, not the slice (its pose still completes a sample)."""
+        self._tracked(output)
         return False
 
-    def correction_written(self, requested, commanded, measured_s: float) -> bool:
+    def correction_written(self, requested, commanded, output) -> bool:
         if self.state == DISCONNECTED:
             return False
+        # the pose first completes the last move's sample: the Correction from it starts the next move
+        self._tracked(output)
         self.accuracy.move_sent(requested, time.time(), MoveKind.CORRECTION, commanded=commanded,
-                                measured_s=measured_s)
+                                measured_s=output.acquired_time)
         return True
 
     def on_target(self, target) -> None:
