@@ -192,6 +192,12 @@ class AccuracyRecorder:
         with self._lock:
             return self._pending is not None
 
+    @property
+    def pending_move(self) -> MoveKind | None:
+        """What the pending move is (None: none)."""
+        with self._lock:
+            return None if self._pending is None else self._pending.move
+
     def move_sent(self, requested, time_s: float, move: MoveKind, commanded=None, name: str = "",
                   measured_s: float | None = None) -> None:
         with self._lock:
@@ -282,8 +288,10 @@ class OffsetStatistics:
     worst_target_mm: float | None = None
 
     def describe(self) -> str:
-        """One line: n, bias, RMS, worst (mm, degrees, at the target)."""
-        text = (f"n {self.count}, bias {self.bias_norm_mm:.2f} mm {self.bias_norm_deg:.2f} deg, "
+        """One line: n, bias (its length, and its vector in RAS mm), RMS, worst (mm, degrees, at the
+        target)."""
+        vector = ", ".join(f"{v:.2f}" for v in self.bias_mm)
+        text = (f"n {self.count}, bias {self.bias_norm_mm:.2f} mm (RAS {vector}) {self.bias_norm_deg:.2f} deg, "
                 f"RMS {self.rms_mm:.2f} mm {self.rms_deg:.2f} deg, "
                 f"worst {self.worst_mm:.2f} mm {self.worst_deg:.2f} deg")
         if self.target_count:
