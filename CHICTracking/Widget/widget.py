@@ -21,6 +21,8 @@ from CHICTracking.Widget.panel_text import (
     AWAITED_STYLE,
     BRP_HALT_BUTTONS,
     BRP_PROCEDURE_BUTTONS,
+    accuracy_text,
+    gates_text,
     robot_panel_texts,
     thesis_texts,
 )
@@ -51,6 +53,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self._parameterNodeGuiTag = None
         self._timer = None
         self._shownResult = None
+        self._shownSamples = -1   # the accuracy samples the Verify section shows (-1: none shown yet)
 
     # ------------------------------------------------------------------ setup
     def setup(self):
@@ -93,6 +96,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.planEntrySelector.connect("currentNodeChanged(vtkMRMLNode*)", self.updatePlanNodes)
         self.ui.planToolButton.connect("clicked()", self.onChoosePlanTool)
         self.ui.planToolLabel.text = self.logic.plan.tool.name
+        self.ui.gatesLabel.text = gates_text(self.logic.config)
         self.ui.outputTransformSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.onOutputChanged)
         self.ui.inputVolumeSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.onInputChanged)
         self.ui.scannerConnectButton.connect("toggled(bool)", lambda on: self.onConnect("scanner", on))
@@ -107,6 +111,8 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.clearSessionButton.connect("clicked()", self.onClearSession)
         self.ui.loadSessionButton.connect("clicked()", self.onLoadSession)
         self.ui.showPlotButton.connect("clicked()", self.onShowPlot)
+        self.ui.showAccuracyPlotButton.connect("clicked()", self.onShowAccuracyPlot)
+        self.ui.accuracyTableView.setMRMLTableNode(self.logic.accuracyTable.tableNode)
 
         self.addObserver(slicer.mrmlScene, slicer.mrmlScene.StartCloseEvent, self.onSceneStartClose)
         self.addObserver(slicer.mrmlScene, slicer.mrmlScene.EndCloseEvent, self.onSceneEndClose)
@@ -286,7 +292,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
 
     # ------------------------------------------------------------------ plan
     def updatePlanNodes(self, *unused):
-        """Plan from the chosen point lists into the Correction panel's target (TargetToScanner,
+        """Plan from the chosen point lists into the Plan section's target (TargetToScanner,
         created when none is chosen), with the roll of the output transform's pose."""
         if self._parameterNode is None:
             return
@@ -384,6 +390,10 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         if not self.logic.sessionPlot.show():
             slicer.util.showStatusMessage("No plot view here; the chart is the node 'CHICTracking plot'", 5000)
 
+    def onShowAccuracyPlot(self):
+        if not self.logic.accuracyTable.show():
+            slicer.util.showStatusMessage("No plot view here; the chart is the node 'CHICRobotAccuracy plot'", 5000)
+
     # ------------------------------------------------------------------ status
     def onTimer(self):
         self.logic.processEvents()
@@ -396,6 +406,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.scanPlaneStateLabel.text = self.logic.scanPlaneState.text
         self.refreshRobotPanel()
         self.refreshPlan()
+        self.refreshAccuracy()
         if self.logic.isTracking:
             stats = self.logic.trackingStatistics()
             self.ui.liveStatsLabel.text = (f"{stats['frames']} images, {stats['processed']} registered, "
@@ -412,6 +423,15 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             button = getattr(self.ui, name)
             button.text = text
             button.styleSheet = AWAITED_STYLE if name == texts.highlighted else ""
+
+    def refreshAccuracy(self):
+        """The Verify section: the record's figures; the table view shows the table node (a new one
+        after the scene was closed)."""
+        samples = len(self.logic.accuracySamples)
+        if samples != self._shownSamples:
+            self._shownSamples = samples
+            self.ui.accuracySummaryLabel.text = accuracy_text(self.logic.accuracySummary())
+            self.ui.accuracyTableView.setMRMLTableNode(self.logic.accuracyTable.tableNode)
 
     def refreshStatus(self):
         result = self.logic.lastResult
