@@ -64,6 +64,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/dicom/accuracy_store.py
   Logic/dicom/admission.py
   Logic/dicom/audit_store.py
+  Logic/dicom/batch_writer.py
   Logic/dicom/database.py
   Logic/dicom/folder_watcher.py
   Logic/dicom/intake.py
@@ -83,6 +84,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/igtl/brp_protocol.py
   Logic/igtl/brp_session.py
   Logic/igtl/crc.py
+  Logic/igtl/device_name.py
   Logic/igtl/image_answers.py
   Logic/igtl/messages.py
   Logic/igtl/plain_robot.py

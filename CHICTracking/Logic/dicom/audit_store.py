@@ -2,7 +2,8 @@
 
 Events come from the OpenIGTLink I/O thread, the tracker and the association threads; a commit
 waits for the disk (``synchronous=FULL``), which none of them may do. So `AuditStore` queues each
-event and one thread writes what is queued in one transaction (``TrackingDB.write_audit``).
+event (``batch_writer``) and its writer stores what is queued in one transaction
+(``TrackingDB.write_audit``).
 
 A flood cannot grow the table without bound: a refusal or an eviction (``audit.FLOODABLE``) opens
 a row for its peer host, action and outcome, and every like one in the next `window_s` seconds
@@ -17,13 +18,12 @@ messages. ``close`` writes what is left.
 """
 from __future__ import annotations
 
-import collections
 import logging
-import threading
 from dataclasses import dataclass
 
 from ..igtl.audit import FLOODABLE, AuditEvent, AuditTrail, host_text
 from ..igtl.throttle import LogThrottle
+from .batch_writer import BatchWriter
 from .database import TrackingDB
 
 log = logging.getLogger(__name__)
@@ -43,20 +43,19 @@ class AuditStore:
 
     def __init__(self, db: TrackingDB, session_id: int | None, max_queued: int = 10000, window_s: float = 60.0):
         self.db, self.session_id = db, session_id
-        self.dropped = 0
-        self._queue: collections.deque[_Row] = collections.deque()
-        self._max = max_queued
         self._windows = LogThrottle(window_s)   # True: a new row for this peer host and kind
         self._open: dict[tuple, _Row] = {}      # the row each (host, action, outcome) adds to now
-        self._drops = LogThrottle()
-        self._cond = threading.Condition()
-        self._closing = False
-        self._thread = threading.Thread(target=self._run, name="audit-writer", daemon=True)
-        self._thread.start()
+        self._writer: BatchWriter[_Row, tuple[_Row, int]] = BatchWriter(
+            "audit-writer", "audit row(s)", self._write, self._take, max_queued, self._forget)
+
+    @property
+    def dropped(self) -> int:
+        return self._writer.dropped
 
     def __call__(self, event) -> None:
-        with self._cond:
-            if self._closing:
+        # under the writer's lock: a count added and the row's leaving the queue never interleave
+        with self._writer.lock:
+            if self._writer.closing:
                 log.warning("audit event after close, not stored: %s %s from %s", event.action, event.outcome,
                             event.peer)
                 return
@@ -68,53 +67,34 @@ class AuditStore:
                     row.count += 1
                     if not row.queued:
                         row.queued = True
-                        self._enqueue(row)
+                        self._writer.put(row)
                     return
                 row = self._open[key] = _Row(event)
                 if len(self._open) > self._windows.max_keys:
                     del self._open[next(iter(self._open))]
             else:
                 row = _Row(event)
-            self._enqueue(row)
+            self._writer.put(row)
 
-    def _enqueue(self, row: _Row) -> None:
-        if len(self._queue) >= self._max:
-            self._queue.popleft().queued = False
-            self.dropped += 1
-            if self._drops.should_log("full"):
-                log.warning("audit queue full: %d row(s) dropped so far (the log has them)", self.dropped)
-        self._queue.append(row)
-        self._cond.notify()
+    @staticmethod
+    def _take(row: _Row) -> tuple[_Row, int]:
+        row.queued = False
+        return row, row.count
 
-    def _run(self) -> None:
-        while True:
-            with self._cond:
-                while not self._queue and not self._closing:
-                    self._cond.wait()
-                if not self._queue:
-                    return
-                batch = [(row, row.count) for row in self._queue]
-                self._queue.clear()
-                for row, _ in batch:
-                    row.queued = False
-            new = [(row, count) for row, count in batch if row.row_id is None]
-            try:
-                ids = self.db.write_audit(self.session_id, [(row.event, count) for row, count in new],
-                                          [(row.row_id, count) for row, count in batch if row.row_id is not None])
-            except Exception:   # the log has every event; the server keeps serving
-                log.exception("cannot store %d audit row(s)", len(batch))
-                continue
-            for (row, _), row_id in zip(new, ids, strict=True):
-                row.row_id = row_id
+    @staticmethod
+    def _forget(row: _Row) -> None:
+        row.queued = False
+
+    def _write(self, batch: list[tuple[_Row, int]]) -> None:
+        new = [(row, count) for row, count in batch if row.row_id is None]
+        ids = self.db.write_audit(self.session_id, [(row.event, count) for row, count in new],
+                                  [(row.row_id, count) for row, count in batch if row.row_id is not None])
+        for (row, _), row_id in zip(new, ids, strict=True):
+            row.row_id = row_id
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Write what is queued (up to `timeout_s` s) and stop; later events are logged only."""
-        with self._cond:
-            self._closing = True
-            self._cond.notify()
-        self._thread.join(timeout_s)
-        if self._thread.is_alive():
-            log.warning("audit events still being written after %.0f s", timeout_s)
+        self._writer.close(timeout_s)
 
 
 class AuditSession:

@@ -3,32 +3,30 @@
 `serve` tracks tens of slices a second, and a commit waits for the disk (``synchronous=FULL``),
 which its tracker must not do. So `SliceStore`, one of ``TrackingServer.slice_observers``, only
 queues what the tracker hands it (the output, what was published, the slice's geometry: no pixels),
-a few microseconds; one thread turns what is queued into ``database.ServedSlice`` rows and writes
-them in one transaction (``TrackingDB.add_served_slices``). Stored of each slice: the IMAGE's device name and sender
-(``IP:port``), when it was received and acquired (the IMAGE's timestamp; its received time when
-the sender left it 0), its geometry (rows, columns, ``ijk_to_ras``; not its pixels -- `serve` keeps
-no image files, so `replay` has nothing to send of such a session), the ``results`` row as
-`dicom-serve` stores one (``result_record``, the CHICStatus as sent) and the corrections offered
-(``publish.corrections_of``). IMAGEs answered without being tracked (SKIPPED for a newer one,
-BAD_IMAGE) are counted in `serve`'s statistics line, not stored. Each move the robot carried out
-goes to the ``accuracy`` table (``accuracy_store``).
+a few microseconds (``batch_writer``); its writer turns what is queued into ``database.ServedSlice``
+rows and writes them in one transaction (``TrackingDB.add_served_slices``). Stored of each slice:
+the IMAGE's device name and sender (``IP:port``), when it was received and acquired (the IMAGE's
+timestamp; its received time when the sender left it 0), its geometry (rows, columns,
+``ijk_to_ras``; not its pixels -- `serve` keeps no image files, so `replay` has nothing to send of
+such a session), the ``results`` row as `dicom-serve` stores one (``result_record``, the CHICStatus
+as sent) and the corrections offered (``publish.corrections_of``). IMAGEs answered without being
+tracked (SKIPPED for a newer one, BAD_IMAGE) are counted in `serve`'s statistics line, not stored.
+Each move the robot carried out goes to the ``accuracy`` table (``accuracy_store``).
 
 The queue holds at most ``max_queued`` slices: beyond that (a disk slower than the scanner) the
 oldest is dropped, counted in ``dropped`` and logged once a minute. ``close`` writes what is left.
 """
 from __future__ import annotations
 
-import collections
 import logging
-import threading
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
-from ..igtl.throttle import LogThrottle
 from .accuracy_store import AccuracyStore
 from .audit_store import AuditSession
+from .batch_writer import BatchWriter, unchanged
 from .database import FrameRecord, Instant, ServedSlice, TrackingDB
 from .publish import corrections_of
 from .result_record import result_record
@@ -55,28 +53,24 @@ class SliceStore:
 
     def __init__(self, db: TrackingDB, session_id: int, robot=None, max_queued: int = 10000):
         self.db, self.session_id, self.robot = db, session_id, robot
-        self.stored = 0
-        self.dropped = 0
-        self._max = max_queued
-        self._queue: collections.deque[_Tracked] = collections.deque()
-        self._drops = LogThrottle()
-        self._cond = threading.Condition()
-        self._closing = False
-        self._thread = threading.Thread(target=self._run, name="slice-writer", daemon=True)
-        self._thread.start()
+        self._writer: BatchWriter[_Tracked, _Tracked] = BatchWriter(
+            "slice-writer", "tracked slice(s)", self._write, unchanged, max_queued)
+
+    @property
+    def stored(self) -> int:
+        return self._writer.written
+
+    @property
+    def dropped(self) -> int:
+        """Slices not stored: dropped for a full queue or in a batch that could not be written."""
+        return self._writer.dropped + self._writer.failed
 
     def __call__(self, image, output, published, plane=None) -> None:
         rows, columns = image.pixels.shape
-        tracked = _Tracked(output, published, FrameRecord(0, rows, columns, np.array(image.ijk_to_ras, float)))
-        with self._cond:
-            if self._closing:
-                log.warning("tracked slice after close, not stored")
-                return
-            if len(self._queue) >= self._max:
-                self._queue.popleft()
-                self._dropped(1)
-            self._queue.append(tracked)
-            self._cond.notify()
+        self._writer.put(_Tracked(output, published, FrameRecord(0, rows, columns, np.array(image.ijk_to_ras, float))))
+
+    def _write(self, batch: list[_Tracked]) -> None:
+        self.db.add_served_slices(self.session_id, [self._served(t) for t in batch])
 
     def _served(self, tracked: _Tracked) -> ServedSlice:
         output, published = tracked.output, tracked.published
@@ -86,38 +80,9 @@ class SliceStore:
                            Instant.at(output.acquired_time).iso, tracked.frame, record.line, record.crop,
                            record.status, corrections_of(output, published, self.robot))
 
-    def _dropped(self, count: int) -> None:
-        self.dropped += count
-        if self._drops.should_log("dropped"):
-            log.warning("tracked slices not stored: %d so far (the database is slower than the scanner)",
-                        self.dropped)
-
-    def _run(self) -> None:
-        while True:
-            with self._cond:
-                while not self._queue and not self._closing:
-                    self._cond.wait()
-                if not self._queue:
-                    return
-                batch = list(self._queue)
-                self._queue.clear()
-            try:
-                self.db.add_served_slices(self.session_id, [self._served(t) for t in batch])
-            except Exception:   # the server keeps serving; the clients had every answer
-                log.exception("cannot store %d tracked slice(s)", len(batch))
-                with self._cond:
-                    self._dropped(len(batch))
-                continue
-            self.stored += len(batch)
-
     def close(self, timeout_s: float = 10.0) -> None:
         """Write what is queued (up to `timeout_s` s) and stop; later slices are not stored."""
-        with self._cond:
-            self._closing = True
-            self._cond.notify()
-        self._thread.join(timeout_s)
-        if self._thread.is_alive():
-            log.warning("tracked slices still being written after %.0f s", timeout_s)
+        self._writer.close(timeout_s)
 
 
 class ServeRecord:
