@@ -18,8 +18,12 @@ def test_readme_fits_on_a_screen_and_opens_with_the_two_commands():
     assert len(readme.splitlines()) <= 300
     blocks = re.findall(r"```bash\n(.*?)```", readme, re.S)
     assert "chic-track demo" in blocks[0] and "pip install -e ." in blocks[0]
-    test_command = [line for line in blocks[1].splitlines() if line.strip()][-1]
-    assert test_command == "python -m pytest -q Testing" and test_command in (ROOT / ".ci/run").read_text()
+    lines = [line.split("#")[0].strip() for line in blocks[1].splitlines() if line.strip()]
+    assert lines[-1] == "python -m pytest -q Testing"
+    # the lint, the type check and the tests are CI's own commands (the first line sets up)
+    ci_lines = {line.strip() for line in (ROOT / ".ci/run").read_text().splitlines()}
+    commands = [c.strip() for line in lines[1:] for c in line.split("&&")]
+    assert {"ruff check .", "mypy"} <= set(commands) and set(commands) <= ci_lines, commands
 
 
 def test_the_readmes_examples_name_files_that_exist():
