@@ -55,13 +55,13 @@ def test_a_connected_plain_robot_takes_the_correction_and_brp_replaces_it(scene)
     brp_robot = RobotSim(truth, port=0, config=RobotSimConfig(protocol="brp"))
     brp_robot.start()
     try:
-        links.connect("robot", "127.0.0.1", port, [], False, "plain", Pace.OPERATOR)
+        links.connect("robot", "127.0.0.1", port, [], False, RobotProtocol.PLAIN, Pace.OPERATOR)
         assert wait_for(lambda: plain_robot.client_count() == 1)
         assert links.robot.protocol is RobotProtocol.PLAIN
         refused = types.SimpleNamespace(pose=None, acquired_time=0.0)   # a slice whose pose completes no sample
         assert links.robot.correction_written(np.eye(4), np.eye(4), refused) and links.robot.accuracy.pending
 
-        links.connect("robot", "127.0.0.1", brp_robot.port, [], False, "brp", Pace.OPERATOR)
+        links.connect("robot", "127.0.0.1", brp_robot.port, [], False, RobotProtocol.BRP, Pace.OPERATOR)
         assert links.robot.protocol is RobotProtocol.BRP
         assert not links.robot.correction_written(np.eye(4), np.eye(4), None)
         assert wait_for(lambda: plain_robot.client_count() == 0)   # the plain connection was closed
@@ -74,6 +74,6 @@ def test_a_connected_plain_robot_takes_the_correction_and_brp_replaces_it(scene)
 
 def test_brp_is_for_the_robot_only(scene):
     with pytest.raises(ConfigurationError, match="BRP is for the robot"):
-        connections(scene).connect("scanner", "127.0.0.1", 1, [], False, "brp", Pace.OPERATOR)
+        connections(scene).connect("scanner", "127.0.0.1", 1, [], False, RobotProtocol.BRP, Pace.OPERATOR)
     with pytest.raises(ConfigurationError, match="unknown connection"):
-        connections(scene).connect("printer", "127.0.0.1", 1, [], False, "plain", Pace.OPERATOR)
+        connections(scene).connect("printer", "127.0.0.1", 1, [], False, RobotProtocol.PLAIN, Pace.OPERATOR)

@@ -26,11 +26,13 @@ from dataclasses import dataclass
 import numpy as np
 import slicer
 
+from ..core.correction import Correction
 from ..core.errors import PoseError
 from ..core.transforms import orthonormalize, require_rigid
 from ..tracking.status import Verdict
 from .connections import IMAGE_TIME_ATTRIBUTE, SENDER_ATTRIBUTE
 from .live_tracker import LiveTracker
+from .robot_connection import SceneRobot
 from .volume import vtk_matrix_from_array, world_matrix
 
 log = logging.getLogger(__name__)
@@ -44,28 +46,28 @@ class CorrectionStatus:
     """Whether the Correction node holds the correction for the current poses, and why not."""
     ok: bool
     reason: str = ""
-    correction: object = None  # the core's Correction when computed (even if a gate held it back)
+    correction: Correction | None = None  # the core's Correction when computed (even if a gate held it back)
 
 
 @dataclass(frozen=True)
 class CorrectionNodes:
-    track: object        # FiducialToScanner (or the fused pose's node)
-    target: object       # TargetToScanner
-    correction: object   # Correction
+    track: slicer.vtkMRMLTransformNode        # FiducialToScanner (or the fused pose's node)
+    target: slicer.vtkMRMLTransformNode       # TargetToScanner
+    correction: slicer.vtkMRMLTransformNode   # Correction
 
 
 class CorrectionOwner:
     """See the module docstring. `robot()` is the current robot connection (None: none);
     `tool_tip()` the tool's tip in F (mm) that the target puts at the target point (the plan's tool)."""
 
-    def __init__(self, tracker: LiveTracker, robot: Callable[[], object],
+    def __init__(self, tracker: LiveTracker, robot: Callable[[], SceneRobot | None],
                  tool_tip: Callable[[], tuple] = lambda: (0.0, 0.0, 0.0)):
         self._tracker = tracker
         self._robot = robot
         self._tool_tip = tool_tip
         self.nodes: CorrectionNodes | None = None
         self.status = CorrectionStatus(False, NO_NODES)
-        self.target = None                # TargetToScanner as the pipelines hold it (None: none)
+        self.target: np.ndarray | None = None  # TargetToScanner as the pipelines hold it (None: none)
         self.allow_remote_target = False  # may a connection's TargetToScanner replace the operator's?
         self.target_owner = ""            # who set the target node last ("" without correction nodes)
         self.remote_target_refusal = ""   # the last remote target refused, and why
@@ -118,14 +120,19 @@ class CorrectionOwner:
 
     def update(self, caller=None, event=None) -> None:
         nodes = self.nodes
+        assert nodes is not None, "observed and refreshed only while the correction nodes are set"
         self.status = self._judge(nodes.track, nodes.target)
+        correction = self.status.correction
         if not self.status.ok:
             return
+        assert correction is not None, "a status is ok only with the correction that passed the robot gates"
         nodes.correction.SetAttribute(IMAGE_TIME_ATTRIBUTE, nodes.track.GetAttribute(IMAGE_TIME_ATTRIBUTE) or "")
-        matrix = orthonormalize(np.asarray(self.status.correction.matrix, dtype=float))
+        matrix = orthonormalize(np.asarray(correction.matrix, dtype=float))
         nodes.correction.SetMatrixTransformToParent(vtk_matrix_from_array(matrix))
         robot = self._robot()
-        result = self._tracker.written(nodes.track).result
+        written = self._tracker.written(nodes.track)
+        assert written is not None, "a status is ok only for a pose the tracker wrote"
+        result = written.result
         if robot is not None and robot.correction_written(self.target, matrix, result.output):
             self._tracker.correction_sent(result)
 

@@ -25,11 +25,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 import slicer
 
-from ..core.errors import CHICTrackingError, ConfigurationError, ImageError
+from ..core.errors import CHICTrackingError, ConfigurationError, ImageError, StateError
 from ..core.fiducial_model import FiducialModel
 from ..core.transforms import orthonormalize
 from ..tracking.latest_wins import LatestWinsWorker
-from ..tracking.pipeline import PipelineConfig, TrackingPipeline
+from ..tracking.pipeline import PipelineConfig, TrackingOutput, TrackingPipeline
 from ..tracking.pose_fusion import FUSED_NAME
 from ..tracking.status import Verdict
 from .connections import IMAGE_TIME_ATTRIBUTE
@@ -59,11 +59,15 @@ class _PoseWritten:
     covariance: np.ndarray | None
 
 
+# (fiducial, method, volume node ID): the pipeline's stream key
+StreamKey = tuple[str, str, str]
+
+
 @dataclass
 class _LiveSession:
-    volume: object
-    output: object
-    stream: tuple       # (fiducial, method, volume node ID): the pipeline's stream key
+    volume: slicer.vtkMRMLVolumeNode
+    output: slicer.vtkMRMLLinearTransformNode
+    stream: StreamKey
     slice_index: int | None
     worker: LatestWinsWorker
     observer_tag: int
@@ -80,15 +84,16 @@ class LiveTracker:
         self.config = config
         self.show_spots = True
         self.show_model = True
-        self.roi_node = None            # a markups ROI: only the slice's pixels inside it are registered
+        # a markups ROI: only the slice's pixels inside it are registered (None: the whole slice)
+        self.roi_node: slicer.vtkMRMLMarkupsROINode | None = None
         self.last_result: TrackingResult | None = None
         self._moving_probe = moving_probe
         self._on_result = on_result
         self._pipelines: dict = {}      # (fiducial, method) -> TrackingPipeline
         self._lock = threading.Lock()
-        self._stream = None             # (fiducial, method, volume node ID) tracked last
-        self._target = None             # TargetToScanner as the pipelines hold it (None: none)
-        self._tip_mm = (0.0, 0.0, 0.0)  # the tool's tip in F (mm), the point the target is judged at
+        self._stream: StreamKey | None = None       # tracked last
+        self._target: np.ndarray | None = None      # TargetToScanner as the pipelines hold it (None: none)
+        self._tip_mm: tuple[float, ...] = (0.0, 0.0, 0.0)  # the tool's tip in F (mm), where the target is judged
         self._first_seen: dict = {}     # volume node ID -> (image data MTime, time first seen)
         self._models: dict = {}
         self._written: dict = {}        # output node ID -> WrittenPose
@@ -127,8 +132,11 @@ class LiveTracker:
         """Tell the loop of `result`'s pipeline that a correction from it went to the robot."""
         self.pipeline(result.fiducial, result.method).motion.correction_sent(result.time_s)
 
-    def recheck(self, result: TrackingResult):
-        """The pipeline's verdict on an accepted result against the current target and robot gates."""
+    def recheck(self, result: TrackingResult) -> TrackingOutput:
+        """The pipeline's verdict on an accepted result against the current target and robot gates.
+        StateError for a result without pipeline output (no slice was tracked: nothing to judge)."""
+        if result.output is None:
+            raise StateError(f"nothing to recheck: no slice was tracked ({result.error})")
         return self.pipeline(result.fiducial, result.method).recheck(result.output)
 
     def fiducial_model(self, fiducial: str) -> FiducialModel:
@@ -137,7 +145,7 @@ class LiveTracker:
             self._models[fiducial] = FiducialModel.load(fiducial)
         return self._models[fiducial]
 
-    def _begin_stream(self, volume_node, fiducial, method) -> tuple:
+    def _begin_stream(self, volume_node, fiducial, method) -> StreamKey:
         """The stream key for tracking `volume_node`; a different stream than the last one ends
         every other (a pose of one volume is no evidence for another, nor for the same volume once
         another was registered in between)."""
@@ -171,7 +179,9 @@ class LiveTracker:
         if volume_node is None:
             result = TrackingResult(None, error="no input volume", time_s=time.time(), fiducial=fiducial, method=method)
         else:
-            result = self._track_volume(volume_node, self._begin_stream(volume_node, fiducial, method), slice_index)
+            tracked = self._track_volume(volume_node, self._begin_stream(volume_node, fiducial, method), slice_index)
+            assert tracked is not None, "without a worker the slice is tracked now"
+            result = tracked
         self._apply(result, output_node)
         return result
 
@@ -207,13 +217,14 @@ class LiveTracker:
         """Put one result into the scene: pose, fused pose, spots, tube model, CHICStatus; then `on_result`."""
         self.last_result = result
         previous = self._written.get(output_node.GetID())
-        if result.ok:
+        matrix = result.matrix   # not None exactly when the result is ok
+        if matrix is not None:
             self._write_fused(result)
             # Recorded before the write: the correction observer runs inside SetMatrixTransformToParent.
             self._written[output_node.GetID()] = WrittenPose(result)
-            self._covariances[output_node.GetID()] = _PoseWritten(result.matrix, result.covariance)
+            self._covariances[output_node.GetID()] = _PoseWritten(matrix, result.covariance)
             output_node.SetAttribute(IMAGE_TIME_ATTRIBUTE, repr(result.time_s))
-            set_world_matrix(output_node, result.matrix)
+            set_world_matrix(output_node, matrix)
         elif previous is not None:
             self._written[output_node.GetID()] = WrittenPose(previous.result, result.reason)
         model = None
@@ -231,7 +242,7 @@ class LiveTracker:
 
     def _write_fused(self, result: TrackingResult) -> None:
         """The fused pose of an accepted slice into FiducialToScannerFused (world RAS), when there is one."""
-        fused = result.output.fused
+        fused = None if result.output is None else result.output.fused
         if fused is None:
             return
         node = self.output_node(FUSED_TRANSFORM_NAME)
@@ -248,8 +259,8 @@ class LiveTracker:
     def holds_written_pose(self, track_node) -> bool:
         """`track_node` still holds the pose this tracker wrote (not changed outside tracking)."""
         written = self.written(track_node)
-        return written is not None and np.allclose(world_matrix(track_node), written.result.matrix,
-                                                   atol=SAME_POSE_TOLERANCE)
+        matrix = None if written is None else written.result.matrix   # a written result is ok: it has one
+        return matrix is not None and np.allclose(world_matrix(track_node), matrix, atol=SAME_POSE_TOLERANCE)
 
     def tracked_covariance(self, track_node):
         """The pose covariance (6x6, right perturbation in F) of the pose `track_node` holds, when

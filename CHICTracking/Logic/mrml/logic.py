@@ -40,6 +40,7 @@ from ..igtl.audit import AuditTrail
 from ..igtl.brp_procedure import OperatorCommand, Pace
 from ..tracking.pipeline import PipelineConfig
 from ..tracking.robot_accuracy import AccuracySample, AccuracySummary, summarize
+from ..tracking.robot_protocol import RobotProtocol
 from .accuracy import AccuracyTable
 from .correction_owner import OPERATOR, CorrectionOwner, CorrectionStatus
 from .display import set_display_visibility
@@ -71,7 +72,7 @@ class CHICTrackingLogic:
         self.session = SessionRecord(scene)
         self.sessionPlot = SessionPlot(scene)
         self.audit = AuditTrail()       # the operator's commands (the log; a database with setAuditDatabase)
-        self._audit_session = None
+        self._audit_session: AuditSession | None = None   # the audit's database (None: the log only)
         self.brpPace = Pace.OPERATOR    # who paces a BRP robot's motion phases (auto: simulations only)
         self.tracker = LiveTracker(scene, self.config, self._robot_travelling, self._after_result)
         self.accuracyTable = AccuracyTable(scene)
@@ -255,13 +256,17 @@ class CHICTrackingLogic:
         `outgoingNodes` says otherwise; the scanner bridge sends images and gets CHICStatus.
         `protocol` 'brp' (robot only): the BRP session of ``brp_link`` instead, which commands the
         robot's phases itself (`robotCommand` for the operator's) and needs the correction nodes
-        for its target (`setCorrectionNodes`)."""
+        for its target (`setCorrectionNodes`). ConfigurationError for another protocol."""
+        try:
+            robot_protocol = RobotProtocol(protocol)   # the panel and scripts give its name
+        except ValueError:
+            raise ConfigurationError(f"protocol {protocol!r} for the {role} connection") from None
         if outgoingNodes is None:
             outgoingNodes = [self.statusNode()]
             if role == "robot":
                 outgoingNodes = [self.outputTransformNode(), self.outputTransformNode(FUSED_TRANSFORM_NAME),
                                  self.outputTransformNode(CORRECTION_TRANSFORM_NAME), self.statusNode()]
-        connection = self.links.connect(role, host, port, outgoingNodes, server, protocol, Pace(self.brpPace))
+        connection = self.links.connect(role, host, port, outgoingNodes, server, robot_protocol, Pace(self.brpPace))
         if role == "robot":
             connection.on_target(self.correction.target)
             # the accuracy samples' target: the configured point, else where a target puts the tool's tip

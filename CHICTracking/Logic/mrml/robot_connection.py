@@ -198,10 +198,6 @@ class Connections:
         """Open `role`'s connection (a new one when the robot's protocol changed); returns it."""
         if role not in CONNECTOR_NAMES:
             raise ConfigurationError(f"unknown connection {role!r}; expected one of {tuple(CONNECTOR_NAMES)}")
-        try:
-            protocol = RobotProtocol(protocol)
-        except ValueError:
-            raise ConfigurationError(f"protocol {protocol!r} for the {role} connection") from None
         if protocol is RobotProtocol.BRP and role != "robot":
             raise ConfigurationError(f"protocol {protocol!r} for the {role} connection; BRP is for the robot")
         link = self._links.get(role)

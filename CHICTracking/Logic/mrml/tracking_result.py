@@ -43,7 +43,8 @@ class TrackingResult:
 
     @property
     def matrix(self) -> np.ndarray | None:
-        return self.output.pose if self.ok else None
+        # the pose exactly when `ok`: the pipeline publishes one only when its gates passed
+        return None if self.output is None else self.output.pose
 
     @property
     def reason(self) -> str:
