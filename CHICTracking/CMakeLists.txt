@@ -83,6 +83,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/igtl/brp_protocol.py
   Logic/igtl/brp_session.py
   Logic/igtl/crc.py
+  Logic/igtl/device_name.py
   Logic/igtl/image_answers.py
   Logic/igtl/messages.py
   Logic/igtl/plain_robot.py
