@@ -101,3 +101,19 @@ def test_only_the_last_rows_and_a_chart_of_the_distances(scene):
     accuracy.clear()
     assert accuracy.rowCount == 0 and scene.GetFirstNodeByName(TABLE_NAME) is not None
     assert not accuracy.show()   # headless: no Plots module, the nodes all the same
+
+
+def test_a_closed_scene_gets_the_rows_back(scene):
+    """Closing the scene removes the table node; the next one made shows the same rows, so the table
+    never disagrees with the record it shows."""
+    accuracy = AccuracyTable(scene, max_rows=2)
+    samples = _samples()
+    for sample in samples[:2]:
+        accuracy.append(sample)
+    scene.Clear(0)
+    assert scene.GetFirstNodeByName(TABLE_NAME) is None
+    accuracy.append(samples[2])
+    table = accuracy.tableNode.GetTable()
+    assert scene.GetFirstNodeByName(TABLE_NAME) is accuracy.tableNode
+    assert [table.GetColumnByName("move").GetValue(k) for k in range(table.GetNumberOfRows())] == \
+        [s.move.value for s in samples[1:]]

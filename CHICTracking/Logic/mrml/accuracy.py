@@ -11,6 +11,7 @@ name; `show()` puts the chart in the layout's plot view when Slicer's Plots modu
 """
 from __future__ import annotations
 
+import collections
 import math
 
 import slicer
@@ -47,6 +48,8 @@ class AccuracyTable:
         self.max_rows = int(max_rows)
         self._table: slicer.vtkMRMLTableNode | None = None
         self._chart: slicer.vtkMRMLPlotChartNode | None = None
+        # the rows shown, kept so that a table made again after the scene was closed shows them too
+        self._rows: collections.deque[dict] = collections.deque(maxlen=self.max_rows)
 
     @property
     def tableNode(self):
@@ -58,6 +61,8 @@ class AccuracyTable:
                 array = vtk.vtkStringArray() if name in TEXT_COLUMNS else vtk.vtkDoubleArray()
                 array.SetName(name)
                 table.AddColumn(array)
+            for cells in self._rows:
+                self._insert(table, cells)
             self._chart = None
         return self._table
 
@@ -93,9 +98,9 @@ class AccuracyTable:
         node = self.tableNode
         _ = self.chartNode   # the series exist from the first row, so the chart can be shown at once
         cells = table_cells({"session_id": session_id, **sample_record(sample)})
+        self._rows.append(cells)
         table = node.GetTable()
-        for name in COLUMNS:
-            table.GetColumnByName(name).InsertNextValue(_cell(name, cells[name]))
+        self._insert(table, cells)
         while table.GetNumberOfRows() > self.max_rows:
             table.RemoveRow(0)
         table.Modified()
@@ -107,8 +112,14 @@ class AccuracyTable:
         for sample in samples:
             self.append(sample, session_id)
 
+    @staticmethod
+    def _insert(table, cells: dict) -> None:
+        for name in COLUMNS:
+            table.GetColumnByName(name).InsertNextValue(_cell(name, cells[name]))
+
     def clear(self) -> None:
         """Empty the table (the nodes stay)."""
+        self._rows.clear()
         node = self._table
         if node is None:
             return
