@@ -79,3 +79,26 @@ def test_the_table_shows_the_samples_the_robot_connection_emitted(protocol):
         assert np.isfinite(row["tracked_target_mm"])   # the tool's tip at the target: the plan's tool
     assert logic.accuracySummary().count == len(emitted)
     scene.Clear(1)
+
+
+def test_a_tool_chosen_after_the_robot_connected_is_where_the_samples_are_measured(tmp_path):
+    scene = slicer.vtkMRMLScene()
+    poses = demo_poses(standard_geometry())
+    robot = RobotSim(poses.start, port=0, config=RobotSimConfig(protocol="plain", seed=5))
+    robot.start()
+    logic = CHICTrackingLogic(scene)
+    target = logic.outputTransformNode("TargetToScanner")
+    set_world_matrix(target, poses.target)
+    logic.setCorrectionNodes(targetNode=target)
+    tool = tmp_path / "long_needle.json"
+    tool.write_text('{"name": "long_needle", "tip_mm": [0.0, 0.0, 50.0], "axis": [0.0, 0.0, 1.0]}')
+    try:
+        logic.connect("robot", "127.0.0.1", robot.port, protocol="plain")
+        recorder = logic.links.robot.accuracy
+        assert tuple(recorder.target_point.position_mm) == (0.0, 0.0, 0.0)   # the frame's bore
+        logic.plan.setTool(str(tool))
+        target.Modified()   # the target judged again, as when the plan writes it for the new tool
+        assert tuple(recorder.target_point.position_mm) == (0.0, 0.0, 50.0)
+    finally:
+        logic.cleanup()
+        robot.stop()

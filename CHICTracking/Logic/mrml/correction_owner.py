@@ -28,6 +28,7 @@ import slicer
 
 from ..core.correction import Correction
 from ..core.errors import PoseError
+from ..core.target_error import TargetPoint
 from ..core.transforms import orthonormalize, require_rigid
 from ..tracking.status import Verdict
 from .connections import IMAGE_TIME_ATTRIBUTE, SENDER_ATTRIBUTE
@@ -58,13 +59,16 @@ class CorrectionNodes:
 
 class CorrectionOwner:
     """See the module docstring. `robot()` is the current robot connection (None: none);
-    `tool_tip()` the tool's tip in F (mm) that the target puts at the target point (the plan's tool)."""
+    `tool_tip()` the tool's tip in F (mm) that the target puts at the target point (the plan's tool);
+    `accuracy_point()` the point the robot's accuracy samples are measured at (None: as they are)."""
 
     def __init__(self, tracker: LiveTracker, robot: Callable[[], SceneRobot | None],
-                 tool_tip: Callable[[], tuple] = lambda: (0.0, 0.0, 0.0)):
+                 tool_tip: Callable[[], tuple] = lambda: (0.0, 0.0, 0.0),
+                 accuracy_point: Callable[[], TargetPoint] | None = None):
         self._tracker = tracker
         self._robot = robot
         self._tool_tip = tool_tip
+        self._accuracy_point = accuracy_point
         self.nodes: CorrectionNodes | None = None
         self.status = CorrectionStatus(False, NO_NODES)
         self.target: np.ndarray | None = None  # TargetToScanner as the pipelines hold it (None: none)
@@ -148,6 +152,9 @@ class CorrectionOwner:
             self._tracker.set_target(self.target, self._tool_tip())
             robot = self._robot()
             if robot is not None:
+                # a tool chosen since the robot connected counts from this target on
+                if self._accuracy_point is not None:
+                    robot.accuracy.target_point = self._accuracy_point()
                 robot.on_target(self.target)
 
     def _judge(self, track_node, target_node) -> CorrectionStatus:

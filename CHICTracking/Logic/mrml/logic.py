@@ -79,7 +79,8 @@ class CHICTrackingLogic:
         self.accuracySamples: list[AccuracySample] = []   # this session's moves, requested against reached
         self.links = Connections(scene, self._write_status, self.audit, self._accept_remote_transform,
                                  self._accuracy_sample)
-        self.correction = CorrectionOwner(self.tracker, lambda: self.links.robot, lambda: self.plan.tool.tip_mm)
+        self.correction = CorrectionOwner(self.tracker, lambda: self.links.robot, lambda: self.plan.tool.tip_mm,
+                                          self._accuracy_point)
         self._scan_plane = ScanPlaneLink(scene, self._write_status, self.fiducialModel)
         self._reslice = ResliceDrivers(scene)
         self.plan = TrajectoryPlanner(scene, self.tracker.tracked_covariance)
@@ -204,6 +205,11 @@ class CHICTrackingLogic:
         self.accuracySamples.append(sample)
         self.accuracyTable.append(sample)
 
+    def _accuracy_point(self) -> TargetPoint:
+        """Where the accuracy samples are measured: the configured point, else where a target puts
+        the tool's tip."""
+        return self.config.target_point or TargetPoint(tuple(self.plan.tool.tip_mm), PointFrame.FIDUCIAL)
+
     def accuracySummary(self) -> AccuracySummary:
         """This session's requested-against-reached figures (bias, RMS, worst; ``tracking.robot_accuracy``)."""
         return summarize(self.accuracySamples)
@@ -269,9 +275,7 @@ class CHICTrackingLogic:
         connection = self.links.connect(role, host, port, outgoingNodes, server, robot_protocol, Pace(self.brpPace))
         if role == "robot":
             connection.on_target(self.correction.target)
-            # the accuracy samples' target: the configured point, else where a target puts the tool's tip
-            connection.accuracy.target_point = (self.config.target_point
-                                                or TargetPoint(tuple(self.plan.tool.tip_mm), PointFrame.FIDUCIAL))
+            connection.accuracy.target_point = self._accuracy_point()
         else:
             self._register_scan_plane_nodes()
         return connection
