@@ -97,7 +97,7 @@ def test_a_tool_chosen_after_the_robot_connected_is_where_the_samples_are_measur
         recorder = logic.links.robot.accuracy
         assert tuple(recorder.target_point.position_mm) == (0.0, 0.0, 0.0)   # the frame's bore
         logic.plan.setTool(str(tool))
-        target.Modified()   # the target judged again, as when the plan writes it for the new tool
+        set_world_matrix(target, poses.target)   # written again, as the plan writes it for the new tool
         assert tuple(recorder.target_point.position_mm) == (0.0, 0.0, 50.0)
     finally:
         logic.cleanup()
