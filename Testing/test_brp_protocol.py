@@ -12,6 +12,7 @@ from CHICTracking.Logic.igtl.brp_protocol import (
     Fault,
     Halted,
     NotReady,
+    Phase,
     PhaseEntered,
     PoseAcknowledged,
     PoseUnacknowledged,
@@ -21,6 +22,7 @@ from CHICTracking.Logic.igtl.brp_protocol import (
     Refused,
     RetractAnswered,
     StateReported,
+    Transfer,
 )
 from CHICTracking.Logic.igtl.messages import StatusMessage, StringMessage, TransformMessage
 from CHICTracking.Logic.igtl.robot_reports import RobotRefusal
@@ -312,3 +314,23 @@ def test_position_flags_and_retract_answers():
     assert (retract.message_type, retract.device_name) == ("STRING", "RETRACT_NEEDLE")
     assert nav.receive(status("RETRACT_NEEDLE", 13, "no needle"), 0) == [RetractAnswered(13, "no needle")]
     assert kinds(nav.receive(StatusMessage(3, 0, "", "", device_name="ACK_RETRACT_NEEDLE"), 0)) == [QueryRefused]
+
+
+def test_phase_names_are_parsed_once_and_unknown_words_stay_the_robots():
+    nav = BRPNavigation(T)
+    assert nav.phase is Phase.NONE and Phase.parse("NONE") is None and Phase.parse("UNDEFINED") is None
+    enter(nav, "START_UP", 0)
+    assert nav.phase is Phase.START_UP and nav.completed == {Phase.START_UP}
+    # a state report that names no workphase keeps the robot's word; one that does is typed
+    nav.query_state(10)
+    (said,) = nav.receive(status("UNDEFINED"), 10.1)
+    assert said == StateReported("UNDEFINED") and not isinstance(said.phase, Phase)
+    nav.query_state(11)
+    (said,) = nav.receive(current("TARGETING"), 11.1)
+    assert said.phase is Phase.TARGETING
+    with pytest.raises(StateError, match=r"unknown BRP phase 'UNDEFINED'; one of \('START_UP', "):
+        nav.command("UNDEFINED", 12)
+    with pytest.raises(StateError, match="not a BRP phase to resume from"):
+        nav.resume("UNDEFINED")
+    assert [t.completion for t in Transfer] == ["CALIBRATION", "TARGET"]
+    assert [t.phase for t in Transfer] == [Phase.CALIBRATION, Phase.TARGETING]

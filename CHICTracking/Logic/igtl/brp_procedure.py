@@ -47,21 +47,22 @@ import numpy as np
 
 from ..core.errors import ConfigurationError, StateError
 from ..core.transforms import orthonormalize, pose_difference
-from ..tracking.status import HALT_PHASES
 from .brp_protocol import (
-    MOTION_PHASES,
-    PHASES,
     BRPNavigation,
     Completed,
     Fault,
     Halted,
     NotReady,
+    Phase,
     PhaseEntered,
     PositionFlag,
     QueryRefused,
     Refused,
     RobotPosition,
     StateReported,
+    Step,
+    Transfer,
+    phase_of,
 )
 
 
@@ -93,8 +94,13 @@ class OperatorCommand(StrEnum):
                                      f"{', '.join(c.value for c in cls)}") from None
 
     @property
+    def phase(self) -> Phase | None:
+        """The phase it commands (None: RETRACT_NEEDLE)."""
+        return Phase.parse(self.value)
+
+    @property
     def is_halt(self) -> bool:
-        return self.value in HALT_PHASES
+        return self.phase is not None and self.phase.is_halt
 
 
 class Wait(StrEnum):
@@ -112,17 +118,16 @@ class Wait(StrEnum):
 
 # Waits only an operator's command ends; the others end by themselves.
 OPERATOR_WAITS = (Wait.APPROVAL, Wait.REFUSED, Wait.READY_TIMEOUT, Wait.STATE_UNKNOWN, Wait.HALTED)
-# The operator command that does a step again: a transfer belongs to its phase.
-_PHASE_OF = {"CLB": "CALIBRATION", "TGT": "TARGETING"}
 
 
 @dataclass(frozen=True)
 class ProcedureState:
     """Where the procedure is: the robot's `phase` as established, the `step` next (a phase, CLB
-    or TGT; None in MOVE_TO_TARGET, or while waiting for a pose or target), why nothing goes out
-    (`wait`, None when the step is about to go), and `detail` (the robot's text, the back-off)."""
-    phase: str
-    step: str | None
+    or TGT; the query CURRENT_STATUS while its answer is awaited; None in MOVE_TO_TARGET, or while
+    waiting for a pose or target), why nothing goes out (`wait`, None when the step is about to go),
+    and `detail` (the robot's text, the back-off)."""
+    phase: Phase
+    step: Step | str | None
     wait: Wait | None
     detail: str = ""
 
@@ -143,14 +148,14 @@ class Decision:
 
 @dataclass
 class _Block:
-    phase: str
+    phase: Phase
     wait: Wait
     detail: str
 
 
 @dataclass
 class _NotReadyWait:
-    step: str
+    step: Step
     since: float
     attempts: int
     next_at: float
@@ -179,7 +184,7 @@ class BRPProcedure:
         self._connected_once = False
         self._resync_at: float | None = None
         self._hold_until = 0.0            # after a fault: nothing before this
-        self._approved: dict[str, int] = {}   # phase -> the target version it was approved for
+        self._approved: dict[Phase, int] = {}   # phase -> the target version it was approved for
         self._block: _Block | None = None
         self._not_ready: _NotReadyWait | None = None
         self._last_poll = -np.inf
@@ -197,7 +202,7 @@ class BRPProcedure:
             return False
         self.target = new
         self.target_version += 1
-        if self._block is not None and self._block.phase in ("TARGETING", "MOVE_TO_TARGET"):
+        if self._block is not None and self._block.phase in (Phase.TARGETING, Phase.MOVE_TO_TARGET):
             self._block = None            # refused or not ready for the old target: try the new one
         return True
 
@@ -206,7 +211,7 @@ class BRPProcedure:
         had started up is asked its state."""
         self.protocol.reset()
         self._not_ready = None
-        self._approved.pop("MOVE_TO_TARGET", None)
+        self._approved.pop(Phase.MOVE_TO_TARGET, None)
         if self._block is not None and self._block.wait is Wait.STATE_UNKNOWN:
             self._block = None    # asked again below
         if self._connected_once and self.started:
@@ -217,9 +222,9 @@ class BRPProcedure:
         self.protocol.reset()
         self._resync_at = None
         self._not_ready = None
-        self._approved.pop("MOVE_TO_TARGET", None)
+        self._approved.pop(Phase.MOVE_TO_TARGET, None)
         if not self.started:
-            self._approved.pop("START_UP", None)
+            self._approved.pop(Phase.START_UP, None)
 
     def on_events(self, events, now: float) -> None:
         """What the protocol's events (from `receive` and `tick`) change in the procedure."""
@@ -230,14 +235,14 @@ class BRPProcedure:
                 done = name in self.protocol.completed or name in self.protocol.transferred
                 if self._not_ready is not None and self._not_ready.step == name and done:
                     self._not_ready = None
-                if isinstance(e, Completed) and name == "START_UP":
+                if isinstance(e, Completed) and name is Phase.START_UP:
                     self.started = True
-                    self._approved.pop("START_UP", None)
+                    self._approved.pop(Phase.START_UP, None)
             elif isinstance(e, NotReady):
                 self._not_yet(e, now)
             elif isinstance(e, Refused):
                 self._not_ready = None
-                self._block = _Block(_PHASE_OF.get(e.name, e.name), Wait.REFUSED,
+                self._block = _Block(phase_of(e.name), Wait.REFUSED,
                                      f"robot refused {e.name} (code {e.code}): {e.text}".rstrip(": "))
             elif isinstance(e, Halted):
                 self._halted(e.phase, e.text)
@@ -246,7 +251,7 @@ class BRPProcedure:
             elif isinstance(e, StateReported):
                 self._resume(e.phase)
             elif isinstance(e, QueryRefused) and e.name == "CURRENT_STATUS":
-                self._block = _Block("START_UP", Wait.STATE_UNKNOWN,
+                self._block = _Block(Phase.START_UP, Wait.STATE_UNKNOWN,
                                      f"the robot did not report its state ({e.text or f'code {e.code}'}); "
                                      "START_UP re-initialises it, on the operator's command")
             elif isinstance(e, PositionFlag) and e.name == "IS_IN_TARGETING_POS":
@@ -261,16 +266,16 @@ class BRPProcedure:
         wait.attempts += 1
         wait.text, wait.ready = e.text, False
         wait.next_at = now + min(0.5 * 2 ** (wait.attempts - 1), 4.0)
-        if e.name == "MOVE_TO_TARGET":
+        if e.name is Phase.MOVE_TO_TARGET:
             # the robot is in MOVE_TO_TARGET all the same, where a travelling robot stands still:
             # back to TARGETING and the same target again (a robot measured travels on only after a
             # new TGT), then MOVE_TO_TARGET once it is in place
-            self.protocol.completed.discard("TARGETING")
-            self.protocol.transferred.discard("TGT")
+            self.protocol.completed.discard(Phase.TARGETING)
+            self.protocol.transferred.discard(Transfer.TGT)
             self._in_position = False if self._flags_seen else None
         self._check_ready_timeout(now)
 
-    def _waiting(self, step: str, now: float, text: str) -> _NotReadyWait:
+    def _waiting(self, step: Step, now: float, text: str) -> _NotReadyWait:
         """The wait for `step` (a new one since `now` unless it is that step's already)."""
         wait = self._not_ready
         if wait is None or wait.step != step:
@@ -282,37 +287,38 @@ class BRPProcedure:
         wait = self._not_ready
         if wait is not None and now - wait.since >= self.ready_timeout_s:
             self._not_ready = None
-            self._block = _Block(_PHASE_OF.get(wait.step, wait.step), Wait.READY_TIMEOUT,
+            self._block = _Block(phase_of(wait.step), Wait.READY_TIMEOUT,
                                  f"not ready for {wait.step} after {now - wait.since:.0f} s "
                                  f"({wait.attempts} asks): {wait.text}".rstrip(": "))
 
-    def _halted(self, phase: str, text: str) -> None:
+    def _halted(self, phase: Phase, text: str) -> None:
         self._not_ready = None
         self._approved.clear()
-        self._block = _Block("START_UP", Wait.HALTED, f"robot in {phase}{': ' + text if text else ''}; "
+        self._block = _Block(Phase.START_UP, Wait.HALTED, f"robot in {phase}{': ' + text if text else ''}; "
                                                       "START_UP on the operator's command starts again")
 
     def _fault(self, now: float) -> None:
         self._not_ready = None
-        self._approved.pop("MOVE_TO_TARGET", None)
+        self._approved.pop(Phase.MOVE_TO_TARGET, None)
         self.protocol.reset()
         if self.started:
             self._resync_at = now + self.fault_retry_s
         else:
-            self._approved.pop("START_UP", None)
+            self._approved.pop(Phase.START_UP, None)
             self._hold_until = now + self.fault_retry_s
 
-    def _resume(self, robot_phase: str) -> None:
+    def _resume(self, robot_phase: Phase | str) -> None:
+        """The robot reported `robot_phase` (its own word when it is no workphase)."""
         self._resync_at = None
-        if robot_phase in HALT_PHASES:
+        if isinstance(robot_phase, Phase) and robot_phase.is_halt:
             self.protocol.resume(robot_phase)
             self._halted(robot_phase, "reported after the reconnect")
-        elif robot_phase in PHASES:
+        elif isinstance(robot_phase, Phase):
             self.protocol.resume(robot_phase)
             if self._block is not None and self._block.wait is Wait.STATE_UNKNOWN:
                 self._block = None
         else:
-            self._block = _Block("START_UP", Wait.STATE_UNKNOWN,
+            self._block = _Block(Phase.START_UP, Wait.STATE_UNKNOWN,
                                  f"the robot reports {robot_phase!r}, not a phase it can resume from; "
                                  "START_UP re-initialises it, on the operator's command")
 
@@ -337,36 +343,36 @@ class BRPProcedure:
                    for _, m in recent)
 
     # -- what goes out ------------------------------------------------------------------------------
-    def _wanted(self) -> tuple[str | None, Wait | None]:
+    def _wanted(self) -> tuple[Step | None, Wait | None]:
         """The next step of the workflow, before approvals, refusals and back-offs."""
         p = self.protocol
         if p.halted:
-            return "START_UP", Wait.HALTED
-        if "START_UP" not in p.completed:
-            return "START_UP", None
+            return Phase.START_UP, Wait.HALTED
+        if Phase.START_UP not in p.completed:
+            return Phase.START_UP, None
         if self.pose is None:
             return None, Wait.POSE
-        if "CALIBRATION" not in p.completed:
-            return "CALIBRATION", None
-        if "CLB" not in p.transferred:
-            return "CLB", None
-        if "PLANNING" not in p.completed:
-            return "PLANNING", None
+        if Phase.CALIBRATION not in p.completed:
+            return Phase.CALIBRATION, None
+        if Transfer.CLB not in p.transferred:
+            return Transfer.CLB, None
+        if Phase.PLANNING not in p.completed:
+            return Phase.PLANNING, None
         if self.target is None:
             return None, Wait.TARGET
-        if "TARGETING" not in p.completed or self._retargeted():
-            return "TARGETING", None
-        if "TGT" not in p.transferred:
-            return "TGT", None
-        if "MOVE_TO_TARGET" not in p.completed:
-            return "MOVE_TO_TARGET", None
+        if Phase.TARGETING not in p.completed or self._retargeted():
+            return Phase.TARGETING, None
+        if Transfer.TGT not in p.transferred:
+            return Transfer.TGT, None
+        if Phase.MOVE_TO_TARGET not in p.completed:
+            return Phase.MOVE_TO_TARGET, None
         return None, None
 
-    def _held(self, step: str, now: float) -> str:
+    def _held(self, step: Step, now: float) -> str:
         """Why `step` waits for the robot to be ready ("" when it need not): MOVE_TO_TARGET for a
         robot that says where it is, until it says it is in place; a step it answered 13, until it
         says so or the back-off passed."""
-        if step == "MOVE_TO_TARGET" and self._flags_seen:
+        if step is Phase.MOVE_TO_TARGET and self._flags_seen:
             return "" if self._in_position else "not in its targeting position yet"
         nr = self._not_ready
         if nr is None or nr.step != step or nr.ready or now >= nr.next_at:
@@ -376,13 +382,13 @@ class BRPProcedure:
 
     def _retargeted(self) -> bool:
         """A target other than the one the robot took: TARGETING again (and no NPOS meanwhile)."""
-        return "TGT" in self.protocol.transferred and self.target_version != self.sent_target_version
+        return Transfer.TGT in self.protocol.transferred and self.target_version != self.sent_target_version
 
-    def _approved_for(self, phase: str) -> bool:
-        if self.pace is Pace.AUTO or phase not in MOTION_PHASES:
+    def _approved_for(self, phase: Phase) -> bool:
+        if self.pace is Pace.AUTO or not phase.moves:
             return True
         version = self._approved.get(phase)
-        return version is not None and (phase == "START_UP" or version == self.target_version)
+        return version is not None and (phase is Phase.START_UP or version == self.target_version)
 
     def state(self, now: float) -> ProcedureState:
         """Where the procedure stands and why nothing goes out, if nothing does."""
@@ -391,12 +397,12 @@ class BRPProcedure:
             pending = p.pending.name if p.pending is not None else "CURRENT_STATUS"
             return ProcedureState(p.phase, pending, Wait.ROBOT)
         step, wait = self._wanted()
-        phase = _PHASE_OF.get(step, step)
+        phase = None if step is None else phase_of(step)
         if self._block is not None and (phase == self._block.phase or self._block.wait is Wait.STATE_UNKNOWN):
             return ProcedureState(p.phase, self._block.phase, self._block.wait, self._block.detail)
         if wait is not None:
             return ProcedureState(p.phase, step, wait)
-        if step is None:
+        if step is None or phase is None:
             return ProcedureState(p.phase, None, None)
         if not self._approved_for(phase):
             return ProcedureState(p.phase, phase, Wait.APPROVAL)
@@ -420,26 +426,27 @@ class BRPProcedure:
             p.reset()
             return messages + p.query_state(now)
         state = self.state(now)
-        if state.wait is Wait.NOT_READY:
-            if self._not_ready is None or self._not_ready.step != state.step:
-                self._waiting(state.step, now, state.detail)   # a hold counts toward the ready timeout
+        step = state.step if isinstance(state.step, (Phase, Transfer)) else None   # None: no step, or the query
+        if state.wait is Wait.NOT_READY and step is not None:
+            if self._not_ready is None or self._not_ready.step != step:
+                self._waiting(step, now, state.detail)   # a hold counts toward the ready timeout
             self._check_ready_timeout(now)
-        if state.wait is not None or state.step is None:
+        if state.wait is not None or step is None:
             return messages
-        return messages + self._send(state.step, now)
+        return messages + self._send(step, now)
 
-    def _send(self, step: str, now: float) -> list:
+    def _send(self, step: Step, now: float) -> list:
         p = self.protocol
-        if step == "CLB":
+        if step is Transfer.CLB:
             self.sent_calibration = orthonormalize(self.pose)
-            return p.transfer("CLB", self.sent_calibration, now)
-        if step == "TGT":
+            return p.transfer(Transfer.CLB, self.sent_calibration, now)
+        if step is Transfer.TGT:
             self.sent_target_version = self.target_version
             self._in_position = None
-            return p.transfer("TGT", orthonormalize(self.target), now)
-        if step == "START_UP":
+            return p.transfer(Transfer.TGT, orthonormalize(self.target), now)
+        if step is Phase.START_UP:
             self.start_ups_sent += 1
-        if step == "TARGETING" and self._retargeted():
+        if step is Phase.TARGETING and self._retargeted():
             p.retarget()
         return p.command(step, now)
 
@@ -449,7 +456,8 @@ class BRPProcedure:
         p = self.protocol
         if p.halted:
             return False
-        return self._not_ready is not None or ("TGT" in p.transferred and "MOVE_TO_TARGET" not in p.completed)
+        return self._not_ready is not None or (Transfer.TGT in p.transferred
+                                                and Phase.MOVE_TO_TARGET not in p.completed)
 
     def may_send_pose(self) -> str:
         """"" when a gated pose may go out as NPOS (the protocol has its own checks too), else why not."""
@@ -463,8 +471,9 @@ class BRPProcedure:
         re-initialises) the robot at once; any other phase is approved when it is the step the
         procedure waits for (and ends a wait for the operator there)."""
         p = self.protocol
-        if command.is_halt:
-            messages = p.command(command.value, now)
+        phase = command.phase
+        if phase is not None and phase.is_halt:
+            messages = p.command(phase, now)
             self._not_ready = None
             self._approved.clear()
             return Decision(command, True, f"{command} sent", tuple(messages))
@@ -472,25 +481,25 @@ class BRPProcedure:
             return Decision(command, True, "RETRACT_NEEDLE sent", tuple(p.retract_needle()))
         if command is OperatorCommand.START_UP:
             try:
-                messages = p.command("START_UP", now)
+                messages = p.command(Phase.START_UP, now)
             except StateError as exc:
                 return Decision(command, False, str(exc))
             self.start_ups_sent += 1
             self._block = self._not_ready = self._resync_at = None
             self._hold_until = 0.0
-            self._approved = {"START_UP": self.target_version}
+            self._approved = {Phase.START_UP: self.target_version}
             return Decision(command, True, "START_UP sent: the robot initialises", tuple(messages))
         state = self.state(now)
         if state.wait is Wait.ROBOT:
             return Decision(command, False, f"{state.step} is still awaiting the robot; {command} must wait")
         step, _ = self._wanted()
-        phase = _PHASE_OF.get(step, step)
-        if phase != command.value:
-            awaited = f"the next step is {phase}" if phase else "no phase is to be commanded now"
+        wanted = None if step is None else phase_of(step)
+        if wanted is None or wanted is not phase:
+            awaited = f"the next step is {wanted}" if wanted else "no phase is to be commanded now"
             return Decision(command, False, f"not awaiting {command}: robot in {p.phase}, {awaited}")
-        self._approved[command.value] = self.target_version
-        if self._block is not None and self._block.phase == command.value:
+        self._approved[wanted] = self.target_version
+        if self._block is not None and self._block.phase is wanted:
             self._block = None
-        if self._not_ready is not None and _PHASE_OF.get(self._not_ready.step, self._not_ready.step) == command.value:
+        if self._not_ready is not None and phase_of(self._not_ready.step) is wanted:
             self._not_ready.ready = True
         return Decision(command, True, f"{command} approved")

@@ -56,11 +56,72 @@ from ..tracking.status import HALT_PHASES, StatusCode
 from .messages import StringMessage, TransformMessage
 from .robot_reports import RobotRefusal
 
-PHASES = ("START_UP", "PLANNING", "CALIBRATION", "TARGETING", "MOVE_TO_TARGET") + HALT_PHASES
-# Phases the reference robot enters without a completion STATUS of their own.
-NO_COMPLETION = ("PLANNING", "CALIBRATION")
-MOTION_PHASES = ("START_UP", "TARGETING", "MOVE_TO_TARGET")   # the robot moves (homing, travel, insertion)
-TRANSFERS = {"CLB": "CALIBRATION", "TGT": "TARGET"}     # prefix -> the STATUS that completes it
+
+class Phase(StrEnum):
+    """A BRP workphase. The value is its name on the wire: the STRING of `CMD_<id>`, its ACK's
+    echo, the device name of its completion STATUS, the error name of a CURRENT_STATUS."""
+    START_UP = "START_UP"
+    PLANNING = "PLANNING"
+    CALIBRATION = "CALIBRATION"
+    TARGETING = "TARGETING"
+    MOVE_TO_TARGET = "MOVE_TO_TARGET"
+    STOP = "STOP"
+    MANUAL = "MANUAL"
+    EMERGENCY = "EMERGENCY"
+    NONE = "NONE"   # the navigation's own: no phase established yet (before START_UP); no robot says it
+
+    @classmethod
+    def parse(cls, name: str) -> Phase | None:
+        """The workphase a peer named, or None for any other word (NONE included)."""
+        try:
+            phase = cls(name)
+        except ValueError:
+            return None
+        return None if phase is cls.NONE else phase
+
+    @property
+    def is_halt(self) -> bool:
+        """STOP, MANUAL, EMERGENCY: the robot takes no motion command."""
+        return self in HALT_PHASES
+
+    @property
+    def moves(self) -> bool:
+        """The robot moves in it (homing, travel, insertion): in operator pace it waits for an approval."""
+        return self in (Phase.START_UP, Phase.TARGETING, Phase.MOVE_TO_TARGET)
+
+    @property
+    def completes_itself(self) -> bool:
+        """False for the phases the reference robot enters without a completion STATUS of their own."""
+        return self not in (Phase.PLANNING, Phase.CALIBRATION)
+
+
+class Transfer(StrEnum):
+    """A BRP transfer; the value is the device-name prefix of its TRANSFORM (`CLB_<id>`, `TGT_<id>`)."""
+    CLB = "CLB"   # the calibration (ZFrameToScanner), in CALIBRATION
+    TGT = "TGT"   # the target, once TARGETING completed
+
+    @property
+    def phase(self) -> Phase:
+        """The phase it belongs to: the robot must be in it, and the operator commands it again."""
+        return Phase.CALIBRATION if self is Transfer.CLB else Phase.TARGETING
+
+    @property
+    def completion(self) -> str:
+        """The device name of the STATUS that completes it."""
+        return "CALIBRATION" if self is Transfer.CLB else "TARGET"
+
+
+Step = Phase | Transfer   # what is commanded or transferred: a pending message's, an answer's name
+
+
+def phase_of(step: Step) -> Phase:
+    """The phase a step belongs to (a transfer's phase; a phase is its own)."""
+    return step.phase if isinstance(step, Transfer) else step
+
+
+# the workphases by name, as plain strings (their repr in error messages is the name)
+PHASES = tuple(p.value for p in Phase if p is not Phase.NONE)
+COMPLETIONS = tuple(t.completion for t in Transfer)
 REACHABLE_NAMES = ("TARGET", "REACHABLE_TARGET")
 POSITION_FLAGS = ("IS_IN_TARGETING_POS", "HAS_REACHED_TARGET")
 ECHO_TOLERANCE = 1e-4
@@ -81,19 +142,19 @@ class BRPTimeouts:
 @dataclass(frozen=True)
 class Acknowledged:
     """The robot took `name` (a phase or CLB/TGT) after `latency_s`."""
-    name: str
+    name: Step
     latency_s: float
 
 
 @dataclass(frozen=True)
 class PhaseEntered:
-    phase: str
+    phase: Phase
 
 
 @dataclass(frozen=True)
 class Completed:
     """`name` (a phase, or CLB/TGT) completed, `handshake_s` after its command or transfer was sent."""
-    name: str
+    name: Step
     handshake_s: float
     text: str = ""
 
@@ -101,7 +162,7 @@ class Completed:
 @dataclass(frozen=True)
 class Refused:
     """The robot answered `name` with a code other than 1: nothing more goes out in that phase."""
-    name: str
+    name: Step
     code: int
     text: str
 
@@ -110,14 +171,15 @@ class Refused:
 class NotReady:
     """The robot answered `name` (a phase, or CLB/TGT) with 13 NOT_READY: not yet. Nothing is
     pending; the phase stays undone and may be asked again."""
-    name: str
+    name: Step
     text: str
 
 
 @dataclass(frozen=True)
 class StateReported:
-    """The robot's answer to `query_state`: the phase it says it is in (its own word for it)."""
-    phase: str
+    """The robot's answer to `query_state`: the phase it says it is in -- a `Phase`, or its own word
+    (a str) when that is no workphase (the robots measured say UNDEFINED after a reconnect)."""
+    phase: Phase | str
 
 
 @dataclass(frozen=True)
@@ -146,7 +208,7 @@ class RetractAnswered:
 @dataclass(frozen=True)
 class Halted:
     """The robot (or the operator's command) went to STOP, EMERGENCY or MANUAL."""
-    phase: str
+    phase: Phase
     text: str = ""
 
 
@@ -201,7 +263,7 @@ class _Sent(StrEnum):
 @dataclass
 class _Pending:
     kind: _Sent
-    name: str            # the phase, or CLB / TGT
+    name: Step
     ident: str
     sent: float
     deadline: float
@@ -232,7 +294,7 @@ class BRPStatistics:
 
 class BRPNavigation:
     """One BRP session's state on the navigation side. `phase` is the robot's phase as far as the
-    protocol established it ("NONE" before START_UP); `pending` what is awaited, if anything."""
+    protocol established it (`Phase.NONE` before START_UP); `pending` what is awaited, if anything."""
 
     def __init__(self, timeouts: BRPTimeouts | None = None):
         self.timeouts = timeouts or BRPTimeouts()
@@ -243,9 +305,9 @@ class BRPNavigation:
     def reset(self) -> None:
         """A new session (after a fault or a reconnect): nothing pending, no phase, no NPOS.
         Statistics and ids carry on, so a reply to an old command can never match a new one."""
-        self.phase = "NONE"
-        self.completed: set[str] = set()      # phases whose command completed (or was entered)
-        self.transferred: set[str] = set()    # CLB, TGT once their STATUS said 1
+        self.phase = Phase.NONE
+        self.completed: set[Phase] = set()       # phases whose command completed (or was entered)
+        self.transferred: set[Transfer] = set()  # CLB, TGT once their STATUS said 1
         self.refused: Refused | None = None
         self.not_ready: NotReady | None = None
         self.halted = False
@@ -261,25 +323,30 @@ class BRPNavigation:
 
     def retarget(self) -> None:
         """A new target: TARGETING, TGT and MOVE_TO_TARGET are to be done again; no NPOS until then."""
-        self.completed -= {"TARGETING", "MOVE_TO_TARGET"}
-        self.transferred.discard("TGT")
+        again = (Phase.TARGETING, Transfer.TGT, Phase.MOVE_TO_TARGET)
+        self.completed -= {Phase.TARGETING, Phase.MOVE_TO_TARGET}
+        self.transferred.discard(Transfer.TGT)
         self._npos.clear()
-        if self.refused is not None and self.refused.name in ("TARGETING", "TGT", "MOVE_TO_TARGET"):
+        if self.refused is not None and self.refused.name in again:
             self.refused = None
-        if self.not_ready is not None and self.not_ready.name in ("TARGETING", "TGT", "MOVE_TO_TARGET"):
+        if self.not_ready is not None and self.not_ready.name in again:
             self.not_ready = None
 
-    def resume(self, robot_phase: str) -> None:
+    def resume(self, name: Phase | str) -> None:
         """After a reconnect or a fault, the robot reports `robot_phase`: a robot that has started up
         (START_UP … MOVE_TO_TARGET) resumes without a new START_UP -- CALIBRATION, PLANNING, the
         target and MOVE_TO_TARGET are to be done again, so no NPOS goes out before MOVE_TO_TARGET is
-        entered and completed anew. A halt phase leaves it halted."""
+        entered and completed anew. A halt phase leaves it halted. Any other word is a StateError:
+        nothing to resume from (the procedure waits for the operator's START_UP then)."""
+        robot_phase = Phase.parse(name)
+        if robot_phase is None:
+            raise StateError(f"the robot reports {str(name)!r}, not a BRP phase to resume from")
         self.reset()
         self.phase = robot_phase
-        if robot_phase in HALT_PHASES:
+        if robot_phase.is_halt:
             self.halted = True
-        elif robot_phase in PHASES:
-            self.completed = {"START_UP"}
+        else:
+            self.completed = {Phase.START_UP}
 
     @property
     def querying_state(self) -> bool:
@@ -289,15 +356,16 @@ class BRPNavigation:
         return f"{next(self._ids):04d}"
 
     # -- what the navigation sends --------------------------------------------------------------
-    def command(self, phase: str, now: float) -> list:
-        """The CMD for `phase`. A halt may interrupt anything; any other command needs the
+    def command(self, name: Phase | str, now: float) -> list:
+        """The CMD for the phase `name`. A halt may interrupt anything; any other command needs the
         previous one finished (StateError)."""
-        if phase not in PHASES:
-            raise StateError(f"unknown BRP phase {phase!r}; one of {PHASES}")
-        if phase not in HALT_PHASES:
+        phase = Phase.parse(name)
+        if phase is None:
+            raise StateError(f"unknown BRP phase {str(name)!r}; one of {PHASES}")
+        if not phase.is_halt:
             if self.pending is not None:
                 raise StateError(f"{self.pending.name} is still awaiting the robot; {phase} must wait")
-            if phase == "START_UP":
+            if phase is Phase.START_UP:
                 self.reset()   # a new session, also after a halt
             elif self.halted:
                 raise StateError(f"the robot is in {self.phase}: a new session starts from START_UP")
@@ -310,20 +378,22 @@ class BRPNavigation:
         if self.refused is not None and self.refused.name == phase:
             self.refused = None
         self.pending = _Pending(_Sent.COMMAND, phase, ident, now, now + self.timeouts.ack_s,
-                                completes="" if phase in NO_COMPLETION else phase)
-        if phase in HALT_PHASES:
+                                completes=phase if phase.completes_itself else "")
+        if phase.is_halt:
             self.halted = True
             self._npos.clear()
         return [StringMessage(phase, device_name=f"CMD_{ident}")]
 
-    def transfer(self, prefix: str, matrix, now: float) -> list:
+    def transfer(self, name: Transfer | str, matrix, now: float) -> list:
         """CLB (in CALIBRATION) or TGT (once TARGETING completed) with `matrix` (4x4, RAS mm)."""
-        if prefix not in TRANSFERS:
-            raise StateError(f"unknown BRP transfer {prefix!r}")
-        needed = "CALIBRATION" if prefix == "CLB" else "TARGETING"
+        try:
+            prefix = Transfer(name)
+        except ValueError:
+            raise StateError(f"unknown BRP transfer {str(name)!r}") from None
+        needed = prefix.phase
         if self.pending is not None or self.halted:
             raise StateError(f"{prefix} cannot go out now ({self._state_text()})")
-        if self.phase != needed or (prefix == "TGT" and "TARGETING" not in self.completed):
+        if self.phase != needed or (prefix is Transfer.TGT and Phase.TARGETING not in self.completed):
             raise StateError(f"{prefix} needs the robot in {needed}, it is in {self.phase}")
         ident = self._next_id()
         if self.not_ready is not None and self.not_ready.name == prefix:
@@ -332,7 +402,7 @@ class BRPNavigation:
             self.refused = None
         m = np.asarray(matrix, dtype=float)
         self.pending = _Pending(_Sent.TRANSFER, prefix, ident, now, now + self.timeouts.ack_s, matrix=m,
-                                completes=TRANSFERS[prefix])
+                                completes=prefix.completion)
         return [TransformMessage(m, device_name=f"{prefix}_{ident}")]
 
     def send_pose(self, matrix, timestamp: float, now: float) -> PoseOffer:
@@ -342,7 +412,8 @@ class BRPNavigation:
         if self.refused is not None:
             return PoseOffer([], RobotRefusal.NOT_IN_PHASE,
                              f"robot refused {self.refused.name} (code {self.refused.code}): {self.refused.text}")
-        if self.phase != "MOVE_TO_TARGET" or self.pending is not None or "MOVE_TO_TARGET" not in self.completed:
+        if (self.phase is not Phase.MOVE_TO_TARGET or self.pending is not None
+                or Phase.MOVE_TO_TARGET not in self.completed):
             return PoseOffer([], RobotRefusal.NOT_IN_PHASE,
                              f"robot in {self._state_text()}; poses go out only in MOVE_TO_TARGET, once completed")
         if len(self._npos) >= self.timeouts.npos_window:
@@ -400,10 +471,11 @@ class BRPNavigation:
                 return self._query_refused(name[4:], message)
             if name == "RETRACT_NEEDLE":
                 return [RetractAnswered(int(message.code), message.status_string)]
-            if self._state_query is not None and self.pending is None and name not in TRANSFERS.values():
+            if self._state_query is not None and self.pending is None and name not in COMPLETIONS:
                 self._state_query = None
                 # a robot that reports its state as CURRENT_STATUS puts the phase in the error name
-                return [StateReported(message.error_name if name == "CURRENT_STATUS" else name)]
+                said = message.error_name if name == "CURRENT_STATUS" else name
+                return [StateReported(Phase.parse(said) or said)]
             if name == "CURRENT_STATUS":
                 return self._state_report(message, now)
             return self._completion(message, now)
@@ -442,21 +514,22 @@ class BRPNavigation:
         return [Acknowledged(p.name, now - p.sent)]
 
     def _state_report(self, message, now) -> list:
-        robot_phase = message.error_name
+        robot_phase = Phase.parse(message.error_name)   # None: a word that is no workphase
         p = self.pending
-        if robot_phase in HALT_PHASES and not (p is not None and p.name == robot_phase):
+        if robot_phase is not None and robot_phase.is_halt and not (p is not None and p.name == robot_phase):
             self.halted, self.phase, self.pending = True, robot_phase, None
             self._npos.clear()
             return [Halted(robot_phase, message.status_string)]
-        if p is None or p.kind is not _Sent.COMMAND or p.acked is None or robot_phase != p.name:
+        if p is None or p.kind is not _Sent.COMMAND or p.acked is None or robot_phase is not p.name:
             return []   # the robot's state, reported on its own or before it took the command
+        phase = phase_of(p.name)
         if message.code != StatusCode.OK:
             return self._refuse(p.name, message.code, message.status_string)
-        events = [] if self.phase == p.name else [PhaseEntered(p.name)]
-        self.phase = p.name
+        events = [] if self.phase is phase else [PhaseEntered(phase)]
+        self.phase = phase
         if not p.completes:
             self.pending = None
-            self.completed.add(p.name)
+            self.completed.add(phase)
             self.stats.handshake_s[p.name] = now - p.sent
         return events
 
@@ -465,20 +538,23 @@ class BRPNavigation:
         p = self.pending
         if p is not None and p.acked is not None and name == p.completes:
             self.pending = None
-            if p.kind is _Sent.COMMAND and self.phase != p.name:
+            if isinstance(p.name, Phase) and self.phase is not p.name:
                 self.phase = p.name   # a robot that completes without a CURRENT_STATUS first
             if code == StatusCode.NOT_READY:
                 self.not_ready = NotReady(p.name, message.status_string)
                 return [self.not_ready]
             if code != StatusCode.OK:
                 return self._refuse(p.name, code, message.status_string)
-            (self.completed if p.kind is _Sent.COMMAND else self.transferred).add(p.name)
+            if isinstance(p.name, Phase):
+                self.completed.add(p.name)
+            else:
+                self.transferred.add(p.name)
             self.stats.handshake_s[p.name] = now - p.sent
             events = [Completed(p.name, now - p.sent, message.status_string)]
-            if p.name in HALT_PHASES:
+            if isinstance(p.name, Phase) and p.name.is_halt:
                 events.append(Halted(p.name, message.status_string))
             return events
-        if name == "MOVE_TO_TARGET" and self.phase == "MOVE_TO_TARGET" and p is None:
+        if name == Phase.MOVE_TO_TARGET and self.phase is Phase.MOVE_TO_TARGET and p is None:
             if code == StatusCode.OK:
                 # some robots say it again after every NPOS: once is news
                 if self._arrived:
@@ -486,12 +562,13 @@ class BRPNavigation:
                 self._arrived = True
                 return [Arrived(message.status_string)]
             self._npos.clear()
-            return self._refuse(name, code, message.status_string)
+            return self._refuse(Phase.MOVE_TO_TARGET, code, message.status_string)
         return []
 
-    def _refuse(self, name, code, text) -> list:
+    def _refuse(self, name: Step, code, text) -> list:
         self.pending = None
-        self.completed.discard(name)   # refused after it completed (MOVE_TO_TARGET): to be done again
+        if isinstance(name, Phase):
+            self.completed.discard(name)   # refused after it completed (MOVE_TO_TARGET): to be done again
         self.refused = Refused(name, int(code), text)
         self._npos.clear()
         return [self.refused]

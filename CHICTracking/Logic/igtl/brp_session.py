@@ -36,7 +36,7 @@ import numpy as np
 
 from ..core.correction import Gate
 from ..core.transforms import orthonormalize
-from ..tracking.status import HALT_PHASES, StatusCode
+from ..tracking.status import StatusCode
 from .audit import APPROVED, REFUSED
 from .brp_procedure import BRPProcedure, Decision, OperatorCommand, Pace, ProcedureState, Wait
 from .brp_protocol import (
@@ -49,6 +49,7 @@ from .brp_protocol import (
     Fault,
     Halted,
     NotReady,
+    Phase,
     PhaseEntered,
     PoseUnacknowledged,
     QueryRefused,
@@ -57,6 +58,7 @@ from .brp_protocol import (
     RetractAnswered,
     RobotPosition,
     StateReported,
+    Transfer,
 )
 from .device_name import DeviceName
 from .robot_reports import (
@@ -76,9 +78,9 @@ log = logging.getLogger(__name__)
 
 ROBOT_POSES = ("CURRENT_POSITION",) + REACHABLE_NAMES   # the robot's TRANSFORMs for the clients
 AWAITING_OPERATOR = "AWAITING_OPERATOR"
-_WHAT_IT_DOES = {"START_UP": "initialises the robot (homing, checks)",
-                 "TARGETING": "the robot travels to its targeting position",
-                 "MOVE_TO_TARGET": "the robot inserts to the target"}
+_WHAT_IT_DOES = {Phase.START_UP: "initialises the robot (homing, checks)",
+                 Phase.TARGETING: "the robot travels to its targeting position",
+                 Phase.MOVE_TO_TARGET: "the robot inserts to the target"}
 
 
 @dataclass(frozen=True)
@@ -151,7 +153,7 @@ class BRPSession:
         with self._lock:
             p = self.protocol_state
             return (self._link == "" and not p.halted and p.refused is None and p.pending is None
-                    and "MOVE_TO_TARGET" in p.completed and not self.procedure.may_send_pose())
+                    and Phase.MOVE_TO_TARGET in p.completed and not self.procedure.may_send_pose())
 
     @property
     def travelling(self) -> bool:
@@ -324,16 +326,17 @@ class BRPSession:
             elif isinstance(e, ReachableTarget):
                 # a robot may answer the CLB with one too: only the TGT's is the target's
                 pending = self.protocol_state.pending
-                if "TGT" in self.protocol_state.transferred or (pending is not None and pending.name == "TGT"):
+                if Transfer.TGT in self.protocol_state.transferred or (
+                        pending is not None and pending.name is Transfer.TGT):
                     self.reachable_target = e.matrix
             elif isinstance(e, (PhaseEntered, Completed)):
                 name = e.phase if isinstance(e, PhaseEntered) else e.name
                 self._link = ""
-                if name == "CLB":
+                if name is Transfer.CLB:
                     self.calibration = self.procedure.sent_calibration
-                if name in ("CLB", "TGT"):
+                if isinstance(name, Transfer):
                     self._report(StatusCode.OK, self.protocol_state.phase, f"{name} accepted by the robot")
-                elif name != self._announced and (isinstance(e, PhaseEntered) or name not in HALT_PHASES):
+                elif name != self._announced and (isinstance(e, PhaseEntered) or not name.is_halt):
                     self._announced = name   # entered, then completed: one report
                     self._report(StatusCode.OK, name, f"robot in {name}")
             elif isinstance(e, Refused):
@@ -354,7 +357,7 @@ class BRPSession:
                 self._report(StatusCode.OK, DeviceName.cut(e.phase),
                              f"robot reports {e.phase}: resuming there, no START_UP")
             elif isinstance(e, Arrived):
-                self._report(StatusCode.OK, "MOVE_TO_TARGET", "robot reports the target reached")
+                self._report(StatusCode.OK, Phase.MOVE_TO_TARGET, "robot reports the target reached")
             elif isinstance(e, RetractAnswered):
                 self._report(e.code, "RETRACT_NEEDLE", "robot retracts the needle" if e.code == StatusCode.OK else
                              f"robot refused RETRACT_NEEDLE (code {e.code}): {e.text}".rstrip(": "))
@@ -385,7 +388,7 @@ class BRPSession:
     def _what(self, phase) -> str:
         what = _WHAT_IT_DOES.get(phase, phase)
         target = _position(self.procedure.target)
-        if phase in ("TARGETING", "MOVE_TO_TARGET") and target is not None:
+        if phase in (Phase.TARGETING, Phase.MOVE_TO_TARGET) and target is not None:
             what += f"; target at R {target[0]:.1f} A {target[1]:.1f} S {target[2]:.1f} mm"
         return what
 

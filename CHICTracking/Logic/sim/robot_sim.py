@@ -85,13 +85,14 @@ import numpy as np
 
 from ..core.errors import ConfigurationError, PoseError
 from ..core.transforms import exp_so3, invert_rigid, log_so3, orthonormalize, require_rigid, rigid
+from ..igtl.brp_protocol import REACHABLE_NAMES, Phase, Transfer
 from ..igtl.messages import StatusMessage, StringMessage, TransformMessage
 from ..igtl.transport import IGTLServer
 from ..tracking.status import HALT_PHASES, StatusCode
 
 log = logging.getLogger(__name__)
 
-PHASES = ("START_UP", "PLANNING", "CALIBRATION", "TARGETING", "MOVE_TO_TARGET") + HALT_PHASES
+IDLE = "IDLE"   # the robot's state before its first command: no workphase
 POLL = "CURRENT_POSITION"
 QUERIES = ("CURRENT_STATUS", "RETRACT_NEEDLE")
 
@@ -153,7 +154,7 @@ class RobotSimConfig:
             raise ConfigurationError(f"unknown protocol {self.protocol!r}")
         if not 0.0 <= self.npos_ack_loss <= 1.0:
             raise ConfigurationError(f"npos_ack_loss {self.npos_ack_loss} is not a fraction in [0, 1]")
-        if self.reachable_name not in ("TARGET", "REACHABLE_TARGET"):
+        if self.reachable_name not in REACHABLE_NAMES:
             raise ConfigurationError(f"reachable_name {self.reachable_name!r} is not TARGET or REACHABLE_TARGET")
         if min(self.ack_delay_s, self.completion_delay_s, self.move_s, self.settle_s, self.travel_s) < 0 \
                 or self.report_period_s <= 0:
@@ -170,7 +171,7 @@ class RobotSim:
         self.config = config or RobotSimConfig()
         self._lock = threading.Lock()
         self.pose = orthonormalize(np.asarray(initial_pose, dtype=float))
-        self.phase = "IDLE"
+        self.phase: Phase | str = IDLE
         self.calibration = None
         self.target = None
         self.moving = False
@@ -312,7 +313,7 @@ class RobotSim:
                 self.pose = orthonormalize(start @ rigid(exp_so3(rotation * k / steps), translation * k / steps))
             self._report_position()
         self._moved("MOVE_TO_TARGET")
-        self.server.send(conn, StatusMessage(StatusCode.OK, 0, "", "", device_name="MOVE_TO_TARGET"))
+        self.server.send(conn, StatusMessage(StatusCode.OK, 0, "", "", device_name=Phase.MOVE_TO_TARGET))
         self._report_position()
         self._disconnect_check()
 
@@ -355,7 +356,7 @@ class RobotSim:
                 self._log("stopped", f"travel after {k} of {steps} steps")
                 return
             with self._lock:
-                if self.phase != "TARGETING":   # the motors run in TARGETING only
+                if self.phase is not Phase.TARGETING:   # the motors run in TARGETING only
                     continue
                 k += 1
                 self.pose = orthonormalize(start @ rigid(exp_so3(rotation * k / steps), translation * k / steps))
@@ -380,7 +381,7 @@ class RobotSim:
         with self._lock:
             self.reached_target = True
         self._log("phase", "MOVE_TO_TARGET reached the target")
-        self.server.send(conn, StatusMessage(StatusCode.OK, 0, "", "", device_name="MOVE_TO_TARGET"))
+        self.server.send(conn, StatusMessage(StatusCode.OK, 0, "", "", device_name=Phase.MOVE_TO_TARGET))
         self._report_position()
 
     # -- queries ----------------------------------------------------------------------------------
@@ -391,7 +392,7 @@ class RobotSim:
         if name == "CURRENT_STATUS":
             self.server.send(conn, StatusMessage(StatusCode.OK, 0, "", "", device_name=phase))
             return
-        if reached and phase == "MOVE_TO_TARGET":   # RETRACT_NEEDLE
+        if reached and phase is Phase.MOVE_TO_TARGET:   # RETRACT_NEEDLE
             with self._lock:
                 self.reached_target = False
             self._log("retract", "needle retracted")
@@ -435,33 +436,36 @@ class RobotSim:
             self._npos(conn, ident, m)
         else:
             matrix = np.asarray(m.matrix, dtype=float)
-            self._queue(lambda: self._transfer(conn, prefix[:3], ident, matrix))
+            kind = Transfer(prefix[:3])
+            self._queue(lambda: self._transfer(conn, kind, ident, matrix))
 
-    def _command(self, conn, ident, phase):
-        if phase not in PHASES:
-            self._log("unknown", f"CMD_{ident} {phase!r}: not a phase, no reply")
-            log.warning("robot-sim: CMD_%s asks for unknown phase %r; not answered", ident, phase)
+    def _command(self, conn, ident: str, name: str) -> None:
+        phase = Phase.parse(name)
+        if phase is None:
+            self._log("unknown", f"CMD_{ident} {name!r}: not a phase, no reply")
+            log.warning("robot-sim: CMD_%s asks for unknown phase %r; not answered", ident, name)
             return
-        if phase in HALT_PHASES:
+        if phase.is_halt:
             self._halt_now(phase)
             self._log("halt", f"{phase} (commanded)")
             self._queue(lambda: self._phase(conn, ident, phase), preempts=True)
         else:
             self._queue(lambda: self._phase(conn, ident, phase))
 
-    def _halt_now(self, phase):
+    def _halt_now(self, phase: Phase) -> None:
         self._travel_abort.set()
         with self._lock:
             self.phase = phase
             self.target = None
             self.in_position = False
 
-    def halt(self, phase: str) -> None:
+    def halt(self, name: Phase | str) -> None:
         """Go to STOP, EMERGENCY or MANUAL on the robot's own initiative (its operator, a hardware
         fault): motion stops at once, the target is forgotten, NPOS are no longer acknowledged, and
-        every connection gets STATUS `CURRENT_STATUS` (code 1, error name = `phase`)."""
-        if phase not in HALT_PHASES:
-            raise ConfigurationError(f"{phase!r} is not a halt phase ({', '.join(HALT_PHASES)})")
+        every connection gets STATUS `CURRENT_STATUS` (code 1, error name = the phase)."""
+        phase = Phase.parse(name)
+        if phase is None or not phase.is_halt:
+            raise ConfigurationError(f"{str(name)!r} is not a halt phase ({', '.join(HALT_PHASES)})")
         self._halt_now(phase)
         self._log("halt", f"{phase} (the robot's own)")
 
@@ -477,27 +481,27 @@ class RobotSim:
             self._log("refuse", f"{phase} {int(code)}: {reason}")
         self.server.send(conn, StatusMessage(code, 0, "", reason, device_name=phase))
 
-    def _phase(self, conn, ident, phase):
+    def _phase(self, conn, ident: str, phase: Phase) -> None:
         if not self._wait(self.config.ack_delay_s):
             return
         self.server.send(conn, StringMessage(phase, device_name=f"ACK_{ident}"))
         with self._lock:
             # again for a halt: a job past its last wait when the halt arrived may have set them
             self.phase = phase
-            if phase == "START_UP":
+            if phase is Phase.START_UP:
                 self.start_ups += 1
                 self.calibration = self.target = None
-            elif phase in HALT_PHASES:
+            elif phase.is_halt:
                 self.target = None
-            if phase in ("START_UP",) + HALT_PHASES:
+            if phase is Phase.START_UP or phase.is_halt:
                 self.in_position = self.reached_target = False
             calibrated, has_target = self.calibration is not None, self.target is not None
             ready = self._ready_to_insert()
         self.server.send(conn, StatusMessage(StatusCode.OK, 0, phase, "", device_name="CURRENT_STATUS"))
         self._log("phase", phase)
-        if phase in ("PLANNING", "CALIBRATION"):
+        if not phase.completes_itself:
             return
-        if phase == "MOVE_TO_TARGET":
+        if phase is Phase.MOVE_TO_TARGET:
             if not has_target:
                 self._complete(conn, phase, StatusCode.NOT_READY, "no target: TARGETING first")
                 self._report_position()
@@ -517,20 +521,20 @@ class RobotSim:
             return
         if not self._wait(self.config.completion_delay_s):
             return
-        if phase == "START_UP" and self.config.start_up_not_ready:
+        if phase is Phase.START_UP and self.config.start_up_not_ready:
             self._complete(conn, phase, StatusCode.NOT_READY, "device not ready")
-        elif phase == "TARGETING" and not calibrated:
+        elif phase is Phase.TARGETING and not calibrated:
             self._complete(conn, phase, StatusCode.NOT_READY, "not calibrated: CALIBRATION first")
         else:
             self._complete(conn, phase)
 
-    def _transfer(self, conn, kind, ident, matrix):
+    def _transfer(self, conn, kind: Transfer, ident: str, matrix: np.ndarray) -> None:
         if not self._wait(self.config.ack_delay_s):
             return
         self.server.send(conn, TransformMessage(matrix, device_name=f"ACK_{ident}"))
         if not self._wait(self.config.completion_delay_s):
             return
-        if kind == "CLB":
+        if kind is Transfer.CLB:
             self._calibrate(conn, matrix)
         else:
             self._set_target(conn, matrix)
@@ -538,42 +542,44 @@ class RobotSim:
     def _calibrate(self, conn, matrix):
         with self._lock:
             phase = self.phase
-        if phase != "CALIBRATION":
-            self._complete(conn, "CALIBRATION", StatusCode.NOT_READY, f"in {phase}, not CALIBRATION")
+        done = Transfer.CLB.completion   # the STATUS that completes a CLB
+        if phase is not Phase.CALIBRATION:
+            self._complete(conn, done, StatusCode.NOT_READY, f"in {phase}, not CALIBRATION")
             return
         try:
             calibration = require_rigid(matrix, "calibration")
         except PoseError as exc:
             with self._lock:
                 self.calibration = None
-            self._complete(conn, "CALIBRATION", StatusCode.CONFIG_ERROR, str(exc))
+            self._complete(conn, done, StatusCode.CONFIG_ERROR, str(exc))
             return
-        if "CALIBRATION" in self.config.refuse:
-            self._complete(conn, "CALIBRATION")   # refused by fault injection: not calibrated
+        if done in self.config.refuse:
+            self._complete(conn, done)   # refused by fault injection: not calibrated
             return
         with self._lock:
             self.calibration = calibration
-        self._complete(conn, "CALIBRATION")
+        self._complete(conn, done)
 
     def _set_target(self, conn, matrix):
         with self._lock:
             phase, calibration = self.phase, self.calibration
-        if phase != "TARGETING" or calibration is None:
-            why = f"in {phase}, not TARGETING" if phase != "TARGETING" else "not calibrated"
-            self._complete(conn, "TARGET", StatusCode.NOT_READY, why)
+        done = Transfer.TGT.completion   # the STATUS that completes a TGT
+        if phase is not Phase.TARGETING or calibration is None:
+            why = f"in {phase}, not TARGETING" if phase is not Phase.TARGETING else "not calibrated"
+            self._complete(conn, done, StatusCode.NOT_READY, why)
             return
         try:
             target = require_rigid(matrix, "target")
         except PoseError as exc:
-            self._complete(conn, "TARGET", StatusCode.CONFIG_ERROR, str(exc))
+            self._complete(conn, done, StatusCode.CONFIG_ERROR, str(exc))
             return
         reach_mm = float(np.linalg.norm((invert_rigid(calibration) @ target)[:3, 3]))
         if reach_mm > self.config.workspace_mm:
-            self._complete(conn, "TARGET", StatusCode.CONFIG_ERROR,
+            self._complete(conn, done, StatusCode.CONFIG_ERROR,
                            f"target {reach_mm:.0f} mm from the base, workspace {self.config.workspace_mm:.0f} mm")
             return
-        if "TARGET" in self.config.refuse:
-            self._complete(conn, "TARGET")   # refused by fault injection: the target is not taken
+        if done in self.config.refuse:
+            self._complete(conn, done)   # refused by fault injection: the target is not taken
             return
         with self._lock:
             # the same target again (a navigation that reconnected): a robot already there stays
@@ -581,14 +587,14 @@ class RobotSim:
             self.target = target
             if travel:
                 self.in_position = self.reached_target = False
-        self._complete(conn, "TARGET")
+        self._complete(conn, done)
         self.server.send(conn, TransformMessage(target, device_name=self.config.reachable_name))
         if self.config.travel_s > 0 and travel:
             self._start_travel()
 
     def _npos(self, conn, ident, m):
         with self._lock:
-            target = self.target if self.phase == "MOVE_TO_TARGET" else None
+            target = self.target if self.phase is Phase.MOVE_TO_TARGET else None
         if target is None:
             self._log("refuse", f"NPOS_{ident}: not moving to a target (in {self.phase}), not acknowledged")
             return
