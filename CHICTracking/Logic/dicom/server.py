@@ -47,7 +47,7 @@ from pynetdicom import AE, ALL_TRANSFER_SYNTAXES, AllStoragePresentationContexts
 from pynetdicom.sop_class import Verification
 
 from ..core.errors import ConfigurationError
-from ..igtl.audit import REFUSED, AuditTrail
+from ..igtl.audit import REFUSED, AuditAction, AuditTrail
 from ..igtl.tracking_server import TrackingServer
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
 from .admission import HostAdmission
@@ -136,10 +136,10 @@ class DicomServer:
     @property
     def refused_associations(self) -> int:
         """Associations refused so far: an AE title not allowed, or the TLS handshake failed."""
-        return self.audit.count("association", REFUSED)
+        return self.audit.count(AuditAction.ASSOCIATION, REFUSED)
 
     def _report_refused(self, host: str, reason: str) -> None:
-        self.audit.record("connection", REFUSED, host, "", reason)
+        self.audit.record(AuditAction.CONNECTION, REFUSED, host, "", reason)
 
     # --- DICOM handlers (run on the association's thread) -------------------------------------
     def _on_requested(self, event) -> None:
@@ -148,7 +148,7 @@ class DicomServer:
         rejection = self.policy.check(request.calling_ae_title, request.called_ae_title, self.aet)
         if rejection is None:
             return
-        self.audit.record("association", REFUSED, (assoc.requestor.address, assoc.requestor.port),
+        self.audit.record(AuditAction.ASSOCIATION, REFUSED, (assoc.requestor.address, assoc.requestor.port),
                           request.calling_ae_title.strip(), rejection.reason)
         # what pynetdicom does for its own rejections: the A-ASSOCIATE-RJ, then the association ends
         # once the peer has closed (or the ARTIM timer ran out)
@@ -156,7 +156,7 @@ class DicomServer:
         assoc.kill()
 
     def _on_handshake_failed(self, address, reason) -> None:
-        self.audit.record("association", REFUSED, address, "", reason)
+        self.audit.record(AuditAction.ASSOCIATION, REFUSED, address, "", reason)
 
     def _on_association(self, event) -> None:
         # a line when an association is accepted and one when it ends, as `serve` logs its

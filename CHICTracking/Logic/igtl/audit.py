@@ -29,6 +29,19 @@ from .throttle import LogThrottle
 log = logging.getLogger(__name__)
 
 
+class AuditAction(StrEnum):
+    """What a request was about (``AuditEvent.action``; the value is what the log and the
+    database's audit rows say)."""
+    ASSOCIATION = "association"     # a DICOM association
+    CONNECTION = "connection"       # an OpenIGTLink or DICOM connection
+    TARGET = "target"               # a TargetToScanner
+    RELEASE = "release"             # RELEASE_TARGET, or the owner's disconnect
+    CORRECTION = "correction"       # a correction (plain) or pose (BRP NPOS) sent to the robot
+    OPERATOR = "operator"           # an operator's command
+    IMAGE = "image"                 # an IMAGE refused NOT_PERMITTED
+    ROBOT_REPORT = "robot_report"   # a robot report (CURRENT_POSITION, TARGET...) from a client
+    MESSAGE = "message"             # any other message refused NOT_PERMITTED
+
 
 class AuditOutcome(StrEnum):
     """What happened to a request (``AuditEvent.outcome``; the value is what the log and the
@@ -47,18 +60,17 @@ RELEASED, EVICTED, APPROVED = AuditOutcome.RELEASED, AuditOutcome.EVICTED, Audit
 # what a peer can make happen at any rate: logged and stored once a minute per peer host, counted
 FLOODABLE = (REFUSED, EVICTED)
 # what comes with every image: logged at INFO once a minute per peer, counted (every one stored)
-PER_IMAGE = (("correction", SENT),)
+PER_IMAGE = ((AuditAction.CORRECTION, SENT),)
 
 
 @dataclass(frozen=True)
 class AuditEvent:
-    """One decision. ``action``: association, connection, target, release, correction, operator
-    (an operator's command), or for a message refused NOT_PERMITTED image or robot_report;
-    ``outcome``: accepted, refused, sent, released, approved or evicted; ``peer``: ``IP:port`` of the
-    sender (the Slicer panel and its user for the panel's commands; the    robot's address for a correction); ``identity``: the calling AE title or the OpenIGTLink
-    device name; ``reason``: why (a refusal's reason, a correction's target source); ``time_unix``:
-    seconds since the epoch."""
-    action: str
+    """One decision. ``action``: what it was about (`AuditAction`); ``outcome``: accepted, refused,
+    sent, released, approved or evicted; ``peer``: ``IP:port`` of the sender (the Slicer panel and
+    its user for the panel's commands; the robot's address for a correction); ``identity``: the
+    calling AE title or the OpenIGTLink device name; ``reason``: why (a refusal's reason, a
+    correction's target source); ``time_unix``: seconds since the epoch."""
+    action: AuditAction
     outcome: AuditOutcome
     peer: str
     identity: str
@@ -88,11 +100,12 @@ class AuditTrail:
 
     def __init__(self, sink=None):
         self.sink = sink
-        self.counts: collections.Counter = collections.Counter()   # (action, outcome) -> events
+        self.counts: collections.Counter[tuple[AuditAction, AuditOutcome]] = collections.Counter()  # -> events
         self._lock = threading.Lock()   # the I/O and the tracker thread both record
         self._throttle = LogThrottle()
 
-    def record(self, action: str, outcome: AuditOutcome, peer, identity: str = "", reason: str = "") -> AuditEvent:
+    def record(self, action: AuditAction, outcome: AuditOutcome, peer, identity: str = "",
+               reason: str = "") -> AuditEvent:
         event = AuditEvent(action, outcome, peer_text(peer), identity, reason, time.time())
         with self._lock:
             self.counts[(action, outcome)] += 1
@@ -113,5 +126,6 @@ class AuditTrail:
                 log.exception("audit sink failed on %s %s from %s", action, outcome, event.peer)
         return event
 
-    def count(self, action: str, outcome: str) -> int:
+    def count(self, action: AuditAction, outcome: AuditOutcome) -> int:
+        """How many `action` / `outcome` events were recorded (their values, plain str, look up the same)."""
         return self.counts[(action, outcome)]

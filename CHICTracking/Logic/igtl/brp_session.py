@@ -37,7 +37,7 @@ import numpy as np
 from ..core.correction import Gate
 from ..core.transforms import orthonormalize
 from ..tracking.status import StatusCode
-from .audit import APPROVED, REFUSED
+from .audit import APPROVED, REFUSED, AuditAction
 from .brp_procedure import BRPProcedure, Decision, OperatorCommand, Pace, ProcedureState, Wait
 from .brp_protocol import (
     REACHABLE_NAMES,
@@ -295,7 +295,7 @@ class BRPSession:
             self._reported_state = None
         distance = "" if remaining is None else f"; robot {remaining:.1f} mm from the target"
         self.callbacks.audit.record(
-            "operator", APPROVED if decision.accepted else REFUSED, who, command.value,
+            AuditAction.OPERATOR, APPROVED if decision.accepted else REFUSED, who, command.value,
             f"{'approved' if decision.accepted else 'not approved'} {command}: {decision.text}; "
             f"target {_matrix_text(target)}; pose {_matrix_text(pose)}{distance}")
         self._wake.set()

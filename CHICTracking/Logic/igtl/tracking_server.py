@@ -88,7 +88,7 @@ from ..tracking.pipeline import TrackingOutput, TrackingPipeline
 from ..tracking.pose_fusion import FUSED_NAME
 from ..tracking.status import VERDICT_CODES, StatusCode
 from .access import PeerRoles, TargetOwner
-from .audit import ACCEPTED, EVICTED, REFUSED, RELEASED, SENT, AuditTrail, peer_text
+from .audit import ACCEPTED, EVICTED, REFUSED, RELEASED, SENT, AuditAction, AuditTrail, peer_text
 from .brp_procedure import OperatorCommand
 from .crc import crc64
 from .device_name import DeviceName
@@ -106,8 +106,8 @@ FUSED_DEVICE_NAME = DeviceName.cut(FUSED_NAME)   # "FiducialToScannerFus"
 ROBOT_REPORTS = ("CURRENT_POSITION", "CURRENT_STATUS", "REACHABLE_TARGET", "TARGET")
 OPERATOR_DEVICE = "CHIC_OPERATOR"
 # the audit action of a message refused NOT_PERMITTED, by device name (an IMAGE by its type)
-_REFUSED_ACTIONS = {"TargetToScanner": "target", "RELEASE_TARGET": "release",
-                    **{name: "robot_report" for name in ROBOT_REPORTS}}
+_REFUSED_ACTIONS = {"TargetToScanner": AuditAction.TARGET, "RELEASE_TARGET": AuditAction.RELEASE,
+                    **{name: AuditAction.ROBOT_REPORT for name in ROBOT_REPORTS}}
 _ROLE_OPTIONS = {"image": "--image-from", "target": "--target-from", "operator": "--operator-from"}
 
 
@@ -280,7 +280,7 @@ class TrackingServer:
         # an IMAGE's answer carries its stamp, as every image's CHICStatus does: its sender pairs them
         self._status_to(conn, VERDICT_CODES["NOT_PERMITTED"], "NOT_PERMITTED", reason,
                         timestamp=(message.timestamp or None) if image else None)
-        action = "image" if image else _REFUSED_ACTIONS.get(message.device_name, "message")
+        action = AuditAction.IMAGE if image else _REFUSED_ACTIONS.get(message.device_name, AuditAction.MESSAGE)
         self.audit.record(action, REFUSED, conn.peer, message.device_name, f"NOT_PERMITTED: {reason}")
 
     def _operator(self, conn, message) -> None:
@@ -291,17 +291,18 @@ class TrackingServer:
             self.stats.not_permitted += 1
             reason = f"{conn.peer[0]} has no operator role ({_ROLE_OPTIONS['operator']})"
             self._answer_operator(conn, VERDICT_CODES["NOT_PERMITTED"], "NOT_PERMITTED", reason)
-            self.audit.record("operator", REFUSED, conn.peer, message.string.strip()[:40], f"NOT_PERMITTED: {reason}")
+            self.audit.record(AuditAction.OPERATOR, REFUSED, conn.peer, message.string.strip()[:40],
+                              f"NOT_PERMITTED: {reason}")
             return
         try:
             command = OperatorCommand.parse(message.string)
         except ConfigurationError as exc:
             self._answer_operator(conn, StatusCode.CONFIG_ERROR, "UNKNOWN_COMMAND", str(exc))
-            self.audit.record("operator", REFUSED, conn.peer, message.string.strip()[:40], str(exc))
+            self.audit.record(AuditAction.OPERATOR, REFUSED, conn.peer, message.string.strip()[:40], str(exc))
             return
         if self.robot is None:
             self._answer_operator(conn, StatusCode.NOT_READY, command.value, "no robot link (--robot)")
-            self.audit.record("operator", REFUSED, conn.peer, command.value, "no robot link")
+            self.audit.record(AuditAction.OPERATOR, REFUSED, conn.peer, command.value, "no robot link")
             return
         decision = self.robot.operator(command, who)
         self._answer_operator(conn, StatusCode.OK if decision.accepted else StatusCode.NOT_READY, command.value,
@@ -322,7 +323,7 @@ class TrackingServer:
             self._refuse_target(conn, "BAD_TARGET", str(exc))
             return
         self._target_source = peer_text(conn.peer)
-        self.audit.record("target", ACCEPTED, conn.peer, "TargetToScanner", f"owner {self._target_source}")
+        self.audit.record(AuditAction.TARGET, ACCEPTED, conn.peer, "TargetToScanner", f"owner {self._target_source}")
         if self._owner.take(conn, self._target_source):
             self._announce_owner()
         if self.robot is not None:
@@ -331,17 +332,17 @@ class TrackingServer:
     def _refuse_target(self, conn, name, reason) -> None:
         self.stats.targets_refused += 1
         self._status_to(conn, VERDICT_CODES[name], name, reason)
-        self.audit.record("target", REFUSED, conn.peer, "TargetToScanner", f"{name}: {reason}")
+        self.audit.record(AuditAction.TARGET, REFUSED, conn.peer, "TargetToScanner", f"{name}: {reason}")
 
     def _release(self, conn) -> None:
         if self._owner.release(conn):
-            self.audit.record("release", RELEASED, conn.peer, "RELEASE_TARGET", "released by its owner")
+            self.audit.record(AuditAction.RELEASE, RELEASED, conn.peer, "RELEASE_TARGET", "released by its owner")
             self._announce_owner()
             return
         owner = self._owner.name or "nobody"
         reason = f"not the target owner (owner: {owner})"
         self._status_to(conn, VERDICT_CODES["TARGET_OWNED"], "TARGET_OWNED", reason)
-        self.audit.record("release", REFUSED, conn.peer, "RELEASE_TARGET", f"TARGET_OWNED: {reason}")
+        self.audit.record(AuditAction.RELEASE, REFUSED, conn.peer, "RELEASE_TARGET", f"TARGET_OWNED: {reason}")
 
     def _owner_status(self) -> StatusMessage:
         owner = self._owner.name
@@ -356,10 +357,10 @@ class TrackingServer:
         self.server.broadcast(self._owner_status())
 
     def _refused(self, peer, reason) -> None:
-        self.audit.record("connection", REFUSED, peer, "", reason)
+        self.audit.record(AuditAction.CONNECTION, REFUSED, peer, "", reason)
 
     def _evicted(self, peer, reason) -> None:
-        self.audit.record("connection", EVICTED, peer, "", reason)
+        self.audit.record(AuditAction.CONNECTION, EVICTED, peer, "", reason)
 
     def _image(self, conn, message, received_time):
         self.stats.images += 1
@@ -417,7 +418,7 @@ class TrackingServer:
         self._image_senders.discard(conn.id)
         self.pipeline.forget_where(lambda stream: isinstance(stream, ImageStream) and stream.connection == conn.id)
         if self._owner.release(conn):
-            self.audit.record("release", RELEASED, conn.peer, "", f"owner disconnected ({conn.close_reason})")
+            self.audit.record(AuditAction.RELEASE, RELEASED, conn.peer, "", f"owner disconnected ({conn.close_reason})")
             self._announce_owner()
 
     def _connected(self, conn):
@@ -532,6 +533,6 @@ class TrackingServer:
         # plain robots get the correction, BRP robots the measured pose (NPOS): both were computed
         # against the target of the peer named here
         sent = output.correction
-        self.audit.record("correction", SENT, self.robot.address, self.robot.sends,
+        self.audit.record(AuditAction.CORRECTION, SENT, self.robot.address, self.robot.sends,
                           f"{sent.distance_mm:.2f} mm, {sent.angle_deg:.2f} deg toward the target of "
                           f"{self._target_source or 'nobody'}; {verdict.reason}")
