@@ -178,6 +178,23 @@ def test_brp_full_session(loops):
     assert not loop.link.faults
 
 
+def test_brp_sends_no_npos_measured_before_the_move_to_target_settled(loops):
+    """The reference robot moves through its calibration in MOVE_TO_TARGET (over `move_s`, reporting
+    CURRENT_POSITION as it goes) while slices keep coming: every NPOS is measured on an image
+    acquired after that motion settled (its last position change + settle_s); the first such one
+    moves the robot."""
+    loop = brp_loop(loops, robot=dict(travel_s=0.0, move_s=0.5), pipeline_config=EVERY_POSE)
+    loop.frames(2)
+    loop.target()
+
+    def npos_moved():
+        return any(e.detail.startswith("NPOS_") for e in loop.robot.events_of("move"))
+    assert loop.frames_until(npos_moved), loop.link.stats
+    arrived = next(e.time for e in loop.robot.events_of("move") if e.detail == "MOVE_TO_TARGET")
+    sent = [s.timestamp for s in loop.received("CHICStatus") if "; robot: " in s.status_string]
+    assert sent and min(sent) > arrived + loop.robot.config.settle_s, (arrived, sent)
+
+
 def test_brp_slow_robot_acks_late_and_completes_later(loops):
     """1.5 s to acknowledge, 3 s to complete: within the 2 s / 10 s limits, and never a command
     before the previous phase completed."""

@@ -9,7 +9,7 @@ is timed: figures come from ``chic-track bench-loop``.
 import numpy as np
 import pytest
 
-from CHICTracking.Logic.core.correction import compute_correction
+from CHICTracking.Logic.core.correction import Gate, compute_correction
 from CHICTracking.Logic.core.errors import ConfigurationError
 from CHICTracking.Logic.core.pose_covariance import retract, tangent
 from CHICTracking.Logic.core.registration import Registrar
@@ -174,3 +174,37 @@ def test_an_image_from_before_the_last_correction_is_held(registrar):
                              acquired_time=100.5, received_time=100.5)
     assert later.robot_ok and later.loop.reset.value == "correction sent"
     assert pipeline.loop_statistics.held == 1 and pipeline.loop_statistics.stale == 1
+
+
+def test_an_image_from_before_the_robots_own_motion_settled_is_held(registrar):
+    """The robot moved by itself (a BRP travel, MOVE_TO_TARGET, a hand on a plain robot: its
+    CURRENT_POSITION changed, no correction went out): a correction measured on an image acquired
+    before the last change + settle_s describes where the robot was: held (the deadband gate, the
+    verdict HELD); a report within the robot's resolution is no motion; an image after the settle acts."""
+    rng = np.random.default_rng(2)
+    now = [100.0]
+    pipeline = TrackingPipeline(registrar=registrar, clock=lambda: now[0])
+    pipeline.set_target(retract(TARGET, [0, 0, 0, 1.0, 0, 0]))
+    options = SimulationOptions(shape=SHAPE)
+
+    def image(acquired):
+        now[0] = acquired + 0.1
+        return pipeline.process(simulate_slice("chic", TARGET, GEOMETRY, options, rng), stream="s",
+                                acquired_time=acquired, received_time=acquired)
+
+    motion = pipeline.motion
+    assert not motion.position(TARGET, now=99.0)   # the first report: where the robot is
+    for k, at in enumerate((100.2, 100.3, 100.4)):  # the robot travels 0.5 mm a report
+        assert motion.position(retract(TARGET, [0, 0, 0, 0, 0.5 * (k + 1), 0]), now=at)
+    during = image(100.35)
+    assert during.status_name == "HELD" and not during.robot_ok and during.deadband is None
+    assert during.fused is None   # the frame moves: nothing fused, as before
+    gate = during.verdict(Gate.DEADBAND)
+    assert not gate.ok and gate.reason.startswith("measured before the robot's reported motion settled")
+    assert "50 ms before the robot's last position change" in gate.reason
+    assert image(100.44).status_name == "HELD"          # within settle_s (50 ms) of the last change
+    assert not motion.position(retract(TARGET, [0, 0, 0, 0, 1.51, 0]), now=100.5)   # 0.01 mm: no motion
+    after = image(100.52)
+    assert after.robot_ok and after.status_name == "OK" and after.fused is not None   # still again: fused
+    stats = pipeline.loop_statistics
+    assert (stats.held, stats.stale, stats.unsettled) == (2, 0, 2)

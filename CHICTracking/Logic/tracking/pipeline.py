@@ -50,9 +50,10 @@ robot gates -- the correction may go to a robot only if these pass too:
                        `deadband_sigma` standard deviations of zero, the robot's resolution
                        `min_step_mm` / `min_step_deg` counted in, and larger than that
                        resolution), and the image shows the effect of the last correction sent
-                       (acquired more than `settle_s` after it went out) (else STATUS 1 with the
-                       verdict HELD: nothing goes to the robot; the correction still goes to the
-                       clients).
+                       (acquired more than `settle_s` after it went out) and of the robot's last
+                       reported motion (more than `settle_s` after the last position report that
+                       changed) (else STATUS 1 with the verdict HELD: nothing goes to the robot;
+                       the correction still goes to the clients).
 The robot's own workphase gate (BRP) is applied by the robot link, which knows the workphase.
 
 The loop (``tracking.loop``): while the robot holds the frame still, the accepted poses of a stream
@@ -90,7 +91,7 @@ from ..core.transforms import orthonormalize, pose_difference, require_rigid
 from .deadband import Deadband, DeadbandVerdict
 from .loop import FusionReset, LoopEstimate, StreamLoop, next_estimate
 from .pose_fusion import CHI2_RESET
-from .robot_motion import RobotMotion
+from .robot_motion import MotionHold, MotionState, RobotMotion
 from .status import StatusCode, Verdict
 from .tracking_area import TrackingArea
 
@@ -150,7 +151,8 @@ class TrackingOutput:
     under; `previous_age_s`: how old that stream's previous pose was (None: there was none, or it
     was too old to count). `loop`: what the loop made of an accepted pose (``tracking.loop``: the
     fused pose, the prediction); `deadband`: the deadband's verdict on the correction (None: not
-    judged). The correction is computed from `acting_pose`.
+    judged); `motion_hold`: why the correction was held for the robot's motion before that test
+    (``robot_motion.MotionHold``; None: it was not). The correction is computed from `acting_pose`.
     """
     result: RegistrationResult | None
     status_text: str
@@ -168,6 +170,7 @@ class TrackingOutput:
     previous_age_s: float | None = None
     loop: LoopEstimate | None = None
     deadband: DeadbandVerdict | None = None
+    motion_hold: MotionHold | None = None   # held for the robot's motion, before the deadband's test
 
     @property
     def status_code(self) -> StatusCode:
@@ -231,10 +234,12 @@ class _StreamState:
 @dataclass
 class LoopStatistics:
     """The loop's counts: corrections `held` by the deadband (`stale`: of them, because measured
-    before the last correction acted), `predicted` poses, and the fusion's `resets` by reason
-    (``loop.FusionReset`` values; a stream's first pose is not a reset)."""
+    before the last correction acted; `unsettled`: before the robot's reported motion settled),
+    `predicted` poses, and the fusion's `resets` by reason (``loop.FusionReset`` values; a stream's
+    first pose is not a reset)."""
     held: int = 0
     stale: int = 0
+    unsettled: int = 0
     predicted: int = 0
     resets: dict = field(default_factory=dict)
 
@@ -248,7 +253,8 @@ class LoopStatistics:
 
     def describe(self) -> str:
         resets = ", ".join(f"{n} {reason}" for reason, n in sorted(self.resets.items()))
-        return (f"held {self.held} ({self.stale} measured before the last correction acted), "
+        return (f"held {self.held} ({self.stale} measured before the last correction acted, "
+                f"{self.unsettled} before the robot's motion settled), "
                 f"fusion resets {self.reset_count}{f' ({resets})' if resets else ''}")
 
 
@@ -452,7 +458,8 @@ class TrackingPipeline:
             result = (replace(result, target_error=error) if precision.ok else
                       replace(result, ok=False, reason=precision.reason, fiducial_to_scanner=None, target_error=error))
         if precision.ok:
-            judged = replace(output, result=result, verdicts=kept, correction=None, robot_ok=False, deadband=None)
+            judged = replace(output, result=result, verdicts=kept, correction=None, robot_ok=False, deadband=None,
+                             motion_hold=None)
             judged = self._judge(judged, target)
         else:
             judged = self._finish(Verdict.NOT_FOUND, f"not tracked: {precision.reason}",
@@ -502,8 +509,8 @@ class TrackingPipeline:
             stats.predicted += output.predicted is not None
             if output.held:
                 stats.held += 1
-                # a correction held for being stale never reached the deadband's own test
-                stats.stale += output.deadband is None
+                stats.stale += output.motion_hold is MotionHold.CORRECTION
+                stats.unsettled += output.motion_hold is MotionHold.MOTION
 
     def _finish(self, name, text, verdicts, received_time, acquired_time, t0, result=None) -> TrackingOutput:
         return TrackingOutput(result=result, status_name=name, status_text=text, pose=None, correction=None,
@@ -565,12 +572,9 @@ class TrackingPipeline:
         if not age_verdict.ok:
             return _status(output, Verdict.IMAGE_AGE, f"tracked; {tracked}; {corr_text} refused: {age_verdict.reason}")
         motion = self.motion.state(output.acquired_time)
-        if motion.stale:
-            since = motion.since_correction_s
-            assert since is not None   # stale: a correction went out
-            verdict = GateVerdict(Gate.DEADBAND, False, f"measured before the last correction acted: image acquired "
-                                                     f"{abs(since) * 1e3:.0f} ms {'before' if since <= 0 else 'after'} "
-                                                     f"it went out (settle {self.motion.settle_s * 1e3:.0f} ms)")
+        output.motion_hold = motion.hold
+        if output.motion_hold is not None:
+            verdict = GateVerdict(Gate.DEADBAND, False, _motion_hold_reason(motion, self.motion.settle_s))
         else:
             output.deadband = self.deadband.check(correction, output.acting_covariance)
             verdict = output.deadband.gate()
@@ -589,6 +593,17 @@ class TrackingPipeline:
             return GateVerdict(Gate.IMAGE_AGE, False,
                                f"image time {-age * 1e3:.0f} ms in the future: clocks out of step")
         return GateVerdict(Gate.IMAGE_AGE, True)
+
+def _motion_hold_reason(motion: MotionState, settle_s: float) -> str:
+    """The deadband gate's reason for a correction held by the robot's motion (`motion.hold` set)."""
+    if motion.hold is MotionHold.CORRECTION:
+        since, event = motion.since_correction_s, "it went out"
+    else:
+        since, event = motion.since_motion_s, "the robot's last position change"
+    assert since is not None   # held: that correction or motion report happened
+    return (f"{motion.hold}: image acquired {abs(since) * 1e3:.0f} ms {'before' if since <= 0 else 'after'} "
+            f"{event} (settle {settle_s * 1e3:.0f} ms)")
+
 
 def _status(output: TrackingOutput, name: Verdict, text: str) -> TrackingOutput:
     output.status_name, output.status_text = name, text

@@ -16,8 +16,12 @@ end tells `RobotMotion`:
 Each correction sent and each motion reported starts a new *epoch*. For an image acquired at t
 (`state(t)`): it is *stale* when acquired no later than `settle_s` after the last correction went
 out (it shows the frame before that correction acted: a correction from it would move the robot a
-second time); the frame is *moving* when the image was acquired no later than `settle_s` after the
-last correction or motion report, or the probe says so. Times are seconds since the epoch on the
+second time); it is *unsettled* when acquired no later than `settle_s` after the last motion
+report (whoever moved the robot: a correction, a BRP travel or MOVE_TO_TARGET, a hand on a plain
+robot: the pose it shows is no longer where the robot holds the frame); `MotionState.hold` says
+which of the two keeps a correction from it from the robot. The frame is *moving* when the image was
+acquired no later than `settle_s` after the last correction or motion report, or the probe says so
+(the fusion and the prediction read `stale` and `moving` only). Times are seconds since the epoch on the
 acquisition clock (the image timestamps and this host's clock: the image-age gate already asks
 them to agree). Thread-safe: the robot link reports from its own threads.
 """
@@ -45,6 +49,13 @@ class MotionEvent(StrEnum):
     MOVING = "robot moving"
 
 
+class MotionHold(StrEnum):
+    """Why a correction measured on an image may not go to the robot: the image shows the frame
+    where the robot no longer holds it."""
+    CORRECTION = "measured before the last correction acted"
+    MOTION = "measured before the robot's reported motion settled"
+
+
 @dataclass(frozen=True)
 class MotionState:
     """The robot's motion as seen by one image: the `epoch` (corrections sent and motions reported
@@ -58,6 +69,15 @@ class MotionState:
     latency_s: float | None
     since_correction_s: float | None = None   # image time after (−: before) the last correction went out
     correction_epoch: int = 0                 # the epoch the last correction sent began
+    unsettled: bool = False                   # acquired no later than settle_s after the last motion report
+    since_motion_s: float | None = None       # image time after (−: before) the last motion report
+
+    @property
+    def hold(self) -> MotionHold | None:
+        """Why a correction from this image is held (the last correction's own effect first), or None."""
+        if self.stale:
+            return MotionHold.CORRECTION
+        return MotionHold.MOTION if self.unsettled else None
 
 
 class RobotMotion:
@@ -73,6 +93,7 @@ class RobotMotion:
         self._corrected_at: float | None = None
         self._correction_epoch = 0
         self._moved_at: float | None = None
+        self._reported_at: float | None = None   # the last position report that was a motion
         self._position: np.ndarray | None = None
         self._latencies: deque = deque(maxlen=16)
 
@@ -98,7 +119,7 @@ class RobotMotion:
                 return False
             self._epoch += 1
             self._event = MotionEvent.MOVED
-            self._moved_at = now
+            self._moved_at = self._reported_at = now
             return True
 
     @property
@@ -114,9 +135,12 @@ class RobotMotion:
             if moving_now and self._event is not MotionEvent.MOVING:
                 self._epoch += 1
                 self._event = MotionEvent.MOVING
-            corrected, moved = self._corrected_at, self._moved_at
+            corrected, moved, reported = self._corrected_at, self._moved_at, self._reported_at
             since = None if corrected is None else float(acquired_time) - corrected
             stale = since is not None and since <= self.settle_s
+            since_motion = None if reported is None else float(acquired_time) - reported
+            unsettled = since_motion is not None and since_motion <= self.settle_s
             moving = moving_now or (moved is not None and acquired_time <= moved + self.settle_s)
             latency = float(np.median(self._latencies)) if self._latencies else None
-            return MotionState(self._epoch, self._event, stale, moving, latency, since, self._correction_epoch)
+            return MotionState(self._epoch, self._event, stale, moving, latency, since, self._correction_epoch,
+                               unsettled, since_motion)
