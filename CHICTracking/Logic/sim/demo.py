@@ -43,6 +43,7 @@ from ..igtl.tracking_server import TrackingServer
 from ..igtl.transport import IGTLClient
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
 from ..tracking.robot_accuracy import AccuracySample, AccuracySummary, summarize
+from ..tracking.robot_motion import MotionHold
 from ..tracking.status import Verdict
 from .robot_sim import RobotSim, RobotSimConfig
 from .scanner_sim import ScannerSim
@@ -83,6 +84,7 @@ class LoopHold(StrEnum):
     """Why the deadband (``tracking.deadband``) held a correction: the `why` of its `FrameFate`."""
     WITHIN_TOLERANCE = "within tolerance"            # nothing to correct
     NOT_SETTLED = "last correction not acted"       # imaged before the last correction acted
+    ROBOT_MOVED = "robot motion not settled"        # imaged before the robot's reported motion settled
 
 
 @dataclass(frozen=True)
@@ -102,7 +104,9 @@ def frame_fate(output, verdict: RobotVerdict, sends: str) -> FrameFate:
     if verdict.ok:
         return FrameFate(Outcome.SENT, sends)
     if output.held:
-        return FrameFate(Outcome.HELD, LoopHold.NOT_SETTLED if output.deadband is None else LoopHold.WITHIN_TOLERANCE)
+        holds = {MotionHold.CORRECTION: LoopHold.NOT_SETTLED, MotionHold.MOTION: LoopHold.ROBOT_MOVED}
+        hold = output.motion_hold
+        return FrameFate(Outcome.HELD, LoopHold.WITHIN_TOLERANCE if hold is None else holds[hold])
     if output.status_name != Verdict.OK:
         return FrameFate(Outcome.REFUSED, output.status_name)
     if not output.robot_ok:   # tracked, but no correction: no TargetToScanner yet
