@@ -101,9 +101,11 @@ def test_nothing_that_moves_the_robot_goes_out_before_the_operators_approval(ses
         view = loop.link.view()
         assert view.awaiting == "MOVE_TO_TARGET" and view.target_ras is not None and view.pace == "operator"
         heard = len(loop.received("CHICStatus"))
-        loop.frames(1)   # a slice tracked now: every tracking gate passes, the robot side holds it
-        assert [s.status_string for s in loop.received("CHICStatus")[heard:]
-                if "awaiting operator: MOVE_TO_TARGET" in s.status_string and s.code == 13]
+        # a slice tracked once the robot's travel settled (before, the loop holds it: HELD): every
+        # tracking gate passes, the robot side holds it
+        assert loop.frames_until(lambda: [s.status_string for s in loop.received("CHICStatus")[heard:]
+                                          if "awaiting operator: MOVE_TO_TARGET" in s.status_string
+                                          and s.code == 13], frames=1)
 
         operator_says(loop, operator, "MOVE_TO_TARGET", code=1)
         assert loop.frames_until(lambda: loop.link.stats.npos_acked >= 2)
