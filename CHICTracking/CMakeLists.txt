@@ -96,6 +96,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/mrml/__init__.py
   Logic/mrml/accuracy.py
   Logic/mrml/brp_link.py
+  Logic/mrml/chart_nodes.py
   Logic/mrml/connections.py
   Logic/mrml/correction_owner.py
   Logic/mrml/display.py

@@ -15,10 +15,9 @@ import collections
 import math
 
 import slicer
-import vtk
 
 from ..tracking.robot_accuracy import ACCURACY_COLUMNS, AccuracySample, sample_record, table_cells
-from .volume import node_named
+from .chart_nodes import ChartTitles, add_row, clear_rows, column_table, in_scene, series_chart, show_chart
 
 TABLE_NAME = "CHICRobotAccuracy"
 CHART_NAME = "CHICRobotAccuracy plot"
@@ -34,10 +33,24 @@ SERIES = (
 MAX_ROWS = 1000
 
 
+TITLES = ChartTitles("CHIC robot accuracy: requested against reached", "move", "distance (mm)")
+
+
 def _cell(name: str, value):
     if name in TEXT_COLUMNS:
         return "" if value is None else str(value)
     return math.nan if value is None else float(value)
+
+
+def _row(cells: dict) -> dict:
+    """A sample's cells as the table's columns hold them (text, or a double: NaN where unknown)."""
+    return {name: _cell(name, cells[name]) for name in COLUMNS}
+
+
+def _style(series, column: str) -> None:
+    """A line plot's x is the row: the sample's number."""
+    series.SetPlotType(slicer.vtkMRMLPlotSeriesNode.PlotTypeLine)
+    series.SetMarkerStyle(slicer.vtkMRMLPlotSeriesNode.MarkerStyleCircle)
 
 
 class AccuracyTable:
@@ -53,40 +66,19 @@ class AccuracyTable:
 
     @property
     def tableNode(self):
-        if self._table is None or self.scene.GetNodeByID(self._table.GetID()) is None:
-            self._table = node_named(self.scene, TABLE_NAME, "vtkMRMLTableNode")
-            table = self._table.GetTable()
-            table.Initialize()
-            for name in COLUMNS:
-                array = vtk.vtkStringArray() if name in TEXT_COLUMNS else vtk.vtkDoubleArray()
-                array.SetName(name)
-                table.AddColumn(array)
+        if not in_scene(self.scene, self._table):
+            self._table = column_table(self.scene, TABLE_NAME, COLUMNS, TEXT_COLUMNS)
             for cells in self._rows:
-                self._insert(table, cells)
+                add_row(self._table, _row(cells), COLUMNS, self.max_rows)
             self._chart = None
         return self._table
 
     @property
     def chartNode(self):
         table = self.tableNode
-        if self._chart is not None and self.scene.GetNodeByID(self._chart.GetID()) is not None:
-            return self._chart
-        chart = node_named(self.scene, CHART_NAME, "vtkMRMLPlotChartNode")
-        chart.RemoveAllPlotSeriesNodeIDs()
-        for column, name, colour in SERIES:
-            series = node_named(self.scene, name, "vtkMRMLPlotSeriesNode")
-            series.SetAndObserveTableNodeID(table.GetID())
-            series.SetYColumnName(column)
-            # a line plot's x is the row: the sample's number
-            series.SetPlotType(slicer.vtkMRMLPlotSeriesNode.PlotTypeLine)
-            series.SetMarkerStyle(slicer.vtkMRMLPlotSeriesNode.MarkerStyleCircle)
-            series.SetColor(*colour)
-            chart.AddAndObservePlotSeriesNodeID(series.GetID())
-        chart.SetTitle("CHIC robot accuracy: requested against reached")
-        chart.SetXAxisTitle("move")
-        chart.SetYAxisTitle("distance (mm)")
-        self._chart = chart
-        return chart
+        if not in_scene(self.scene, self._chart):
+            self._chart = series_chart(self.scene, CHART_NAME, table, SERIES, TITLES, _style)
+        return self._chart
 
     @property
     def rowCount(self) -> int:
@@ -99,12 +91,7 @@ class AccuracyTable:
         _ = self.chartNode   # the series exist from the first row, so the chart can be shown at once
         cells = table_cells({"session_id": session_id, **sample_record(sample)})
         self._rows.append(cells)
-        table = node.GetTable()
-        self._insert(table, cells)
-        while table.GetNumberOfRows() > self.max_rows:
-            table.RemoveRow(0)
-        table.Modified()
-        node.Modified()
+        add_row(node, _row(cells), COLUMNS, self.max_rows)
 
     def replace(self, samples, session_id: int | None = None) -> None:
         """Exactly the rows of `samples` (the last `max_rows`)."""
@@ -112,29 +99,12 @@ class AccuracyTable:
         for sample in samples:
             self.append(sample, session_id)
 
-    @staticmethod
-    def _insert(table, cells: dict) -> None:
-        for name in COLUMNS:
-            table.GetColumnByName(name).InsertNextValue(_cell(name, cells[name]))
-
     def clear(self) -> None:
         """Empty the table (the nodes stay)."""
         self._rows.clear()
-        node = self._table
-        if node is None:
-            return
-        table = node.GetTable()
-        for name in COLUMNS:
-            table.GetColumnByName(name).SetNumberOfValues(0)
-        table.Modified()
-        node.Modified()
+        clear_rows(self._table, COLUMNS)
 
     def show(self) -> bool:
         """Show the chart in the layout's plot view; False without a Slicer application (no Plots
         module): the nodes are there all the same."""
-        chart = self.chartNode
-        plots = getattr(getattr(slicer, "modules", None), "plots", None)
-        if plots is None:
-            return False
-        plots.logic().ShowChartInLayout(chart)
-        return True
+        return show_chart(self.chartNode)

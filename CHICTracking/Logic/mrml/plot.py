@@ -17,10 +17,9 @@ from __future__ import annotations
 from typing import Any
 
 import slicer
-import vtk
 
 from ..core.direction_rule import direction_defined
-from .volume import node_named
+from .chart_nodes import ChartTitles, add_row, clear_rows, column_table, in_scene, series_chart, show_chart
 
 TABLE_NAME = "CHICTracking plot data"
 CHART_NAME = "CHICTracking plot"   # the session table is "CHICTracking session"
@@ -42,6 +41,18 @@ SERIES = SERIES + FUSED_SERIES
 COLUMNS = (TIME_COLUMN,) + tuple(column for column, _, _ in SERIES)
 
 
+TITLES = ChartTitles("CHIC Tracking session", "time (s)", "mm, degrees")
+
+
+def _style(series, column: str) -> None:
+    """Each quantity against time, a line without markers; the fused pose's dashed."""
+    series.SetXColumnName(TIME_COLUMN)
+    series.SetPlotType(slicer.vtkMRMLPlotSeriesNode.PlotTypeScatter)
+    series.SetMarkerStyle(slicer.vtkMRMLPlotSeriesNode.MarkerStyleNone)
+    if column.startswith(FUSED_PREFIX):
+        series.SetLineStyle(slicer.vtkMRMLPlotSeriesNode.LineStyleDash)
+
+
 def _fused_values(entry) -> dict:
     """The fused pose's columns of a row: its thesis parameters, NaN where nothing was fused."""
     fused = getattr(entry, "fused_thesis", None)
@@ -61,40 +72,17 @@ class SessionPlot:
 
     @property
     def tableNode(self):
-        if self._table is None or self.scene.GetNodeByID(self._table.GetID()) is None:
-            self._table = node_named(self.scene, TABLE_NAME, "vtkMRMLTableNode")
-            table = self._table.GetTable()
-            table.Initialize()
-            for name in COLUMNS:
-                array = vtk.vtkDoubleArray()
-                array.SetName(name)
-                table.AddColumn(array)
+        if not in_scene(self.scene, self._table):
+            self._table = column_table(self.scene, TABLE_NAME, COLUMNS)
             self._chart, self._start_s = None, None
         return self._table
 
     @property
     def chartNode(self):
         table = self.tableNode
-        if self._chart is not None and self.scene.GetNodeByID(self._chart.GetID()) is not None:
-            return self._chart
-        chart = node_named(self.scene, CHART_NAME, "vtkMRMLPlotChartNode")
-        chart.RemoveAllPlotSeriesNodeIDs()
-        for column, name, colour in SERIES:
-            series = node_named(self.scene, name, "vtkMRMLPlotSeriesNode")
-            series.SetAndObserveTableNodeID(table.GetID())
-            series.SetXColumnName(TIME_COLUMN)
-            series.SetYColumnName(column)
-            series.SetPlotType(slicer.vtkMRMLPlotSeriesNode.PlotTypeScatter)
-            series.SetMarkerStyle(slicer.vtkMRMLPlotSeriesNode.MarkerStyleNone)
-            series.SetColor(*colour)
-            if column.startswith(FUSED_PREFIX):
-                series.SetLineStyle(slicer.vtkMRMLPlotSeriesNode.LineStyleDash)
-            chart.AddAndObservePlotSeriesNodeID(series.GetID())
-        chart.SetTitle("CHIC Tracking session")
-        chart.SetXAxisTitle("time (s)")
-        chart.SetYAxisTitle("mm, degrees")
-        self._chart = chart
-        return chart
+        if not in_scene(self.scene, self._chart):
+            self._chart = series_chart(self.scene, CHART_NAME, table, SERIES, TITLES, _style)
+        return self._chart
 
     @property
     def rowCount(self) -> int:
@@ -116,13 +104,7 @@ class SessionPlot:
                   "elevation_deg": thesis.elevation_deg, "direction_deg": direction,
                   "twist_deg": thesis.twist_deg, "correction_mm": entry.correction_distance_mm,
                   "correction_deg": entry.correction_angle_deg, **_fused_values(entry)}
-        table = node.GetTable()
-        for name in COLUMNS:
-            table.GetColumnByName(name).InsertNextValue(float(values[name]))
-        while table.GetNumberOfRows() > self.max_rows:
-            table.RemoveRow(0)
-        table.Modified()
-        node.Modified()
+        add_row(node, {name: float(values[name]) for name in COLUMNS}, COLUMNS, self.max_rows)
 
     def replace(self, entries) -> None:
         """Plot exactly the accepted rows of `entries` (the last `max_rows`)."""
@@ -133,21 +115,8 @@ class SessionPlot:
     def clear(self) -> None:
         """Empty the table (the nodes stay, the chart stays shown)."""
         self._start_s = None
-        node = self._table
-        if node is None:
-            return
-        table = node.GetTable()
-        for name in COLUMNS:
-            table.GetColumnByName(name).SetNumberOfValues(0)
-        table.Modified()
-        node.Modified()
+        clear_rows(self._table, COLUMNS)
 
     def show(self) -> bool:
-        """Show the chart in the layout's plot view (switching to a layout with one if needed).
-        False when there is no Slicer application (no Plots module): the nodes are there all the same."""
-        chart = self.chartNode
-        plots = getattr(getattr(slicer, "modules", None), "plots", None)
-        if plots is None:
-            return False
-        plots.logic().ShowChartInLayout(chart)
-        return True
+        """Show the chart in the layout's plot view; False without a Slicer application."""
+        return show_chart(self.chartNode)
