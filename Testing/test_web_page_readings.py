@@ -3,6 +3,7 @@ chromium-driver through Selenium, as test_web_supervision): the time plots on th
 acquisition time, a burst of DICOM images (one acquisition time) drawn as a column of points and
 not as a vertical line; the direction and its error shown as undefined ("—") where the elevation is
 within 2σ of 0, and left out of its plot; the gates labelled from one table (no "robot robot")."""
+import contextlib
 import datetime as dt
 import re
 import time
@@ -142,9 +143,10 @@ def test_plots_on_acquisition_time_a_burst_as_points_and_no_direction_near_zero_
         web.stop()
 
 
-def test_the_gates_are_labelled_from_one_table(browser):
-    """serve with a plain robot: every gate's row says what the gate is, once ("robot link", not
-    "robot robot"), and the page's labels come from GATE_LABELS."""
+@contextlib.contextmanager
+def _plain_robot_session(browser):
+    """serve with a plain robot-sim, followed by the page the browser shows; yields the demo's poses,
+    the robot, the server (its target taken), the page's feed and a connected client."""
     poses = demo_poses(GEOMETRY)
     robot = RobotSim(poses.start, port=0)
     robot.start()
@@ -160,17 +162,24 @@ def test_the_gates_are_labelled_from_one_table(browser):
         client.connect("127.0.0.1", server.port)
         client.send(TransformMessage(poses.target, device_name="TargetToScanner"))
         assert wait_for(lambda: server.pipeline.target is not None, 10)
+        yield poses, robot, server, feed, client
+    finally:
+        client.close()
+        server.stop(flush_s=0.2)
+        web.stop()
+        robot.stop()
+
+
+def test_the_gates_are_labelled_from_one_table(browser):
+    """serve with a plain robot: every gate's row says what the gate is, once ("robot link", not
+    "robot robot"), and the page's labels come from GATE_LABELS."""
+    with _plain_robot_session(browser) as (poses, robot, server, feed, client):
         image = simulate_slice(MODEL, poses.start, GEOMETRY, SimulationOptions(), np.random.default_rng(3))
         client.send(image_message_from_slice(image, device_name="Slice", timestamp=time.time()))
         assert wait_for(lambda: feed.frame == 1, 30)
         rows = lambda: browser.execute_script(  # noqa: E731
             "return [...document.querySelectorAll('#gates tr')].map(r => [r.dataset.gate, r.cells[1].textContent])")
         assert wait_for(lambda: len(rows()) == 7, 10), rows()
-    finally:
-        client.close()
-        server.stop(flush_s=0.2)
-        web.stop()
-        robot.stop()
     names = [name for name, _ in rows()]
     assert names == ["registration", "quality", "target", "step", "image_age", "deadband", "robot"]
     assert rows() == [[name, GATE_LABELS[name]] for name in names]
@@ -185,22 +194,8 @@ def test_the_robot_accuracy_table_shows_the_feeds_last_moves(browser):
     """serve with a plain robot-sim: a slice off the target sends a correction, the robot moves, and
     a slice of where it went (acquired after it said it was done) completes the move's sample; the
     page's "Robot accuracy" rows are the feed's, newest first."""
-    poses = demo_poses(GEOMETRY)
-    robot = RobotSim(poses.start, port=0)
-    robot.start()
-    server = TrackingServer(TrackingPipeline(), port=0, robot=RobotLinkSpec("plain", "127.0.0.1", robot.port))
-    feed = SupervisionFeed(MODEL)
-    follow_tracking_server(feed, server)
-    web = SupervisionServer(feed, port=0)
-    web.start()
-    server.start()
-    client = IGTLClient(queue_size=64)
     rng = np.random.default_rng(5)
-    try:
-        browser.get(web.url)
-        client.connect("127.0.0.1", server.port)
-        client.send(TransformMessage(poses.target, device_name="TargetToScanner"))
-        assert wait_for(lambda: server.pipeline.target is not None, 10)
+    with _plain_robot_session(browser) as (poses, robot, server, feed, client):
         for _ in range(6):   # each slice where the robot is now, once the one before was tracked
             frame = feed.frame
             image = simulate_slice(MODEL, robot.pose, GEOMETRY, SimulationOptions(), rng)
@@ -218,9 +213,4 @@ def test_the_robot_accuracy_table_shows_the_feeds_last_moves(browser):
             "tracked_mm", "tracked_deg", "tracked_target_mm", "reported_mm", "reported_deg", "predicted_mm"))]
             for r in reversed(records)]
         assert wait_for(lambda: rows() == expected, 10), (rows(), expected)
-    finally:
-        client.close()
-        server.stop(flush_s=0.2)
-        web.stop()
-        robot.stop()
     assert records[0]["move"] == "correction" and records[0]["reported_mm"] is not None

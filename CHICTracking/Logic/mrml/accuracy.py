@@ -17,7 +17,7 @@ import math
 import slicer
 
 from ..tracking.robot_accuracy import ACCURACY_COLUMNS, AccuracySample, sample_record, table_cells
-from .chart_nodes import ChartTitles, add_row, clear_rows, column_table, in_scene, series_chart, show_chart
+from .chart_nodes import ChartedTable, ChartLayout, ChartTitles, add_row
 
 TABLE_NAME = "CHICRobotAccuracy"
 CHART_NAME = "CHICRobotAccuracy plot"
@@ -53,45 +53,28 @@ def _style(series, column: str) -> None:
     series.SetMarkerStyle(slicer.vtkMRMLPlotSeriesNode.MarkerStyleCircle)
 
 
-class AccuracyTable:
+LAYOUT = ChartLayout(TABLE_NAME, CHART_NAME, COLUMNS, SERIES, TITLES, _style, TEXT_COLUMNS)
+
+
+class AccuracyTable(ChartedTable):
     """The accuracy table and its chart on `scene` (module docstring)."""
 
     def __init__(self, scene, max_rows: int = MAX_ROWS):
-        self.scene = scene
-        self.max_rows = int(max_rows)
-        self._table: slicer.vtkMRMLTableNode | None = None
-        self._chart: slicer.vtkMRMLPlotChartNode | None = None
         # the rows shown, kept so that a table made again after the scene was closed shows them too
-        self._rows: collections.deque[dict] = collections.deque(maxlen=self.max_rows)
+        self._rows: collections.deque[dict] = collections.deque(maxlen=int(max_rows))
+        super().__init__(scene, LAYOUT, max_rows)
 
-    @property
-    def tableNode(self):
-        if not in_scene(self.scene, self._table):
-            self._table = column_table(self.scene, TABLE_NAME, COLUMNS, TEXT_COLUMNS)
-            for cells in self._rows:
-                add_row(self._table, _row(cells), COLUMNS, self.max_rows)
-            self._chart = None
-        return self._table
-
-    @property
-    def chartNode(self):
-        table = self.tableNode
-        if not in_scene(self.scene, self._chart):
-            self._chart = series_chart(self.scene, CHART_NAME, table, SERIES, TITLES, _style)
-        return self._chart
-
-    @property
-    def rowCount(self) -> int:
-        return 0 if self._table is None else self._table.GetTable().GetNumberOfRows()
+    def _made(self) -> None:
+        for cells in self._rows:
+            add_row(self._table, _row(cells), COLUMNS, self.max_rows)
 
     def append(self, sample: AccuracySample, session_id: int | None = None) -> None:
         """One row for `sample` (of tracking database session `session_id`, None: none); the oldest
         goes beyond `max_rows`."""
-        node = self.tableNode
-        _ = self.chartNode   # the series exist from the first row, so the chart can be shown at once
         cells = table_cells({"session_id": session_id, **sample_record(sample)})
+        _ = self.tableNode   # made again (with the rows kept) before this row joins them
         self._rows.append(cells)
-        add_row(node, _row(cells), COLUMNS, self.max_rows)
+        self._add(_row(cells))
 
     def replace(self, samples, session_id: int | None = None) -> None:
         """Exactly the rows of `samples` (the last `max_rows`)."""
@@ -102,9 +85,4 @@ class AccuracyTable:
     def clear(self) -> None:
         """Empty the table (the nodes stay)."""
         self._rows.clear()
-        clear_rows(self._table, COLUMNS)
-
-    def show(self) -> bool:
-        """Show the chart in the layout's plot view; False without a Slicer application (no Plots
-        module): the nodes are there all the same."""
-        return show_chart(self.chartNode)
+        super().clear()

@@ -14,12 +14,10 @@ there (the application); headless, the nodes alone are kept.
 """
 from __future__ import annotations
 
-from typing import Any
-
 import slicer
 
 from ..core.direction_rule import direction_defined
-from .chart_nodes import ChartTitles, add_row, clear_rows, column_table, in_scene, series_chart, show_chart
+from .chart_nodes import ChartedTable, ChartLayout, ChartTitles
 
 TABLE_NAME = "CHICTracking plot data"
 CHART_NAME = "CHICTracking plot"   # the session table is "CHICTracking session"
@@ -53,6 +51,9 @@ def _style(series, column: str) -> None:
         series.SetLineStyle(slicer.vtkMRMLPlotSeriesNode.LineStyleDash)
 
 
+LAYOUT = ChartLayout(TABLE_NAME, CHART_NAME, COLUMNS, SERIES, TITLES, _style)
+
+
 def _fused_values(entry) -> dict:
     """The fused pose's columns of a row: its thesis parameters, NaN where nothing was fused."""
     fused = getattr(entry, "fused_thesis", None)
@@ -60,41 +61,22 @@ def _fused_values(entry) -> dict:
             for column, _, _ in FUSED_SERIES}
 
 
-class SessionPlot:
+class SessionPlot(ChartedTable):
     """The plot's table, series and chart on `scene` (created on demand, found again by name)."""
 
     def __init__(self, scene, max_rows: int = MAX_ROWS):
-        self.scene = scene
-        self.max_rows = int(max_rows)
-        self._table: Any = None   # vtkMRMLTableNode, vtkMRMLPlotChartNode (VTK has no type information)
-        self._chart: Any = None
-        self._start_s = None   # time of the first row plotted (s since the epoch)
+        self._start_s: float | None = None   # time of the first row plotted (s since the epoch)
+        super().__init__(scene, LAYOUT, max_rows)
 
-    @property
-    def tableNode(self):
-        if not in_scene(self.scene, self._table):
-            self._table = column_table(self.scene, TABLE_NAME, COLUMNS)
-            self._chart, self._start_s = None, None
-        return self._table
-
-    @property
-    def chartNode(self):
-        table = self.tableNode
-        if not in_scene(self.scene, self._chart):
-            self._chart = series_chart(self.scene, CHART_NAME, table, SERIES, TITLES, _style)
-        return self._chart
-
-    @property
-    def rowCount(self) -> int:
-        return 0 if self._table is None else self._table.GetTable().GetNumberOfRows()
+    def _made(self) -> None:
+        self._start_s = None
 
     def append(self, entry) -> None:
         """Plot one session row (`session.SessionEntry`) if its pose was accepted; the oldest row
         goes beyond `max_rows`."""
         if not entry.ok or entry.thesis is None:
             return
-        node = self.tableNode
-        _ = self.chartNode   # the series exist from the first row, so the chart can be shown at once
+        _ = self.tableNode   # made again if the scene lost it: time starts again
         if self._start_s is None:
             self._start_s = entry.time_s
         thesis = entry.thesis
@@ -104,7 +86,7 @@ class SessionPlot:
                   "elevation_deg": thesis.elevation_deg, "direction_deg": direction,
                   "twist_deg": thesis.twist_deg, "correction_mm": entry.correction_distance_mm,
                   "correction_deg": entry.correction_angle_deg, **_fused_values(entry)}
-        add_row(node, {name: float(values[name]) for name in COLUMNS}, COLUMNS, self.max_rows)
+        self._add({name: float(values[name]) for name in COLUMNS})
 
     def replace(self, entries) -> None:
         """Plot exactly the accepted rows of `entries` (the last `max_rows`)."""
@@ -115,8 +97,4 @@ class SessionPlot:
     def clear(self) -> None:
         """Empty the table (the nodes stay, the chart stays shown)."""
         self._start_s = None
-        clear_rows(self._table, COLUMNS)
-
-    def show(self) -> bool:
-        """Show the chart in the layout's plot view; False without a Slicer application."""
-        return show_chart(self.chartNode)
+        super().clear()
