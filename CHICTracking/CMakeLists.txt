@@ -67,12 +67,14 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/dicom/batch_writer.py
   Logic/dicom/database.py
   Logic/dicom/folder_watcher.py
+  Logic/dicom/history_queries.py
   Logic/dicom/intake.py
   Logic/dicom/memory_budget.py
   Logic/dicom/peer_policy.py
   Logic/dicom/publish.py
   Logic/dicom/replay.py
   Logic/dicom/result_record.py
+  Logic/dicom/schema.py
   Logic/dicom/serve_record.py
   Logic/dicom/server.py
   Logic/dicom/tls.py

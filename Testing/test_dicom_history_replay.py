@@ -18,7 +18,7 @@ from CHICTracking.Logic.cli import dicom as dicom_commands
 from CHICTracking.Logic.core.image_io import slices_from_dataset
 from CHICTracking.Logic.core.target_error import PointFrame, TargetPoint
 from CHICTracking.Logic.dicom import replay
-from CHICTracking.Logic.dicom.database import load_session_poses
+from CHICTracking.Logic.dicom.history_queries import load_session_poses
 from CHICTracking.Logic.igtl.messages import slice_from_image_message
 from CHICTracking.Logic.igtl.tracking_server import TrackingServer
 from CHICTracking.Logic.igtl.transport import IGTLServer

@@ -22,7 +22,9 @@ from pynetdicom import AE
 from support import WAIT_S, chic_listening, chic_track, stop
 
 from CHICTracking.Logic.bench.dicom_intake import dcmtk_tool, simulated_slices, write_series
-from CHICTracking.Logic.dicom.database import REFUSAL_FIELDS, TrackingDB, connect
+from CHICTracking.Logic.dicom.database import TrackingDB
+from CHICTracking.Logic.dicom.history_queries import REFUSAL_FIELDS
+from CHICTracking.Logic.dicom.schema import connect
 from CHICTracking.Logic.dicom.server import DicomServer
 from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipeline
 

@@ -23,9 +23,11 @@ from CHICTracking.Logic.core.crlb import pose_crlb
 from CHICTracking.Logic.core.image_io import slices_from_dataset
 from CHICTracking.Logic.core.thesis_parameters import thesis_parameters, wrap_deg
 from CHICTracking.Logic.dicom import intake as dicom_intake
-from CHICTracking.Logic.dicom.database import TrackingDB, connect, history_rows
+from CHICTracking.Logic.dicom.database import TrackingDB
 from CHICTracking.Logic.dicom.folder_watcher import FolderWatcher
+from CHICTracking.Logic.dicom.history_queries import history_rows
 from CHICTracking.Logic.dicom.intake import Intake
+from CHICTracking.Logic.dicom.schema import connect
 from CHICTracking.Logic.dicom.server import DicomServer
 from CHICTracking.Logic.tracking.pipeline import PipelineConfig, TrackingPipeline
 

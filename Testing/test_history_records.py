@@ -19,7 +19,7 @@ from CHICTracking.Logic.bench.dicom_intake import simulated_slices
 from CHICTracking.Logic.core.image_io import write_dicom_series
 from CHICTracking.Logic.core.thesis_parameters import STANDARD_ERROR_KEYS
 from CHICTracking.Logic.core.transforms import pose_difference
-from CHICTracking.Logic.dicom.database import HISTORY_FIELDS
+from CHICTracking.Logic.dicom.history_queries import HISTORY_FIELDS
 from CHICTracking.Logic.igtl.messages import image_message_from_slice
 from CHICTracking.Logic.sim.streams import unrelated_slices
 

@@ -134,7 +134,7 @@ def test_the_layer_checker_catches_each_kind_of_violation():
             from CHICTracking.Widget import widget
             """),
         "tracking/bad.py": "from .. import mrml\n",
-        "mrml/ok.py": "import vtk\nimport slicer\nfrom ..dicom.database import connect\nfrom . import volume\n",
+        "mrml/ok.py": "import vtk\nimport slicer\nfrom ..dicom.schema import connect\nfrom . import volume\n",
         "cli/ok.py": "import argparse\nfrom ..bench.accuracy import run_bench\n",
     }
     found = layer_violations(bad)
@@ -235,5 +235,5 @@ def test_every_error_the_logic_defines_has_one_base():
             if issubclass(cls, BaseException) and cls.__module__ == module.__name__:
                 defined[f"{module.__name__}.{name}"] = cls
     assert {"CHICTracking.Logic.core.errors.ImageError", "CHICTracking.Logic.igtl.messages.ProtocolError",
-            "CHICTracking.Logic.dicom.database.DatabaseError"} <= set(defined)
+            "CHICTracking.Logic.dicom.schema.DatabaseError"} <= set(defined)
     assert [name for name, cls in defined.items() if not issubclass(cls, CHICTrackingError)] == []

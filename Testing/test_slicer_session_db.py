@@ -14,7 +14,8 @@ import pytest
 import slicer
 
 from CHICTracking.Logic.dicom import database as tdb
-from CHICTracking.Logic.dicom.database import DatabaseError, FrameRecord, TrackingDB
+from CHICTracking.Logic.dicom.database import FrameRecord, TrackingDB
+from CHICTracking.Logic.dicom.schema import DatabaseError
 from CHICTracking.Logic.mrml.logic import CHICTrackingLogic
 from CHICTracking.Logic.mrml.volume import array_from_vtk_matrix
 

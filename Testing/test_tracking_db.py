@@ -7,14 +7,10 @@ import numpy as np
 import pytest
 
 from CHICTracking.Logic.dicom import database as tdb
-from CHICTracking.Logic.dicom.database import (
-    DatabaseError,
-    FrameRecord,
-    TrackingDB,
-    connect,
-    history_rows,
-    load_session_poses,
-)
+from CHICTracking.Logic.dicom import history_queries as queries
+from CHICTracking.Logic.dicom.database import FrameRecord, TrackingDB
+from CHICTracking.Logic.dicom.history_queries import history_rows, load_session_poses
+from CHICTracking.Logic.dicom.schema import SCHEMA_VERSION, DatabaseError, connect
 from CHICTracking.Logic.igtl.audit import AuditEvent
 
 
@@ -31,7 +27,7 @@ def test_new_database_is_wal_full_sync_current_version(tmp_path):
     conn = connect(tmp_path / "t.sqlite")
     assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     assert conn.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == tdb.SCHEMA_VERSION
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
     tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
     assert {"sessions", "images", "results", "corrections", "refusals"} <= tables
     conn.close()
@@ -81,16 +77,17 @@ def test_audit_counts_migrate_from_version_2_and_version_2_reads_as_one_each(tmp
     conn.execute("INSERT INTO audit(session_id, time, time_unix, peer, identity, action, outcome, reason)"
                  " VALUES (1, '2026-01-01T00:00:01+00:00', 1.0, '10.0.0.5:4000', '', 'connection', 'refused', 'x')")
     conn.close()
-    read = tdb.connect_readonly(path)      # read as it is: no count column, each row one event
-    assert [r["count"] for r in tdb.audit_rows(read)] == [1]
+    read = queries.connect_readonly(path)      # read as it is: no count column, each row one event
+    assert [r["count"] for r in queries.audit_rows(read)] == [1]
     read.close()
     with TrackingDB(path) as db:            # migrated to the current version
-        assert db.query("PRAGMA user_version")[0][0] == tdb.SCHEMA_VERSION
+        assert db.query("PRAGMA user_version")[0][0] == SCHEMA_VERSION
         later = AuditEvent("connection", "refused", "10.0.0.5:4001", "", "y", tdb.utc_now().unix)
         (row_id,) = db.write_audit(1, [(later, 3)])
         db.write_audit(1, [], [(row_id, 40)])
-    read = tdb.connect_readonly(path)
-    assert [(r["peer"], r["count"]) for r in tdb.audit_rows(read, 1)] == [("10.0.0.5:4000", 1), ("10.0.0.5:4001", 40)]
+    read = queries.connect_readonly(path)
+    assert ([(r["peer"], r["count"]) for r in queries.audit_rows(read, 1)]
+            == [("10.0.0.5:4000", 1), ("10.0.0.5:4001", 40)])
     read.close()
 
 
@@ -107,12 +104,12 @@ def test_target_error_columns_migrate_from_version_3(tmp_path):
     conn.execute("INSERT INTO results(image_id, ok, matrix, committed, committed_unix)"
                  " VALUES (1, 1, '[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]', '2026-01-01T00:00:02+00:00', 2.0)")
     conn.close()
-    read = tdb.connect_readonly(path)        # read as it is
+    read = queries.connect_readonly(path)        # read as it is
     (row,) = history_rows(read, 1)
     assert row["ok"] is True and row["target_error_mm"] is None and row["target_error_axes_mm"] is None
     read.close()
     with TrackingDB(path) as db:             # migrated to the current version
-        assert db.query("PRAGMA user_version")[0][0] == tdb.SCHEMA_VERSION
+        assert db.query("PRAGMA user_version")[0][0] == SCHEMA_VERSION
         columns = [r[1] for r in db.query("PRAGMA table_info(results)")]
         assert {"target_error_mm", "target_error_axes_mm"} <= set(columns)
         (image,) = _instance(db, 1, "1.2.3.2")
@@ -146,14 +143,14 @@ def test_records_migrate_from_version_4(tmp_path):
     conn.execute("INSERT INTO refusals(session_id, received, status, reason) VALUES (1, '2026-01-01T00:00:04+00:00',"
                  " 43264, 'no pixel data')")
     conn.close()
-    read = tdb.connect_readonly(path)        # read as it is
+    read = queries.connect_readonly(path)        # read as it is
     before = history_rows(read, 1)
     assert [(r["ok"], r["target_error_mm"], r["hint"], r["standard_errors"]) for r in before] == [
         (None, None, None, None), (True, 0.25, None, None)]
     read.close()
 
     with TrackingDB(path) as db:             # migrated to the current version
-        assert db.query("PRAGMA user_version")[0][0] == tdb.SCHEMA_VERSION >= 5
+        assert db.query("PRAGMA user_version")[0][0] == SCHEMA_VERSION >= 5
         assert db.query("PRAGMA foreign_keys")[0][0] == 1 and db.query("PRAGMA integrity_check")[0][0] == "ok"
         images = [r[1] for r in db.query("PRAGMA table_info(images)")]
         assert {"series_number", "series_description", "device_name"} <= set(images)
@@ -189,15 +186,15 @@ def test_accuracy_table_migrates_from_version_5(tmp_path):
     conn = connect(path, target_version=5)   # as CHICTracking of schema 5 left it
     conn.execute("INSERT INTO sessions(started, source) VALUES ('2026-01-01T00:00:00+00:00', 'serve')")
     conn.close()
-    read = tdb.connect_readonly(path)        # read as it is
-    assert tdb.accuracy_rows(read) == []
+    read = queries.connect_readonly(path)        # read as it is
+    assert queries.accuracy_rows(read) == []
     read.close()
     reached = np.eye(4)
     reached[:3, 3] = [0.3, 0.0, 0.4]
     sample = AccuracySample(1767225601.5, 1767225601.4, RobotProtocol.PLAIN, MoveKind.CORRECTION, np.eye(4),
                             reached, reported=np.eye(4))
     with TrackingDB(path) as db:             # migrated to the current version
-        assert db.query("PRAGMA user_version")[0][0] == tdb.SCHEMA_VERSION == 6
+        assert db.query("PRAGMA user_version")[0][0] == SCHEMA_VERSION == 6
         assert db.query("SELECT COUNT(*) FROM sessions")[0][0] == 1
         s2 = db.start_session("serve", "chic", "model")
         db.add_accuracy(1, [sample_record(sample)])
@@ -205,9 +202,9 @@ def test_accuracy_table_migrates_from_version_5(tmp_path):
         (row,) = db.query("SELECT time, tracked_distance_mm, reported_distance_mm, reported_target_mm FROM accuracy"
                           " WHERE session_id = 1")
         assert tuple(row) == ("2026-01-01T00:00:01.500000+00:00", pytest.approx(0.5), 0.0, None)
-    read = tdb.connect_readonly(path)
-    assert len(tdb.accuracy_rows(read)) == 2 and len(tdb.accuracy_rows(read, all_sessions=True)) == 3
-    (first,) = tdb.accuracy_rows(read, 1)
+    read = queries.connect_readonly(path)
+    assert len(queries.accuracy_rows(read)) == 2 and len(queries.accuracy_rows(read, all_sessions=True)) == 3
+    (first,) = queries.accuracy_rows(read, 1)
     read.close()
     assert first == {"session_id": 1, **sample_record(sample)}
 

@@ -380,7 +380,7 @@ class CHICTrackingWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         try:
             with slicer.util.WaitCursor():
                 rows = self.logic.loadSession(path)
-        except RuntimeError as exc:  # dicom.database.DatabaseError included: one-line reason
+        except RuntimeError as exc:  # dicom.schema.DatabaseError included: one-line reason
             slicer.util.errorDisplay(f"Could not load the session: {exc}")
             return
         self.refreshStatus()

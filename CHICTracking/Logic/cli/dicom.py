@@ -12,18 +12,18 @@
         [--device NAME] [--poses]
     chic-track bench-dicom [--images 60] [--size 160] [--rate HZ] [--no-crop] [--storescu-nagle] [--json]
 
-`history` writes one record per received image (``dicom.database.history_rows``) of a database
+`history` writes one record per received image (``dicom.history_queries.history_rows``) of a database
 `dicom-serve` or `serve --db` wrote: with ``--json`` (default) one JSON object per line; with
 ``--csv`` a header row, the matrix flattened to ``m00..m33``, ``centre_mm`` to
 ``centre_x_mm``/``centre_y_mm``, ``standard_errors`` to ``standard_error_depth_mm`` … (one column
 each, ``core.thesis_parameters.STANDARD_ERROR_KEYS``), ``crop`` to ``crop_i0..crop_j1`` and
 ``target_error_axes_mm`` to ``target_error_axis1_mm..target_error_axis3_mm``.
-``history --refusals`` lists the data sets refused on receipt instead (``dicom.database.refusal_rows``):
+``history --refusals`` lists the data sets refused on receipt instead (``dicom.history_queries.refusal_rows``):
 one line per refusal (time, sender, SOP Instance UID, C-STORE status, whole reason), or ``--json`` /
-``--csv`` of its fields. ``history --audit`` lists the audit trail instead (``dicom.database.audit_rows``):
+``--csv`` of its fields. ``history --audit`` lists the audit trail instead (``dicom.history_queries.audit_rows``):
 one line per row (time, peer, AE title or device, action, outcome, reason, and "x N" when the row
 stands for N refusals or evictions from that host within a minute), or ``--json`` / ``--csv`` of its fields.
-``history --accuracy``: requested against reached (``dicom.database.accuracy_rows``,
+``history --accuracy``: requested against reached (``dicom.history_queries.accuracy_rows``,
 ``tracking.robot_accuracy``): per session the number of moves sampled and, for tracked and reported
 against requested, tracked against reported and the robot's motion error (reported against where
 the commanded motion from its start leads), the bias (mean difference vector, mm and degrees, and
@@ -51,13 +51,12 @@ from ..core.thesis_parameters import STANDARD_ERROR_KEYS
 from ..core.transforms import pose_difference
 from ..dicom import replay as replay_module
 from ..dicom import server as server_module
-from ..dicom.database import (
+from ..dicom.history_queries import (
     AUDIT_FIELDS,
     HISTORY_FIELDS,
     REFUSAL_FIELDS,
     accuracy_rows,
     audit_rows,
-    connect,
     connect_readonly,
     history_rows,
     refusal_counts,
@@ -66,6 +65,7 @@ from ..dicom.database import (
 from ..dicom.intake import status_phrase
 from ..dicom.memory_budget import DEFAULT_BUDGET_BYTES, MIB
 from ..dicom.replay import Outcome, ReplayOptions
+from ..dicom.schema import connect
 from ..tracking.pipeline import PipelineConfig, TrackingPipeline
 from ..tracking.robot_accuracy import ACCURACY_COLUMNS, sample_from_record, summarize, table_cells
 from ..tracking.status import StatusCode

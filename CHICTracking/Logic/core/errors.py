@@ -4,7 +4,7 @@ Every error the logic raises on purpose carries a one-line reason a user can act
 catches ``CHICTrackingError`` to report any of them; the standard base each subclass also has
 (``ValueError`` for bad input, ``RuntimeError`` for a failed operation) keeps callers that catch
 those working. The subclasses of the other packages derive from the same base:
-``igtl.messages.ProtocolError``, ``dicom.database.DatabaseError``.
+``igtl.messages.ProtocolError``, ``dicom.schema.DatabaseError``.
 """
 from __future__ import annotations
 

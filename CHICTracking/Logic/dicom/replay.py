@@ -53,7 +53,8 @@ from ..igtl.image_answers import Answer, ImageAnswers
 from ..igtl.messages import TransformMessage, image_message_from_slice
 from ..igtl.transport import IGTLClient
 from ..tracking.status import StatusCode, Verdict
-from .database import DatabaseError, connect_readonly, history_rows
+from .history_queries import connect_readonly, history_rows
+from .schema import DatabaseError
 
 log = logging.getLogger(__name__)
 

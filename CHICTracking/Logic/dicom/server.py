@@ -53,12 +53,13 @@ from ..tracking.pipeline import PipelineConfig, TrackingPipeline
 from .accuracy_store import AccuracyStore
 from .admission import HostAdmission
 from .audit_store import AuditStore
-from .database import TrackingDB, connect, utc_now
+from .database import TrackingDB, utc_now
 from .folder_watcher import FolderWatcher
 from .intake import Intake, StoreStatus
 from .memory_budget import DEFAULT_BUDGET_BYTES, MIB, MemoryBudget
 from .peer_policy import AssociationPolicy
 from .publish import IGTLPublisher
+from .schema import connect
 from .tls import _AssociationServer, start_scp
 from .worker import TrackingWorker
 

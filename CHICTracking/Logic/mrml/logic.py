@@ -343,7 +343,7 @@ class CHICTrackingLogic:
         of the tracking database `dbPath`: one row per stored image, in received order, with the
         columns the live session fills (see `session.entry_from_history`). Returns the row count.
 
-        Raises `dicom.database.DatabaseError` (missing or unreadable file, unknown session) and
+        Raises `dicom.schema.DatabaseError` (missing or unreadable file, unknown session) and
         StateError during live tracking, whose rows would interleave with the stored ones; in
         both cases the session is left as it was. Poses, transforms and connections are untouched:
         this is a record to review or export, not a pose to act on.

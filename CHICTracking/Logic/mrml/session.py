@@ -26,7 +26,8 @@ import vtk
 
 from ..core.errors import PoseError
 from ..core.thesis_parameters import ThesisParameters
-from ..dicom.database import DatabaseError, connect, latest_session_id, load_session_poses
+from ..dicom.history_queries import latest_session_id, load_session_poses
+from ..dicom.schema import DatabaseError, connect
 from .volume import vtk_matrix_from_array
 
 TABLE_NAME = "CHICTracking session"
@@ -83,7 +84,7 @@ def _nan_if_none(value) -> float:
 
 
 def entry_from_history(row: dict) -> SessionEntry:
-    """One `dicom.database.history_rows` record as a session row, with the live session's meaning.
+    """One `dicom.history_queries.history_rows` record as a session row, with the live session's meaning.
 
     `time_s` is the image's acquisition time, else its receipt time (seconds since the epoch).
     `ok` means what it means live: the pose passed registration *and* the quality gates. The
@@ -141,7 +142,7 @@ def entry_from_result(result, correction=None) -> SessionEntry:
 def read_session_entries(db_path, session_id: int | None = None) -> list[SessionEntry]:
     """The rows of one stored session (default: the latest), in received order.
 
-    Every failure is a `dicom.database.DatabaseError` with a one-line reason naming the file: no such
+    Every failure is a `dicom.schema.DatabaseError` with a one-line reason naming the file: no such
     file, not a tracking database, no session recorded, unknown session id, unreadable record.
     An existing session without images gives an empty list.
     """
