@@ -2,6 +2,7 @@
 a gate refusal, a robot that disconnects mid-move. Real registration of simulated slices; the
 scanner simulator images the fiducial where the robot put it."""
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -9,9 +10,11 @@ from support import wait_for
 from support.loops import EVERY_POSE, GEOMETRY, PHASES, START, TARGET, Loop, moving
 
 from CHICTracking.Logic.core.transforms import pose_difference
+from CHICTracking.Logic.igtl import plain_robot
 from CHICTracking.Logic.igtl.brp_protocol import BRPTimeouts
 from CHICTracking.Logic.igtl.messages import StatusMessage, TransformMessage
-from CHICTracking.Logic.igtl.transport import IGTLClient
+from CHICTracking.Logic.igtl.robot_reports import RobotRefusal
+from CHICTracking.Logic.igtl.transport import IGTLClient, IGTLServer
 from CHICTracking.Logic.sim.robot_sim import RobotSim, RobotSimConfig
 from CHICTracking.Logic.sim.scanner_sim import ScannerSim, Trajectory
 from CHICTracking.Logic.tracking.pipeline import PipelineConfig
@@ -94,6 +97,49 @@ def test_robot_sim_ignores_corrections_measured_before_its_last_move():
     finally:
         client.close()
         robot.stop()
+
+
+def _offered(acquired_s):
+    """What the pipeline hands the robot link: an accepted pose and its correction (identity)."""
+    return SimpleNamespace(pose=np.eye(4), acquired_time=acquired_s, result=None, robot_ok=True,
+                           correction=SimpleNamespace(matrix=np.eye(4)), acting_pose=np.eye(4))
+
+
+def test_plain_link_waits_for_the_robot_to_finish_the_last_correction(monkeypatch):
+    """A robot that answers its Corrections gets the next only once it answered the last and from an
+    image acquired after that one settled; one silent for ANSWER_WAIT_S is sent the next."""
+    answer = [True]
+    corrections = []
+
+    def robot(conn, received):
+        if received.message.device_name == "Correction":
+            corrections.append(received.message)
+            if answer[0]:
+                server.send(conn, StatusMessage(1, 0, "MOVED", "", device_name="CURRENT_STATUS"))
+
+    server = IGTLServer("127.0.0.1", 0, on_message=robot)
+    server.start()
+    link = plain_robot.PlainRobotLink("127.0.0.1", server.port)
+    try:
+        link.start()
+        assert wait_for(lambda: link.connected)
+        assert link.offer(_offered(time.time())).ok   # it has not answered anything yet: no wait
+        assert wait_for(lambda: link.robot_status is not None)
+        before = link.offer(_offered(time.time() - 1.0))   # an image of before that move
+        assert before.kind is RobotRefusal.AWAITING_ROBOT and "settled" in before.reason
+        answer[0] = False
+        assert link.offer(_offered(time.time() + 1.0)).ok   # after it: its sample, then the next move
+        assert link.accuracy.samples == 1
+        monkeypatch.setattr(plain_robot, "ANSWER_WAIT_S", 600.0)
+        unanswered = link.offer(_offered(time.time() + 2.0))
+        assert unanswered.kind is RobotRefusal.AWAITING_ROBOT and "not answered" in unanswered.reason
+        assert unanswered.code == 13
+        monkeypatch.setattr(plain_robot, "ANSWER_WAIT_S", 0.0)   # silent for longer than it is given
+        assert link.offer(_offered(time.time() + 3.0)).ok and link.unanswered == 1
+        assert wait_for(lambda: len(corrections) == 3)
+    finally:
+        link.stop()
+        server.stop()
 
 
 def test_plain_gate_refusal_keeps_robot_still(loops):

@@ -9,7 +9,11 @@ the robot can refuse a correction measured before its last move. We read the rob
 Gates applied here, after the pipeline's (`TrackingOutput.robot_ok`: pose ok, residual, spots, step
 limits, image age): the link must be connected, and the robot's latest STATUS `CURRENT_STATUS`
 (if it sent one) must be code 1 OK -- the plain protocol has no workphases, so "the robot accepts
-it" means "the robot is there and does not report a fault, manual mode or a stop".
+it" means "the robot is there and does not report a fault, manual mode or a stop". A robot that
+answers its Corrections (it has sent a CURRENT_STATUS) is not sent the next one before it answered
+the last (up to `ANSWER_WAIT_S`; the plain protocol promises no answer, so a robot silent longer is
+sent the next) nor one measured on an image acquired before the last one settled: a Correction sent
+on top of one not yet done moves the robot by an error it may already be removing.
 `offer()` returns the verdict as a `RobotVerdict`. The plain protocol has no phases for an
 operator to approve: `operator()` declines every command.
 
@@ -55,6 +59,9 @@ from .transport import ClientState, IGTLClient
 
 log = logging.getLogger(__name__)
 
+# How long a robot that answers Corrections is given to answer one before the next may go (s).
+ANSWER_WAIT_S = 2.0
+
 _STATE_CODES = {ClientState.CONNECTED: StatusCode.OK, ClientState.CONNECTING: StatusCode.NOT_READY}
 
 
@@ -69,6 +76,9 @@ class PlainRobotLink:
         self.robot_status: StatusMessage | None = None
         self.robot_position: np.ndarray | None = None
         self.sent = 0
+        self.unanswered = 0           # Corrections the robot did not answer within ANSWER_WAIT_S
+        self._answers = False         # this robot answers Corrections with CURRENT_STATUS
+        self._sent_at: float | None = None   # monotonic time of the last Correction still unanswered
         self._stopping = False
         self.reports = LinkReports(self.callbacks)
         self.accuracy = AccuracyRecorder(self.protocol, lambda sample: self.callbacks.on_accuracy(sample))
@@ -107,7 +117,7 @@ class PlainRobotLink:
 
     @property
     def halted(self) -> bool:
-        refusal = self._status_refusal()
+        refusal = self._status_refusal() or self._awaiting_robot(output.acquired_time)
         return refusal is not None and refusal.kind is RobotRefusal.HALTED
 
     @property
@@ -137,6 +147,8 @@ class PlainRobotLink:
         if state == ClientState.CONNECTED:
             with self._lock:
                 self.robot_status = None   # a new session: the robot has not said anything yet
+                self._answers = False
+                self._sent_at = None
         else:
             self.accuracy.cancel()   # a Correction in flight is not known to be carried out
         log.info("robot link %s:%d %s %s", *self.address, state, detail)
@@ -152,6 +164,9 @@ class PlainRobotLink:
             else:
                 self.accuracy.cancel()
                 log.warning("robot status %d %s: %s", message.code, message.error_name, message.status_string)
+            with self._lock:   # after the record knows the move is done: the next offer may rely on it
+                self._answers = True
+                self._sent_at = None
         elif message.message_type == "TRANSFORM" and message.device_name == "CURRENT_POSITION":
             position = self.reports.rigid(message)
             if position is None:
@@ -178,7 +193,7 @@ class PlainRobotLink:
             return RobotVerdict.refused(RobotRefusal.STOPPING, "robot link stopping")
         if not self.connected:
             return RobotVerdict.refused(RobotRefusal.LINK_DOWN, f"robot link {self.client.state}")
-        refusal = self._status_refusal()
+        refusal = self._status_refusal() or self._awaiting_robot(output.acquired_time)
         if refusal is not None:
             return refusal
         matrix = orthonormalize(np.asarray(output.correction.matrix, dtype=float))
@@ -190,4 +205,27 @@ class PlainRobotLink:
             self.accuracy.cancel()
             return RobotVerdict.refused(RobotRefusal.LINK_DOWN, "robot link lost while sending")
         self.sent += 1
+        with self._lock:
+            self._sent_at = time.monotonic()
         return RobotVerdict.sent("Correction sent")
+
+    def _awaiting_robot(self, acquired_time: float) -> RobotVerdict | None:
+        """Why the last Correction is not done for a Correction measured at `acquired_time` (s), or None."""
+        with self._lock:
+            answers, sent_at = self._answers, self._sent_at
+        if not answers:
+            return None
+        if sent_at is not None:
+            waited = time.monotonic() - sent_at
+            if waited < ANSWER_WAIT_S:
+                return RobotVerdict.refused(RobotRefusal.AWAITING_ROBOT,
+                                            f"robot has not answered the last Correction ({waited:.2f} s)")
+            with self._lock:
+                self._sent_at = None
+                self.unanswered += 1
+            log.warning("robot link: no CURRENT_STATUS for the last Correction in %.1f s; sending the next",
+                        ANSWER_WAIT_S)
+        if self.accuracy.measured_before_settled(acquired_time):
+            return RobotVerdict.refused(RobotRefusal.AWAITING_ROBOT,
+                                        "measured before the last Correction settled (its CURRENT_STATUS)")
+        return None

@@ -75,6 +75,7 @@ class RobotRefusal(StrEnum):
     AWAITING_OPERATOR = "awaiting operator"  # BRP: a phase waits for the operator's approval
     NOT_IN_PHASE = "MOVE_TO_TARGET not completed"  # BRP: poses go out only in MOVE_TO_TARGET, once completed
     WINDOW_FULL = "NPOS window full"        # BRP: too many NPOS await their ACK (the next is newer)
+    AWAITING_ROBOT = "last Correction not yet done"  # plain: the robot has not answered it, or it had not settled
 
 
 @dataclass(frozen=True)

@@ -201,8 +201,7 @@ class AccuracyRecorder:
     def move_sent(self, requested, time_s: float, move: MoveKind, commanded=None, name: str = "",
                   measured_s: float | None = None) -> None:
         with self._lock:
-            p = self._pending
-            if p is not None and p.done_s is not None and measured_s is not None and measured_s <= self._settled(p):
+            if measured_s is not None and self._before_settled(measured_s):
                 self.stale_moves += 1
                 return
             self._pending = _Move(np.array(requested, float), MoveKind(move), float(time_s),
@@ -246,6 +245,15 @@ class AccuracyRecorder:
         self.on_sample(sample)
         return sample
 
+    def measured_before_settled(self, measured_s: float) -> bool:
+        """A move is done and waits for its sample, and an image acquired at `measured_s` (s) is from
+        before it settled: it shows the frame before that move."""
+        with self._lock:
+            return self._before_settled(measured_s)
+
+    def _before_settled(self, measured_s: float) -> bool:
+        p = self._pending
+        return p is not None and p.done_s is not None and float(measured_s) <= self._settled(p)
 
     def _settled(self, p: _Move) -> float:
         """When the done move `p` settles (s; lock held)."""
