@@ -117,7 +117,7 @@ class PlainRobotLink:
 
     @property
     def halted(self) -> bool:
-        refusal = self._status_refusal() or self._awaiting_robot(output.acquired_time)
+        refusal = self._status_refusal()
         return refusal is not None and refusal.kind is RobotRefusal.HALTED
 
     @property
