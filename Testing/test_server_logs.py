@@ -18,9 +18,8 @@ from CHICTracking.Logic.bench.dicom_intake import dcmtk_tool, simulated_slices, 
 from CHICTracking.Logic.cli.main import build_parser
 from CHICTracking.Logic.core.simulate import SimulationOptions, simulate_slice, standard_geometry
 from CHICTracking.Logic.igtl.messages import TransformMessage, image_message_from_slice
-from CHICTracking.Logic.igtl.transport import IGTLClient
+from CHICTracking.Logic.igtl.transport import IGTLClient, IGTLServer
 from CHICTracking.Logic.sim.demo import demo_poses
-from CHICTracking.Logic.sim.robot_sim import RobotSim
 
 GEOMETRY = standard_geometry()
 POSES = demo_poses(GEOMETRY)
@@ -73,8 +72,11 @@ def test_both_servers_have_one_default_level_and_statistics_period():
 def test_serve_logs_start_up_once_connections_refusals_and_statistics_not_every_image():
     """Five slices tracked and corrected (a correction to a plain robot each), five refused (no
     frame in them): one line for the refusals and one for the corrections, with their counts,
-    the client's connection, and the statistics as they change."""
-    robot = RobotSim(POSES.start, port=0)
+    the client's connection, and the statistics as they change. The robot takes the Corrections
+    and says nothing (as the plain protocol allows): one that answers would be sent the next only
+    once it answered the last, which is the link's business, not the log's."""
+    corrections = []
+    robot = IGTLServer("127.0.0.1", 0, on_message=lambda conn, received: corrections.append(received.message))
     robot.start()
     server = Running("serve", "--listen", "127.0.0.1:0", "--robot", f"127.0.0.1:{robot.port}", "--stats-s", "1")
     client = IGTLClient(queue_size=256)
@@ -96,11 +98,13 @@ def test_serve_logs_start_up_once_connections_refusals_and_statistics_not_every_
                     break
         counted = "statistics: images 10, tracked 10, skipped 0, refused 5, poses sent 5, corrections 5, to robot 5"
         assert wait_for(lambda: any(counted in m for _, _, m in server.records("INFO")), 30), "".join(server.err)
+        assert wait_for(lambda: len(corrections) == 5)
         out = server.stop()
     finally:
         client.close()
         server.kill()
         robot.stop()
+    assert {m.device_name for m in corrections} == {"Correction"}
     info = [m for _, _, m in server.records("INFO")]
     assert out.startswith("images 10, tracked 10, skipped 0, refused 5") and "serving on" not in out
     assert not [m for m in info if "listening" in m]                       # the banner was the start-up line
