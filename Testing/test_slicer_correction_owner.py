@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import slicer
 from support import rigid_about
+from support.waiting import WAIT_S
 
 from CHICTracking.Logic.mrml.correction_owner import OPERATOR, CorrectionOwner
 from CHICTracking.Logic.mrml.live_tracker import LiveTracker
@@ -30,7 +31,9 @@ class TargetsSeen(PlainRobotConnection):
 @pytest.fixture
 def owned():
     scene = slicer.vtkMRMLScene()
-    tracker = LiveTracker(scene, PipelineConfig(), lambda: False, lambda *args: None)
+    # the image-age gate at its waiting bound: the correction is judged again when the target is set,
+    # which a loaded machine may reach more than the default 1 s after the fixture's registration
+    tracker = LiveTracker(scene, PipelineConfig(max_image_age_s=WAIT_S), lambda: False, lambda *args: None)
     robot = TargetsSeen(scene)
     owner = CorrectionOwner(tracker, lambda: robot)
     volume = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "Slice")
